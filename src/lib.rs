@@ -1,0 +1,23 @@
+//! `trajgraph`: the std runtime of the trajgraph inference engine.
+//!
+//! Central types so far:
+//! - [`config::ConfigFile`]: a JSON model configuration, parsed and validated with the reference's rules;
+//! - [`graph::Graph`]: one scene's heterogeneous graph, read from (and written to) the interchange file that the
+//!   PyTorch reference also reads.
+//!
+//! ```
+//! use std::path::Path;
+//! use trajgraph::config::ConfigFile;
+//! use trajgraph::graph::Graph;
+//!
+//! let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+//! let cfg = ConfigFile::load(&root.join("tools/reference/configs/golden_full.json")).unwrap();
+//! let g = Graph::read(&root.join("weights/golden/golden_full.graph0.safetensors"), &cfg.config).unwrap();
+//! assert_eq!(g.edges.len(), cfg.config.num_relations());
+//! println!("{} rb agents, {} map segments", g.rb.num_agents(), g.m.len());
+//! ```
+#![forbid(unsafe_code)]
+
+pub mod config;
+pub mod graph;
+pub mod tensorfile;

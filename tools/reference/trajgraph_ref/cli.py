@@ -1,0 +1,139 @@
+"""Command line: python -m trajgraph_ref {init,random-graph,forward,loss} ..."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Dict
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint, save_pt, save_safetensors
+from .config import ConfigError, load_config
+from .graphio import GraphError, load_graph, save_graph, validate_graph
+from .losses import compute_losses
+from .model import init_model
+from .random_graph import random_graph
+
+OUTPUT_FORMAT = "trajgraph.output"
+OUTPUT_VERSION = "1"
+
+
+def run_forward(model, g, intermediates: bool) -> Dict[str, np.ndarray]:
+    rec = {} if intermediates else None
+    with torch.no_grad():
+        out = model(g, rec)
+    arrays = {k: v.numpy().astype(np.float32) for k, v in out.items()}
+    if rec is not None:
+        for k, v in rec.items():
+            arrays[f"stage.{k}"] = v.numpy().astype(np.float32)
+    return arrays
+
+
+def cmd_init(a) -> None:
+    cfg = load_config(a.config)
+    model = init_model(cfg, a.seed)
+    save_pt(model, a.output)
+    if a.safetensors:
+        save_safetensors(model, cfg, a.safetensors)
+
+
+def cmd_random_graph(a) -> None:
+    cfg = load_config(a.config)
+    g = random_graph(cfg, a.seed, agents=a.agents, segments=a.segments)
+    validate_graph(g, cfg)
+    save_graph(a.output, g, {"generator": f"trajgraph_ref random-graph seed={a.seed}", "config": cfg.name})
+
+
+def cmd_forward(a) -> None:
+    torch.set_num_threads(1)
+    cfg = load_config(a.config)
+    model = load_checkpoint(cfg, a.checkpoint)
+    g = load_graph(a.graph, cfg)
+    arrays = run_forward(model, g, a.intermediates)
+    save_graph(a.output, arrays, {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "config": cfg.name})
+
+
+def cmd_loss(a) -> None:
+    cfg = load_config(a.config)
+    model = load_checkpoint(cfg, a.checkpoint)
+    g = load_graph(a.graph, cfg)
+    with torch.no_grad():
+        losses = compute_losses(cfg, model(g), g)
+    for k, v in losses.items():
+        print(f"{k} {float(v):.6f}")
+
+
+GOLDEN_CONFIGS = ("golden_full", "golden_hg", "golden_mixed")
+# (seed, agents, segments): a typical small scene, a crowded one, and one without map or nrb agents decided by seed.
+GOLDEN_GRAPHS = ((1, 6, 40), (2, 12, 100), (3, None, None))
+
+
+def cmd_golden(a) -> None:
+    """Regenerate weights/golden: per golden config its weights (.pt, .safetensors), graphs and reference outputs."""
+    import os
+    torch.set_num_threads(1)
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    os.makedirs(a.output, exist_ok=True)
+    for name in GOLDEN_CONFIGS:
+        cfg = load_config(os.path.join(here, "configs", name + ".json"))
+        base = os.path.join(a.output, name)
+        model = init_model(cfg, 1)
+        save_pt(model, base + ".pt")
+        save_safetensors(model, cfg, base + ".safetensors")
+        for i, (seed, agents, segments) in enumerate(GOLDEN_GRAPHS):
+            g = random_graph(cfg, seed, agents=agents, segments=segments)
+            gp = f"{base}.graph{i}.safetensors"
+            save_graph(gp, g, {"generator": f"trajgraph_ref random-graph seed={seed}", "config": cfg.name})
+            g = load_graph(gp, cfg)
+            arrays = run_forward(model, g, intermediates=(i == 0))
+            save_graph(f"{base}.graph{i}.out.safetensors", arrays,
+                       {"format": OUTPUT_FORMAT, "version": OUTPUT_VERSION, "config": cfg.name})
+        print(f"{name}: weights, {len(GOLDEN_GRAPHS)} graphs and outputs")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m trajgraph_ref", description="PyTorch reference of trajgraph's model")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    s = sub.add_parser("init", help="deterministically initialise a model and save its state dict")
+    s.add_argument("--config", required=True)
+    s.add_argument("--seed", type=int, required=True)
+    s.add_argument("-o", "--output", required=True, help="output .pt (torch.save zip format)")
+    s.add_argument("--safetensors", help="also write the same weights as .safetensors")
+    s.set_defaults(fn=cmd_init)
+
+    s = sub.add_parser("random-graph", help="write a random but valid graph file")
+    s.add_argument("--config", required=True)
+    s.add_argument("--seed", type=int, required=True)
+    s.add_argument("--agents", type=int, help="total number of agents (default: varies with the seed)")
+    s.add_argument("--segments", type=int, help="number of map segments (default: varies with the seed)")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(fn=cmd_random_graph)
+
+    s = sub.add_parser("forward", help="run the reference on a graph file")
+    s.add_argument("--config", required=True)
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--graph", required=True)
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--intermediates", action="store_true", help="also store per-stage tensors (stage.*)")
+    s.set_defaults(fn=cmd_forward)
+
+    s = sub.add_parser("loss", help="print the training losses of a checkpoint on a graph with ground truth")
+    s.add_argument("--config", required=True)
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--graph", required=True)
+    s.set_defaults(fn=cmd_loss)
+
+    s = sub.add_parser("golden", help="regenerate the golden fixtures (weights/golden)")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(fn=cmd_golden)
+
+    a = p.parse_args(argv)
+    try:
+        a.fn(a)
+    except (ConfigError, GraphError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,115 @@
+"""Training losses of MODEL.md section 6: L = L_reg + w_score L_score + w_yaw L_yaw.
+
+Every term is a mean over the agents that take part in it: agents with at least one valid future step for the
+regression and score terms (rb and nrb pooled), rb agents with anchors for the yaw term.
+"""
+
+from __future__ import annotations
+
+from typing import Dict
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from .config import AGENT_TYPES, ModelConfig
+from .graphio import Graph
+
+
+def best_mode(traj: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
+    """Index of the mode with the smallest displacement at each agent's last valid future step."""
+    steps = torch.arange(mask.shape[1])
+    last = torch.where(mask, steps, torch.full_like(steps, -1)).max(dim=1).values.clamp(min=0)
+    idx = last.view(-1, 1, 1, 1).expand(-1, traj.shape[1], 1, 2)
+    p_last = traj.gather(2, idx)[:, :, 0]
+    g_last = gt.gather(1, last.view(-1, 1, 1).expand(-1, 1, 2))[:, 0]
+    return (p_last - g_last[:, None]).norm(dim=-1).argmin(dim=1)
+
+
+def anchor_tangent_at(points: Tensor, poly: Tensor) -> Tensor:
+    """Tangent angle of polyline `poly` [P, 2] at the point closest to each of `points` [..., 2]."""
+    a, b = poly[:-1], poly[1:]
+    d = b - a
+    seg_len2 = (d * d).sum(-1).clamp(min=1e-12)
+    rel = points[..., None, :] - a
+    t = ((rel * d).sum(-1) / seg_len2).clamp(0.0, 1.0)
+    closest = a + t[..., None] * d
+    dist2 = ((points[..., None, :] - closest) ** 2).sum(-1)
+    seg = dist2.argmin(dim=-1)
+    dd = d[seg]
+    return torch.atan2(dd[..., 1], dd[..., 0])
+
+
+def yaw_loss(cfg: ModelConfig, traj: Tensor, g: Graph, cur_pos: Tensor) -> tuple[Tensor, int]:
+    """Sum over rb agents with anchors of their mean 1 - cos(theta_anchor - theta_pred), and that agent count."""
+    mask = np.asarray(g["rb.anchor_mask"])
+    ptr = np.asarray(g["rb.anchor_ptr"])
+    xy = torch.from_numpy(np.asarray(g["rb.anchor_xy"]))
+    k_modes = cfg.num_modes
+    min_step = cfg.loss["yaw_min_step_m"]
+    total = traj.new_zeros(())
+    count = 0
+    for a in range(traj.shape[0]):
+        if not mask[a].any():
+            continue
+        prev = torch.cat([cur_pos[a].expand(k_modes, 1, 2), traj[a, :, :-1]], dim=1)
+        step = traj[a] - prev
+        moving = step.norm(dim=-1) >= min_step
+        # atan2 has a 0/0 gradient at a zero step; masked steps get a dummy direction so no NaN leaks back.
+        safe = torch.where(moving[..., None], step, torch.ones_like(step))
+        theta = torch.atan2(safe[..., 1], safe[..., 0])
+        terms = []
+        for k in range(k_modes):
+            lo, hi = int(ptr[a * k_modes + k]), int(ptr[a * k_modes + k + 1])
+            if mask[a, k] == 0 or hi - lo < 2:
+                continue
+            th_a = anchor_tangent_at(traj[a, k].detach(), xy[lo:hi])
+            sel = moving[k]
+            if sel.any():
+                terms.append((1.0 - torch.cos(th_a - theta[k]))[sel])
+        if terms:
+            total = total + torch.cat(terms).mean()
+            count += 1
+    return total, count
+
+
+def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph) -> Dict[str, Tensor]:
+    beta = cfg.loss["smooth_l1_beta"]
+    margin = cfg.loss["score_margin"]
+    reg_sum = torch.zeros(())
+    score_sum = torch.zeros(())
+    n_agents = 0
+    yaw = torch.zeros(())
+    for t in AGENT_TYPES:
+        if f"{t}.gt_xy" not in g:
+            continue
+        traj, score = out[f"traj_{t}"], out[f"score_{t}"]
+        gt = torch.from_numpy(np.asarray(g[f"{t}.gt_xy"]))
+        mask = torch.from_numpy(np.asarray(g[f"{t}.gt_mask"]).astype(bool))
+        valid = mask.any(dim=1)
+        if t == "rb" and cfg.anchors and cfg.loss["w_yaw"] != 0.0:
+            cur = torch.from_numpy(np.asarray(g["rb.cur"]))
+            cur_pos = torch.from_numpy(np.asarray(g["rb.x"])).index_select(0, cur)[:, :2]
+            y_sum, y_n = yaw_loss(cfg, traj, g, cur_pos)
+            yaw = y_sum / y_n if y_n else yaw
+        if not valid.any():
+            continue
+        traj, score, gt, mask = traj[valid], score[valid], gt[valid], mask[valid]
+        k_star = best_mode(traj, gt, mask)
+        rows = torch.arange(traj.shape[0])
+        best = traj[rows, k_star]
+        per = F.smooth_l1_loss(best, gt, beta=beta, reduction="none").sum(-1)
+        m = mask.to(per.dtype)
+        reg_sum = reg_sum + ((per * m).sum(1) / (2.0 * m.sum(1))).sum()
+        k = score.shape[1]
+        if k > 1:
+            s_best = score[rows, k_star]
+            hinge = F.relu(score - s_best[:, None] + margin)
+            hinge = hinge.masked_fill(F.one_hot(k_star, k).bool(), 0.0)
+            score_sum = score_sum + (hinge.sum(1) / (k - 1)).sum()
+        n_agents += traj.shape[0]
+    reg = reg_sum / max(n_agents, 1)
+    sc = score_sum / max(n_agents, 1)
+    total = reg + cfg.loss["w_score"] * sc + cfg.loss["w_yaw"] * yaw
+    return {"reg": reg, "score": sc, "yaw": yaw, "total": total}
