@@ -3,7 +3,8 @@
 //! Central types so far:
 //! - [`config::ConfigFile`]: a JSON model configuration, parsed and validated with the reference's rules;
 //! - [`graph::Graph`]: one scene's heterogeneous graph, read from (and written to) the interchange file that the
-//!   PyTorch reference also reads.
+//!   PyTorch reference also reads;
+//! - [`weights::Weights`]: a validated `.tgw` weight file in memory (mapped or read), with f32 views.
 //!
 //! ```
 //! use std::path::Path;
@@ -16,8 +17,11 @@
 //! assert_eq!(g.edges.len(), cfg.config.num_relations());
 //! println!("{} rb agents, {} map segments", g.rb.num_agents(), g.m.len());
 //! ```
-#![forbid(unsafe_code)]
+// Unsafe code is confined to the memory map of `weights` (see its `# Safety` docs).
+#![deny(unsafe_code)]
 
 pub mod config;
 pub mod graph;
 pub mod tensorfile;
+#[allow(unsafe_code)]
+pub mod weights;

@@ -5,7 +5,9 @@
 //! - [`config::ModelConfig`]: every number that shapes the graph and the network, with the validation rules of
 //!   the PyTorch reference;
 //! - [`schema`]: the node types, relations, operators and stages a configuration implies, in the canonical order
-//!   shared by graph files, weight files, the reference and the engine.
+//!   shared by graph files, weight files, the reference and the engine;
+//! - [`manifest`]: the exact list of engine tensors (names, shapes) a configuration implies, and its fingerprint;
+//! - [`format::WeightFile`]: zero-copy parsing and complete validation of the `.tgw` weight format.
 //!
 //! ```
 //! use trajgraph_core::config::ModelConfig;
@@ -26,6 +28,10 @@
 #![forbid(unsafe_code)]
 
 pub mod config;
+pub mod format;
+#[macro_use]
+pub mod name;
+pub mod manifest;
 pub mod schema;
 
 #[cfg(test)]

@@ -24,9 +24,9 @@ pub fn config_summary(cfg: &ConfigFile) -> String {
     }
     if c.map_ae {
         let macs: u64 = c.map_encoder.layers().iter().map(|l| l.macs()).sum();
-        let _ = writeln!(s, "map encoder: {} layers, {}x{}x{} -> {} latent, {:.3} G multiply-adds per patch",
+        let _ = writeln!(s, "map encoder: {} layers, {}x{}x{} -> {} latent, {:.4} M multiply-adds per patch",
             c.map_encoder.n_layers, c.map_encoder.channels, c.map_encoder.patch_px, c.map_encoder.patch_px,
-            c.latent_dim(), macs as f64 * 1e-9);
+            c.latent_dim(), macs as f64 * 1e-6);
     }
     s
 }
@@ -56,4 +56,55 @@ pub fn graph_summary(cfg: &ConfigFile, g: &Graph) -> String {
         let _ = writeln!(s, "scene origin: ({:.3}, {:.3})", o[0], o[1]);
     }
     s
+}
+
+/// A report on a weight file: preamble, configuration, tensor table, and the validation verdict.
+pub fn weights_report(bytes: &[u8]) -> (String, bool) {
+    use trajgraph::weights::Weights;
+    use trajgraph_core::format::{Preamble, MAGIC, PREAMBLE_LEN};
+    let mut s = String::new();
+    let _ = writeln!(s, "file: {} bytes", bytes.len());
+    if bytes.len() >= PREAMBLE_LEN && bytes[..8] == MAGIC {
+        let u32_at = |o: usize| u32::from_le_bytes(bytes[o..o + 4].try_into().unwrap_or([0; 4]));
+        let u64_at = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap_or([0; 8]));
+        let p = Preamble {
+            file_len: u64_at(16),
+            data_offset: u64_at(24),
+            data_len: u64_at(32),
+            tensor_count: u32_at(40),
+            json_len: u32_at(44),
+            fingerprint: u64_at(48),
+            header_len: u32_at(56),
+        };
+        let _ = writeln!(s, "format version {}, {} tensors, data {} bytes at offset {}, fingerprint {:016x}",
+            u32_at(8), p.tensor_count, p.data_len, p.data_offset, p.fingerprint);
+    }
+    match Weights::from_bytes(bytes) {
+        Err(e) => {
+            let _ = writeln!(s, "valid: NO: {e}");
+            (s, false)
+        }
+        Ok(w) => {
+            s.push_str(&config_summary(w.config_file()));
+            let _ = writeln!(s, "{:<56} {:>5} {:>14} {:>10}", "tensor", "dtype", "shape", "bytes");
+            let mut by_dtype = std::collections::BTreeMap::<&str, (usize, usize)>::new();
+            for i in 0..w.len() {
+                let t = w.tensor_at(i);
+                let d = w.stored_dtype(i);
+                let nbytes = t.data.len() * d.size();
+                let e = by_dtype.entry(d.name()).or_default();
+                e.0 += 1;
+                e.1 += nbytes;
+                let _ = writeln!(s, "{:<56} {:>5} {:>14} {:>10}", t.name, d.name(), t.shape.to_string(), nbytes);
+            }
+            let params: usize = (0..w.len()).map(|i| w.tensor_at(i).data.len()).sum();
+            for (d, (n, b)) in by_dtype {
+                let _ = writeln!(s, "{n} tensors in {d}: {b} bytes");
+            }
+            let _ = writeln!(s, "parameters: {params}; checksum (CRC-64/XZ) {:016x}; fingerprint {:016x}",
+                w.checksum(), w.preamble().fingerprint);
+            let _ = writeln!(s, "valid: yes");
+            (s, true)
+        }
+    }
 }

@@ -66,6 +66,9 @@ def cmd_loss(a) -> None:
 
 
 GOLDEN_CONFIGS = ("golden_full", "golden_hg", "golden_mixed")
+# One safetensors twin is enough to prove that both checkpoint formats convert identically; it keeps the fixtures
+# under 3 MB.
+GOLDEN_SAFETENSORS = ("golden_mixed",)
 # (seed, agents, segments): a typical small scene, a crowded one, and one without map or nrb agents decided by seed.
 GOLDEN_GRAPHS = ((1, 6, 40), (2, 12, 100), (3, None, None))
 
@@ -81,7 +84,8 @@ def cmd_golden(a) -> None:
         base = os.path.join(a.output, name)
         model = init_model(cfg, 1)
         save_pt(model, base + ".pt")
-        save_safetensors(model, cfg, base + ".safetensors")
+        if name in GOLDEN_SAFETENSORS:
+            save_safetensors(model, cfg, base + ".safetensors")
         for i, (seed, agents, segments) in enumerate(GOLDEN_GRAPHS):
             g = random_graph(cfg, seed, agents=agents, segments=segments)
             gp = f"{base}.graph{i}.safetensors"
@@ -125,6 +129,10 @@ def main(argv=None) -> int:
     s.add_argument("--checkpoint", required=True)
     s.add_argument("--graph", required=True)
     s.set_defaults(fn=cmd_loss)
+
+    s = sub.add_parser("hostile", help="write the hostile-checkpoint corpus for the converter's tests")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.hostile", fromlist=["write_corpus"]).write_corpus(a.output))
 
     s = sub.add_parser("golden", help="regenerate the golden fixtures (weights/golden)")
     s.add_argument("-o", "--output", required=True)

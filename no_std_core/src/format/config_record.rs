@@ -1,0 +1,210 @@
+//! The parsed configuration as a fixed-length little-endian record inside the weight file.
+//!
+//! Encoding and decoding walk the same field list ([`walk`]), so the two cannot drift apart. Booleans and enums
+//! are one byte each and must be 0 or 1 on decode; the decoded configuration is then validated like any other.
+
+use crate::config::{ConvLayer, ModelConfig, Social, MAX_CONV_LAYERS};
+
+/// Bytes of the record (checked by a test against the field walk).
+pub const CONFIG_RECORD_LEN: usize = 736;
+
+trait FieldIo {
+    fn u8(&mut self, v: &mut u8);
+    fn u32(&mut self, v: &mut u32);
+    fn f32(&mut self, v: &mut f32);
+    fn f64(&mut self, v: &mut f64);
+}
+
+fn flag(io: &mut impl FieldIo, v: &mut bool, bad: &mut bool) {
+    let mut b = u8::from(*v);
+    io.u8(&mut b);
+    *bad |= b > 1;
+    *v = b == 1;
+}
+
+/// Visits every field in record order. `bad` is set when a flag byte is neither 0 nor 1.
+fn walk(io: &mut impl FieldIo, c: &mut ModelConfig, bad: &mut bool) {
+    io.u32(&mut c.hidden);
+    io.u32(&mut c.num_modes);
+    io.u32(&mut c.history_steps);
+    io.u32(&mut c.future_steps);
+    io.f32(&mut c.step_s);
+    let mut ssg = c.social == Social::Ssg;
+    flag(io, &mut ssg, bad);
+    c.social = if ssg { Social::Ssg } else { Social::Full };
+    flag(io, &mut c.anchors, bad);
+    flag(io, &mut c.map_ae, bad);
+    let mut pad = 0u8;
+    io.u8(&mut pad);
+    *bad |= pad != 0;
+    io.u32(&mut c.layers.agent);
+    io.u32(&mut c.layers.map);
+    io.u32(&mut c.layers.fusion);
+    io.u32(&mut c.layers.merge);
+    io.u32(&mut c.gat_heads);
+    io.f32(&mut c.gat_negative_slope);
+    io.f32(&mut c.layer_norm_eps);
+    io.u32(&mut c.time_table_len);
+    io.u32(&mut c.map_dilations);
+    let m = &mut c.map_encoder;
+    io.u32(&mut m.channels);
+    io.u32(&mut m.patch_px);
+    io.f32(&mut m.patch_m);
+    io.f32(&mut m.leaky_slope);
+    io.f32(&mut m.bn_eps);
+    io.f32(&mut m.dropout);
+    io.u32(&mut m.n_layers);
+    for l in m.layers.iter_mut() {
+        let ConvLayer { in_ch, out_ch, kernel, stride, padding, in_px, out_px } = l;
+        for v in [in_ch, out_ch, kernel, stride, padding, in_px, out_px] {
+            io.u32(v);
+        }
+    }
+    let g = &mut c.graph;
+    io.f64(&mut g.segment_max_m);
+    io.f64(&mut g.crop_m);
+    io.f64(&mut g.heading_min_speed_mps);
+    io.f64(&mut g.drives_on.radius_m);
+    io.u32(&mut g.drives_on.max_edges);
+    io.f64(&mut g.drives_on.max_heading_diff_deg);
+    io.f64(&mut g.traffic_info.radius_m);
+    io.u32(&mut g.traffic_info.max_edges);
+    let s = &mut g.ssg;
+    for v in [&mut s.match_kappa, &mut s.match_pos_var_m2, &mut s.match_max_dist_m, &mut s.match_eps, &mut s.max_path_m] {
+        io.f64(v);
+    }
+    let a = &mut g.anchors;
+    for v in [
+        &mut a.length_m,
+        &mut a.match_pos_var_m2,
+        &mut a.match_yaw_std_deg,
+        &mut a.match_max_dist_m,
+        &mut a.match_closeness_min,
+        &mut a.match_prob_min,
+        &mut a.edge_back_m,
+        &mut a.edge_fwd_m,
+        &mut a.lane_change_gap_m,
+    ] {
+        io.f64(v);
+    }
+    io.u32(&mut a.blend_samples);
+    io.f64(&mut a.simplify_tol_m);
+    let l = &mut c.loss;
+    for v in [&mut l.smooth_l1_beta, &mut l.score_margin, &mut l.w_score, &mut l.w_yaw, &mut l.yaw_min_step_m] {
+        io.f32(v);
+    }
+}
+
+struct Writer<'b> {
+    out: &'b mut [u8],
+    pos: usize,
+}
+
+impl Writer<'_> {
+    fn put(&mut self, b: &[u8]) {
+        self.out[self.pos..self.pos + b.len()].copy_from_slice(b);
+        self.pos += b.len();
+    }
+}
+
+impl FieldIo for Writer<'_> {
+    fn u8(&mut self, v: &mut u8) {
+        self.put(&[*v]);
+    }
+    fn u32(&mut self, v: &mut u32) {
+        self.put(&v.to_le_bytes());
+    }
+    fn f32(&mut self, v: &mut f32) {
+        self.put(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: &mut f64) {
+        self.put(&v.to_le_bytes());
+    }
+}
+
+struct Reader<'b> {
+    inp: &'b [u8],
+    pos: usize,
+}
+
+impl Reader<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let mut b = [0u8; N];
+        b.copy_from_slice(&self.inp[self.pos..self.pos + N]);
+        self.pos += N;
+        b
+    }
+}
+
+impl FieldIo for Reader<'_> {
+    fn u8(&mut self, v: &mut u8) {
+        *v = self.take::<1>()[0];
+    }
+    fn u32(&mut self, v: &mut u32) {
+        *v = u32::from_le_bytes(self.take());
+    }
+    fn f32(&mut self, v: &mut f32) {
+        *v = f32::from_le_bytes(self.take());
+    }
+    fn f64(&mut self, v: &mut f64) {
+        *v = f64::from_le_bytes(self.take());
+    }
+}
+
+/// Writes the record of `cfg`.
+pub fn encode(cfg: &ModelConfig) -> [u8; CONFIG_RECORD_LEN] {
+    let mut out = [0u8; CONFIG_RECORD_LEN];
+    let mut c = *cfg;
+    let mut bad = false;
+    walk(&mut Writer { out: &mut out, pos: 0 }, &mut c, &mut bad);
+    out
+}
+
+/// Reads a record; `None` if a flag byte is invalid. The result still needs [`ModelConfig::validate`].
+pub fn decode(bytes: &[u8; CONFIG_RECORD_LEN]) -> Option<ModelConfig> {
+    let mut c = ModelConfig::paper();
+    c.map_encoder.layers = [ConvLayer::default(); MAX_CONV_LAYERS];
+    let mut bad = false;
+    walk(&mut Reader { inp: bytes, pos: 0 }, &mut c, &mut bad);
+    (!bad).then_some(c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Count(usize);
+    impl FieldIo for Count {
+        fn u8(&mut self, _: &mut u8) {
+            self.0 += 1;
+        }
+        fn u32(&mut self, _: &mut u32) {
+            self.0 += 4;
+        }
+        fn f32(&mut self, _: &mut f32) {
+            self.0 += 4;
+        }
+        fn f64(&mut self, _: &mut f64) {
+            self.0 += 8;
+        }
+    }
+
+    #[test]
+    fn record_length_matches_the_walk() {
+        let mut c = Count(0);
+        walk(&mut c, &mut ModelConfig::paper(), &mut false);
+        assert_eq!(c.0, CONFIG_RECORD_LEN);
+    }
+
+    #[test]
+    fn round_trip() {
+        let mut cfg = ModelConfig::paper();
+        cfg.social = Social::Full;
+        cfg.anchors = false;
+        cfg.graph.ssg.max_path_m = 123.25;
+        assert_eq!(decode(&encode(&cfg)), Some(cfg));
+        let mut bytes = encode(&cfg);
+        bytes[20] = 2; // the social flag
+        assert_eq!(decode(&bytes), None);
+    }
+}
