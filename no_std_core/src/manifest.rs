@@ -9,8 +9,9 @@
 //! - eGCN's message Linear over `[h_src ; e]` is split into `lin_msg_h.wt` (the `h` columns) and `lin_msg_e.wt`
 //!   (the `e` columns), bias `lin_msg.b`; `lin_root.wt` has no bias.
 //! - GATv2: `lin_l`, `lin_r` (with bias), `lin_edge.wt`, `att` flattened to `[heads * channels]`, output `bias`.
-//! - `map_encoder.<i>.wt`: the convolution with BatchNorm folded in, `[in * k * k, out]` with rows in
-//!   (channel, ky, kx) order (the im2col column order); `map_encoder.<i>.b` its folded bias.
+//! - `map_encoder.<i>.wt`: the convolution with BatchNorm folded in, `[k * k * in, out]` with rows in
+//!   (ky, kx, channel) order, the im2col column order over channels-last activations; `map_encoder.<i>.b` its
+//!   folded bias.
 //! - `time_table`: the first `history_steps` rows of the fixed HGT table.
 
 use core::fmt;
@@ -146,7 +147,7 @@ pub fn visit<E>(cfg: &ModelConfig, f: &mut impl FnMut(&TensorSpec) -> Result<(),
             mlp(f, crate::name!("map_ctx.{}", t.name()), h + latent, h, h)?;
         }
         for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            f(&spec(crate::name!("map_encoder.{i}.wt"), &[l.in_ch * l.kernel * l.kernel, l.out_ch]))?;
+            f(&spec(crate::name!("map_encoder.{i}.wt"), &[l.kernel * l.kernel * l.in_ch, l.out_ch]))?;
             f(&spec(crate::name!("map_encoder.{i}.b"), &[l.out_ch]))?;
         }
     }

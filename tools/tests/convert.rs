@@ -78,11 +78,17 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
             let scale: Vec<f64> = (0..out).map(|o| f64::from(g[o]) / (f64::from(v[o]) + eps).sqrt()).collect();
             if name.ends_with(".wt") {
                 let cw = get(&format!("{conv}.weight"));
-                let kk = cw.len() / out;
-                for r in 0..kk {
-                    for o in 0..out {
-                        let want = round((f64::from(cw[o * kk + r]) * scale[o]) as f32);
-                        assert_eq!(t.data[r * out + o], want, "{name}[{r},{o}]");
+                let shape = &sd[&format!("{conv}.weight")].shape;
+                let (c, k) = (shape[1] as usize, shape[2] as usize);
+                for o in 0..out {
+                    for ci in 0..c {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let want = round((f64::from(cw[((o * c + ci) * k + ky) * k + kx]) * scale[o]) as f32);
+                                let row = (ky * k + kx) * c + ci;
+                                assert_eq!(t.data[row * out + o], want, "{name}[{row},{o}]");
+                            }
+                        }
                     }
                 }
             } else {

@@ -27,7 +27,7 @@ enum Rule {
     TransposeCols { src: String, out: u64, cols: u64, col: u64, width: u64 },
     /// The first `rows` rows of a [total_rows, width] table.
     Rows { src: String, total_rows: u64, rows: u64, width: u64 },
-    /// Conv weight [out, in, k, k] with BatchNorm folded, stored as [in*k*k, out].
+    /// Conv weight [out, in, k, k] with BatchNorm folded, stored as [k*k*in, out], rows in (ky, kx, c) order.
     FoldWeight { conv: String, bn: String, out: u64, inp: u64, k: u64 },
     /// Conv bias with BatchNorm folded.
     FoldBias { conv: String, bn: String, out: u64 },
@@ -221,10 +221,23 @@ pub fn build_engine_tensors(
             }
             Rule::Rows { src, rows, width, .. } => f32s(ck, src)[..(*rows * *width) as usize].to_vec(),
             Rule::FoldWeight { conv, bn, out, inp, k } => {
+                // PyTorch [out][c][ky][kx] -> engine row (ky, kx, c), column out.
                 let w = f32s(ck, &format!("{conv}.weight"));
                 let scale = bn_scale(ck, bn, eps);
-                let (o, kk) = (*out as usize, (*inp * *k * *k) as usize);
-                (0..kk * o).map(|j| (f64::from(w[(j % o) * kk + j / o]) * scale[j % o]) as f32).collect()
+                let (o, c, k) = (*out as usize, *inp as usize, *k as usize);
+                let mut v = vec![0f32; k * k * c * o];
+                for oc in 0..o {
+                    for ci in 0..c {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let src = ((oc * c + ci) * k + ky) * k + kx;
+                                let row = (ky * k + kx) * c + ci;
+                                v[row * o + oc] = (f64::from(w[src]) * scale[oc]) as f32;
+                            }
+                        }
+                    }
+                }
+                v
             }
             Rule::FoldBias { conv, bn, .. } => {
                 let b = f32s(ck, &format!("{conv}.bias"));
