@@ -21,6 +21,8 @@
 #![deny(unsafe_code)]
 
 pub mod config;
+pub mod cpu;
+pub mod engine;
 pub mod graph;
 pub mod tensorfile;
 #[allow(unsafe_code)]

@@ -241,11 +241,26 @@ impl Weights {
         self.entries.is_empty()
     }
 
+    /// All tensors as one f32 storage (see [`Weights::flat`] for the ranges).
+    pub fn flat_storage(&self) -> &[f32] {
+        self.f32_storage()
+    }
+
     fn f32_storage(&self) -> &[f32] {
         match &self.expanded {
             Some(m) => bytemuck::cast_slice(&m[..m.len() / 4 * 4]),
             None => bytemuck::cast_slice(&self.file[..self.file.len() / 4 * 4]),
         }
+    }
+
+    /// All tensors as one f32 storage, and each tensor's (start, length) in it, in manifest order.
+    pub fn flat(&self) -> (&[f32], Vec<(usize, usize)>) {
+        (self.f32_storage(), self.entries.iter().map(|e| (e.start, e.len)).collect())
+    }
+
+    /// Name of tensor `i`.
+    pub fn name(&self, i: usize) -> &str {
+        &self.entries[i].name
     }
 
     /// Tensor `i` in file (manifest) order.

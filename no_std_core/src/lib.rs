@@ -29,9 +29,11 @@
 
 pub mod config;
 pub mod format;
+pub mod kernels;
 #[macro_use]
 pub mod name;
 pub mod manifest;
+pub mod model;
 pub mod schema;
 
 #[cfg(test)]

@@ -166,6 +166,10 @@ impl Stage {
     }
 }
 
+/// Most relations any valid configuration has: 8 agent relations, 2 x 32 dilations + left/right, 4 agent-map,
+/// 2 merge and 64 anchor relations.
+pub const MAX_RELATIONS: usize = 8 + 2 * 32 + 2 + 4 + 2 + 64;
+
 const TEMPORAL: usize = 4;
 const SOCIAL: usize = 4;
 const AGENT_MAP: usize = 4;

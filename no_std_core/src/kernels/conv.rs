@@ -1,0 +1,189 @@
+//! Convolution by im2col + GEMM, channels-last, for the map encoder (MODEL.md 4.7, D14).
+//!
+//! Activations are `[px * px, ch]` (pixel-major, channels contiguous: HWC). For an output pixel `(oy, ox)` the
+//! im2col row holds, for `ky, kx` in `0..k`, the `ch` channels of input pixel `(oy*s - p + ky, ox*s - p + kx)`, or
+//! zeros outside the image: `k * k * ch` floats in (ky, kx, c) order, matching the weight layout `[k*k*ch, out]`
+//! the converter writes. Then `out = LeakyReLU(cols . wt + b)` with BatchNorm already folded into `wt`, `b`.
+//!
+//! Scratch of [`conv2d`]: [`im2col_len`] floats.
+
+use super::gemm::Gemm;
+use super::linear::{linear, Act};
+
+/// Floats of the im2col matrix of one image.
+pub fn im2col_len(out_px: usize, k: usize, ch: usize) -> usize {
+    out_px * out_px * k * k * ch
+}
+
+/// Writes the im2col matrix of `input` (`in_px x in_px x ch`, HWC) into `cols`.
+///
+/// # Panics
+/// If `input` or `cols` has the wrong length.
+#[track_caller]
+#[allow(clippy::too_many_arguments)]
+pub fn im2col(cols: &mut [f32], input: &[f32], in_px: usize, ch: usize, k: usize, stride: usize, pad: usize, out_px: usize) {
+    assert!(input.len() == in_px * in_px * ch, "im2col: input of {} for {in_px}x{in_px}x{ch}", input.len());
+    assert!(cols.len() >= im2col_len(out_px, k, ch), "im2col: cols too short");
+    let row_len = k * k * ch;
+    for oy in 0..out_px {
+        for ox in 0..out_px {
+            let row = &mut cols[(oy * out_px + ox) * row_len..(oy * out_px + ox + 1) * row_len];
+            for ky in 0..k {
+                let iy = (oy * stride + ky) as isize - pad as isize;
+                for kx in 0..k {
+                    let ix = (ox * stride + kx) as isize - pad as isize;
+                    let dst = &mut row[(ky * k + kx) * ch..(ky * k + kx + 1) * ch];
+                    if iy < 0 || ix < 0 || iy >= in_px as isize || ix >= in_px as isize {
+                        dst.iter_mut().for_each(|v| *v = 0.0);
+                    } else {
+                        let p = (iy as usize * in_px + ix as usize) * ch;
+                        dst.copy_from_slice(&input[p..p + ch]);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// One convolution layer with its activation.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvGeom {
+    pub in_px: usize,
+    pub in_ch: usize,
+    pub out_px: usize,
+    pub out_ch: usize,
+    pub k: usize,
+    pub stride: usize,
+    pub pad: usize,
+}
+
+/// `out = LeakyReLU(conv(input) + b)`, HWC in and out.
+///
+/// # Panics
+/// On inconsistent shapes or short scratch.
+#[track_caller]
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeom, wt: &[f32], b: &[f32], slope: f32, cols: &mut [f32]) {
+    let ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad } = *geom;
+    im2col(cols, input, in_px, in_ch, k, stride, pad, out_px);
+    let rows = out_px * out_px;
+    let kk = k * k * in_ch;
+    linear(g, &mut out[..rows * out_ch], out_ch, &cols[..rows * kk], kk, rows, wt, kk, out_ch, Some(b), Act::LeakyRelu(slope));
+}
+
+/// Expands one bit-packed patch (`[ch][px][px/8]`, most significant bit = leftmost pixel) to HWC floats,
+/// +1 where the bit is set and -1 elsewhere.
+///
+/// # Panics
+/// If the lengths do not match `px x px x ch`.
+#[track_caller]
+pub fn unpack_patch(out: &mut [f32], bits: &[u8], ch: usize, px: usize) {
+    assert!(px % 8 == 0 && bits.len() == ch * px * px / 8 && out.len() == px * px * ch, "unpack_patch: shapes");
+    let bpr = px / 8;
+    for c in 0..ch {
+        for y in 0..px {
+            let row = &bits[(c * px + y) * bpr..(c * px + y + 1) * bpr];
+            for (xb, &byte) in row.iter().enumerate() {
+                for bit in 0..8 {
+                    let x = xb * 8 + bit;
+                    out[(y * px + x) * ch + c] = if byte & (0x80 >> bit) != 0 { 1.0 } else { -1.0 };
+                }
+            }
+        }
+    }
+}
+
+/// Reference: direct convolution in f64 on CHW data with PyTorch's weight layout `[out][in][k][k]`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d_ref_chw(out: &mut [f32], input: &[f32], geom: &ConvGeom, w_oikk: &[f32], b: &[f32], slope: f32) {
+    let ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad } = *geom;
+    for o in 0..out_ch {
+        for oy in 0..out_px {
+            for ox in 0..out_px {
+                let mut s = f64::from(b[o]);
+                for c in 0..in_ch {
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let iy = (oy * stride + ky) as isize - pad as isize;
+                            let ix = (ox * stride + kx) as isize - pad as isize;
+                            if iy < 0 || ix < 0 || iy >= in_px as isize || ix >= in_px as isize {
+                                continue;
+                            }
+                            let x = input[(c * in_px + iy as usize) * in_px + ix as usize];
+                            s += f64::from(x) * f64::from(w_oikk[((o * in_ch + c) * k + ky) * k + kx]);
+                        }
+                    }
+                }
+                let v = s as f32;
+                out[(o * out_px + oy) * out_px + ox] = if v < 0.0 { v * slope } else { v };
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::conv_out_px;
+    use crate::kernels::gemm::Portable;
+    use crate::kernels::testutil::{assert_close, Rng, Tol};
+    use std::vec;
+    use std::vec::Vec;
+
+    #[test]
+    fn matches_direct_convolution() {
+        let mut rng = Rng::new(2);
+        for &(in_px, in_ch, out_ch, k, stride, pad) in &[
+            (8usize, 3usize, 5usize, 4usize, 2usize, 1usize),
+            (7, 1, 1, 3, 1, 1),
+            (17, 2, 7, 4, 2, 1),
+            (4, 6, 3, 4, 1, 0),
+            (1, 1, 1, 1, 1, 0),
+            (16, 10, 8, 3, 2, 0),
+        ] {
+            let out_px = conv_out_px(in_px as u32, k as u32, stride as u32, pad as u32).unwrap() as usize;
+            let geom = ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad };
+            let chw = rng.vec(in_px * in_px * in_ch);
+            let w = rng.vec(out_ch * in_ch * k * k);
+            let b = rng.vec(out_ch);
+            // HWC input and (ky, kx, c)-row weights, as the engine stores them.
+            let mut hwc = vec![0.0; chw.len()];
+            for c in 0..in_ch {
+                for p in 0..in_px * in_px {
+                    hwc[p * in_ch + c] = chw[c * in_px * in_px + p];
+                }
+            }
+            let mut wt = vec![0.0; w.len()];
+            for o in 0..out_ch {
+                for c in 0..in_ch {
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            wt[((ky * k + kx) * in_ch + c) * out_ch + o] = w[((o * in_ch + c) * k + ky) * k + kx];
+                        }
+                    }
+                }
+            }
+            let mut cols = vec![0.0; im2col_len(out_px, k, in_ch)];
+            let mut out = vec![0.0; out_px * out_px * out_ch];
+            conv2d(&mut Portable, &mut out, &hwc, &geom, &wt, &b, 0.2, &mut cols);
+            let mut want = vec![0.0; out.len()];
+            conv2d_ref_chw(&mut want, &chw, &geom, &w, &b, 0.2);
+            let got_chw: Vec<f32> = (0..out_ch).flat_map(|o| (0..out_px * out_px).map(move |p| (o, p))).map(|(o, p)| out[p * out_ch + o]).collect();
+            assert_close(&got_chw, &want, Tol::Close { abs: 1e-5, rel: 1e-5 }, "conv2d");
+        }
+    }
+
+    #[test]
+    fn patch_bits_unpack_msb_first() {
+        // Channel 0 row 0: 0b1000_0001 -> pixels 0 and 7 set; channel 1 all clear.
+        let mut bits = vec![0u8; 2 * 8];
+        bits[0] = 0b1000_0001;
+        let mut out = vec![0.0; 8 * 8 * 2];
+        unpack_patch(&mut out, &bits, 2, 8);
+        assert_eq!(out[0], 1.0);
+        assert_eq!(out[7 * 2], 1.0);
+        assert_eq!(out[2], -1.0);
+        assert_eq!(out[1], -1.0);
+        assert_eq!(out.iter().filter(|&&v| v == 1.0).count(), 2);
+    }
+}

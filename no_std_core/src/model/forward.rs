@@ -1,0 +1,687 @@
+//! The forward pass (MODEL.md section 4) for every variant, over one planned arena. Allocation-free.
+//!
+//! Order: input checks -> CSR of every relation (destination-sorted, compact source and active destination lists
+//! for GATv2) -> edge MLP hidden layers (once; edge embeddings never change) -> node embedding + time encoding ->
+//! Agent, Map, Fusion stages -> map encoder + map-context MLP (MA) -> Merge -> anchor GATv2s (AP) -> decoder heads.
+//!
+//! Heterogeneous layer, per destination type `T`: `acc_T = h_T . sum_r Wroot_r` (eGCN root terms), then per
+//! relation: eGCN adds `mean_j h_j . W_h + [deg > 0] (mean_j hidden_e . D + c)`; GATv2 projects only the sources
+//! that appear in its edges and only the destinations that have edges, aggregates, and adds its bias to every row
+//! (a destination without edges gets the bias alone, as in PyG). Finally `h_T = LayerNorm(h_T + ReLU(acc_T))`.
+
+use core::fmt;
+
+use super::plan::{Plan, Region};
+use super::{rel_len, stage_index, Model};
+use crate::kernels::act::add_bias;
+use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
+use crate::kernels::csr::build_csr;
+use crate::kernels::egcn::{add_bias_where_edges, mean_gather, mean_rows};
+use crate::kernels::gatv2::gatv2_aggregate;
+use crate::kernels::gemm::Gemm;
+use crate::kernels::layernorm::residual_relu_norm;
+use crate::kernels::softmax::softmax_rows;
+use crate::model::input::{GraphInput, OutputBuffers, OutputCounts};
+use crate::schema::{NodeType, Op, Stage};
+
+/// Stage boundaries reported to a [`Probe`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mark {
+    Start,
+    /// Input checks, CSR construction and edge MLP hidden layers done.
+    Graph,
+    Embedding,
+    Agent,
+    Map,
+    Fusion,
+    MapEncoder,
+    Merge,
+    Anchors,
+    Decoder,
+}
+
+/// Observes a forward pass: stage timing and, on request, intermediate tensors (for parity debugging).
+pub trait Probe {
+    fn mark(&mut self, _mark: Mark) {}
+    /// Whether [`Probe::tensor`] should be called.
+    fn wants_tensors(&self) -> bool {
+        false
+    }
+    /// An intermediate tensor, named as in the reference's output file (`agent.0.rb`, `zmap.nrb`, ...).
+    fn tensor(&mut self, _name: &str, _rows: usize, _cols: usize, _data: &[f32]) {}
+}
+
+/// A probe that observes nothing.
+pub struct NoProbe;
+
+impl Probe for NoProbe {}
+
+/// Why a forward pass was refused. Nothing is computed when this is returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ForwardError {
+    /// More of `what` than the plan's capacity.
+    Capacity { what: &'static str, relation: Option<usize>, count: usize, capacity: usize },
+    /// An input slice has the wrong length.
+    Shape { what: &'static str, relation: Option<usize>, len: usize, expected: usize },
+    /// An index points outside its node type (`what` names the tensor, `index` the element).
+    Index { what: &'static str, relation: Option<usize>, index: usize, value: u32, bound: usize },
+    /// A non-finite feature.
+    NotFinite { what: &'static str, relation: Option<usize>, index: usize },
+    /// The arenas or output buffers are smaller than the plan.
+    Arena,
+}
+
+impl fmt::Display for ForwardError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let rel = |f: &mut fmt::Formatter<'_>, r: &Option<usize>| match r {
+            Some(r) => write!(f, " (relation {r})"),
+            None => Ok(()),
+        };
+        match self {
+            ForwardError::Capacity { what, relation, count, capacity } => {
+                write!(f, "{count} {what}")?;
+                rel(f, relation)?;
+                write!(f, " exceed the capacity of {capacity}")
+            }
+            ForwardError::Shape { what, relation, len, expected } => {
+                write!(f, "{what}")?;
+                rel(f, relation)?;
+                write!(f, " has {len} elements, expected {expected}")
+            }
+            ForwardError::Index { what, relation, index, value, bound } => {
+                write!(f, "{what}[{index}]")?;
+                rel(f, relation)?;
+                write!(f, " = {value} is outside 0..{bound}")
+            }
+            ForwardError::NotFinite { what, relation, index } => {
+                write!(f, "{what}[{index}]")?;
+                rel(f, relation)?;
+                write!(f, " is not finite")
+            }
+            ForwardError::Arena => write!(f, "arena or output buffers smaller than the plan"),
+        }
+    }
+}
+
+impl core::error::Error for ForwardError {}
+
+fn cap_err(what: &'static str, relation: Option<usize>, count: usize, capacity: usize) -> Result<(), ForwardError> {
+    if count > capacity {
+        Err(ForwardError::Capacity { what, relation, count, capacity })
+    } else {
+        Ok(())
+    }
+}
+
+fn shape_err(what: &'static str, relation: Option<usize>, len: usize, expected: usize) -> Result<(), ForwardError> {
+    if len != expected {
+        Err(ForwardError::Shape { what, relation, len, expected })
+    } else {
+        Ok(())
+    }
+}
+
+fn index_err(what: &'static str, relation: Option<usize>, v: &[u32], bound: usize) -> Result<(), ForwardError> {
+    match v.iter().position(|&x| x as usize >= bound) {
+        Some(index) => Err(ForwardError::Index { what, relation, index, value: v[index], bound }),
+        None => Ok(()),
+    }
+}
+
+fn finite_err(what: &'static str, relation: Option<usize>, v: &[f32]) -> Result<(), ForwardError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(index) => Err(ForwardError::NotFinite { what, relation, index }),
+        None => Ok(()),
+    }
+}
+
+/// Node counts `[rb, nrb, m]` of a graph that passed [`check_input`].
+fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize; 3], ForwardError> {
+    let cfg = &m.cfg;
+    let names = [("rb.x", "rb.tau", "rb.cur", "rb.patch"), ("nrb.x", "nrb.tau", "nrb.cur", "nrb.patch")];
+    let mut n = [0usize; 3];
+    for t in 0..2 {
+        let a = g.agents(t);
+        let (xn, tn, cn, pn) = names[t];
+        let nodes = a.x.len() / 4;
+        shape_err(xn, None, a.x.len(), nodes * 4)?;
+        cap_err(xn, None, nodes, plan.nodes[t])?;
+        cap_err(cn, None, a.cur.len(), plan.cap.agents[t] as usize)?;
+        shape_err(tn, None, a.tau.len(), nodes)?;
+        index_err(tn, None, a.tau, cfg.history_steps as usize)?;
+        index_err(cn, None, a.cur, nodes)?;
+        finite_err(xn, None, a.x)?;
+        if cfg.map_ae {
+            let px = cfg.map_encoder.patch_px as usize;
+            shape_err(pn, None, a.patches.len(), nodes * cfg.map_encoder.channels as usize * px * px / 8)?;
+        }
+        n[t] = nodes;
+    }
+    let nm = g.m.len() / 4;
+    shape_err("m.x", None, g.m.len(), nm * 4)?;
+    cap_err("m.x", None, nm, plan.nodes[2])?;
+    finite_err("m.x", None, g.m)?;
+    n[2] = nm;
+    for i in 0..cfg.num_relations() {
+        let r = cfg.relation(i);
+        let e = &g.edges[i];
+        cap_err("edges", Some(i), e.src.len(), plan.cap.edges[i] as usize)?;
+        shape_err("edge dst", Some(i), e.dst.len(), e.src.len())?;
+        shape_err("edge attr", Some(i), e.attr.len(), e.src.len() * r.edge_dim())?;
+        index_err("edge src", Some(i), e.src, n[r.src.index()])?;
+        index_err("edge dst", Some(i), e.dst, n[r.dst.index()])?;
+        finite_err("edge attr", Some(i), e.attr)?;
+    }
+    if cfg.anchors {
+        shape_err("rb.anchor_mask", None, g.anchor_mask.len(), g.rb.cur.len() * cfg.num_modes as usize)?;
+    }
+    Ok(n)
+}
+
+/// Splits `arena` into the given regions (ascending, disjoint; empty regions give empty slices).
+fn carve<'a, T, const N: usize>(arena: &'a mut [T], regs: [&Region; N]) -> [&'a mut [T]; N] {
+    let mut out: [&'a mut [T]; N] = core::array::from_fn(|_| Default::default());
+    let mut rest = arena;
+    let mut base = 0usize;
+    for (i, r) in regs.iter().enumerate() {
+        if r.is_empty() {
+            continue;
+        }
+        let (_, tail) = core::mem::take(&mut rest).split_at_mut(r.start - base);
+        let (mine, tail) = tail.split_at_mut(r.len());
+        out[i] = mine;
+        rest = tail;
+        base = r.end;
+    }
+    out
+}
+
+struct Bufs<'a> {
+    h: [&'a mut [f32]; 3],
+    acc: [&'a mut [f32]; 3],
+    t1: &'a mut [f32],
+    xl: &'a mut [f32],
+    xr: &'a mut [f32],
+    ee: &'a mut [f32],
+    scores: &'a mut [f32],
+    patch: &'a mut [f32],
+    cols: &'a mut [f32],
+    act: [&'a mut [f32]; 2],
+    z: [&'a mut [f32]; 2],
+    z_agent: [&'a mut [f32]; 2],
+    z_anchor: &'a mut [f32],
+    head_hid: &'a mut [f32],
+    head_out: &'a mut [f32],
+}
+
+/// Per-relation facts gathered while building the CSR.
+#[derive(Clone, Copy, Default)]
+struct RelRun {
+    edges: usize,
+    compact: usize,
+    active: usize,
+}
+
+fn record<P: Probe>(p: &mut P, args: fmt::Arguments<'_>, rows: usize, cols: usize, data: &[f32]) {
+    if p.wants_tensors() {
+        let name = crate::name::NameBuf::format(args);
+        p.tensor(name.as_str(), rows, cols, &data[..rows * cols]);
+    }
+}
+
+/// Runs the network on `g`. `arena` and `iarena` must be at least `plan.f32_len` and `plan.u32_len` long; `out`
+/// sized by [`Plan::output_lens`]. On success the first `counts.agents[t]` agents of `out` hold the predictions.
+pub fn forward<G: Gemm, P: Probe>(
+    m: &Model<'_>,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+    arena: &mut [f32],
+    iarena: &mut [u32],
+    gemm: &mut G,
+    out: &mut OutputBuffers<'_>,
+    probe: &mut P,
+) -> Result<OutputCounts, ForwardError> {
+    probe.mark(Mark::Start);
+    let cfg = &m.cfg;
+    if arena.len() < plan.f32_len || iarena.len() < plan.u32_len {
+        return Err(ForwardError::Arena);
+    }
+    let lens = plan.output_lens(cfg);
+    for t in 0..2 {
+        if out.traj[t].len() < lens[t].0 || out.score[t].len() < lens[t].1 || out.prob[t].len() < lens[t].1 {
+            return Err(ForwardError::Arena);
+        }
+    }
+    let n = check_input(m, plan, g)?;
+    let h = cfg.hidden as usize;
+    let nrel = cfg.num_relations();
+    let hid_span = plan.hid[0].start..plan.hid[nrel - 1].end;
+    let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] = carve(
+        arena,
+        [
+            &plan.h[0], &plan.h[1], &plan.h[2], &plan.acc[0], &plan.acc[1], &plan.acc[2], &hid_span, &plan.t1, &plan.xl,
+            &plan.xr, &plan.ee, &plan.scores, &plan.patch, &plan.cols, &plan.act[0], &plan.act[1], &plan.z[0],
+            &plan.z[1], &plan.z_agent[0], &plan.z_agent[1], &plan.z_anchor, &plan.head_hid, &plan.head_out,
+        ],
+    );
+    let mut b = Bufs {
+        h: [h0, h1, h2],
+        acc: [a0, a1, a2],
+        t1,
+        xl,
+        xr,
+        ee,
+        scores,
+        patch,
+        cols,
+        act: [act0, act1],
+        z: [z0, z1],
+        z_agent: [za0, za1],
+        z_anchor: zan,
+        head_hid: hh,
+        head_out: ho,
+    };
+
+    // CSR per relation, compact source and active destination lists for GATv2.
+    let mut runs = [RelRun::default(); crate::schema::MAX_RELATIONS];
+    for i in 0..nrel {
+        let r = cfg.relation(i);
+        let e = &g.edges[i];
+        let (ns, nd, ne) = (n[r.src.index()], n[r.dst.index()], e.src.len());
+        let [rowptr, perm, col, ccol, slist, active, smap, scratch] = carve(
+            iarena,
+            [&plan.rowptr[i], &plan.perm[i], &plan.col[i], &plan.ccol[i], &plan.src_list[i], &plan.active[i], &plan.src_map, &plan.csr_scratch],
+        );
+        build_csr(&mut rowptr[..nd + 1], &mut perm[..ne], e.src, e.dst, ns, nd, scratch);
+        for k in 0..ne {
+            col[k] = e.src[perm[k] as usize];
+        }
+        let mut run = RelRun { edges: ne, ..RelRun::default() };
+        if r.op() == Op::Gatv2 {
+            const NONE: u32 = u32::MAX;
+            for &s in &col[..ne] {
+                smap[s as usize] = NONE;
+            }
+            for k in 0..ne {
+                let s = col[k] as usize;
+                if smap[s] == NONE {
+                    smap[s] = run.compact as u32;
+                    slist[run.compact] = s as u32;
+                    run.compact += 1;
+                }
+                ccol[k] = smap[s];
+            }
+            for row in 0..nd {
+                if rowptr[row + 1] > rowptr[row] {
+                    active[run.active] = row as u32;
+                    run.active += 1;
+                }
+            }
+        }
+        runs[i] = run;
+        // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
+        let d = r.edge_dim();
+        let (w1, b1) = (m.t(m.idx.edge_embed + 4 * i), m.t(m.idx.edge_embed + 4 * i + 1));
+        let base = plan.hid[i].start - hid_span.start;
+        let out_rows = &mut hid[base..base + ne * h];
+        for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
+            let a = &e.attr[perm[k] as usize * d..(perm[k] as usize + 1) * d];
+            for (o, v) in row.iter_mut().enumerate() {
+                let mut s = 0.0f32;
+                for (c, &av) in a.iter().enumerate() {
+                    s += av * w1[c * h + o];
+                }
+                let s = s + b1[o];
+                *v = if s < 0.0 { 0.0 } else { s };
+            }
+        }
+    }
+    probe.mark(Mark::Graph);
+    // From here on the edge hidden layers are only read.
+    let hid = Hidden { data: &*hid, base: hid_span.start };
+
+    // Node embedding: relu(x . W1 + b1) . W2 + b2, plus the time encoding for agents.
+    for t in NodeType::ALL {
+        let ti = t.index();
+        let x = match t {
+            NodeType::Rb => g.rb.x,
+            NodeType::Nrb => g.nrb.x,
+            NodeType::M => g.m,
+        };
+        let rows = n[ti];
+        let hidden = &mut b.t1[..rows * h];
+        gemm.gemm(rows, h, 4, x, 4, m.t(4 * ti), h, hidden, h, false);
+        add_bias(hidden, rows, h, h, m.t(4 * ti + 1));
+        crate::kernels::act::relu(hidden);
+        let dst = &mut b.h[ti][..rows * h];
+        gemm.gemm(rows, h, h, hidden, h, m.t(4 * ti + 2), h, dst, h, false);
+        add_bias(dst, rows, h, h, m.t(4 * ti + 3));
+        if t != NodeType::M {
+            let te = m.d(m.der.te[ti], cfg.history_steps as usize * h);
+            let tau = g.agents(ti).tau;
+            for (row, &tv) in dst.chunks_exact_mut(h).zip(tau) {
+                for (v, &e) in row.iter_mut().zip(&te[tv as usize * h..(tv as usize + 1) * h]) {
+                    *v += e;
+                }
+            }
+        }
+        record(probe, format_args!("embed.{}", t.name()), rows, h, dst);
+    }
+    probe.mark(Mark::Embedding);
+
+    for (stage, mark) in [(Stage::Agent, Mark::Agent), (Stage::Map, Mark::Map), (Stage::Fusion, Mark::Fusion)] {
+        for l in 0..cfg.stage_layers(stage) {
+            hetero_layer(m, plan, stage, l, &n, &runs, iarena, &hid, &mut b, gemm);
+            for t in cfg.stage_dst_types(stage) {
+                record(probe, format_args!("{}.{l}.{}", stage.name(), t.name()), n[t.index()], h, b.h[t.index()]);
+            }
+        }
+        probe.mark(mark);
+    }
+
+    if cfg.map_ae {
+        map_context(m, g, &n, &mut b, gemm, probe);
+        probe.mark(Mark::MapEncoder);
+    }
+
+    for l in 0..cfg.stage_layers(Stage::Merge) {
+        hetero_layer(m, plan, Stage::Merge, l, &n, &runs, iarena, &hid, &mut b, gemm);
+        for t in NodeType::AGENTS {
+            record(probe, format_args!("merge.{l}.{}", t.name()), n[t.index()], h, b.h[t.index()]);
+        }
+    }
+    probe.mark(Mark::Merge);
+
+    let na = [g.rb.cur.len(), g.nrb.cur.len()];
+    for t in 0..2 {
+        let cur = g.agents(t).cur;
+        for (a, &c) in cur.iter().enumerate() {
+            b.z_agent[t][a * h..(a + 1) * h].copy_from_slice(&b.h[t][c as usize * h..(c as usize + 1) * h]);
+        }
+        record(probe, format_args!("z_agent.{}", NodeType::AGENTS[t].name()), na[t], h, b.z_agent[t]);
+    }
+
+    if cfg.anchors {
+        anchors(m, plan, g, &n, &runs, iarena, &hid, &mut b, gemm);
+        record(probe, format_args!("z_anchor.rb"), na[0] * cfg.num_modes as usize, h, b.z_anchor);
+        probe.mark(Mark::Anchors);
+    }
+
+    decode(m, g, &na, &mut b, gemm, out);
+    probe.mark(Mark::Decoder);
+    Ok(OutputCounts { agents: na })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: &[usize; 3], runs: &[RelRun], iarena: &[u32], hid: &Hidden<'_>, b: &mut Bufs<'_>, gemm: &mut G) {
+    let cfg = &m.cfg;
+    let h = cfg.hidden as usize;
+    let heads = cfg.gat_heads as usize;
+    let slope = cfg.gat_negative_slope;
+    let si = stage_index(stage);
+    let hh = h * h + h;
+    for &t in cfg.stage_dst_types(stage) {
+        let ti = t.index();
+        let acc = &mut b.acc[ti][..n[ti] * h];
+        let root = m.der.root[si][l][ti];
+        if root == usize::MAX {
+            acc.iter_mut().for_each(|v| *v = 0.0);
+        } else {
+            gemm.gemm(n[ti], h, h, b.h[ti], h, m.d(root, h * h), h, acc, h, false);
+        }
+    }
+    let mut off = m.idx.layer[si][l];
+    for (pos, ri) in cfg.stage_relations(stage).enumerate() {
+        let r = cfg.relation(ri);
+        let (s, d) = (r.src.index(), r.dst.index());
+        let run = runs[ri];
+        let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[d] + 1];
+        let fold = m.der.fold[si][l] + pos * hh;
+        let hid = hid.rows(plan, ri, run.edges * h);
+        match r.op() {
+            Op::Egcn => {
+                let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
+                let mean_h = &mut b.t1[..n[d] * h];
+                mean_gather(mean_h, b.h[s], rowptr, col, h);
+                gemm.gemm(n[d], h, h, mean_h, h, m.t(off), h, &mut b.acc[d][..n[d] * h], h, true);
+                let mean_e = &mut b.xr[..n[d] * h];
+                mean_rows(mean_e, hid, rowptr, h);
+                gemm.gemm(n[d], h, h, mean_e, h, m.d(fold, h * h), h, &mut b.acc[d][..n[d] * h], h, true);
+                add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + h * h, h));
+            }
+            Op::Gatv2 => {
+                let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
+                let slist = &iarena[plan.src_list[ri].start..plan.src_list[ri].start + run.compact];
+                let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
+                gat_relation(
+                    gemm,
+                    b,
+                    GatArgs { s, d, n_dst: n[d], rowptr, ccol, slist, active, hid, wt: off, fold, heads, slope },
+                    m,
+                    true,
+                );
+            }
+        }
+        off += rel_len(r.op());
+    }
+    for (p, &t) in cfg.stage_dst_types(stage).iter().enumerate() {
+        let ti = t.index();
+        let (gamma, beta) = (m.t(off + 2 * p), m.t(off + 2 * p + 1));
+        residual_relu_norm(&mut b.h[ti][..n[ti] * h], &b.acc[ti][..n[ti] * h], n[ti], h, gamma, beta, cfg.layer_norm_eps);
+    }
+}
+
+/// The edge MLP hidden layers of every relation (one region of the arena, read-only after the graph phase).
+struct Hidden<'a> {
+    data: &'a [f32],
+    base: usize,
+}
+
+impl<'a> Hidden<'a> {
+    fn rows(&self, plan: &Plan, relation: usize, len: usize) -> &'a [f32] {
+        let start = plan.hid[relation].start - self.base;
+        &self.data[start..start + len]
+    }
+}
+
+struct GatArgs<'a> {
+    s: usize,
+    d: usize,
+    n_dst: usize,
+    rowptr: &'a [u32],
+    ccol: &'a [u32],
+    slist: &'a [u32],
+    active: &'a [u32],
+    hid: &'a [f32],
+    /// Index of the relation's first tensor (`lin_l.wt`).
+    wt: usize,
+    /// Offset of its folded edge projection in the derived buffer.
+    fold: usize,
+    heads: usize,
+    slope: f32,
+}
+
+/// One GATv2 relation added into `b.acc[d]`; with `bias_all`, its bias is added to every destination row.
+fn gat_relation<G: Gemm>(gemm: &mut G, b: &mut Bufs<'_>, a: GatArgs<'_>, m: &Model<'_>, bias_all: bool) {
+    let h = m.cfg.hidden as usize;
+    let (nc, na, ne) = (a.slist.len(), a.active.len(), a.ccol.len());
+    // Sources that appear in the relation's edges, projected with lin_l (bias included: it is the message).
+    for (p, &s) in a.slist.iter().enumerate() {
+        b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.s][s as usize * h..(s as usize + 1) * h]);
+    }
+    gemm.gemm(nc, h, h, b.t1, h, m.t(a.wt), h, b.xl, h, false);
+    add_bias(b.xl, nc, h, h, m.t(a.wt + 1));
+    // Destinations with edges, projected with lin_r.
+    for (p, &d) in a.active.iter().enumerate() {
+        b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.d][d as usize * h..(d as usize + 1) * h]);
+    }
+    gemm.gemm(na, h, h, b.t1, h, m.t(a.wt + 2), h, b.xr, h, false);
+    add_bias(b.xr, na, h, h, m.t(a.wt + 3));
+    // Edge projections from the edge MLP's hidden layer (its last layer folded in).
+    gemm.gemm(ne, h, h, a.hid, h, m.d(a.fold, h * h), h, b.ee, h, false);
+    add_bias(b.ee, ne, h, h, m.d(a.fold + h * h, h));
+    let acc = &mut b.acc[a.d][..a.n_dst * h];
+    gatv2_aggregate(acc, b.xl, b.xr, b.ee, a.rowptr, a.ccol, a.active, m.t(a.wt + 5), a.heads, a.slope, b.scores);
+    if bias_all {
+        add_bias(acc, a.n_dst, h, h, m.t(a.wt + 6));
+    }
+}
+
+fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, g: &GraphInput<'_>, n: &[usize; 3], b: &mut Bufs<'_>, gemm: &mut G, probe: &mut P) {
+    let cfg = &m.cfg;
+    let h = cfg.hidden as usize;
+    let me = &cfg.map_encoder;
+    let (ch, px) = (me.channels as usize, me.patch_px as usize);
+    let latent = cfg.latent_dim();
+    let bytes = ch * px * px / 8;
+    let layers = me.layers();
+    for t in 0..2 {
+        let patches = g.agents(t).patches;
+        for node in 0..n[t] {
+            unpack_patch(&mut b.patch[..px * px * ch], &patches[node * bytes..(node + 1) * bytes], ch, px);
+            let mut src_is_patch = true;
+            let mut cur = 0usize;
+            for (i, l) in layers.iter().enumerate() {
+                let geom = ConvGeom {
+                    in_px: l.in_px as usize,
+                    in_ch: l.in_ch as usize,
+                    out_px: l.out_px as usize,
+                    out_ch: l.out_ch as usize,
+                    k: l.kernel as usize,
+                    stride: l.stride as usize,
+                    pad: l.padding as usize,
+                };
+                let in_len = geom.in_px * geom.in_px * geom.in_ch;
+                let (wt, bias) = (m.t(m.idx.map_enc + 2 * i), m.t(m.idx.map_enc + 2 * i + 1));
+                let [a0, a1] = &mut b.act;
+                let (src, dst): (&[f32], &mut [f32]) = if src_is_patch {
+                    (&b.patch[..in_len], &mut a0[..])
+                } else if cur == 0 {
+                    (&a0[..in_len], &mut a1[..])
+                } else {
+                    (&a1[..in_len], &mut a0[..])
+                };
+                conv2d(gemm, dst, src, &geom, wt, bias, me.leaky_slope, b.cols);
+                cur = if src_is_patch { 0 } else { 1 - cur };
+                src_is_patch = false;
+            }
+            // Flatten the last HWC activation in PyTorch's CHW order.
+            let last = layers[layers.len() - 1];
+            let (op, oc) = ((last.out_px * last.out_px) as usize, last.out_ch as usize);
+            let act = &b.act[cur];
+            let z = &mut b.z[t][node * latent..(node + 1) * latent];
+            for c in 0..oc {
+                for p in 0..op {
+                    z[c * op + p] = act[p * oc + c];
+                }
+            }
+        }
+        record(probe, format_args!("zmap.{}", NodeType::AGENTS[t].name()), n[t], latent, b.z[t]);
+        // h <- relu([h ; z] . W1 + b1) . W2 + b2, with W1 split into its h rows and z rows.
+        let base = m.idx.map_ctx + 4 * t;
+        let (w1, b1, w2, b2) = (m.t(base), m.t(base + 1), m.t(base + 2), m.t(base + 3));
+        let rows = n[t];
+        let hidden = &mut b.t1[..rows * h];
+        gemm.gemm(rows, h, h, b.h[t], h, &w1[..h * h], h, hidden, h, false);
+        gemm.gemm(rows, h, latent, b.z[t], latent, &w1[h * h..], h, hidden, h, true);
+        add_bias(hidden, rows, h, h, b1);
+        crate::kernels::act::relu(hidden);
+        gemm.gemm(rows, h, h, hidden, h, w2, h, &mut b.h[t][..rows * h], h, false);
+        add_bias(&mut b.h[t][..rows * h], rows, h, h, b2);
+        record(probe, format_args!("ctx.{}", NodeType::AGENTS[t].name()), rows, h, b.h[t]);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn anchors<G: Gemm>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 3], runs: &[RelRun], iarena: &[u32], hid: &Hidden<'_>, b: &mut Bufs<'_>, gemm: &mut G) {
+    let cfg = &m.cfg;
+    let h = cfg.hidden as usize;
+    let k_modes = cfg.num_modes as usize;
+    let cur = g.rb.cur;
+    for (k, ri) in cfg.anchor_relations().enumerate() {
+        let run = runs[ri];
+        let rb = NodeType::Rb.index();
+        // The rows that matter are the agents' tau = 0 nodes; zero them, aggregate, add the bias.
+        for &c in cur {
+            b.acc[rb][c as usize * h..(c as usize + 1) * h].iter_mut().for_each(|v| *v = 0.0);
+        }
+        let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[rb] + 1];
+        let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
+        let slist = &iarena[plan.src_list[ri].start..plan.src_list[ri].start + run.compact];
+        let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
+        let wt = m.idx.anchor + 7 * k;
+        let fold = m.der.anchor_fold + k * (h * h + h);
+        let hid = hid.rows(plan, ri, run.edges * h);
+        let args = GatArgs {
+            s: NodeType::M.index(),
+            d: rb,
+            n_dst: n[rb],
+            rowptr,
+            ccol,
+            slist,
+            active,
+            hid,
+            wt,
+            fold,
+            heads: cfg.gat_heads as usize,
+            slope: cfg.gat_negative_slope,
+        };
+        gat_relation(gemm, b, args, m, false);
+        let acc = &b.acc[rb];
+        let bias = m.t(wt + 6);
+        for (a, &c) in cur.iter().enumerate() {
+            let z = &mut b.z_anchor[(a * k_modes + k) * h..(a * k_modes + k + 1) * h];
+            if g.anchor_mask[a * k_modes + k] == 0 {
+                z.iter_mut().for_each(|v| *v = 0.0);
+            } else {
+                for ((zv, &av), &bv) in z.iter_mut().zip(&acc[c as usize * h..(c as usize + 1) * h]).zip(bias) {
+                    *zv = av + bv;
+                }
+            }
+        }
+    }
+}
+
+fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut Bufs<'_>, gemm: &mut G, out: &mut OutputBuffers<'_>) {
+    let cfg = &m.cfg;
+    let h = cfg.hidden as usize;
+    let (k_modes, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
+    for t in 0..2 {
+        let rows = na[t];
+        let with_anchor = t == 0 && cfg.anchors;
+        let x = g.agents(t).x;
+        let cur = g.agents(t).cur;
+        for k in 0..k_modes {
+            let base = m.idx.heads + (t * k_modes + k) * 8;
+            for (which, width) in [(0usize, 2 * f), (4, 1)] {
+                let (w0, b0, w2, b2) = (m.t(base + which), m.t(base + which + 1), m.t(base + which + 2), m.t(base + which + 3));
+                let hidden = &mut b.head_hid[..rows * h];
+                gemm.gemm(rows, h, h, b.z_agent[t], h, &w0[..h * h], h, hidden, h, false);
+                if with_anchor {
+                    // z_anchor rows of mode k are strided by K rows.
+                    gemm.gemm(rows, h, h, &b.z_anchor[k * h..], k_modes * h, &w0[h * h..], h, hidden, h, true);
+                }
+                add_bias(hidden, rows, h, h, b0);
+                crate::kernels::act::relu(hidden);
+                let o = &mut b.head_out[..rows * width];
+                gemm.gemm(rows, width, h, hidden, h, w2, width, o, width, false);
+                add_bias(o, rows, width, width, b2);
+                if which == 0 {
+                    for a in 0..rows {
+                        let (px, py) = (x[cur[a] as usize * 4], x[cur[a] as usize * 4 + 1]);
+                        let dst = &mut out.traj[t][(a * k_modes + k) * 2 * f..(a * k_modes + k + 1) * 2 * f];
+                        for s in 0..f {
+                            dst[2 * s] = px + o[a * width + 2 * s];
+                            dst[2 * s + 1] = py + o[a * width + 2 * s + 1];
+                        }
+                    }
+                } else {
+                    for a in 0..rows {
+                        out.score[t][a * k_modes + k] = o[a];
+                    }
+                }
+            }
+        }
+        softmax_rows(&mut out.prob[t][..rows * k_modes], &out.score[t][..rows * k_modes], rows, k_modes);
+    }
+}

@@ -1,0 +1,76 @@
+//! What the forward pass reads (a scene graph, borrowed) and writes (the predictions, into caller buffers).
+
+use crate::schema::MAX_RELATIONS;
+
+/// The nodes of one agent type.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct AgentInput<'g> {
+    /// `[x, y, vx, vy]` per node, scene frame, `4 * nodes` floats.
+    pub x: &'g [f32],
+    /// Steps before now per node (`0..history_steps`).
+    pub tau: &'g [u32],
+    /// Node index of each agent's tau = 0 node.
+    pub cur: &'g [u32],
+    /// Bit-packed map patches `[node][channel][row][px / 8]` (map-AE variant; empty otherwise).
+    pub patches: &'g [u8],
+}
+
+/// The edges of one relation (any order; the engine sorts them).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct EdgeInput<'g> {
+    pub src: &'g [u32],
+    pub dst: &'g [u32],
+    /// Raw edge features, `edge_dim` per edge.
+    pub attr: &'g [f32],
+}
+
+/// One scene's heterogeneous graph.
+#[derive(Clone, Copy, Debug)]
+pub struct GraphInput<'g> {
+    pub rb: AgentInput<'g>,
+    pub nrb: AgentInput<'g>,
+    /// `[x, y, dx, dy]` per map segment.
+    pub m: &'g [f32],
+    /// One entry per relation of the configuration, in canonical order; the rest unused.
+    pub edges: [EdgeInput<'g>; MAX_RELATIONS],
+    /// `[rb agent][k]`: 1 if the agent has anchor k (anchor variant; empty otherwise).
+    pub anchor_mask: &'g [u8],
+}
+
+impl Default for GraphInput<'_> {
+    fn default() -> Self {
+        GraphInput {
+            rb: AgentInput::default(),
+            nrb: AgentInput::default(),
+            m: &[],
+            edges: [EdgeInput::default(); MAX_RELATIONS],
+            anchor_mask: &[],
+        }
+    }
+}
+
+impl<'g> GraphInput<'g> {
+    pub fn agents(&self, t: usize) -> &AgentInput<'g> {
+        if t == 0 {
+            &self.rb
+        } else {
+            &self.nrb
+        }
+    }
+}
+
+/// Where predictions go: per agent type (0 = rb, 1 = nrb), sized for the capacity.
+pub struct OutputBuffers<'o> {
+    /// `[agent][mode][step][x, y]`, scene frame.
+    pub traj: [&'o mut [f32]; 2],
+    /// `[agent][mode]` raw scores.
+    pub score: [&'o mut [f32]; 2],
+    /// `[agent][mode]` softmax of the scores.
+    pub prob: [&'o mut [f32]; 2],
+}
+
+/// How many agents of each type the last forward pass predicted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct OutputCounts {
+    pub agents: [usize; 2],
+}

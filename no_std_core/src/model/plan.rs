@@ -1,0 +1,220 @@
+//! The arena plan: every buffer the forward pass uses, sized once for a declared capacity.
+//!
+//! The caller allocates one `f32` arena of [`Plan::f32_len`] and one `u32` arena of [`Plan::u32_len`] (the std
+//! crate does it once at init; an ECU can use static memory) and hands them to every forward pass. A graph larger
+//! than the capacity is rejected before any work starts.
+
+use core::ops::Range;
+
+use crate::config::ModelConfig;
+use crate::kernels::conv::im2col_len;
+use crate::kernels::csr::csr_scratch;
+use crate::schema::{NodeType, Op, MAX_RELATIONS};
+
+/// The largest scene a plan serves.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Capacity {
+    /// Most agents per type (rb, nrb); agent nodes are at most `agents * history_steps`.
+    pub agents: [u32; 2],
+    /// Most map segments.
+    pub map_nodes: u32,
+    /// Most edges per relation, in canonical relation order.
+    pub edges: [u32; MAX_RELATIONS],
+}
+
+impl Capacity {
+    /// A capacity with the same edge bound for every relation.
+    pub fn uniform(agents: [u32; 2], map_nodes: u32, edges_per_relation: u32) -> Capacity {
+        Capacity { agents, map_nodes, edges: [edges_per_relation; MAX_RELATIONS] }
+    }
+
+    /// Bounds every relation can be shown to respect for scenes of `agents` and `map_nodes`, from the graph rules
+    /// of the configuration (MODEL.md section 3): temporal and merge edges by the node count, social edges by full
+    /// connection per step, agent-map edges by their neighbour limits, map relations by `fanout^i` successors
+    /// (and at most 2 neighbours for left/right), anchors by `anchor_segments` per rb agent.
+    pub fn for_scene(cfg: &ModelConfig, agents: [u32; 2], map_nodes: u32, fanout: u32, anchor_segments: u32) -> Capacity {
+        let t = cfg.history_steps;
+        let nodes = [agents[0] * t, agents[1] * t];
+        let mut c = Capacity { agents, map_nodes, edges: [0; MAX_RELATIONS] };
+        for i in 0..cfg.num_relations() {
+            let r = cfg.relation(i);
+            let (s, d) = (r.src.index(), r.dst.index());
+            use crate::schema::RelKind::*;
+            let bound: u64 = match r.kind {
+                Suc | Pre => u64::from(nodes[s]),
+                Social { .. } => u64::from(t) * u64::from(agents[s]) * u64::from(agents[d]),
+                MapSuc(k) | MapPre(k) => u64::from(map_nodes) * u64::from(fanout).saturating_pow(u32::from(k)),
+                Left | Right => 2 * u64::from(map_nodes),
+                DrivesOn => u64::from(nodes[s]) * u64::from(cfg.graph.drives_on.max_edges),
+                TrafficInfo => u64::from(nodes[d]) * u64::from(cfg.graph.traffic_info.max_edges),
+                Merge => u64::from(nodes[s]),
+                Anchor(_) => u64::from(agents[0]) * u64::from(anchor_segments),
+            };
+            c.edges[i] = bound.min(u64::from(u32::MAX)) as u32;
+        }
+        c
+    }
+
+    /// Most nodes of a type.
+    pub fn nodes(&self, cfg: &ModelConfig, t: NodeType) -> usize {
+        match t {
+            NodeType::Rb => self.agents[0] as usize * cfg.history_steps as usize,
+            NodeType::Nrb => self.agents[1] as usize * cfg.history_steps as usize,
+            NodeType::M => self.map_nodes as usize,
+        }
+    }
+}
+
+/// A region of one of the two arenas.
+pub type Region = Range<usize>;
+
+/// Offsets of every buffer.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    pub cap: Capacity,
+    pub nodes: [usize; 3],
+    // f32 arena
+    pub h: [Region; 3],
+    pub acc: [Region; 3],
+    pub hid: [Region; MAX_RELATIONS],
+    pub t1: Region,
+    pub xl: Region,
+    pub xr: Region,
+    pub ee: Region,
+    pub scores: Region,
+    pub patch: Region,
+    pub cols: Region,
+    pub act: [Region; 2],
+    pub z: [Region; 2],
+    pub z_agent: [Region; 2],
+    pub z_anchor: Region,
+    pub head_hid: Region,
+    pub head_out: Region,
+    pub f32_len: usize,
+    // u32 arena
+    pub rowptr: [Region; MAX_RELATIONS],
+    pub perm: [Region; MAX_RELATIONS],
+    pub col: [Region; MAX_RELATIONS],
+    pub ccol: [Region; MAX_RELATIONS],
+    pub src_list: [Region; MAX_RELATIONS],
+    pub active: [Region; MAX_RELATIONS],
+    pub src_map: Region,
+    pub csr_scratch: Region,
+    pub u32_len: usize,
+}
+
+struct Bump(usize);
+
+impl Bump {
+    fn take(&mut self, n: usize) -> Region {
+        // Regions start on 16-element (64-byte) boundaries so that every buffer is cache-line aligned when the
+        // arena is.
+        let start = self.0.div_ceil(16) * 16;
+        self.0 = start + n;
+        start..start + n
+    }
+}
+
+fn empty<const N: usize>() -> [Region; N] {
+    core::array::from_fn(|_| 0..0)
+}
+
+impl Plan {
+    /// Lays out every buffer for `cap`.
+    pub fn new(cfg: &ModelConfig, cap: &Capacity) -> Plan {
+        let h = cfg.hidden as usize;
+        let nodes = NodeType::ALL.map(|t| cap.nodes(cfg, t));
+        let max_nodes = nodes.iter().copied().max().unwrap_or(0);
+        let nrel = cfg.num_relations();
+        let edges = |i: usize| cap.edges[i] as usize;
+        let max_edges = (0..nrel).map(edges).max().unwrap_or(0);
+        let max_gat_edges = (0..nrel).filter(|&i| cfg.relation(i).op() == Op::Gatv2).map(edges).max().unwrap_or(0);
+        let agents = [cap.agents[0] as usize, cap.agents[1] as usize];
+        let k = cfg.num_modes as usize;
+
+        let mut f = Bump(0);
+        let hb = nodes.map(|n| f.take(n * h));
+        let acc = nodes.map(|n| f.take(n * h));
+        let mut hid = empty::<MAX_RELATIONS>();
+        for (i, r) in hid.iter_mut().enumerate().take(nrel) {
+            *r = f.take(edges(i) * h);
+        }
+        let t1 = f.take(max_nodes * h);
+        let xl = f.take(max_nodes * h);
+        let xr = f.take(max_nodes * h);
+        let ee = f.take(max_gat_edges * h);
+        let scores = f.take(max_gat_edges * cfg.gat_heads as usize);
+        let (mut patch, mut cols, mut act, mut z) = (0..0, 0..0, [0..0, 0..0], [0..0, 0..0]);
+        if cfg.map_ae {
+            let m = &cfg.map_encoder;
+            let px = m.patch_px as usize;
+            patch = f.take(px * px * m.channels as usize);
+            let layers = m.layers();
+            let max_cols = layers.iter().map(|l| im2col_len(l.out_px as usize, l.kernel as usize, l.in_ch as usize)).max().unwrap_or(0);
+            let max_act = layers.iter().map(|l| (l.out_px * l.out_px * l.out_ch) as usize).max().unwrap_or(0);
+            cols = f.take(max_cols);
+            act = [f.take(max_act), f.take(max_act)];
+            z = [f.take(nodes[0] * cfg.latent_dim()), f.take(nodes[1] * cfg.latent_dim())];
+        }
+        let z_agent = [f.take(agents[0] * h), f.take(agents[1] * h)];
+        let z_anchor = if cfg.anchors { f.take(agents[0] * k * h) } else { 0..0 };
+        let max_agents = agents[0].max(agents[1]);
+        let head_hid = f.take(max_agents * h);
+        let head_out = f.take(max_agents * 2 * cfg.future_steps as usize);
+        let f32_len = f.0;
+
+        let mut u = Bump(0);
+        let (mut rowptr, mut perm, mut col, mut ccol, mut src_list, mut active) =
+            (empty(), empty(), empty(), empty(), empty(), empty());
+        for i in 0..nrel {
+            let r = cfg.relation(i);
+            let (ns, nd) = (nodes[r.src.index()], nodes[r.dst.index()]);
+            rowptr[i] = u.take(nd + 1);
+            perm[i] = u.take(edges(i));
+            col[i] = u.take(edges(i));
+            if r.op() == Op::Gatv2 {
+                ccol[i] = u.take(edges(i));
+                src_list[i] = u.take(ns.min(edges(i)));
+                active[i] = u.take(nd.min(edges(i)));
+            }
+        }
+        let src_map = u.take(max_nodes);
+        let csr = u.take(csr_scratch(max_nodes, max_nodes, max_edges));
+        Plan {
+            cap: *cap,
+            nodes,
+            h: hb,
+            acc,
+            hid,
+            t1,
+            xl,
+            xr,
+            ee,
+            scores,
+            patch,
+            cols,
+            act,
+            z,
+            z_agent,
+            z_anchor,
+            head_hid,
+            head_out,
+            f32_len,
+            rowptr,
+            perm,
+            col,
+            ccol,
+            src_list,
+            active,
+            src_map,
+            csr_scratch: csr,
+            u32_len: u.0,
+        }
+    }
+
+    /// Output buffer lengths per agent type: (trajectories, scores) for the capacity.
+    pub fn output_lens(&self, cfg: &ModelConfig) -> [(usize, usize); 2] {
+        let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
+        [0, 1].map(|t| (self.cap.agents[t] as usize * k * f * 2, self.cap.agents[t] as usize * k))
+    }
+}

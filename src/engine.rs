@@ -1,0 +1,178 @@
+//! The inference engine: a validated weight file, the arena planned for a capacity, and the forward pass.
+//!
+//! Everything is allocated in [`Engine::new`]; [`Engine::forward`] allocates nothing (tests/alloc_free.rs proves
+//! it with a counting allocator) and returns a typed error, before doing any work, for a graph beyond the
+//! capacity or with inconsistent indices.
+
+use std::fmt;
+
+use trajgraph_core::config::ModelConfig;
+use trajgraph_core::model::{
+    forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput, Model, ModelError, NoProbe,
+    OutputBuffers, OutputCounts, Plan, Probe,
+};
+
+use crate::cpu::{CpuGemm, GemmKind};
+use crate::graph::Graph;
+use crate::weights::Weights;
+
+/// Why an engine could not be built.
+#[derive(Debug)]
+pub enum EngineError {
+    /// The weights do not bind to the model (a converter/engine version mismatch).
+    Model(ModelError),
+}
+
+impl fmt::Display for EngineError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EngineError::Model(e) => write!(f, "binding weights: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for EngineError {}
+
+/// Predictions for one agent type, for the agents of the last forward pass.
+#[derive(Clone, Copy, Debug)]
+pub struct AgentPrediction<'a> {
+    /// `[agent][mode][step][x, y]`, scene frame.
+    pub traj: &'a [f32],
+    /// `[agent][mode]` raw scores.
+    pub score: &'a [f32],
+    /// `[agent][mode]` probabilities.
+    pub prob: &'a [f32],
+    pub agents: usize,
+}
+
+/// Predictions of the last forward pass: rb and nrb.
+#[derive(Clone, Copy, Debug)]
+pub struct Prediction<'a> {
+    pub rb: AgentPrediction<'a>,
+    pub nrb: AgentPrediction<'a>,
+}
+
+/// A ready-to-run engine.
+pub struct Engine {
+    weights: Weights,
+    ranges: Vec<(usize, usize)>,
+    binding: Binding,
+    derived: Vec<f32>,
+    plan: Box<Plan>,
+    arena: Vec<f32>,
+    iarena: Vec<u32>,
+    out: [[Vec<f32>; 3]; 2],
+    counts: OutputCounts,
+    gemm: CpuGemm,
+}
+
+impl Engine {
+    /// Builds an engine for graphs up to `cap`, with the fastest kernels of this CPU.
+    pub fn new(weights: Weights, cap: Capacity) -> Result<Engine, EngineError> {
+        Self::with_kernels(weights, cap, GemmKind::detect())
+    }
+
+    /// Builds an engine with a chosen matrix-product kernel (tests and benchmarks compare them).
+    pub fn with_kernels(weights: Weights, cap: Capacity, kind: GemmKind) -> Result<Engine, EngineError> {
+        let cfg = *weights.config();
+        let (flat, ranges) = weights.flat();
+        let binding = Model::bind(&cfg, flat, &ranges, |i| weights.name(i)).map_err(EngineError::Model)?;
+        let mut gemm = CpuGemm::new(kind);
+        let mut derived = vec![0.0f32; Model::derived_len(&cfg)];
+        Model::fill_derived(&cfg, &binding, flat, &ranges, &mut derived, &mut gemm).map_err(EngineError::Model)?;
+        let plan = Box::new(Plan::new(&cfg, &cap));
+        let lens = plan.output_lens(&cfg);
+        let out = [0, 1].map(|t| [vec![0.0; lens[t].0], vec![0.0; lens[t].1], vec![0.0; lens[t].1]]);
+        Ok(Engine {
+            arena: vec![0.0; plan.f32_len],
+            iarena: vec![0; plan.u32_len],
+            weights,
+            ranges,
+            binding,
+            derived,
+            plan,
+            out,
+            counts: OutputCounts::default(),
+            gemm,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        self.weights.config()
+    }
+
+    pub fn weights(&self) -> &Weights {
+        &self.weights
+    }
+
+    pub fn capacity(&self) -> &Capacity {
+        &self.plan.cap
+    }
+
+    pub fn kernels(&self) -> GemmKind {
+        self.gemm.kind()
+    }
+
+    /// Bytes of working memory (arenas, outputs, derived tensors), allocated once at init.
+    pub fn arena_bytes(&self) -> usize {
+        4 * (self.arena.len() + self.iarena.len() + self.derived.len()) + self.out.iter().flatten().map(|v| 4 * v.len()).sum::<usize>()
+    }
+
+    /// Runs the network on `g`.
+    pub fn forward(&mut self, g: &GraphInput<'_>) -> Result<Prediction<'_>, ForwardError> {
+        self.forward_with(g, &mut NoProbe)
+    }
+
+    /// Runs the network on `g`, reporting stage boundaries (and, if it asks, intermediates) to `probe`.
+    pub fn forward_with<P: Probe>(&mut self, g: &GraphInput<'_>, probe: &mut P) -> Result<Prediction<'_>, ForwardError> {
+        let cfg = *self.weights.config();
+        let flat = self.weights.flat_storage();
+        let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);
+        let [[t0, s0, p0], [t1, s1, p1]] = &mut self.out;
+        let mut bufs = OutputBuffers { traj: [t0, t1], score: [s0, s1], prob: [p0, p1] };
+        self.counts = forward(&model, &self.plan, g, &mut self.arena, &mut self.iarena, &mut self.gemm, &mut bufs, probe)?;
+        Ok(self.prediction())
+    }
+
+    /// The predictions of the last successful forward pass.
+    pub fn prediction(&self) -> Prediction<'_> {
+        let (k, f) = (self.config().num_modes as usize, self.config().future_steps as usize);
+        let part = |t: usize| {
+            let n = self.counts.agents[t];
+            AgentPrediction {
+                traj: &self.out[t][0][..n * k * f * 2],
+                score: &self.out[t][1][..n * k],
+                prob: &self.out[t][2][..n * k],
+                agents: n,
+            }
+        };
+        Prediction { rb: part(0), nrb: part(1) }
+    }
+}
+
+/// A borrowed view of an owned graph, for [`Engine::forward`]. Allocation-free.
+pub fn graph_input<'g>(g: &'g Graph, cfg: &ModelConfig) -> GraphInput<'g> {
+    let agents = |a: &'g crate::graph::AgentNodes| AgentInput {
+        x: a.x.as_flattened(),
+        tau: &a.tau,
+        cur: &a.cur,
+        patches: a.patches.as_deref().unwrap_or(&[]),
+    };
+    let mut input = GraphInput { rb: agents(&g.rb), nrb: agents(&g.nrb), m: g.m.as_flattened(), ..GraphInput::default() };
+    for (i, e) in g.edges.iter().enumerate().take(cfg.num_relations()) {
+        input.edges[i] = EdgeInput { src: &e.src, dst: &e.dst, attr: &e.attr };
+    }
+    if let Some(a) = &g.anchors {
+        input.anchor_mask = &a.mask;
+    }
+    input
+}
+
+/// The smallest capacity that holds `g`.
+pub fn capacity_for(g: &Graph, cfg: &ModelConfig) -> Capacity {
+    let mut cap = Capacity::uniform([g.rb.num_agents() as u32, g.nrb.num_agents() as u32], g.m.len() as u32, 0);
+    for (i, e) in g.edges.iter().enumerate().take(cfg.num_relations()) {
+        cap.edges[i] = e.len() as u32;
+    }
+    cap
+}
