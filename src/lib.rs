@@ -17,13 +17,15 @@
 //! assert_eq!(g.edges.len(), cfg.config.num_relations());
 //! println!("{} rb agents, {} map segments", g.rb.num_agents(), g.m.len());
 //! ```
-// Unsafe code is confined to the memory map of `weights` (see its `# Safety` docs).
+// Unsafe code is confined to the memory map of `weights` and the SIMD kernels of `cpu` (see their SAFETY notes).
 #![deny(unsafe_code)]
 
 pub mod config;
+#[allow(unsafe_code)]
 pub mod cpu;
 pub mod engine;
 pub mod graph;
 pub mod tensorfile;
+pub mod timing;
 #[allow(unsafe_code)]
 pub mod weights;

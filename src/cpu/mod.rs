@@ -1,5 +1,12 @@
 //! CPU kernel selection. The choice is made once, at engine init, from the CPU's features (or forced for tests
 //! and benchmarks), so a given engine always runs the same code: results are bit-identical across runs.
+//!
+//! Default per CPU (measured by `benches/kernels.rs`, table in docs/performance.md): AVX-512F where available,
+//! else AVX2 + FMA, else the portable kernel. Every implementation passes the same test suite
+//! (`trajgraph_core::kernels::gemm::suite`) against the reference triple loop.
+
+#[cfg(target_arch = "x86_64")]
+pub mod x86;
 
 use trajgraph_core::kernels::gemm::{Gemm, Portable, Reference};
 
@@ -10,31 +17,87 @@ pub enum GemmKind {
     Reference,
     /// trajgraph-core's portable blocked kernel (the ECU path).
     Portable,
+    /// x86_64 AVX2 + FMA, 6 x 16 tiles.
+    Avx2,
+    /// x86_64 AVX-512F, 12 x 32 tiles.
+    Avx512,
 }
 
 impl GemmKind {
     /// The fastest kind this CPU supports.
     pub fn detect() -> GemmKind {
+        for kind in [GemmKind::Avx512, GemmKind::Avx2] {
+            if kind.supported() {
+                return kind;
+            }
+        }
         GemmKind::Portable
+    }
+
+    /// Whether this CPU and build can run `self`.
+    pub fn supported(self) -> bool {
+        match self {
+            GemmKind::Reference | GemmKind::Portable => true,
+            #[cfg(target_arch = "x86_64")]
+            GemmKind::Avx2 => x86::Isa::Avx2.supported(),
+            #[cfg(target_arch = "x86_64")]
+            GemmKind::Avx512 => x86::Isa::Avx512.supported(),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// Every kind this CPU supports.
+    pub fn all_supported() -> Vec<GemmKind> {
+        [GemmKind::Reference, GemmKind::Portable, GemmKind::Avx2, GemmKind::Avx512].into_iter().filter(|k| k.supported()).collect()
     }
 
     pub fn name(self) -> &'static str {
         match self {
             GemmKind::Reference => "reference",
             GemmKind::Portable => "portable",
+            GemmKind::Avx2 => "avx2",
+            GemmKind::Avx512 => "avx512",
         }
     }
+
+    pub fn parse(s: &str) -> Option<GemmKind> {
+        [GemmKind::Reference, GemmKind::Portable, GemmKind::Avx2, GemmKind::Avx512].into_iter().find(|k| k.name() == s)
+    }
+}
+
+#[derive(Debug)]
+enum Imp {
+    Reference,
+    Portable,
+    #[cfg(target_arch = "x86_64")]
+    X86(x86::X86Gemm),
 }
 
 /// A matrix-product implementation chosen at init.
 #[derive(Debug)]
 pub struct CpuGemm {
     kind: GemmKind,
+    imp: Imp,
 }
 
 impl CpuGemm {
-    pub fn new(kind: GemmKind) -> CpuGemm {
-        CpuGemm { kind }
+    /// `kind` if this CPU supports it, else the best supported one. `max_k` bounds the inner dimension of the
+    /// products to come (it sizes the packing scratch; larger products fall back to the portable kernel).
+    pub fn new(kind: GemmKind, max_k: usize) -> CpuGemm {
+        let kind = if kind.supported() { kind } else { GemmKind::detect() };
+        let imp = match kind {
+            GemmKind::Reference => Imp::Reference,
+            GemmKind::Portable => Imp::Portable,
+            #[cfg(target_arch = "x86_64")]
+            GemmKind::Avx2 => x86::X86Gemm::new(x86::Isa::Avx2, max_k).map_or(Imp::Portable, Imp::X86),
+            #[cfg(target_arch = "x86_64")]
+            GemmKind::Avx512 => x86::X86Gemm::new(x86::Isa::Avx512, max_k).map_or(Imp::Portable, Imp::X86),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => Imp::Portable,
+        };
+        let _ = max_k;
+        CpuGemm { kind, imp }
     }
 
     pub fn kind(&self) -> GemmKind {
@@ -45,9 +108,43 @@ impl CpuGemm {
 impl Gemm for CpuGemm {
     #[inline]
     fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
-        match self.kind {
-            GemmKind::Reference => Reference.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
-            GemmKind::Portable => Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+        match &mut self.imp {
+            Imp::Reference => Reference.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+            Imp::Portable => Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+            #[cfg(target_arch = "x86_64")]
+            Imp::X86(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
         }
+    }
+}
+
+/// The largest inner dimension of any product the forward pass of `cfg` runs.
+pub fn max_inner_dim(cfg: &trajgraph_core::config::ModelConfig) -> usize {
+    let h = cfg.hidden as usize;
+    let conv = cfg.map_encoder.layers().iter().map(|l| (l.kernel * l.kernel * l.in_ch) as usize).max().unwrap_or(0);
+    let latent = if cfg.map_ae { cfg.latent_dim() } else { 0 };
+    h.max(conv).max(latent).max(8)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trajgraph_core::kernels::gemm::suite;
+
+    #[test]
+    fn every_supported_kernel_passes_the_gemm_suite() {
+        let mut buf = vec![0.0f32; suite::BUFFER];
+        for kind in GemmKind::all_supported() {
+            let mut g = CpuGemm::new(kind, 256);
+            let exact = matches!(kind, GemmKind::Reference | GemmKind::Portable);
+            let worst = suite::check(&mut g, exact, &mut buf);
+            println!("{}: worst scaled error {worst:.2e}", kind.name());
+        }
+    }
+
+    #[test]
+    fn products_beyond_the_reserved_depth_fall_back_without_allocating() {
+        let mut buf = vec![0.0f32; suite::BUFFER];
+        let mut g = CpuGemm::new(GemmKind::detect(), 1);
+        suite::check(&mut g, false, &mut buf);
     }
 }

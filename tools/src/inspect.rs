@@ -108,3 +108,47 @@ pub fn weights_report(bytes: &[u8]) -> (String, bool) {
         }
     }
 }
+
+/// What a benchmark report says about its setup.
+pub struct BenchInfo {
+    pub engine: &'static str,
+    pub detail: String,
+    pub graph: String,
+    pub runs: usize,
+    pub agents: usize,
+    pub nodes: usize,
+    pub edges: usize,
+    pub patches: usize,
+}
+
+/// A per-stage latency table (milliseconds), or the same as JSON (the layout `python -m trajgraph_ref bench
+/// --json` prints too, so that scripts can compare the two).
+pub fn bench_report(per_stage: &[Vec<f64>], total: &mut [f64], json: bool, info: &BenchInfo) -> String {
+    use trajgraph::timing::{Stats, STAGES};
+    let ms = |v: f64| v * 1e3;
+    let mut stats: Vec<(&str, Stats)> = STAGES.iter().zip(per_stage).map(|(n, v)| (*n, Stats::of(&mut v.clone()))).collect();
+    stats.push(("total", Stats::of(total)));
+    let mut s = String::new();
+    if json {
+        let stages: Vec<String> = stats
+            .iter()
+            .map(|(n, st)| format!("\"{n}\": {{\"median_ms\": {:.6}, \"p99_ms\": {:.6}, \"max_ms\": {:.6}, \"min_ms\": {:.6}}}", ms(st.median), ms(st.p99), ms(st.max), ms(st.min)))
+            .collect();
+        let _ = writeln!(
+            s,
+            "{{\"engine\": \"{}\", \"detail\": \"{}\", \"graph\": {:?}, \"runs\": {}, \"threads\": 1, \"agents\": {}, \"nodes\": {}, \"edges\": {}, \"patches\": {}, \"stages\": {{{}}}}}",
+            info.engine, info.detail, info.graph, info.runs, info.agents, info.nodes, info.edges, info.patches, stages.join(", ")
+        );
+    } else {
+        let _ = writeln!(s, "{} ({}) on {}: {} agents, {} nodes, {} edges, {} patches; {} runs", info.engine, info.detail, info.graph, info.agents, info.nodes, info.edges, info.patches, info.runs);
+        let _ = writeln!(s, "{:<12} {:>11} {:>11} {:>11}", "stage", "median ms", "p99 ms", "max ms");
+        for (n, st) in &stats {
+            let _ = writeln!(s, "{:<12} {:>11.3} {:>11.3} {:>11.3}", n, ms(st.median), ms(st.p99), ms(st.max));
+        }
+        if info.patches > 0 {
+            let enc = stats.iter().find(|(n, _)| *n == "map_encoder").map(|(_, st)| st.median).unwrap_or(0.0);
+            let _ = writeln!(s, "map encoder per patch: {:.3} ms", ms(enc) / info.patches as f64);
+        }
+    }
+    s
+}

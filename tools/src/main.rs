@@ -6,6 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use trajgraph::config::ConfigFile;
+use trajgraph::cpu::GemmKind;
+use trajgraph::engine::{capacity_for, graph_input, output_file, Engine, Intermediates};
+use trajgraph::timing::{StageTimer, STAGES};
 use trajgraph::graph::Graph;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::weights::Weights;
@@ -46,6 +49,40 @@ enum Command {
     Inspect {
         /// A .tgw weight file.
         file: PathBuf,
+    },
+    /// Run the engine on one graph file and write the predictions (the reference's output layout).
+    Forward {
+        /// The engine weight file.
+        #[arg(long)]
+        weights: PathBuf,
+        /// A graph interchange file built for the weights' configuration.
+        #[arg(long)]
+        graph: PathBuf,
+        /// Output file (safetensors).
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Also store every intermediate stage tensor (stage.*), for parity debugging.
+        #[arg(long)]
+        intermediates: bool,
+        /// Matrix-product kernel (default: the fastest this CPU supports).
+        #[arg(long)]
+        kernels: Option<String>,
+    },
+    /// Time the engine on one graph file: warm-up, then median, p99 and max per stage and end to end.
+    Bench {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        graph: PathBuf,
+        /// Timed runs after the warm-up.
+        #[arg(long, default_value = "20")]
+        runs: usize,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// Matrix-product kernel (default: the fastest this CPU supports).
+        #[arg(long)]
+        kernels: Option<String>,
     },
     /// Validate a model configuration and print what it implies.
     Config {
@@ -114,10 +151,89 @@ fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg)
     Ok(())
 }
 
+fn kernels(arg: &Option<String>) -> Result<GemmKind> {
+    match arg {
+        None => Ok(GemmKind::detect()),
+        Some(s) => {
+            let k = GemmKind::parse(s).with_context(|| format!("unknown kernels {s:?} (reference, portable, avx2, avx512)"))?;
+            if !k.supported() {
+                bail!("this CPU does not support the {s} kernels");
+            }
+            Ok(k)
+        }
+    }
+}
+
+fn load_engine(weights: &Path, graph: &Path, kind: GemmKind) -> Result<(Engine, Graph)> {
+    let w = Weights::open(weights).with_context(|| format!("loading {}", weights.display()))?;
+    let cfg = *w.config();
+    let g = Graph::read(graph, &cfg).with_context(|| format!("reading {}", graph.display()))?;
+    let engine = Engine::with_kernels(w, capacity_for(&g, &cfg), kind)?;
+    Ok((engine, g))
+}
+
+fn cmd_forward(weights: &Path, graph: &Path, output: &Path, intermediates: bool, kind: GemmKind) -> Result<()> {
+    let (mut engine, g) = load_engine(weights, graph, kind)?;
+    let cfg = *engine.config();
+    let name = engine.weights().config_file().name.clone();
+    let input = graph_input(&g, &cfg);
+    let mut inter = Intermediates::default();
+    let file = if intermediates {
+        let p = engine.forward_with(&input, &mut inter)?;
+        output_file(&p, &cfg, &name, Some(&inter))
+    } else {
+        let p = engine.forward(&input)?;
+        output_file(&p, &cfg, &name, None)
+    };
+    file.write(output).with_context(|| format!("writing {}", output.display()))?;
+    let p = engine.prediction();
+    println!("{}: {} rb and {} nrb agents, {} modes", output.display(), p.rb.agents, p.nrb.agents, cfg.num_modes);
+    Ok(())
+}
+
+fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKind) -> Result<()> {
+    let (mut engine, g) = load_engine(weights, graph, kind)?;
+    let cfg = *engine.config();
+    let input = graph_input(&g, &cfg);
+    let warmup = 3.min(runs.max(1));
+    let mut timer = StageTimer::default();
+    for _ in 0..warmup {
+        engine.forward_with(&input, &mut timer)?;
+    }
+    let mut per_stage: Vec<Vec<f64>> = vec![Vec::with_capacity(runs); STAGES.len()];
+    let mut total = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        timer.reset();
+        engine.forward_with(&input, &mut timer)?;
+        let (stages, t) = timer.seconds();
+        for (v, s) in per_stage.iter_mut().zip(stages) {
+            v.push(s);
+        }
+        total.push(t);
+    }
+    let patches = if cfg.map_ae { g.rb.num_nodes() + g.nrb.num_nodes() } else { 0 };
+    let edges: usize = g.edges.iter().map(|e| e.len()).sum();
+    print!("{}", inspect::bench_report(&per_stage, &mut total, json, &inspect::BenchInfo {
+        engine: "trajgraph",
+        detail: engine.kernels().name().to_string(),
+        graph: graph.display().to_string(),
+        runs,
+        agents: g.rb.num_agents() + g.nrb.num_agents(),
+        nodes: g.rb.num_nodes() + g.nrb.num_nodes() + g.m.len(),
+        edges,
+        patches,
+    }));
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Command::Convert { checkpoint, config, output, dtype } => cmd_convert(&checkpoint, &config, &output, dtype)?,
+        Command::Forward { weights, graph, output, intermediates, kernels: k } => {
+            cmd_forward(&weights, &graph, &output, intermediates, kernels(&k)?)?
+        }
+        Command::Bench { weights, graph, runs, json, kernels: k } => cmd_bench(&weights, &graph, runs, json, kernels(&k)?)?,
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
             let (report, valid) = inspect::weights_report(&bytes);

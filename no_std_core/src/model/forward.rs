@@ -648,6 +648,9 @@ fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut B
     let (k_modes, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
     for t in 0..2 {
         let rows = na[t];
+        if rows == 0 {
+            continue;
+        }
         let with_anchor = t == 0 && cfg.anchors;
         let x = g.agents(t).x;
         let cur = g.agents(t).cur;

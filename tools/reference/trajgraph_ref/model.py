@@ -140,13 +140,29 @@ class TrajGraphModel(nn.Module):
                 out[s:s + PATCH_CHUNK] = self.map_encoder(x)
         return out
 
-    def forward(self, g: Graph, intermediates: Optional[Dict[str, Tensor]] = None) -> Dict[str, Tensor]:
+    def forward(self, g: Graph, intermediates: Optional[Dict[str, Tensor]] = None,
+                marks: Optional[list] = None) -> Dict[str, Tensor]:
+        """Outputs for graph `g`. `intermediates` collects per-stage tensors; `marks` collects (stage, time) pairs
+        at the same stage boundaries the engine reports (for `bench`)."""
+        import time
         cfg = self.cfg
         rec = intermediates if intermediates is not None else None
 
         def keep(name, t):
             if rec is not None:
                 rec[name] = t.detach().clone()
+
+        def mark(name):
+            if marks is not None:
+                marks.append((name, time.perf_counter()))
+
+        mark("start")
+        ei, ea = {}, {}
+        for r in cfg.all_relations():
+            ei[r.triple] = torch.from_numpy(np.asarray(g[edge_index_name(r.key)]))
+            ea[r.triple] = self.edge_embed[r.key](torch.from_numpy(np.asarray(g[edge_attr_name(r.key)])))
+            keep(f"edge_embed.{r.key}", ea[r.triple])
+        mark("graph")
 
         x = {t: torch.from_numpy(np.asarray(g[f"{t}.x"])) for t in NODE_TYPES}
         h = {t: self.node_embed[t](x[t]) for t in NODE_TYPES}
@@ -155,18 +171,14 @@ class TrajGraphModel(nn.Module):
             h[t] = h[t] + self.time_enc[t](self.time_table.index_select(0, tau))
         for t in NODE_TYPES:
             keep(f"embed.{t}", h[t])
-
-        ei, ea = {}, {}
-        for r in cfg.all_relations():
-            ei[r.triple] = torch.from_numpy(np.asarray(g[edge_index_name(r.key)]))
-            ea[r.triple] = self.edge_embed[r.key](torch.from_numpy(np.asarray(g[edge_attr_name(r.key)])))
-            keep(f"edge_embed.{r.key}", ea[r.triple])
+        mark("embedding")
 
         for stage, layers in (("agent", self.agent_stage), ("map", self.map_stage), ("fusion", self.fusion_stage)):
             for li, layer in enumerate(layers):
                 h = layer(h, ei, ea)
                 for t in layer.dst_types:
                     keep(f"{stage}.{li}.{t}", h[t])
+            mark(stage)
         h_map = h["m"]
 
         if cfg.map_ae:
@@ -175,11 +187,13 @@ class TrajGraphModel(nn.Module):
                 keep(f"zmap.{t}", z)
                 h[t] = self.map_ctx[t](torch.cat([h[t], self.map_dropout(z)], dim=-1))
                 keep(f"ctx.{t}", h[t])
+            mark("map_encoder")
 
         for li, layer in enumerate(self.merge_stage):
             h = layer(h, ei, ea)
             for t in layer.dst_types:
                 keep(f"merge.{li}.{t}", h[t])
+        mark("merge")
 
         out = {}
         for t in AGENT_TYPES:
@@ -196,6 +210,7 @@ class TrajGraphModel(nn.Module):
                     z_anchor.append(za * mask[:, k:k + 1])
                 z_anchor = torch.stack(z_anchor, dim=1) if z_anchor else torch.zeros(n_agents, 0, cfg.hidden)
                 keep("z_anchor.rb", z_anchor)
+                mark("anchors")
                 inputs = [torch.cat([z_agent, z_anchor[:, k]], dim=-1) for k in range(cfg.num_modes)]
             else:
                 inputs = [z_agent] * cfg.num_modes
@@ -210,6 +225,7 @@ class TrajGraphModel(nn.Module):
             out[f"traj_{t}"] = traj
             out[f"score_{t}"] = score
             out[f"prob_{t}"] = torch.softmax(score, dim=1)
+        mark("decoder")
         return out
 
 

@@ -1,0 +1,229 @@
+//! x86_64 matrix-product kernels: AVX-512F (12 x 32 register tile) and AVX2 + FMA (6 x 16).
+//!
+//! Same contract as `trajgraph_core::kernels::gemm` (`C = A . B` or `C += A . B`, row-major with strides). The
+//! loop nest is: for each column panel of `NR` columns, pack that panel of `B` (`k x NR`, zero-padded) into a
+//! contiguous scratch buffer; then for each block of `MR` rows run the register-tile kernel over all `k`. Packing
+//! keeps the panel in L1 for every row block (reading a 128-wide `B` with its natural 512-byte row stride would
+//! map the panel onto a few cache sets). Each output element is accumulated with FMAs over `k` in ascending order
+//! from zero, then added to `C` when accumulating: a fixed order per shape, so results are bit-identical from run
+//! to run (they differ from the portable kernel by FMA rounding, within the shared test tolerance).
+//!
+//! Scratch: `k * NR` floats, reserved at init for the largest `k` the model uses; a call with a larger `k` falls
+//! back to the portable kernel rather than allocate.
+
+use core::arch::x86_64::*;
+
+use trajgraph_core::kernels::gemm::{check_shapes, Gemm, Portable};
+
+/// Which instruction set a [`X86Gemm`] uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    Avx512,
+    Avx2,
+}
+
+impl Isa {
+    pub fn supported(self) -> bool {
+        match self {
+            Isa::Avx512 => is_x86_feature_detected!("avx512f"),
+            Isa::Avx2 => is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"),
+        }
+    }
+
+    fn nr(self) -> usize {
+        match self {
+            Isa::Avx512 => 32,
+            Isa::Avx2 => 16,
+        }
+    }
+}
+
+/// A SIMD matrix product with its packing scratch.
+#[derive(Debug)]
+pub struct X86Gemm {
+    isa: Isa,
+    pack: Vec<f32>,
+}
+
+impl X86Gemm {
+    /// `None` if the CPU lacks the instruction set. `max_k` bounds the inner dimension of the products to come.
+    pub fn new(isa: Isa, max_k: usize) -> Option<X86Gemm> {
+        isa.supported().then(|| X86Gemm { isa, pack: vec![0.0; max_k.max(1) * isa.nr()] })
+    }
+
+    pub fn isa(&self) -> Isa {
+        self.isa
+    }
+}
+
+impl Gemm for X86Gemm {
+    #[track_caller]
+    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
+        if m == 0 || n == 0 {
+            return;
+        }
+        let nr = self.isa.nr();
+        if k * nr > self.pack.len() {
+            return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+        }
+        let mut j = 0;
+        while j < n {
+            let w = nr.min(n - j);
+            // Pack B[.., j..j+w] as k rows of nr floats, zero-padded.
+            for p in 0..k {
+                let dst = &mut self.pack[p * nr..(p + 1) * nr];
+                dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
+                dst[w..].iter_mut().for_each(|v| *v = 0.0);
+            }
+            // SAFETY: the CPU supports the instruction set (checked in `new`); check_shapes guarantees that rows
+            // i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in bounds, and
+            // `pack` holds k * nr floats.
+            unsafe {
+                match self.isa {
+                    Isa::Avx512 => avx512_panel(m, k, a.as_ptr(), lda, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w, accumulate),
+                    Isa::Avx2 => avx2_panel(m, k, a.as_ptr(), lda, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w, accumulate),
+                }
+            }
+            j += nr;
+        }
+    }
+}
+
+macro_rules! dispatch_rows {
+    ($kernel:ident, $mr:expr, $m:expr, $($args:tt)*) => {{
+        let mut i = 0;
+        while i + $mr <= $m {
+            $kernel::<$mr>(i, $($args)*);
+            i += $mr;
+        }
+        match $m - i {
+            0 => {}
+            1 => $kernel::<1>(i, $($args)*),
+            2 => $kernel::<2>(i, $($args)*),
+            3 => $kernel::<3>(i, $($args)*),
+            4 => $kernel::<4>(i, $($args)*),
+            5 => $kernel::<5>(i, $($args)*),
+            6 => $kernel::<6>(i, $($args)*),
+            7 => $kernel::<7>(i, $($args)*),
+            8 => $kernel::<8>(i, $($args)*),
+            9 => $kernel::<9>(i, $($args)*),
+            10 => $kernel::<10>(i, $($args)*),
+            11 => $kernel::<11>(i, $($args)*),
+            _ => unreachable!("remainder below the tile height"),
+        }
+    }};
+}
+
+/// # Safety
+/// AVX-512F available; `a` valid for rows `0..m` of `k` floats at stride `lda`; `bp` for `k * 32` floats; `c` for
+/// rows `0..m` of `w <= 32` floats at stride `ldc`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx512_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
+    let m0: __mmask16 = if w >= 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
+    let m1: __mmask16 = if w >= 32 { 0xFFFF } else if w <= 16 { 0 } else { ((1u32 << (w - 16)) - 1) as u16 };
+    // SAFETY: forwarded from the caller's contract.
+    unsafe { dispatch_rows!(avx512_tile, 12, m, k, a, lda, bp, c, ldc, m0, m1, accumulate) }
+}
+
+/// # Safety
+/// As [`avx512_panel`], for the `MR` rows starting at `i`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx512_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, m0: __mmask16, m1: __mmask16, accumulate: bool) {
+    // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees.
+    unsafe {
+        let mut acc0 = [_mm512_setzero_ps(); MR];
+        let mut acc1 = [_mm512_setzero_ps(); MR];
+        let arow = a.add(i * lda);
+        for p in 0..k {
+            let b0 = _mm512_loadu_ps(bp.add(p * 32));
+            let b1 = _mm512_loadu_ps(bp.add(p * 32 + 16));
+            for r in 0..MR {
+                let av = _mm512_set1_ps(*arow.add(r * lda + p));
+                acc0[r] = _mm512_fmadd_ps(av, b0, acc0[r]);
+                acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
+            }
+        }
+        for r in 0..MR {
+            let crow = c.add((i + r) * ldc);
+            let (mut v0, mut v1) = (acc0[r], acc1[r]);
+            if accumulate {
+                v0 = _mm512_add_ps(_mm512_maskz_loadu_ps(m0, crow), v0);
+                v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, crow.add(16)), v1);
+            }
+            _mm512_mask_storeu_ps(crow, m0, v0);
+            _mm512_mask_storeu_ps(crow.add(16), m1, v1);
+        }
+    }
+}
+
+/// # Safety
+/// AVX2 and FMA available; as [`avx512_panel`] with `bp` holding `k * 16` floats and `w <= 16`.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx2_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
+    let mut i = 0;
+    // SAFETY: forwarded from the caller's contract.
+    unsafe {
+        while i + 6 <= m {
+            avx2_tile::<6>(i, k, a, lda, bp, c, ldc, w, accumulate);
+            i += 6;
+        }
+        match m - i {
+            0 => {}
+            1 => avx2_tile::<1>(i, k, a, lda, bp, c, ldc, w, accumulate),
+            2 => avx2_tile::<2>(i, k, a, lda, bp, c, ldc, w, accumulate),
+            3 => avx2_tile::<3>(i, k, a, lda, bp, c, ldc, w, accumulate),
+            4 => avx2_tile::<4>(i, k, a, lda, bp, c, ldc, w, accumulate),
+            5 => avx2_tile::<5>(i, k, a, lda, bp, c, ldc, w, accumulate),
+            _ => unreachable!("remainder below the tile height"),
+        }
+    }
+}
+
+/// # Safety
+/// As [`avx2_panel`], for the `MR` rows starting at `i`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx2_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
+    // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees; partial panels go
+    // through a stack tile so that nothing beyond column w is touched.
+    unsafe {
+        let mut acc0 = [_mm256_setzero_ps(); MR];
+        let mut acc1 = [_mm256_setzero_ps(); MR];
+        let arow = a.add(i * lda);
+        for p in 0..k {
+            let b0 = _mm256_loadu_ps(bp.add(p * 16));
+            let b1 = _mm256_loadu_ps(bp.add(p * 16 + 8));
+            for r in 0..MR {
+                let av = _mm256_set1_ps(*arow.add(r * lda + p));
+                acc0[r] = _mm256_fmadd_ps(av, b0, acc0[r]);
+                acc1[r] = _mm256_fmadd_ps(av, b1, acc1[r]);
+            }
+        }
+        for r in 0..MR {
+            let crow = c.add((i + r) * ldc);
+            if w == 16 {
+                let (mut v0, mut v1) = (acc0[r], acc1[r]);
+                if accumulate {
+                    v0 = _mm256_add_ps(_mm256_loadu_ps(crow), v0);
+                    v1 = _mm256_add_ps(_mm256_loadu_ps(crow.add(8)), v1);
+                }
+                _mm256_storeu_ps(crow, v0);
+                _mm256_storeu_ps(crow.add(8), v1);
+            } else {
+                let mut tile = [0.0f32; 16];
+                _mm256_storeu_ps(tile.as_mut_ptr(), acc0[r]);
+                _mm256_storeu_ps(tile.as_mut_ptr().add(8), acc1[r]);
+                for (col, &v) in tile.iter().enumerate().take(w) {
+                    let dst = crow.add(col);
+                    *dst = if accumulate { *dst + v } else { v };
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,111 @@
+//! The engine on edge-case and malformed inputs: typed errors before any work, never a panic.
+
+use std::path::PathBuf;
+
+use trajgraph::config::ConfigFile;
+use trajgraph::engine::{capacity_for, graph_input, Engine};
+use trajgraph::graph::Graph;
+use trajgraph::weights::Weights;
+use trajgraph_core::model::{Capacity, ForwardError};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn load(name: &str, graph: usize) -> (ConfigFile, Graph, Weights) {
+    let cfg = ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
+    let g = Graph::read(&root().join(format!("weights/golden/{name}.graph{graph}.safetensors")), &cfg.config).unwrap();
+    let w = Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap();
+    (cfg, g, w)
+}
+
+/// Regression: with no rb agent (capacity 0) the decoder sliced the empty anchor buffer at mode k's offset.
+#[test]
+fn scenes_without_agents_of_a_type_or_without_anything() {
+    for name in ["golden_full", "golden_hg", "golden_mixed"] {
+        let (cfg, g, w) = load(name, 1);
+        let mut only_nrb = g.clone();
+        only_nrb.rb = Default::default();
+        for e in only_nrb.edges.iter_mut() {
+            e.src.clear();
+            e.dst.clear();
+            e.attr.clear();
+        }
+        if let Some(a) = only_nrb.anchors.as_mut() {
+            a.mask.clear();
+            a.ptr = vec![0];
+            a.xy.clear();
+        }
+        let mut engine = Engine::new(w, capacity_for(&only_nrb, &cfg.config)).unwrap();
+        let p = engine.forward(&graph_input(&only_nrb, &cfg.config)).unwrap();
+        assert_eq!((p.rb.agents, p.nrb.agents), (0, g.nrb.num_agents()));
+        assert!(p.nrb.traj.iter().all(|v| v.is_finite()));
+        let empty = Graph { edges: only_nrb.edges.clone(), anchors: only_nrb.anchors.clone(), ..Graph::default() };
+        let p = engine.forward(&graph_input(&empty, &cfg.config)).unwrap();
+        assert_eq!((p.rb.agents, p.nrb.agents), (0, 0));
+    }
+}
+
+#[test]
+fn graphs_over_capacity_are_refused_before_any_work() {
+    let (cfg, g, w) = load("golden_full", 1);
+    let mut cap = capacity_for(&g, &cfg.config);
+    cap.agents[1] -= 1;
+    let mut engine = Engine::new(w, cap).unwrap();
+    match engine.forward(&graph_input(&g, &cfg.config)) {
+        Err(ForwardError::Capacity { what: "nrb.cur", .. }) => {}
+        other => panic!("{other:?}"),
+    }
+    let (cfg, g, w) = load("golden_full", 1);
+    let mut cap = capacity_for(&g, &cfg.config);
+    cap.edges[8] -= 1;
+    let mut engine = Engine::new(w, cap).unwrap();
+    match engine.forward(&graph_input(&g, &cfg.config)) {
+        Err(ForwardError::Capacity { what: "edges", relation: Some(8), .. }) => {}
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn malformed_views_give_typed_errors() {
+    let (cfg, g, w) = load("golden_mixed", 1);
+    let cap = Capacity::uniform([64, 64], 1000, 10_000);
+    let mut engine = Engine::new(w, cap).unwrap();
+    let good = graph_input(&g, &cfg.config);
+    engine.forward(&good).unwrap();
+
+    let bad_src: Vec<u32> = g.edges[0].src.iter().map(|_| 10_000).collect();
+    let mut v = good;
+    v.edges[0].src = &bad_src;
+    assert!(matches!(engine.forward(&v), Err(ForwardError::Index { what: "edge src", relation: Some(0), .. })));
+
+    let short_attr = &g.edges[2].attr[..g.edges[2].attr.len().saturating_sub(1)];
+    let mut v = good;
+    v.edges[2].attr = short_attr;
+    if !g.edges[2].is_empty() {
+        assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "edge attr", .. })));
+    }
+
+    let mut x = g.rb.x.as_flattened().to_vec();
+    x[5] = f32::NAN;
+    let mut v = good;
+    v.rb.x = &x;
+    assert!(matches!(engine.forward(&v), Err(ForwardError::NotFinite { what: "rb.x", index: 5, .. })));
+
+    let tau: Vec<u32> = g.rb.tau.iter().map(|_| 99).collect();
+    let mut v = good;
+    v.rb.tau = &tau;
+    assert!(matches!(engine.forward(&v), Err(ForwardError::Index { what: "rb.tau", .. })));
+
+    let mut v = good;
+    v.rb.patches = &g.rb.patches.as_ref().unwrap()[1..];
+    assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "rb.patch", .. })));
+
+    let mut v = good;
+    v.anchor_mask = &[];
+    assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "rb.anchor_mask", .. })));
+
+    // After refusals the engine still predicts the good graph exactly as before.
+    let first: Vec<f32> = engine.forward(&good).unwrap().rb.traj.to_vec();
+    assert_eq!(engine.forward(&good).unwrap().rb.traj, &first[..]);
+}

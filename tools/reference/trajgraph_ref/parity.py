@@ -1,0 +1,81 @@
+"""Live parity: fresh random graphs, sizes from empty to the capacity limit, through the reference (in process)
+and the engine (`trajgraph convert` + `trajgraph forward`), compared with the project's tolerance
+|engine - reference| <= 1e-4 * (1 + |reference|) on every trajectory coordinate, score and probability."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+
+import numpy as np
+import torch
+from safetensors.numpy import load_file
+
+from .checkpoint import save_pt
+from .cli import run_forward
+from .config import load_config
+from .graphio import save_graph
+from .model import init_model
+from .random_graph import random_graph
+
+TOL = 1e-4
+
+
+def sizes(n: int, max_agents: int, max_segments: int):
+    """Sizes from tiny to the capacity limit: the first graph is empty, the last is at capacity."""
+    out = []
+    for i in range(n):
+        f = i / max(n - 1, 1)
+        out.append((int(round(max_agents * f ** 1.5)), int(round(max_segments * f ** 1.5))))
+    return out
+
+
+def scaled_error(got: np.ndarray, want: np.ndarray) -> float:
+    if want.size == 0:
+        return 0.0
+    return float(np.max(np.abs(got.astype(np.float64) - want) / (1.0 + np.abs(want))))
+
+
+def main(a) -> int:
+    torch.set_num_threads(1)
+    os.makedirs(a.workdir, exist_ok=True)
+    failures = 0
+    for ci, path in enumerate(a.config):
+        cfg = load_config(path)
+        seed = a.seed * 1000 + ci
+        model = init_model(cfg, seed)
+        pt = os.path.join(a.workdir, f"{cfg.name}.pt")
+        tgw = os.path.join(a.workdir, f"{cfg.name}.tgw")
+        save_pt(model, pt)
+        subprocess.run([a.engine, "convert", pt, "--config", path, "-o", tgw], check=True, capture_output=True)
+        worst = 0.0
+        t_ref = t_eng = 0.0
+        for gi, (agents, segments) in enumerate(sizes(a.graphs, a.max_agents, a.max_segments)):
+            g = random_graph(cfg, seed * 100 + gi, agents=agents, segments=segments)
+            gp = os.path.join(a.workdir, "graph.safetensors")
+            op = os.path.join(a.workdir, "out.safetensors")
+            save_graph(gp, g)
+            t0 = time.perf_counter()
+            eng = subprocess.Popen([a.engine, "forward", "--weights", tgw, "--graph", gp, "-o", op],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            t1 = time.perf_counter()
+            ref = run_forward(model, g, intermediates=False)
+            t2 = time.perf_counter()
+            _, err = eng.communicate()
+            t3 = time.perf_counter()
+            t_ref += t2 - t1
+            t_eng += t3 - t0
+            if eng.returncode != 0:
+                print(f"{cfg.name} graph {gi}: engine failed: {err.decode()}")
+                failures += 1
+                continue
+            out = load_file(op)
+            e = max(scaled_error(out[k], ref[k]) for k in ref)
+            worst = max(worst, e)
+            if e > TOL:
+                failures += 1
+                print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): scaled error {e:.2e} > {TOL}")
+        print(f"{cfg.name}: {a.graphs} graphs up to {a.max_agents} agents / {a.max_segments} segments, "
+              f"worst scaled error {worst:.2e} (tolerance {TOL}); reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
+    return 1 if failures else 0
