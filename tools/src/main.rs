@@ -106,6 +106,20 @@ enum GraphCommand {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Write a synthetic graph (lanes, agents, every relation by the config's rules; no map needed) for
+    /// benchmarks: the small/typical/capacity scenes are 8/300, 32/1500 and 128/6000 agents/segments.
+    Synth {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        agents: usize,
+        #[arg(long)]
+        segments: usize,
+        #[arg(long, default_value = "1")]
+        seed: u64,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
 }
 
 fn load_config(path: &Path) -> Result<ConfigFile> {
@@ -243,6 +257,12 @@ fn main() -> Result<()> {
             }
         }
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
+        Command::Graph { cmd: GraphCommand::Synth { config, agents, segments, seed, output } } => {
+            let cfg = load_config(&config)?;
+            let g = trajgraph::graph::synthetic::synthetic_graph(&cfg.config, trajgraph::graph::synthetic::SceneSpec { agents, segments, seed });
+            g.write(&output, &cfg.config).with_context(|| format!("writing {}", output.display()))?;
+            print!("{}", inspect::graph_summary(&cfg, &g));
+        }
         Command::Graph { cmd: GraphCommand::Inspect { graph, config } } => {
             let cfg = load_config(&config)?;
             let g = Graph::read(&graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;

@@ -55,6 +55,19 @@ impl Capacity {
         c
     }
 
+    /// The element-wise maximum of two capacities.
+    pub fn max(&self, other: &Capacity) -> Capacity {
+        let mut c = *self;
+        for t in 0..2 {
+            c.agents[t] = c.agents[t].max(other.agents[t]);
+        }
+        c.map_nodes = c.map_nodes.max(other.map_nodes);
+        for (e, o) in c.edges.iter_mut().zip(other.edges) {
+            *e = (*e).max(o);
+        }
+        c
+    }
+
     /// Most nodes of a type.
     pub fn nodes(&self, cfg: &ModelConfig, t: NodeType) -> usize {
         match t {
