@@ -148,3 +148,28 @@ mod tests {
         suite::check(&mut g, false, &mut buf);
     }
 }
+
+/// Measured FMA peak of one core for `kind` in GFLOP/s (`None` for the portable kernels or unsupported ones).
+pub fn fma_peak_gflops(kind: GemmKind) -> Option<f64> {
+    match kind {
+        #[cfg(target_arch = "x86_64")]
+        GemmKind::Avx512 => x86::fma_peak_gflops(x86::Isa::Avx512),
+        #[cfg(target_arch = "x86_64")]
+        GemmKind::Avx2 => x86::fma_peak_gflops(x86::Isa::Avx2),
+        _ => None,
+    }
+}
+
+/// The matrix products of one forward pass of `cfg`, as (m per row count unit, k, n, label): the dense shapes
+/// the engine spends its time in. `rows` stands for a typical node count.
+pub fn model_shapes(cfg: &trajgraph_core::config::ModelConfig, rows: usize) -> Vec<(usize, usize, usize, String)> {
+    let h = cfg.hidden as usize;
+    let mut v = vec![(rows, h, h, format!("node projection, {rows} rows"))];
+    if cfg.map_ae {
+        for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
+            let (m, k, n) = ((l.out_px * l.out_px) as usize, (l.kernel * l.kernel * l.in_ch) as usize, l.out_ch as usize);
+            v.push((m, k, n, format!("map encoder layer {}", i + 1)));
+        }
+    }
+    v
+}

@@ -67,6 +67,18 @@ impl Gemm for X86Gemm {
         if k * nr > self.pack.len() {
             return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
         }
+        if m <= SMALL_M {
+            // A few rows (decoder heads of a small scene, the last map-encoder layer): packing B would cost more
+            // than the product, so stream B's rows directly.
+            // SAFETY: as below; `b` holds k rows of n floats at stride ldb.
+            unsafe {
+                match self.isa {
+                    Isa::Avx512 => avx512_small(m, n, k, a.as_ptr(), lda, b.as_ptr(), ldb, c.as_mut_ptr(), ldc, accumulate),
+                    Isa::Avx2 => return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+                }
+            }
+            return;
+        }
         let mut j = 0;
         while j < n {
             let w = nr.min(n - j);
@@ -86,6 +98,38 @@ impl Gemm for X86Gemm {
                 }
             }
             j += nr;
+        }
+    }
+}
+
+/// Products with at most this many rows skip packing.
+const SMALL_M: usize = 4;
+
+/// # Safety
+/// AVX-512F available; `a` valid for `m` rows of `k` floats at stride `lda`, `b` for `k` rows of `n` at stride
+/// `ldb`, `c` for `m` rows of `n` at stride `ldc`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx512_small(m: usize, n: usize, k: usize, a: *const f32, lda: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize, accumulate: bool) {
+    // SAFETY (whole body): offsets stay inside the ranges of the contract; the last chunk of a row is masked.
+    unsafe {
+        for i in 0..m {
+            let mut j = 0;
+            while j < n {
+                let w = 16.min(n - j);
+                let mask: __mmask16 = if w == 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
+                let mut acc = _mm512_setzero_ps();
+                for p in 0..k {
+                    let bv = _mm512_maskz_loadu_ps(mask, b.add(p * ldb + j));
+                    acc = _mm512_fmadd_ps(_mm512_set1_ps(*a.add(i * lda + p)), bv, acc);
+                }
+                let dst = c.add(i * ldc + j);
+                if accumulate {
+                    acc = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, dst), acc);
+                }
+                _mm512_mask_storeu_ps(dst, mask, acc);
+                j += 16;
+            }
         }
     }
 }
@@ -226,4 +270,70 @@ unsafe fn avx2_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: usi
             }
         }
     }
+}
+
+/// Measured f32 FMA throughput of one core, in GFLOP/s: 24 independent chains of `isa`-wide FMAs, no memory
+/// traffic (the ceiling the matrix product is compared against; on AVX-512 it is 64 FLOP per cycle).
+pub fn fma_peak_gflops(isa: Isa) -> Option<f64> {
+    if !isa.supported() {
+        return None;
+    }
+    let iters = 20_000_000usize;
+    let mut best = 0.0f64;
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        // SAFETY: the instruction set was checked above.
+        let v = unsafe {
+            match isa {
+                Isa::Avx512 => fma_loop_512(iters),
+                Isa::Avx2 => fma_loop_256(iters),
+            }
+        };
+        std::hint::black_box(v);
+        let lanes = if isa == Isa::Avx512 { 16.0 } else { 8.0 };
+        best = best.max(iters as f64 * 24.0 * lanes * 2.0 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    Some(best)
+}
+
+/// # Safety
+/// AVX-512F available.
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_loop_512(iters: usize) -> f32 {
+    // Opaque inputs: the compiler must not see through the chain.
+    let mut acc = [_mm512_set1_ps(std::hint::black_box(0.0)); 24];
+    let (a, b) = (_mm512_set1_ps(std::hint::black_box(0.999_999)), _mm512_set1_ps(std::hint::black_box(1e-7)));
+    let iters = std::hint::black_box(iters);
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = _mm512_fmadd_ps(*r, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for r in acc {
+        s = _mm512_add_ps(s, r);
+    }
+    _mm512_reduce_add_ps(s)
+}
+
+/// # Safety
+/// AVX2 and FMA available.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_loop_256(iters: usize) -> f32 {
+    let mut acc = [_mm256_set1_ps(std::hint::black_box(0.0)); 24];
+    let (a, b) = (_mm256_set1_ps(std::hint::black_box(0.999_999)), _mm256_set1_ps(std::hint::black_box(1e-7)));
+    let iters = std::hint::black_box(iters);
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = _mm256_fmadd_ps(*r, a, b);
+        }
+    }
+    let mut out = [0.0f32; 8];
+    let mut s = _mm256_setzero_ps();
+    for r in acc {
+        s = _mm256_add_ps(s, r);
+    }
+    // SAFETY: `out` holds 8 floats.
+    unsafe { _mm256_storeu_ps(out.as_mut_ptr(), s) };
+    out.iter().sum()
 }

@@ -152,3 +152,58 @@ pub fn bench_report(per_stage: &[Vec<f64>], total: &mut [f64], json: bool, info:
     }
     s
 }
+
+/// GFLOP/s of every supported matrix-product kernel on the model's shapes (best of 5 timed batches), and the
+/// measured FMA peak.
+pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> String {
+    use trajgraph::cpu::{fma_peak_gflops, model_shapes, CpuGemm, GemmKind};
+    use trajgraph_core::kernels::gemm::Gemm;
+    let peak = fma_peak_gflops(GemmKind::detect());
+    let mut rows = Vec::new();
+    for (m, k, n, label) in model_shapes(cfg, 1500) {
+        let a: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.05).collect();
+        let b: Vec<f32> = (0..k * n).map(|i| ((i % 7) as f32 - 3.0) * 0.05).collect();
+        let mut c = vec![0.0f32; m * n];
+        for kind in GemmKind::all_supported() {
+            if kind == GemmKind::Reference && m * k * n > 50_000_000 {
+                continue;
+            }
+            let mut g = CpuGemm::new(kind, k);
+            let flop = 2.0 * (m * k * n) as f64;
+            let reps = ((2e8 / flop) as usize).max(1);
+            g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
+            let mut best = f64::MAX;
+            for _ in 0..5 {
+                let t = std::time::Instant::now();
+                for _ in 0..reps {
+                    g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
+                }
+                best = best.min(t.elapsed().as_secs_f64() / reps as f64);
+            }
+            rows.push((label.clone(), m, k, n, kind.name(), flop / best / 1e9));
+        }
+    }
+    let mut s = String::new();
+    if json {
+        let items: Vec<String> = rows
+            .iter()
+            .map(|(l, m, k, n, kind, g)| format!("{{\"shape\": {l:?}, \"m\": {m}, \"k\": {k}, \"n\": {n}, \"kernel\": \"{kind}\", \"gflops\": {g:.2}}}"))
+            .collect();
+        let _ = writeln!(s, "{{\"fma_peak_gflops\": {}, \"results\": [{}]}}", peak.map_or("null".into(), |p| format!("{p:.2}")), items.join(", "));
+    } else {
+        match peak {
+            Some(p) => {
+                let _ = writeln!(s, "measured FMA peak: {p:.1} GFLOP/s (= 64 FLOP/cycle at {:.2} GHz for AVX-512)", p / 64.0);
+            }
+            None => {
+                let _ = writeln!(s, "no SIMD FMA on this CPU: no peak measured");
+            }
+        }
+        let _ = writeln!(s, "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8} {:>7}", "shape", "m", "k", "n", "kernel", "GFLOP/s", "% peak");
+        for (l, m, k, n, kind, g) in &rows {
+            let pct = peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
+            let _ = writeln!(s, "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8.1} {:>7}", l, m, k, n, kind, g, pct);
+        }
+    }
+    s
+}

@@ -84,6 +84,14 @@ enum Command {
         #[arg(long)]
         kernels: Option<String>,
     },
+    /// Measure the matrix-product kernels on the model's shapes against this core's FMA peak.
+    BenchKernels {
+        /// Model configuration whose shapes to measure (default: the paper-sized one).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
     /// Validate a model configuration and print what it implies.
     Config {
         /// The JSON model configuration.
@@ -248,6 +256,13 @@ fn main() -> Result<()> {
             cmd_forward(&weights, &graph, &output, intermediates, kernels(&k)?)?
         }
         Command::Bench { weights, graph, runs, json, kernels: k } => cmd_bench(&weights, &graph, runs, json, kernels(&k)?)?,
+        Command::BenchKernels { config, json } => {
+            let cfg = match config {
+                Some(p) => load_config(&p)?.config,
+                None => trajgraph_core::config::ModelConfig::paper(),
+            };
+            print!("{}", inspect::kernel_report(&cfg, json));
+        }
         Command::Inspect { file } => {
             let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
             let (report, valid) = inspect::weights_report(&bytes);

@@ -326,12 +326,16 @@ pub fn forward<G: Gemm, P: Probe>(
         let out_rows = &mut hid[base..base + ne * h];
         for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
             let a = &e.attr[perm[k] as usize * d..(perm[k] as usize + 1) * d];
-            for (o, v) in row.iter_mut().enumerate() {
-                let mut s = 0.0f32;
-                for (c, &av) in a.iter().enumerate() {
-                    s += av * w1[c * h + o];
+            // Per element: sum over c in order, then the bias (as a Linear does); written column-wise so that it
+            // vectorises over the output.
+            row.iter_mut().for_each(|v| *v = 0.0);
+            for (c, &av) in a.iter().enumerate() {
+                for (v, &w) in row.iter_mut().zip(&w1[c * h..(c + 1) * h]) {
+                    *v += av * w;
                 }
-                let s = s + b1[o];
+            }
+            for (v, &bv) in row.iter_mut().zip(b1) {
+                let s = *v + bv;
                 *v = if s < 0.0 { 0.0 } else { s };
             }
         }

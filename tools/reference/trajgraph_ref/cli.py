@@ -148,6 +148,15 @@ def main(argv=None) -> int:
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.parity", fromlist=["main"]).main(a)))
 
+    s = sub.add_parser("compare", help="engine vs reference on the benchmark scenes; writes the performance table")
+    s.add_argument("--engine", required=True)
+    s.add_argument("--workdir", required=True)
+    s.add_argument("--rounds", type=int, default=3)
+    s.add_argument("--runs", type=int, default=5)
+    s.add_argument("--quick", action="store_true", help="skip the capacity scene of the variant without MA")
+    s.add_argument("--markdown", help="write the report here")
+    s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.compare", fromlist=["main"]).main(a)))
+
     s = sub.add_parser("hostile", help="write the hostile-checkpoint corpus for the converter's tests")
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.hostile", fromlist=["write_corpus"]).write_corpus(a.output))
