@@ -115,6 +115,22 @@ impl Gemm for CpuGemm {
             Imp::X86(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
         }
     }
+
+    fn prefers_indirect(&self) -> bool {
+        match &self.imp {
+            #[cfg(target_arch = "x86_64")]
+            Imp::X86(_) => true,
+            _ => false,
+        }
+    }
+
+    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        match &mut self.imp {
+            #[cfg(target_arch = "x86_64")]
+            Imp::X86(g) => g.gemm_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc),
+            _ => trajgraph_core::kernels::gemm::gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc),
+        }
+    }
 }
 
 /// The largest inner dimension of any product the forward pass of `cfg` runs.
@@ -137,6 +153,7 @@ mod tests {
             let mut g = CpuGemm::new(kind, 256);
             let exact = matches!(kind, GemmKind::Reference | GemmKind::Portable);
             let worst = suite::check(&mut g, exact, &mut buf);
+            suite::check_indirect(&mut g, exact);
             println!("{}: worst scaled error {worst:.2e}", kind.name());
         }
     }

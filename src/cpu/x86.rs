@@ -13,7 +13,33 @@
 
 use core::arch::x86_64::*;
 
-use trajgraph_core::kernels::gemm::{check_shapes, Gemm, Portable};
+use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, gemm_indirect_ref, Gemm, Portable, PAD};
+
+/// Runs `$kernel::<MR>` over full row blocks, then the remainder with its exact height.
+macro_rules! dispatch_rows {
+    ($kernel:ident, $mr:expr, $m:expr, $($args:tt)*) => {{
+        let mut i = 0;
+        while i + $mr <= $m {
+            $kernel::<$mr>(i, $($args)*);
+            i += $mr;
+        }
+        match $m - i {
+            0 => {}
+            1 => $kernel::<1>(i, $($args)*),
+            2 => $kernel::<2>(i, $($args)*),
+            3 => $kernel::<3>(i, $($args)*),
+            4 => $kernel::<4>(i, $($args)*),
+            5 => $kernel::<5>(i, $($args)*),
+            6 => $kernel::<6>(i, $($args)*),
+            7 => $kernel::<7>(i, $($args)*),
+            8 => $kernel::<8>(i, $($args)*),
+            9 => $kernel::<9>(i, $($args)*),
+            10 => $kernel::<10>(i, $($args)*),
+            11 => $kernel::<11>(i, $($args)*),
+            _ => unreachable!("remainder below the tile height"),
+        }
+    }};
+}
 
 /// Which instruction set a [`X86Gemm`] uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,12 +69,14 @@ impl Isa {
 pub struct X86Gemm {
     isa: Isa,
     pack: Vec<f32>,
+    /// Zero channel vector that padding taps of the indirect product point at.
+    zeros: Vec<f32>,
 }
 
 impl X86Gemm {
     /// `None` if the CPU lacks the instruction set. `max_k` bounds the inner dimension of the products to come.
     pub fn new(isa: Isa, max_k: usize) -> Option<X86Gemm> {
-        isa.supported().then(|| X86Gemm { isa, pack: vec![0.0; max_k.max(1) * isa.nr()] })
+        isa.supported().then(|| X86Gemm { isa, pack: vec![0.0; max_k.max(1) * isa.nr()], zeros: vec![0.0; max_k.max(1)] })
     }
 
     pub fn isa(&self) -> Isa {
@@ -83,11 +111,7 @@ impl Gemm for X86Gemm {
         while j < n {
             let w = nr.min(n - j);
             // Pack B[.., j..j+w] as k rows of nr floats, zero-padded.
-            for p in 0..k {
-                let dst = &mut self.pack[p * nr..(p + 1) * nr];
-                dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
-                dst[w..].iter_mut().for_each(|v| *v = 0.0);
-            }
+            self.pack_panel(k, b, ldb, j, w);
             // SAFETY: the CPU supports the instruction set (checked in `new`); check_shapes guarantees that rows
             // i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in bounds, and
             // `pack` holds k * nr floats.
@@ -99,6 +123,14 @@ impl Gemm for X86Gemm {
             }
             j += nr;
         }
+    }
+
+    fn prefers_indirect(&self) -> bool {
+        true
+    }
+
+    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        self.indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
     }
 }
 
@@ -134,30 +166,198 @@ unsafe fn avx512_small(m: usize, n: usize, k: usize, a: *const f32, lda: usize, 
     }
 }
 
-macro_rules! dispatch_rows {
-    ($kernel:ident, $mr:expr, $m:expr, $($args:tt)*) => {{
-        let mut i = 0;
-        while i + $mr <= $m {
-            $kernel::<$mr>(i, $($args)*);
-            i += $mr;
+impl X86Gemm {
+    fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
+        let nr = self.isa.nr();
+        for p in 0..k {
+            let dst = &mut self.pack[p * nr..(p + 1) * nr];
+            dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
+            dst[w..].iter_mut().for_each(|v| *v = 0.0);
         }
-        match $m - i {
+    }
+
+    #[track_caller]
+    #[allow(clippy::too_many_arguments)]
+    fn indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        check_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+        let k = taps * ch;
+        let nr = self.isa.nr();
+        if m == 0 || n == 0 {
+            return;
+        }
+        if k * nr > self.pack.len() || ch > self.zeros.len() {
+            return gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+        }
+        if m <= SMALL_M && self.isa == Isa::Avx512 {
+            // Few rows (the last map-encoder layer): gather them (m * k <= k * nr floats fit the packing buffer)
+            // and stream B directly, as the dense small-row path does.
+            for r in 0..m {
+                let base = (r / img_rows) * img_stride;
+                for t in 0..taps {
+                    let o = offsets[(r % img_rows) * taps + t];
+                    let dst = &mut self.pack[r * k + t * ch..r * k + (t + 1) * ch];
+                    if o == PAD {
+                        dst.iter_mut().for_each(|v| *v = 0.0);
+                    } else {
+                        dst.copy_from_slice(&input[base + o as usize..base + o as usize + ch]);
+                    }
+                }
+            }
+            // SAFETY: the instruction set was checked in `new`; the gathered rows hold m * k floats; B and C
+            // bounds were checked by check_indirect.
+            unsafe { avx512_small(m, n, k, self.pack.as_ptr(), k, b.as_ptr(), ldb, c.as_mut_ptr(), ldc, false) };
+            return;
+        }
+        let mut j = 0;
+        while j < n {
+            let w = nr.min(n - j);
+            self.pack_panel(k, b, ldb, j, w);
+            // SAFETY: the instruction set was checked in `new`; check_indirect guarantees every non-PAD offset
+            // has `ch` floats inside `input`, `zeros` holds at least `ch`, and C rows/columns are in bounds.
+            unsafe {
+                let ind = Indirect { input: input.as_ptr(), offsets: offsets.as_ptr(), zeros: self.zeros.as_ptr(), taps, ch, img_rows, img_stride };
+                match self.isa {
+                    Isa::Avx512 => avx512_indirect_panel(m, &ind, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w),
+                    Isa::Avx2 => avx2_indirect_panel(m, &ind, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w),
+                }
+            }
+            j += nr;
+        }
+    }
+}
+
+/// Where the rows of an indirect product come from.
+struct Indirect {
+    input: *const f32,
+    offsets: *const u32,
+    zeros: *const f32,
+    taps: usize,
+    ch: usize,
+    img_rows: usize,
+    img_stride: usize,
+}
+
+impl Indirect {
+    /// # Safety
+    /// `row < m` and `t < taps` of the product this was made for.
+    #[inline(always)]
+    unsafe fn tap(&self, row: usize, t: usize) -> *const f32 {
+        // SAFETY: forwarded from the caller; PAD taps read the zero vector.
+        unsafe {
+            let o = *self.offsets.add((row % self.img_rows) * self.taps + t);
+            if o == PAD {
+                self.zeros
+            } else {
+                self.input.add((row / self.img_rows) * self.img_stride + o as usize)
+            }
+        }
+    }
+}
+
+/// # Safety
+/// AVX-512F available; the `Indirect` contract holds for rows `0..m`; `bp` holds `taps * ch * 32` floats; `c`
+/// rows `0..m` of `w <= 32` floats at stride `ldc`.
+#[target_feature(enable = "avx512f")]
+unsafe fn avx512_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
+    let m0: __mmask16 = if w >= 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
+    let m1: __mmask16 = if w >= 32 { 0xFFFF } else if w <= 16 { 0 } else { ((1u32 << (w - 16)) - 1) as u16 };
+    // SAFETY: forwarded from the caller's contract.
+    unsafe { dispatch_rows!(avx512_indirect_tile, 12, m, ind, bp, c, ldc, m0, m1) }
+}
+
+/// # Safety
+/// As [`avx512_indirect_panel`], for the `MR` rows starting at `i`.
+#[target_feature(enable = "avx512f")]
+#[inline]
+unsafe fn avx512_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, m0: __mmask16, m1: __mmask16) {
+    // SAFETY (whole body): every pointer comes from the contract.
+    unsafe {
+        let mut acc0 = [_mm512_setzero_ps(); MR];
+        let mut acc1 = [_mm512_setzero_ps(); MR];
+        let mut rows = [core::ptr::null::<f32>(); MR];
+        for t in 0..ind.taps {
+            for (r, p) in rows.iter_mut().enumerate() {
+                *p = ind.tap(i + r, t);
+            }
+            let bt = bp.add(t * ind.ch * 32);
+            for ci in 0..ind.ch {
+                let b0 = _mm512_loadu_ps(bt.add(ci * 32));
+                let b1 = _mm512_loadu_ps(bt.add(ci * 32 + 16));
+                for r in 0..MR {
+                    let av = _mm512_set1_ps(*rows[r].add(ci));
+                    acc0[r] = _mm512_fmadd_ps(av, b0, acc0[r]);
+                    acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
+                }
+            }
+        }
+        for r in 0..MR {
+            let crow = c.add((i + r) * ldc);
+            _mm512_mask_storeu_ps(crow, m0, acc0[r]);
+            _mm512_mask_storeu_ps(crow.add(16), m1, acc1[r]);
+        }
+    }
+}
+
+/// # Safety
+/// AVX2 and FMA available; as [`avx512_indirect_panel`] with `bp` of `taps * ch * 16` floats and `w <= 16`.
+#[target_feature(enable = "avx2,fma")]
+unsafe fn avx2_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
+    // SAFETY: forwarded from the caller's contract.
+    unsafe {
+        let mut i = 0;
+        while i + 6 <= m {
+            avx2_indirect_tile::<6>(i, ind, bp, c, ldc, w);
+            i += 6;
+        }
+        match m - i {
             0 => {}
-            1 => $kernel::<1>(i, $($args)*),
-            2 => $kernel::<2>(i, $($args)*),
-            3 => $kernel::<3>(i, $($args)*),
-            4 => $kernel::<4>(i, $($args)*),
-            5 => $kernel::<5>(i, $($args)*),
-            6 => $kernel::<6>(i, $($args)*),
-            7 => $kernel::<7>(i, $($args)*),
-            8 => $kernel::<8>(i, $($args)*),
-            9 => $kernel::<9>(i, $($args)*),
-            10 => $kernel::<10>(i, $($args)*),
-            11 => $kernel::<11>(i, $($args)*),
+            1 => avx2_indirect_tile::<1>(i, ind, bp, c, ldc, w),
+            2 => avx2_indirect_tile::<2>(i, ind, bp, c, ldc, w),
+            3 => avx2_indirect_tile::<3>(i, ind, bp, c, ldc, w),
+            4 => avx2_indirect_tile::<4>(i, ind, bp, c, ldc, w),
+            5 => avx2_indirect_tile::<5>(i, ind, bp, c, ldc, w),
             _ => unreachable!("remainder below the tile height"),
         }
-    }};
+    }
 }
+
+/// # Safety
+/// As [`avx2_indirect_panel`], for the `MR` rows starting at `i`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn avx2_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
+    // SAFETY (whole body): every pointer comes from the contract; partial panels go through a stack tile.
+    unsafe {
+        let mut acc0 = [_mm256_setzero_ps(); MR];
+        let mut acc1 = [_mm256_setzero_ps(); MR];
+        let mut rows = [core::ptr::null::<f32>(); MR];
+        for t in 0..ind.taps {
+            for (r, p) in rows.iter_mut().enumerate() {
+                *p = ind.tap(i + r, t);
+            }
+            let bt = bp.add(t * ind.ch * 16);
+            for ci in 0..ind.ch {
+                let b0 = _mm256_loadu_ps(bt.add(ci * 16));
+                let b1 = _mm256_loadu_ps(bt.add(ci * 16 + 8));
+                for r in 0..MR {
+                    let av = _mm256_set1_ps(*rows[r].add(ci));
+                    acc0[r] = _mm256_fmadd_ps(av, b0, acc0[r]);
+                    acc1[r] = _mm256_fmadd_ps(av, b1, acc1[r]);
+                }
+            }
+        }
+        for r in 0..MR {
+            let crow = c.add((i + r) * ldc);
+            let mut tile = [0.0f32; 16];
+            _mm256_storeu_ps(tile.as_mut_ptr(), acc0[r]);
+            _mm256_storeu_ps(tile.as_mut_ptr().add(8), acc1[r]);
+            for (col, &v) in tile.iter().enumerate().take(w) {
+                *crow.add(col) = v;
+            }
+        }
+    }
+}
+
 
 /// # Safety
 /// AVX-512F available; `a` valid for rows `0..m` of `k` floats at stride `lda`; `bp` for `k * 32` floats; `c` for

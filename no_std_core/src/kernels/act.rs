@@ -21,14 +21,11 @@ pub fn leaky_relu(x: &mut [f32], slope: f32) {
     }
 }
 
-/// The scalar LeakyReLU.
+/// The scalar LeakyReLU, branch-free so that loops over it vectorise.
 #[inline]
 pub fn leaky(x: f32, slope: f32) -> f32 {
-    if x < 0.0 {
-        x * slope
-    } else {
-        x
-    }
+    let neg = x * slope;
+    if x < 0.0 { neg } else { x }
 }
 
 /// Adds `bias` (length `w`) to every row of `x` (`rows x w`, row stride `ld`).

@@ -7,7 +7,7 @@
 //!
 //! Scratch of [`conv2d`]: [`im2col_len`] floats.
 
-use super::gemm::Gemm;
+use super::gemm::{Gemm, PAD};
 use super::linear::{linear, Act};
 
 /// Floats of the im2col matrix of one image.
@@ -57,18 +57,51 @@ pub struct ConvGeom {
     pub pad: usize,
 }
 
-/// `out = LeakyReLU(conv(input) + b)`, HWC in and out.
+/// `u32`s of the tap offsets of one layer ([`tap_offsets`]).
+pub fn tap_offsets_len(out_px: usize, k: usize) -> usize {
+    out_px * out_px * k * k
+}
+
+/// For every output pixel and tap `(ky, kx)`, the offset of the input pixel's channel vector in an HWC image, or
+/// [`PAD`] outside the image: the indirection that lets [`Gemm::gemm_indirect`] skip im2col. It depends only on
+/// the layer geometry, so it is built once per forward pass and reused for every patch.
+pub fn tap_offsets(offsets: &mut [u32], geom: &ConvGeom) {
+    let ConvGeom { in_px, in_ch, out_px, k, stride, pad, .. } = *geom;
+    for oy in 0..out_px {
+        for ox in 0..out_px {
+            for ky in 0..k {
+                for kx in 0..k {
+                    let iy = (oy * stride + ky) as isize - pad as isize;
+                    let ix = (ox * stride + kx) as isize - pad as isize;
+                    let inside = iy >= 0 && ix >= 0 && iy < in_px as isize && ix < in_px as isize;
+                    offsets[((oy * out_px + ox) * k + ky) * k + kx] =
+                        if inside { ((iy as usize * in_px + ix as usize) * in_ch) as u32 } else { PAD };
+                }
+            }
+        }
+    }
+}
+
+/// `out = LeakyReLU(conv(input) + b)`, HWC in and out. With kernels that prefer it, the product reads the input
+/// through `offsets` (built by [`tap_offsets`] for this geometry); otherwise it materialises im2col in `cols`.
 ///
 /// # Panics
 /// On inconsistent shapes or short scratch.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeom, wt: &[f32], b: &[f32], slope: f32, cols: &mut [f32]) {
+pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeom, wt: &[f32], b: &[f32], slope: f32, cols: &mut [f32], offsets: &[u32]) {
     let ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad } = *geom;
-    im2col(cols, input, in_px, in_ch, k, stride, pad, out_px);
     let rows = out_px * out_px;
     let kk = k * k * in_ch;
-    linear(g, &mut out[..rows * out_ch], out_ch, &cols[..rows * kk], kk, rows, wt, kk, out_ch, Some(b), Act::LeakyRelu(slope));
+    if g.prefers_indirect() {
+        let y = &mut out[..rows * out_ch];
+        g.gemm_indirect(rows, out_ch, k * k, in_ch, input, offsets, rows, 0, wt, out_ch, y, out_ch);
+        super::act::add_bias(y, rows, out_ch, out_ch, b);
+        super::linear::apply(Act::LeakyRelu(slope), y, rows, out_ch, out_ch);
+    } else {
+        im2col(cols, input, in_px, in_ch, k, stride, pad, out_px);
+        linear(g, &mut out[..rows * out_ch], out_ch, &cols[..rows * kk], kk, rows, wt, kk, out_ch, Some(b), Act::LeakyRelu(slope));
+    }
 }
 
 /// Expands one bit-packed patch (`[ch][px][px/8]`, most significant bit = leftmost pixel) to HWC floats,
@@ -80,13 +113,15 @@ pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeo
 pub fn unpack_patch(out: &mut [f32], bits: &[u8], ch: usize, px: usize) {
     assert!(px % 8 == 0 && bits.len() == ch * px * px / 8 && out.len() == px * px * ch, "unpack_patch: shapes");
     let bpr = px / 8;
-    for c in 0..ch {
-        for y in 0..px {
-            let row = &bits[(c * px + y) * bpr..(c * px + y + 1) * bpr];
-            for (xb, &byte) in row.iter().enumerate() {
+    // Pixel-major, so every output write is sequential: per 8-pixel group, fetch one byte from each channel plane.
+    for y in 0..px {
+        for xb in 0..bpr {
+            let base = (y * px + xb * 8) * ch;
+            let group = &mut out[base..base + 8 * ch];
+            for c in 0..ch {
+                let byte = bits[(c * px + y) * bpr + xb];
                 for bit in 0..8 {
-                    let x = xb * 8 + bit;
-                    out[(y * px + x) * ch + c] = if byte & (0x80 >> bit) != 0 { 1.0 } else { -1.0 };
+                    group[bit * ch + c] = if byte & (0x80 >> bit) != 0 { 1.0 } else { -1.0 };
                 }
             }
         }
@@ -125,7 +160,7 @@ pub fn conv2d_ref_chw(out: &mut [f32], input: &[f32], geom: &ConvGeom, w_oikk: &
 mod tests {
     use super::*;
     use crate::config::conv_out_px;
-    use crate::kernels::gemm::Portable;
+    use crate::kernels::gemm::{Gemm, Portable};
     use crate::kernels::testutil::{assert_close, Rng, Tol};
     use std::vec;
     use std::vec::Vec;
@@ -164,8 +199,16 @@ mod tests {
                 }
             }
             let mut cols = vec![0.0; im2col_len(out_px, k, in_ch)];
+            let mut offsets = vec![0u32; tap_offsets_len(out_px, k)];
+            tap_offsets(&mut offsets, &geom);
             let mut out = vec![0.0; out_px * out_px * out_ch];
-            conv2d(&mut Portable, &mut out, &hwc, &geom, &wt, &b, 0.2, &mut cols);
+            conv2d(&mut Portable, &mut out, &hwc, &geom, &wt, &b, 0.2, &mut cols, &offsets);
+            // The indirect product (the reference implementation) agrees with im2col.
+            let mut out2 = vec![0.0; out.len()];
+            crate::kernels::gemm::Reference.gemm_indirect(out_px * out_px, out_ch, k * k, in_ch, &hwc, &offsets, out_px * out_px, 0, &wt, out_ch, &mut out2, out_ch);
+            crate::kernels::act::add_bias(&mut out2, out_px * out_px, out_ch, out_ch, &b);
+            crate::kernels::act::leaky_relu(&mut out2, 0.2);
+            assert_close(&out2, &out, Tol::Close { abs: 1e-5, rel: 1e-5 }, "indirect conv");
             let mut want = vec![0.0; out.len()];
             conv2d_ref_chw(&mut want, &chw, &geom, &w, &b, 0.2);
             let got_chw: Vec<f32> = (0..out_ch).flat_map(|o| (0..out_px * out_px).map(move |p| (o, p))).map(|(o, p)| out[p * out_ch + o]).collect();

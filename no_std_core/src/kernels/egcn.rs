@@ -13,16 +13,17 @@
 
 use super::gemm::Gemm;
 
-/// `out[i] = mean over CSR row i of x[col[e]]` (rows of width `w`); rows without edges are zero.
+/// `out[i] = mean over CSR row i of x[col[e]]` (rows of width `w`, output row stride `ld >= w`); rows without
+/// edges are zero.
 ///
 /// # Panics
 /// On inconsistent shapes or a column index beyond `x`.
 #[track_caller]
-pub fn mean_gather(out: &mut [f32], x: &[f32], rowptr: &[u32], col: &[u32], w: usize) {
+pub fn mean_gather(out: &mut [f32], ld: usize, x: &[f32], rowptr: &[u32], col: &[u32], w: usize) {
     let n = rowptr.len().saturating_sub(1);
-    assert!(out.len() >= n * w, "mean_gather: output too short");
+    assert!(ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w), "mean_gather: output too short");
     for i in 0..n {
-        let row = &mut out[i * w..(i + 1) * w];
+        let row = &mut out[i * ld..i * ld + w];
         row.iter_mut().for_each(|v| *v = 0.0);
         let (a, b) = (rowptr[i] as usize, rowptr[i + 1] as usize);
         for &j in &col[a..b] {
@@ -38,17 +39,18 @@ pub fn mean_gather(out: &mut [f32], x: &[f32], rowptr: &[u32], col: &[u32], w: u
     }
 }
 
-/// `out[i] = mean over CSR row i of xe[e]`, where `xe` holds one row per edge in CSR order.
+/// `out[i] = mean over CSR row i of xe[e]`, where `xe` holds one row per edge in CSR order (output row stride
+/// `ld >= w`).
 ///
 /// # Panics
 /// On inconsistent shapes.
 #[track_caller]
-pub fn mean_rows(out: &mut [f32], xe: &[f32], rowptr: &[u32], w: usize) {
+pub fn mean_rows(out: &mut [f32], ld: usize, xe: &[f32], rowptr: &[u32], w: usize) {
     let n = rowptr.len().saturating_sub(1);
-    assert!(out.len() >= n * w, "mean_rows: output too short");
+    assert!(ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w), "mean_rows: output too short");
     assert!(xe.len() >= rowptr.last().copied().unwrap_or(0) as usize * w, "mean_rows: edge rows too short");
     for i in 0..n {
-        let row = &mut out[i * w..(i + 1) * w];
+        let row = &mut out[i * ld..i * ld + w];
         row.iter_mut().for_each(|v| *v = 0.0);
         let (a, b) = (rowptr[i] as usize, rowptr[i + 1] as usize);
         for e in a..b {
@@ -100,8 +102,8 @@ pub fn egcn<G: Gemm>(g: &mut G, out: &mut [f32], h_src: &[f32], h_dst: &[f32], e
     let n = rowptr.len() - 1;
     assert!(scratch.len() >= egcn_scratch(n, h), "egcn: scratch too short");
     let (mh, me) = scratch.split_at_mut(n * h);
-    mean_gather(mh, h_src, rowptr, col, h);
-    mean_rows(&mut me[..n * h], e, rowptr, h);
+    mean_gather(mh, h, h_src, rowptr, col, h);
+    mean_rows(&mut me[..n * h], h, e, rowptr, h);
     g.gemm(n, h, h, h_dst, h, w.wroot, h, out, h, false);
     g.gemm(n, h, h, mh, h, w.wh, h, out, h, true);
     g.gemm(n, h, h, &me[..n * h], h, w.we, h, out, h, true);

@@ -28,6 +28,24 @@ pub fn gatv2_scratch(max_degree: usize, heads: usize) -> usize {
     max_degree * heads
 }
 
+/// `sum_c att[c] * LeakyReLU(xl[c] + xr[c] + ee[c])`, summed in a fixed 8-lane order so that it vectorises.
+#[inline]
+fn head_score(att: &[f32], xl: &[f32], xr: &[f32], ee: &[f32], slope: f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let n = att.len();
+    let full = n / 8 * 8;
+    for base in (0..full).step_by(8) {
+        for l in 0..8 {
+            let i = base + l;
+            acc[l] += att[i] * leaky(xl[i] + xr[i] + ee[i], slope);
+        }
+    }
+    for (l, i) in (full..n).enumerate() {
+        acc[l] += att[i] * leaky(xl[i] + xr[i] + ee[i], slope);
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
+
 /// Adds `sum_j a_ji xl_j` to `out` rows `active[p]`, using `xr[p]` as their target projections.
 ///
 /// `xl`: `n_src x h` rows addressed by `col`; `ee`: one row per CSR edge; `att`: `h = heads * c` floats.
@@ -57,10 +75,7 @@ pub fn gatv2_aggregate(out: &mut [f32], xl: &[f32], xr: &[f32], ee: &[f32], rowp
             let xlj = &xl[j * h..(j + 1) * h];
             let eej = &ee[e * h..(e + 1) * h];
             for hd in 0..heads {
-                let mut s = 0.0f32;
-                for ch in hd * c..(hd + 1) * c {
-                    s += att[ch] * leaky(xlj[ch] + xri[ch] + eej[ch], slope);
-                }
+                let s = head_score(&att[hd * c..(hd + 1) * c], &xlj[hd * c..(hd + 1) * c], &xri[hd * c..(hd + 1) * c], &eej[hd * c..(hd + 1) * c], slope);
                 scratch[k * heads + hd] = s;
                 if s > maxes[hd] {
                     maxes[hd] = s;

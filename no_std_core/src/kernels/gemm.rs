@@ -18,6 +18,69 @@ pub trait Gemm {
     /// If a slice is too short for its shape and stride, or a stride is smaller than the row length.
     #[allow(clippy::too_many_arguments)]
     fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool);
+
+    /// `C = A . B` where `A` is given indirectly (a convolution without materialising im2col), for a batch of
+    /// images: row `r` belongs to image `r / img_rows` and is the concatenation over taps `t` of
+    /// `input[(r / img_rows) * img_stride + offsets[(r % img_rows) * taps + t]..][..ch]`, or `ch` zeros where the
+    /// offset is [`PAD`]. `k = taps * ch`; `B` is `[k x n]` (stride `ldb`). The default runs
+    /// [`gemm_indirect_ref`]; implementations override it with a fast path that must give the same results as
+    /// materialising the rows and calling [`Gemm::gemm`].
+    ///
+    /// # Panics
+    /// On inconsistent shapes or an offset whose `ch` floats fall outside `input`.
+    /// Whether [`Gemm::gemm_indirect`] is faster than materialising im2col and calling [`Gemm::gemm`].
+    fn prefers_indirect(&self) -> bool {
+        false
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+        gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+    }
+}
+
+/// Offset marking a zero (padding) tap in [`Gemm::gemm_indirect`].
+pub const PAD: u32 = u32::MAX;
+
+/// Checks the indirect product's contract.
+#[track_caller]
+#[allow(clippy::too_many_arguments)]
+pub fn check_indirect(m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &[f32], ldc: usize) {
+    let k = taps * ch;
+    if m == 0 {
+        return;
+    }
+    assert!(img_rows > 0 && offsets.len() >= img_rows.min(m) * taps, "gemm_indirect: {} offsets for {img_rows} rows of {taps} taps", offsets.len());
+    let images = m.div_ceil(img_rows);
+    assert!(ldb >= n && ldc >= n, "gemm_indirect: strides");
+    assert!(k == 0 || n == 0 || b.len() >= (k - 1) * ldb + n, "gemm_indirect: B too short");
+    assert!(m == 0 || n == 0 || c.len() >= (m - 1) * ldc + n, "gemm_indirect: C too short");
+    let last_base = (images - 1) * img_stride;
+    for &o in &offsets[..img_rows.min(m) * taps] {
+        assert!(o == PAD || last_base + o as usize + ch <= input.len(), "gemm_indirect: offset {o} beyond the input");
+    }
+}
+
+/// Reference of [`Gemm::gemm_indirect`]: sums over `p = t * ch + c` in ascending order, like [`gemm_ref`] on the
+/// materialised rows.
+#[track_caller]
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_indirect_ref(m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+    check_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+    for i in 0..m {
+        let base = (i / img_rows) * img_stride;
+        for j in 0..n {
+            let mut acc = 0.0f32;
+            for t in 0..taps {
+                let o = offsets[(i % img_rows) * taps + t];
+                for ci in 0..ch {
+                    let a = if o == PAD { 0.0 } else { input[base + o as usize + ci] };
+                    acc += a * b[(t * ch + ci) * ldb + j];
+                }
+            }
+            c[i * ldc + j] = acc;
+        }
+    }
 }
 
 /// Checks the shape contract shared by every implementation.
@@ -117,7 +180,7 @@ impl Gemm for Reference {
 
 /// Test suite shared by every [`Gemm`] implementation (the std crate runs it on its SIMD kernels too).
 pub mod suite {
-    use super::{gemm_ref, Gemm};
+    use super::{gemm_ref, Gemm, PAD};
 
     /// Runs `g` against [`gemm_ref`] over odd sizes, strides and both modes; returns the largest relative error.
     /// `exact` demands bit-identical results.
@@ -172,6 +235,76 @@ pub mod suite {
         worst
     }
 
+    /// Runs `g.gemm_indirect` against materialised rows through [`gemm_ref`], over odd shapes and padding.
+    pub fn check_indirect<G: Gemm>(g: &mut G, exact: bool) {
+        let mut seed = 0x5151_7777u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            seed
+        };
+        let mut input = [0.0f32; 700];
+        let mut offsets = [0u32; 130 * 16];
+        let mut rows = [0.0f32; 130 * 160];
+        let mut b = [0.0f32; 160 * 40];
+        let mut c1 = [0.0f32; 130 * 40];
+        let mut c2 = [0.0f32; 130 * 40];
+        for v in input.iter_mut().chain(b.iter_mut()) {
+            *v = ((next() >> 40) as f32 / (1u64 << 23) as f32) - 1.0;
+        }
+        for &(m, n, taps, ch) in &[(0usize, 5usize, 4usize, 3usize), (1, 1, 1, 1), (7, 33, 16, 10), (17, 32, 9, 7), (129, 40, 4, 40), (13, 16, 16, 10)] {
+            for r in 0..m * taps {
+                offsets[r] = if next() % 5 == 0 { PAD } else { (next() % (600 - ch as u64)) as u32 };
+            }
+            let k = taps * ch;
+            for i in 0..m {
+                for t in 0..taps {
+                    let o = offsets[i * taps + t];
+                    for ci in 0..ch {
+                        rows[i * k + t * ch + ci] = if o == PAD { 0.0 } else { input[o as usize + ci] };
+                    }
+                }
+            }
+            // As one image, and as images of `m / 2` rows stacked 10 floats apart.
+            g.gemm_indirect(m, n, taps, ch, &input, &offsets, m.max(1), 0, &b, 40, &mut c1, 40);
+            gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
+            for i in 0..m {
+                for j in 0..n {
+                    let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
+                    if exact {
+                        assert_eq!(x.to_bits(), y.to_bits(), "indirect m {m} n {n} taps {taps} ch {ch} at ({i}, {j})");
+                    } else {
+                        assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32), "indirect ({i}, {j}): {x} vs {y}");
+                    }
+                }
+            }
+            if m >= 2 {
+                let half = m / 2;
+                for r in 0..m {
+                    let (img, row) = (r / half, r % half);
+                    for t in 0..taps {
+                        let o = offsets[row * taps + t];
+                        for ci in 0..ch {
+                            rows[r * k + t * ch + ci] = if o == PAD || img * 10 + o as usize + ci >= 700 { 0.0 } else { input[img * 10 + o as usize + ci] };
+                        }
+                    }
+                }
+                let fits = (0..half * taps).all(|q| offsets[q] == PAD || (m.div_ceil(half) - 1) * 10 + offsets[q] as usize + ch <= 700);
+                if fits {
+                    g.gemm_indirect(m, n, taps, ch, &input, &offsets, half, 10, &b, 40, &mut c1, 40);
+                    gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
+                    for i in 0..m {
+                        for j in 0..n {
+                            let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
+                            assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32), "batched indirect ({i}, {j}): {x} vs {y}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
     /// Elements of scratch [`check`] needs.
     pub const BUFFER: usize = 129 * 132 + 129 * 134 + 2 * 129 * 130;
 }
@@ -185,6 +318,7 @@ mod tests {
     fn portable_is_bit_identical_to_the_reference() {
         let mut buf = vec![0.0f32; suite::BUFFER];
         suite::check(&mut Portable, true, &mut buf);
+        suite::check_indirect(&mut Portable, true);
     }
 
     #[test]

@@ -1,12 +1,30 @@
 //! LayerNorm over rows, and the hetero layer's residual update.
 //!
 //! `y = (x - mean) / sqrt(var + eps) * gamma + beta`, mean and biased variance over the row (PyTorch's
-//! `nn.LayerNorm`). Two passes in f32: mean, then the sum of squared deviations. Scratch: none.
+//! `nn.LayerNorm`). Two passes in f32: mean, then the sum of squared deviations, each summed in a fixed
+//! 8-lane order. Scratch: none.
 //!
 //! [`residual_relu_norm`] is `h = LayerNorm(h + ReLU(delta))`, the update after every heterogeneous layer
 //! (MODEL.md 4.5, D3).
 
 use super::act::sqrt;
+
+/// Sum with 8 interleaved partial sums combined in a fixed tree: a fixed order (so results are reproducible)
+/// that the compiler can vectorise, unlike a sequential sum.
+#[inline]
+fn sum8(x: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a += f(v);
+        }
+    }
+    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
+        *a += f(v);
+    }
+    ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
+}
 
 /// Normalises one row in place.
 #[inline]
@@ -15,17 +33,9 @@ fn norm_row(x: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
     if n == 0 {
         return;
     }
-    let mut sum = 0.0f32;
-    for &v in x.iter() {
-        sum += v;
-    }
-    let mean = sum / n as f32;
-    let mut sq = 0.0f32;
-    for &v in x.iter() {
-        let d = v - mean;
-        sq += d * d;
-    }
-    let inv = 1.0 / sqrt(sq / n as f32 + eps);
+    let mean = sum8(x, |v| v) / n as f32;
+    let var = sum8(x, |v| (v - mean) * (v - mean)) / n as f32;
+    let inv = 1.0 / sqrt(var + eps);
     for ((v, &g), &b) in x.iter_mut().zip(gamma).zip(beta) {
         *v = (*v - mean) * inv * g + b;
     }

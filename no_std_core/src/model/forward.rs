@@ -11,7 +11,7 @@
 
 use core::fmt;
 
-use super::plan::{Plan, Region};
+use super::plan::{Plan, Region, PATCH_BATCH};
 use super::{rel_len, stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
@@ -384,7 +384,11 @@ pub fn forward<G: Gemm, P: Probe>(
     }
 
     if cfg.map_ae {
-        map_context(m, g, &n, &mut b, gemm, probe);
+        for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
+            let geom = conv_geom(l);
+            crate::kernels::conv::tap_offsets(&mut iarena[plan.taps[i].clone()], &geom);
+        }
+        map_context(m, plan, g, &n, iarena, &mut b, gemm, probe);
         probe.mark(Mark::MapEncoder);
     }
 
@@ -423,7 +427,7 @@ fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: 
     let heads = cfg.gat_heads as usize;
     let slope = cfg.gat_negative_slope;
     let si = stage_index(stage);
-    let hh = h * h + h;
+    let hh = super::fold_len(h);
     for &t in cfg.stage_dst_types(stage) {
         let ti = t.index();
         let acc = &mut b.acc[ti][..n[ti] * h];
@@ -444,14 +448,15 @@ fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: 
         let hid = hid.rows(plan, ri, run.edges * h);
         match r.op() {
             Op::Egcn => {
+                // One product: [mean_j h_j | mean_j hidden_ji] . [W_h ; D], then c where there are edges.
                 let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
-                let mean_h = &mut b.t1[..n[d] * h];
-                mean_gather(mean_h, b.h[s], rowptr, col, h);
-                gemm.gemm(n[d], h, h, mean_h, h, m.t(off), h, &mut b.acc[d][..n[d] * h], h, true);
-                let mean_e = &mut b.xr[..n[d] * h];
-                mean_rows(mean_e, hid, rowptr, h);
-                gemm.gemm(n[d], h, h, mean_e, h, m.d(fold, h * h), h, &mut b.acc[d][..n[d] * h], h, true);
-                add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + h * h, h));
+                let pair = &mut b.t1[..n[d] * 2 * h];
+                mean_gather(pair, 2 * h, b.h[s], rowptr, col, h);
+                if n[d] > 0 {
+                    mean_rows(&mut pair[h..], 2 * h, hid, rowptr, h);
+                }
+                gemm.gemm(n[d], h, 2 * h, pair, 2 * h, m.d(fold, 2 * h * h), h, &mut b.acc[d][..n[d] * h], h, true);
+                add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
             }
             Op::Gatv2 => {
                 let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
@@ -531,7 +536,20 @@ fn gat_relation<G: Gemm>(gemm: &mut G, b: &mut Bufs<'_>, a: GatArgs<'_>, m: &Mod
     }
 }
 
-fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, g: &GraphInput<'_>, n: &[usize; 3], b: &mut Bufs<'_>, gemm: &mut G, probe: &mut P) {
+fn conv_geom(l: &crate::config::ConvLayer) -> ConvGeom {
+    ConvGeom {
+        in_px: l.in_px as usize,
+        in_ch: l.in_ch as usize,
+        out_px: l.out_px as usize,
+        out_ch: l.out_ch as usize,
+        k: l.kernel as usize,
+        stride: l.stride as usize,
+        pad: l.padding as usize,
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 3], iarena: &[u32], b: &mut Bufs<'_>, gemm: &mut G, probe: &mut P) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let me = &cfg.map_encoder;
@@ -539,46 +557,58 @@ fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, g: &GraphInput<'_>, n: &[usize;
     let latent = cfg.latent_dim();
     let bytes = ch * px * px / 8;
     let layers = me.layers();
+    let in0 = px * px * ch;
     for t in 0..2 {
         let patches = g.agents(t).patches;
-        for node in 0..n[t] {
-            unpack_patch(&mut b.patch[..px * px * ch], &patches[node * bytes..(node + 1) * bytes], ch, px);
-            let mut src_is_patch = true;
+        let mut start = 0;
+        while start < n[t] {
+            let nb = PATCH_BATCH.min(n[t] - start);
+            for p in 0..nb {
+                let node = start + p;
+                unpack_patch(&mut b.patch[p * in0..(p + 1) * in0], &patches[node * bytes..(node + 1) * bytes], ch, px);
+            }
+            // Ping-pong: layer i reads the patch batch or act[1 - cur] and writes act[cur].
             let mut cur = 0usize;
             for (i, l) in layers.iter().enumerate() {
-                let geom = ConvGeom {
-                    in_px: l.in_px as usize,
-                    in_ch: l.in_ch as usize,
-                    out_px: l.out_px as usize,
-                    out_ch: l.out_ch as usize,
-                    k: l.kernel as usize,
-                    stride: l.stride as usize,
-                    pad: l.padding as usize,
-                };
+                let geom = conv_geom(l);
                 let in_len = geom.in_px * geom.in_px * geom.in_ch;
+                let rows = geom.out_px * geom.out_px;
+                let out_len = rows * geom.out_ch;
                 let (wt, bias) = (m.t(m.idx.map_enc + 2 * i), m.t(m.idx.map_enc + 2 * i + 1));
+                let offsets = &iarena[plan.taps[i].clone()];
                 let [a0, a1] = &mut b.act;
-                let (src, dst): (&[f32], &mut [f32]) = if src_is_patch {
-                    (&b.patch[..in_len], &mut a0[..])
-                } else if cur == 0 {
-                    (&a0[..in_len], &mut a1[..])
-                } else {
-                    (&a1[..in_len], &mut a0[..])
+                let (src, dst): (&[f32], &mut [f32]) = match (i, cur) {
+                    (0, _) => (&b.patch[..nb * in_len], &mut a0[..nb * out_len]),
+                    (_, 0) => (&a1[..nb * in_len], &mut a0[..nb * out_len]),
+                    _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
                 };
-                conv2d(gemm, dst, src, &geom, wt, bias, me.leaky_slope, b.cols);
-                cur = if src_is_patch { 0 } else { 1 - cur };
-                src_is_patch = false;
+                if gemm.prefers_indirect() {
+                    gemm.gemm_indirect(nb * rows, geom.out_ch, geom.k * geom.k, geom.in_ch, src, offsets, rows, in_len, wt, geom.out_ch, dst, geom.out_ch);
+                    add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
+                    crate::kernels::act::leaky_relu(dst, me.leaky_slope);
+                } else {
+                    for p in 0..nb {
+                        conv2d(gemm, &mut dst[p * out_len..(p + 1) * out_len], &src[p * in_len..(p + 1) * in_len], &geom, wt, bias, me.leaky_slope, b.cols, offsets);
+                    }
+                }
+                if i + 1 < layers.len() {
+                    cur = 1 - cur;
+                }
             }
-            // Flatten the last HWC activation in PyTorch's CHW order.
+            // Flatten each last HWC activation in PyTorch's CHW order.
             let last = layers[layers.len() - 1];
             let (op, oc) = ((last.out_px * last.out_px) as usize, last.out_ch as usize);
             let act = &b.act[cur];
-            let z = &mut b.z[t][node * latent..(node + 1) * latent];
-            for c in 0..oc {
-                for p in 0..op {
-                    z[c * op + p] = act[p * oc + c];
+            for p in 0..nb {
+                let z = &mut b.z[t][(start + p) * latent..(start + p + 1) * latent];
+                let a = &act[p * op * oc..(p + 1) * op * oc];
+                for c in 0..oc {
+                    for q in 0..op {
+                        z[c * op + q] = a[q * oc + c];
+                    }
                 }
             }
+            start += nb;
         }
         record(probe, format_args!("zmap.{}", NodeType::AGENTS[t].name()), n[t], latent, b.z[t]);
         // h <- relu([h ; z] . W1 + b1) . W2 + b2, with W1 split into its h rows and z rows.

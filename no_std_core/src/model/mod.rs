@@ -8,8 +8,9 @@
 //!   relations' root terms add up, so one product replaces one per relation);
 //! - per relation and layer, the edge-embedding MLP's last layer folded into the consumer: for eGCN
 //!   `D = W2 . W_e`, `c = b2 . W_e + b_m` (so the per-layer message term is `mean(hidden_e) . D + c`, exact in real
-//!   arithmetic because the mean and the Linear commute); for GATv2 `D = W2 . W_edge`, `c = b2 . W_edge` (so the
-//!   per-edge projection starts from the edge MLP's hidden layer).
+//!   arithmetic because the mean and the Linear commute), stored under `W_h` as one `[2H x H]` matrix so that the
+//!   whole message is one product of `[mean h | mean hidden_e]`; for GATv2 `D = W2 . W_edge`, `c = b2 . W_edge`
+//!   (so the per-edge projection starts from the edge MLP's hidden layer).
 //!
 //! [`forward`] then runs over one arena planned by [`plan::Plan`]; it allocates nothing.
 
@@ -91,10 +92,16 @@ pub(crate) struct Derived {
     pub te: [usize; 2],
     /// Root-sum matrix per [stage][layer][node type], `usize::MAX` where no eGCN relation targets the type.
     pub root: [[[usize; 3]; MAX_LAYERS]; 4],
-    /// Folds of relation `i` (position within the stage) of layer `l`: `fold[s][l] + i * (H*H + H)`.
+    /// Folds of relation `i` (position within the stage) of layer `l`: `fold[s][l] + i * FOLD` floats, with
+    /// `FOLD = 2*H*H + H`: eGCN `[W_h ; D]` then `c`; GATv2 `D`, `c` (the first `H*H + H`).
     pub fold: [[usize; MAX_LAYERS]; 4],
     pub anchor_fold: usize,
     pub len: usize,
+}
+
+/// Floats per relation in a layer's fold region.
+pub(crate) const fn fold_len(h: usize) -> usize {
+    2 * h * h + h
 }
 
 fn stage_index(s: Stage) -> usize {
@@ -130,7 +137,7 @@ fn layout(cfg: &ModelConfig) -> (Index, Derived) {
                 }
             }
             d.fold[si][l] = dn;
-            dn += rels.len() * (h * h + h);
+            dn += rels.len() * fold_len(h);
         }
     }
     let map_ctx = next;
@@ -265,6 +272,7 @@ fn fill_derived<'t, G: Gemm>(cfg: &ModelConfig, t: &dyn Fn(usize) -> &'t [f32], 
     }
     // W2 and b2 of relation `r`'s edge-embedding MLP.
     let edge2 = |r: usize| (t(idx.edge_embed + 4 * r + 2), t(idx.edge_embed + 4 * r + 3));
+    // Writes D = W2 . w into out[..H*H] and c = b2 . w (+ bias) into out[H*H..H*H + H].
     let mut fold = |out: &mut [f32], r: usize, w: &[f32], bias: Option<&[f32]>| {
         let (w2, b2) = edge2(r);
         let (dm, dc) = out.split_at_mut(h * h);
@@ -282,10 +290,12 @@ fn fill_derived<'t, G: Gemm>(cfg: &ModelConfig, t: &dyn Fn(usize) -> &'t [f32], 
             let mut off = idx.layer[si][l];
             for (pos, ri) in cfg.stage_relations(stage).enumerate() {
                 let r = cfg.relation(ri);
-                let at = der.fold[si][l] + pos * (h * h + h);
+                let at = der.fold[si][l] + pos * fold_len(h);
                 match r.op() {
                     Op::Egcn => {
-                        fold(&mut out[at..at + h * h + h], ri, t(off + 1), Some(t(off + 2)));
+                        // [W_h ; D] then c.
+                        out[at..at + h * h].copy_from_slice(t(off));
+                        fold(&mut out[at + h * h..at + 2 * h * h + h], ri, t(off + 1), Some(t(off + 2)));
                         let root = der.root[si][l][r.dst.index()];
                         let first = cfg.stage_relations(stage).find(|&j| cfg.relation(j).op() == Op::Egcn && cfg.relation(j).dst == r.dst) == Some(ri);
                         let dst = &mut out[root..root + h * h];

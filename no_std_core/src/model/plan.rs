@@ -7,7 +7,7 @@
 use core::ops::Range;
 
 use crate::config::ModelConfig;
-use crate::kernels::conv::im2col_len;
+use crate::kernels::conv::{im2col_len, tap_offsets_len};
 use crate::kernels::csr::csr_scratch;
 use crate::schema::{NodeType, Op, MAX_RELATIONS};
 
@@ -78,6 +78,10 @@ impl Capacity {
     }
 }
 
+/// Map patches encoded together: the convolutions run as one product over the batch (better use of each packed
+/// weight panel, larger products for the small late layers).
+pub const PATCH_BATCH: usize = 8;
+
 /// A region of one of the two arenas.
 pub type Region = Range<usize>;
 
@@ -113,6 +117,8 @@ pub struct Plan {
     pub active: [Region; MAX_RELATIONS],
     pub src_map: Region,
     pub csr_scratch: Region,
+    /// Tap offsets of each map-encoder layer (see `kernels::conv::tap_offsets`).
+    pub taps: [Region; crate::config::MAX_CONV_LAYERS],
     pub u32_len: usize,
 }
 
@@ -152,7 +158,8 @@ impl Plan {
         for (i, r) in hid.iter_mut().enumerate().take(nrel) {
             *r = f.take(edges(i) * h);
         }
-        let t1 = f.take(max_nodes * h);
+        // Gathered rows, or the eGCN pair [mean h | mean hidden_e] (2H wide).
+        let t1 = f.take(max_nodes * 2 * h);
         let xl = f.take(max_nodes * h);
         let xr = f.take(max_nodes * h);
         let ee = f.take(max_gat_edges * h);
@@ -161,12 +168,12 @@ impl Plan {
         if cfg.map_ae {
             let m = &cfg.map_encoder;
             let px = m.patch_px as usize;
-            patch = f.take(px * px * m.channels as usize);
+            patch = f.take(PATCH_BATCH * px * px * m.channels as usize);
             let layers = m.layers();
             let max_cols = layers.iter().map(|l| im2col_len(l.out_px as usize, l.kernel as usize, l.in_ch as usize)).max().unwrap_or(0);
             let max_act = layers.iter().map(|l| (l.out_px * l.out_px * l.out_ch) as usize).max().unwrap_or(0);
             cols = f.take(max_cols);
-            act = [f.take(max_act), f.take(max_act)];
+            act = [f.take(PATCH_BATCH * max_act), f.take(PATCH_BATCH * max_act)];
             z = [f.take(nodes[0] * cfg.latent_dim()), f.take(nodes[1] * cfg.latent_dim())];
         }
         let z_agent = [f.take(agents[0] * h), f.take(agents[1] * h)];
@@ -193,6 +200,12 @@ impl Plan {
         }
         let src_map = u.take(max_nodes);
         let csr = u.take(csr_scratch(max_nodes, max_nodes, max_edges));
+        let mut taps = empty::<{ crate::config::MAX_CONV_LAYERS }>();
+        if cfg.map_ae {
+            for (t, l) in taps.iter_mut().zip(cfg.map_encoder.layers()) {
+                *t = u.take(tap_offsets_len(l.out_px as usize, l.kernel as usize));
+            }
+        }
         Plan {
             cap: *cap,
             nodes,
@@ -221,6 +234,7 @@ impl Plan {
             active,
             src_map,
             csr_scratch: csr,
+            taps,
             u32_len: u.0,
         }
     }

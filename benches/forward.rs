@@ -1,0 +1,64 @@
+//! End-to-end forward latency of the paper-sized model on the benchmark scenes (small, typical, capacity), with
+//! and without the map autoencoder. Per-stage latencies and the comparison with PyTorch come from
+//! `python -m trajgraph_ref compare` (docs/performance.md).
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use trajgraph::config::ConfigFile;
+use trajgraph::engine::{capacity_for, graph_input, Engine};
+use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec, SCENES};
+use trajgraph::weights::{encode_weight_file, EngineTensor, Weights};
+use trajgraph_core::format::Dtype;
+use trajgraph_core::manifest;
+
+/// Deterministic weights of the right shapes, scaled like a trained network's (timing ignores the values, but
+/// the magnitudes keep activations normal, away from denormals).
+fn weights(cfg: &ConfigFile) -> Weights {
+    let mut tensors = Vec::new();
+    let mut state = 0x1234_5678_9abc_def0u64;
+    manifest::visit::<()>(&cfg.config, &mut |s| {
+        let n = s.shape.numel().unwrap() as usize;
+        let fan_in = s.shape.dims()[0].max(1) as f32;
+        let values = (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5) * 2.0 / fan_in.sqrt()
+            })
+            .collect();
+        tensors.push(EngineTensor { name: s.name.as_str().into(), shape: s.shape.dims().to_vec(), values });
+        Ok(())
+    })
+    .unwrap();
+    Weights::from_bytes(&encode_weight_file(cfg, &tensors, Dtype::F32).unwrap()).unwrap()
+}
+
+fn bench_forward(c: &mut Criterion) {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let paper = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
+    let mut raw: serde_json::Value = serde_json::from_str(&paper.json).unwrap();
+    raw["variant"]["map_ae"] = false.into();
+    raw["name"] = "paper-no-ma".into();
+    let no_ma = ConfigFile::parse(&raw.to_string()).unwrap();
+    for (cfg, label) in [(&paper, "paper"), (&no_ma, "paper-no-ma")] {
+        let w = weights(cfg);
+        let graphs: Vec<_> = SCENES.iter().map(|&(n, a, s)| (n, synthetic_graph(&cfg.config, SceneSpec { agents: a, segments: s, seed: 1 }))).collect();
+        let cap = graphs.iter().map(|(_, g)| capacity_for(g, &cfg.config)).reduce(|a, b| a.max(&b)).unwrap();
+        let mut engine = Engine::new(w, cap).unwrap();
+        let mut group = c.benchmark_group(format!("forward/{label}"));
+        for (name, g) in &graphs {
+            let heavy = *name == "capacity" || (label == "paper" && *name != "small");
+            group.sample_size(if heavy { 10 } else { 30 });
+            group.measurement_time(Duration::from_secs(if heavy { 30 } else { 10 }));
+            let input = graph_input(g, &cfg.config);
+            group.bench_function(*name, |b| b.iter(|| engine.forward(std::hint::black_box(&input)).unwrap().rb.agents));
+        }
+        group.finish();
+    }
+}
+
+criterion_group!(benches, bench_forward);
+criterion_main!(benches);
