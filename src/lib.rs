@@ -25,6 +25,7 @@ pub mod config;
 pub mod cpu;
 pub mod engine;
 pub mod graph;
+pub mod map;
 pub mod tensorfile;
 pub mod timing;
 #[allow(unsafe_code)]

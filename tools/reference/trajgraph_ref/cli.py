@@ -157,6 +157,17 @@ def main(argv=None) -> int:
     s.add_argument("--markdown", help="write the report here")
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.compare", fromlist=["main"]).main(a)))
 
+    s = sub.add_parser("l2dump", help="dump a Lanelet2 map as the lanelet2 package sees it (for parity tests)")
+    s.add_argument("osm")
+    s.add_argument("--origin", required=True, help="LAT,LON")
+    s.add_argument("-o", "--output", required=True)
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.l2ref", fromlist=["main_dump"]).main_dump(a))
+
+    s = sub.add_parser("l2compare", help="compare a lanelet2 dump with the engine's map dump")
+    s.add_argument("reference")
+    s.add_argument("engine")
+    s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.l2ref", fromlist=["main_compare"]).main_compare(a)))
+
     s = sub.add_parser("hostile", help="write the hostile-checkpoint corpus for the converter's tests")
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.hostile", fromlist=["write_corpus"]).write_corpus(a.output))

@@ -1,0 +1,8 @@
+//! Lanelet2 HD maps: OSM ingestion, projection, lanelets and their geometry, the routing graph, map segments,
+//! raster layers, and the compiled, memory-mappable map pack.
+
+pub mod osm;
+pub mod projection;
+pub mod xml;
+
+pub use osm::MapError;
