@@ -97,10 +97,29 @@ enum Command {
         /// The JSON model configuration.
         config: PathBuf,
     },
+    /// Lanelet2 maps.
+    Map {
+        #[command(subcommand)]
+        cmd: MapCommand,
+    },
     /// Graph interchange files.
     Graph {
         #[command(subcommand)]
         cmd: GraphCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum MapCommand {
+    /// Load a Lanelet2 OSM map and print it as JSON in the lanelet2 reference dump's layout.
+    Dump {
+        /// The OSM file.
+        osm: PathBuf,
+        /// Origin of the local frame (UTM projection), LAT,LON.
+        #[arg(long)]
+        origin: String,
+        #[arg(short, long)]
+        output: PathBuf,
     },
 }
 
@@ -248,6 +267,14 @@ fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKi
     Ok(())
 }
 
+fn parse_origin(s: &str) -> Result<(f64, f64)> {
+    let parts: Vec<&str> = s.split(',').collect();
+    let [lat, lon] = parts[..] else { bail!("origin {s:?}: expected LAT,LON") };
+    let lat: f64 = lat.trim().parse().with_context(|| format!("origin latitude {lat:?}"))?;
+    let lon: f64 = lon.trim().parse().with_context(|| format!("origin longitude {lon:?}"))?;
+    Ok((lat, lon))
+}
+
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
@@ -272,6 +299,14 @@ fn main() -> Result<()> {
             }
         }
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
+        Command::Map { cmd: MapCommand::Dump { osm, origin, output } } => {
+            let origin = parse_origin(&origin)?;
+            let bytes = std::fs::read(&osm).with_context(|| format!("reading {}", osm.display()))?;
+            let doc = trajgraph::map::osm::OsmDoc::parse(&bytes).with_context(|| format!("parsing {}", osm.display()))?;
+            let map = trajgraph::map::lanelet::LaneletMap::from_osm(&doc, Some(origin)).with_context(|| format!("loading {}", osm.display()))?;
+            let graph = trajgraph::map::routing::RoutingGraph::build(&map);
+            write_atomic(&output, trajgraph::map::dump::dump_json(&map, &graph).as_bytes())?;
+        }
         Command::Graph { cmd: GraphCommand::Synth { config, agents, segments, seed, output } } => {
             let cfg = load_config(&config)?;
             let g = trajgraph::graph::synthetic::synthetic_graph(&cfg.config, trajgraph::graph::synthetic::SceneSpec { agents, segments, seed });
