@@ -26,6 +26,7 @@ pub mod cpu;
 pub mod engine;
 pub mod graph;
 pub mod map;
+mod rng;
 pub mod tensorfile;
 pub mod timing;
 #[allow(unsafe_code)]

@@ -6,6 +6,7 @@
 //! These are not the graph builder's output (that needs a Lanelet2 map); they have the same sizes and edge
 //! densities, which is what latency and allocation tests need.
 
+use crate::rng::Rng;
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::schema::{NodeType, RelKind};
 
@@ -22,26 +23,6 @@ pub struct SceneSpec {
 /// The benchmark scenes of the CPU-inference issue: small, typical and capacity.
 pub const SCENES: [(&str, usize, usize); 3] = [("small", 8, 300), ("typical", 32, 1500), ("capacity", 128, 6000)];
 
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        self.0
-    }
-    fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.unit()
-    }
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
-}
-
 fn geom(p_src: [f32; 2], p_dst: [f32; 2]) -> [f32; 3] {
     let (dx, dy) = (p_src[0] - p_dst[0], p_src[1] - p_dst[1]);
     [(dx * dx + dy * dy).sqrt(), dx, dy]
@@ -55,7 +36,7 @@ fn push_geom(e: &mut EdgeList, s: usize, d: usize, ps: [f32; 2], pd: [f32; 2]) {
 
 /// A synthetic graph for `cfg`.
 pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
-    let mut rng = Rng(spec.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    let mut rng = Rng::new(spec.seed);
     let half = 0.5 * cfg.graph.crop_m * 0.8;
     let seg = cfg.graph.segment_max_m;
     let th = cfg.history_steps as usize;

@@ -3,10 +3,11 @@
 
 use std::fmt::Write;
 
-use super::geometry::{centerline, length2d, P3};
+use super::compiled::{pass_bit, CompiledMap};
+use super::geometry::{centerline, P3};
 use super::lanelet::LaneletMap;
 use super::routing::{Relation, RoutingGraph};
-use super::rules::{can_pass, LaneletRef, Participant};
+use super::rules::{LaneletRef, Participant};
 
 /// Distance along the routes of `possiblePaths` in the dump (metres).
 pub const PATH_LENGTH_M: f64 = 100.0;
@@ -24,8 +25,8 @@ pub fn lanelet_centerline(map: &LaneletMap, index: u32) -> Vec<P3> {
     centerline(&pts(l.left), &pts(l.right))
 }
 
-fn signed(map: &LaneletMap, r: LaneletRef) -> i64 {
-    let id = map.lanelets[r.index as usize].id;
+fn signed(c: &CompiledMap, r: LaneletRef) -> i64 {
+    let id = c.lanelet_id[r.index as usize];
     if r.inverted {
         -id
     } else {
@@ -43,55 +44,52 @@ fn json_f(v: f64) -> String {
     }
 }
 
-/// The JSON dump (see the module docs).
-pub fn dump_json(map: &LaneletMap, graph: &RoutingGraph) -> String {
+/// The JSON dump of a compiled map (see the module docs; the schema is in docs/maps.md).
+pub fn dump_json(c: &CompiledMap) -> String {
+    let graph = RoutingGraph::from_compiled(c);
     let mut s = String::new();
-    let origin = match map.frame {
-        super::lanelet::Frame::Utm { lat, lon } => format!("[{}, {}]", json_f(lat), json_f(lon)),
-        super::lanelet::Frame::LocalTags => "null".to_string(),
+    let origin = match c.origin {
+        Some((lat, lon)) => format!("[{}, {}]", json_f(lat), json_f(lon)),
+        None => "null".to_string(),
     };
     let _ = write!(s, "{{\"origin\": {origin}, \"points\": {{");
-    for (i, p) in map.points.iter().enumerate() {
-        let _ = write!(s, "{}\"{}\": [{}, {}]", if i > 0 { ", " } else { "" }, p.id, json_f(p.x), json_f(p.y));
+    for (i, (id, p)) in c.point_id.iter().zip(&c.point_xy).enumerate() {
+        let _ = write!(s, "{}\"{}\": [{}, {}]", if i > 0 { ", " } else { "" }, id, json_f(p[0]), json_f(p[1]));
     }
     s.push_str("}, \"lanelets\": [");
-    let mut order: Vec<u32> = (0..map.lanelets.len() as u32).collect();
-    order.sort_by_key(|&i| map.lanelets[i as usize].id);
     let parts = [Participant::Vehicle, Participant::Pedestrian, Participant::Bicycle];
-    for (n, &i) in order.iter().enumerate() {
-        let l = &map.lanelets[i as usize];
-        let cl = lanelet_centerline(map, i);
-        let cl2: Vec<[f64; 2]> = cl.iter().map(|p| [p[0], p[1]]).collect();
+    for i in 0..c.num_lanelets() {
+        let cl2 = c.center(i);
         let pass = |inverted: bool| -> String {
-            let items: Vec<String> = parts.iter().map(|&p| format!("\"{}\": {}", p.name(), can_pass(map, LaneletRef { index: i, inverted }, p))).collect();
+            let items: Vec<String> = parts.iter().map(|&p| format!("\"{}\": {}", p.name(), c.lanelet_pass[i] & pass_bit(p, inverted) != 0)).collect();
             format!("{{{}}}", items.join(", "))
         };
         let _ = write!(
             s,
             "{}{{\"id\": {}, \"left\": {}, \"right\": {}, \"centerline\": [{}], \"length\": {}, \"passable\": {}, \"passable_inverted\": {}, \"routing\": {{",
-            if n > 0 { ", " } else { "" },
-            l.id,
-            map.linestrings[l.left.ls as usize].id,
-            map.linestrings[l.right.ls as usize].id,
+            if i > 0 { ", " } else { "" },
+            c.lanelet_id[i],
+            c.lanelet_left_ls[i],
+            c.lanelet_right_ls[i],
             cl2.iter().map(|p| format!("[{}, {}]", json_f(p[0]), json_f(p[1]))).collect::<Vec<_>>().join(", "),
-            json_f(length2d(&cl2)),
+            json_f(c.lanelet_length[i]),
             pass(false),
             pass(true)
         );
         let mut first = true;
         for inverted in [false, true] {
-            let r = LaneletRef { index: i, inverted };
+            let r = LaneletRef { index: i as u32, inverted };
             let Some(v) = graph.vertex(r) else { continue };
             let ids = |vs: Vec<u32>| -> String {
-                let mut x: Vec<i64> = vs.iter().map(|&u| signed(map, graph.vertices[u as usize])).collect();
+                let mut x: Vec<i64> = vs.iter().map(|&u| signed(c, graph.vertices[u as usize])).collect();
                 x.sort_unstable();
                 format!("[{}]", x.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", "))
             };
             let one = |rel: Relation| -> String {
-                graph.related(v, rel).next().map_or("null".to_string(), |u| signed(map, graph.vertices[u as usize]).to_string())
+                graph.related(v, rel).next().map_or("null".to_string(), |u| signed(c, graph.vertices[u as usize]).to_string())
             };
             let paths = |lc: bool| -> String {
-                let mut ps: Vec<Vec<i64>> = graph.possible_paths(v, PATH_LENGTH_M, lc).iter().map(|p| p.iter().map(|&u| signed(map, graph.vertices[u as usize])).collect()).collect();
+                let mut ps: Vec<Vec<i64>> = graph.possible_paths(v, PATH_LENGTH_M, lc).iter().map(|p| p.iter().map(|&u| signed(c, graph.vertices[u as usize])).collect()).collect();
                 ps.sort();
                 format!("[{}]", ps.iter().map(|p| format!("[{}]", p.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "))).collect::<Vec<_>>().join(", "))
             };
@@ -99,7 +97,7 @@ pub fn dump_json(map: &LaneletMap, graph: &RoutingGraph) -> String {
                 s,
                 "{}\"{}\": {{\"following\": {}, \"previous\": {}, \"left\": {}, \"right\": {}, \"adjacent_left\": {}, \"adjacent_right\": {}, \"conflicting\": {}, \"paths\": {}, \"paths_no_lane_change\": {}}}",
                 if first { "" } else { ", " },
-                signed(map, r),
+                signed(c, r),
                 ids(graph.related(v, Relation::Successor).collect()),
                 ids(graph.previous(v)),
                 one(Relation::Left),

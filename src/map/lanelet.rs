@@ -108,6 +108,48 @@ fn lerr(id: i64, problem: impl Into<String>) -> MapError {
     MapError::Element { kind: "relation", id, problem: problem.into() }
 }
 
+/// The consistency rules Lanelet2's regulatory element constructors enforce (a map that breaks one does not load
+/// in Lanelet2, so it does not load here either).
+fn check_regulatory(doc: &OsmDoc, id: i64, subtype: &str, tags: &Tags, members: &[super::osm::Member]) -> Result<(), MapError> {
+    let count = |r: &str| members.iter().filter(|m| m.role == r).count();
+    let fail = |m: &str| Err(lerr(id, format!("{subtype} regulatory element: {m}")));
+    match subtype {
+        "traffic_light" => {
+            if count("refers") == 0 {
+                return fail("no traffic light (refers) defined");
+            }
+            if count("ref_line") > 1 {
+                return fail("more than one stop line (ref_line)");
+            }
+        }
+        "right_of_way" => {
+            if count("right_of_way") == 0 {
+                return fail("no lanelet with right of way");
+            }
+            if count("yield") == 0 {
+                return fail("no lanelet that has to yield");
+            }
+        }
+        "traffic_sign" | "speed_limit" => match members.iter().find(|m| m.role == "refers") {
+            Some(m) if m.kind == MemberKind::Way && tag(&doc.way(m.id).tags, "subtype").is_none() => return fail("a traffic sign without subtype"),
+            Some(_) => {}
+            None if tag(tags, "sign_type").is_none() => return fail("the type of the traffic sign cannot be determined (no refers, no sign_type)"),
+            None => {}
+        },
+        "all_way_stop" => {
+            if count("right_of_way") > 0 {
+                return fail("an all-way stop must not have a lanelet with right of way");
+            }
+            let lines = count("ref_line");
+            if lines > 0 && lines != count("yield") {
+                return fail("one stop line per lanelet, or none");
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}
+
 impl LaneletMap {
     /// Builds the map. `origin` selects the UTM frame; `None` requires `local_x`/`local_y` tags on every node.
     pub fn from_osm(doc: &OsmDoc, origin: Option<(f64, f64)>) -> Result<LaneletMap, MapError> {
@@ -172,6 +214,7 @@ impl LaneletMap {
         for r in &rels {
             if tag(&r.tags, "type") == Some("regulatory_element") {
                 let subtype = tag(&r.tags, "subtype").ok_or_else(|| lerr(r.id, "regulatory element has no subtype tag"))?;
+                check_regulatory(doc, r.id, subtype, &r.tags, &r.members)?;
                 reg_index.insert(r.id, map.regulatory.len() as u32);
                 map.regulatory.push(RegulatoryElement {
                     id: r.id,

@@ -1,13 +1,28 @@
 //! Lanelet2 HD maps: OSM ingestion, projection, lanelets and their geometry, the routing graph, map segments,
 //! raster layers, and the compiled, memory-mappable map pack.
 
+pub mod compiled;
 pub mod dump;
 pub mod geometry;
 pub mod lanelet;
 pub mod osm;
+pub mod pack;
 pub mod projection;
+pub mod raster;
 pub mod routing;
+pub mod synth;
 pub mod rules;
 pub mod xml;
 
 pub use osm::MapError;
+
+pub use compiled::{CompileOptions, CompiledMap};
+
+/// Parses, loads and compiles an OSM map. `origin` selects the UTM frame; `None` uses the nodes'
+/// `local_x`/`local_y` tags.
+pub fn compile_osm(bytes: &[u8], origin: Option<(f64, f64)>, opts: &CompileOptions) -> Result<CompiledMap, MapError> {
+    let doc = osm::OsmDoc::parse(bytes)?;
+    let map = lanelet::LaneletMap::from_osm(&doc, origin)?;
+    let graph = routing::RoutingGraph::build(&map);
+    Ok(CompiledMap::compile(&map, &graph, opts))
+}

@@ -96,6 +96,21 @@ impl UtmProjector {
         let (x, y) = utm_forward(lat, lon, self.zone);
         (x - self.offset.0, y - self.offset.1)
     }
+
+    /// Latitude and longitude of a local point: the inverse of [`UtmProjector::forward`], by fixed-point
+    /// iteration on it (the projection is a near-identity up to scale and grid convergence, so each step gains
+    /// about two digits; the result reprojects to within a micrometre anywhere within 100 km of the origin).
+    pub fn inverse(&self, x: f64, y: f64) -> (f64, f64) {
+        const M_PER_DEG_LAT: f64 = 111_132.954;
+        const M_PER_DEG_LON_EQ: f64 = 111_319.491;
+        let (mut lat, mut lon) = (self.origin_lat, self.origin_lon);
+        for _ in 0..12 {
+            let (fx, fy) = self.forward(lat, lon);
+            lat += (y - fy) / M_PER_DEG_LAT;
+            lon += (x - fx) / (M_PER_DEG_LON_EQ * lat.to_radians().cos());
+        }
+        (lat, lon)
+    }
 }
 
 #[cfg(test)]
@@ -119,6 +134,16 @@ mod tests {
         // central meridian.
         let (x, y) = p.forward(49.0, 8.401);
         assert!(x > 72.0 && x < 74.0 && y.abs() < 1.0, "{x} {y}");
+    }
+
+    #[test]
+    fn inverse_reprojects_within_a_micrometre() {
+        let p = UtmProjector::new(49.0, 8.4);
+        for (x, y) in [(0.0, 0.0), (250.0, -40.0), (-3000.0, 1200.0), (50_000.0, 60_000.0)] {
+            let (lat, lon) = p.inverse(x, y);
+            let (gx, gy) = p.forward(lat, lon);
+            assert!((gx - x).abs() < 1e-6 && (gy - y).abs() < 1e-6, "({x}, {y}) -> ({gx}, {gy})");
+        }
     }
 
     #[test]

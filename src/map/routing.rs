@@ -187,6 +187,20 @@ impl RoutingGraph {
         RoutingGraph { vertices, index, out, length }
     }
 
+    /// The graph stored in a compiled map (edges and costs as built).
+    pub fn from_compiled(c: &super::compiled::CompiledMap) -> RoutingGraph {
+        let vertices: Vec<LaneletRef> = c.vertex.iter().map(|v| LaneletRef { index: v[0] as u32, inverted: v[1] == 1 }).collect();
+        let index = vertices.iter().enumerate().map(|(i, r)| (*r, i as u32)).collect();
+        let out = (0..vertices.len())
+            .map(|v| {
+                (c.edge_ptr[v] as usize..c.edge_ptr[v + 1] as usize)
+                    .map(|e| Edge { to: c.edge[e][0] as u32, cost: c.edge_cost[e], relation: super::compiled::relation_from_code(c.edge[e][1]).unwrap_or(Relation::Conflicting) })
+                    .collect()
+            })
+            .collect();
+        RoutingGraph { vertices, index, out, length: Vec::new() }
+    }
+
     pub fn vertex(&self, r: LaneletRef) -> Option<u32> {
         self.index.get(&r).copied()
     }

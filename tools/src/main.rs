@@ -15,6 +15,8 @@ use trajgraph::weights::Weights;
 use trajgraph_core::format::Dtype;
 use trajgraph_tools::{convert, inspect};
 
+mod mapcmd;
+
 #[derive(Parser)]
 #[command(name = "trajgraph", version, about = "trajgraph: trajectory prediction engine tools")]
 struct Cli {
@@ -111,13 +113,51 @@ enum Command {
 
 #[derive(Subcommand)]
 enum MapCommand {
-    /// Load a Lanelet2 OSM map and print it as JSON in the lanelet2 reference dump's layout.
-    Dump {
+    /// Compile a Lanelet2 OSM map into a map pack (.tgm): lanelets, centre lines, the vehicle routing graph, map
+    /// segments with a spatial index, and the raster-layer primitives.
+    Compile {
         /// The OSM file.
         osm: PathBuf,
-        /// Origin of the local frame (UTM projection), LAT,LON.
+        /// Output map pack.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Origin of the local frame (UTM projection), LAT,LON; without it the nodes' local_x/local_y tags are used.
         #[arg(long)]
-        origin: String,
+        origin: Option<String>,
+    },
+    /// Print a map pack's counts and extents; with --json every lanelet with its centre line, length and routing
+    /// relations (docs/maps.md has the schema).
+    Inspect {
+        /// The map pack.
+        pack: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// Write to this file instead of standard output.
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
+    /// Draw a map pack as PNG or SVG (by the output's extension).
+    Render {
+        pack: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Draw the ten raster layers as an image grid instead of the map (PNG only).
+        #[arg(long)]
+        layers: bool,
+        /// Width of the picture in pixels (PNG).
+        #[arg(long, default_value = "1600")]
+        width: usize,
+    },
+    /// Write a procedural Lanelet2 map (valid OSM that the lanelet2 package loads).
+    Synth {
+        /// intersection, t-junction, roundabout or highway-merge.
+        #[arg(long)]
+        kind: String,
+        #[arg(long, default_value = "1")]
+        seed: u64,
+        /// Origin the map is placed at, LAT,LON (default 49,8.4).
+        #[arg(long)]
+        origin: Option<String>,
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -299,14 +339,24 @@ fn main() -> Result<()> {
             }
         }
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
-        Command::Map { cmd: MapCommand::Dump { osm, origin, output } } => {
-            let origin = parse_origin(&origin)?;
-            let bytes = std::fs::read(&osm).with_context(|| format!("reading {}", osm.display()))?;
-            let doc = trajgraph::map::osm::OsmDoc::parse(&bytes).with_context(|| format!("parsing {}", osm.display()))?;
-            let map = trajgraph::map::lanelet::LaneletMap::from_osm(&doc, Some(origin)).with_context(|| format!("loading {}", osm.display()))?;
-            let graph = trajgraph::map::routing::RoutingGraph::build(&map);
-            write_atomic(&output, trajgraph::map::dump::dump_json(&map, &graph).as_bytes())?;
-        }
+        Command::Map { cmd } => match cmd {
+            MapCommand::Compile { osm, output, origin } => mapcmd::compile(&osm, &output, origin.as_deref().map(parse_origin).transpose()?)?,
+            MapCommand::Inspect { pack, json, output } => {
+                let text = mapcmd::inspect(&pack, json)?;
+                match output {
+                    Some(o) => write_atomic(&o, text.as_bytes()).with_context(|| format!("writing {}", o.display()))?,
+                    None => print!("{text}"),
+                }
+            }
+            MapCommand::Render { pack, output, layers, width } => mapcmd::render(&pack, &output, layers, width)?,
+            MapCommand::Synth { kind, seed, origin, output } => {
+                use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+                let k = SynthKind::parse(&kind).with_context(|| format!("unknown map kind {kind:?} (intersection, t-junction, roundabout, highway-merge)"))?;
+                let origin = origin.as_deref().map(parse_origin).transpose()?.unwrap_or(DEFAULT_ORIGIN);
+                write_atomic(&output, synth_osm(k, seed, origin).as_bytes()).with_context(|| format!("writing {}", output.display()))?;
+                println!("{}: {} map, seed {seed}, origin {},{}", output.display(), k.name(), origin.0, origin.1);
+            }
+        },
         Command::Graph { cmd: GraphCommand::Synth { config, agents, segments, seed, output } } => {
             let cfg = load_config(&config)?;
             let g = trajgraph::graph::synthetic::synthetic_graph(&cfg.config, trajgraph::graph::synthetic::SceneSpec { agents, segments, seed });

@@ -1,0 +1,154 @@
+//! `trajgraph map ...`: compile, inspect, render, synthesise Lanelet2 maps.
+
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use trajgraph::map::compiled::{CompiledMap, Layer, LAYERS, SUBTYPES};
+use trajgraph::map::raster::{GlobalRaster, Primitives};
+use trajgraph::map::{compile_osm, pack, CompileOptions};
+use trajgraph::tensorfile::write_atomic;
+
+use trajgraph_tools::render::{draw_map, map_bbox, map_svg, Canvas, View};
+
+/// Whether every node of an OSM file carries `local_x`/`local_y` (a quick scan; the loader checks properly).
+fn has_local_tags(text: &str) -> bool {
+    let nodes = text.matches("<node").count();
+    nodes > 0 && text.matches("k='local_x'").count() + text.matches("k=\"local_x\"").count() >= nodes
+}
+
+pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()> {
+    let t = Instant::now();
+    let bytes = std::fs::read(osm).with_context(|| format!("reading {}", osm.display()))?;
+    let origin = match origin {
+        Some(o) => Some(o),
+        None if has_local_tags(&String::from_utf8_lossy(&bytes)) => None,
+        None => bail!("{} has lat/lon nodes: give --origin LAT,LON for the local frame", osm.display()),
+    };
+    let c = compile_osm(&bytes, origin, &CompileOptions::default()).with_context(|| format!("compiling {}", osm.display()))?;
+    pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
+    let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "{}: {} lanelets, {} routing vertices, {} edges, {} segments, {} raster primitives; {} bytes in {:.0} ms",
+        out.display(),
+        c.num_lanelets(),
+        c.vertex.len(),
+        c.edge.len(),
+        c.segment.len(),
+        c.prim_layers.len(),
+        size,
+        t.elapsed().as_secs_f64() * 1e3
+    );
+    Ok(())
+}
+
+pub fn load(path: &Path) -> Result<CompiledMap> {
+    pack::open(path).with_context(|| format!("opening {}", path.display()))
+}
+
+pub fn inspect(path: &Path, json: bool) -> Result<String> {
+    let c = load(path)?;
+    if json {
+        return Ok(trajgraph::map::dump::dump_json(&c));
+    }
+    let b = map_bbox(&c);
+    let mut s = String::new();
+    match c.origin {
+        Some((lat, lon)) => {
+            let _ = writeln!(s, "origin ({lat}, {lon}), UTM local frame");
+        }
+        None => {
+            let _ = writeln!(s, "local frame from local_x/local_y tags");
+        }
+    }
+    let _ = writeln!(s, "extent x {:.1}..{:.1} m, y {:.1}..{:.1} m ({:.0} x {:.0} m)", b[0], b[2], b[1], b[3], b[2] - b[0], b[3] - b[1]);
+    let _ = writeln!(s, "{} points, {} line strings, {} areas", c.point_id.len(), c.ls_id.len(), c.area_id.len());
+    let mut by_sub = std::collections::BTreeMap::<&str, usize>::new();
+    for &st in &c.lanelet_subtype {
+        *by_sub.entry(SUBTYPES.get(st as usize).copied().unwrap_or("other")).or_default() += 1;
+    }
+    let subs: Vec<String> = by_sub.iter().map(|(k, v)| format!("{} {}", v, if k.is_empty() { "(no subtype)" } else { k })).collect();
+    let _ = writeln!(s, "{} lanelets: {}", c.num_lanelets(), subs.join(", "));
+    let total: f64 = c.lanelet_length.iter().sum();
+    let _ = writeln!(s, "centre lines {:.1} km; {} segments of at most {} m", total / 1000.0, c.segment.len(), c.segment_max_m);
+    let mut rel = [0usize; 6];
+    for e in &c.edge {
+        rel[e[1] as usize] += 1;
+    }
+    let _ = writeln!(
+        s,
+        "vehicle routing graph: {} vertices; edges: {} successor, {} left, {} right, {} adjacent left, {} adjacent right, {} conflicting",
+        c.vertex.len(), rel[0], rel[1], rel[2], rel[3], rel[4], rel[5]
+    );
+    let mut per_layer = [0usize; 10];
+    for &l in &c.prim_layers {
+        for (k, n) in per_layer.iter_mut().enumerate() {
+            if l & (1 << k) != 0 {
+                *n += 1;
+            }
+        }
+    }
+    let layers: Vec<String> = LAYERS.iter().map(|l| format!("{} {}", l.name(), per_layer[*l as usize])).collect();
+    let _ = writeln!(s, "raster primitives per layer: {}", layers.join(", "));
+    Ok(s)
+}
+
+pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()> {
+    let c = load(path)?;
+    let b = map_bbox(&c);
+    let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let bytes = match ext {
+        "svg" => map_svg(&c, b).into_bytes(),
+        "png" => {
+            let view = View::fit(b, width, 10.0);
+            if layers {
+                // The ten raster layers of the whole map as a 5 x 2 grid of images (0.5 m per pixel at most).
+                let res = ((b[2] - b[0]).max(b[3] - b[1]) / (width as f64 / 5.0)).max(0.25);
+                let prims = Primitives { pool: &c.pool, layers: &c.prim_layers, polygon: &c.prim_polygon, width: &c.prim_width, ptr: &c.prim_ptr, grid: &c.prim_grid };
+                let g = GlobalRaster::build(&prims, 10, res);
+                let (tw, th) = (((b[2] - b[0]) / res) as usize + 1, ((b[3] - b[1]) / res) as usize + 1);
+                let mut cv = Canvas::new(tw * 5 + 4 * 4, th * 2 + 4, [255, 255, 255]);
+                for (k, layer) in LAYERS.iter().enumerate() {
+                    let (ox, oy) = ((k % 5) * (tw + 4), (k / 5) * (th + 4));
+                    for y in 0..th {
+                        for x in 0..tw {
+                            let wx = b[0] + (x as f64 + 0.5) * res;
+                            let wy = b[3] - (y as f64 + 0.5) * res;
+                            if g.get(*layer as usize, wx, wy) {
+                                let i = ((oy + y) * cv.w + ox + x) * 3;
+                                cv.px[i..i + 3].copy_from_slice(&layer_color(*layer));
+                            } else {
+                                let i = ((oy + y) * cv.w + ox + x) * 3;
+                                cv.px[i..i + 3].copy_from_slice(&[235, 235, 235]);
+                            }
+                        }
+                    }
+                }
+                cv.png()
+            } else {
+                let mut cv = Canvas::new(view.w, view.h, [245, 245, 240]);
+                draw_map(&mut cv, &c, &view);
+                cv.png()
+            }
+        }
+        other => bail!("unknown picture format {other:?}: use .png or .svg"),
+    };
+    write_atomic(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
+    Ok(())
+}
+
+fn layer_color(l: Layer) -> [u8; 3] {
+    match l {
+        Layer::Drivable => [90, 90, 100],
+        Layer::Lane => [60, 90, 160],
+        Layer::Crosswalk => [220, 160, 40],
+        Layer::Walkway => [170, 120, 80],
+        Layer::StopLine => [200, 40, 40],
+        Layer::Parking => [100, 100, 200],
+        Layer::RoadBorder => [30, 30, 30],
+        Layer::LaneDividerDashed => [40, 160, 90],
+        Layer::LaneDividerSolid => [20, 110, 60],
+        Layer::BicycleLane => [190, 80, 140],
+    }
+}
