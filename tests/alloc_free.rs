@@ -4,9 +4,7 @@
 //!
 //! One test function: the counter is process-wide.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
@@ -16,27 +14,11 @@ use trajgraph::weights::{encode_weight_file, EngineTensor, Weights};
 use trajgraph_core::format::Dtype;
 use trajgraph_core::manifest;
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator and only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "support/counting.rs"]
+mod counting;
 
 #[global_allocator]
-static A: Counting = Counting;
+static A: counting::Counting = counting::Counting;
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -47,13 +29,13 @@ fn run(weights: Weights, cfg: &ConfigFile, graphs: &[Graph]) -> usize {
     let mut engine = Engine::new(weights, cap).unwrap();
     let inputs: Vec<_> = graphs.iter().map(|g| graph_input(g, &cfg.config)).collect();
     engine.forward(&inputs[0]).unwrap();
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = counting::allocations();
     let mut agents = 0;
     for input in &inputs {
         let p = engine.forward(input).unwrap();
         agents += p.rb.agents + p.nrb.agents;
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    let allocs = counting::allocations() - before;
     assert_eq!(allocs, 0, "{}: {allocs} heap allocations in {} forward passes", cfg.name, inputs.len());
     agents
 }

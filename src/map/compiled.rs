@@ -174,6 +174,14 @@ impl Grid {
     }
 }
 
+/// Cells at Chebyshev distance exactly `ring` from `(cx, cy)`, clipped to the grid.
+fn ring_cells(cx: usize, cy: usize, ring: usize, nx: usize, ny: usize) -> impl Iterator<Item = (usize, usize)> {
+    let (cx, cy, r) = (cx as isize, cy as isize, ring as isize);
+    (cy - r..=cy + r).flat_map(move |y| (cx - r..=cx + r).map(move |x| (x, y))).filter(move |&(x, y)| {
+        (x - cx).abs().max((y - cy).abs()) == r && x >= 0 && y >= 0 && (x as usize) < nx && (y as usize) < ny
+    }).map(|(x, y)| (x as usize, y as usize))
+}
+
 /// The compiled map (see the module docs).
 #[derive(Clone, Debug, Default)]
 pub struct CompiledMap {
@@ -393,6 +401,84 @@ impl CompiledMap {
             c.area_ptr.push(c.pool.len() as i64);
         }
         c
+    }
+
+    /// The map segment nearest to `p` (by its node, the chord midpoint) and the distance; `None` for a map
+    /// without segments. Searches grid rings outwards until no closer segment can exist.
+    pub fn nearest_segment(&self, p: P2) -> Option<(usize, f64)> {
+        let g = &self.segment_grid;
+        if self.segment.is_empty() {
+            return None;
+        }
+        let (cx, cy) = g.cell_of(p[0], p[1]);
+        let mut best: Option<(usize, f64)> = None;
+        let max_ring = g.nx.max(g.ny);
+        for ring in 0..=max_ring {
+            // Every point outside the rings searched so far is at least this far from `p`.
+            if let Some((_, d)) = best {
+                let outside = self.ring_clearance(p, cx, cy, ring);
+                if d <= outside {
+                    break;
+                }
+            }
+            for (x, y) in ring_cells(cx, cy, ring, g.nx, g.ny) {
+                let cell = y * g.nx + x;
+                for &i in &g.items[g.ptr[cell] as usize..g.ptr[cell + 1] as usize] {
+                    let s = &self.segment[i as usize];
+                    let d = (s[0] - p[0]).hypot(s[1] - p[1]);
+                    // Ties go to the lower index, so the answer does not depend on the visiting order.
+                    if best.is_none_or(|(bi, bd)| d < bd || (d == bd && (i as usize) < bi)) {
+                        best = Some((i as usize, d));
+                    }
+                }
+            }
+        }
+        best
+    }
+
+    /// Distance from `p` to the outside of the square of cells within `ring - 1` of `(cx, cy)`; a point in an
+    /// unsearched cell is at least this far away.
+    fn ring_clearance(&self, p: P2, cx: usize, cy: usize, ring: usize) -> f64 {
+        let g = &self.segment_grid;
+        if ring == 0 {
+            return 0.0;
+        }
+        let r = (ring - 1) as f64;
+        let x0 = g.x0 + (cx as f64 - r) * g.cell;
+        let x1 = g.x0 + (cx as f64 + r + 1.0) * g.cell;
+        let y0 = g.y0 + (cy as f64 - r) * g.cell;
+        let y1 = g.y0 + (cy as f64 + r + 1.0) * g.cell;
+        // Clamped points (outside the grid) are treated as at the grid's edge: the clearance is never overstated.
+        (p[0] - x0).min(x1 - p[0]).min(p[1] - y0).min(y1 - p[1]).max(0.0)
+    }
+
+    /// Indices of the segments whose node lies within `radius` of `p`, ascending, into `out` (cleared first; no
+    /// allocation once `out` has the capacity).
+    pub fn segments_within(&self, p: P2, radius: f64, out: &mut Vec<u32>) {
+        out.clear();
+        let g = &self.segment_grid;
+        if self.segment.is_empty() || !(radius >= 0.0) {
+            return;
+        }
+        let (x0, y0) = g.cell_of(p[0] - radius, p[1] - radius);
+        let (x1, y1) = g.cell_of(p[0] + radius, p[1] + radius);
+        for y in y0..=y1 {
+            for x in x0..=x1 {
+                let cell = y * g.nx + x;
+                for &i in &g.items[g.ptr[cell] as usize..g.ptr[cell + 1] as usize] {
+                    let s = &self.segment[i as usize];
+                    if (s[0] - p[0]).hypot(s[1] - p[1]) <= radius {
+                        out.push(i as u32);
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+    }
+
+    /// The raster primitives, borrowed for [`super::raster::render_patch`].
+    pub fn primitives(&self) -> super::raster::Primitives<'_> {
+        super::raster::Primitives { pool: &self.pool, layers: &self.prim_layers, polygon: &self.prim_polygon, width: &self.prim_width, ptr: &self.prim_ptr, grid: &self.prim_grid }
     }
 
     pub fn num_lanelets(&self) -> usize {

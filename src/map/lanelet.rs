@@ -312,9 +312,11 @@ fn assemble_ring(map: &LaneletMap, doc: &OsmDoc, area: i64, ways: &[i64]) -> Res
         }
         ring.extend_from_slice(&w[1..]);
     }
-    if ring.len() > 1 && ring.first() == ring.last() {
-        ring.pop();
+    // Lanelet2 needs exactly one closed outer ring.
+    if ring.len() < 2 || ring.first() != ring.last() {
+        return Err(lerr(area, "area outer ways do not form a closed ring"));
     }
+    ring.pop();
     if ring.len() < 3 {
         return Err(lerr(area, "area ring has fewer than 3 points"));
     }

@@ -26,3 +26,13 @@ pub fn compile_osm(bytes: &[u8], origin: Option<(f64, f64)>, opts: &CompileOptio
     let graph = routing::RoutingGraph::build(&map);
     Ok(CompiledMap::compile(&map, &graph, opts))
 }
+
+/// [`compile_osm`] on a file; the size limit is checked before anything is read.
+pub fn compile_osm_file(path: &std::path::Path, origin: Option<(f64, f64)>, opts: &CompileOptions) -> Result<CompiledMap, MapError> {
+    let io = |source| MapError::Io { path: path.display().to_string(), source };
+    let len = std::fs::metadata(path).map_err(io)?.len();
+    if len > osm::MAX_OSM_BYTES as u64 {
+        return Err(MapError::TooLarge { bytes: usize::try_from(len).unwrap_or(usize::MAX), limit: osm::MAX_OSM_BYTES });
+    }
+    compile_osm(&std::fs::read(path).map_err(io)?, origin, opts)
+}

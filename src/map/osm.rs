@@ -197,7 +197,7 @@ impl OsmDoc {
                                 };
                                 let (lat, lon) = (coord("lat")?, coord("lon")?);
                                 if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-                                    return Err(elem_err("node", id, format!("position ({lat}, {lon}) is not on Earth")));
+                                    return Err(elem_err("node", id, format!("position ({lat:?}, {lon:?}) is not on Earth")));
                                 }
                                 Open::Node(OsmNode { id, lat, lon, tags: Vec::new() }, skip)
                             }
@@ -237,7 +237,8 @@ impl OsmDoc {
                                     Some("node") => MemberKind::Node,
                                     Some("way") => MemberKind::Way,
                                     Some("relation") => MemberKind::Relation,
-                                    other => return Err(elem_err("relation", rel.id, format!("member type {other:?} on line {line}"))),
+                                    Some(other) => return Err(elem_err("relation", rel.id, format!("unknown member type {other:?} on line {line} (node, way or relation)"))),
+                                    None => return Err(elem_err("relation", rel.id, format!("member without a type on line {line}"))),
                                 };
                                 let id = attr(&attrs, "ref").and_then(|v| v.parse::<i64>().ok()).ok_or_else(|| elem_err("relation", rel.id, format!("member without an integer ref on line {line}")))?;
                                 rel.members.push(Member { kind, id, role: attr(&attrs, "role").unwrap_or("").to_string() });

@@ -56,6 +56,9 @@ pub struct Reader<'a> {
     stack: Vec<&'a str>,
     limits: XmlLimits,
     seen_root: bool,
+    /// Line-number cache for [`Reader::line`]: newlines before byte `.0` are `.1` (positions only move forward,
+    /// so counting resumes where it stopped instead of rescanning the document).
+    line_cache: std::cell::Cell<(usize, usize)>,
 }
 
 fn is_name_char(c: u8) -> bool {
@@ -66,12 +69,22 @@ impl<'a> Reader<'a> {
     pub fn new(src: &'a str, limits: XmlLimits) -> Self {
         // A byte-order mark is allowed before the declaration.
         let pos = if src.starts_with('\u{feff}') { 3 } else { 0 };
-        Reader { src, pos, stack: Vec::new(), limits, seen_root: false }
+        Reader { src, pos, stack: Vec::new(), limits, seen_root: false, line_cache: std::cell::Cell::new((0, 0)) }
     }
 
     fn err(&self, at: usize, message: impl Into<String>) -> XmlError {
-        let line = 1 + self.src.as_bytes()[..at.min(self.src.len())].iter().filter(|&&b| b == b'\n').count();
-        XmlError { line, offset: at, message: message.into() }
+        XmlError { line: self.line_at(at), offset: at, message: message.into() }
+    }
+
+    fn line_at(&self, at: usize) -> usize {
+        let at = at.min(self.src.len());
+        let (mut from, mut count) = self.line_cache.get();
+        if at < from {
+            (from, count) = (0, 0);
+        }
+        count += self.src.as_bytes()[from..at].iter().filter(|&&b| b == b'\n').count();
+        self.line_cache.set((at, count));
+        1 + count
     }
 
     fn bytes(&self) -> &'a [u8] {

@@ -6,27 +6,18 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use trajgraph::map::compiled::{CompiledMap, Layer, LAYERS, SUBTYPES};
-use trajgraph::map::raster::{GlobalRaster, Primitives};
-use trajgraph::map::{compile_osm, pack, CompileOptions};
+use trajgraph::map::raster::GlobalRaster;
+use trajgraph::map::{compile_osm_file, pack, CompileOptions};
 use trajgraph::tensorfile::write_atomic;
 
 use trajgraph_tools::render::{draw_map, map_bbox, map_svg, Canvas, View};
 
-/// Whether every node of an OSM file carries `local_x`/`local_y` (a quick scan; the loader checks properly).
-fn has_local_tags(text: &str) -> bool {
-    let nodes = text.matches("<node").count();
-    nodes > 0 && text.matches("k='local_x'").count() + text.matches("k=\"local_x\"").count() >= nodes
-}
-
 pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()> {
     let t = Instant::now();
-    let bytes = std::fs::read(osm).with_context(|| format!("reading {}", osm.display()))?;
-    let origin = match origin {
-        Some(o) => Some(o),
-        None if has_local_tags(&String::from_utf8_lossy(&bytes)) => None,
-        None => bail!("{} has lat/lon nodes: give --origin LAT,LON for the local frame", osm.display()),
-    };
-    let c = compile_osm(&bytes, origin, &CompileOptions::default()).with_context(|| format!("compiling {}", osm.display()))?;
+    let c = compile_osm_file(osm, origin, &CompileOptions::default()).with_context(|| match origin {
+        None => format!("compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)", osm.display()),
+        Some(_) => format!("compiling {}", osm.display()),
+    })?;
     pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
@@ -105,7 +96,7 @@ pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()>
             if layers {
                 // The ten raster layers of the whole map as a 5 x 2 grid of images (0.5 m per pixel at most).
                 let res = ((b[2] - b[0]).max(b[3] - b[1]) / (width as f64 / 5.0)).max(0.25);
-                let prims = Primitives { pool: &c.pool, layers: &c.prim_layers, polygon: &c.prim_polygon, width: &c.prim_width, ptr: &c.prim_ptr, grid: &c.prim_grid };
+                let prims = c.primitives();
                 let g = GlobalRaster::build(&prims, 10, res);
                 let (tw, th) = (((b[2] - b[0]) / res) as usize + 1, ((b[3] - b[1]) / res) as usize + 1);
                 let mut cv = Canvas::new(tw * 5 + 4 * 4, th * 2 + 4, [255, 255, 255]);

@@ -3,39 +3,19 @@
 //!
 //! One test function on purpose: the peak-allocation measurement uses a process-wide counting allocator.
 
-use std::alloc::{GlobalAlloc, Layout, System};
 use std::path::PathBuf;
 use std::process::Command;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use trajgraph::config::ConfigFile;
 use trajgraph_core::format::Dtype;
 use trajgraph_tools::convert::{convert, Limits};
 
-struct Counting;
-
-static CURRENT: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator and only adds bookkeeping.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let p = unsafe { System.alloc(layout) };
-        if !p.is_null() {
-            let now = CURRENT.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-            PEAK.fetch_max(now, Ordering::Relaxed);
-        }
-        p
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) };
-        CURRENT.fetch_sub(layout.size(), Ordering::Relaxed);
-    }
-}
+#[path = "../../tests/support/counting.rs"]
+mod counting;
 
 #[global_allocator]
-static ALLOC: Counting = Counting;
+static ALLOC: counting::Counting = counting::Counting;
 
 /// Largest heap growth any hostile file may cause beyond its own size (a 64 MiB zip bomb must not inflate).
 const MEMORY_BOUND: usize = 8 << 20;
@@ -53,12 +33,11 @@ fn hostile_checkpoints_are_rejected_without_executing_anything() {
     let mut report = Vec::new();
     for (file, want) in errors {
         let bytes = std::fs::read(dir.join(file)).unwrap();
-        let base = CURRENT.load(Ordering::Relaxed);
-        PEAK.store(base, Ordering::Relaxed);
+        let base = counting::start_peak();
         let t = Instant::now();
         let result = convert(&bytes, &cfg, Dtype::F32, &Limits::default(), &mut |_, _| {});
         let elapsed = t.elapsed();
-        let grown = PEAK.load(Ordering::Relaxed) - base;
+        let grown = counting::peak_since(base);
         let err = match result {
             Ok(_) => panic!("{file}: accepted"),
             Err(e) => e.to_string(),

@@ -168,6 +168,14 @@ def main(argv=None) -> int:
     s.add_argument("engine")
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.l2ref", fromlist=["main_compare"]).main_compare(a)))
 
+    s = sub.add_parser("l2parity", help="engine vs lanelet2 on given and synthesised maps (compile, inspect --json, compare)")
+    s.add_argument("--engine", required=True)
+    s.add_argument("--workdir", required=True)
+    s.add_argument("--osm", action="append", help="a map to check, PATH or PATH@LAT,LON (default origin 49,8.4)")
+    s.add_argument("--seed", type=int, default=1, help="first seed of the synthesised maps")
+    s.add_argument("--synth-seeds", type=int, default=3, help="synthesised maps per kind")
+    s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.l2ref", fromlist=["main_parity"]).main_parity(a)))
+
     s = sub.add_parser("hostile", help="write the hostile-checkpoint corpus for the converter's tests")
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.hostile", fromlist=["write_corpus"]).write_corpus(a.output))

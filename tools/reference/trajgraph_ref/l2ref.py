@@ -137,3 +137,44 @@ def main_compare(a) -> int:
     print(f"{len(ref['lanelets'])} lanelets, {len(ref['points'])} points, {n_rel} routable directions: "
           f"{len(problems)} differences")
     return 1 if problems else 0
+
+
+SYNTH_KINDS = ("intersection", "t-junction", "roundabout", "highway-merge")
+
+
+def main_parity(a) -> int:
+    """Engine vs lanelet2 on the given maps and on freshly synthesised ones: compile with the engine, dump with
+    `map inspect --json`, dump with lanelet2, compare. Exit status 1 on any difference."""
+    import os
+    import subprocess
+
+    os.makedirs(a.workdir, exist_ok=True)
+    run = lambda *args: subprocess.run([a.engine, *args], check=True, capture_output=True, text=True)
+    maps = []
+    for spec in a.osm or []:
+        path, _, origin = spec.partition("@")
+        maps.append((path, origin or "49,8.4"))
+    for kind in SYNTH_KINDS:
+        for seed in range(a.seed, a.seed + a.synth_seeds):
+            path = os.path.join(a.workdir, f"{kind}-{seed}.osm")
+            run("map", "synth", "--kind", kind, "--seed", str(seed), "-o", path)
+            maps.append((path, "49,8.4"))
+    failed = 0
+    for path, origin in maps:
+        stem = os.path.join(a.workdir, os.path.basename(path))
+        run("map", "compile", path, "--origin", origin, "-o", stem + ".tgm")
+        run("map", "inspect", stem + ".tgm", "--json", "-o", stem + ".engine.json")
+        lat, lon = (float(v) for v in origin.split(","))
+        ref = dump(path, (lat, lon))
+        with open(stem + ".engine.json") as f:
+            got = json.load(f)
+        problems = compare_dumps(ref, got)
+        n_rel = sum(len(l["routing"]) for l in ref["lanelets"])
+        n_paths = sum(len(r["paths"]) + len(r["paths_no_lane_change"]) for l in ref["lanelets"] for r in l["routing"].values())
+        print(f"{os.path.basename(path)}: {len(ref['lanelets'])} lanelets, {len(ref['points'])} points, "
+              f"{n_rel} routable directions, {n_paths} paths: {len(problems)} differences")
+        for p in problems[:20]:
+            print("   ", p)
+        failed += bool(problems)
+    print(f"{len(maps)} maps, {failed} with differences")
+    return 1 if failed else 0
