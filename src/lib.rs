@@ -27,6 +27,7 @@ pub mod engine;
 pub mod graph;
 pub mod map;
 mod rng;
+pub mod scene;
 pub mod tensorfile;
 pub mod timing;
 #[allow(unsafe_code)]

@@ -16,6 +16,7 @@ use trajgraph_core::format::Dtype;
 use trajgraph_tools::{convert, inspect};
 
 mod mapcmd;
+mod scenecmd;
 
 #[derive(Parser)]
 #[command(name = "trajgraph", version, about = "trajgraph: trajectory prediction engine tools")]
@@ -104,6 +105,33 @@ enum Command {
         #[command(subcommand)]
         cmd: MapCommand,
     },
+    /// Anchor paths of a pose (matched to lanelets as lanelet2anchors does) or of a start lanelet.
+    Anchors {
+        #[arg(long)]
+        map: PathBuf,
+        /// X,Y,YAW in the map frame.
+        #[arg(long)]
+        pose: Option<String>,
+        /// Vehicle size LENGTH,WIDTH for the matching hull.
+        #[arg(long, default_value = "4.5,1.9")]
+        size: String,
+        /// A JSON file with many poses: [[x, y, yaw, length, width], ...].
+        #[arg(long)]
+        poses: Option<PathBuf>,
+        /// A start lanelet id instead of a pose.
+        #[arg(long)]
+        lanelet: Option<i64>,
+        /// Path length in metres (default: the configuration's, 100 m for the paper).
+        #[arg(long)]
+        length: Option<f64>,
+        /// Take the anchor parameters from this model configuration (default: the paper's).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+    },
     /// Graph interchange files.
     Graph {
         #[command(subcommand)]
@@ -172,6 +200,35 @@ enum GraphCommand {
         /// The model configuration the graph was built for.
         #[arg(long)]
         config: PathBuf,
+    },
+    /// Build the graph of a frame from a track file (INTERACTION CSV layout) and a map pack; every earlier frame
+    /// of the history window goes through the history buffer first. Future frames, when present, become the
+    /// ground truth (t.gt_xy).
+    Build {
+        #[arg(long)]
+        map: PathBuf,
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        tracks: PathBuf,
+        /// The frame's timestamp (ms), which must be in the track file.
+        #[arg(long)]
+        at: i64,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Draw a graph over its map (PNG): map nodes, edges by relation, agent nodes, anchors.
+    Render {
+        #[arg(long)]
+        map: PathBuf,
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        graph: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        #[arg(long, default_value = "1400")]
+        width: usize,
     },
     /// Write a synthetic graph (lanes, agents, every relation by the config's rules; no map needed) for
     /// benchmarks: the small/typical/capacity scenes are 8/300, 32/1500 and 128/6000 agents/segments.
@@ -357,6 +414,41 @@ fn main() -> Result<()> {
                 println!("{}: {} map, seed {seed}, origin {},{}", output.display(), k.name(), origin.0, origin.1);
             }
         },
+        Command::Graph { cmd: GraphCommand::Build { map, config, tracks, at, output } } => scenecmd::cmd_build(&map, &config, &tracks, at, &output)?,
+        Command::Graph { cmd: GraphCommand::Render { map, config, graph, output, width } } => scenecmd::cmd_render(&map, &config, &graph, &output, width)?,
+        Command::Anchors { map, pose, size, poses, lanelet, length, config, json, output } => {
+            let nums = |s: &str, n: usize, what: &str| -> Result<Vec<f64>> {
+                let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().with_context(|| format!("{what} {s:?}"))?;
+                if v.len() != n || v.iter().any(|x| !x.is_finite()) {
+                    bail!("{what} {s:?}: expected {n} finite numbers");
+                }
+                Ok(v)
+            };
+            let sz = nums(&size, 2, "--size")?;
+            let mut list: Vec<[f64; 5]> = Vec::new();
+            if let Some(p) = pose {
+                let v = nums(&p, 3, "--pose")?;
+                list.push([v[0], v[1], v[2], sz[0], sz[1]]);
+            }
+            if let Some(f) = poses {
+                let text = std::fs::read_to_string(&f).with_context(|| format!("reading {}", f.display()))?;
+                let v: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| format!("{}: expected [[x, y, yaw, length, width], ...]", f.display()))?;
+                for (i, p) in v.iter().enumerate() {
+                    if p.len() != 5 || p.iter().any(|x| !x.is_finite()) {
+                        bail!("{}: pose {i} is not 5 finite numbers", f.display());
+                    }
+                    list.push([p[0], p[1], p[2], p[3], p[4]]);
+                }
+            }
+            if list.is_empty() == lanelet.is_none() {
+                bail!("give either --pose/--poses or --lanelet");
+            }
+            let text = scenecmd::cmd_anchors(&map, &list, lanelet, config.as_deref(), length, json)?;
+            match output {
+                Some(o) => write_atomic(&o, text.as_bytes()).with_context(|| format!("writing {}", o.display()))?,
+                None => print!("{text}"),
+            }
+        }
         Command::Graph { cmd: GraphCommand::Synth { config, agents, segments, seed, output } } => {
             let cfg = load_config(&config)?;
             let g = trajgraph::graph::synthetic::synthetic_graph(&cfg.config, trajgraph::graph::synthetic::SceneSpec { agents, segments, seed });

@@ -30,7 +30,7 @@ impl Capacity {
 
     /// Bounds every relation can be shown to respect for scenes of `agents` and `map_nodes`, from the graph rules
     /// of the configuration (MODEL.md section 3): temporal and merge edges by the node count, social edges by full
-    /// connection per step, agent-map edges by their neighbour limits, map relations by `fanout^i` successors
+    /// connection per step (twice that for the SSG, which adds reverse edges), agent-map edges by their neighbour limits, map relations by `fanout^i` successors
     /// (and at most 2 neighbours for left/right), anchors by `anchor_segments` per rb agent.
     pub fn for_scene(cfg: &ModelConfig, agents: [u32; 2], map_nodes: u32, fanout: u32, anchor_segments: u32) -> Capacity {
         let t = cfg.history_steps;
@@ -42,7 +42,8 @@ impl Capacity {
             use crate::schema::RelKind::*;
             let bound: u64 = match r.kind {
                 Suc | Pre => u64::from(nodes[s]),
-                Social { .. } => u64::from(t) * u64::from(agents[s]) * u64::from(agents[d]),
+                // Full connection per step; the SSG adds a reverse edge for every edge, so twice that.
+                Social { ssg } => (1 + u64::from(ssg)) * u64::from(t) * u64::from(agents[s]) * u64::from(agents[d]),
                 MapSuc(k) | MapPre(k) => u64::from(map_nodes) * u64::from(fanout).saturating_pow(u32::from(k)),
                 Left | Right => 2 * u64::from(map_nodes),
                 DrivesOn => u64::from(nodes[s]) * u64::from(cfg.graph.drives_on.max_edges),

@@ -176,6 +176,15 @@ def main(argv=None) -> int:
     s.add_argument("--synth-seeds", type=int, default=3, help="synthesised maps per kind")
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.l2ref", fromlist=["main_parity"]).main_parity(a)))
 
+    s = sub.add_parser("anchorparity", help="engine vs lanelet2anchors: matches and anchors of random poses")
+    s.add_argument("--engine", required=True)
+    s.add_argument("--osm", required=True)
+    s.add_argument("--origin", default="49,8.4")
+    s.add_argument("--poses", type=int, default=120)
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--workdir", required=True)
+    s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.anchorref", fromlist=["main"]).main(a)))
+
     s = sub.add_parser("hostile", help="write the hostile-checkpoint corpus for the converter's tests")
     s.add_argument("-o", "--output", required=True)
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.hostile", fromlist=["write_corpus"]).write_corpus(a.output))

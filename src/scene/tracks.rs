@@ -1,0 +1,176 @@
+//! Track files in the INTERACTION dataset's CSV layout, for tools and tests:
+//! `track_id, frame_id, timestamp_ms, agent_type, x, y, vx, vy, psi_rad, length, width` (header required,
+//! columns in any order). `track_id`, `timestamp_ms`, `agent_type`, `x` and `y` are required; the others may be
+//! absent or empty (INTERACTION's pedestrian files have no heading or size): a missing velocity is 0, a missing
+//! heading is the direction of the velocity (0 when standing), a missing size is 4.5 m x 1.8 m. Track ids may be
+//! integers or `P<n>` (pedestrians: the id becomes `-n`, so it cannot collide with a vehicle id).
+
+use std::fmt;
+use std::path::Path;
+
+use super::{AgentState, Frame};
+
+/// Largest track file accepted.
+pub const MAX_TRACK_BYTES: u64 = 1 << 30;
+
+/// Why a track file was refused: the line (1-based) and what is wrong.
+#[derive(Debug)]
+pub enum TrackError {
+    Io { path: String, source: std::io::Error },
+    TooLarge { bytes: u64, limit: u64 },
+    Parse { line: usize, problem: String },
+}
+
+impl fmt::Display for TrackError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            TrackError::Io { path, source } => write!(f, "{path}: {source}"),
+            TrackError::TooLarge { bytes, limit } => write!(f, "track file of {bytes} bytes exceeds the limit of {limit}"),
+            TrackError::Parse { line, problem } => write!(f, "track file line {line}: {problem}"),
+        }
+    }
+}
+
+impl std::error::Error for TrackError {}
+
+/// One row.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackRow {
+    pub id: i64,
+    pub timestamp_ms: i64,
+    /// Index into [`Tracks::classes`].
+    pub class: usize,
+    pub x: f64,
+    pub y: f64,
+    pub vx: f64,
+    pub vy: f64,
+    pub yaw: f64,
+    pub length: f64,
+    pub width: f64,
+}
+
+/// A parsed track file: rows sorted by (timestamp, id).
+#[derive(Clone, Debug, Default)]
+pub struct Tracks {
+    pub rows: Vec<TrackRow>,
+    pub classes: Vec<String>,
+}
+
+const COLUMNS: [&str; 11] = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width"];
+
+impl Tracks {
+    pub fn read(path: &Path) -> Result<Tracks, TrackError> {
+        let io = |source| TrackError::Io { path: path.display().to_string(), source };
+        let len = std::fs::metadata(path).map_err(io)?.len();
+        if len > MAX_TRACK_BYTES {
+            return Err(TrackError::TooLarge { bytes: len, limit: MAX_TRACK_BYTES });
+        }
+        let text = std::fs::read_to_string(path).map_err(io)?;
+        Tracks::parse(&text)
+    }
+
+    pub fn parse(text: &str) -> Result<Tracks, TrackError> {
+        let perr = |line: usize, problem: String| TrackError::Parse { line, problem };
+        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+        let (_, header) = lines.next().ok_or_else(|| perr(1, "empty file (a header line is required)".into()))?;
+        let names: Vec<&str> = header.split(',').map(|h| h.trim().trim_matches('"')).collect();
+        let mut col = [None; COLUMNS.len()];
+        for (i, n) in names.iter().enumerate() {
+            if let Some(k) = COLUMNS.iter().position(|c| c == n) {
+                if col[k].is_some() {
+                    return Err(perr(1, format!("column {n:?} appears twice")));
+                }
+                col[k] = Some(i);
+            }
+        }
+        for (k, req) in [(0, "track_id"), (2, "timestamp_ms"), (3, "agent_type"), (4, "x"), (5, "y")] {
+            if col[k].is_none() {
+                return Err(perr(1, format!("no {req} column (header: {header:?})")));
+            }
+        }
+        let mut t = Tracks::default();
+        for (ln, line) in lines {
+            let line_no = ln + 1;
+            let fields: Vec<&str> = line.split(',').map(|f| f.trim().trim_matches('"')).collect();
+            if fields.len() != names.len() {
+                return Err(perr(line_no, format!("{} fields, the header has {}", fields.len(), names.len())));
+            }
+            let get = |k: usize| col[k].map(|i| fields[i]).filter(|f| !f.is_empty());
+            let num = |k: usize| -> Result<Option<f64>, TrackError> {
+                match get(k) {
+                    None => Ok(None),
+                    Some(v) => v.parse::<f64>().ok().filter(|x| x.is_finite()).map(Some).ok_or_else(|| perr(line_no, format!("{} {v:?} is not a finite number", COLUMNS[k]))),
+                }
+            };
+            let need = |k: usize| -> Result<f64, TrackError> { num(k)?.ok_or_else(|| perr(line_no, format!("{} is empty", COLUMNS[k]))) };
+            let raw_id = get(0).ok_or_else(|| perr(line_no, "track_id is empty".into()))?;
+            let id = match raw_id.strip_prefix('P') {
+                Some(n) => n.parse::<i64>().ok().filter(|&n| n > 0).map(|n| -n),
+                None => raw_id.parse::<i64>().ok().filter(|&n| n >= 0),
+            }
+            .ok_or_else(|| perr(line_no, format!("track_id {raw_id:?} is not a non-negative integer or P<n>")))?;
+            let ts = get(2).and_then(|v| v.parse::<i64>().ok()).filter(|v| (0..1 << 50).contains(v)).ok_or_else(|| perr(line_no, "timestamp_ms is not a non-negative integer".into()))?;
+            let class_name = get(3).ok_or_else(|| perr(line_no, "agent_type is empty".into()))?;
+            let class = match t.classes.iter().position(|c| c == class_name) {
+                Some(i) => i,
+                None => {
+                    t.classes.push(class_name.to_string());
+                    t.classes.len() - 1
+                }
+            };
+            let (x, y) = (need(4)?, need(5)?);
+            let (vx, vy) = (num(6)?.unwrap_or(0.0), num(7)?.unwrap_or(0.0));
+            let yaw = num(8)?.unwrap_or(if vx.hypot(vy) > 0.0 { vy.atan2(vx) } else { 0.0 });
+            let (length, width) = (num(9)?.unwrap_or(4.5), num(10)?.unwrap_or(1.8));
+            t.rows.push(TrackRow { id, timestamp_ms: ts, class, x, y, vx, vy, yaw, length, width });
+        }
+        t.rows.sort_by_key(|r| (r.timestamp_ms, r.id));
+        if let Some(w) = t.rows.windows(2).find(|w| w[0].timestamp_ms == w[1].timestamp_ms && w[0].id == w[1].id) {
+            return Err(perr(0, format!("track {} has two rows at {} ms", w[0].id, w[0].timestamp_ms)));
+        }
+        Ok(t)
+    }
+
+    /// The distinct timestamps, ascending.
+    pub fn timestamps(&self) -> Vec<i64> {
+        let mut ts: Vec<i64> = self.rows.iter().map(|r| r.timestamp_ms).collect();
+        ts.dedup();
+        ts
+    }
+
+    /// The rows at one timestamp as agent states (appended to `out`, cleared first).
+    pub fn states_at<'a>(&'a self, timestamp_ms: i64, out: &mut Vec<AgentState<'a>>) {
+        out.clear();
+        let lo = self.rows.partition_point(|r| r.timestamp_ms < timestamp_ms);
+        for r in self.rows[lo..].iter().take_while(|r| r.timestamp_ms == timestamp_ms) {
+            out.push(AgentState { id: r.id, class: &self.classes[r.class], x: r.x, y: r.y, vx: r.vx, vy: r.vy, yaw: r.yaw, length: r.length, width: r.width });
+        }
+    }
+
+    /// The state of track `id` at `timestamp_ms`, if it has a row then.
+    pub fn row(&self, id: i64, timestamp_ms: i64) -> Option<&TrackRow> {
+        let lo = self.rows.partition_point(|r| (r.timestamp_ms, r.id) < (timestamp_ms, id));
+        self.rows.get(lo).filter(|r| r.timestamp_ms == timestamp_ms && r.id == id)
+    }
+
+    /// Writes tracks in the layout this module reads (all eleven columns).
+    pub fn to_csv(&self) -> String {
+        let mut s = COLUMNS.join(",");
+        s.push('\n');
+        let ts = self.timestamps();
+        for r in &self.rows {
+            let frame = ts.binary_search(&r.timestamp_ms).unwrap_or(0) + 1;
+            let id = if r.id < 0 { format!("P{}", -r.id) } else { r.id.to_string() };
+            s.push_str(&format!(
+                "{id},{frame},{},{},{:.3},{:.3},{:.3},{:.3},{:.4},{:.2},{:.2}\n",
+                r.timestamp_ms, self.classes[r.class], r.x, r.y, r.vx, r.vy, r.yaw, r.length, r.width
+            ));
+        }
+        s
+    }
+}
+
+/// A frame of agent states borrowed from `states`, at `timestamp_ms`.
+pub fn frame<'a>(timestamp_ms: i64, states: &'a [AgentState<'a>]) -> Frame<'a> {
+    Frame { timestamp_us: timestamp_ms * 1000, agents: states }
+}

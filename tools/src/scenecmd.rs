@@ -1,0 +1,255 @@
+//! `trajgraph graph build`, `graph render` and `anchors`: graphs from tracks and a map, pictures of them, and the
+//! anchors of a pose or a lanelet.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{bail, Context, Result};
+use trajgraph::config::ConfigFile;
+use trajgraph::graph::Graph;
+use trajgraph::map::compiled::CompiledMap;
+use trajgraph::scene::anchors::{anchors_for_vertex, Anchors};
+use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
+use trajgraph::scene::mapgraph::{MapGraph, NONE};
+use trajgraph::scene::tracks::{frame, Tracks};
+use trajgraph::scene::AgentState;
+use trajgraph::tensorfile::write_atomic;
+use trajgraph_core::config::{AnchorConfig, ModelConfig};
+use trajgraph_core::schema::{NodeType, RelKind};
+use trajgraph_tools::render::{draw_map, Canvas, Rgb, View};
+
+/// Builds the graph of `tracks` at `at_ms` (every earlier frame goes through the history first) and attaches the
+/// ground truth of the following frames when the file has them.
+pub fn build_graph(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, at_ms: i64) -> Result<(GraphBuilder, Graph)> {
+    let ts = tracks.timestamps();
+    if ts.binary_search(&at_ms).is_err() {
+        let near = ts.iter().min_by_key(|&&t| (t - at_ms).abs()).copied();
+        bail!("no frame at {at_ms} ms in the tracks (nearest: {near:?} ms)");
+    }
+    let span = i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
+    let agents = ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span).map(|&t| tracks.rows.iter().filter(|r| r.timestamp_ms == t).count()).max().unwrap_or(0);
+    let per_type = agents.max(1);
+    let opts = BuilderOptions { agents: [per_type, per_type], history: trajgraph::scene::history::HistoryOptions { max_tracks: (2 * agents).max(16), ..Default::default() }, ..BuilderOptions::default() };
+    let mut b = GraphBuilder::new(map, cfg, opts).context("setting up the graph builder")?;
+    let mut states: Vec<AgentState> = Vec::new();
+    for &t in ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span) {
+        tracks.states_at(t, &mut states);
+        b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
+    }
+    let mut g = b.build().with_context(|| format!("building the graph at {at_ms} ms"))?.clone();
+    attach_ground_truth(&mut g, tracks, at_ms, &cfg.config);
+    Ok((b, g))
+}
+
+/// Future positions (scene frame) of every agent at `at + k * step`, k = 1..=F, where the tracks have them
+/// (interpolated between rows; a step without rows on both sides is masked out).
+pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, at_ms: i64, cfg: &ModelConfig) {
+    let origin = g.origin.unwrap_or([0.0, 0.0]);
+    let step = (f64::from(cfg.step_s) * 1000.0).round() as i64;
+    let f = cfg.future_steps as usize;
+    let mut any = false;
+    for t in [NodeType::Rb, NodeType::Nrb] {
+        let nodes = if t == NodeType::Rb { &mut g.rb } else { &mut g.nrb };
+        let mut xy = vec![[0f32; 2]; nodes.num_agents() * f];
+        let mut mask = vec![0u8; nodes.num_agents() * f];
+        for (a, &id) in nodes.track_id.iter().enumerate() {
+            let rows: Vec<_> = tracks.rows.iter().filter(|r| r.id == id && r.timestamp_ms > at_ms).collect();
+            for k in 0..f {
+                let when = at_ms + (k as i64 + 1) * step;
+                let before = rows.iter().rev().find(|r| r.timestamp_ms <= when);
+                let after = rows.iter().find(|r| r.timestamp_ms >= when);
+                if let (Some(p), Some(q)) = (before, after) {
+                    let w = if q.timestamp_ms == p.timestamp_ms { 0.0 } else { (when - p.timestamp_ms) as f64 / (q.timestamp_ms - p.timestamp_ms) as f64 };
+                    xy[a * f + k] = [(p.x + (q.x - p.x) * w - origin[0]) as f32, (p.y + (q.y - p.y) * w - origin[1]) as f32];
+                    mask[a * f + k] = 1;
+                    any = true;
+                }
+            }
+        }
+        nodes.gt = Some((xy, mask));
+    }
+    if !any {
+        g.rb.gt = None;
+        g.nrb.gt = None;
+    }
+}
+
+pub fn cmd_build(map: &Path, config: &Path, tracks: &Path, at_ms: i64, output: &Path) -> Result<()> {
+    let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
+    let m = crate::mapcmd::load(map)?;
+    let tr = Tracks::read(tracks).with_context(|| format!("reading {}", tracks.display()))?;
+    let (b, g) = build_graph(m, &cfg, &tr, at_ms)?;
+    g.write(output, &cfg.config).with_context(|| format!("writing {}", output.display()))?;
+    let edges: usize = g.edges.iter().map(|e| e.len()).sum();
+    let t = b.timings();
+    println!(
+        "{}: {} rb and {} nrb agents ({} and {} nodes), {} map nodes, {} edges; origin ({:.2}, {:.2}); build {:.2} ms (history {:.2}, map {:.2}, agent-map {:.2}, social {:.2}, anchors {:.2}, patches {:.2})",
+        output.display(),
+        g.rb.num_agents(),
+        g.nrb.num_agents(),
+        g.rb.num_nodes(),
+        g.nrb.num_nodes(),
+        g.m.len(),
+        edges,
+        b.origin()[0],
+        b.origin()[1],
+        t.total() * 1e3,
+        t.history * 1e3,
+        t.map * 1e3,
+        t.agent_edges * 1e3,
+        t.social * 1e3,
+        t.anchors * 1e3,
+        t.patches * 1e3
+    );
+    if b.report().dropped_agents > 0 {
+        println!("{} agents were left out (capacity)", b.report().dropped_agents);
+    }
+    Ok(())
+}
+
+fn relation_color(k: RelKind) -> Option<(Rgb, f64)> {
+    Some(match k {
+        RelKind::Suc | RelKind::Pre => ([30, 30, 30], 1.0),
+        RelKind::Social { .. } => ([220, 40, 160], 1.5),
+        RelKind::MapSuc(1) => ([150, 150, 150], 0.8),
+        RelKind::MapSuc(_) | RelKind::MapPre(_) => return None,
+        RelKind::Left | RelKind::Right => ([90, 160, 220], 0.8),
+        RelKind::DrivesOn => ([20, 170, 60], 1.2),
+        RelKind::TrafficInfo => return None,
+        RelKind::Merge => ([120, 60, 20], 1.0),
+        RelKind::Anchor(_) => return None,
+    })
+}
+
+/// Draws a graph over its map: map nodes, edges by relation (suc-1, left/right, drives-on, social, temporal,
+/// merge; the dilated and traffic-info edges are left out to keep it readable), agent nodes (rb blue, nrb
+/// orange, the current step larger), anchors (one colour per k).
+pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width: usize) -> Result<()> {
+    let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
+    let m = crate::mapcmd::load(map)?;
+    let g = Graph::read(graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
+    let o = g.origin.unwrap_or([0.0, 0.0]);
+    let half = cfg.config.graph.crop_m / 2.0;
+    let view = View::fit([o[0] - half, o[1] - half, o[0] + half, o[1] + half], width, 0.0);
+    let mut cv = Canvas::new(view.w, view.h, [245, 245, 240]);
+    draw_map(&mut cv, &m, &view);
+    let px = |p: [f32; 2]| view.px([f64::from(p[0]) + o[0], f64::from(p[1]) + o[1]]);
+    for (i, mx) in g.m.iter().enumerate() {
+        let _ = i;
+        cv.dot(px([mx[0], mx[1]]), 1.2, [110, 110, 110]);
+    }
+    let pos = |t: NodeType, i: u32| -> [f32; 2] {
+        match t {
+            NodeType::M => [g.m[i as usize][0], g.m[i as usize][1]],
+            _ => {
+                let x = g.agents(t).x[i as usize];
+                [x[0], x[1]]
+            }
+        }
+    };
+    for (ri, e) in g.edges.iter().enumerate() {
+        let r = cfg.config.relation(ri);
+        let Some((c, w)) = relation_color(r.kind) else { continue };
+        for (&s, &d) in e.src.iter().zip(&e.dst) {
+            cv.line(&[px(pos(r.src, s)), px(pos(r.dst, d))], w, c, None);
+        }
+    }
+    if let Some(a) = &g.anchors {
+        let palette: [Rgb; 10] = [[230, 25, 75], [60, 180, 75], [255, 180, 0], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 200, 200], [240, 50, 230], [128, 128, 0], [0, 0, 128]];
+        let k = cfg.config.num_modes as usize;
+        for i in 0..a.ptr.len().saturating_sub(1) {
+            let pts: Vec<[f64; 2]> = a.xy[a.ptr[i] as usize..a.ptr[i + 1] as usize].iter().map(|&p| px(p)).collect();
+            cv.line(&pts, 1.5, palette[(i % k) % palette.len()], Some(6.0));
+        }
+    }
+    for (t, c) in [(NodeType::Rb, [30, 70, 200]), (NodeType::Nrb, [240, 130, 20])] {
+        let a = g.agents(t);
+        for (i, x) in a.x.iter().enumerate() {
+            let r = if a.tau[i] == 0 { 3.5 } else { 2.0 };
+            cv.dot(px([x[0], x[1]]), r, c);
+        }
+    }
+    write_atomic(output, &cv.png()).with_context(|| format!("writing {}", output.display()))?;
+    Ok(())
+}
+
+fn anchor_config(config: Option<&Path>, length: Option<f64>) -> Result<AnchorConfig> {
+    let mut a = match config {
+        Some(p) => ConfigFile::load(p).with_context(|| format!("loading {}", p.display()))?.config.graph.anchors,
+        None => ModelConfig::paper().graph.anchors,
+    };
+    if let Some(l) = length {
+        if !(l.is_finite() && l > 0.0) {
+            bail!("--length must be a positive number of metres");
+        }
+        a.length_m = l;
+    }
+    Ok(a)
+}
+
+fn json_line(line: &[[f64; 2]]) -> String {
+    format!("[{}]", line.iter().map(|p| format!("[{:?},{:?}]", p[0], p[1])).collect::<Vec<_>>().join(","))
+}
+
+/// The anchors of a start lanelet as JSON: `[{"lanelets": [...], "polyline": [[x, y], ...]}, ...]`.
+fn anchors_json(m: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, v: u32) -> String {
+    let a = anchors_for_vertex(m, mg, cfg, v);
+    let items: Vec<String> = a.iter().map(|x| format!("{{\"lanelets\":[{}],\"polyline\":{}}}", x.lanelet_ids.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(","), json_line(&x.line))).collect();
+    format!("[{}]", items.join(","))
+}
+
+/// `trajgraph anchors`: one pose (`x, y, yaw, length, width`), many poses from a JSON file, or one lanelet.
+pub fn cmd_anchors(map: &Path, poses: &[[f64; 5]], lanelet: Option<i64>, config: Option<&Path>, length: Option<f64>, json: bool) -> Result<String> {
+    let m = crate::mapcmd::load(map)?;
+    let mg = MapGraph::new(&m, 1);
+    let acfg = anchor_config(config, length)?;
+    let mut out = String::new();
+    if let Some(id) = lanelet {
+        let l = m.lanelet_id.binary_search(&id).map_err(|_| anyhow::anyhow!("lanelet {id} is not in the map"))?;
+        let v = mg.vertex[l];
+        if v == NONE {
+            bail!("lanelet {id} is not passable for vehicles in its direction");
+        }
+        if json {
+            return Ok(format!("{{\"lanelet\":{id},\"anchors\":{}}}\n", anchors_json(&m, &mg, &acfg, v)));
+        }
+        for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
+            let _ = writeln!(out, "{i:>3}: {} ({:.1} m, {} points)", a.lanelet_ids.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" -> "), a.s.last().copied().unwrap_or(0.0), a.line.len());
+        }
+        return Ok(out);
+    }
+    let mut cfg = ModelConfig::paper();
+    cfg.graph.anchors = acfg;
+    let mut state = Anchors::new(&m, Default::default(), &cfg, 1, 64);
+    let mut items = Vec::new();
+    for pose in poses {
+        state.agent_matches.clear();
+        state.match_ptr.clear();
+        state.match_ptr.push(0);
+        state.selected.clear();
+        state.select(&m, &mg, [pose[0], pose[1], pose[2]], pose[3], pose[4]).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let mut matches = Vec::new();
+        let mut per = Vec::new();
+        for &(l, inv, p) in &state.agent_matches {
+            let id = m.lanelet_id[l as usize];
+            matches.push(format!("{{\"lanelet\":{id},\"inverted\":{inv},\"probability\":{p:?}}}"));
+            let v = mg.vertex[l as usize];
+            if v != NONE {
+                per.push(format!("\"{id}\":{}", anchors_json(&m, &mg, &acfg, v)));
+            }
+            if !json {
+                let _ = writeln!(out, "pose ({:.2}, {:.2}, {:.3}): lanelet {id}{} p = {p:.4}", pose[0], pose[1], pose[2], if inv { " (inverted)" } else { "" });
+                if v != NONE {
+                    for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
+                        let _ = writeln!(out, "  {i:>3}: {}", a.lanelet_ids.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" -> "));
+                    }
+                }
+            }
+        }
+        items.push(format!("{{\"pose\":[{:?},{:?},{:?},{:?},{:?}],\"matches\":[{}],\"anchors\":{{{}}}}}", pose[0], pose[1], pose[2], pose[3], pose[4], matches.join(","), per.join(",")));
+    }
+    if json {
+        return Ok(format!("[{}]\n", items.join(",\n")));
+    }
+    Ok(out)
+}
