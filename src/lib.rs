@@ -24,6 +24,7 @@ pub mod config;
 #[allow(unsafe_code)]
 pub mod cpu;
 pub mod engine;
+pub mod eval;
 pub mod graph;
 pub mod map;
 mod rng;

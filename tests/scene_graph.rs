@@ -48,8 +48,8 @@ fn example_builder(cfg: &ConfigFile, agents: usize) -> GraphBuilder {
 
 fn traffic(seed: u64, vehicles: usize, pedestrians: usize) -> Tracks {
     let (map, mg, _) = example();
-    let centers = [[1500.0, 900.0], [1200.0, 560.0], [3300.0, 930.0]];
-    simulate(map, mg, &TrafficSpec { vehicles, pedestrians, seed, duration_s: 3.0, rate_hz: 10.0, center: centers[seed as usize % 3], radius_m: 60.0 })
+    let centers = [[1800.0, 330.0], [1150.0, 580.0], [1750.0, 1050.0]];
+    simulate(map, mg, &TrafficSpec { vehicles, pedestrians, cyclists: 0, seed, duration_s: 3.0, rate_hz: 10.0, center: centers[seed as usize % 3], radius_m: 60.0 })
 }
 
 /// Feeds every frame of `t` and builds at every `every`-th; returns the graphs' bytes.

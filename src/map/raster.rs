@@ -53,7 +53,9 @@ pub struct PatchSpec {
 }
 
 /// Fills pixel centres of a polygon (vertices in pixel coordinates: x = column, y = row) into one bit plane.
-fn fill_polygon(plane: &mut [u8], px: usize, poly: &[P2], xs: &mut Vec<f64>) {
+/// Sets the bits of the pixels of `plane` (`cols` x `rows`, rows of `cols / 8` bytes, most significant bit first)
+/// whose centres lie inside `poly` (pixel coordinates, even-odd rule).
+pub(crate) fn fill_polygon(plane: &mut [u8], cols: usize, rows: usize, poly: &[P2], xs: &mut Vec<f64>) {
     let n = poly.len();
     if n < 3 {
         return;
@@ -64,12 +66,12 @@ fn fill_polygon(plane: &mut [u8], px: usize, poly: &[P2], xs: &mut Vec<f64>) {
         ymax = ymax.max(p[1]);
     }
     let r0 = (ymin - 0.5).ceil().max(0.0) as usize;
-    let r1 = ((ymax - 0.5).floor().min(px as f64 - 1.0)).max(-1.0);
+    let r1 = ((ymax - 0.5).floor().min(rows as f64 - 1.0)).max(-1.0);
     if r1 < 0.0 {
         return;
     }
     let r1 = r1 as usize;
-    for r in r0..=r1.min(px - 1) {
+    for r in r0..=r1.min(rows - 1) {
         let y = r as f64 + 0.5;
         xs.clear();
         for i in 0..n {
@@ -78,23 +80,23 @@ fn fill_polygon(plane: &mut [u8], px: usize, poly: &[P2], xs: &mut Vec<f64>) {
                 xs.push(a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]));
             }
         }
-        xs.sort_by(f64::total_cmp);
+        xs.sort_unstable_by(f64::total_cmp);
         for pair in xs.chunks_exact(2) {
             let c0 = (pair[0] - 0.5).ceil().max(0.0) as usize;
             let c1 = (pair[1] - 0.5).floor();
             if c1 < 0.0 {
                 continue;
             }
-            let c1 = (c1 as usize).min(px - 1);
+            let c1 = (c1 as usize).min(cols - 1);
             for c in c0..=c1 {
-                plane[r * px / 8 + c / 8] |= 0x80 >> (c % 8);
+                plane[r * cols / 8 + c / 8] |= 0x80 >> (c % 8);
             }
         }
     }
 }
 
 /// A segment widened to a rectangle of `half` half-width (pixel coordinates).
-fn segment_quad(a: P2, b: P2, half: f64) -> [P2; 4] {
+pub(crate) fn segment_quad(a: P2, b: P2, half: f64) -> [P2; 4] {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let l = (dx * dx + dy * dy).sqrt();
     let (nx, ny) = if l > 0.0 { (-dy / l * half, dx / l * half) } else { (half, 0.0) };
@@ -124,6 +126,13 @@ pub struct PatchScratch {
     pts: Vec<P2>,
     seen: Vec<usize>,
     xs: Vec<f64>,
+}
+
+impl PatchScratch {
+    /// Buffers for primitives of up to `points` points (and as many primitives per patch).
+    pub fn with_capacity(points: usize) -> PatchScratch {
+        PatchScratch { pts: Vec::with_capacity(points), seen: Vec::with_capacity(points), xs: Vec::with_capacity(points) }
+    }
 }
 
 pub fn render_patch(prims: &Primitives<'_>, spec: &PatchSpec, center: P2, heading_rad: f64, out: &mut [u8], scratch: &mut PatchScratch) {
@@ -159,11 +168,11 @@ pub fn render_patch(prims: &Primitives<'_>, spec: &PatchSpec, center: P2, headin
                     }
                     let plane = &mut out[ch * plane_len..(ch + 1) * plane_len];
                     if prims.polygon[i] == 1 {
-                        fill_polygon(plane, spec.px, &scratch.pts, &mut scratch.xs);
+                        fill_polygon(plane, spec.px, spec.px, &scratch.pts, &mut scratch.xs);
                     } else {
                         let half = (prims.width[i] * 0.5 * scale).max(0.5);
                         for w in scratch.pts.windows(2) {
-                            fill_polygon(plane, spec.px, &segment_quad(w[0], w[1], half), &mut scratch.xs);
+                            fill_polygon(plane, spec.px, spec.px, &segment_quad(w[0], w[1], half), &mut scratch.xs);
                         }
                     }
                 }
@@ -208,7 +217,7 @@ impl GlobalRaster {
                         let tile = g.tiles.entry((tx, ty)).or_insert_with(|| vec![0u8; tile_bytes]);
                         for ch in 0..channels.min(16) {
                             if prims.layers[i] & (1 << ch) != 0 {
-                                fill_polygon(&mut tile[ch * TILE * TILE / 8..(ch + 1) * TILE * TILE / 8], TILE, &local, &mut xs);
+                                fill_polygon(&mut tile[ch * TILE * TILE / 8..(ch + 1) * TILE * TILE / 8], TILE, TILE, &local, &mut xs);
                             }
                         }
                     }

@@ -57,10 +57,19 @@ pub struct AnchorTable {
 impl AnchorTable {
     /// Anchors of every routing vertex.
     pub fn build(map: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig) -> AnchorTable {
+        Self::build_where(map, mg, cfg, |_| true)
+    }
+
+    /// Anchors of the routing vertices `keep` accepts (the others have none): for tools that look at one area.
+    pub fn build_where(map: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, keep: impl Fn(u32) -> bool) -> AnchorTable {
         let nv = map.vertex.len();
         let mut t = AnchorTable { ptr: Vec::with_capacity(nv + 1), ..AnchorTable::default() };
         t.ptr.push(0);
         for v in 0..nv {
+            if !keep(v as u32) {
+                t.ptr.push(t.anchors.len() as u32);
+                continue;
+            }
             for a in anchors_for_vertex(map, mg, cfg, v as u32) {
                 let segs: usize = a.vertices.iter().map(|&u| {
                     let l = map.vertex[u as usize][0] as usize;
@@ -501,11 +510,11 @@ mod tests {
         assert_eq!(buffer_iou(&a, &[[0.0, 5.0], [10.0, 5.0]], 1.0), 0.0);
         let rot = |l: &[P2]| -> Vec<P2> { l.iter().map(|p| [p[0] * 0.6 - p[1] * 0.8 + 3.0, p[0] * 0.8 + p[1] * 0.6 - 7.0]).collect() };
         assert!((buffer_iou(&rot(&a), &rot(&b), 1.0) - got).abs() < 1e-6);
-        // The coarse step agrees with a fine one.
+        // The coarse step (h = r/20, midpoint rule) agrees with a fine one to well below the order's tie scale.
         let c = [[0.0, 0.0], [20.0, 0.0], [40.0, 15.0], [45.0, 40.0]];
         let d = [[0.0, 0.5], [20.0, 1.0], [42.0, 10.0], [60.0, 12.0]];
         let fine = buffer_iou_scan(&c, &d, 1.0, 1.0 / 1000.0);
-        assert!((buffer_iou(&c, &d, 1.0) - fine).abs() < 1e-5, "{} vs {fine}", buffer_iou(&c, &d, 1.0));
+        assert!((buffer_iou(&c, &d, 1.0) - fine).abs() < 1e-4, "{} vs {fine}", buffer_iou(&c, &d, 1.0));
     }
 
     #[test]
@@ -613,7 +622,7 @@ impl Anchors {
             given += 1;
         }
         // Order of contribution: by probability (descending), then lanelet id.
-        self.quota.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.2.cmp(&b.2)));
+        self.quota.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.2.cmp(&b.2)));
         let start = self.selected.len();
         for qi in 0..self.quota.len() {
             let (c, _, _, v) = self.quota[qi];

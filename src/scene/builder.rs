@@ -120,6 +120,8 @@ pub struct GraphBuilder {
     ssg: Ssg,
     anchors: AnchorState,
     patch: PatchScratch,
+    /// The four social relations' indices (rb-rb, rb-nrb, nrb-rb, nrb-nrb in canonical order).
+    social: Option<[usize; 4]>,
     timings: BuildTimings,
     report: BuildReport,
 }
@@ -203,7 +205,11 @@ impl GraphBuilder {
             nodes: Vec::with_capacity(total_nodes),
             graph,
             origin: [0.0; 2],
-            patch: PatchScratch::default(),
+            patch: PatchScratch::with_capacity(4096),
+            social: {
+                let v: Vec<usize> = (0..c.num_relations()).filter(|&i| matches!(c.relation(i).kind, RelKind::Social { .. })).collect();
+                (v.len() == 4).then(|| [v[0], v[1], v[2], v[3]])
+            },
             timings: BuildTimings::default(),
             report: BuildReport::default(),
         })
@@ -539,10 +545,7 @@ impl GraphBuilder {
 
     fn social_edges(&mut self) -> Result<(), SceneError> {
         let cfg = self.cfg;
-        let Some(ri) = (0..cfg.num_relations()).find(|&i| matches!(cfg.relation(i).kind, RelKind::Social { .. })) else { return Ok(()) };
-        // The four social relations are consecutive in the canonical order.
-        let rels: Vec<usize> = (ri..cfg.num_relations()).filter(|&i| matches!(cfg.relation(i).kind, RelKind::Social { .. })).collect();
-        debug_assert!(rels.len() == 4);
+        let Some(rels) = self.social else { return Ok(()) };
         let mut lists = [
             std::mem::take(&mut self.graph.edges[rels[0]]),
             std::mem::take(&mut self.graph.edges[rels[1]]),

@@ -268,7 +268,7 @@ impl Matcher {
                 }
             }
         }
-        out.sort_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)).then(a.inverted.cmp(&b.inverted)));
+        out.sort_unstable_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)).then(a.inverted.cmp(&b.inverted)));
     }
 }
 
@@ -336,7 +336,7 @@ pub fn anchor_probabilities(matches: &[Match], cfg: &AnchorConfig, out: &mut Vec
             None => out.push((p, i as u32)),
         }
     }
-    out.sort_by(|a, b| {
+    out.sort_unstable_by(|a, b| {
         let (ma, mb) = (&matches[a.1 as usize], &matches[b.1 as usize]);
         b.0.total_cmp(&a.0).then(ma.lanelet.cmp(&mb.lanelet)).then(ma.inverted.cmp(&mb.inverted))
     });

@@ -177,11 +177,11 @@ impl Ssg {
             push_bounded(&mut self.step, ni, "agents in one step")?;
             self.matcher.probabilistic(map, mg, [n.state.x, n.state.y, n.state.yaw], &[], &self.params, &mut self.matches);
             // One match per lanelet: the better direction.
-            self.matches.sort_by(|a, b| a.lanelet.cmp(&b.lanelet).then(a.maha_sq.total_cmp(&b.maha_sq)).then(a.inverted.cmp(&b.inverted)));
+            self.matches.sort_unstable_by(|a, b| a.lanelet.cmp(&b.lanelet).then(a.maha_sq.total_cmp(&b.maha_sq)).then(a.inverted.cmp(&b.inverted)));
             self.matches.dedup_by_key(|m| m.lanelet);
             let total: f64 = self.matches.iter().map(|m| 1.0 / (m.maha_sq + self.eps)).sum();
             // Most probable first (ties: lower lanelet index), keep `max_matches`.
-            self.matches.sort_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)));
+            self.matches.sort_unstable_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)));
             for m in self.matches.iter().take(self.max_matches) {
                 let vertex = if m.inverted { mg.vertex_inv[m.lanelet as usize] } else { mg.vertex[m.lanelet as usize] };
                 let (s, _) = arc_coordinates(map, mg, m.lanelet as usize, m.inverted, [n.state.x, n.state.y]);

@@ -170,6 +170,36 @@ impl Tracks {
     }
 }
 
+/// Row indices of each track, ascending in time: for looking up futures.
+#[derive(Clone, Debug, Default)]
+pub struct TrackIndex {
+    by_id: std::collections::BTreeMap<i64, Vec<u32>>,
+}
+
+impl TrackIndex {
+    pub fn new(t: &Tracks) -> TrackIndex {
+        let mut by_id: std::collections::BTreeMap<i64, Vec<u32>> = std::collections::BTreeMap::new();
+        for (i, r) in t.rows.iter().enumerate() {
+            by_id.entry(r.id).or_default().push(i as u32);
+        }
+        TrackIndex { by_id }
+    }
+
+    /// Position of track `id` at `when_ms`: its row then, or the linear interpolation between the rows on either
+    /// side; `None` outside the track's time span.
+    pub fn position_at(&self, t: &Tracks, id: i64, when_ms: i64) -> Option<[f64; 2]> {
+        let rows = self.by_id.get(&id)?;
+        let k = rows.partition_point(|&i| t.rows[i as usize].timestamp_ms < when_ms);
+        let after = &t.rows[*rows.get(k)? as usize];
+        if after.timestamp_ms == when_ms {
+            return Some([after.x, after.y]);
+        }
+        let before = &t.rows[rows[k.checked_sub(1)?] as usize];
+        let w = (when_ms - before.timestamp_ms) as f64 / (after.timestamp_ms - before.timestamp_ms) as f64;
+        Some([before.x + (after.x - before.x) * w, before.y + (after.y - before.y) * w])
+    }
+}
+
 /// A frame of agent states borrowed from `states`, at `timestamp_ms`.
 pub fn frame<'a>(timestamp_ms: i64, states: &'a [AgentState<'a>]) -> Frame<'a> {
     Frame { timestamp_us: timestamp_ms * 1000, agents: states }

@@ -15,7 +15,9 @@ use trajgraph::weights::Weights;
 use trajgraph_core::format::Dtype;
 use trajgraph_tools::{convert, inspect};
 
+mod dataset;
 mod mapcmd;
+mod predict;
 mod scenecmd;
 
 #[derive(Parser)]
@@ -132,6 +134,97 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
+    /// Simulate traffic on a map (IDM car following along routes, lane changes, turns; pedestrians and cyclists
+    /// on their lanelets); writes an INTERACTION-layout track file.
+    Simulate {
+        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
+        #[arg(long)]
+        map: PathBuf,
+        /// Origin LAT,LON for an .osm map (default: 49,8.4, the Lanelet2 example map's and `map synth`'s).
+        #[arg(long)]
+        origin: Option<String>,
+        /// Vehicles kept in the area.
+        #[arg(long, default_value = "20")]
+        vehicles: usize,
+        #[arg(long, default_value = "8")]
+        pedestrians: usize,
+        #[arg(long, default_value = "2")]
+        cyclists: usize,
+        #[arg(long, default_value = "1")]
+        seed: u64,
+        /// Centre of the area the agents start in, X,Y (map frame; default: the map's centre).
+        #[arg(long)]
+        center: Option<String>,
+        #[arg(long, default_value = "60")]
+        radius: f64,
+        /// Seconds of traffic.
+        #[arg(long, default_value = "10")]
+        duration: f64,
+        /// Frames per second.
+        #[arg(long, default_value = "10")]
+        rate: f64,
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Predict the agents of a track file at one frame (summary, JSON, PNG/SVG picture), or stream a whole file
+    /// frame by frame and print latencies. `--demo` runs the bundled scene with the shipped weights.
+    Predict {
+        /// The bundled demo: weights/demo.tgw on weights/demo-map.osm with weights/demo-tracks.csv.
+        #[arg(long)]
+        demo: bool,
+        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
+        #[arg(long, required_unless_present = "demo")]
+        map: Option<PathBuf>,
+        #[arg(long)]
+        origin: Option<String>,
+        #[arg(long, required_unless_present = "demo")]
+        weights: Option<PathBuf>,
+        #[arg(long, required_unless_present = "demo")]
+        tracks: Option<PathBuf>,
+        /// The frame to predict from, ms.
+        #[arg(long)]
+        at: Option<i64>,
+        /// Every frame of the track file in order (10 Hz), printing p50/p99/max latency per frame.
+        #[arg(long)]
+        stream: bool,
+        #[arg(long)]
+        json: Option<PathBuf>,
+        #[arg(long)]
+        png: Option<PathBuf>,
+        #[arg(long)]
+        svg: Option<PathBuf>,
+    },
+    /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
+    /// baseline, on samples built from a track file or written by `dataset build`.
+    Eval {
+        /// A map pack or OSM file (with --tracks; also gives the drivable mask).
+        #[arg(long)]
+        map: Option<PathBuf>,
+        #[arg(long)]
+        origin: Option<String>,
+        #[arg(long, requires = "map")]
+        tracks: Option<PathBuf>,
+        /// `dataset build` directories instead of --map/--tracks (repeatable; each one's drivable.safetensors
+        /// gives its mask).
+        #[arg(long, conflicts_with = "tracks")]
+        samples: Vec<PathBuf>,
+        /// Weight files to compare (repeatable), e.g. trained ablation variants.
+        #[arg(long, required = true)]
+        weights: Vec<PathBuf>,
+        /// Time between samples with --tracks, ms.
+        #[arg(long, default_value = "500")]
+        every_ms: i64,
+        #[arg(long)]
+        json: bool,
+        /// Per-agent metrics and mode orders (JSON), for comparison with the reference's evaluation.
+        #[arg(long)]
+        details: Option<PathBuf>,
+    },
+    /// Training and evaluation samples.
+    Dataset {
+        #[command(subcommand)]
+        cmd: DatasetCommand,
+    },
     /// Graph interchange files.
     Graph {
         #[command(subcommand)]
@@ -188,6 +281,50 @@ enum MapCommand {
         origin: Option<String>,
         #[arg(short, long)]
         output: PathBuf,
+    },
+}
+
+/// The frame `predict --demo` predicts from, ms.
+const DEMO_AT_MS: i64 = 12000;
+
+/// Where the shipped demo files are: ./weights if it has them, else the workspace's weights/ (cargo run).
+fn demo_dir() -> Result<PathBuf> {
+    let here = PathBuf::from("weights");
+    if here.join("demo.tgw").is_file() {
+        return Ok(here);
+    }
+    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
+    if ws.join("demo.tgw").is_file() {
+        return Ok(ws);
+    }
+    bail!("weights/demo.tgw not found (run from the repository root)")
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Samples (2 s history, 6 s future, every 0.5 s) of a track file as graph files with ground truth.
+    Build {
+        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
+        #[arg(long)]
+        map: PathBuf,
+        #[arg(long)]
+        origin: Option<String>,
+        #[arg(long)]
+        tracks: PathBuf,
+        #[arg(long)]
+        config: PathBuf,
+        /// Output directory.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// This machine's part, I/N: samples j with j mod N = I.
+        #[arg(long, default_value = "0/1")]
+        shard: String,
+        /// Time between samples, ms.
+        #[arg(long, default_value = "500")]
+        every_ms: i64,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
 }
 
@@ -414,6 +551,70 @@ fn main() -> Result<()> {
                 println!("{}: {} map, seed {seed}, origin {},{}", output.display(), k.name(), origin.0, origin.1);
             }
         },
+        Command::Simulate { map, origin, vehicles, pedestrians, cyclists, seed, center, radius, duration, rate, output } => {
+            let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            let center = match center {
+                Some(c) => {
+                    let (x, y) = parse_origin(&c).context("--center X,Y")?;
+                    [x, y]
+                }
+                None => {
+                    let b = trajgraph_tools::render::map_bbox(&m);
+                    [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0]
+                }
+            };
+            if !(duration > 0.0 && duration <= 3600.0 && rate > 0.0 && rate <= 100.0 && radius > 0.0) {
+                bail!("--duration must be in (0, 3600] s, --rate in (0, 100] Hz, --radius positive");
+            }
+            let mg = trajgraph::scene::mapgraph::MapGraph::new(&m, 1);
+            let spec = trajgraph::scene::simulate::TrafficSpec { vehicles, pedestrians, cyclists, seed, duration_s: duration, rate_hz: rate, center, radius_m: radius };
+            let t = trajgraph::scene::simulate::simulate(&m, &mg, &spec);
+            write_atomic(&output, t.to_csv().as_bytes()).with_context(|| format!("writing {}", output.display()))?;
+            println!("{}: {} rows, {} frames", output.display(), t.rows.len(), t.timestamps().len());
+        }
+        Command::Predict { demo, map, origin, weights, tracks, at, stream, json, png, svg } => {
+            let origin = origin.as_deref().map(parse_origin).transpose()?;
+            let (map, weights, tracks, at, png, svg) = if demo {
+                let dir = demo_dir()?;
+                let at = if stream { None } else { Some(at.unwrap_or(DEMO_AT_MS)) };
+                let png = png.or_else(|| Some(PathBuf::from("demo.png")));
+                let svg = svg.or_else(|| Some(PathBuf::from("demo.svg")));
+                (map.unwrap_or(dir.join("demo-map.osm")), weights.unwrap_or(dir.join("demo.tgw")), tracks.unwrap_or(dir.join("demo-tracks.csv")), at, png, svg)
+            } else {
+                let need = |v: Option<PathBuf>, what: &str| v.with_context(|| format!("--{what} is needed without --demo"));
+                (need(map, "map")?, need(weights, "weights")?, need(tracks, "tracks")?, at, png, svg)
+            };
+            let m = mapcmd::load_any(&map, origin)?;
+            predict::cmd_predict(predict::PredictArgs { map: m, weights: &weights, tracks: &tracks, at_ms: at, json, png, svg, stream })?;
+        }
+        Command::Eval { map, origin, tracks, samples, weights, every_ms, json, details } => {
+            let origin = origin.as_deref().map(parse_origin).transpose()?;
+            let out = match (samples.is_empty(), &tracks) {
+                (false, _) => {
+                    let masks = samples.iter().map(|d| predict::read_mask(&d.join("drivable.safetensors"))).collect::<Result<Vec<_>>>()?;
+                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Samples { dirs: &samples, masks }, weights: &weights, mask: None, json, details })?
+                }
+                (true, Some(t)) => {
+                    let mpath = map.as_ref().context("--map is needed with --tracks")?;
+                    let m = mapcmd::load_any(mpath, origin)?;
+                    let tr = trajgraph::scene::tracks::Tracks::read(t).with_context(|| format!("reading {}", t.display()))?;
+                    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+                    for r in &tr.rows {
+                        bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
+                    }
+                    let mask = trajgraph::eval::DrivableMask::build(&m, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0]);
+                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Tracks { map: &m, tracks: t, every_ms }, weights: &weights, mask: Some(mask), json, details })?
+                }
+                (true, None) => bail!("eval needs --samples DIR or --map and --tracks"),
+            };
+            print!("{out}");
+        }
+        Command::Dataset { cmd: DatasetCommand::Build { map, origin, tracks, config, output, shard, every_ms, quiet } } => {
+            let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            let name = map.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let quiet = quiet || !std::io::stderr().is_terminal();
+            dataset::cmd_build(m, &name, &config, &tracks, &output, dataset::parse_shard(&shard)?, every_ms, quiet)?;
+        }
         Command::Graph { cmd: GraphCommand::Build { map, config, tracks, at, output } } => scenecmd::cmd_build(&map, &config, &tracks, at, &output)?,
         Command::Graph { cmd: GraphCommand::Render { map, config, graph, output, width } } => scenecmd::cmd_render(&map, &config, &graph, &output, width)?,
         Command::Anchors { map, pose, size, poses, lanelet, length, config, json, output } => {

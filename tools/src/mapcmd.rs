@@ -34,6 +34,15 @@ pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()>
     Ok(())
 }
 
+/// A map pack, or an OSM file compiled in memory (`origin` defaults to the example map's and `map synth`'s).
+pub fn load_any(path: &Path, origin: Option<(f64, f64)>) -> Result<CompiledMap> {
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("osm")) {
+        let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
+        return compile_osm_file(path, Some(origin), &CompileOptions::default()).with_context(|| format!("compiling {}", path.display()));
+    }
+    load(path)
+}
+
 pub fn load(path: &Path) -> Result<CompiledMap> {
     pack::open(path).with_context(|| format!("opening {}", path.display()))
 }

@@ -11,7 +11,7 @@ use trajgraph::map::compiled::CompiledMap;
 use trajgraph::scene::anchors::{anchors_for_vertex, Anchors};
 use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
 use trajgraph::scene::mapgraph::{MapGraph, NONE};
-use trajgraph::scene::tracks::{frame, Tracks};
+use trajgraph::scene::tracks::{frame, TrackIndex, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph_core::config::{AnchorConfig, ModelConfig};
@@ -27,23 +27,51 @@ pub fn build_graph(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, at_ms: i
         bail!("no frame at {at_ms} ms in the tracks (nearest: {near:?} ms)");
     }
     let span = i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
-    let agents = ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span).map(|&t| tracks.rows.iter().filter(|r| r.timestamp_ms == t).count()).max().unwrap_or(0);
-    let per_type = agents.max(1);
-    let opts = BuilderOptions { agents: [per_type, per_type], history: trajgraph::scene::history::HistoryOptions { max_tracks: (2 * agents).max(16), ..Default::default() }, ..BuilderOptions::default() };
-    let mut b = GraphBuilder::new(map, cfg, opts).context("setting up the graph builder")?;
+    let window = (at_ms - span, at_ms);
+    let mut b = builder_for_tracks(map, cfg, tracks, window)?;
     let mut states: Vec<AgentState> = Vec::new();
     for &t in ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span) {
         tracks.states_at(t, &mut states);
         b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
     }
     let mut g = b.build().with_context(|| format!("building the graph at {at_ms} ms"))?.clone();
-    attach_ground_truth(&mut g, tracks, at_ms, &cfg.config);
+    attach_ground_truth(&mut g, tracks, &TrackIndex::new(tracks), at_ms, &cfg.config);
     Ok((b, g))
 }
 
+/// A graph builder sized for the rows of `tracks` in the time window `[from, to]` ms: capacity for the most agents
+/// in one frame, anchors only for the lanelets near them (the full table is for the car, built once at start-up).
+pub fn builder_for_tracks(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, (from, to): (i64, i64)) -> Result<GraphBuilder> {
+    let rows = || tracks.rows.iter().filter(|r| r.timestamp_ms >= from && r.timestamp_ms <= to);
+    let mut per_frame = std::collections::BTreeMap::<i64, usize>::new();
+    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    for r in rows() {
+        *per_frame.entry(r.timestamp_ms).or_default() += 1;
+        bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
+    }
+    let agents = per_frame.values().copied().max().unwrap_or(0).max(1);
+    let opts = BuilderOptions {
+        agents: [agents, agents],
+        history: trajgraph::scene::history::HistoryOptions { max_tracks: (3 * agents).max(16), ..Default::default() },
+        ..BuilderOptions::default()
+    };
+    let mg = MapGraph::new(&map, cfg.config.map_dilations as usize);
+    let table = if cfg.config.anchors {
+        let near = |v: u32| {
+            let l = map.vertex[v as usize][0] as usize;
+            let lb = trajgraph::map::geometry::bbox(map.center(l));
+            lb[0] <= bb[2] + 5.0 && lb[2] >= bb[0] - 5.0 && lb[1] <= bb[3] + 5.0 && lb[3] >= bb[1] - 5.0
+        };
+        trajgraph::scene::anchors::AnchorTable::build_where(&map, &mg, &cfg.config.graph.anchors, near)
+    } else {
+        Default::default()
+    };
+    GraphBuilder::with_anchor_table(map, mg, table, cfg, opts).context("setting up the graph builder")
+}
+
 /// Future positions (scene frame) of every agent at `at + k * step`, k = 1..=F, where the tracks have them
-/// (interpolated between rows; a step without rows on both sides is masked out).
-pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, at_ms: i64, cfg: &ModelConfig) {
+/// (interpolated between rows; a step outside the track's time span is masked out).
+pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, index: &TrackIndex, at_ms: i64, cfg: &ModelConfig) {
     let origin = g.origin.unwrap_or([0.0, 0.0]);
     let step = (f64::from(cfg.step_s) * 1000.0).round() as i64;
     let f = cfg.future_steps as usize;
@@ -53,14 +81,9 @@ pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, at_ms: i64, cfg: &Mod
         let mut xy = vec![[0f32; 2]; nodes.num_agents() * f];
         let mut mask = vec![0u8; nodes.num_agents() * f];
         for (a, &id) in nodes.track_id.iter().enumerate() {
-            let rows: Vec<_> = tracks.rows.iter().filter(|r| r.id == id && r.timestamp_ms > at_ms).collect();
             for k in 0..f {
-                let when = at_ms + (k as i64 + 1) * step;
-                let before = rows.iter().rev().find(|r| r.timestamp_ms <= when);
-                let after = rows.iter().find(|r| r.timestamp_ms >= when);
-                if let (Some(p), Some(q)) = (before, after) {
-                    let w = if q.timestamp_ms == p.timestamp_ms { 0.0 } else { (when - p.timestamp_ms) as f64 / (q.timestamp_ms - p.timestamp_ms) as f64 };
-                    xy[a * f + k] = [(p.x + (q.x - p.x) * w - origin[0]) as f32, (p.y + (q.y - p.y) * w - origin[1]) as f32];
+                if let Some(p) = index.position_at(tracks, id, at_ms + (k as i64 + 1) * step) {
+                    xy[a * f + k] = [(p[0] - origin[0]) as f32, (p[1] - origin[1]) as f32];
                     mask[a * f + k] = 1;
                     any = true;
                 }
@@ -110,7 +133,7 @@ pub fn cmd_build(map: &Path, config: &Path, tracks: &Path, at_ms: i64, output: &
 fn relation_color(k: RelKind) -> Option<(Rgb, f64)> {
     Some(match k {
         RelKind::Suc | RelKind::Pre => ([30, 30, 30], 1.0),
-        RelKind::Social { .. } => ([220, 40, 160], 1.5),
+        RelKind::Social { .. } => ([220, 40, 160], 0.7),
         RelKind::MapSuc(1) => ([150, 150, 150], 0.8),
         RelKind::MapSuc(_) | RelKind::MapPre(_) => return None,
         RelKind::Left | RelKind::Right => ([90, 160, 220], 0.8),
@@ -121,8 +144,8 @@ fn relation_color(k: RelKind) -> Option<(Rgb, f64)> {
     })
 }
 
-/// Draws a graph over its map: map nodes, edges by relation (suc-1, left/right, drives-on, social, temporal,
-/// merge; the dilated and traffic-info edges are left out to keep it readable), agent nodes (rb blue, nrb
+/// Draws a graph over its map: map nodes, edges by relation (suc-1, left/right, drives-on, social edges of the
+/// current step, temporal, merge; the dilated and traffic-info edges are left out to keep it readable), agent nodes (rb blue, nrb
 /// orange, the current step larger), anchors (one colour per k).
 pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width: usize) -> Result<()> {
     let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
@@ -134,8 +157,7 @@ pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width:
     let mut cv = Canvas::new(view.w, view.h, [245, 245, 240]);
     draw_map(&mut cv, &m, &view);
     let px = |p: [f32; 2]| view.px([f64::from(p[0]) + o[0], f64::from(p[1]) + o[1]]);
-    for (i, mx) in g.m.iter().enumerate() {
-        let _ = i;
+    for mx in &g.m {
         cv.dot(px([mx[0], mx[1]]), 1.2, [110, 110, 110]);
     }
     let pos = |t: NodeType, i: u32| -> [f32; 2] {
@@ -151,6 +173,10 @@ pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width:
         let r = cfg.config.relation(ri);
         let Some((c, w)) = relation_color(r.kind) else { continue };
         for (&s, &d) in e.src.iter().zip(&e.dst) {
+            // Social edges of the current step only (every step has its own, and they would hide everything).
+            if matches!(r.kind, RelKind::Social { .. }) && g.agents(r.src).tau[s as usize] != 0 {
+                continue;
+            }
             cv.line(&[px(pos(r.src, s)), px(pos(r.dst, d))], w, c, None);
         }
     }

@@ -8,6 +8,13 @@ few degrees of noise, a 4.5 m x 1.9 m box). For each pose: the matched lanelets 
 (`AnchorGenerator.match_vehicle_onto_lanelets_probabilistically`); for each matched vehicle lanelet the anchors
 (`create_anchors_for_lanelet`, 100 m): the lanelet sequences and their diversity order must be identical, the
 polylines (`anchor2linestring(anchor, 'center')`) within 5 cm (symmetric Hausdorff distance).
+
+Diversity order and its tie rule: the package orders anchors by repeatedly removing the anchor whose summed IoU
+distance to the remaining ones is smallest (GEOS buffers with 16-segment quarter circles). The engine integrates
+exact round buffers, so its distances differ from GEOS's by about 1e-4, and where two candidates' sums are that
+close the two can remove different anchors. An order that differs is accepted only if it is a valid greedy order
+under the package's own distances within TIE_TOLERANCE: at every removal, the anchor the engine removed has a sum
+within TIE_TOLERANCE of the package's minimum. Every such near-tie is counted and its largest gap printed.
 """
 
 from __future__ import annotations
@@ -20,6 +27,27 @@ import subprocess
 import time
 
 from .l2ref import hausdorff
+
+# Largest accepted gap between the summed distance of the anchor the engine removes and the package's minimum.
+TIE_TOLERANCE = 5e-4
+
+
+def greedy_gap(lanelet_seqs, engine_order, distance) -> float:
+    """Largest amount by which the engine's removal choice exceeds the package's minimum summed distance."""
+    n = len(lanelet_seqs)
+    d = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            d[i][j] = d[j][i] = distance(i, j)
+    index = {tuple(s): i for i, s in enumerate(lanelet_seqs)}
+    removal = [index[tuple(s)] for s in reversed(engine_order)][:-1]
+    alive = set(range(n))
+    gap = 0.0
+    for r in removal:
+        w = {i: sum(d[i][j] for j in alive if j != i) for i in alive}
+        gap = max(gap, w[r] - min(w.values()))
+        alive.remove(r)
+    return gap
 
 
 def signed(ll) -> int:
@@ -57,6 +85,8 @@ def main(a) -> int:
     from lanelet2anchors import AnchorGenerator
     from lanelet2anchors.anchor_tools.anchor2linestring import anchor2linestring
     from lanelet2anchors.anchor_tools.lanelet_matching import VehiclePose
+    from lanelet2anchors.anchor_generation.sort_anchors import _line_distance
+    from lanelet2anchors.anchor_tools.anchor2linestring import _anchor2linestring
 
     os.makedirs(a.workdir, exist_ok=True)
     lat, lon = (float(v) for v in a.origin.split(","))
@@ -77,6 +107,9 @@ def main(a) -> int:
 
     problems = []
     cache = {}
+    lines = {}
+    n_identical = n_ties = 0
+    worst_gap = 0.0
     t_ref = 0.0
     n_matches = n_starts = n_anchors = 0
     worst = 0.0
@@ -103,6 +136,7 @@ def main(a) -> int:
                 t0 = time.time()
                 ra = gen.create_anchors_for_lanelet(lid, anchor_length=100)
                 cache[lid] = [([signed(ll) for ll in an.lanelets], list(anchor2linestring(an, "center").coords)) for an in ra]
+                lines[lid] = [_anchor2linestring(an.lanelets, "centerline") for an in ra]
                 t_ref += time.time() - t0
             ref_a = cache[lid]
             n_starts += 1
@@ -111,8 +145,17 @@ def main(a) -> int:
             if sorted(map(tuple, ref_seq)) != sorted(map(tuple, got_seq)):
                 problems.append(f"lanelet {lid}: anchor sets differ: {len(got_seq)} vs {len(ref_seq)}")
                 continue
-            if ref_seq != got_seq:
-                problems.append(f"lanelet {lid}: diversity order differs: {got_seq} vs {ref_seq}")
+            if ref_seq == got_seq:
+                n_identical += 1
+            else:
+                ls = lines[lid]
+                gap = greedy_gap(ref_seq, got_seq, lambda i, j: _line_distance(ls[i], ls[j], "iou"))
+                if gap > TIE_TOLERANCE:
+                    problems.append(f"lanelet {lid}: diversity order differs beyond a near-tie (gap {gap:.2e}): "
+                                    f"{got_seq} vs {ref_seq}")
+                else:
+                    n_ties += 1
+                    worst_gap = max(worst_gap, gap)
             by_seq = {tuple(s): line for s, line in ref_a}
             for g in anchors:
                 n_anchors += 1
@@ -125,6 +168,7 @@ def main(a) -> int:
     for p in problems[:40]:
         print(p)
     print(f"{len(poses)} poses, {n_matches} matches, {n_starts} start lanelets checked ({len(cache)} distinct), "
-          f"{n_anchors} anchors; polyline Hausdorff max {worst * 100:.2f} cm; engine {t_engine:.1f} s, "
+          f"{n_anchors} anchors; diversity order identical for {n_identical}, differing only at near-ties for "
+          f"{n_ties} (largest gap {worst_gap:.2e}, tolerance {TIE_TOLERANCE:.0e}); polyline Hausdorff max {worst * 100:.2f} cm; engine {t_engine:.1f} s, "
           f"lanelet2anchors {t_ref:.1f} s: {len(problems)} differences")
     return 1 if problems else 0

@@ -130,6 +130,26 @@ def main(argv=None) -> int:
     s.add_argument("--graph", required=True)
     s.set_defaults(fn=cmd_loss)
 
+    s = sub.add_parser("train", help="train on sample directories from `trajgraph dataset build` (MODEL.md section 7)")
+    s.add_argument("--config", required=True)
+    s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable)")
+    s.add_argument("--val", action="append", help="a validation sample directory (repeatable)")
+    s.add_argument("--epochs", type=int, default=40)
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--threads", type=int, default=1)
+    s.add_argument("--time-budget-min", type=float, help="stop after the epoch that passes this many minutes")
+    s.add_argument("--log", help="append one line per epoch to this file")
+    s.add_argument("-o", "--output", required=True, help="checkpoint (.pt), written after every epoch")
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
+
+    s = sub.add_parser("eval", help="reference metrics on `dataset build` samples; optionally compare with the engine's")
+    s.add_argument("--config", required=True)
+    s.add_argument("--checkpoint", required=True)
+    s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable, in the engine's order)")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--engine-details", help="`trajgraph eval --details` output to compare with")
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.evaluate", fromlist=["main_eval"]).main_eval(a))
+
     s = sub.add_parser("bench", help="time the reference on a graph file, per stage (one thread)")
     s.add_argument("--config", required=True)
     s.add_argument("--checkpoint", required=True)
@@ -145,6 +165,8 @@ def main(argv=None) -> int:
     s.add_argument("--seed", type=int, required=True)
     s.add_argument("--max-agents", type=int, default=128)
     s.add_argument("--max-segments", type=int, default=6000)
+    s.add_argument("--graph", action="append", help="use these graph files (built by the engine) instead of random "
+                   "ones; each config takes the files whose name contains the config's name")
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.parity", fromlist=["main"]).main(a)))
 

@@ -15,7 +15,7 @@ from safetensors.numpy import load_file
 from .checkpoint import save_pt
 from .cli import run_forward
 from .config import load_config
-from .graphio import save_graph
+from .graphio import load_graph, save_graph
 from .model import init_model
 from .random_graph import random_graph
 
@@ -51,8 +51,15 @@ def main(a) -> int:
         subprocess.run([a.engine, "convert", pt, "--config", path, "-o", tgw], check=True, capture_output=True)
         worst = 0.0
         t_ref = t_eng = 0.0
-        for gi, (agents, segments) in enumerate(sizes(a.graphs, a.max_agents, a.max_segments)):
-            g = random_graph(cfg, seed * 100 + gi, agents=agents, segments=segments)
+        given = [p for p in (a.graph or []) if cfg.name in os.path.basename(p)]
+        plan = [(None, None, p) for p in given] if a.graph else [(n, m, None) for n, m in sizes(a.graphs, a.max_agents, a.max_segments)]
+        for gi, (agents, segments, path_in) in enumerate(plan):
+            if path_in is not None:
+                # A graph built by the engine's graph builder.
+                g = load_graph(path_in, cfg)
+                agents, segments = len(g["rb.cur"]) + len(g["nrb.cur"]), g["m.x"].shape[0]
+            else:
+                g = random_graph(cfg, seed * 100 + gi, agents=agents, segments=segments)
             gp = os.path.join(a.workdir, "graph.safetensors")
             op = os.path.join(a.workdir, "out.safetensors")
             save_graph(gp, g)
@@ -76,6 +83,13 @@ def main(a) -> int:
             if e > TOL:
                 failures += 1
                 print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): scaled error {e:.2e} > {TOL}")
+        if a.graph:
+            print(f"{cfg.name}: {len(plan)} built graphs, worst scaled error {worst:.2e} (tolerance {TOL}); "
+                  f"reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
+            if not plan:
+                print(f"{cfg.name}: no graph files given for this configuration")
+                failures += 1
+            continue
         print(f"{cfg.name}: {a.graphs} graphs up to {a.max_agents} agents / {a.max_segments} segments, "
               f"worst scaled error {worst:.2e} (tolerance {TOL}); reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
     return 1 if failures else 0

@@ -1,0 +1,182 @@
+"""Reference evaluation: the PyTorch model on `dataset build` samples, with the nuScenes devkit's metric semantics
+(MODEL.md section 8), and the comparison with the engine's `trajgraph eval --details`.
+
+    python -m trajgraph_ref eval --config C.json --checkpoint M.pt --samples DIR [--samples DIR ...] [--json] \\
+        [--engine-details ENGINE.json]
+
+Per agent with a complete horizon: modes sorted by probability (numpy argsort, flipped), running minima of
+ADE / FDE / miss (max distance >= 2 m) at k = 1, 5, 10; off-road rate over all modes with the devkit's smoothing
+(duplicate points dropped, `scipy.interpolate.splprep(k=3, s=0.1)`, 200 points) against the sample directory's
+drivable mask (10 px/m, pixel row floor(10 y), column floor(10 x); outside the mask counts as off-road).
+The constant-velocity baseline extrapolates the current node's position with its velocity feature.
+
+With --engine-details, every agent's metrics must agree within 1e-3 m (miss indicators exactly) and its mode order
+must be the same (modes whose reference probabilities differ by less than 1e-6 may swap: f32 rounding). The
+off-road rate is compared in aggregate: the engine smooths with an interpolating cubic spline instead of FITPACK's
+smoothing spline, so single paths within centimetres of the drivable edge can be judged differently; the
+aggregate must agree within 0.02.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import math
+import os
+
+import numpy as np
+import torch
+
+KS = (1, 5, 10)
+MISS_M = 2.0
+TOL_M = 1e-3
+TOL_PROB = 1e-6
+TOL_ORR = 0.02
+
+
+def load_mask(path: str):
+    from safetensors import safe_open
+    with safe_open(path, framework="numpy") as f:
+        meta = f.metadata()
+        m = f.get_tensor("drivable")
+    return m, round(float(meta["x0"]) * 10), round(float(meta["y0"]) * 10)
+
+
+def off_road(path: np.ndarray, mask) -> bool:
+    from scipy.interpolate import splev, splprep
+    m, px0, py0 = mask
+    _, idx = np.unique(path, axis=0, return_index=True)
+    pts = path[np.sort(idx)]
+    if len(pts) > 3:
+        tck, _ = splprep(pts.T, k=3, s=0.1)
+        pts = np.array(splev(np.linspace(0, 1, 200), tck)).T
+    cols = np.floor(pts[:, 0] * 10).astype(np.int64) - px0
+    rows = np.floor(pts[:, 1] * 10).astype(np.int64) - py0
+    inside = (rows >= 0) & (cols >= 0) & (rows < m.shape[0]) & (cols < m.shape[1])
+    if not inside.all():
+        return True
+    return bool((m[rows, cols] == 0).any())
+
+
+def agent_metrics(modes: np.ndarray, prob: np.ndarray, gt: np.ndarray, mask) -> dict:
+    order = np.argsort(prob)[::-1]
+    d = np.linalg.norm(modes[order] - gt[None], axis=-1)
+    ade = np.minimum.accumulate(d.mean(-1))
+    fde = np.minimum.accumulate(d[:, -1])
+    miss = np.minimum.accumulate((d.max(-1) >= MISS_M).astype(np.float64))
+    at = lambda run: [float(run[min(k, len(run)) - 1]) for k in KS]
+    orr = float(np.mean([off_road(m, mask) for m in modes])) if mask is not None else None
+    return {"order": [int(o) for o in order], "ade": at(ade), "fde": at(fde), "miss": at(miss), "orr": orr,
+            "prob": prob}
+
+
+def evaluate(cfg, model, dirs) -> list[dict]:
+    from .graphio import load_graph
+    rows = []
+    sample = 0
+    f_steps = cfg.future_steps
+    for d in dirs:
+        mask = load_mask(os.path.join(d, "drivable.safetensors"))
+        for f in sorted(glob.glob(os.path.join(d, "sample-*.safetensors"))):
+            g = load_graph(f, cfg)
+            o = np.asarray(g.get("scene.origin", np.zeros(2)), dtype=np.float64)
+            with torch.no_grad():
+                out = model(g)
+            for t in ("rb", "nrb"):
+                if f"{t}.gt_mask" not in g:
+                    continue
+                full = np.asarray(g[f"{t}.gt_mask"]).astype(bool).all(axis=1)
+                traj = out[f"traj_{t}"].numpy().astype(np.float64) + o
+                prob = torch.softmax(out[f"score_{t}"], dim=-1).numpy().astype(np.float64)
+                gt = np.asarray(g[f"{t}.gt_xy"]).astype(np.float64) + o
+                x = np.asarray(g[f"{t}.x"]).astype(np.float64)
+                cur = np.asarray(g[f"{t}.cur"])
+                ids = np.asarray(g[f"{t}.track_id"])
+                for a in np.nonzero(full)[0]:
+                    r = agent_metrics(traj[a], prob[a], gt[a], mask)
+                    rows.append({"model": 1, "sample": sample, "type": t, "id": int(ids[a]), **r})
+                    p, v = x[cur[a], :2] + o, x[cur[a], 2:]
+                    steps = np.arange(1, f_steps + 1)[:, None] * cfg.step_s
+                    cv = (p + v * steps)[None]
+                    rows.append({"model": 0, "sample": sample, "type": t, "id": int(ids[a]),
+                                 **agent_metrics(cv, np.ones(1), gt[a], mask)})
+            sample += 1
+    return rows
+
+
+def summary(rows, model: int, split: str | None) -> dict | None:
+    sel = [r for r in rows if r["model"] == model and (split is None or r["type"] == split)]
+    if not sel:
+        return None
+    mean = lambda key, i: float(np.mean([r[key][i] for r in sel]))
+    return {"agents": len(sel), "minADE": {str(k): mean("ade", i) for i, k in enumerate(KS)},
+            "minFDE": {str(k): mean("fde", i) for i, k in enumerate(KS)},
+            "MR": {str(k): mean("miss", i) for i, k in enumerate(KS)},
+            "ORR": float(np.mean([r["orr"] for r in sel]))}
+
+
+def compare(rows, engine_rows) -> list[str]:
+    problems = []
+    key = lambda r: (r["model"] if r["model"] == 0 else 1, r["sample"], r["type"], r["id"])
+    eng = {key(r): r for r in engine_rows if r["model"] <= 1}
+    if len(eng) != len(rows):
+        problems.append(f"engine evaluated {len(eng)} (model, agent) pairs, the reference {len(rows)}")
+    for r in rows:
+        e = eng.get(key(r))
+        tag = f"model {r['model']} sample {r['sample']} {r['type']} {r['id']}"
+        if e is None:
+            problems.append(f"{tag}: missing from the engine's details")
+            continue
+        for m in ("ade", "fde"):
+            for i, k in enumerate(KS):
+                if abs(e[m][i] - r[m][i]) > TOL_M:
+                    problems.append(f"{tag}: {m}_{k} engine {e[m][i]:.5f} vs reference {r[m][i]:.5f}")
+        if e["miss"] != r["miss"]:
+            problems.append(f"{tag}: miss engine {e['miss']} vs reference {r['miss']}")
+        if e["order"] != r["order"]:
+            p = r["prob"]
+            if any(abs(p[a] - p[b]) > TOL_PROB for a, b in zip(e["order"], r["order"])):
+                problems.append(f"{tag}: mode order engine {e['order']} vs reference {r['order']}")
+    for model in (0, 1):
+        for split in (None, "rb", "nrb"):
+            ref = [r["orr"] for r in rows if r["model"] == model and (split is None or r["type"] == split)]
+            got = [e["orr"] for e in engine_rows if e["model"] == model and (split is None or e["type"] == split)]
+            if ref and got and abs(np.mean(ref) - np.mean(got)) > TOL_ORR:
+                problems.append(f"model {model} {split or 'all'}: ORR engine {np.mean(got):.4f} vs reference {np.mean(ref):.4f}")
+    return problems
+
+
+def main_eval(a) -> int:
+    from .checkpoint import load_checkpoint
+    from .config import load_config
+    torch.set_num_threads(1)
+    cfg = load_config(a.config)
+    model = load_checkpoint(cfg, a.checkpoint)
+    rows = evaluate(cfg, model, a.samples)
+    names = {0: "constant velocity", 1: f"{cfg.name} (reference)"}
+    table = []
+    for m in (0, 1):
+        for split in (None, "rb", "nrb"):
+            s = summary(rows, m, split)
+            if s:
+                table.append({"model": names[m], "split": split or "all", **s})
+    if a.json:
+        print(json.dumps({"rows": table}, indent=1))
+    else:
+        print(f"{'model':<30} {'split':>5} {'agents':>6} | {'ADE1':>7} {'ADE5':>7} {'ADE10':>7} | {'FDE1':>7} {'FDE5':>7} "
+              f"{'FDE10':>7} | {'MR1':>5} {'MR5':>5} {'MR10':>5} | {'ORR':>5}")
+        for t in table:
+            a_, f_, m_ = t["minADE"], t["minFDE"], t["MR"]
+            print(f"{t['model']:<30} {t['split']:>5} {t['agents']:>6} | {a_['1']:7.3f} {a_['5']:7.3f} {a_['10']:7.3f} | "
+                  f"{f_['1']:7.3f} {f_['5']:7.3f} {f_['10']:7.3f} | {m_['1']:5.3f} {m_['5']:5.3f} {m_['10']:5.3f} | {t['ORR']:5.3f}")
+    if a.engine_details:
+        with open(a.engine_details) as f:
+            engine_rows = json.load(f)
+        problems = compare(rows, engine_rows)
+        for p in problems[:30]:
+            print(p)
+        n = len([r for r in rows if r["model"] == 1])
+        print(f"engine vs reference: {n} agents, {len(problems)} differences (tolerance {TOL_M} m, mode order, "
+              f"ORR aggregate {TOL_ORR})")
+        return 1 if problems else 0
+    return 0
