@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Rebuilds the demo model from nothing: synthesised maps -> simulated traffic -> samples -> training -> weights.
-#   tools/demo/make_demo.sh WORKDIR [EPOCHS] [BUDGET_MIN]
+#   tools/demo/make_demo.sh WORKDIR [EPOCHS] [BUDGET_MIN] [CONFIG]
+# CONFIG defaults to tools/reference/configs/demo.json (HG+SSG+AP); demo_hg.json trains the HG ablation variant.
 # Training data: 8 synthesised maps (four kinds x two seeds), 180 s of traffic each, one sample per second.
 # Validation: one more synthesised map per kind, 60 s each. The real example map's traffic is the held-out test set
 # (tools/demo/eval_demo.sh). Everything is deterministic for the seeds below.
@@ -10,7 +11,8 @@ W="${1:?work directory}"; EPOCHS="${2:-8}"; BUDGET="${3:-40}"
 TG=target/release/trajgraph
 PY="${TRAJGRAPH_PYTHON:-python3}"
 export PYTHONPATH="$PWD/tools/reference"
-CFG=tools/reference/configs/demo.json
+CFG="${4:-tools/reference/configs/demo.json}"
+NAME="$(basename "$CFG" .json)"
 mkdir -p "$W"
 i=0
 for kind in intersection t-junction roundabout highway-merge; do
@@ -28,5 +30,5 @@ done
 train_dirs=$(for d in "$W"/train/*; do printf -- '--samples %s ' "$d"; done)
 val_dirs=$(for d in "$W"/val/*; do printf -- '--val %s ' "$d"; done)
 "$PY" -m trajgraph_ref train --config "$CFG" $train_dirs $val_dirs --epochs "$EPOCHS" --seed 1 \
-    --time-budget-min "$BUDGET" --log "$W/train.log" -o "$W/demo.pt"
-$TG convert "$W/demo.pt" --config "$CFG" -o "$W/demo.tgw"
+    --time-budget-min "$BUDGET" --log "$W/$NAME.train.log" -o "$W/$NAME.pt"
+$TG convert "$W/$NAME.pt" --config "$CFG" -o "$W/$NAME.tgw"

@@ -45,7 +45,7 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
 #[allow(clippy::too_many_arguments)]
 pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &Path, out: &Path, shard: (usize, usize), every_ms: i64, quiet: bool) -> Result<()> {
     let t0 = Instant::now();
-    let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
+    let cfg = load_config_or_weights(config)?;
     let tracks = Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
     if every_ms <= 0 {
         bail!("--every-ms must be positive");
@@ -115,6 +115,15 @@ pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &
     Ok(())
 }
 
+/// A model configuration from a JSON file, or the one a weight file (.tgw) carries.
+pub fn load_config_or_weights(path: &Path) -> Result<ConfigFile> {
+    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("tgw")) {
+        let w = trajgraph::weights::Weights::open(path).with_context(|| format!("loading {}", path.display()))?;
+        return Ok(w.config_file().clone());
+    }
+    ConfigFile::load(path).with_context(|| format!("loading {}", path.display()))
+}
+
 fn progress(done: usize, total: usize, t0: Instant) {
     let w = 30;
     let filled = done * w / total.max(1);
@@ -124,15 +133,20 @@ fn progress(done: usize, total: usize, t0: Instant) {
     let _ = std::io::stderr().flush();
 }
 
-/// The drivable layer (MODEL.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
-/// nuScenes devkit indexes its mask: pixel (row, col) covers map x in [col/10, (col+1)/10) m and y likewise,
-/// offset by (`x0`, `y0`), multiples of 0.1 m. Tensor `drivable` U8 [rows, cols], metadata `x0`, `y0`, `res_m`.
-fn write_drivable(map: &CompiledMap, tracks: &Tracks, path: &Path) -> Result<()> {
+/// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
+pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> trajgraph::eval::DrivableMask {
     let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for r in &tracks.rows {
         bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
     }
-    let mask = trajgraph::eval::DrivableMask::build(map, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0]);
+    trajgraph::eval::DrivableMask::build(map, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0])
+}
+
+/// The drivable layer (MODEL.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
+/// nuScenes devkit indexes its mask: pixel (row, col) covers map x in [col/10, (col+1)/10) m and y likewise,
+/// offset by (`x0`, `y0`), multiples of 0.1 m. Tensor `drivable` U8 [rows, cols], metadata `x0`, `y0`, `res_m`.
+fn write_drivable(map: &CompiledMap, tracks: &Tracks, path: &Path) -> Result<()> {
+    let mask = drivable_mask(map, tracks);
     let (rows, cols) = (mask.rows, mask.cols);
     let data: Vec<u8> = (0..rows * cols).map(|i| u8::from(mask.pixel(i / cols, i % cols))).collect();
     let mut w = trajgraph::tensorfile::TensorFileWriter::new();

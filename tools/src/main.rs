@@ -202,8 +202,9 @@ enum Command {
         map: Option<PathBuf>,
         #[arg(long)]
         origin: Option<String>,
+        /// Track files (repeatable; the samples of all of them are pooled).
         #[arg(long, requires = "map")]
-        tracks: Option<PathBuf>,
+        tracks: Vec<PathBuf>,
         /// `dataset build` directories instead of --map/--tracks (repeatable; each one's drivable.safetensors
         /// gives its mask).
         #[arg(long, conflicts_with = "tracks")]
@@ -311,6 +312,7 @@ enum DatasetCommand {
         origin: Option<String>,
         #[arg(long)]
         tracks: PathBuf,
+        /// The model configuration (JSON), or a weight file (.tgw) whose configuration to use.
         #[arg(long)]
         config: PathBuf,
         /// Output directory.
@@ -589,23 +591,22 @@ fn main() -> Result<()> {
         }
         Command::Eval { map, origin, tracks, samples, weights, every_ms, json, details } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
-            let out = match (samples.is_empty(), &tracks) {
+            let out = match (samples.is_empty(), tracks.is_empty()) {
                 (false, _) => {
                     let masks = samples.iter().map(|d| predict::read_mask(&d.join("drivable.safetensors"))).collect::<Result<Vec<_>>>()?;
-                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Samples { dirs: &samples, masks }, weights: &weights, mask: None, json, details })?
+                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Samples { dirs: &samples, masks }, weights: &weights, json, details })?
                 }
-                (true, Some(t)) => {
+                (true, false) => {
                     let mpath = map.as_ref().context("--map is needed with --tracks")?;
                     let m = mapcmd::load_any(mpath, origin)?;
-                    let tr = trajgraph::scene::tracks::Tracks::read(t).with_context(|| format!("reading {}", t.display()))?;
-                    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
-                    for r in &tr.rows {
-                        bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
+                    let mut masks = Vec::new();
+                    for t in &tracks {
+                        let tr = trajgraph::scene::tracks::Tracks::read(t).with_context(|| format!("reading {}", t.display()))?;
+                        masks.push(dataset::drivable_mask(&m, &tr));
                     }
-                    let mask = trajgraph::eval::DrivableMask::build(&m, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0]);
-                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Tracks { map: &m, tracks: t, every_ms }, weights: &weights, mask: Some(mask), json, details })?
+                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Tracks { map: &m, tracks: &tracks, every_ms, masks }, weights: &weights, json, details })?
                 }
-                (true, None) => bail!("eval needs --samples DIR or --map and --tracks"),
+                (true, true) => bail!("eval needs --samples DIR or --map and --tracks"),
             };
             print!("{out}");
         }

@@ -311,8 +311,9 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
 
 /// Where the samples come from.
 pub enum EvalInput<'a> {
-    /// Built here from a track file (every `every_ms`), with each weight file's own configuration.
-    Tracks { map: &'a CompiledMap, tracks: &'a Path, every_ms: i64 },
+    /// Built here from track files (every `every_ms`), with each weight file's own configuration; one drivable
+    /// mask per track file.
+    Tracks { map: &'a CompiledMap, tracks: &'a [PathBuf], every_ms: i64, masks: Vec<DrivableMask> },
     /// Sample directories of `trajgraph dataset build` (built for one configuration), each with its drivable mask.
     Samples { dirs: &'a [PathBuf], masks: Vec<DrivableMask> },
 }
@@ -400,8 +401,6 @@ fn targets(g: &Graph, f: usize) -> Vec<(NodeType, usize, Vec<P2>)> {
 pub struct EvalArgs<'a> {
     pub input: EvalInput<'a>,
     pub weights: &'a [PathBuf],
-    /// The drivable mask of the track file's area (tracks input).
-    pub mask: Option<DrivableMask>,
     pub json: bool,
     pub details: Option<PathBuf>,
 }
@@ -421,7 +420,11 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
         // Every sample with the index of its mask.
         let mut graphs: Vec<(Graph, usize)> = Vec::new();
         match &a.input {
-            EvalInput::Tracks { map, tracks, every_ms } => graphs.extend(samples_from_tracks(map, &cfg, tracks, *every_ms)?.into_iter().map(|g| (g, 0))),
+            EvalInput::Tracks { map, tracks, every_ms, .. } => {
+                for (ti, t) in tracks.iter().enumerate() {
+                    graphs.extend(samples_from_tracks(map, &cfg, t, *every_ms)?.into_iter().map(|g| (g, ti)));
+                }
+            }
             EvalInput::Samples { dirs, .. } => {
                 for (di, d) in dirs.iter().enumerate() {
                     graphs.extend(samples_from_dir(d, &model)?.into_iter().map(|g| (g, di)));
@@ -429,8 +432,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
             }
         }
         let masks: Vec<&DrivableMask> = match &a.input {
-            EvalInput::Tracks { .. } => a.mask.iter().collect(),
-            EvalInput::Samples { masks, .. } => masks.iter().collect(),
+            EvalInput::Tracks { masks, .. } | EvalInput::Samples { masks, .. } => masks.iter().collect(),
         };
         n_samples = graphs.len();
         let cap = graphs.iter().fold(Capacity::uniform([1, 1], 1, 0), |c, (g, _)| max_capacity(c, g, &model));

@@ -1,0 +1,69 @@
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import config
+from trajgraph_ref.config import parse_config
+from trajgraph_ref.evaluate import agent_metrics, off_road
+from trajgraph_ref.graphio import validate_graph
+from trajgraph_ref.losses import compute_losses
+from trajgraph_ref.model import init_model
+from trajgraph_ref.random_graph import random_graph
+from trajgraph_ref.train import collate
+
+
+def no_ma(name):
+    raw = copy.deepcopy(config(name).raw)
+    raw["variant"]["map_ae"] = False
+    return parse_config(raw)
+
+
+@pytest.mark.parametrize("name", ["golden_full", "golden_hg"])
+def test_collated_scenes_give_the_per_scene_outputs_and_the_pooled_loss(name):
+    cfg = no_ma(name)
+    model = init_model(cfg, 1)
+    model.eval()
+    graphs = [random_graph(cfg, s) for s in (1, 2, 3)]
+    batch = collate(graphs)
+    validate_graph(batch, cfg)
+    with torch.no_grad():
+        joint = model(batch)
+        single = [model(g) for g in graphs]
+    for t in ("rb", "nrb"):
+        cat = torch.cat([o[f"traj_{t}"] for o in single])
+        assert torch.allclose(cat, joint[f"traj_{t}"], atol=1e-5)
+        cat = torch.cat([o[f"score_{t}"] for o in single])
+        assert torch.allclose(cat, joint[f"score_{t}"], atol=1e-5)
+    # The regression loss of the batch is the agent-weighted mean of the scenes' losses.
+    with torch.no_grad():
+        lj = compute_losses(cfg, joint, batch)
+        ls = [compute_losses(cfg, o, g) for o, g in zip(single, graphs)]
+    n = [int(sum(np.asarray(g[f"{t}.gt_mask"]).any(1).sum() for t in ("rb", "nrb") if f"{t}.gt_mask" in g)) for g in graphs]
+    want = sum(float(l["reg"]) * k for l, k in zip(ls, n)) / sum(n)
+    assert abs(float(lj["reg"]) - want) < 1e-4
+
+
+def test_metrics_follow_the_devkit():
+    gt = np.stack([np.arange(1, 13, dtype=float), np.zeros(12)], axis=1)
+    modes = np.stack([gt + [0, 3.0], gt + [0, 1.0], gt])
+    r = agent_metrics(modes, np.array([0.5, 0.3, 0.2]), gt, None)
+    assert r["order"] == [0, 1, 2]
+    assert r["ade"] == [3.0, 0.0, 0.0]
+    assert r["fde"] == [3.0, 0.0, 0.0]
+    assert r["miss"] == [1.0, 0.0, 0.0]
+    # Exactly 2 m misses.
+    r = agent_metrics((gt + [0, 2.0])[None], np.ones(1), gt, None)
+    assert r["miss"] == [1.0, 1.0, 1.0]
+
+
+def test_off_road_uses_the_mask_grid():
+    mask = np.zeros((100, 100), dtype=np.uint8)
+    mask[:, :50] = 1
+    m = (mask, 0, 0)
+    inside = np.stack([np.linspace(0.5, 4.0, 12), np.full(12, 5.0)], axis=1)
+    assert not off_road(inside, m)
+    outside = np.stack([np.linspace(0.5, 6.0, 12), np.full(12, 5.0)], axis=1)
+    assert off_road(outside, m)
+    assert off_road(inside + [0, 20.0], m)
