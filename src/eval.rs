@@ -32,11 +32,21 @@ pub struct DrivableMask {
 
 /// Pixels per metre of the mask.
 pub const MASK_PX_PER_M: f64 = 10.0;
+/// Largest mask [`DrivableMask::build`] makes (200 MB of bits).
+pub const MASK_MAX_PIXELS: usize = 1_600_000_000;
 
 impl DrivableMask {
     /// The mask over `bbox` = [xmin, ymin, xmax, ymax] (map frame), from the map's drivable primitives (vehicle
-    /// lanelets and drivable areas; a pixel is drivable if its centre lies inside one).
-    pub fn build(map: &CompiledMap, bbox: [f64; 4]) -> DrivableMask {
+    /// lanelets and drivable areas; a pixel is drivable if its centre lies inside one). At most
+    /// [`MASK_MAX_PIXELS`] pixels (an area of 4 km x 4 km).
+    pub fn build(map: &CompiledMap, bbox: [f64; 4]) -> Result<DrivableMask, String> {
+        if !bbox.iter().all(|v| v.is_finite()) || bbox[2] < bbox[0] || bbox[3] < bbox[1] {
+            return Err(format!("bad area {bbox:?}"));
+        }
+        let (w, h) = ((bbox[2] - bbox[0]) * MASK_PX_PER_M, (bbox[3] - bbox[1]) * MASK_PX_PER_M);
+        if w * h > MASK_MAX_PIXELS as f64 {
+            return Err(format!("area of {:.0} m x {:.0} m is over the {} pixel limit of the drivable mask", w / MASK_PX_PER_M, h / MASK_PX_PER_M, MASK_MAX_PIXELS));
+        }
         let px0 = (bbox[0] * MASK_PX_PER_M).floor() as i64;
         let py0 = (bbox[1] * MASK_PX_PER_M).floor() as i64;
         let cols = (((bbox[2] * MASK_PX_PER_M).ceil() as i64 - px0).max(1) as usize).next_multiple_of(8);
@@ -58,29 +68,25 @@ impl DrivableMask {
                 }
             }
         }
-        DrivableMask { x0: px0 as f64 / MASK_PX_PER_M, y0: py0 as f64 / MASK_PX_PER_M, rows, cols, px0, py0, bits }
+        Ok(DrivableMask { x0: px0 as f64 / MASK_PX_PER_M, y0: py0 as f64 / MASK_PX_PER_M, rows, cols, px0, py0, bits })
     }
 
-    /// A mask from one byte per pixel (row-major, nonzero = drivable), lower-left corner at (`x0`, `y0`), which
-    /// must lie on the 0.1 m grid.
-    pub fn from_pixels(x0: f64, y0: f64, rows: usize, cols: usize, px: &[u8]) -> Result<DrivableMask, String> {
-        if px.len() != rows * cols {
-            return Err(format!("{} pixels for {rows} x {cols}", px.len()));
+    /// Rows of `cols / 8` bytes, one bit per pixel, most significant bit first (`cols` is a multiple of 8).
+    pub fn packed(&self) -> &[u8] {
+        &self.bits
+    }
+
+    /// A mask from [`DrivableMask::packed`] rows, lower-left corner at (`x0`, `y0`), which must lie on the
+    /// 0.1 m grid.
+    pub fn from_packed(x0: f64, y0: f64, rows: usize, cols: usize, bits: &[u8]) -> Result<DrivableMask, String> {
+        if cols % 8 != 0 || rows.saturating_mul(cols) > MASK_MAX_PIXELS || bits.len() != rows * cols / 8 {
+            return Err(format!("{} bytes for {rows} x {cols} pixels (columns a multiple of 8, at most {MASK_MAX_PIXELS} pixels)", bits.len()));
         }
         let (px0, py0) = ((x0 * MASK_PX_PER_M).round() as i64, (y0 * MASK_PX_PER_M).round() as i64);
         if ((px0 as f64) / MASK_PX_PER_M - x0).abs() > 1e-6 || ((py0 as f64) / MASK_PX_PER_M - y0).abs() > 1e-6 {
             return Err(format!("corner ({x0}, {y0}) is not on the 0.1 m grid"));
         }
-        let stride = cols.next_multiple_of(8);
-        let mut bits = vec![0u8; rows * stride / 8];
-        for r in 0..rows {
-            for c in 0..cols {
-                if px[r * cols + c] != 0 {
-                    bits[r * stride / 8 + c / 8] |= 0x80 >> (c % 8);
-                }
-            }
-        }
-        Ok(DrivableMask { x0, y0, rows, cols: stride, px0, py0, bits })
+        Ok(DrivableMask { x0, y0, rows, cols, px0, py0, bits: bits.to_vec() })
     }
 
     pub fn pixel(&self, row: usize, col: usize) -> bool {
@@ -251,6 +257,34 @@ mod tests {
         let mut o = Vec::new();
         mode_order(&[0.25, 0.5, 0.25], &mut o);
         assert_eq!(o, vec![1, 2, 0]);
+    }
+
+    #[test]
+    fn drivable_mask_follows_the_lanes_round_trips_and_refuses_huge_areas() {
+        use crate::map::compiled::CompileOptions;
+        use crate::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+        let osm = synth_osm(SynthKind::Intersection, 2, DEFAULT_ORIGIN);
+        let map = crate::map::compile_osm(osm.as_bytes(), Some(DEFAULT_ORIGIN), &CompileOptions::default()).unwrap();
+        let m = DrivableMask::build(&map, [-60.0, -60.0, 60.0, 60.0]).unwrap();
+        assert_eq!((m.x0, m.y0), (-60.0, -60.0));
+        // Centre-line points of vehicle lanelets are drivable; far outside the mask is not.
+        let mut on = 0;
+        for l in 0..map.num_lanelets() {
+            if map.lanelet_pass[l] & crate::map::compiled::pass_bit(crate::map::rules::Participant::Vehicle, false) != 0 {
+                for p in map.center(l).iter().filter(|p| p[0].abs() < 55.0 && p[1].abs() < 55.0) {
+                    assert!(m.contains(p[0], p[1]), "{p:?}");
+                    on += 1;
+                }
+            }
+        }
+        assert!(on > 20);
+        assert!(!m.contains(500.0, 0.0) && !m.contains(-60.5, 0.0));
+        let r = DrivableMask::from_packed(m.x0, m.y0, m.rows, m.cols, m.packed()).unwrap();
+        assert_eq!(r.packed(), m.packed());
+        assert!(DrivableMask::from_packed(0.05, 0.0, m.rows, m.cols, m.packed()).is_err());
+        assert!(DrivableMask::from_packed(m.x0, m.y0, m.rows, m.cols, &m.packed()[1..]).is_err());
+        assert!(DrivableMask::build(&map, [0.0, 0.0, 1e5, 1e5]).is_err());
+        assert!(DrivableMask::build(&map, [0.0, f64::NAN, 1.0, 1.0]).is_err());
     }
 
     #[test]

@@ -134,23 +134,22 @@ fn progress(done: usize, total: usize, t0: Instant) {
 }
 
 /// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
-pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> trajgraph::eval::DrivableMask {
+pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::eval::DrivableMask> {
     let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
     for r in &tracks.rows {
         bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
     }
-    trajgraph::eval::DrivableMask::build(map, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0])
+    trajgraph::eval::DrivableMask::build(map, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0]).map_err(|e| anyhow::anyhow!("drivable mask of the tracks' area: {e}"))
 }
 
 /// The drivable layer (MODEL.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
 /// nuScenes devkit indexes its mask: pixel (row, col) covers map x in [col/10, (col+1)/10) m and y likewise,
-/// offset by (`x0`, `y0`), multiples of 0.1 m. Tensor `drivable` U8 [rows, cols], metadata `x0`, `y0`, `res_m`.
+/// offset by (`x0`, `y0`), multiples of 0.1 m. Tensor `drivable` U8 [rows, cols / 8]: one bit per pixel, most
+/// significant bit first; metadata `x0`, `y0`, `res_m`.
 fn write_drivable(map: &CompiledMap, tracks: &Tracks, path: &Path) -> Result<()> {
-    let mask = drivable_mask(map, tracks);
-    let (rows, cols) = (mask.rows, mask.cols);
-    let data: Vec<u8> = (0..rows * cols).map(|i| u8::from(mask.pixel(i / cols, i % cols))).collect();
+    let mask = drivable_mask(map, tracks)?;
     let mut w = trajgraph::tensorfile::TensorFileWriter::new();
     w.metadata("x0", &format!("{}", mask.x0)).metadata("y0", &format!("{}", mask.y0)).metadata("res_m", "0.1");
-    w.u8("drivable", &[rows, cols], &data);
+    w.u8("drivable", &[mask.rows, mask.cols / 8], mask.packed());
     w.write(path).with_context(|| format!("writing {}", path.display()))
 }

@@ -602,7 +602,7 @@ fn main() -> Result<()> {
                     let mut masks = Vec::new();
                     for t in &tracks {
                         let tr = trajgraph::scene::tracks::Tracks::read(t).with_context(|| format!("reading {}", t.display()))?;
-                        masks.push(dataset::drivable_mask(&m, &tr));
+                        masks.push(dataset::drivable_mask(&m, &tr).with_context(|| format!("{}", t.display()))?);
                     }
                     predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Tracks { map: &m, tracks: &tracks, every_ms, masks }, weights: &weights, json, details })?
                 }

@@ -551,5 +551,5 @@ pub fn read_mask(path: &Path) -> Result<DrivableMask> {
     let num = |k: &str| -> Result<f64> { meta.get(k).and_then(|v| v.parse().ok()).with_context(|| format!("{}: metadata {k}", path.display())) };
     let (x0, y0) = (num("x0")?, num("y0")?);
     let (shape, data) = f.u8("drivable", &[None, None]).map_err(|e| anyhow::anyhow!("{}: tensor drivable: {e:?}", path.display()))?;
-    DrivableMask::from_pixels(x0, y0, shape[0], shape[1], &data).map_err(|e| anyhow::anyhow!("{}: drivable mask: {e}", path.display()))
+    DrivableMask::from_packed(x0, y0, shape[0], shape[1] * 8, &data).map_err(|e| anyhow::anyhow!("{}: drivable mask: {e}", path.display()))
 }

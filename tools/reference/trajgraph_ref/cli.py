@@ -139,6 +139,8 @@ def main(argv=None) -> int:
     s.add_argument("--threads", type=int, default=1)
     s.add_argument("--time-budget-min", type=float, help="stop after the epoch that passes this many minutes")
     s.add_argument("--log", help="append one line per epoch to this file")
+    s.add_argument("--resume", help="start from these weights (.pt) ...")
+    s.add_argument("--start-epoch", type=int, default=0, help="... as after this many epochs (learning-rate schedule, shuffling)")
     s.add_argument("-o", "--output", required=True, help="checkpoint (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
 

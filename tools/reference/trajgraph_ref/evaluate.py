@@ -38,7 +38,7 @@ def load_mask(path: str):
     from safetensors import safe_open
     with safe_open(path, framework="numpy") as f:
         meta = f.metadata()
-        m = f.get_tensor("drivable")
+        m = np.unpackbits(f.get_tensor("drivable"), axis=1)
     return m, round(float(meta["x0"]) * 10), round(float(meta["y0"]) * 10)
 
 

@@ -10,6 +10,8 @@
 - Deterministic for a seed on one thread: initialisation from the seed, shuffling with `random.Random(seed + epoch)`.
 - The map autoencoder (MA) is pretrained separately and frozen in the paper; this trainer trains configurations
   without MA (the demo config) and refuses MA configs rather than training the encoder end to end silently.
+- `--resume CKPT --start-epoch N` continues a run from its epoch-N weights (the learning rate where the schedule
+  has it; Adam's moments start afresh).
 - The checkpoint is written after every epoch (temporary file, then rename); the log gets one line per epoch:
   losses, learning rate, time, and with `--val` the validation minADE_10 / minFDE_1 of the reference model.
 """
@@ -111,6 +113,8 @@ def quick_val(model, graphs) -> tuple[float, float]:
 
 def main_train(a) -> int:
     torch.set_num_threads(a.threads)
+    # Subnormal floats appear as training goes on and slow x86 arithmetic many times over; flush them to zero.
+    torch.set_flush_denormal(True)
     torch.manual_seed(a.seed)
     cfg = load_config(a.config)
     if cfg.map_ae:
@@ -124,10 +128,17 @@ def main_train(a) -> int:
     val = [load_graph(f, cfg) for f in sample_files(a.val)] if a.val else []
     tc = cfg.raw["train"]
     model = init_model(cfg, a.seed)
+    if a.resume:
+        model.load_state_dict(torch.load(a.resume, map_location="cpu", weights_only=True), strict=True)
     model.train()
     opt = torch.optim.Adam(model.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=tc["lr_step_epochs"], gamma=tc["lr_gamma"])
     batch = int(tc["batch"])
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for _ in range(a.start_epoch):
+            sched.step()
     log = open(a.log, "a") if a.log else None
 
     def say(line: str) -> None:
@@ -140,8 +151,11 @@ def main_train(a) -> int:
         f"from {len(a.samples)} directories, {len(val)} validation scenes; epochs {a.epochs}, seed {a.seed}, "
         f"batch {batch} agents, Adam lr {tc['lr']} x{tc['lr_gamma']} every {tc['lr_step_epochs']} epochs, "
         f"weight decay {tc['weight_decay']}")
+    if a.resume:
+        say(f"resumed from {a.resume} at epoch {a.start_epoch + 1} (model weights; Adam's moments start afresh), "
+            f"lr {opt.param_groups[0]['lr']:.2e}")
     start = time.time()
-    for epoch in range(a.epochs):
+    for epoch in range(a.start_epoch, a.epochs):
         t0 = time.time()
         order = list(range(len(graphs)))
         random.Random(a.seed + epoch).shuffle(order)
