@@ -125,6 +125,8 @@ impl Engine {
 
     /// Runs the network on `g`, reporting stage boundaries (and, if it asks, intermediates) to `probe`.
     pub fn forward_with<P: Probe>(&mut self, g: &GraphInput<'_>, probe: &mut P) -> Result<Prediction<'_>, ForwardError> {
+        // Subnormals flushed while the network runs (3x faster on trained weights; src/cpu/fpmode.rs).
+        let _fp = crate::cpu::fpmode::FlushSubnormals::new();
         let cfg = *self.weights.config();
         let flat = self.weights.flat_storage();
         let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);

@@ -5,6 +5,7 @@
 //! else AVX2 + FMA, else the portable kernel. Every implementation passes the same test suite
 //! (`trajgraph_core::kernels::gemm::suite`) against the reference triple loop.
 
+pub mod fpmode;
 #[cfg(target_arch = "x86_64")]
 pub mod x86;
 
