@@ -29,7 +29,11 @@ fn weights(cfg: &ConfigFile) -> Weights {
                 (((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5) * 2.0 / fan_in.sqrt()
             })
             .collect();
-        tensors.push(EngineTensor { name: s.name.as_str().into(), shape: s.shape.dims().to_vec(), values });
+        tensors.push(EngineTensor {
+            name: s.name.as_str().into(),
+            shape: s.shape.dims().to_vec(),
+            values,
+        });
         Ok(())
     })
     .unwrap();
@@ -45,8 +49,27 @@ fn bench_forward(c: &mut Criterion) {
     let no_ma = ConfigFile::parse(&raw.to_string()).unwrap();
     for (cfg, label) in [(&paper, "paper"), (&no_ma, "paper-no-ma")] {
         let w = weights(cfg);
-        let graphs: Vec<_> = SCENES.iter().map(|&(n, a, s)| (n, synthetic_graph(&cfg.config, SceneSpec { agents: a, segments: s, seed: 1 }))).collect();
-        let cap = graphs.iter().map(|(_, g)| capacity_for(g, &cfg.config)).reduce(|a, b| a.max(&b)).unwrap();
+        let graphs: Vec<_> = SCENES
+            .iter()
+            .map(|&(n, a, s)| {
+                (
+                    n,
+                    synthetic_graph(
+                        &cfg.config,
+                        SceneSpec {
+                            agents: a,
+                            segments: s,
+                            seed: 1,
+                        },
+                    ),
+                )
+            })
+            .collect();
+        let cap = graphs
+            .iter()
+            .map(|(_, g)| capacity_for(g, &cfg.config))
+            .reduce(|a, b| a.max(&b))
+            .unwrap();
         let mut engine = Engine::new(w, cap).unwrap();
         let mut group = c.benchmark_group(format!("forward/{label}"));
         for (name, g) in &graphs {
@@ -54,7 +77,15 @@ fn bench_forward(c: &mut Criterion) {
             group.sample_size(if heavy { 10 } else { 30 });
             group.measurement_time(Duration::from_secs(if heavy { 30 } else { 10 }));
             let input = graph_input(g, &cfg.config);
-            group.bench_function(*name, |b| b.iter(|| engine.forward(std::hint::black_box(&input)).unwrap().rb.agents));
+            group.bench_function(*name, |b| {
+                b.iter(|| {
+                    engine
+                        .forward(std::hint::black_box(&input))
+                        .unwrap()
+                        .rb
+                        .agents
+                })
+            });
         }
         group.finish();
     }

@@ -15,18 +15,52 @@ use trajgraph::scene::AgentState;
 fn bench(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let cfg = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
-    let map = compile_osm_file(&root.join("../shared/data/lanelet2/mapping_example.osm"), Some((49.0, 8.4)), &CompileOptions::default()).unwrap();
+    let map = compile_osm_file(
+        &root.join("../shared/data/lanelet2/mapping_example.osm"),
+        Some((49.0, 8.4)),
+        &CompileOptions::default(),
+    )
+    .unwrap();
     let t = std::time::Instant::now();
-    let mut b = GraphBuilder::new(map, &cfg, BuilderOptions { agents: [96, 64], map_nodes: 6000, ..BuilderOptions::default() }).unwrap();
-    println!("builder set-up (anchor table of every lanelet): {:.1} s", t.elapsed().as_secs_f64());
+    let mut b = GraphBuilder::new(
+        map,
+        &cfg,
+        BuilderOptions {
+            agents: [96, 64],
+            map_nodes: 6000,
+            ..BuilderOptions::default()
+        },
+    )
+    .unwrap();
+    println!(
+        "builder set-up (anchor table of every lanelet): {:.1} s",
+        t.elapsed().as_secs_f64()
+    );
     // (name, vehicles, pedestrians): the agent counts of the engine benchmark's scenes (8, 32, 128 agents).
     for (name, veh, ped) in [("small", 6, 2), ("typical", 24, 8), ("capacity", 96, 32)] {
-        let tracks = simulate(b.map(), b.map_graph(), &TrafficSpec { vehicles: veh, pedestrians: ped, cyclists: 0, seed: 7, duration_s: 30.0, rate_hz: 10.0, center: [1800.0, 330.0], radius_m: 90.0 });
-        let frames: Vec<(i64, Vec<AgentState>)> = tracks.timestamps().into_iter().map(|ms| {
-            let mut v = Vec::new();
-            tracks.states_at(ms, &mut v);
-            (ms, v)
-        }).collect();
+        let tracks = simulate(
+            b.map(),
+            b.map_graph(),
+            &TrafficSpec {
+                vehicles: veh,
+                pedestrians: ped,
+                cyclists: 0,
+                seed: 7,
+                duration_s: 30.0,
+                rate_hz: 10.0,
+                center: [1800.0, 330.0],
+                radius_m: 90.0,
+            },
+        );
+        let frames: Vec<(i64, Vec<AgentState>)> = tracks
+            .timestamps()
+            .into_iter()
+            .map(|ms| {
+                let mut v = Vec::new();
+                tracks.states_at(ms, &mut v);
+                (ms, v)
+            })
+            .collect();
         b.reset();
         // Fill the history (2 s) before timing.
         let mut k = 0;
@@ -36,7 +70,12 @@ fn bench(c: &mut Criterion) {
         }
         let mut parts: Vec<[f64; 6]> = Vec::new();
         let g = b.build().unwrap();
-        let label = format!("graph_build/{name} ({} rb + {} nrb agents, {} map nodes)", g.rb.num_agents(), g.nrb.num_agents(), g.m.len());
+        let label = format!(
+            "graph_build/{name} ({} rb + {} nrb agents, {} map nodes)",
+            g.rb.num_agents(),
+            g.nrb.num_agents(),
+            g.m.len()
+        );
         c.bench_function(&label, |bch| {
             bch.iter(|| {
                 if k == frames.len() {
@@ -54,7 +93,11 @@ fn bench(c: &mut Criterion) {
             v.sort_by(f64::total_cmp);
             v[v.len() / 2] * 1e3
         };
-        let cols: Vec<String> = BuildTimings::NAMES.iter().enumerate().map(|(i, n)| format!("{n} {:.3}", median(i))).collect();
+        let cols: Vec<String> = BuildTimings::NAMES
+            .iter()
+            .enumerate()
+            .map(|(i, n)| format!("{n} {:.3}", median(i)))
+            .collect();
         println!("{name}: median ms per part: {}", cols.join(", "));
     }
 }

@@ -14,7 +14,9 @@ fn bench_graph_read(c: &mut Criterion) {
         b.iter(|| Graph::from_bytes(std::hint::black_box(&bytes), &cfg.config).unwrap())
     });
     let g = Graph::from_bytes(&bytes, &cfg.config).unwrap();
-    c.bench_function("graph_file/write golden_full.graph1", |b| b.iter(|| g.to_bytes(&cfg.config)));
+    c.bench_function("graph_file/write golden_full.graph1", |b| {
+        b.iter(|| g.to_bytes(&cfg.config))
+    });
 }
 
 criterion_group!(benches, bench_graph_read);

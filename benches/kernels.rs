@@ -10,7 +10,13 @@ use trajgraph_core::kernels::gemm::Gemm;
 use trajgraph_core::kernels::layernorm::layer_norm;
 
 fn data(n: usize, seed: u32) -> Vec<f32> {
-    (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 9) as f32 / (1 << 23) as f32 - 0.5).collect()
+    (0..n)
+        .map(|i| {
+            ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 9) as f32
+                / (1 << 23) as f32
+                - 0.5
+        })
+        .collect()
 }
 
 fn bench_gemm(c: &mut Criterion) {
@@ -23,9 +29,11 @@ fn bench_gemm(c: &mut Criterion) {
         group.throughput(Throughput::Elements((2 * m * k * n) as u64));
         for kind in GemmKind::all_supported() {
             let mut g = CpuGemm::new(kind, k);
-            group.bench_with_input(BenchmarkId::new(kind.name(), format!("{m}x{k}x{n}")), &(), |bch, _| {
-                bch.iter(|| g.gemm(m, n, k, &a, k, &b, n, &mut out, n, false))
-            });
+            group.bench_with_input(
+                BenchmarkId::new(kind.name(), format!("{m}x{k}x{n}")),
+                &(),
+                |bch, _| bch.iter(|| g.gemm(m, n, k, &a, k, &b, n, &mut out, n, false)),
+            );
         }
     }
     group.finish();
@@ -33,7 +41,15 @@ fn bench_gemm(c: &mut Criterion) {
 
 fn bench_conv(c: &mut Criterion) {
     // Map-encoder layer 2 of the paper config on one patch: indirect (no im2col) vs the reference.
-    let geom = ConvGeom { in_px: 64, in_ch: 32, out_px: 32, out_ch: 64, k: 4, stride: 2, pad: 1 };
+    let geom = ConvGeom {
+        in_px: 64,
+        in_ch: 32,
+        out_px: 32,
+        out_ch: 64,
+        k: 4,
+        stride: 2,
+        pad: 1,
+    };
     let input = data(64 * 64 * 32, 3);
     let w = data(16 * 32 * 64, 4);
     let mut offs = vec![0u32; tap_offsets_len(32, 4)];
@@ -49,7 +65,13 @@ fn bench_conv(c: &mut Criterion) {
         }
         // conv2d picks the kernel's strategy: im2col + product (portable) or the indirect product (SIMD).
         let mut g = CpuGemm::new(kind, 2048);
-        group.bench_function(kind.name(), |b| b.iter(|| conv2d(&mut g, &mut out, &input, &geom, &w, &bias, 0.2, &mut cols, &offs)));
+        group.bench_function(kind.name(), |b| {
+            b.iter(|| {
+                conv2d(
+                    &mut g, &mut out, &input, &geom, &w, &bias, 0.2, &mut cols, &offs,
+                )
+            })
+        });
     }
     group.finish();
 }
@@ -67,11 +89,27 @@ fn bench_gat_and_norm(c: &mut Criterion) {
     let mut out = vec![0.0f32; nd * h];
     let mut scratch = vec![0.0f32; e * heads];
     c.bench_function("gatv2_aggregate/traffic_info_typical", |b| {
-        b.iter(|| gatv2_aggregate(&mut out, &xl, &xr, &ee, &rowptr, &col, &active, &att, heads, 0.2, &mut scratch))
+        b.iter(|| {
+            gatv2_aggregate(
+                &mut out,
+                &xl,
+                &xr,
+                &ee,
+                &rowptr,
+                &col,
+                &active,
+                &att,
+                heads,
+                0.2,
+                &mut scratch,
+            )
+        })
     });
     let mut x = data(1500 * h, 9);
     let (g, bb) = (data(h, 10), data(h, 11));
-    c.bench_function("layer_norm/1500x128", |b| b.iter(|| layer_norm(&mut x, 1500, h, &g, &bb, 1e-5)));
+    c.bench_function("layer_norm/1500x128", |b| {
+        b.iter(|| layer_norm(&mut x, 1500, h, &g, &bb, 1e-5))
+    });
 }
 
 criterion_group!(benches, bench_gemm, bench_conv, bench_gat_and_norm);

@@ -9,8 +9,9 @@ use std::path::Path;
 
 use serde_json::{Map, Value};
 use trajgraph_core::config::{
-    conv_out_px, AnchorConfig, ConfigError, ConvLayer, DrivesOnConfig, GraphConfig, LossConfig, MapEncoderConfig,
-    ModelConfig, Social, SsgConfig, StageLayers, TrafficInfoConfig, MAX_CONV_LAYERS,
+    conv_out_px, AnchorConfig, ConfigError, ConvLayer, DrivesOnConfig, GraphConfig, LossConfig,
+    MapEncoderConfig, ModelConfig, Social, SsgConfig, StageLayers, TrafficInfoConfig,
+    MAX_CONV_LAYERS,
 };
 use trajgraph_core::schema::NodeType;
 
@@ -23,9 +24,16 @@ pub const SCHEMA_VERSION: i64 = 1;
 #[derive(Debug)]
 pub enum ConfigFileError {
     /// The file could not be read.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     /// The text is not JSON.
-    Json { line: usize, column: usize, message: String },
+    Json {
+        line: usize,
+        column: usize,
+        message: String,
+    },
     /// A field is missing, unknown, of the wrong type or has an unsupported value; `path` is the JSON path.
     Field { path: String, message: String },
     /// The values violate the model contract's ranges.
@@ -36,8 +44,15 @@ impl fmt::Display for ConfigFileError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             ConfigFileError::Io { path, source } => write!(f, "{path}: {source}"),
-            ConfigFileError::Json { line, column, message } => {
-                write!(f, "not valid JSON at line {line}, column {column}: {message}")
+            ConfigFileError::Json {
+                line,
+                column,
+                message,
+            } => {
+                write!(
+                    f,
+                    "not valid JSON at line {line}, column {column}: {message}"
+                )
             }
             ConfigFileError::Field { path, message } => write!(f, "{path}: {message}"),
             ConfigFileError::Invalid(e) => write!(f, "{e}"),
@@ -96,8 +111,10 @@ pub struct ConfigFile {
 
 impl ConfigFile {
     pub fn load(path: &Path) -> Result<ConfigFile, ConfigFileError> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|source| ConfigFileError::Io { path: path.display().to_string(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigFileError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::parse(&text)
     }
 
@@ -117,7 +134,10 @@ struct Obj<'a> {
 }
 
 fn field_err(path: &str, message: impl Into<String>) -> ConfigFileError {
-    ConfigFileError::Field { path: path.to_string(), message: message.into() }
+    ConfigFileError::Field {
+        path: path.to_string(),
+        message: message.into(),
+    }
 }
 
 fn describe(v: &Value) -> String {
@@ -132,16 +152,35 @@ fn describe(v: &Value) -> String {
 impl<'a> Obj<'a> {
     /// Checks that `v` is an object with exactly `keys`.
     fn new(v: &'a Value, path: &str, keys: &[&str]) -> Result<Obj<'a>, ConfigFileError> {
-        let map = v.as_object().ok_or_else(|| field_err(path, format!("expected an object, got {}", describe(v))))?;
-        let missing: Vec<&str> = keys.iter().copied().filter(|k| !map.contains_key(*k)).collect();
+        let map = v
+            .as_object()
+            .ok_or_else(|| field_err(path, format!("expected an object, got {}", describe(v))))?;
+        let missing: Vec<&str> = keys
+            .iter()
+            .copied()
+            .filter(|k| !map.contains_key(*k))
+            .collect();
         if !missing.is_empty() {
-            return Err(field_err(path, format!("missing field(s) {}", missing.join(", "))));
+            return Err(field_err(
+                path,
+                format!("missing field(s) {}", missing.join(", ")),
+            ));
         }
-        let extra: Vec<&str> = map.keys().map(|k| k.as_str()).filter(|k| !keys.contains(k)).collect();
+        let extra: Vec<&str> = map
+            .keys()
+            .map(|k| k.as_str())
+            .filter(|k| !keys.contains(k))
+            .collect();
         if !extra.is_empty() {
-            return Err(field_err(path, format!("unknown field(s) {}", extra.join(", "))));
+            return Err(field_err(
+                path,
+                format!("unknown field(s) {}", extra.join(", ")),
+            ));
         }
-        Ok(Obj { path: path.to_string(), map })
+        Ok(Obj {
+            path: path.to_string(),
+            map,
+        })
     }
 
     fn p(&self, k: &str) -> String {
@@ -152,20 +191,29 @@ impl<'a> Obj<'a> {
         let v = &self.map[k];
         match v {
             Value::Number(n) if n.is_i64() => Ok(n.as_i64().expect("is_i64")),
-            _ => Err(field_err(&self.p(k), format!("expected an integer, got {}", describe(v)))),
+            _ => Err(field_err(
+                &self.p(k),
+                format!("expected an integer, got {}", describe(v)),
+            )),
         }
     }
 
     fn uint(&self, k: &str) -> Result<u32, ConfigFileError> {
         let v = self.int(k)?;
-        u32::try_from(v).map_err(|_| field_err(&self.p(k), format!("{v} is outside [0, {}]", u32::MAX)))
+        u32::try_from(v)
+            .map_err(|_| field_err(&self.p(k), format!("{v} is outside [0, {}]", u32::MAX)))
     }
 
     fn num(&self, k: &str) -> Result<f64, ConfigFileError> {
         let v = &self.map[k];
         match v {
-            Value::Number(n) => n.as_f64().ok_or_else(|| field_err(&self.p(k), "expected a number")),
-            _ => Err(field_err(&self.p(k), format!("expected a number, got {}", describe(v)))),
+            Value::Number(n) => n
+                .as_f64()
+                .ok_or_else(|| field_err(&self.p(k), "expected a number")),
+            _ => Err(field_err(
+                &self.p(k),
+                format!("expected a number, got {}", describe(v)),
+            )),
         }
     }
 
@@ -174,11 +222,21 @@ impl<'a> Obj<'a> {
     }
 
     fn boolean(&self, k: &str) -> Result<bool, ConfigFileError> {
-        self.map[k].as_bool().ok_or_else(|| field_err(&self.p(k), format!("expected true or false, got {}", describe(&self.map[k]))))
+        self.map[k].as_bool().ok_or_else(|| {
+            field_err(
+                &self.p(k),
+                format!("expected true or false, got {}", describe(&self.map[k])),
+            )
+        })
     }
 
     fn string(&self, k: &str) -> Result<&'a str, ConfigFileError> {
-        self.map[k].as_str().ok_or_else(|| field_err(&self.p(k), format!("expected a string, got {}", describe(&self.map[k]))))
+        self.map[k].as_str().ok_or_else(|| {
+            field_err(
+                &self.p(k),
+                format!("expected a string, got {}", describe(&self.map[k])),
+            )
+        })
     }
 
     fn obj(&self, k: &str, keys: &[&str]) -> Result<Obj<'a>, ConfigFileError> {
@@ -186,63 +244,188 @@ impl<'a> Obj<'a> {
     }
 
     fn list(&self, k: &str) -> Result<&'a Vec<Value>, ConfigFileError> {
-        self.map[k].as_array().ok_or_else(|| field_err(&self.p(k), format!("expected a list, got {}", describe(&self.map[k]))))
+        self.map[k].as_array().ok_or_else(|| {
+            field_err(
+                &self.p(k),
+                format!("expected a list, got {}", describe(&self.map[k])),
+            )
+        })
     }
 }
 
 fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
-    let top = Obj::new(v, "$", &[
-        "schema", "schema_version", "name", "hidden", "num_modes", "history_steps", "future_steps", "step_s",
-        "variant", "layers", "gat_heads", "gat_negative_slope", "layer_norm_eps", "time_table_len",
-        "map_dilations", "map_encoder", "graph", "loss", "train",
-    ])?;
+    let top = Obj::new(
+        v,
+        "$",
+        &[
+            "schema",
+            "schema_version",
+            "name",
+            "hidden",
+            "num_modes",
+            "history_steps",
+            "future_steps",
+            "step_s",
+            "variant",
+            "layers",
+            "gat_heads",
+            "gat_negative_slope",
+            "layer_norm_eps",
+            "time_table_len",
+            "map_dilations",
+            "map_encoder",
+            "graph",
+            "loss",
+            "train",
+        ],
+    )?;
     let schema = top.string("schema")?;
     if schema != SCHEMA {
-        return Err(field_err("$.schema", format!("expected {SCHEMA:?}, got {schema:?}")));
+        return Err(field_err(
+            "$.schema",
+            format!("expected {SCHEMA:?}, got {schema:?}"),
+        ));
     }
     let version = top.int("schema_version")?;
     if version != SCHEMA_VERSION {
-        return Err(field_err("$.schema_version", format!("this build reads version {SCHEMA_VERSION}, got {version}")));
+        return Err(field_err(
+            "$.schema_version",
+            format!("this build reads version {SCHEMA_VERSION}, got {version}"),
+        ));
     }
     let variant = top.obj("variant", &["social", "anchors", "map_ae"])?;
     let social = match variant.string("social")? {
         "ssg" => Social::Ssg,
         "full" => Social::Full,
-        other => return Err(field_err("$.variant.social", format!("expected \"ssg\" or \"full\", got {other:?}"))),
+        other => {
+            return Err(field_err(
+                "$.variant.social",
+                format!("expected \"ssg\" or \"full\", got {other:?}"),
+            ))
+        }
     };
     let layers = top.obj("layers", &["agent", "map", "fusion", "merge"])?;
-    let ma = top.obj("map_encoder", &["channels", "patch_px", "patch_m", "leaky_slope", "bn_eps", "dropout", "layers"])?;
+    let ma = top.obj(
+        "map_encoder",
+        &[
+            "channels",
+            "patch_px",
+            "patch_m",
+            "leaky_slope",
+            "bn_eps",
+            "dropout",
+            "layers",
+        ],
+    )?;
     let conv_list = ma.list("layers")?;
     if conv_list.is_empty() || conv_list.len() > MAX_CONV_LAYERS {
-        return Err(field_err("$.map_encoder.layers", format!("expected 1 to {MAX_CONV_LAYERS} layers")));
+        return Err(field_err(
+            "$.map_encoder.layers",
+            format!("expected 1 to {MAX_CONV_LAYERS} layers"),
+        ));
     }
     let mut conv = [ConvLayer::default(); MAX_CONV_LAYERS];
     let (mut in_ch, mut in_px) = (ma.uint("channels")?, ma.uint("patch_px")?);
     for (i, l) in conv_list.iter().enumerate() {
-        let o = Obj::new(l, &format!("$.map_encoder.layers[{i}]"), &["out", "kernel", "stride", "padding"])?;
-        let (out_ch, kernel, stride, padding) = (o.uint("out")?, o.uint("kernel")?, o.uint("stride")?, o.uint("padding")?);
+        let o = Obj::new(
+            l,
+            &format!("$.map_encoder.layers[{i}]"),
+            &["out", "kernel", "stride", "padding"],
+        )?;
+        let (out_ch, kernel, stride, padding) = (
+            o.uint("out")?,
+            o.uint("kernel")?,
+            o.uint("stride")?,
+            o.uint("padding")?,
+        );
         // Geometry is derived here; out-of-range values are reported by validate() with the same rules.
-        let out_px = conv_out_px(in_px.min(1 << 16), kernel.min(1 << 16), stride.max(1).min(1 << 16), padding.min(1 << 16))
-            .unwrap_or(0);
+        let out_px = conv_out_px(
+            in_px.min(1 << 16),
+            kernel.min(1 << 16),
+            stride.max(1).min(1 << 16),
+            padding.min(1 << 16),
+        )
+        .unwrap_or(0);
         // out_px 0 marks a kernel that does not fit; validate() reports it after the range checks.
-        conv[i] = ConvLayer { in_ch, out_ch, kernel, stride, padding, in_px, out_px };
+        conv[i] = ConvLayer {
+            in_ch,
+            out_ch,
+            kernel,
+            stride,
+            padding,
+            in_px,
+            out_px,
+        };
         in_ch = out_ch;
         in_px = out_px;
     }
 
-    let g = top.obj("graph", &[
-        "segment_max_m", "crop_m", "heading_min_speed_mps", "drives_on", "gives_traffic_info", "ssg", "anchors", "classes",
-    ])?;
-    let dro = g.obj("drives_on", &["radius_m", "max_edges", "max_heading_diff_deg"])?;
+    let g = top.obj(
+        "graph",
+        &[
+            "segment_max_m",
+            "crop_m",
+            "heading_min_speed_mps",
+            "drives_on",
+            "gives_traffic_info",
+            "ssg",
+            "anchors",
+            "classes",
+        ],
+    )?;
+    let dro = g.obj(
+        "drives_on",
+        &["radius_m", "max_edges", "max_heading_diff_deg"],
+    )?;
     let gti = g.obj("gives_traffic_info", &["radius_m", "max_edges"])?;
-    let ssg = g.obj("ssg", &["match_kappa", "match_pos_var_m2", "match_max_dist_m", "match_eps", "max_path_m"])?;
-    let anc = g.obj("anchors", &[
-        "length_m", "match_pos_var_m2", "match_yaw_std_deg", "match_max_dist_m", "match_closeness_min",
-        "match_prob_min", "edge_back_m", "edge_fwd_m", "lane_change_gap_m", "blend_samples", "simplify_tol_m",
-    ])?;
+    let ssg = g.obj(
+        "ssg",
+        &[
+            "match_kappa",
+            "match_pos_var_m2",
+            "match_max_dist_m",
+            "match_eps",
+            "max_path_m",
+        ],
+    )?;
+    let anc = g.obj(
+        "anchors",
+        &[
+            "length_m",
+            "match_pos_var_m2",
+            "match_yaw_std_deg",
+            "match_max_dist_m",
+            "match_closeness_min",
+            "match_prob_min",
+            "edge_back_m",
+            "edge_fwd_m",
+            "lane_change_gap_m",
+            "blend_samples",
+            "simplify_tol_m",
+        ],
+    )?;
     let classes = parse_classes(&g.obj("classes", &["rb", "nrb"])?)?;
-    let loss = top.obj("loss", &["smooth_l1_beta", "score_margin", "w_score", "w_yaw", "yaw_min_step_m"])?;
-    let train = top.obj("train", &["epochs", "lr", "lr_gamma", "lr_step_epochs", "batch", "weight_decay"])?;
+    let loss = top.obj(
+        "loss",
+        &[
+            "smooth_l1_beta",
+            "score_margin",
+            "w_score",
+            "w_yaw",
+            "yaw_min_step_m",
+        ],
+    )?;
+    let train = top.obj(
+        "train",
+        &[
+            "epochs",
+            "lr",
+            "lr_gamma",
+            "lr_step_epochs",
+            "batch",
+            "weight_decay",
+        ],
+    )?;
 
     let config = ModelConfig {
         hidden: top.uint("hidden")?,
@@ -283,7 +466,10 @@ fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
                 max_edges: dro.uint("max_edges")?,
                 max_heading_diff_deg: dro.num("max_heading_diff_deg")?,
             },
-            traffic_info: TrafficInfoConfig { radius_m: gti.num("radius_m")?, max_edges: gti.uint("max_edges")? },
+            traffic_info: TrafficInfoConfig {
+                radius_m: gti.num("radius_m")?,
+                max_edges: gti.uint("max_edges")?,
+            },
             ssg: SsgConfig {
                 match_kappa: ssg.num("match_kappa")?,
                 match_pos_var_m2: ssg.num("match_pos_var_m2")?,
@@ -322,7 +508,13 @@ fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
         batch: train.int("batch")?,
         weight_decay: train.num("weight_decay")?,
     };
-    Ok(ConfigFile { name: top.string("name")?.to_string(), config, classes, train, json: text.to_string() })
+    Ok(ConfigFile {
+        name: top.string("name")?.to_string(),
+        config,
+        classes,
+        train,
+        json: text.to_string(),
+    })
 }
 
 fn parse_classes(o: &Obj<'_>) -> Result<ClassTable, ConfigFileError> {
@@ -330,9 +522,15 @@ fn parse_classes(o: &Obj<'_>) -> Result<ClassTable, ConfigFileError> {
     for (key, t) in [("rb", NodeType::Rb), ("nrb", NodeType::Nrb)] {
         for (i, name) in o.list(key)?.iter().enumerate() {
             let path = format!("$.graph.classes.{key}[{i}]");
-            let name = name.as_str().filter(|s| !s.is_empty()).ok_or_else(|| field_err(&path, "expected a non-empty string"))?;
+            let name = name
+                .as_str()
+                .filter(|s| !s.is_empty())
+                .ok_or_else(|| field_err(&path, "expected a non-empty string"))?;
             if let Some(prev) = map.insert(name.to_string(), t) {
-                return Err(field_err(&path, format!("class {name:?} is already listed under {}", prev.name())));
+                return Err(field_err(
+                    &path,
+                    format!("class {name:?} is already listed under {}", prev.name()),
+                ));
             }
         }
     }

@@ -8,8 +8,8 @@ use std::fmt;
 
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::model::{
-    forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput, Model, ModelError, NoProbe,
-    OutputBuffers, OutputCounts, Plan, Probe,
+    forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput, Model, ModelError,
+    NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
 use crate::cpu::{CpuGemm, GemmKind};
@@ -73,16 +73,28 @@ impl Engine {
     }
 
     /// Builds an engine with a chosen matrix-product kernel (tests and benchmarks compare them).
-    pub fn with_kernels(weights: Weights, cap: Capacity, kind: GemmKind) -> Result<Engine, EngineError> {
+    pub fn with_kernels(
+        weights: Weights,
+        cap: Capacity,
+        kind: GemmKind,
+    ) -> Result<Engine, EngineError> {
         let cfg = *weights.config();
         let (flat, ranges) = weights.flat();
-        let binding = Model::bind(&cfg, flat, &ranges, |i| weights.name(i)).map_err(EngineError::Model)?;
+        let binding =
+            Model::bind(&cfg, flat, &ranges, |i| weights.name(i)).map_err(EngineError::Model)?;
         let mut gemm = CpuGemm::new(kind, crate::cpu::max_inner_dim(&cfg));
         let mut derived = vec![0.0f32; Model::derived_len(&cfg)];
-        Model::fill_derived(&cfg, &binding, flat, &ranges, &mut derived, &mut gemm).map_err(EngineError::Model)?;
+        Model::fill_derived(&cfg, &binding, flat, &ranges, &mut derived, &mut gemm)
+            .map_err(EngineError::Model)?;
         let plan = Box::new(Plan::new(&cfg, &cap));
         let lens = plan.output_lens(&cfg);
-        let out = [0, 1].map(|t| [vec![0.0; lens[t].0], vec![0.0; lens[t].1], vec![0.0; lens[t].1]]);
+        let out = [0, 1].map(|t| {
+            [
+                vec![0.0; lens[t].0],
+                vec![0.0; lens[t].1],
+                vec![0.0; lens[t].1],
+            ]
+        });
         Ok(Engine {
             arena: vec![0.0; plan.f32_len],
             iarena: vec![0; plan.u32_len],
@@ -115,7 +127,13 @@ impl Engine {
 
     /// Bytes of working memory (arenas, outputs, derived tensors), allocated once at init.
     pub fn arena_bytes(&self) -> usize {
-        4 * (self.arena.len() + self.iarena.len() + self.derived.len()) + self.out.iter().flatten().map(|v| 4 * v.len()).sum::<usize>()
+        4 * (self.arena.len() + self.iarena.len() + self.derived.len())
+            + self
+                .out
+                .iter()
+                .flatten()
+                .map(|v| 4 * v.len())
+                .sum::<usize>()
     }
 
     /// Runs the network on `g`.
@@ -124,21 +142,41 @@ impl Engine {
     }
 
     /// Runs the network on `g`, reporting stage boundaries (and, if it asks, intermediates) to `probe`.
-    pub fn forward_with<P: Probe>(&mut self, g: &GraphInput<'_>, probe: &mut P) -> Result<Prediction<'_>, ForwardError> {
+    pub fn forward_with<P: Probe>(
+        &mut self,
+        g: &GraphInput<'_>,
+        probe: &mut P,
+    ) -> Result<Prediction<'_>, ForwardError> {
         // Subnormals flushed while the network runs (3x faster on trained weights; src/cpu/fpmode.rs).
         let _fp = crate::cpu::fpmode::FlushSubnormals::new();
         let cfg = *self.weights.config();
         let flat = self.weights.flat_storage();
         let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);
         let [[t0, s0, p0], [t1, s1, p1]] = &mut self.out;
-        let mut bufs = OutputBuffers { traj: [t0, t1], score: [s0, s1], prob: [p0, p1] };
-        self.counts = forward(&model, &self.plan, g, &mut self.arena, &mut self.iarena, &mut self.gemm, &mut bufs, probe)?;
+        let mut bufs = OutputBuffers {
+            traj: [t0, t1],
+            score: [s0, s1],
+            prob: [p0, p1],
+        };
+        self.counts = forward(
+            &model,
+            &self.plan,
+            g,
+            &mut self.arena,
+            &mut self.iarena,
+            &mut self.gemm,
+            &mut bufs,
+            probe,
+        )?;
         Ok(self.prediction())
     }
 
     /// The predictions of the last successful forward pass.
     pub fn prediction(&self) -> Prediction<'_> {
-        let (k, f) = (self.config().num_modes as usize, self.config().future_steps as usize);
+        let (k, f) = (
+            self.config().num_modes as usize,
+            self.config().future_steps as usize,
+        );
         let part = |t: usize| {
             let n = self.counts.agents[t];
             AgentPrediction {
@@ -148,7 +186,10 @@ impl Engine {
                 agents: n,
             }
         };
-        Prediction { rb: part(0), nrb: part(1) }
+        Prediction {
+            rb: part(0),
+            nrb: part(1),
+        }
     }
 }
 
@@ -160,9 +201,18 @@ pub fn graph_input<'g>(g: &'g Graph, cfg: &ModelConfig) -> GraphInput<'g> {
         cur: &a.cur,
         patches: a.patches.as_deref().unwrap_or(&[]),
     };
-    let mut input = GraphInput { rb: agents(&g.rb), nrb: agents(&g.nrb), m: g.m.as_flattened(), ..GraphInput::default() };
+    let mut input = GraphInput {
+        rb: agents(&g.rb),
+        nrb: agents(&g.nrb),
+        m: g.m.as_flattened(),
+        ..GraphInput::default()
+    };
     for (i, e) in g.edges.iter().enumerate().take(cfg.num_relations()) {
-        input.edges[i] = EdgeInput { src: &e.src, dst: &e.dst, attr: &e.attr };
+        input.edges[i] = EdgeInput {
+            src: &e.src,
+            dst: &e.dst,
+            attr: &e.attr,
+        };
     }
     if let Some(a) = &g.anchors {
         input.anchor_mask = &a.mask;
@@ -172,7 +222,11 @@ pub fn graph_input<'g>(g: &'g Graph, cfg: &ModelConfig) -> GraphInput<'g> {
 
 /// The smallest capacity that holds `g`.
 pub fn capacity_for(g: &Graph, cfg: &ModelConfig) -> Capacity {
-    let mut cap = Capacity::uniform([g.rb.num_agents() as u32, g.nrb.num_agents() as u32], g.m.len() as u32, 0);
+    let mut cap = Capacity::uniform(
+        [g.rb.num_agents() as u32, g.nrb.num_agents() as u32],
+        g.m.len() as u32,
+        0,
+    );
     for (i, e) in g.edges.iter().enumerate().take(cfg.num_relations()) {
         cap.edges[i] = e.len() as u32;
     }
@@ -193,15 +247,23 @@ impl Probe for Intermediates {
         true
     }
     fn tensor(&mut self, name: &str, rows: usize, cols: usize, data: &[f32]) {
-        self.tensors.push((name.to_string(), rows, cols, data.to_vec()));
+        self.tensors
+            .push((name.to_string(), rows, cols, data.to_vec()));
     }
 }
 
 /// The output file of a prediction, in the reference's layout (optionally with intermediates as `stage.*`).
-pub fn output_file(p: &Prediction<'_>, cfg: &ModelConfig, name: &str, inter: Option<&Intermediates>) -> crate::tensorfile::TensorFileWriter {
+pub fn output_file(
+    p: &Prediction<'_>,
+    cfg: &ModelConfig,
+    name: &str,
+    inter: Option<&Intermediates>,
+) -> crate::tensorfile::TensorFileWriter {
     let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
     let mut w = crate::tensorfile::TensorFileWriter::new();
-    w.metadata("format", OUTPUT_FORMAT).metadata("version", "1").metadata("config", name);
+    w.metadata("format", OUTPUT_FORMAT)
+        .metadata("version", "1")
+        .metadata("config", name);
     for (t, a) in [("rb", &p.rb), ("nrb", &p.nrb)] {
         w.f32(&format!("traj_{t}"), &[a.agents, k, f, 2], a.traj);
         w.f32(&format!("score_{t}"), &[a.agents, k], a.score);

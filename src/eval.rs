@@ -43,13 +43,22 @@ impl DrivableMask {
         if !bbox.iter().all(|v| v.is_finite()) || bbox[2] < bbox[0] || bbox[3] < bbox[1] {
             return Err(format!("bad area {bbox:?}"));
         }
-        let (w, h) = ((bbox[2] - bbox[0]) * MASK_PX_PER_M, (bbox[3] - bbox[1]) * MASK_PX_PER_M);
+        let (w, h) = (
+            (bbox[2] - bbox[0]) * MASK_PX_PER_M,
+            (bbox[3] - bbox[1]) * MASK_PX_PER_M,
+        );
         if w * h > MASK_MAX_PIXELS as f64 {
-            return Err(format!("area of {:.0} m x {:.0} m is over the {} pixel limit of the drivable mask", w / MASK_PX_PER_M, h / MASK_PX_PER_M, MASK_MAX_PIXELS));
+            return Err(format!(
+                "area of {:.0} m x {:.0} m is over the {} pixel limit of the drivable mask",
+                w / MASK_PX_PER_M,
+                h / MASK_PX_PER_M,
+                MASK_MAX_PIXELS
+            ));
         }
         let px0 = (bbox[0] * MASK_PX_PER_M).floor() as i64;
         let py0 = (bbox[1] * MASK_PX_PER_M).floor() as i64;
-        let cols = (((bbox[2] * MASK_PX_PER_M).ceil() as i64 - px0).max(1) as usize).next_multiple_of(8);
+        let cols =
+            (((bbox[2] * MASK_PX_PER_M).ceil() as i64 - px0).max(1) as usize).next_multiple_of(8);
         let rows = ((bbox[3] * MASK_PX_PER_M).ceil() as i64 - py0).max(1) as usize;
         let mut bits = vec![0u8; rows * cols / 8];
         let prims = map.primitives();
@@ -58,17 +67,40 @@ impl DrivableMask {
             if prims.layers[i] & 1 == 0 {
                 continue;
             }
-            let pts: Vec<P2> = prims.points(i).iter().map(|p| [p[0] * MASK_PX_PER_M - px0 as f64, p[1] * MASK_PX_PER_M - py0 as f64]).collect();
+            let pts: Vec<P2> = prims
+                .points(i)
+                .iter()
+                .map(|p| {
+                    [
+                        p[0] * MASK_PX_PER_M - px0 as f64,
+                        p[1] * MASK_PX_PER_M - py0 as f64,
+                    ]
+                })
+                .collect();
             if prims.polygon[i] == 1 {
                 crate::map::raster::fill_polygon(&mut bits, cols, rows, &pts, &mut xs);
             } else {
                 let half = (prims.width[i] * 0.5 * MASK_PX_PER_M).max(0.5);
                 for w in pts.windows(2) {
-                    crate::map::raster::fill_polygon(&mut bits, cols, rows, &crate::map::raster::segment_quad(w[0], w[1], half), &mut xs);
+                    crate::map::raster::fill_polygon(
+                        &mut bits,
+                        cols,
+                        rows,
+                        &crate::map::raster::segment_quad(w[0], w[1], half),
+                        &mut xs,
+                    );
                 }
             }
         }
-        Ok(DrivableMask { x0: px0 as f64 / MASK_PX_PER_M, y0: py0 as f64 / MASK_PX_PER_M, rows, cols, px0, py0, bits })
+        Ok(DrivableMask {
+            x0: px0 as f64 / MASK_PX_PER_M,
+            y0: py0 as f64 / MASK_PX_PER_M,
+            rows,
+            cols,
+            px0,
+            py0,
+            bits,
+        })
     }
 
     /// Rows of `cols / 8` bytes, one bit per pixel, most significant bit first (`cols` is a multiple of 8).
@@ -78,24 +110,51 @@ impl DrivableMask {
 
     /// A mask from [`DrivableMask::packed`] rows, lower-left corner at (`x0`, `y0`), which must lie on the
     /// 0.1 m grid.
-    pub fn from_packed(x0: f64, y0: f64, rows: usize, cols: usize, bits: &[u8]) -> Result<DrivableMask, String> {
-        if cols % 8 != 0 || rows.saturating_mul(cols) > MASK_MAX_PIXELS || bits.len() != rows * cols / 8 {
+    pub fn from_packed(
+        x0: f64,
+        y0: f64,
+        rows: usize,
+        cols: usize,
+        bits: &[u8],
+    ) -> Result<DrivableMask, String> {
+        if cols % 8 != 0
+            || rows.saturating_mul(cols) > MASK_MAX_PIXELS
+            || bits.len() != rows * cols / 8
+        {
             return Err(format!("{} bytes for {rows} x {cols} pixels (columns a multiple of 8, at most {MASK_MAX_PIXELS} pixels)", bits.len()));
         }
-        let (px0, py0) = ((x0 * MASK_PX_PER_M).round() as i64, (y0 * MASK_PX_PER_M).round() as i64);
-        if ((px0 as f64) / MASK_PX_PER_M - x0).abs() > 1e-6 || ((py0 as f64) / MASK_PX_PER_M - y0).abs() > 1e-6 {
+        let (px0, py0) = (
+            (x0 * MASK_PX_PER_M).round() as i64,
+            (y0 * MASK_PX_PER_M).round() as i64,
+        );
+        if ((px0 as f64) / MASK_PX_PER_M - x0).abs() > 1e-6
+            || ((py0 as f64) / MASK_PX_PER_M - y0).abs() > 1e-6
+        {
             return Err(format!("corner ({x0}, {y0}) is not on the 0.1 m grid"));
         }
-        Ok(DrivableMask { x0, y0, rows, cols, px0, py0, bits: bits.to_vec() })
+        Ok(DrivableMask {
+            x0,
+            y0,
+            rows,
+            cols,
+            px0,
+            py0,
+            bits: bits.to_vec(),
+        })
     }
 
     pub fn pixel(&self, row: usize, col: usize) -> bool {
-        row < self.rows && col < self.cols && self.bits[row * self.cols / 8 + col / 8] & (0x80 >> (col % 8)) != 0
+        row < self.rows
+            && col < self.cols
+            && self.bits[row * self.cols / 8 + col / 8] & (0x80 >> (col % 8)) != 0
     }
 
     /// Whether the map point lies on a drivable pixel (false outside the mask).
     pub fn contains(&self, x: f64, y: f64) -> bool {
-        let (c, r) = ((x * MASK_PX_PER_M).floor() as i64 - self.px0, (y * MASK_PX_PER_M).floor() as i64 - self.py0);
+        let (c, r) = (
+            (x * MASK_PX_PER_M).floor() as i64 - self.px0,
+            (y * MASK_PX_PER_M).floor() as i64 - self.py0,
+        );
         r >= 0 && c >= 0 && self.pixel(r as usize, c as usize)
     }
 }
@@ -119,17 +178,34 @@ pub fn mode_order(prob: &[f64], out: &mut Vec<usize>) {
 
 /// Metrics of one agent: `modes[m][t]` predicted and `gt[t]` true positions (map frame for the off-road rate),
 /// `prob[m]` the mode probabilities.
-pub fn sample_metrics(modes: &[Vec<P2>], prob: &[f64], gt: &[P2], ks: &[usize], mask: Option<&DrivableMask>, miss_m: f64) -> SampleMetrics {
+pub fn sample_metrics(
+    modes: &[Vec<P2>],
+    prob: &[f64],
+    gt: &[P2],
+    ks: &[usize],
+    mask: Option<&DrivableMask>,
+    miss_m: f64,
+) -> SampleMetrics {
     let mut order = Vec::new();
     mode_order(prob, &mut order);
-    let dist = |m: usize| -> Vec<f64> { modes[m].iter().zip(gt).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).collect() };
+    let dist = |m: usize| -> Vec<f64> {
+        modes[m]
+            .iter()
+            .zip(gt)
+            .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
+            .collect()
+    };
     let (mut ade_run, mut fde_run, mut miss_run) = (Vec::new(), Vec::new(), Vec::new());
     let (mut a, mut f, mut mi) = (f64::INFINITY, f64::INFINITY, 1.0f64);
     for &m in &order {
         let d = dist(m);
         a = a.min(d.iter().sum::<f64>() / d.len().max(1) as f64);
         f = f.min(*d.last().unwrap_or(&0.0));
-        mi = mi.min(if d.iter().copied().fold(0.0, f64::max) >= miss_m { 1.0 } else { 0.0 });
+        mi = mi.min(if d.iter().copied().fold(0.0, f64::max) >= miss_m {
+            1.0
+        } else {
+            0.0
+        });
         ade_run.push(a);
         fde_run.push(f);
         miss_run.push(mi);
@@ -139,7 +215,9 @@ pub fn sample_metrics(modes: &[Vec<P2>], prob: &[f64], gt: &[P2], ks: &[usize], 
         ade: ks.iter().map(|&k| at(&ade_run, k)).collect(),
         fde: ks.iter().map(|&k| at(&fde_run, k)).collect(),
         miss: ks.iter().map(|&k| at(&miss_run, k)).collect(),
-        orr: mask.map(|mk| modes.iter().filter(|m| off_road(m, mk)).count() as f64 / modes.len().max(1) as f64),
+        orr: mask.map(|mk| {
+            modes.iter().filter(|m| off_road(m, mk)).count() as f64 / modes.len().max(1) as f64
+        }),
     }
 }
 
@@ -151,7 +229,11 @@ pub fn off_road(path: &[P2], mask: &DrivableMask) -> bool {
             pts.push(*p);
         }
     }
-    let check = if pts.len() > 3 { resample_spline(&pts, 200) } else { pts };
+    let check = if pts.len() > 3 {
+        resample_spline(&pts, 200)
+    } else {
+        pts
+    };
     check.iter().any(|p| !mask.contains(p[0], p[1]))
 }
 
@@ -171,13 +253,23 @@ pub fn resample_spline(pts: &[P2], n: usize) -> Vec<P2> {
         *v /= total;
     }
     let coord = |k: usize| -> Vec<f64> { pts.iter().map(|p| p[k]).collect() };
-    let (sx, sy) = (natural_second_derivatives(&u, &coord(0)), natural_second_derivatives(&u, &coord(1)));
+    let (sx, sy) = (
+        natural_second_derivatives(&u, &coord(0)),
+        natural_second_derivatives(&u, &coord(1)),
+    );
     let (xs, ys) = (coord(0), coord(1));
     (0..n)
         .map(|j| {
-            let t = if n > 1 { j as f64 / (n - 1) as f64 } else { 0.0 };
+            let t = if n > 1 {
+                j as f64 / (n - 1) as f64
+            } else {
+                0.0
+            };
             let i = u.partition_point(|&v| v <= t).clamp(1, m - 1) - 1;
-            [spline_eval(&u, &xs, &sx, i, t), spline_eval(&u, &ys, &sy, i, t)]
+            [
+                spline_eval(&u, &xs, &sx, i, t),
+                spline_eval(&u, &ys, &sy, i, t),
+            ]
         })
         .collect()
 }
@@ -225,13 +317,22 @@ pub struct Summary {
 impl Summary {
     pub fn of(items: &[SampleMetrics], nk: usize) -> Summary {
         let n = items.len();
-        let mean = |f: &dyn Fn(&SampleMetrics) -> f64| if n == 0 { f64::NAN } else { items.iter().map(f).sum::<f64>() / n as f64 };
+        let mean = |f: &dyn Fn(&SampleMetrics) -> f64| {
+            if n == 0 {
+                f64::NAN
+            } else {
+                items.iter().map(f).sum::<f64>() / n as f64
+            }
+        };
         Summary {
             samples: n,
             ade: (0..nk).map(|k| mean(&|s| s.ade[k])).collect(),
             fde: (0..nk).map(|k| mean(&|s| s.fde[k])).collect(),
             miss: (0..nk).map(|k| mean(&|s| s.miss[k])).collect(),
-            orr: items.iter().all(|s| s.orr.is_some()).then(|| mean(&|s| s.orr.unwrap_or(0.0))),
+            orr: items
+                .iter()
+                .all(|s| s.orr.is_some())
+                .then(|| mean(&|s| s.orr.unwrap_or(0.0))),
         }
     }
 }
@@ -264,14 +365,26 @@ mod tests {
         use crate::map::compiled::CompileOptions;
         use crate::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
         let osm = synth_osm(SynthKind::Intersection, 2, DEFAULT_ORIGIN);
-        let map = crate::map::compile_osm(osm.as_bytes(), Some(DEFAULT_ORIGIN), &CompileOptions::default()).unwrap();
+        let map = crate::map::compile_osm(
+            osm.as_bytes(),
+            Some(DEFAULT_ORIGIN),
+            &CompileOptions::default(),
+        )
+        .unwrap();
         let m = DrivableMask::build(&map, [-60.0, -60.0, 60.0, 60.0]).unwrap();
         assert_eq!((m.x0, m.y0), (-60.0, -60.0));
         // Centre-line points of vehicle lanelets are drivable; far outside the mask is not.
         let mut on = 0;
         for l in 0..map.num_lanelets() {
-            if map.lanelet_pass[l] & crate::map::compiled::pass_bit(crate::map::rules::Participant::Vehicle, false) != 0 {
-                for p in map.center(l).iter().filter(|p| p[0].abs() < 55.0 && p[1].abs() < 55.0) {
+            if map.lanelet_pass[l]
+                & crate::map::compiled::pass_bit(crate::map::rules::Participant::Vehicle, false)
+                != 0
+            {
+                for p in map
+                    .center(l)
+                    .iter()
+                    .filter(|p| p[0].abs() < 55.0 && p[1].abs() < 55.0)
+                {
                     assert!(m.contains(p[0], p[1]), "{p:?}");
                     on += 1;
                 }
@@ -289,10 +402,12 @@ mod tests {
 
     #[test]
     fn spline_passes_through_points_and_follows_a_circle() {
-        let pts: Vec<P2> = (0..12).map(|i| {
-            let a = i as f64 * 0.1;
-            [10.0 * a.cos(), 10.0 * a.sin()]
-        }).collect();
+        let pts: Vec<P2> = (0..12)
+            .map(|i| {
+                let a = i as f64 * 0.1;
+                [10.0 * a.cos(), 10.0 * a.sin()]
+            })
+            .collect();
         let r = resample_spline(&pts, 200);
         assert_eq!(r.len(), 200);
         assert!((r[0][0] - pts[0][0]).abs() < 1e-9 && (r[199][1] - pts[11][1]).abs() < 1e-9);

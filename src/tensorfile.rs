@@ -80,21 +80,47 @@ impl TensorFileWriter {
     #[track_caller]
     pub fn raw(&mut self, name: &str, ty: ElemType, shape: &[usize], bytes: Vec<u8>) -> &mut Self {
         let n: usize = shape.iter().product();
-        assert_eq!(n * ty.size(), bytes.len(), "tensor {name}: {} bytes for shape {shape:?}", bytes.len());
-        self.tensors.insert(name.to_string(), (ty, shape.to_vec(), bytes));
+        assert_eq!(
+            n * ty.size(),
+            bytes.len(),
+            "tensor {name}: {} bytes for shape {shape:?}",
+            bytes.len()
+        );
+        self.tensors
+            .insert(name.to_string(), (ty, shape.to_vec(), bytes));
         self
     }
 
     pub fn f32(&mut self, name: &str, shape: &[usize], v: &[f32]) -> &mut Self {
-        self.raw(name, ElemType::F32, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        self.raw(
+            name,
+            ElemType::F32,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
     }
 
     pub fn f64(&mut self, name: &str, shape: &[usize], v: &[f64]) -> &mut Self {
-        self.raw(name, ElemType::F64, shape, v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        self.raw(
+            name,
+            ElemType::F64,
+            shape,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
     }
 
-    pub fn i64(&mut self, name: &str, shape: &[usize], v: impl IntoIterator<Item = i64>) -> &mut Self {
-        self.raw(name, ElemType::I64, shape, v.into_iter().flat_map(|x| x.to_le_bytes()).collect())
+    pub fn i64(
+        &mut self,
+        name: &str,
+        shape: &[usize],
+        v: impl IntoIterator<Item = i64>,
+    ) -> &mut Self {
+        self.raw(
+            name,
+            ElemType::I64,
+            shape,
+            v.into_iter().flat_map(|x| x.to_le_bytes()).collect(),
+        )
     }
 
     pub fn u8(&mut self, name: &str, shape: &[usize], v: &[u8]) -> &mut Self {
@@ -198,7 +224,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;
@@ -230,9 +259,15 @@ impl fmt::Display for TensorProblem {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             TensorProblem::Missing => write!(f, "missing"),
-            TensorProblem::Dtype { found, expected } => write!(f, "dtype {found}, expected {expected}"),
-            TensorProblem::Shape { found, expected } => write!(f, "shape {found:?}, expected {expected}"),
-            TensorProblem::NonFinite { index } => write!(f, "non-finite value at flat index {index}"),
+            TensorProblem::Dtype { found, expected } => {
+                write!(f, "dtype {found}, expected {expected}")
+            }
+            TensorProblem::Shape { found, expected } => {
+                write!(f, "shape {found:?}, expected {expected}")
+            }
+            TensorProblem::NonFinite { index } => {
+                write!(f, "non-finite value at flat index {index}")
+            }
         }
     }
 }
@@ -247,7 +282,10 @@ pub struct TensorFile<'a> {
 pub type ShapePattern<'s> = &'s [Option<usize>];
 
 fn pattern_string(p: ShapePattern<'_>) -> String {
-    let parts: Vec<String> = p.iter().map(|d| d.map_or("*".to_string(), |v| v.to_string())).collect();
+    let parts: Vec<String> = p
+        .iter()
+        .map(|d| d.map_or("*".to_string(), |v| v.to_string()))
+        .collect();
     format!("[{}]", parts.join(", "))
 }
 
@@ -255,9 +293,15 @@ impl<'a> TensorFile<'a> {
     /// Parses and validates the safetensors container (not the contents).
     pub fn parse(bytes: &'a [u8]) -> Result<Self, String> {
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| e.to_string())?;
-        let metadata = meta.metadata().as_ref().map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+        let metadata = meta
+            .metadata()
+            .as_ref()
+            .map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
         let st = SafeTensors::deserialize(bytes).map_err(|e| e.to_string())?;
-        Ok(TensorFile { st, metadata: metadata.unwrap_or_default() })
+        Ok(TensorFile {
+            st,
+            metadata: metadata.unwrap_or_default(),
+        })
     }
 
     pub fn metadata(&self) -> &BTreeMap<String, String> {
@@ -275,44 +319,88 @@ impl<'a> TensorFile<'a> {
     }
 
     /// Shape and raw little-endian bytes of `name`, checked against the element type and shape pattern.
-    pub fn get(&self, name: &str, ty: ElemType, shape: ShapePattern<'_>) -> Result<(Vec<usize>, &'a [u8]), TensorProblem> {
+    pub fn get(
+        &self,
+        name: &str,
+        ty: ElemType,
+        shape: ShapePattern<'_>,
+    ) -> Result<(Vec<usize>, &'a [u8]), TensorProblem> {
         let view = self.st.tensor(name).map_err(|_| TensorProblem::Missing)?;
         match ElemType::from_dtype(view.dtype()) {
             Some(t) if t == ty => {}
-            _ => return Err(TensorProblem::Dtype { found: format!("{:?}", view.dtype()), expected: ty }),
+            _ => {
+                return Err(TensorProblem::Dtype {
+                    found: format!("{:?}", view.dtype()),
+                    expected: ty,
+                })
+            }
         }
         let found = view.shape().to_vec();
-        let ok = found.len() == shape.len() && found.iter().zip(shape).all(|(f, p)| p.is_none_or(|p| p == *f));
+        let ok = found.len() == shape.len()
+            && found
+                .iter()
+                .zip(shape)
+                .all(|(f, p)| p.is_none_or(|p| p == *f));
         if !ok {
-            return Err(TensorProblem::Shape { found, expected: pattern_string(shape) });
+            return Err(TensorProblem::Shape {
+                found,
+                expected: pattern_string(shape),
+            });
         }
         Ok((found, view.data()))
     }
 
-    pub fn f32(&self, name: &str, shape: ShapePattern<'_>) -> Result<(Vec<usize>, Vec<f32>), TensorProblem> {
+    pub fn f32(
+        &self,
+        name: &str,
+        shape: ShapePattern<'_>,
+    ) -> Result<(Vec<usize>, Vec<f32>), TensorProblem> {
         let (s, b) = self.get(name, ElemType::F32, shape)?;
-        let v: Vec<f32> = b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let v: Vec<f32> = b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         if let Some(index) = v.iter().position(|x| !x.is_finite()) {
             return Err(TensorProblem::NonFinite { index });
         }
         Ok((s, v))
     }
 
-    pub fn f64(&self, name: &str, shape: ShapePattern<'_>) -> Result<(Vec<usize>, Vec<f64>), TensorProblem> {
+    pub fn f64(
+        &self,
+        name: &str,
+        shape: ShapePattern<'_>,
+    ) -> Result<(Vec<usize>, Vec<f64>), TensorProblem> {
         let (s, b) = self.get(name, ElemType::F64, shape)?;
-        let v: Vec<f64> = b.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect();
+        let v: Vec<f64> = b
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")))
+            .collect();
         if let Some(index) = v.iter().position(|x| !x.is_finite()) {
             return Err(TensorProblem::NonFinite { index });
         }
         Ok((s, v))
     }
 
-    pub fn i64(&self, name: &str, shape: ShapePattern<'_>) -> Result<(Vec<usize>, Vec<i64>), TensorProblem> {
+    pub fn i64(
+        &self,
+        name: &str,
+        shape: ShapePattern<'_>,
+    ) -> Result<(Vec<usize>, Vec<i64>), TensorProblem> {
         let (s, b) = self.get(name, ElemType::I64, shape)?;
-        Ok((s, b.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes"))).collect()))
+        Ok((
+            s,
+            b.chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().expect("8 bytes")))
+                .collect(),
+        ))
     }
 
-    pub fn u8(&self, name: &str, shape: ShapePattern<'_>) -> Result<(Vec<usize>, Vec<u8>), TensorProblem> {
+    pub fn u8(
+        &self,
+        name: &str,
+        shape: ShapePattern<'_>,
+    ) -> Result<(Vec<usize>, Vec<u8>), TensorProblem> {
         let (s, b) = self.get(name, ElemType::U8, shape)?;
         Ok((s, b.to_vec()))
     }
@@ -332,7 +420,9 @@ mod tests {
     #[test]
     fn written_files_read_back() {
         let mut w = TensorFileWriter::new();
-        w.metadata("format", "x").f32("b", &[2], &[1.0, 2.0]).i64("a", &[0, 2], []);
+        w.metadata("format", "x")
+            .f32("b", &[2], &[1.0, 2.0])
+            .i64("a", &[0, 2], []);
         let bytes = w.to_bytes();
         let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         assert_eq!(header_len % 8, 0);
@@ -340,7 +430,13 @@ mod tests {
         assert_eq!(f.metadata()["format"], "x");
         assert_eq!(f.f32("b", &[Some(2)]).unwrap().1, vec![1.0, 2.0]);
         assert_eq!(f.i64("a", &[None, Some(2)]).unwrap().0, vec![0, 2]);
-        assert_eq!(f.f32("a", &[None]).unwrap_err(), TensorProblem::Dtype { found: "I64".into(), expected: ElemType::F32 });
+        assert_eq!(
+            f.f32("a", &[None]).unwrap_err(),
+            TensorProblem::Dtype {
+                found: "I64".into(),
+                expected: ElemType::F32
+            }
+        );
         assert_eq!(f.f32("zz", &[None]).unwrap_err(), TensorProblem::Missing);
     }
 }

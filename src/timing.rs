@@ -8,7 +8,17 @@ use std::time::Instant;
 use trajgraph_core::model::{Mark, Probe};
 
 /// Stage names in report order (a stage ends at the [`Mark`] of the same position).
-pub const STAGES: [&str; 9] = ["graph", "embedding", "agent", "map", "fusion", "map_encoder", "merge", "anchors", "decoder"];
+pub const STAGES: [&str; 9] = [
+    "graph",
+    "embedding",
+    "agent",
+    "map",
+    "fusion",
+    "map_encoder",
+    "merge",
+    "anchors",
+    "decoder",
+];
 
 fn slot(m: Mark) -> usize {
     match m {
@@ -83,8 +93,16 @@ impl Stats {
             return Stats::default();
         }
         samples.sort_by(f64::total_cmp);
-        let rank = |q: f64| samples[((q * samples.len() as f64).ceil() as usize).clamp(1, samples.len()) - 1];
-        Stats { min: samples[0], median: rank(0.5), p99: rank(0.99), p999: rank(0.999), max: samples[samples.len() - 1] }
+        let rank = |q: f64| {
+            samples[((q * samples.len() as f64).ceil() as usize).clamp(1, samples.len()) - 1]
+        };
+        Stats {
+            min: samples[0],
+            median: rank(0.5),
+            p99: rank(0.99),
+            p999: rank(0.999),
+            max: samples[samples.len() - 1],
+        }
     }
 }
 

@@ -15,8 +15,8 @@ use half::{bf16, f16};
 use memmap2::{Mmap, MmapMut, MmapOptions};
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::format::{
-    config_record, crc64::Crc64, Dtype, EntryRecord, FormatError, Preamble, WeightFile, ALIGN, CHECKSUM_LEN,
-    CONFIG_RECORD_LEN, ENTRY_LEN, PREAMBLE_LEN,
+    config_record, crc64::Crc64, Dtype, EntryRecord, FormatError, Preamble, WeightFile, ALIGN,
+    CHECKSUM_LEN, CONFIG_RECORD_LEN, ENTRY_LEN, PREAMBLE_LEN,
 };
 use trajgraph_core::manifest::{self, Shape};
 
@@ -26,7 +26,10 @@ use crate::config::{ConfigFile, ConfigFileError};
 #[derive(Debug)]
 pub enum WeightsError {
     /// The file could not be opened, read or mapped.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     /// The file failed validation.
     Format(FormatError),
     /// The stored config JSON does not parse.
@@ -41,7 +44,9 @@ impl fmt::Display for WeightsError {
             WeightsError::Io { path, source } => write!(f, "{path}: {source}"),
             WeightsError::Format(e) => write!(f, "{e}"),
             WeightsError::ConfigJson(e) => write!(f, "stored config JSON: {e}"),
-            WeightsError::ConfigMismatch => write!(f, "stored config JSON and config record disagree"),
+            WeightsError::ConfigMismatch => {
+                write!(f, "stored config JSON and config record disagree")
+            }
         }
     }
 }
@@ -96,7 +101,10 @@ pub struct Weights {
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> WeightsError + '_ {
-    move |source| WeightsError::Io { path: path.display().to_string(), source }
+    move |source| WeightsError::Io {
+        path: path.display().to_string(),
+        source,
+    }
 }
 
 const PAGE: usize = 4096;
@@ -172,7 +180,13 @@ impl Weights {
             } else {
                 total
             };
-            entries.push(Entry { name: t.name.to_string(), shape: t.shape, stored: t.dtype, start, len: n });
+            entries.push(Entry {
+                name: t.name.to_string(),
+                shape: t.shape,
+                stored: t.dtype,
+                start,
+                len: n,
+            });
             total += n;
         }
         let expanded = if all_f32 {
@@ -187,10 +201,23 @@ impl Weights {
             Some(buf.make_read_only().map_err(io_err(path))?)
         };
         debug_assert_eq!(data_base % ALIGN, 0);
-        let index = entries.iter().enumerate().map(|(i, e)| (e.name.clone(), i)).collect();
+        let index = entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.name.clone(), i))
+            .collect();
         let preamble = *wf.preamble();
         let checksum = wf.checksum();
-        Ok(Weights { file, expanded, entries, index, config, preamble, checksum, lock: LockStatus::NotRequested })
+        Ok(Weights {
+            file,
+            expanded,
+            entries,
+            index,
+            config,
+            preamble,
+            checksum,
+            lock: LockStatus::NotRequested,
+        })
     }
 
     /// Locks every page of the weights in RAM (mlock), so that `predict()` never page-faults on them.
@@ -255,7 +282,10 @@ impl Weights {
 
     /// All tensors as one f32 storage, and each tensor's (start, length) in it, in manifest order.
     pub fn flat(&self) -> (&[f32], Vec<(usize, usize)>) {
-        (self.f32_storage(), self.entries.iter().map(|e| (e.start, e.len)).collect())
+        (
+            self.f32_storage(),
+            self.entries.iter().map(|e| (e.start, e.len)).collect(),
+        )
     }
 
     /// Name of tensor `i`.
@@ -270,7 +300,11 @@ impl Weights {
     #[track_caller]
     pub fn tensor_at(&self, i: usize) -> TensorView<'_> {
         let e = &self.entries[i];
-        TensorView { name: &e.name, shape: e.shape, data: &self.f32_storage()[e.start..e.start + e.len] }
+        TensorView {
+            name: &e.name,
+            shape: e.shape,
+            data: &self.f32_storage()[e.start..e.start + e.len],
+        }
     }
 
     /// The tensor called `name`.
@@ -296,21 +330,46 @@ pub struct EngineTensor {
 #[derive(Debug)]
 pub enum WriteError {
     /// The tensors are not exactly the configuration's manifest (first difference).
-    Manifest { index: usize, expected: String, found: String },
+    Manifest {
+        index: usize,
+        expected: String,
+        found: String,
+    },
     /// A value is not finite, or does not fit the target dtype.
-    Value { tensor: String, element: usize, value: f32, dtype: Dtype },
+    Value {
+        tensor: String,
+        element: usize,
+        value: f32,
+        dtype: Dtype,
+    },
     /// The output could not be written.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
 }
 
 impl fmt::Display for WriteError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            WriteError::Manifest { index, expected, found } => {
+            WriteError::Manifest {
+                index,
+                expected,
+                found,
+            } => {
                 write!(f, "tensor {index}: expected {expected}, got {found}")
             }
-            WriteError::Value { tensor, element, value, dtype } => {
-                write!(f, "tensor {tensor}: element {element} = {value} is not finite in {}", dtype.name())
+            WriteError::Value {
+                tensor,
+                element,
+                value,
+                dtype,
+            } => {
+                write!(
+                    f,
+                    "tensor {tensor}: element {element} = {value} is not finite in {}",
+                    dtype.name()
+                )
             }
             WriteError::Io { path, source } => write!(f, "{path}: {source}"),
         }
@@ -324,7 +383,12 @@ fn round_up(v: usize, a: usize) -> usize {
 }
 
 fn encode_values(t: &EngineTensor, dtype: Dtype, out: &mut Vec<u8>) -> Result<(), WriteError> {
-    let bad = |element: usize, value: f32| WriteError::Value { tensor: t.name.clone(), element, value, dtype };
+    let bad = |element: usize, value: f32| WriteError::Value {
+        tensor: t.name.clone(),
+        element,
+        value,
+        dtype,
+    };
     for (i, &v) in t.values.iter().enumerate() {
         match dtype {
             Dtype::F32 => {
@@ -353,7 +417,11 @@ fn encode_values(t: &EngineTensor, dtype: Dtype, out: &mut Vec<u8>) -> Result<()
 }
 
 /// Serialises a weight file. `tensors` must be exactly the manifest of `config.config`, in order.
-pub fn encode_weight_file(config: &ConfigFile, tensors: &[EngineTensor], dtype: Dtype) -> Result<Vec<u8>, WriteError> {
+pub fn encode_weight_file(
+    config: &ConfigFile,
+    tensors: &[EngineTensor],
+    dtype: Dtype,
+) -> Result<Vec<u8>, WriteError> {
     let cfg = &config.config;
     let mut idx = 0usize;
     manifest::visit(cfg, &mut |spec| {
@@ -362,16 +430,26 @@ pub fn encode_weight_file(config: &ConfigFile, tensors: &[EngineTensor], dtype: 
             None => "nothing".to_string(),
         };
         let ok = tensors.get(idx).is_some_and(|t| {
-            t.name == spec.name.as_str() && t.shape == spec.shape.dims() && t.values.len() as u64 == spec.shape.numel().unwrap_or(0)
+            t.name == spec.name.as_str()
+                && t.shape == spec.shape.dims()
+                && t.values.len() as u64 == spec.shape.numel().unwrap_or(0)
         });
         if !ok {
-            return Err(WriteError::Manifest { index: idx, expected: format!("{} {}", spec.name, spec.shape), found });
+            return Err(WriteError::Manifest {
+                index: idx,
+                expected: format!("{} {}", spec.name, spec.shape),
+                found,
+            });
         }
         idx += 1;
         Ok(())
     })?;
     if idx != tensors.len() {
-        return Err(WriteError::Manifest { index: idx, expected: "end of manifest".into(), found: tensors[idx].name.clone() });
+        return Err(WriteError::Manifest {
+            index: idx,
+            expected: "end of manifest".into(),
+            found: tensors[idx].name.clone(),
+        });
     }
 
     let mut names = Vec::new();

@@ -25,7 +25,11 @@ fn root() -> PathBuf {
 }
 
 fn run(weights: Weights, cfg: &ConfigFile, graphs: &[Graph]) -> usize {
-    let cap = graphs.iter().map(|g| capacity_for(g, &cfg.config)).reduce(|a, b| a.max(&b)).unwrap();
+    let cap = graphs
+        .iter()
+        .map(|g| capacity_for(g, &cfg.config))
+        .reduce(|a, b| a.max(&b))
+        .unwrap();
     let mut engine = Engine::new(weights, cap).unwrap();
     let inputs: Vec<_> = graphs.iter().map(|g| graph_input(g, &cfg.config)).collect();
     engine.forward(&inputs[0]).unwrap();
@@ -36,29 +40,56 @@ fn run(weights: Weights, cfg: &ConfigFile, graphs: &[Graph]) -> usize {
         agents += p.rb.agents + p.nrb.agents;
     }
     let allocs = counting::allocations() - before;
-    assert_eq!(allocs, 0, "{}: {allocs} heap allocations in {} forward passes", cfg.name, inputs.len());
+    assert_eq!(
+        allocs,
+        0,
+        "{}: {allocs} heap allocations in {} forward passes",
+        cfg.name,
+        inputs.len()
+    );
     agents
 }
 
 #[test]
 fn forward_passes_do_not_allocate() {
     let mut total = 0;
-    for (name, count) in [("golden_full", 400), ("golden_hg", 300), ("golden_mixed", 300)] {
-        let cfg = ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
+    for (name, count) in [
+        ("golden_full", 400),
+        ("golden_hg", 300),
+        ("golden_mixed", 300),
+    ] {
+        let cfg =
+            ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
         let graphs: Vec<Graph> = (0..count)
-            .map(|i| synthetic_graph(&cfg.config, SceneSpec { agents: (i * 7) % 41, segments: (i * 37) % 400, seed: i as u64 }))
+            .map(|i| {
+                synthetic_graph(
+                    &cfg.config,
+                    SceneSpec {
+                        agents: (i * 7) % 41,
+                        segments: (i * 37) % 400,
+                        seed: i as u64,
+                    },
+                )
+            })
             .collect();
         let w = Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap();
         let agents = run(w, &cfg, &graphs);
         total += graphs.len();
-        println!("{name}: {} graphs, {agents} agents predicted, 0 allocations", graphs.len());
+        println!(
+            "{name}: {} graphs, {agents} agents predicted, 0 allocations",
+            graphs.len()
+        );
     }
     // The paper-sized model (random weights of the right shapes) on a few scenes up to the typical size.
     let cfg = ConfigFile::load(&root().join("tools/reference/configs/paper.json")).unwrap();
     let mut tensors = Vec::new();
     manifest::visit::<()>(&cfg.config, &mut |s| {
         let n = s.shape.numel().unwrap() as usize;
-        tensors.push(EngineTensor { name: s.name.as_str().into(), shape: s.shape.dims().to_vec(), values: (0..n).map(|i| ((i % 7) as f32 - 3.0) * 0.01).collect() });
+        tensors.push(EngineTensor {
+            name: s.name.as_str().into(),
+            shape: s.shape.dims().to_vec(),
+            values: (0..n).map(|i| ((i % 7) as f32 - 3.0) * 0.01).collect(),
+        });
         Ok(())
     })
     .unwrap();
@@ -66,7 +97,16 @@ fn forward_passes_do_not_allocate() {
     let graphs: Vec<Graph> = [(0, 0), (8, 300), (3, 50), (16, 600)]
         .iter()
         .enumerate()
-        .map(|(i, &(agents, segments))| synthetic_graph(&cfg.config, SceneSpec { agents, segments, seed: i as u64 }))
+        .map(|(i, &(agents, segments))| {
+            synthetic_graph(
+                &cfg.config,
+                SceneSpec {
+                    agents,
+                    segments,
+                    seed: i as u64,
+                },
+            )
+        })
         .collect();
     run(w, &cfg, &graphs);
     total += graphs.len();

@@ -20,7 +20,10 @@ fn paper_json_is_the_paper_default() {
     assert_eq!(c.config, ModelConfig::paper());
     assert_eq!(c.name, "paper");
     assert_eq!(c.classes.node_type("vehicle.car"), Some(NodeType::Rb));
-    assert_eq!(c.classes.node_type("pedestrian/bicycle"), Some(NodeType::Nrb));
+    assert_eq!(
+        c.classes.node_type("pedestrian/bicycle"),
+        Some(NodeType::Nrb)
+    );
     assert_eq!(c.classes.node_type("animal"), None);
     assert_eq!(c.train.epochs, 40);
 }
@@ -38,23 +41,55 @@ fn expect_error(mutate: impl FnOnce(&mut serde_json::Value), want: &str) {
     mutate(&mut v);
     let err = ConfigFile::parse(&v.to_string()).unwrap_err();
     let msg = err.to_string();
-    assert!(msg.contains(want), "error {msg:?} does not contain {want:?}");
+    assert!(
+        msg.contains(want),
+        "error {msg:?} does not contain {want:?}"
+    );
 }
 
 #[test]
 fn bad_configs_name_the_field() {
     expect_error(|c| c["extra"] = 1.into(), "$: unknown field(s) extra");
-    expect_error(|c| drop(c.as_object_mut().unwrap().remove("hidden")), "$: missing field(s) hidden");
-    expect_error(|c| c["hidden"] = "128".into(), "$.hidden: expected an integer");
-    expect_error(|c| c["hidden"] = 130.into(), "$.gat_heads: hidden 130 is not divisible");
-    expect_error(|c| c["variant"]["social"] = "gcn".into(), "$.variant.social");
+    expect_error(
+        |c| drop(c.as_object_mut().unwrap().remove("hidden")),
+        "$: missing field(s) hidden",
+    );
+    expect_error(
+        |c| c["hidden"] = "128".into(),
+        "$.hidden: expected an integer",
+    );
+    expect_error(
+        |c| c["hidden"] = 130.into(),
+        "$.gat_heads: hidden 130 is not divisible",
+    );
+    expect_error(
+        |c| c["variant"]["social"] = "gcn".into(),
+        "$.variant.social",
+    );
     expect_error(|c| c["layers"]["agent"] = (-1).into(), "$.layers.agent");
-    expect_error(|c| c["map_encoder"]["layers"][5]["kernel"] = 9.into(), "kernel 9 does not fit");
-    expect_error(|c| c["map_encoder"]["patch_px"] = 100.into(), "multiple of 8");
-    expect_error(|c| c["graph"]["classes"]["nrb"].as_array_mut().unwrap().push("vehicle.car".into()), "already listed under rb");
+    expect_error(
+        |c| c["map_encoder"]["layers"][5]["kernel"] = 9.into(),
+        "kernel 9 does not fit",
+    );
+    expect_error(
+        |c| c["map_encoder"]["patch_px"] = 100.into(),
+        "multiple of 8",
+    );
+    expect_error(
+        |c| {
+            c["graph"]["classes"]["nrb"]
+                .as_array_mut()
+                .unwrap()
+                .push("vehicle.car".into())
+        },
+        "already listed under rb",
+    );
     expect_error(|c| c["schema_version"] = 2.into(), "$.schema_version");
     expect_error(|c| c["step_s"] = true.into(), "$.step_s: expected a number");
-    expect_error(|c| c["graph"]["drives_on"]["max_edges"] = 1000.into(), "$.graph.drives_on.max_edges");
+    expect_error(
+        |c| c["graph"]["drives_on"]["max_edges"] = 1000.into(),
+        "$.graph.drives_on.max_edges",
+    );
 }
 
 #[test]

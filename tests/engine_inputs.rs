@@ -13,8 +13,13 @@ fn root() -> PathBuf {
 }
 
 fn load(name: &str, graph: usize) -> (ConfigFile, Graph, Weights) {
-    let cfg = ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
-    let g = Graph::read(&root().join(format!("weights/golden/{name}.graph{graph}.safetensors")), &cfg.config).unwrap();
+    let cfg =
+        ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
+    let g = Graph::read(
+        &root().join(format!("weights/golden/{name}.graph{graph}.safetensors")),
+        &cfg.config,
+    )
+    .unwrap();
     let w = Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap();
     (cfg, g, w)
 }
@@ -37,10 +42,16 @@ fn scenes_without_agents_of_a_type_or_without_anything() {
             a.xy.clear();
         }
         let mut engine = Engine::new(w, capacity_for(&only_nrb, &cfg.config)).unwrap();
-        let p = engine.forward(&graph_input(&only_nrb, &cfg.config)).unwrap();
+        let p = engine
+            .forward(&graph_input(&only_nrb, &cfg.config))
+            .unwrap();
         assert_eq!((p.rb.agents, p.nrb.agents), (0, g.nrb.num_agents()));
         assert!(p.nrb.traj.iter().all(|v| v.is_finite()));
-        let empty = Graph { edges: only_nrb.edges.clone(), anchors: only_nrb.anchors.clone(), ..Graph::default() };
+        let empty = Graph {
+            edges: only_nrb.edges.clone(),
+            anchors: only_nrb.anchors.clone(),
+            ..Graph::default()
+        };
         let p = engine.forward(&graph_input(&empty, &cfg.config)).unwrap();
         assert_eq!((p.rb.agents, p.nrb.agents), (0, 0));
     }
@@ -53,7 +64,9 @@ fn graphs_over_capacity_are_refused_before_any_work() {
     cap.agents[1] -= 1;
     let mut engine = Engine::new(w, cap).unwrap();
     match engine.forward(&graph_input(&g, &cfg.config)) {
-        Err(ForwardError::Capacity { what: "nrb.cur", .. }) => {}
+        Err(ForwardError::Capacity {
+            what: "nrb.cur", ..
+        }) => {}
         other => panic!("{other:?}"),
     }
     let (cfg, g, w) = load("golden_full", 1);
@@ -61,7 +74,11 @@ fn graphs_over_capacity_are_refused_before_any_work() {
     cap.edges[8] -= 1;
     let mut engine = Engine::new(w, cap).unwrap();
     match engine.forward(&graph_input(&g, &cfg.config)) {
-        Err(ForwardError::Capacity { what: "edges", relation: Some(8), .. }) => {}
+        Err(ForwardError::Capacity {
+            what: "edges",
+            relation: Some(8),
+            ..
+        }) => {}
         other => panic!("{other:?}"),
     }
 }
@@ -77,33 +94,68 @@ fn malformed_views_give_typed_errors() {
     let bad_src: Vec<u32> = g.edges[0].src.iter().map(|_| 10_000).collect();
     let mut v = good;
     v.edges[0].src = &bad_src;
-    assert!(matches!(engine.forward(&v), Err(ForwardError::Index { what: "edge src", relation: Some(0), .. })));
+    assert!(matches!(
+        engine.forward(&v),
+        Err(ForwardError::Index {
+            what: "edge src",
+            relation: Some(0),
+            ..
+        })
+    ));
 
     let short_attr = &g.edges[2].attr[..g.edges[2].attr.len().saturating_sub(1)];
     let mut v = good;
     v.edges[2].attr = short_attr;
     if !g.edges[2].is_empty() {
-        assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "edge attr", .. })));
+        assert!(matches!(
+            engine.forward(&v),
+            Err(ForwardError::Shape {
+                what: "edge attr",
+                ..
+            })
+        ));
     }
 
     let mut x = g.rb.x.as_flattened().to_vec();
     x[5] = f32::NAN;
     let mut v = good;
     v.rb.x = &x;
-    assert!(matches!(engine.forward(&v), Err(ForwardError::NotFinite { what: "rb.x", index: 5, .. })));
+    assert!(matches!(
+        engine.forward(&v),
+        Err(ForwardError::NotFinite {
+            what: "rb.x",
+            index: 5,
+            ..
+        })
+    ));
 
     let tau: Vec<u32> = g.rb.tau.iter().map(|_| 99).collect();
     let mut v = good;
     v.rb.tau = &tau;
-    assert!(matches!(engine.forward(&v), Err(ForwardError::Index { what: "rb.tau", .. })));
+    assert!(matches!(
+        engine.forward(&v),
+        Err(ForwardError::Index { what: "rb.tau", .. })
+    ));
 
     let mut v = good;
     v.rb.patches = &g.rb.patches.as_ref().unwrap()[1..];
-    assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "rb.patch", .. })));
+    assert!(matches!(
+        engine.forward(&v),
+        Err(ForwardError::Shape {
+            what: "rb.patch",
+            ..
+        })
+    ));
 
     let mut v = good;
     v.anchor_mask = &[];
-    assert!(matches!(engine.forward(&v), Err(ForwardError::Shape { what: "rb.anchor_mask", .. })));
+    assert!(matches!(
+        engine.forward(&v),
+        Err(ForwardError::Shape {
+            what: "rb.anchor_mask",
+            ..
+        })
+    ));
 
     // After refusals the engine still predicts the good graph exactly as before.
     let first: Vec<f32> = engine.forward(&good).unwrap().rb.traj.to_vec();

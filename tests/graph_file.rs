@@ -28,12 +28,18 @@ fn golden_graphs_round_trip_byte_identically() {
         for i in 0..3 {
             let path = golden_graph(name, i);
             let bytes = std::fs::read(&path).unwrap();
-            let g = Graph::from_bytes(&bytes, &cfg.config).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            let g = Graph::from_bytes(&bytes, &cfg.config)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             assert_eq!(g.edges.len(), cfg.config.num_relations());
             assert_eq!(g.anchors.is_some(), cfg.config.anchors);
             assert_eq!(g.rb.patches.is_some(), cfg.config.map_ae);
             assert!(g.rb.gt.is_some());
-            assert_eq!(g.to_bytes(&cfg.config), bytes, "{} does not write back identically", path.display());
+            assert_eq!(
+                g.to_bytes(&cfg.config),
+                bytes,
+                "{} does not write back identically",
+                path.display()
+            );
         }
     }
 }
@@ -48,27 +54,44 @@ fn load(name: &str) -> (ConfigFile, Graph) {
 fn reject(name: &str, mutate: impl FnOnce(&mut Graph)) -> GraphFileError {
     let (cfg, mut g) = load(name);
     mutate(&mut g);
-    Graph::from_bytes(&g.to_bytes(&cfg.config), &cfg.config).expect_err("mutated graph was accepted")
+    Graph::from_bytes(&g.to_bytes(&cfg.config), &cfg.config)
+        .expect_err("mutated graph was accepted")
 }
 
 #[test]
 fn node_order_violations_are_rejected() {
     let e = reject("golden_full", |g| g.rb.tau[0] += 1);
-    assert!(matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "rb.tau"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "rb.tau"),
+        "{e}"
+    );
     let e = reject("golden_full", |g| g.nrb.agent.reverse());
-    assert!(matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "nrb.agent"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "nrb.agent"),
+        "{e}"
+    );
     let e = reject("golden_full", |g| g.rb.cur[0] += 1);
-    assert!(matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "rb.cur"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::NodeOrder { name, .. } if name == "rb.cur"),
+        "{e}"
+    );
 }
 
 #[test]
 fn edges_out_of_range_are_rejected() {
     let (cfg, g) = load("golden_hg");
-    let rel = (0..g.edges.len()).find(|&i| !g.edges[i].is_empty()).unwrap();
+    let rel = (0..g.edges.len())
+        .find(|&i| !g.edges[i].is_empty())
+        .unwrap();
     let n_dst = g.num_nodes(cfg.config.relation(rel).dst);
     let e = reject("golden_hg", |g| g.edges[rel].dst[0] = n_dst as u32);
     match e {
-        GraphFileError::EdgeOutOfRange { row: 1, edge: 0, count, .. } => assert_eq!(count, n_dst),
+        GraphFileError::EdgeOutOfRange {
+            row: 1,
+            edge: 0,
+            count,
+            ..
+        } => assert_eq!(count, n_dst),
         other => panic!("{other}"),
     }
 }
@@ -77,11 +100,17 @@ fn edges_out_of_range_are_rejected() {
 fn non_finite_features_are_rejected() {
     let e = reject("golden_full", |g| g.m[3][1] = f32::NAN);
     match e {
-        GraphFileError::Tensor { name, problem: TensorProblem::NonFinite { index: 13 } } => assert_eq!(name, "m.x"),
+        GraphFileError::Tensor {
+            name,
+            problem: TensorProblem::NonFinite { index: 13 },
+        } => assert_eq!(name, "m.x"),
         other => panic!("{other}"),
     }
     let e = reject("golden_full", |g| g.edges[0].attr[0] = f32::INFINITY);
-    assert!(matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::NonFinite { .. } } if name.starts_with("edge.rb__suc__rb")), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::NonFinite { .. } } if name.starts_with("edge.rb__suc__rb")),
+        "{e}"
+    );
 }
 
 #[test]
@@ -89,7 +118,10 @@ fn anchor_and_mask_errors_are_rejected() {
     let e = reject("golden_full", |g| g.anchors.as_mut().unwrap().ptr.reverse());
     assert!(matches!(e, GraphFileError::AnchorPtr { .. }), "{e}");
     let e = reject("golden_full", |g| g.anchors.as_mut().unwrap().mask[0] = 2);
-    assert!(matches!(&e, GraphFileError::BadValue { name, .. } if name == "rb.anchor_mask"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::BadValue { name, .. } if name == "rb.anchor_mask"),
+        "{e}"
+    );
 }
 
 fn reject_raw(name: &str, edit: impl FnOnce(&mut TensorFileWriter)) -> GraphFileError {
@@ -110,19 +142,31 @@ fn structural_errors_name_the_tensor() {
     let e = reject_raw("golden_full", |w| {
         w.u8("rb.gt_mask", &[1, 12], &[1; 12]);
     });
-    assert!(matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Shape { .. } } if name == "rb.gt_mask"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Shape { .. } } if name == "rb.gt_mask"),
+        "{e}"
+    );
     let e = reject_raw("golden_full", |w| {
         w.f64("m.x", &[1, 4], &[0.0; 4]);
     });
-    assert!(matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Dtype { .. } } if name == "m.x"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Dtype { .. } } if name == "m.x"),
+        "{e}"
+    );
     let e = reject_raw("golden_hg", |w| {
         w.remove("edge.m__left__m.attr");
     });
-    assert!(matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Missing } if name == "edge.m__left__m.attr"), "{e}");
+    assert!(
+        matches!(&e, GraphFileError::Tensor { name, problem: TensorProblem::Missing } if name == "edge.m__left__m.attr"),
+        "{e}"
+    );
     let e = reject_raw("golden_hg", |w| {
         w.metadata("version", "2");
     });
-    assert!(matches!(e, GraphFileError::Metadata { key: "version", .. }), "{e}");
+    assert!(
+        matches!(e, GraphFileError::Metadata { key: "version", .. }),
+        "{e}"
+    );
 }
 
 #[test]
@@ -149,9 +193,16 @@ fn truncated_and_foreign_files_are_rejected() {
     }
     let mut longer = bytes.clone();
     longer.push(0);
-    assert!(matches!(Graph::from_bytes(&longer, &cfg.config), Err(GraphFileError::Container(_))));
-    let out = std::fs::read(root().join("weights/golden/golden_mixed.graph0.out.safetensors")).unwrap();
-    assert!(matches!(Graph::from_bytes(&out, &cfg.config), Err(GraphFileError::Metadata { key: "format", .. })));
+    assert!(matches!(
+        Graph::from_bytes(&longer, &cfg.config),
+        Err(GraphFileError::Container(_))
+    ));
+    let out =
+        std::fs::read(root().join("weights/golden/golden_mixed.graph0.out.safetensors")).unwrap();
+    assert!(matches!(
+        Graph::from_bytes(&out, &cfg.config),
+        Err(GraphFileError::Metadata { key: "format", .. })
+    ));
 }
 
 #[test]
@@ -162,9 +213,15 @@ fn write_is_atomic_and_reads_back() {
     let path = dir.join("g.safetensors");
     g.write(&path, &cfg.config).unwrap();
     assert_eq!(Graph::read(&path, &cfg.config).unwrap(), g);
-    let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let leftovers: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(leftovers.len(), 1, "{leftovers:?}");
     std::fs::remove_dir_all(&dir).unwrap();
     let missing = Path::new("/nonexistent/dir/g.safetensors");
-    assert!(matches!(g.write(missing, &cfg.config), Err(GraphFileError::Io { .. })));
+    assert!(matches!(
+        g.write(missing, &cfg.config),
+        Err(GraphFileError::Io { .. })
+    ));
 }

@@ -48,18 +48,43 @@ fn edit(from: &str, to: &str) -> Vec<u8> {
 /// (name, bytes, origin, substrings the error must contain).
 fn corpus() -> Vec<(&'static str, Vec<u8>, Option<(f64, f64)>, Vec<&'static str>)> {
     let laughs = {
-        let mut s = String::from("<?xml version=\"1.0\"?>\n<!DOCTYPE osm [\n <!ENTITY lol \"lol\">\n");
+        let mut s =
+            String::from("<?xml version=\"1.0\"?>\n<!DOCTYPE osm [\n <!ENTITY lol \"lol\">\n");
         for i in 1..10 {
-            s.push_str(&format!(" <!ENTITY lol{i} \"{}\">\n", format!("&lol{};", if i == 1 { String::new() } else { (i - 1).to_string() }).repeat(10)));
+            s.push_str(&format!(
+                " <!ENTITY lol{i} \"{}\">\n",
+                format!(
+                    "&lol{};",
+                    if i == 1 {
+                        String::new()
+                    } else {
+                        (i - 1).to_string()
+                    }
+                )
+                .repeat(10)
+            ));
         }
         s.push_str("]>\n<osm><node id=\"1\" lat=\"0\" lon=\"0\"><tag k=\"x\" v=\"&lol9;\"/></node></osm>\n");
         s.into_bytes()
     };
-    let deep = format!("<osm>{}{}</osm>", "<a>".repeat(10_000), "</a>".repeat(10_000)).into_bytes();
+    let deep = format!(
+        "<osm>{}{}</osm>",
+        "<a>".repeat(10_000),
+        "</a>".repeat(10_000)
+    )
+    .into_bytes();
     let many_nodes = {
         // Many valid nodes referring to nothing: fine by itself, so break the last way instead.
-        let nodes: String = (100..20_100).map(|i| format!("  <node id=\"{i}\" lat=\"49.0\" lon=\"8.4\"/>\n")).collect();
-        BASE.replacen("  <node id=\"1\"", &format!("{nodes}  <node id=\"1\""), 1).replacen("<nd ref=\"6\"/><nd ref=\"8\"/>", "<nd ref=\"6\"/><nd ref=\"999999\"/>", 1).into_bytes()
+        let nodes: String = (100..20_100)
+            .map(|i| format!("  <node id=\"{i}\" lat=\"49.0\" lon=\"8.4\"/>\n"))
+            .collect();
+        BASE.replacen("  <node id=\"1\"", &format!("{nodes}  <node id=\"1\""), 1)
+            .replacen(
+                "<nd ref=\"6\"/><nd ref=\"8\"/>",
+                "<nd ref=\"6\"/><nd ref=\"999999\"/>",
+                1,
+            )
+            .into_bytes()
     };
     vec![
         ("missing node reference", edit(r#"<nd ref="1"/><nd ref="2"/>"#, r#"<nd ref="1"/><nd ref="99"/>"#), ORIGIN, vec!["way 10", "node 99"]),
@@ -97,13 +122,20 @@ fn corpus() -> Vec<(&'static str, Vec<u8>, Option<(f64, f64)>, Vec<&'static str>
     ]
 }
 
-fn must_fail(name: &str, result: Result<trajgraph::map::CompiledMap, MapError>, want: &[&str]) -> String {
+fn must_fail(
+    name: &str,
+    result: Result<trajgraph::map::CompiledMap, MapError>,
+    want: &[&str],
+) -> String {
     let err = match result {
         Ok(_) => panic!("{name}: accepted"),
         Err(e) => e.to_string(),
     };
     for w in want {
-        assert!(err.contains(w), "{name}: error {err:?} does not mention {w:?}");
+        assert!(
+            err.contains(w),
+            "{name}: error {err:?} does not mention {w:?}"
+        );
     }
     err
 }
@@ -111,20 +143,37 @@ fn must_fail(name: &str, result: Result<trajgraph::map::CompiledMap, MapError>, 
 #[test]
 fn malformed_maps_fail_with_errors_naming_the_element() {
     // The base map itself is valid.
-    let ok = compile_osm(BASE.as_bytes(), ORIGIN, &CompileOptions::default()).expect("the base map compiles");
+    let ok = compile_osm(BASE.as_bytes(), ORIGIN, &CompileOptions::default())
+        .expect("the base map compiles");
     assert_eq!(ok.num_lanelets(), 2);
-    assert_eq!(ok.edge.iter().filter(|e| e[1] == 0).count(), 1, "lanelet 20 -> 21");
+    assert_eq!(
+        ok.edge.iter().filter(|e| e[1] == 0).count(),
+        1,
+        "lanelet 20 -> 21"
+    );
 
     let mut report = Vec::new();
     for (name, bytes, origin, want) in corpus() {
         let base = counting::start_peak();
         let t = std::time::Instant::now();
-        let err = must_fail(name, compile_osm(&bytes, origin, &CompileOptions::default()), &want);
+        let err = must_fail(
+            name,
+            compile_osm(&bytes, origin, &CompileOptions::default()),
+            &want,
+        );
         let grown = counting::peak_since(base);
         // Memory stays within a small multiple of the input.
         let bound = 16 * bytes.len() + (4 << 20);
-        assert!(grown < bound, "{name}: {grown} bytes at peak for {} bytes of input", bytes.len());
-        report.push(format!("{name:<40} {:>7.2} ms {:>9} B peak  {err}", t.elapsed().as_secs_f64() * 1e3, grown));
+        assert!(
+            grown < bound,
+            "{name}: {grown} bytes at peak for {} bytes of input",
+            bytes.len()
+        );
+        report.push(format!(
+            "{name:<40} {:>7.2} ms {:>9} B peak  {err}",
+            t.elapsed().as_secs_f64() * 1e3,
+            grown
+        ));
     }
     println!("{}", report.join("\n"));
 
@@ -132,14 +181,32 @@ fn malformed_maps_fail_with_errors_naming_the_element() {
     let dir = std::env::temp_dir().join(format!("trajgraph-malformed-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let big = dir.join("big.osm");
-    std::fs::File::create(&big).unwrap().set_len(MAX_OSM_BYTES as u64 + 1).unwrap();
+    std::fs::File::create(&big)
+        .unwrap()
+        .set_len(MAX_OSM_BYTES as u64 + 1)
+        .unwrap();
     let base = counting::start_peak();
-    must_fail("file over the size limit", compile_osm_file(&big, ORIGIN, &CompileOptions::default()), &["exceeds the limit"]);
-    assert!(counting::peak_since(base) < 1 << 20, "the big file was read");
+    must_fail(
+        "file over the size limit",
+        compile_osm_file(&big, ORIGIN, &CompileOptions::default()),
+        &["exceeds the limit"],
+    );
+    assert!(
+        counting::peak_since(base) < 1 << 20,
+        "the big file was read"
+    );
     // The same limit holds for bytes handed in directly.
     let huge = vec![b' '; MAX_OSM_BYTES + 1];
-    must_fail("bytes over the size limit", compile_osm(&huge, ORIGIN, &CompileOptions::default()), &["exceeds the limit"]);
+    must_fail(
+        "bytes over the size limit",
+        compile_osm(&huge, ORIGIN, &CompileOptions::default()),
+        &["exceeds the limit"],
+    );
     drop(huge);
-    must_fail("missing file", compile_osm_file(&dir.join("absent.osm"), ORIGIN, &CompileOptions::default()), &["absent.osm"]);
+    must_fail(
+        "missing file",
+        compile_osm_file(&dir.join("absent.osm"), ORIGIN, &CompileOptions::default()),
+        &["absent.osm"],
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -11,12 +11,19 @@ use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 use trajgraph::map::{compile_osm, compile_osm_file, pack, CompileOptions};
 
 fn example() -> CompiledMap {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/lanelet2/mapping_example.osm");
-    compile_osm_file(&path, Some((49.0, 8.4)), &CompileOptions::default()).expect("the example map compiles")
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/data/lanelet2/mapping_example.osm");
+    compile_osm_file(&path, Some((49.0, 8.4)), &CompileOptions::default())
+        .expect("the example map compiles")
 }
 
 fn small() -> CompiledMap {
-    compile_osm(synth_osm(SynthKind::TJunction, 3, DEFAULT_ORIGIN).as_bytes(), Some(DEFAULT_ORIGIN), &CompileOptions::default()).unwrap()
+    compile_osm(
+        synth_osm(SynthKind::TJunction, 3, DEFAULT_ORIGIN).as_bytes(),
+        Some(DEFAULT_ORIGIN),
+        &CompileOptions::default(),
+    )
+    .unwrap()
 }
 
 struct Rng(u64);
@@ -43,7 +50,11 @@ fn pack_round_trips_exactly_and_is_written_atomically() {
     assert_eq!(bytes, pack::to_bytes(&c), "deterministic");
     let back = pack::from_bytes(&bytes).unwrap();
     assert_eq!(dump_json(&back), dump_json(&c));
-    assert_eq!(pack::to_bytes(&back), bytes, "re-encoding a decoded pack gives the same bytes");
+    assert_eq!(
+        pack::to_bytes(&back),
+        bytes,
+        "re-encoding a decoded pack gives the same bytes"
+    );
     let dir = std::env::temp_dir().join(format!("trajgraph-pack-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("m.tgm");
@@ -54,8 +65,14 @@ fn pack_round_trips_exactly_and_is_written_atomically() {
     assert_eq!(pack::to_bytes(&pack::open(&path).unwrap()), bytes);
     // A file over the limit is refused before it is read.
     let big = dir.join("big.tgm");
-    std::fs::File::create(&big).unwrap().set_len(pack::MAX_PACK_BYTES + 1).unwrap();
-    assert!(pack::open(&big).unwrap_err().to_string().contains("exceeds the limit"));
+    std::fs::File::create(&big)
+        .unwrap()
+        .set_len(pack::MAX_PACK_BYTES + 1)
+        .unwrap();
+    assert!(pack::open(&big)
+        .unwrap_err()
+        .to_string()
+        .contains("exceeds the limit"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -69,16 +86,29 @@ fn every_corruption_is_rejected() {
     let mut cuts: Vec<usize> = (0..header + 16).collect();
     cuts.extend((0..500).map(|_| rng.below(bytes.len())));
     for n in cuts {
-        assert!(pack::from_bytes(&bytes[..n]).is_err(), "truncated to {n} bytes: accepted");
+        assert!(
+            pack::from_bytes(&bytes[..n]).is_err(),
+            "truncated to {n} bytes: accepted"
+        );
         rejected += 1;
     }
     // Every bit of the header, and random bits of the arrays.
-    let mut positions: Vec<(usize, u8)> = (0..header).flat_map(|i| (0..8).map(move |b| (i, 1u8 << b))).collect();
-    positions.extend((0..3000).map(|_| (header + rng.below(bytes.len() - header), 1u8 << rng.below(8))));
+    let mut positions: Vec<(usize, u8)> = (0..header)
+        .flat_map(|i| (0..8).map(move |b| (i, 1u8 << b)))
+        .collect();
+    positions.extend((0..3000).map(|_| {
+        (
+            header + rng.below(bytes.len() - header),
+            1u8 << rng.below(8),
+        )
+    }));
     let mut b = bytes.clone();
     for (i, bit) in positions {
         b[i] ^= bit;
-        assert!(pack::from_bytes(&b).is_err(), "bit {bit:#x} of byte {i} flipped: accepted");
+        assert!(
+            pack::from_bytes(&b).is_err(),
+            "bit {bit:#x} of byte {i} flipped: accepted"
+        );
         b[i] ^= bit;
         rejected += 1;
     }
@@ -91,35 +121,85 @@ fn inconsistent_packs_with_valid_checksums_are_rejected() {
     let base = small();
     type Tamper = fn(&mut CompiledMap);
     let cases: Vec<(&str, Tamper, &str)> = vec![
-        ("segment of no lanelet", |c| c.segment_lanelet[0] = c.lanelet_id.len() as i64, "segment.lanelet"),
-        ("edge to no vertex", |c| c.edge[0][0] = c.vertex.len() as i64, "routing.edge"),
+        (
+            "segment of no lanelet",
+            |c| c.segment_lanelet[0] = c.lanelet_id.len() as i64,
+            "segment.lanelet",
+        ),
+        (
+            "edge to no vertex",
+            |c| c.edge[0][0] = c.vertex.len() as i64,
+            "routing.edge",
+        ),
         ("unknown relation", |c| c.edge[0][1] = 9, "routing.edge"),
         ("negative cost", |c| c.edge_cost[0] = -1.0, "routing.edge"),
-        ("vertex of no lanelet", |c| c.vertex[0][0] = -1, "routing.vertex"),
-        ("decreasing pointers", |c| c.segment_ptr.swap(1, 2), "segment.ptr"),
-        ("pointer past the pool", |c| *c.ls_ptr.last_mut().unwrap() = c.pool.len() as i64 + 1, "ls.ptr"),
+        (
+            "vertex of no lanelet",
+            |c| c.vertex[0][0] = -1,
+            "routing.vertex",
+        ),
+        (
+            "decreasing pointers",
+            |c| c.segment_ptr.swap(1, 2),
+            "segment.ptr",
+        ),
+        (
+            "pointer past the pool",
+            |c| *c.ls_ptr.last_mut().unwrap() = c.pool.len() as i64 + 1,
+            "ls.ptr",
+        ),
         ("NaN coordinate", |c| c.pool[3][1] = f64::NAN, "pool"),
-        ("infinite segment", |c| c.segment[0][2] = f64::INFINITY, "segment"),
-        ("grid item out of range", |c| c.segment_grid.items[0] = c.segment.len() as i64, "segment_grid.items"),
-        ("lanelet ids not ascending", |c| c.lanelet_id.swap(0, 1), "lanelet.id"),
-        ("missing length", |c| {
-            c.lanelet_length.pop();
-        }, "lanelet.length"),
-        ("bound of one point", |c| c.lanelet_right[0] = c.lanelet_left[0] + 1, "lanelet"),
+        (
+            "infinite segment",
+            |c| c.segment[0][2] = f64::INFINITY,
+            "segment",
+        ),
+        (
+            "grid item out of range",
+            |c| c.segment_grid.items[0] = c.segment.len() as i64,
+            "segment_grid.items",
+        ),
+        (
+            "lanelet ids not ascending",
+            |c| c.lanelet_id.swap(0, 1),
+            "lanelet.id",
+        ),
+        (
+            "missing length",
+            |c| {
+                c.lanelet_length.pop();
+            },
+            "lanelet.length",
+        ),
+        (
+            "bound of one point",
+            |c| c.lanelet_right[0] = c.lanelet_left[0] + 1,
+            "lanelet",
+        ),
         ("unknown line kind", |c| c.ls_kind[0] = 99, "line strings"),
-        ("unknown area kind", |c| {
-            if let Some(k) = c.area_kind.first_mut() {
-                *k = 99
-            } else {
-                c.area_kind.push(99)
-            }
-        }, "areas"),
+        (
+            "unknown area kind",
+            |c| {
+                if let Some(k) = c.area_kind.first_mut() {
+                    *k = 99
+                } else {
+                    c.area_kind.push(99)
+                }
+            },
+            "areas",
+        ),
     ];
     for (name, tamper, want) in cases {
         let mut c = base.clone();
         tamper(&mut c);
-        let err = pack::from_bytes(&pack::to_bytes(&c)).err().unwrap_or_else(|| panic!("{name}: accepted")).to_string();
-        assert!(err.contains(want), "{name}: {err:?} does not mention {want:?}");
+        let err = pack::from_bytes(&pack::to_bytes(&c))
+            .err()
+            .unwrap_or_else(|| panic!("{name}: accepted"))
+            .to_string();
+        assert!(
+            err.contains(want),
+            "{name}: {err:?} does not mention {want:?}"
+        );
     }
 }
 
@@ -127,19 +207,32 @@ fn inconsistent_packs_with_valid_checksums_are_rejected() {
 fn nearest_and_radius_queries_match_brute_force() {
     let c = example();
     let mut rng = Rng(42);
-    let b = [c.segment_grid.x0, c.segment_grid.y0, c.segment_grid.x0 + c.segment_grid.nx as f64 * c.segment_grid.cell, c.segment_grid.y0 + c.segment_grid.ny as f64 * c.segment_grid.cell];
+    let b = [
+        c.segment_grid.x0,
+        c.segment_grid.y0,
+        c.segment_grid.x0 + c.segment_grid.nx as f64 * c.segment_grid.cell,
+        c.segment_grid.y0 + c.segment_grid.ny as f64 * c.segment_grid.cell,
+    ];
     let mut out = Vec::new();
     for k in 0..2000 {
         // Mostly on the map, some far outside the grid.
         let margin = if k % 10 == 0 { 300.0 } else { 0.0 };
-        let p = [rng.range(b[0] - margin, b[2] + margin), rng.range(b[1] - margin, b[3] + margin)];
+        let p = [
+            rng.range(b[0] - margin, b[2] + margin),
+            rng.range(b[1] - margin, b[3] + margin),
+        ];
         let dist = |i: usize| (c.segment[i][0] - p[0]).hypot(c.segment[i][1] - p[1]);
-        let brute = (0..c.segment.len()).min_by(|&i, &j| dist(i).total_cmp(&dist(j)).then(i.cmp(&j))).unwrap();
+        let brute = (0..c.segment.len())
+            .min_by(|&i, &j| dist(i).total_cmp(&dist(j)).then(i.cmp(&j)))
+            .unwrap();
         let (got, d) = c.nearest_segment(p).unwrap();
         assert_eq!((got, d), (brute, dist(brute)), "nearest to {p:?}");
         let r = rng.range(0.0, 60.0);
         c.segments_within(p, r, &mut out);
-        let want: Vec<u32> = (0..c.segment.len()).filter(|&i| dist(i) <= r).map(|i| i as u32).collect();
+        let want: Vec<u32> = (0..c.segment.len())
+            .filter(|&i| dist(i) <= r)
+            .map(|i| i as u32)
+            .collect();
         assert_eq!(out, want, "within {r} m of {p:?}");
     }
     assert!(CompiledMap::default().nearest_segment([0.0, 0.0]).is_none());
@@ -148,7 +241,11 @@ fn nearest_and_radius_queries_match_brute_force() {
 #[test]
 fn global_raster_agrees_with_on_demand_rendering() {
     let c = example();
-    let spec = PatchSpec { px: 128, size_m: 50.0, channels: 10 };
+    let spec = PatchSpec {
+        px: 128,
+        size_m: 50.0,
+        channels: 10,
+    };
     let prims = c.primitives();
     let g = GlobalRaster::build(&prims, 10, 50.0 / 128.0 / 2.0);
     let mut rng = Rng(7);
@@ -167,12 +264,23 @@ fn global_raster_agrees_with_on_demand_rendering() {
         let heading = s[3].atan2(s[2]);
         render_patch(&prims, &spec, [s[0], s[1]], heading, &mut a, &mut scratch);
         g.sample_patch(&spec, [s[0], s[1]], heading, &mut b);
-        differ += a.iter().zip(&b).map(|(x, y)| (x ^ y).count_ones()).sum::<u32>();
+        differ += a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x ^ y).count_ones())
+            .sum::<u32>();
         set += a.iter().map(|x| x.count_ones()).sum::<u32>();
         // The patch is centred on a vehicle lanelet's centre line: the drivable layer covers the centre pixels.
         let centre = 64 * 16 + 8;
-        assert!(a[centre] & 0x80 != 0 || a[centre - 1] & 0x01 != 0, "drivable at the centre of segment {si} (lanelet {})", c.lanelet_id[c.segment_lanelet[si] as usize]);
+        assert!(
+            a[centre] & 0x80 != 0 || a[centre - 1] & 0x01 != 0,
+            "drivable at the centre of segment {si} (lanelet {})",
+            c.lanelet_id[c.segment_lanelet[si] as usize]
+        );
     }
     // The two differ only along edges (resampling): under 10% of the set pixels.
-    assert!(set > 0 && differ * 10 < set, "{differ} of {set} set pixels differ");
+    assert!(
+        set > 0 && differ * 10 < set,
+        "{differ} of {set} set pixels differ"
+    );
 }

@@ -33,10 +33,17 @@ impl Probe for Record {
 
 fn worst(got: &[f32], want: &[f32]) -> (f32, usize) {
     assert_eq!(got.len(), want.len());
-    got.iter().zip(want).enumerate().fold((0.0, 0), |(w, wi), (i, (&g, &r))| {
-        let e = (g - r).abs() / (1.0 + r.abs());
-        if e > w { (e, i) } else { (w, wi) }
-    })
+    got.iter()
+        .zip(want)
+        .enumerate()
+        .fold((0.0, 0), |(w, wi), (i, (&g, &r))| {
+            let e = (g - r).abs() / (1.0 + r.abs());
+            if e > w {
+                (e, i)
+            } else {
+                (w, wi)
+            }
+        })
 }
 
 fn reference_f32(reference: &TensorFile<'_>, key: &str) -> Vec<f32> {
@@ -44,19 +51,32 @@ fn reference_f32(reference: &TensorFile<'_>, key: &str) -> Vec<f32> {
         .iter()
         .find_map(|&rank| reference.get(key, ElemType::F32, &[None; 4][..rank]).ok())
         .unwrap_or_else(|| panic!("reference output lacks {key}"));
-    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
 }
 
 fn check(name: &str, kind: GemmKind) {
-    let cfg = ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
+    let cfg =
+        ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
     for i in 0..3 {
-        let g = Graph::read(&root().join(format!("weights/golden/{name}.graph{i}.safetensors")), &cfg.config).unwrap();
-        let out_bytes = std::fs::read(root().join(format!("weights/golden/{name}.graph{i}.out.safetensors"))).unwrap();
+        let g = Graph::read(
+            &root().join(format!("weights/golden/{name}.graph{i}.safetensors")),
+            &cfg.config,
+        )
+        .unwrap();
+        let out_bytes =
+            std::fs::read(root().join(format!("weights/golden/{name}.graph{i}.out.safetensors")))
+                .unwrap();
         let reference = TensorFile::parse(&out_bytes).unwrap();
         let weights = Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap();
-        let mut engine = Engine::with_kernels(weights, capacity_for(&g, &cfg.config), kind).unwrap();
+        let mut engine =
+            Engine::with_kernels(weights, capacity_for(&g, &cfg.config), kind).unwrap();
         let mut rec = Record::default();
-        let p = engine.forward_with(&graph_input(&g, &cfg.config), &mut rec).unwrap();
+        let p = engine
+            .forward_with(&graph_input(&g, &cfg.config), &mut rec)
+            .unwrap();
         // Intermediates first: they locate a divergence.
         let (mut compared, mut max_err) = (0, 0.0f32);
         for (stage, got) in &rec.0 {
@@ -64,20 +84,31 @@ fn check(name: &str, kind: GemmKind) {
             if reference.contains(&key) {
                 let want = reference_f32(&reference, &key);
                 let (e, at) = worst(got, &want);
-                assert!(e <= TOL, "{name} graph {i} {kind:?}: stage {stage} differs by {e} at {at}: {} vs {}", got[at], want[at]);
+                assert!(
+                    e <= TOL,
+                    "{name} graph {i} {kind:?}: stage {stage} differs by {e} at {at}: {} vs {}",
+                    got[at],
+                    want[at]
+                );
                 compared += 1;
                 max_err = max_err.max(e);
             }
         }
         // Graph 0 carries every intermediate: the comparison must not be vacuous.
         if i == 0 {
-            assert!(compared >= 10, "{name}: only {compared} intermediates compared");
+            assert!(
+                compared >= 10,
+                "{name}: only {compared} intermediates compared"
+            );
         }
         for (t, a) in [("rb", p.rb), ("nrb", p.nrb)] {
             for (what, got) in [("traj", a.traj), ("score", a.score), ("prob", a.prob)] {
                 let key = format!("{what}_{t}");
                 let (e, at) = worst(got, &reference_f32(&reference, &key));
-                assert!(e <= TOL, "{name} graph {i} {kind:?}: {key} differs by {e} at {at}");
+                assert!(
+                    e <= TOL,
+                    "{name} graph {i} {kind:?}: {key} differs by {e} at {at}"
+                );
                 max_err = max_err.max(e);
             }
         }

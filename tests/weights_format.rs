@@ -8,8 +8,8 @@ use std::path::PathBuf;
 use trajgraph::config::ConfigFile;
 use trajgraph::weights::{encode_weight_file, EngineTensor, LockStatus, Weights, WeightsError};
 use trajgraph_core::format::{
-    config_record, crc64::crc64, ArchMismatch, Dtype, EntryProblem, FormatError, CONFIG_RECORD_LEN, ENTRY_LEN,
-    PREAMBLE_LEN,
+    config_record, crc64::crc64, ArchMismatch, Dtype, EntryProblem, FormatError, CONFIG_RECORD_LEN,
+    ENTRY_LEN, PREAMBLE_LEN,
 };
 use trajgraph_core::manifest;
 
@@ -33,11 +33,17 @@ fn synthetic(cfg: &ConfigFile, dtype: Dtype) -> Vec<u8> {
         let n = spec.shape.numel().unwrap() as usize;
         let values = (0..n)
             .map(|_| {
-                state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
                 ((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5
             })
             .collect();
-        tensors.push(EngineTensor { name: spec.name.as_str().to_string(), shape: spec.shape.dims().to_vec(), values });
+        tensors.push(EngineTensor {
+            name: spec.name.as_str().to_string(),
+            shape: spec.shape.dims().to_vec(),
+            values,
+        });
         Ok(())
     })
     .unwrap();
@@ -94,10 +100,15 @@ fn golden_weight_files_load_by_every_path() {
         assert_eq!(opened.config_file().name, name);
         assert_eq!(opened.checksum(), mapped.checksum());
         let t = opened.tensor("time_table").unwrap();
-        assert_eq!(t.shape.dims(), &[opened.config().history_steps, opened.config().hidden]);
+        assert_eq!(
+            t.shape.dims(),
+            &[opened.config().history_steps, opened.config().hidden]
+        );
         match mapped.lock() {
             LockStatus::Locked => {}
-            LockStatus::Failed(e) => eprintln!("mlock not permitted here ({e}); weights stay usable"),
+            LockStatus::Failed(e) => {
+                eprintln!("mlock not permitted here ({e}); weights stay usable")
+            }
             LockStatus::NotRequested => unreachable!(),
         }
     }
@@ -109,18 +120,32 @@ fn truncation_at_every_header_byte_and_trailing_bytes() {
     let data_offset = u64_at(&good, 24) as usize;
     for cut in 0..=data_offset {
         let e = format_err(&good[..cut]);
-        assert!(matches!(e, FormatError::TooShort { .. } | FormatError::LengthMismatch { .. } | FormatError::BadMagic), "cut {cut}: {e}");
+        assert!(
+            matches!(
+                e,
+                FormatError::TooShort { .. }
+                    | FormatError::LengthMismatch { .. }
+                    | FormatError::BadMagic
+            ),
+            "cut {cut}: {e}"
+        );
     }
     let mut longer = good.clone();
     longer.push(0);
-    assert!(matches!(format_err(&longer), FormatError::LengthMismatch { .. }));
+    assert!(matches!(
+        format_err(&longer),
+        FormatError::LengthMismatch { .. }
+    ));
     // Trailing bytes hidden by a consistent file length and checksum: the data length no longer adds up.
     let mut longer = good.clone();
     longer.extend_from_slice(&[0; 8]);
     let n = longer.len() as u64;
     longer[16..24].copy_from_slice(&n.to_le_bytes());
     reseal(&mut longer);
-    assert_eq!(format_err(&longer), FormatError::BadHeader { field: "data_len" });
+    assert_eq!(
+        format_err(&longer),
+        FormatError::BadHeader { field: "data_len" }
+    );
 }
 
 #[test]
@@ -135,14 +160,24 @@ fn every_single_bit_flip_is_detected() {
         buf[bit / 8] ^= 1 << (bit % 8);
         let e = format_err(&buf);
         assert!(
-            matches!(e, FormatError::ChecksumMismatch { .. } | FormatError::LengthMismatch { .. } | FormatError::BadMagic | FormatError::UnsupportedVersion { .. } | FormatError::TooShort { .. }),
+            matches!(
+                e,
+                FormatError::ChecksumMismatch { .. }
+                    | FormatError::LengthMismatch { .. }
+                    | FormatError::BadMagic
+                    | FormatError::UnsupportedVersion { .. }
+                    | FormatError::TooShort { .. }
+            ),
             "bit {bit}: {e}"
         );
         buf[bit / 8] ^= 1 << (bit % 8);
         flips += 1;
     }
     assert_eq!(buf, good);
-    println!("{flips} single-bit flips of a {}-byte weight file: all detected", good.len());
+    println!(
+        "{flips} single-bit flips of a {}-byte weight file: all detected",
+        good.len()
+    );
 }
 
 fn mutate(base: &[u8], f: impl FnOnce(&mut Vec<u8>)) -> FormatError {
@@ -168,21 +203,72 @@ fn structural_corruption_gives_typed_errors() {
         other => panic!("expected an entry error, got {other}"),
     };
     assert_eq!(mutate(&good, |b| b[0] = b'X'), FormatError::BadMagic);
-    assert_eq!(mutate(&good, |b| put_u32(b, 8, 2)), FormatError::UnsupportedVersion { found: 2 });
-    assert_eq!(mutate(&good, |b| put_u32(b, 12, 1)), FormatError::BadHeader { field: "flags" });
-    assert_eq!(mutate(&good, |b| put_u32(b, 60, 1)), FormatError::BadHeader { field: "reserved" });
-    assert_eq!(mutate(&good, |b| put_u32(b, 40, u32::MAX)), FormatError::BadHeader { field: "tensor_count" });
-    assert_eq!(mutate(&good, |b| put_u32(b, 40, 5000)), FormatError::BadHeader { field: "header_len" });
-    assert_eq!(mutate(&good, |b| put_u32(b, 44, 1 << 30)), FormatError::BadHeader { field: "json_len" });
-    assert_eq!(mutate(&good, |b| put_u32(b, 56, u32::MAX)), FormatError::BadHeader { field: "header_len" });
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 8, 2)),
+        FormatError::UnsupportedVersion { found: 2 }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 12, 1)),
+        FormatError::BadHeader { field: "flags" }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 60, 1)),
+        FormatError::BadHeader { field: "reserved" }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 40, u32::MAX)),
+        FormatError::BadHeader {
+            field: "tensor_count"
+        }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 40, 5000)),
+        FormatError::BadHeader {
+            field: "header_len"
+        }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 44, 1 << 30)),
+        FormatError::BadHeader { field: "json_len" }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u32(b, 56, u32::MAX)),
+        FormatError::BadHeader {
+            field: "header_len"
+        }
+    );
     let off = u64_at(&good, 24);
-    assert_eq!(mutate(&good, |b| put_u64(b, 24, off + 4)), FormatError::BadHeader { field: "data_offset" });
-    assert_eq!(mutate(&good, |b| put_u64(b, 24, u64::MAX - 63)), FormatError::BadHeader { field: "data_offset" });
-    assert_eq!(mutate(&good, |b| put_u64(b, 32, 1)), FormatError::BadHeader { field: "data_len" });
+    assert_eq!(
+        mutate(&good, |b| put_u64(b, 24, off + 4)),
+        FormatError::BadHeader {
+            field: "data_offset"
+        }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u64(b, 24, u64::MAX - 63)),
+        FormatError::BadHeader {
+            field: "data_offset"
+        }
+    );
+    assert_eq!(
+        mutate(&good, |b| put_u64(b, 32, 1)),
+        FormatError::BadHeader { field: "data_len" }
+    );
 
     let e1 = entry_at(1);
-    let (i, p) = entry_err(mutate(&good, |b| { let v = u64_at(b, e1 + 24); put_u64(b, e1 + 24, v + 4) }));
-    assert_eq!((i, p), (1, EntryProblem::Misaligned { offset: u64_at(&good, e1 + 24) + 4 }));
+    let (i, p) = entry_err(mutate(&good, |b| {
+        let v = u64_at(b, e1 + 24);
+        put_u64(b, e1 + 24, v + 4)
+    }));
+    assert_eq!(
+        (i, p),
+        (
+            1,
+            EntryProblem::Misaligned {
+                offset: u64_at(&good, e1 + 24) + 4
+            }
+        )
+    );
     let (_, p) = entry_err(mutate(&good, |b| put_u64(b, e1 + 24, 1 << 40)));
     assert!(matches!(p, EntryProblem::OutOfBounds { .. }), "{p}");
     let (_, p) = entry_err(mutate(&good, |b| put_u64(b, e1 + 24, u64::MAX - 63)));
@@ -197,14 +283,37 @@ fn structural_corruption_gives_typed_errors() {
         }
     }));
     assert_eq!(p, EntryProblem::ShapeOverflow);
-    let (_, p) = entry_err(mutate(&good, |b| { let v = u64_at(b, e1 + 32); put_u64(b, e1 + 32, v + 4) }));
+    let (_, p) = entry_err(mutate(&good, |b| {
+        let v = u64_at(b, e1 + 32);
+        put_u64(b, e1 + 32, v + 4)
+    }));
     assert!(matches!(p, EntryProblem::SizeMismatch { .. }), "{p}");
-    assert_eq!(entry_err(mutate(&good, |b| b[e1 + 6] = 7)).1, EntryProblem::BadDtype(7));
-    assert_eq!(entry_err(mutate(&good, |b| b[e1 + 7] = 0)).1, EntryProblem::BadRank(0));
-    assert_eq!(entry_err(mutate(&good, |b| b[e1 + 7] = 5)).1, EntryProblem::BadRank(5));
-    assert_eq!(entry_err(mutate(&good, |b| put_u64(b, e1 + 40, 1))).1, EntryProblem::ReservedNonZero);
-    assert_eq!(entry_err(mutate(&good, |b| put_u32(b, e1, u32::MAX))).1, EntryProblem::NameOutOfBounds);
-    assert_eq!(entry_err(mutate(&good, |b| b[e1 + 4..e1 + 6].copy_from_slice(&0u16.to_le_bytes()))).1, EntryProblem::BadName);
+    assert_eq!(
+        entry_err(mutate(&good, |b| b[e1 + 6] = 7)).1,
+        EntryProblem::BadDtype(7)
+    );
+    assert_eq!(
+        entry_err(mutate(&good, |b| b[e1 + 7] = 0)).1,
+        EntryProblem::BadRank(0)
+    );
+    assert_eq!(
+        entry_err(mutate(&good, |b| b[e1 + 7] = 5)).1,
+        EntryProblem::BadRank(5)
+    );
+    assert_eq!(
+        entry_err(mutate(&good, |b| put_u64(b, e1 + 40, 1))).1,
+        EntryProblem::ReservedNonZero
+    );
+    assert_eq!(
+        entry_err(mutate(&good, |b| put_u32(b, e1, u32::MAX))).1,
+        EntryProblem::NameOutOfBounds
+    );
+    assert_eq!(
+        entry_err(mutate(&good, |b| b[e1 + 4..e1 + 6]
+            .copy_from_slice(&0u16.to_le_bytes())))
+        .1,
+        EntryProblem::BadName
+    );
     // Duplicate names: entry 2 points at entry 0's name.
     let e2 = entry_at(2);
     let e0 = entry_at(0);
@@ -213,11 +322,19 @@ fn structural_corruption_gives_typed_errors() {
         b[e2..e2 + 4].copy_from_slice(&name0);
         b[e2 + 4..e2 + 6].copy_from_slice(&len0);
     });
-    assert!(matches!(e, FormatError::DuplicateName { index: 2, .. }), "{e}");
+    assert!(
+        matches!(e, FormatError::DuplicateName { index: 2, .. }),
+        "{e}"
+    );
     // Padding before the data section.
     let header_end = PREAMBLE_LEN + u32::from_le_bytes(good[56..60].try_into().unwrap()) as usize;
     if header_end < off as usize {
-        assert_eq!(mutate(&good, |b| b[header_end] = 1), FormatError::PaddingNonZero { offset: header_end as u64 });
+        assert_eq!(
+            mutate(&good, |b| b[header_end] = 1),
+            FormatError::PaddingNonZero {
+                offset: header_end as u64
+            }
+        );
     }
 }
 
@@ -238,7 +355,9 @@ fn non_finite_weights_are_rejected_in_every_dtype() {
             b[s..s + bad.len()].copy_from_slice(&bad);
         });
         match e {
-            FormatError::NonFinite { tensor, element: 1 } => assert_eq!(tensor.as_str(), "node_embed.rb.2.b"),
+            FormatError::NonFinite { tensor, element: 1 } => {
+                assert_eq!(tensor.as_str(), "node_embed.rb.2.b")
+            }
             other => panic!("{dtype:?}: {other}"),
         }
     }
@@ -249,18 +368,37 @@ fn files_for_another_architecture_are_rejected() {
     let good = golden_tgw("golden_mixed");
     // The record of another configuration: the stored fingerprint no longer matches.
     let hg = config("golden_hg");
-    let e = mutate(&good, |b| b[PREAMBLE_LEN..PREAMBLE_LEN + CONFIG_RECORD_LEN].copy_from_slice(&config_record::encode(&hg.config)));
-    assert!(matches!(e, FormatError::Architecture(ArchMismatch::Fingerprint { .. })), "{e}");
+    let e = mutate(&good, |b| {
+        b[PREAMBLE_LEN..PREAMBLE_LEN + CONFIG_RECORD_LEN]
+            .copy_from_slice(&config_record::encode(&hg.config))
+    });
+    assert!(
+        matches!(
+            e,
+            FormatError::Architecture(ArchMismatch::Fingerprint { .. })
+        ),
+        "{e}"
+    );
     // A consistent fingerprint for the other configuration: the tensor count differs.
     let e = mutate(&good, |b| {
-        b[PREAMBLE_LEN..PREAMBLE_LEN + CONFIG_RECORD_LEN].copy_from_slice(&config_record::encode(&hg.config));
+        b[PREAMBLE_LEN..PREAMBLE_LEN + CONFIG_RECORD_LEN]
+            .copy_from_slice(&config_record::encode(&hg.config));
         put_u64(b, 48, manifest::fingerprint(&hg.config));
     });
-    assert!(matches!(e, FormatError::Architecture(ArchMismatch::Count { .. })), "{e}");
+    assert!(
+        matches!(e, FormatError::Architecture(ArchMismatch::Count { .. })),
+        "{e}"
+    );
     // A renamed tensor (same length).
     let names_start = entry_at(manifest::num_tensors(&config("golden_mixed").config));
     let e = mutate(&good, |b| b[names_start] = b'X');
-    assert!(matches!(e, FormatError::Architecture(ArchMismatch::Name { index: 0, .. })), "{e}");
+    assert!(
+        matches!(
+            e,
+            FormatError::Architecture(ArchMismatch::Name { index: 0, .. })
+        ),
+        "{e}"
+    );
     // A transposed shape with the same byte count.
     let e0 = entry_at(0);
     let e = mutate(&good, |b| {
@@ -268,7 +406,13 @@ fn files_for_another_architecture_are_rejected() {
         b[e0 + 8..e0 + 12].copy_from_slice(&d1);
         b[e0 + 12..e0 + 16].copy_from_slice(&d0);
     });
-    assert!(matches!(e, FormatError::Architecture(ArchMismatch::Shape { index: 0, .. })), "{e}");
+    assert!(
+        matches!(
+            e,
+            FormatError::Architecture(ArchMismatch::Shape { index: 0, .. })
+        ),
+        "{e}"
+    );
     // An invalid configuration record.
     let e = mutate(&good, |b| put_u32(b, PREAMBLE_LEN, 3));
     assert!(matches!(e, FormatError::Config(_)), "{e}");
@@ -287,15 +431,24 @@ fn stored_json_must_agree_with_the_record() {
     let mut b = good.clone();
     b[pos] = b'8';
     reseal(&mut b);
-    assert!(matches!(Weights::from_bytes(&b), Err(WeightsError::ConfigMismatch)));
+    assert!(matches!(
+        Weights::from_bytes(&b),
+        Err(WeightsError::ConfigMismatch)
+    ));
     let mut b = good.clone();
     b[json_start] = b'!';
     reseal(&mut b);
-    assert!(matches!(Weights::from_bytes(&b), Err(WeightsError::ConfigJson(_))));
+    assert!(matches!(
+        Weights::from_bytes(&b),
+        Err(WeightsError::ConfigJson(_))
+    ));
     let mut b = good.clone();
     b[json_start] = 0xFF;
     reseal(&mut b);
-    assert!(matches!(Weights::from_bytes(&b), Err(WeightsError::Format(FormatError::JsonNotUtf8))));
+    assert!(matches!(
+        Weights::from_bytes(&b),
+        Err(WeightsError::Format(FormatError::JsonNotUtf8))
+    ));
 }
 
 #[test]
@@ -315,7 +468,11 @@ fn random_mutations_never_panic() {
         let mut b = good.clone();
         for _ in 0..1 + next() % 4 {
             // Mostly the header, where the structure lives.
-            let pos = if next() % 4 == 0 { next() as usize % b.len() } else { next() as usize % data_offset };
+            let pos = if next() % 4 == 0 {
+                next() as usize % b.len()
+            } else {
+                next() as usize % data_offset
+            };
             b[pos] = next() as u8;
         }
         if round % 2 == 0 {

@@ -177,7 +177,12 @@ pub enum ConfigProblem {
     /// The patch size is not a multiple of 8 (patches are bit-packed by row).
     PatchNotByteAligned { patch_px: u32 },
     /// A convolution kernel is larger than its padded input.
-    KernelDoesNotFit { layer: u32, kernel: u32, in_px: u32, padding: u32 },
+    KernelDoesNotFit {
+        layer: u32,
+        kernel: u32,
+        in_px: u32,
+        padding: u32,
+    },
     /// A layer's recorded input/output geometry does not follow from the previous layer.
     InconsistentLayer { layer: u32 },
     /// The encoder's output (channels x px x px) is larger than the supported latent.
@@ -224,7 +229,11 @@ fn range_u(field: &'static str, v: u32, min: u32, max: u32) -> Result<(), Config
     if v < min || v > max {
         return Err(ConfigError {
             field,
-            problem: ConfigProblem::OutOfRange { value: f64::from(v), min: f64::from(min), max: f64::from(max) },
+            problem: ConfigProblem::OutOfRange {
+                value: f64::from(v),
+                min: f64::from(min),
+                max: f64::from(max),
+            },
         });
     }
     Ok(())
@@ -232,10 +241,16 @@ fn range_u(field: &'static str, v: u32, min: u32, max: u32) -> Result<(), Config
 
 fn range_f(field: &'static str, v: f64, min: f64, max: f64) -> Result<(), ConfigError> {
     if !v.is_finite() {
-        return Err(ConfigError { field, problem: ConfigProblem::NotFinite });
+        return Err(ConfigError {
+            field,
+            problem: ConfigProblem::NotFinite,
+        });
     }
     if v < min || v > max {
-        return Err(ConfigError { field, problem: ConfigProblem::OutOfRange { value: v, min, max } });
+        return Err(ConfigError {
+            field,
+            problem: ConfigProblem::OutOfRange { value: v, min, max },
+        });
     }
     Ok(())
 }
@@ -281,7 +296,12 @@ impl ModelConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         range_u("$.hidden", self.hidden, 1, 4096)?;
         if self.hidden % 2 != 0 {
-            return Err(ConfigError { field: "$.hidden", problem: ConfigProblem::HiddenOdd { hidden: self.hidden } });
+            return Err(ConfigError {
+                field: "$.hidden",
+                problem: ConfigProblem::HiddenOdd {
+                    hidden: self.hidden,
+                },
+            });
         }
         range_u("$.num_modes", self.num_modes, 1, 64)?;
         range_u("$.history_steps", self.history_steps, 1, 64)?;
@@ -291,12 +311,30 @@ impl ModelConfig {
         if self.hidden % self.gat_heads != 0 {
             return Err(ConfigError {
                 field: "$.gat_heads",
-                problem: ConfigProblem::HeadsDoNotDivideHidden { hidden: self.hidden, heads: self.gat_heads },
+                problem: ConfigProblem::HeadsDoNotDivideHidden {
+                    hidden: self.hidden,
+                    heads: self.gat_heads,
+                },
             });
         }
-        range_f("$.gat_negative_slope", f64::from(self.gat_negative_slope), 0.0, 1.0)?;
-        range_f("$.layer_norm_eps", f64::from(self.layer_norm_eps), 1e-12, 1e-1)?;
-        range_u("$.time_table_len", self.time_table_len, self.history_steps, 100_000)?;
+        range_f(
+            "$.gat_negative_slope",
+            f64::from(self.gat_negative_slope),
+            0.0,
+            1.0,
+        )?;
+        range_f(
+            "$.layer_norm_eps",
+            f64::from(self.layer_norm_eps),
+            1e-12,
+            1e-1,
+        )?;
+        range_u(
+            "$.time_table_len",
+            self.time_table_len,
+            self.history_steps,
+            100_000,
+        )?;
         range_u("$.map_dilations", self.map_dilations, 1, 32)?;
         range_u("$.layers.agent", self.layers.agent, 0, 16)?;
         range_u("$.layers.map", self.layers.map, 0, 16)?;
@@ -305,7 +343,12 @@ impl ModelConfig {
         self.validate_map_encoder()?;
         self.validate_graph()?;
         let l = &self.loss;
-        range_f("$.loss.smooth_l1_beta", f64::from(l.smooth_l1_beta), 1e-6, 100.0)?;
+        range_f(
+            "$.loss.smooth_l1_beta",
+            f64::from(l.smooth_l1_beta),
+            1e-6,
+            100.0,
+        )?;
         for (field, v) in [
             ("$.loss.score_margin", l.score_margin),
             ("$.loss.w_score", l.w_score),
@@ -313,7 +356,10 @@ impl ModelConfig {
             ("$.loss.yaw_min_step_m", l.yaw_min_step_m),
         ] {
             if !v.is_finite() {
-                return Err(ConfigError { field, problem: ConfigProblem::NotFinite });
+                return Err(ConfigError {
+                    field,
+                    problem: ConfigProblem::NotFinite,
+                });
             }
         }
         Ok(())
@@ -326,14 +372,26 @@ impl ModelConfig {
         if m.patch_px % 8 != 0 {
             return Err(ConfigError {
                 field: "$.map_encoder.patch_px",
-                problem: ConfigProblem::PatchNotByteAligned { patch_px: m.patch_px },
+                problem: ConfigProblem::PatchNotByteAligned {
+                    patch_px: m.patch_px,
+                },
             });
         }
         range_f("$.map_encoder.patch_m", f64::from(m.patch_m), 1.0, 1000.0)?;
-        range_f("$.map_encoder.leaky_slope", f64::from(m.leaky_slope), 0.0, 1.0)?;
+        range_f(
+            "$.map_encoder.leaky_slope",
+            f64::from(m.leaky_slope),
+            0.0,
+            1.0,
+        )?;
         range_f("$.map_encoder.bn_eps", f64::from(m.bn_eps), 1e-12, 1e-1)?;
         range_f("$.map_encoder.dropout", f64::from(m.dropout), 0.0, 0.99)?;
-        range_u("$.map_encoder.layers", m.n_layers, 1, MAX_CONV_LAYERS as u32)?;
+        range_u(
+            "$.map_encoder.layers",
+            m.n_layers,
+            1,
+            MAX_CONV_LAYERS as u32,
+        )?;
         let (mut in_ch, mut in_px) = (m.channels, m.patch_px);
         for (i, l) in m.layers().iter().enumerate() {
             let field = "$.map_encoder.layers";
@@ -343,17 +401,28 @@ impl ModelConfig {
             range_u(field, l.padding, 0, 16)?;
             let out = conv_out_px(in_px, l.kernel, l.stride, l.padding).ok_or(ConfigError {
                 field,
-                problem: ConfigProblem::KernelDoesNotFit { layer: i as u32, kernel: l.kernel, in_px, padding: l.padding },
+                problem: ConfigProblem::KernelDoesNotFit {
+                    layer: i as u32,
+                    kernel: l.kernel,
+                    in_px,
+                    padding: l.padding,
+                },
             })?;
             if l.in_ch != in_ch || l.in_px != in_px || l.out_px != out {
-                return Err(ConfigError { field, problem: ConfigProblem::InconsistentLayer { layer: i as u32 } });
+                return Err(ConfigError {
+                    field,
+                    problem: ConfigProblem::InconsistentLayer { layer: i as u32 },
+                });
             }
             in_ch = l.out_ch;
             in_px = out;
         }
         let latent = u64::from(in_ch) * u64::from(in_px) * u64::from(in_px);
         if self.map_ae && latent > 65_536 {
-            return Err(ConfigError { field: "$.map_encoder.layers", problem: ConfigProblem::LatentTooLarge { latent } });
+            return Err(ConfigError {
+                field: "$.map_encoder.layers",
+                problem: ConfigProblem::LatentTooLarge { latent },
+            });
         }
         Ok(())
     }
@@ -362,41 +431,98 @@ impl ModelConfig {
         let g = &self.graph;
         range_f("$.graph.segment_max_m", g.segment_max_m, 0.05, 100.0)?;
         range_f("$.graph.crop_m", g.crop_m, 1.0, 10_000.0)?;
-        range_f("$.graph.drives_on.radius_m", g.drives_on.radius_m, 0.0, 1000.0)?;
+        range_f(
+            "$.graph.drives_on.radius_m",
+            g.drives_on.radius_m,
+            0.0,
+            1000.0,
+        )?;
         range_u("$.graph.drives_on.max_edges", g.drives_on.max_edges, 0, 64)?;
-        range_f("$.graph.gives_traffic_info.radius_m", g.traffic_info.radius_m, 0.0, 1000.0)?;
-        range_u("$.graph.gives_traffic_info.max_edges", g.traffic_info.max_edges, 0, 1024)?;
-        range_u("$.graph.anchors.blend_samples", g.anchors.blend_samples, 2, 100_000)?;
+        range_f(
+            "$.graph.gives_traffic_info.radius_m",
+            g.traffic_info.radius_m,
+            0.0,
+            1000.0,
+        )?;
+        range_u(
+            "$.graph.gives_traffic_info.max_edges",
+            g.traffic_info.max_edges,
+            0,
+            1024,
+        )?;
+        range_u(
+            "$.graph.anchors.blend_samples",
+            g.anchors.blend_samples,
+            2,
+            100_000,
+        )?;
         let finite: [(&'static str, f64); 17] = [
             ("$.graph.heading_min_speed_mps", g.heading_min_speed_mps),
-            ("$.graph.drives_on.max_heading_diff_deg", g.drives_on.max_heading_diff_deg),
+            (
+                "$.graph.drives_on.max_heading_diff_deg",
+                g.drives_on.max_heading_diff_deg,
+            ),
             ("$.graph.ssg.match_kappa", g.ssg.match_kappa),
             ("$.graph.ssg.match_pos_var_m2", g.ssg.match_pos_var_m2),
             ("$.graph.ssg.match_max_dist_m", g.ssg.match_max_dist_m),
             ("$.graph.ssg.match_eps", g.ssg.match_eps),
             ("$.graph.ssg.max_path_m", g.ssg.max_path_m),
             ("$.graph.anchors.length_m", g.anchors.length_m),
-            ("$.graph.anchors.match_pos_var_m2", g.anchors.match_pos_var_m2),
-            ("$.graph.anchors.match_yaw_std_deg", g.anchors.match_yaw_std_deg),
-            ("$.graph.anchors.match_max_dist_m", g.anchors.match_max_dist_m),
-            ("$.graph.anchors.match_closeness_min", g.anchors.match_closeness_min),
+            (
+                "$.graph.anchors.match_pos_var_m2",
+                g.anchors.match_pos_var_m2,
+            ),
+            (
+                "$.graph.anchors.match_yaw_std_deg",
+                g.anchors.match_yaw_std_deg,
+            ),
+            (
+                "$.graph.anchors.match_max_dist_m",
+                g.anchors.match_max_dist_m,
+            ),
+            (
+                "$.graph.anchors.match_closeness_min",
+                g.anchors.match_closeness_min,
+            ),
             ("$.graph.anchors.match_prob_min", g.anchors.match_prob_min),
             ("$.graph.anchors.edge_back_m", g.anchors.edge_back_m),
             ("$.graph.anchors.edge_fwd_m", g.anchors.edge_fwd_m),
-            ("$.graph.anchors.lane_change_gap_m", g.anchors.lane_change_gap_m),
+            (
+                "$.graph.anchors.lane_change_gap_m",
+                g.anchors.lane_change_gap_m,
+            ),
             ("$.graph.anchors.simplify_tol_m", g.anchors.simplify_tol_m),
         ];
         for (field, v) in finite {
             if !v.is_finite() {
-                return Err(ConfigError { field, problem: ConfigProblem::NotFinite });
+                return Err(ConfigError {
+                    field,
+                    problem: ConfigProblem::NotFinite,
+                });
             }
         }
         Ok(())
     }
 }
 
-const fn conv(in_ch: u32, out_ch: u32, kernel: u32, stride: u32, padding: u32, in_px: u32, out_px: u32) -> ConvLayer {
-    ConvLayer { in_ch, out_ch, kernel, stride, padding, in_px, out_px }
+const fn conv(
+    in_ch: u32,
+    out_ch: u32,
+    kernel: u32,
+    stride: u32,
+    padding: u32,
+    in_px: u32,
+    out_px: u32,
+) -> ConvLayer {
+    ConvLayer {
+        in_ch,
+        out_ch,
+        kernel,
+        stride,
+        padding,
+        in_px,
+        out_px,
+    }
 }
 
 const NO_LAYER: ConvLayer = conv(0, 0, 0, 0, 0, 0, 0);
@@ -420,7 +546,12 @@ impl ModelConfig {
             social: Social::Ssg,
             anchors: true,
             map_ae: true,
-            layers: StageLayers { agent: 2, map: 2, fusion: 2, merge: 1 },
+            layers: StageLayers {
+                agent: 2,
+                map: 2,
+                fusion: 2,
+                merge: 1,
+            },
             gat_heads: 4,
             gat_negative_slope: 0.2,
             layer_norm_eps: 1e-5,
@@ -440,8 +571,15 @@ impl ModelConfig {
                 segment_max_m: 2.0,
                 crop_m: 190.0,
                 heading_min_speed_mps: 0.5,
-                drives_on: DrivesOnConfig { radius_m: 3.0, max_edges: 3, max_heading_diff_deg: 60.0 },
-                traffic_info: TrafficInfoConfig { radius_m: 20.0, max_edges: 32 },
+                drives_on: DrivesOnConfig {
+                    radius_m: 3.0,
+                    max_edges: 3,
+                    max_heading_diff_deg: 60.0,
+                },
+                traffic_info: TrafficInfoConfig {
+                    radius_m: 20.0,
+                    max_edges: 32,
+                },
                 ssg: SsgConfig {
                     match_kappa: 2.0,
                     match_pos_var_m2: 0.5,
@@ -463,7 +601,13 @@ impl ModelConfig {
                     simplify_tol_m: 0.01,
                 },
             },
-            loss: LossConfig { smooth_l1_beta: 1.0, score_margin: 0.2, w_score: 1.0, w_yaw: 1.0, yaw_min_step_m: 0.2 },
+            loss: LossConfig {
+                smooth_l1_beta: 1.0,
+                score_margin: 0.2,
+                w_score: 1.0,
+                w_yaw: 1.0,
+                yaw_min_step_m: 0.2,
+            },
         }
     }
 }
@@ -490,12 +634,18 @@ mod tests {
         let mut c = ModelConfig::paper();
         c.map_encoder.layers[5].kernel = 9;
         let e = c.validate().unwrap_err();
-        assert!(matches!(e.problem, ConfigProblem::KernelDoesNotFit { layer: 5, .. }), "{e:?}");
+        assert!(
+            matches!(e.problem, ConfigProblem::KernelDoesNotFit { layer: 5, .. }),
+            "{e:?}"
+        );
         let mut c = ModelConfig::paper();
         c.graph.drives_on.radius_m = f64::NAN;
         assert_eq!(c.validate().unwrap_err().problem, ConfigProblem::NotFinite);
         let mut c = ModelConfig::paper();
         c.map_encoder.layers[2].in_px = 31;
-        assert!(matches!(c.validate().unwrap_err().problem, ConfigProblem::InconsistentLayer { layer: 2 }));
+        assert!(matches!(
+            c.validate().unwrap_err().problem,
+            ConfigProblem::InconsistentLayer { layer: 2 }
+        ));
     }
 }

@@ -35,10 +35,17 @@ impl Shape {
     /// If `dims` is empty or longer than [`MAX_DIMS`].
     #[track_caller]
     pub fn new(dims: &[u32]) -> Shape {
-        assert!(!dims.is_empty() && dims.len() <= MAX_DIMS, "shape of {} dims", dims.len());
+        assert!(
+            !dims.is_empty() && dims.len() <= MAX_DIMS,
+            "shape of {} dims",
+            dims.len()
+        );
         let mut d = [0u32; MAX_DIMS];
         d[..dims.len()].copy_from_slice(dims);
-        Shape { dims: d, ndim: dims.len() as u8 }
+        Shape {
+            dims: d,
+            ndim: dims.len() as u8,
+        }
     }
 
     pub fn dims(&self) -> &[u32] {
@@ -47,7 +54,9 @@ impl Shape {
 
     /// Element count, or `None` on overflow.
     pub fn numel(&self) -> Option<u64> {
-        self.dims().iter().try_fold(1u64, |acc, &d| acc.checked_mul(u64::from(d)))
+        self.dims()
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(u64::from(d)))
     }
 }
 
@@ -78,7 +87,10 @@ pub struct TensorSpec {
 }
 
 fn spec(name: NameBuf, dims: &[u32]) -> TensorSpec {
-    TensorSpec { name, shape: Shape::new(dims) }
+    TensorSpec {
+        name,
+        shape: Shape::new(dims),
+    }
 }
 
 type Visitor<'v, E> = dyn FnMut(&TensorSpec) -> Result<(), E> + 'v;
@@ -107,14 +119,29 @@ fn gat<E>(f: &mut Visitor<'_, E>, p: NameBuf, h: u32) -> Result<(), E> {
 }
 
 /// Calls `f` for every engine tensor of `cfg`, in file order. Stops at the first error `f` returns.
-pub fn visit<E>(cfg: &ModelConfig, f: &mut impl FnMut(&TensorSpec) -> Result<(), E>) -> Result<(), E> {
+pub fn visit<E>(
+    cfg: &ModelConfig,
+    f: &mut impl FnMut(&TensorSpec) -> Result<(), E>,
+) -> Result<(), E> {
     let f: &mut Visitor<'_, E> = f;
     let h = cfg.hidden;
     for t in NodeType::ALL {
-        mlp(f, crate::name!("node_embed.{}", t.name()), NODE_FEATURE_DIM as u32, h, h)?;
+        mlp(
+            f,
+            crate::name!("node_embed.{}", t.name()),
+            NODE_FEATURE_DIM as u32,
+            h,
+            h,
+        )?;
     }
     for r in cfg.relations() {
-        mlp(f, crate::name!("edge_embed.{}", r.key()), r.edge_dim() as u32, h, h)?;
+        mlp(
+            f,
+            crate::name!("edge_embed.{}", r.key()),
+            r.edge_dim() as u32,
+            h,
+            h,
+        )?;
     }
     for t in NodeType::AGENTS {
         linear(f, crate::name!("time_enc.{}", t.name()), h, h, true)?;
@@ -136,8 +163,14 @@ pub fn visit<E>(cfg: &ModelConfig, f: &mut impl FnMut(&TensorSpec) -> Result<(),
                 }
             }
             for t in cfg.stage_dst_types(stage) {
-                f(&spec(crate::name!("{}.{l}.norm.{}.weight", stage.name(), t.name()), &[h]))?;
-                f(&spec(crate::name!("{}.{l}.norm.{}.bias", stage.name(), t.name()), &[h]))?;
+                f(&spec(
+                    crate::name!("{}.{l}.norm.{}.weight", stage.name(), t.name()),
+                    &[h],
+                ))?;
+                f(&spec(
+                    crate::name!("{}.{l}.norm.{}.bias", stage.name(), t.name()),
+                    &[h],
+                ))?;
             }
         }
     }
@@ -147,7 +180,10 @@ pub fn visit<E>(cfg: &ModelConfig, f: &mut impl FnMut(&TensorSpec) -> Result<(),
             mlp(f, crate::name!("map_ctx.{}", t.name()), h + latent, h, h)?;
         }
         for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            f(&spec(crate::name!("map_encoder.{i}.wt"), &[l.kernel * l.kernel * l.in_ch, l.out_ch]))?;
+            f(&spec(
+                crate::name!("map_encoder.{i}.wt"),
+                &[l.kernel * l.kernel * l.in_ch, l.out_ch],
+            ))?;
             f(&spec(crate::name!("map_encoder.{i}.b"), &[l.out_ch]))?;
         }
     }
@@ -158,7 +194,11 @@ pub fn visit<E>(cfg: &ModelConfig, f: &mut impl FnMut(&TensorSpec) -> Result<(),
     }
     let fut2 = 2 * cfg.future_steps;
     for t in NodeType::AGENTS {
-        let din = if t == NodeType::Rb { cfg.rb_head_in() as u32 } else { h };
+        let din = if t == NodeType::Rb {
+            cfg.rb_head_in() as u32
+        } else {
+            h
+        };
         for k in 0..cfg.num_modes {
             mlp(f, crate::name!("heads.{}.{k}.traj", t.name()), din, h, fut2)?;
             mlp(f, crate::name!("heads.{}.{k}.score", t.name()), din, h, 1)?;

@@ -14,7 +14,10 @@ pub struct NameBuf {
 
 impl NameBuf {
     pub const fn new() -> Self {
-        NameBuf { buf: [0; NAME_CAP], len: 0 }
+        NameBuf {
+            buf: [0; NAME_CAP],
+            len: 0,
+        }
     }
 
     pub fn as_str(&self) -> &str {

@@ -97,9 +97,12 @@ impl Relation {
     /// The operator that runs over this relation.
     pub fn op(&self) -> Op {
         match self.kind {
-            RelKind::Suc | RelKind::Pre | RelKind::MapSuc(_) | RelKind::MapPre(_) | RelKind::Left | RelKind::Right => {
-                Op::Egcn
-            }
+            RelKind::Suc
+            | RelKind::Pre
+            | RelKind::MapSuc(_)
+            | RelKind::MapPre(_)
+            | RelKind::Left
+            | RelKind::Right => Op::Egcn,
             _ => Op::Gatv2,
         }
     }
@@ -182,13 +185,22 @@ impl ModelConfig {
 
     /// Number of relations (the length of the canonical order).
     pub fn num_relations(&self) -> usize {
-        TEMPORAL + SOCIAL + self.n_map_relations() + AGENT_MAP + MERGE + self.anchor_relations().len()
+        TEMPORAL
+            + SOCIAL
+            + self.n_map_relations()
+            + AGENT_MAP
+            + MERGE
+            + self.anchor_relations().len()
     }
 
     /// Indices of the anchor relations (empty without anchor paths).
     pub fn anchor_relations(&self) -> Range<usize> {
         let start = TEMPORAL + SOCIAL + self.n_map_relations() + AGENT_MAP + MERGE;
-        let k = if self.anchors { self.num_modes as usize } else { 0 };
+        let k = if self.anchors {
+            self.num_modes as usize
+        } else {
+            0
+        };
         start..start + k
     }
 
@@ -282,10 +294,19 @@ mod tests {
         let cfg = ModelConfig::paper();
         let keys: Vec<_> = cfg.relations().map(|r| r.key().to_string()).collect();
         assert_eq!(keys.len(), 38);
-        assert_eq!(&keys[..8], &[
-            "rb__suc__rb", "rb__pre__rb", "nrb__suc__nrb", "nrb__pre__nrb",
-            "rb__ssg__rb", "rb__ssg__nrb", "nrb__ssg__rb", "nrb__ssg__nrb",
-        ]);
+        assert_eq!(
+            &keys[..8],
+            &[
+                "rb__suc__rb",
+                "rb__pre__rb",
+                "nrb__suc__nrb",
+                "nrb__pre__nrb",
+                "rb__ssg__rb",
+                "rb__ssg__nrb",
+                "nrb__ssg__rb",
+                "nrb__ssg__nrb",
+            ]
+        );
         assert_eq!(keys[8], "m__suc1__m");
         assert_eq!(keys[14], "m__pre1__m");
         assert_eq!(keys[20], "m__left__m");

@@ -33,7 +33,9 @@ impl FlushSubnormals {
                 let new = csr | (1 << 15) | (1 << 6);
                 core::arch::asm!("ldmxcsr [{}]", in(reg) &new, options(nostack, preserves_flags, readonly));
             }
-            FlushSubnormals { saved: u64::from(csr) }
+            FlushSubnormals {
+                saved: u64::from(csr),
+            }
         }
         #[cfg(target_arch = "aarch64")]
         {
@@ -60,12 +62,16 @@ impl Drop for FlushSubnormals {
         {
             let csr = self.saved as u32;
             // SAFETY: restores the MXCSR value read in `new`.
-            unsafe { core::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags, readonly)) };
+            unsafe {
+                core::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags, readonly))
+            };
         }
         #[cfg(target_arch = "aarch64")]
         {
             // SAFETY: restores the FPCR value read in `new`.
-            unsafe { core::arch::asm!("msr fpcr, {}", in(reg) self.saved, options(nomem, nostack, preserves_flags)) };
+            unsafe {
+                core::arch::asm!("msr fpcr, {}", in(reg) self.saved, options(nomem, nostack, preserves_flags))
+            };
         }
     }
 }
@@ -86,6 +92,9 @@ mod tests {
                 assert_eq!(r, 0.0);
             }
         }
-        assert!((std::hint::black_box(tiny) * std::hint::black_box(scale)) > 0.0, "mode restored");
+        assert!(
+            (std::hint::black_box(tiny) * std::hint::black_box(scale)) > 0.0,
+            "mode restored"
+        );
     }
 }

@@ -50,7 +50,15 @@ impl GemmKind {
 
     /// Every kind this CPU supports.
     pub fn all_supported() -> Vec<GemmKind> {
-        [GemmKind::Reference, GemmKind::Portable, GemmKind::Avx2, GemmKind::Avx512].into_iter().filter(|k| k.supported()).collect()
+        [
+            GemmKind::Reference,
+            GemmKind::Portable,
+            GemmKind::Avx2,
+            GemmKind::Avx512,
+        ]
+        .into_iter()
+        .filter(|k| k.supported())
+        .collect()
     }
 
     pub fn name(self) -> &'static str {
@@ -63,7 +71,14 @@ impl GemmKind {
     }
 
     pub fn parse(s: &str) -> Option<GemmKind> {
-        [GemmKind::Reference, GemmKind::Portable, GemmKind::Avx2, GemmKind::Avx512].into_iter().find(|k| k.name() == s)
+        [
+            GemmKind::Reference,
+            GemmKind::Portable,
+            GemmKind::Avx2,
+            GemmKind::Avx512,
+        ]
+        .into_iter()
+        .find(|k| k.name() == s)
     }
 }
 
@@ -86,14 +101,22 @@ impl CpuGemm {
     /// `kind` if this CPU supports it, else the best supported one. `max_k` bounds the inner dimension of the
     /// products to come (it sizes the packing scratch; larger products fall back to the portable kernel).
     pub fn new(kind: GemmKind, max_k: usize) -> CpuGemm {
-        let kind = if kind.supported() { kind } else { GemmKind::detect() };
+        let kind = if kind.supported() {
+            kind
+        } else {
+            GemmKind::detect()
+        };
         let imp = match kind {
             GemmKind::Reference => Imp::Reference,
             GemmKind::Portable => Imp::Portable,
             #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx2 => x86::X86Gemm::new(x86::Isa::Avx2, max_k).map_or(Imp::Portable, Imp::X86),
+            GemmKind::Avx2 => {
+                x86::X86Gemm::new(x86::Isa::Avx2, max_k).map_or(Imp::Portable, Imp::X86)
+            }
             #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx512 => x86::X86Gemm::new(x86::Isa::Avx512, max_k).map_or(Imp::Portable, Imp::X86),
+            GemmKind::Avx512 => {
+                x86::X86Gemm::new(x86::Isa::Avx512, max_k).map_or(Imp::Portable, Imp::X86)
+            }
             #[cfg(not(target_arch = "x86_64"))]
             _ => Imp::Portable,
         };
@@ -108,7 +131,19 @@ impl CpuGemm {
 
 impl Gemm for CpuGemm {
     #[inline]
-    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
         match &mut self.imp {
             Imp::Reference => Reference.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
             Imp::Portable => Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
@@ -125,11 +160,29 @@ impl Gemm for CpuGemm {
         }
     }
 
-    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
+    fn gemm_indirect(
+        &mut self,
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: &[f32],
+        offsets: &[u32],
+        img_rows: usize,
+        img_stride: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
         match &mut self.imp {
             #[cfg(target_arch = "x86_64")]
-            Imp::X86(g) => g.gemm_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc),
-            _ => trajgraph_core::kernels::gemm::gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc),
+            Imp::X86(g) => g.gemm_indirect(
+                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+            ),
+            _ => trajgraph_core::kernels::gemm::gemm_indirect_ref(
+                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+            ),
         }
     }
 }
@@ -137,7 +190,13 @@ impl Gemm for CpuGemm {
 /// The largest inner dimension of any product the forward pass of `cfg` runs.
 pub fn max_inner_dim(cfg: &trajgraph_core::config::ModelConfig) -> usize {
     let h = cfg.hidden as usize;
-    let conv = cfg.map_encoder.layers().iter().map(|l| (l.kernel * l.kernel * l.in_ch) as usize).max().unwrap_or(0);
+    let conv = cfg
+        .map_encoder
+        .layers()
+        .iter()
+        .map(|l| (l.kernel * l.kernel * l.in_ch) as usize)
+        .max()
+        .unwrap_or(0);
     let latent = if cfg.map_ae { cfg.latent_dim() } else { 0 };
     h.max(conv).max(latent).max(8)
 }
@@ -180,12 +239,19 @@ pub fn fma_peak_gflops(kind: GemmKind) -> Option<f64> {
 
 /// The matrix products of one forward pass of `cfg`, as (m per row count unit, k, n, label): the dense shapes
 /// the engine spends its time in. `rows` stands for a typical node count.
-pub fn model_shapes(cfg: &trajgraph_core::config::ModelConfig, rows: usize) -> Vec<(usize, usize, usize, String)> {
+pub fn model_shapes(
+    cfg: &trajgraph_core::config::ModelConfig,
+    rows: usize,
+) -> Vec<(usize, usize, usize, String)> {
     let h = cfg.hidden as usize;
     let mut v = vec![(rows, h, h, format!("node projection, {rows} rows"))];
     if cfg.map_ae {
         for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            let (m, k, n) = ((l.out_px * l.out_px) as usize, (l.kernel * l.kernel * l.in_ch) as usize, l.out_ch as usize);
+            let (m, k, n) = (
+                (l.out_px * l.out_px) as usize,
+                (l.kernel * l.kernel * l.in_ch) as usize,
+                l.out_ch as usize,
+            );
             v.push((m, k, n, format!("map encoder layer {}", i + 1)));
         }
     }

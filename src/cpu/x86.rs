@@ -13,7 +13,9 @@
 
 use core::arch::x86_64::*;
 
-use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, gemm_indirect_ref, Gemm, Portable, PAD};
+use trajgraph_core::kernels::gemm::{
+    check_indirect, check_shapes, gemm_indirect_ref, Gemm, Portable, PAD,
+};
 
 /// Runs `$kernel::<MR>` over full row blocks, then the remainder with its exact height.
 macro_rules! dispatch_rows {
@@ -76,7 +78,11 @@ pub struct X86Gemm {
 impl X86Gemm {
     /// `None` if the CPU lacks the instruction set. `max_k` bounds the inner dimension of the products to come.
     pub fn new(isa: Isa, max_k: usize) -> Option<X86Gemm> {
-        isa.supported().then(|| X86Gemm { isa, pack: vec![0.0; max_k.max(1) * isa.nr()], zeros: vec![0.0; max_k.max(1)] })
+        isa.supported().then(|| X86Gemm {
+            isa,
+            pack: vec![0.0; max_k.max(1) * isa.nr()],
+            zeros: vec![0.0; max_k.max(1)],
+        })
     }
 
     pub fn isa(&self) -> Isa {
@@ -86,7 +92,19 @@ impl X86Gemm {
 
 impl Gemm for X86Gemm {
     #[track_caller]
-    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
         check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
         if m == 0 || n == 0 {
             return;
@@ -101,7 +119,18 @@ impl Gemm for X86Gemm {
             // SAFETY: as below; `b` holds k rows of n floats at stride ldb.
             unsafe {
                 match self.isa {
-                    Isa::Avx512 => avx512_small(m, n, k, a.as_ptr(), lda, b.as_ptr(), ldb, c.as_mut_ptr(), ldc, accumulate),
+                    Isa::Avx512 => avx512_small(
+                        m,
+                        n,
+                        k,
+                        a.as_ptr(),
+                        lda,
+                        b.as_ptr(),
+                        ldb,
+                        c.as_mut_ptr(),
+                        ldc,
+                        accumulate,
+                    ),
                     Isa::Avx2 => return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
                 }
             }
@@ -117,8 +146,28 @@ impl Gemm for X86Gemm {
             // `pack` holds k * nr floats.
             unsafe {
                 match self.isa {
-                    Isa::Avx512 => avx512_panel(m, k, a.as_ptr(), lda, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w, accumulate),
-                    Isa::Avx2 => avx2_panel(m, k, a.as_ptr(), lda, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w, accumulate),
+                    Isa::Avx512 => avx512_panel(
+                        m,
+                        k,
+                        a.as_ptr(),
+                        lda,
+                        self.pack.as_ptr(),
+                        c.as_mut_ptr().add(j),
+                        ldc,
+                        w,
+                        accumulate,
+                    ),
+                    Isa::Avx2 => avx2_panel(
+                        m,
+                        k,
+                        a.as_ptr(),
+                        lda,
+                        self.pack.as_ptr(),
+                        c.as_mut_ptr().add(j),
+                        ldc,
+                        w,
+                        accumulate,
+                    ),
                 }
             }
             j += nr;
@@ -129,8 +178,24 @@ impl Gemm for X86Gemm {
         true
     }
 
-    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
-        self.indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+    fn gemm_indirect(
+        &mut self,
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: &[f32],
+        offsets: &[u32],
+        img_rows: usize,
+        img_stride: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        self.indirect(
+            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+        );
     }
 }
 
@@ -142,14 +207,29 @@ const SMALL_M: usize = 4;
 /// `ldb`, `c` for `m` rows of `n` at stride `ldc`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn avx512_small(m: usize, n: usize, k: usize, a: *const f32, lda: usize, b: *const f32, ldb: usize, c: *mut f32, ldc: usize, accumulate: bool) {
+unsafe fn avx512_small(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    ldb: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
     // SAFETY (whole body): offsets stay inside the ranges of the contract; the last chunk of a row is masked.
     unsafe {
         for i in 0..m {
             let mut j = 0;
             while j < n {
                 let w = 16.min(n - j);
-                let mask: __mmask16 = if w == 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
+                let mask: __mmask16 = if w == 16 {
+                    0xFFFF
+                } else {
+                    ((1u32 << w) - 1) as u16
+                };
                 let mut acc = _mm512_setzero_ps();
                 for p in 0..k {
                     let bv = _mm512_maskz_loadu_ps(mask, b.add(p * ldb + j));
@@ -178,15 +258,33 @@ impl X86Gemm {
 
     #[track_caller]
     #[allow(clippy::too_many_arguments)]
-    fn indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
-        check_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+    fn indirect(
+        &mut self,
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: &[f32],
+        offsets: &[u32],
+        img_rows: usize,
+        img_stride: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        check_indirect(
+            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+        );
         let k = taps * ch;
         let nr = self.isa.nr();
         if m == 0 || n == 0 {
             return;
         }
         if k * nr > self.pack.len() || ch > self.zeros.len() {
-            return gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+            return gemm_indirect_ref(
+                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+            );
         }
         if m <= SMALL_M && self.isa == Isa::Avx512 {
             // Few rows (the last map-encoder layer): gather them (m * k <= k * nr floats fit the packing buffer)
@@ -205,7 +303,20 @@ impl X86Gemm {
             }
             // SAFETY: the instruction set was checked in `new`; the gathered rows hold m * k floats; B and C
             // bounds were checked by check_indirect.
-            unsafe { avx512_small(m, n, k, self.pack.as_ptr(), k, b.as_ptr(), ldb, c.as_mut_ptr(), ldc, false) };
+            unsafe {
+                avx512_small(
+                    m,
+                    n,
+                    k,
+                    self.pack.as_ptr(),
+                    k,
+                    b.as_ptr(),
+                    ldb,
+                    c.as_mut_ptr(),
+                    ldc,
+                    false,
+                )
+            };
             return;
         }
         let mut j = 0;
@@ -215,10 +326,32 @@ impl X86Gemm {
             // SAFETY: the instruction set was checked in `new`; check_indirect guarantees every non-PAD offset
             // has `ch` floats inside `input`, `zeros` holds at least `ch`, and C rows/columns are in bounds.
             unsafe {
-                let ind = Indirect { input: input.as_ptr(), offsets: offsets.as_ptr(), zeros: self.zeros.as_ptr(), taps, ch, img_rows, img_stride };
+                let ind = Indirect {
+                    input: input.as_ptr(),
+                    offsets: offsets.as_ptr(),
+                    zeros: self.zeros.as_ptr(),
+                    taps,
+                    ch,
+                    img_rows,
+                    img_stride,
+                };
                 match self.isa {
-                    Isa::Avx512 => avx512_indirect_panel(m, &ind, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w),
-                    Isa::Avx2 => avx2_indirect_panel(m, &ind, self.pack.as_ptr(), c.as_mut_ptr().add(j), ldc, w),
+                    Isa::Avx512 => avx512_indirect_panel(
+                        m,
+                        &ind,
+                        self.pack.as_ptr(),
+                        c.as_mut_ptr().add(j),
+                        ldc,
+                        w,
+                    ),
+                    Isa::Avx2 => avx2_indirect_panel(
+                        m,
+                        &ind,
+                        self.pack.as_ptr(),
+                        c.as_mut_ptr().add(j),
+                        ldc,
+                        w,
+                    ),
                 }
             }
             j += nr;
@@ -248,7 +381,8 @@ impl Indirect {
             if o == PAD {
                 self.zeros
             } else {
-                self.input.add((row / self.img_rows) * self.img_stride + o as usize)
+                self.input
+                    .add((row / self.img_rows) * self.img_stride + o as usize)
             }
         }
     }
@@ -258,9 +392,26 @@ impl Indirect {
 /// AVX-512F available; the `Indirect` contract holds for rows `0..m`; `bp` holds `taps * ch * 32` floats; `c`
 /// rows `0..m` of `w <= 32` floats at stride `ldc`.
 #[target_feature(enable = "avx512f")]
-unsafe fn avx512_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
-    let m0: __mmask16 = if w >= 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
-    let m1: __mmask16 = if w >= 32 { 0xFFFF } else if w <= 16 { 0 } else { ((1u32 << (w - 16)) - 1) as u16 };
+unsafe fn avx512_indirect_panel(
+    m: usize,
+    ind: &Indirect,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+) {
+    let m0: __mmask16 = if w >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << w) - 1) as u16
+    };
+    let m1: __mmask16 = if w >= 32 {
+        0xFFFF
+    } else if w <= 16 {
+        0
+    } else {
+        ((1u32 << (w - 16)) - 1) as u16
+    };
     // SAFETY: forwarded from the caller's contract.
     unsafe { dispatch_rows!(avx512_indirect_tile, 12, m, ind, bp, c, ldc, m0, m1) }
 }
@@ -269,7 +420,15 @@ unsafe fn avx512_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mu
 /// As [`avx512_indirect_panel`], for the `MR` rows starting at `i`.
 #[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn avx512_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, m0: __mmask16, m1: __mmask16) {
+unsafe fn avx512_indirect_tile<const MR: usize>(
+    i: usize,
+    ind: &Indirect,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    m0: __mmask16,
+    m1: __mmask16,
+) {
     // SAFETY (whole body): every pointer comes from the contract.
     unsafe {
         let mut acc0 = [_mm512_setzero_ps(); MR];
@@ -301,7 +460,14 @@ unsafe fn avx512_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *c
 /// # Safety
 /// AVX2 and FMA available; as [`avx512_indirect_panel`] with `bp` of `taps * ch * 16` floats and `w <= 16`.
 #[target_feature(enable = "avx2,fma")]
-unsafe fn avx2_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
+unsafe fn avx2_indirect_panel(
+    m: usize,
+    ind: &Indirect,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+) {
     // SAFETY: forwarded from the caller's contract.
     unsafe {
         let mut i = 0;
@@ -325,7 +491,14 @@ unsafe fn avx2_indirect_panel(m: usize, ind: &Indirect, bp: *const f32, c: *mut 
 /// As [`avx2_indirect_panel`], for the `MR` rows starting at `i`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-unsafe fn avx2_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *const f32, c: *mut f32, ldc: usize, w: usize) {
+unsafe fn avx2_indirect_tile<const MR: usize>(
+    i: usize,
+    ind: &Indirect,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+) {
     // SAFETY (whole body): every pointer comes from the contract; partial panels go through a stack tile.
     unsafe {
         let mut acc0 = [_mm256_setzero_ps(); MR];
@@ -358,17 +531,51 @@ unsafe fn avx2_indirect_tile<const MR: usize>(i: usize, ind: &Indirect, bp: *con
     }
 }
 
-
 /// # Safety
 /// AVX-512F available; `a` valid for rows `0..m` of `k` floats at stride `lda`; `bp` for `k * 32` floats; `c` for
 /// rows `0..m` of `w <= 32` floats at stride `ldc`.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn avx512_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
-    let m0: __mmask16 = if w >= 16 { 0xFFFF } else { ((1u32 << w) - 1) as u16 };
-    let m1: __mmask16 = if w >= 32 { 0xFFFF } else if w <= 16 { 0 } else { ((1u32 << (w - 16)) - 1) as u16 };
+unsafe fn avx512_panel(
+    m: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+    accumulate: bool,
+) {
+    let m0: __mmask16 = if w >= 16 {
+        0xFFFF
+    } else {
+        ((1u32 << w) - 1) as u16
+    };
+    let m1: __mmask16 = if w >= 32 {
+        0xFFFF
+    } else if w <= 16 {
+        0
+    } else {
+        ((1u32 << (w - 16)) - 1) as u16
+    };
     // SAFETY: forwarded from the caller's contract.
-    unsafe { dispatch_rows!(avx512_tile, 12, m, k, a, lda, bp, c, ldc, m0, m1, accumulate) }
+    unsafe {
+        dispatch_rows!(
+            avx512_tile,
+            12,
+            m,
+            k,
+            a,
+            lda,
+            bp,
+            c,
+            ldc,
+            m0,
+            m1,
+            accumulate
+        )
+    }
 }
 
 /// # Safety
@@ -376,7 +583,18 @@ unsafe fn avx512_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const
 #[target_feature(enable = "avx512f")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-unsafe fn avx512_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, m0: __mmask16, m1: __mmask16, accumulate: bool) {
+unsafe fn avx512_tile<const MR: usize>(
+    i: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    m0: __mmask16,
+    m1: __mmask16,
+    accumulate: bool,
+) {
     // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees.
     unsafe {
         let mut acc0 = [_mm512_setzero_ps(); MR];
@@ -408,7 +626,17 @@ unsafe fn avx512_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: u
 /// AVX2 and FMA available; as [`avx512_panel`] with `bp` holding `k * 16` floats and `w <= 16`.
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn avx2_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
+unsafe fn avx2_panel(
+    m: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+    accumulate: bool,
+) {
     let mut i = 0;
     // SAFETY: forwarded from the caller's contract.
     unsafe {
@@ -433,7 +661,17 @@ unsafe fn avx2_panel(m: usize, k: usize, a: *const f32, lda: usize, bp: *const f
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 #[allow(clippy::too_many_arguments)]
-unsafe fn avx2_tile<const MR: usize>(i: usize, k: usize, a: *const f32, lda: usize, bp: *const f32, c: *mut f32, ldc: usize, w: usize, accumulate: bool) {
+unsafe fn avx2_tile<const MR: usize>(
+    i: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+    accumulate: bool,
+) {
     // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees; partial panels go
     // through a stack tile so that nothing beyond column w is touched.
     unsafe {
@@ -502,7 +740,10 @@ pub fn fma_peak_gflops(isa: Isa) -> Option<f64> {
 unsafe fn fma_loop_512(iters: usize) -> f32 {
     // Opaque inputs: the compiler must not see through the chain.
     let mut acc = [_mm512_set1_ps(std::hint::black_box(0.0)); 24];
-    let (a, b) = (_mm512_set1_ps(std::hint::black_box(0.999_999)), _mm512_set1_ps(std::hint::black_box(1e-7)));
+    let (a, b) = (
+        _mm512_set1_ps(std::hint::black_box(0.999_999)),
+        _mm512_set1_ps(std::hint::black_box(1e-7)),
+    );
     let iters = std::hint::black_box(iters);
     for _ in 0..iters {
         for r in acc.iter_mut() {
@@ -521,7 +762,10 @@ unsafe fn fma_loop_512(iters: usize) -> f32 {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn fma_loop_256(iters: usize) -> f32 {
     let mut acc = [_mm256_set1_ps(std::hint::black_box(0.0)); 24];
-    let (a, b) = (_mm256_set1_ps(std::hint::black_box(0.999_999)), _mm256_set1_ps(std::hint::black_box(1e-7)));
+    let (a, b) = (
+        _mm256_set1_ps(std::hint::black_box(0.999_999)),
+        _mm256_set1_ps(std::hint::black_box(1e-7)),
+    );
     let iters = std::hint::black_box(iters);
     for _ in 0..iters {
         for r in acc.iter_mut() {

@@ -19,21 +19,45 @@ pub const GRAPH_VERSION: &str = "1";
 #[derive(Debug)]
 pub enum GraphFileError {
     /// The file could not be read or written.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     /// Not a valid safetensors container (bad header, offsets, trailing bytes, ...).
     Container(String),
     /// The metadata does not mark a graph file of a version this build reads.
-    Metadata { key: &'static str, found: Option<String>, expected: &'static str },
+    Metadata {
+        key: &'static str,
+        found: Option<String>,
+        expected: &'static str,
+    },
     /// A tensor is missing or has the wrong dtype, shape or a non-finite value.
-    Tensor { name: String, problem: TensorProblem },
+    Tensor {
+        name: String,
+        problem: TensorProblem,
+    },
     /// Agent nodes are not agent-major with a contiguous history down to tau = 0.
-    NodeOrder { name: String, index: usize, detail: String },
+    NodeOrder {
+        name: String,
+        index: usize,
+        detail: String,
+    },
     /// An edge refers to a node that does not exist.
-    EdgeOutOfRange { name: String, row: usize, edge: usize, node: i64, count: usize },
+    EdgeOutOfRange {
+        name: String,
+        row: usize,
+        edge: usize,
+        node: i64,
+        count: usize,
+    },
     /// The anchor polyline offsets are malformed.
     AnchorPtr { detail: String },
     /// A value outside its documented set (masks must be 0 or 1).
-    BadValue { name: String, index: usize, detail: String },
+    BadValue {
+        name: String,
+        index: usize,
+        detail: String,
+    },
     /// Tensors the configuration does not define (for example SSG edges given to an HG model).
     Unknown { names: Vec<String> },
     /// A count that does not fit the engine's 32-bit indices.
@@ -45,18 +69,43 @@ impl fmt::Display for GraphFileError {
         match self {
             GraphFileError::Io { path, source } => write!(f, "{path}: {source}"),
             GraphFileError::Container(m) => write!(f, "not a valid safetensors file: {m}"),
-            GraphFileError::Metadata { key, found, expected } => {
+            GraphFileError::Metadata {
+                key,
+                found,
+                expected,
+            } => {
                 write!(f, "metadata {key} is {found:?}, expected {expected:?}")
             }
             GraphFileError::Tensor { name, problem } => write!(f, "{name}: {problem}"),
-            GraphFileError::NodeOrder { name, index, detail } => write!(f, "{name}[{index}]: {detail}"),
-            GraphFileError::EdgeOutOfRange { name, row, edge, node, count } => {
-                write!(f, "{name}[{row}, {edge}]: node {node} is outside 0..{count}")
+            GraphFileError::NodeOrder {
+                name,
+                index,
+                detail,
+            } => write!(f, "{name}[{index}]: {detail}"),
+            GraphFileError::EdgeOutOfRange {
+                name,
+                row,
+                edge,
+                node,
+                count,
+            } => {
+                write!(
+                    f,
+                    "{name}[{row}, {edge}]: node {node} is outside 0..{count}"
+                )
             }
             GraphFileError::AnchorPtr { detail } => write!(f, "rb.anchor_ptr: {detail}"),
-            GraphFileError::BadValue { name, index, detail } => write!(f, "{name}[{index}]: {detail}"),
-            GraphFileError::Unknown { names } => write!(f, "unknown tensor(s) {}", names.join(", ")),
-            GraphFileError::TooLarge { name, count } => write!(f, "{name}: {count} elements exceed the 32-bit index range"),
+            GraphFileError::BadValue {
+                name,
+                index,
+                detail,
+            } => write!(f, "{name}[{index}]: {detail}"),
+            GraphFileError::Unknown { names } => {
+                write!(f, "unknown tensor(s) {}", names.join(", "))
+            }
+            GraphFileError::TooLarge { name, count } => {
+                write!(f, "{name}: {count} elements exceed the 32-bit index range")
+            }
         }
     }
 }
@@ -140,7 +189,10 @@ pub struct Graph {
 }
 
 fn t_err(name: &str) -> impl FnOnce(TensorProblem) -> GraphFileError + '_ {
-    move |problem| GraphFileError::Tensor { name: name.to_string(), problem }
+    move |problem| GraphFileError::Tensor {
+        name: name.to_string(),
+        problem,
+    }
 }
 
 fn to_u32(name: &str, v: &[i64], bound: usize, row: usize) -> Result<Vec<u32>, GraphFileError> {
@@ -148,7 +200,13 @@ fn to_u32(name: &str, v: &[i64], bound: usize, row: usize) -> Result<Vec<u32>, G
         .enumerate()
         .map(|(i, &x)| {
             if x < 0 || x as u64 >= bound as u64 {
-                Err(GraphFileError::EdgeOutOfRange { name: name.to_string(), row, edge: i, node: x, count: bound })
+                Err(GraphFileError::EdgeOutOfRange {
+                    name: name.to_string(),
+                    row,
+                    edge: i,
+                    node: x,
+                    count: bound,
+                })
             } else {
                 Ok(x as u32)
             }
@@ -158,7 +216,10 @@ fn to_u32(name: &str, v: &[i64], bound: usize, row: usize) -> Result<Vec<u32>, G
 
 fn check_u32(name: &str, count: usize) -> Result<(), GraphFileError> {
     if count > u32::MAX as usize {
-        return Err(GraphFileError::TooLarge { name: name.to_string(), count });
+        return Err(GraphFileError::TooLarge {
+            name: name.to_string(),
+            count,
+        });
     }
     Ok(())
 }
@@ -188,7 +249,10 @@ impl Graph {
 
     /// Reads and validates a graph file.
     pub fn read(path: &Path, cfg: &ModelConfig) -> Result<Graph, GraphFileError> {
-        let bytes = std::fs::read(path).map_err(|source| GraphFileError::Io { path: path.display().to_string(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| GraphFileError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
         Self::from_bytes(&bytes, cfg)
     }
 
@@ -198,12 +262,20 @@ impl Graph {
         let meta = f.metadata();
         for (key, expected) in [("format", GRAPH_FORMAT), ("version", GRAPH_VERSION)] {
             if meta.get(key).map(String::as_str) != Some(expected) {
-                return Err(GraphFileError::Metadata { key, found: meta.get(key).cloned(), expected });
+                return Err(GraphFileError::Metadata {
+                    key,
+                    found: meta.get(key).cloned(),
+                    expected,
+                });
             }
         }
         let mut known: Vec<String> = Vec::new();
         let mut g = Graph {
-            metadata: meta.iter().filter(|(k, _)| *k != "format" && *k != "version").map(|(k, v)| (k.clone(), v.clone())).collect(),
+            metadata: meta
+                .iter()
+                .filter(|(k, _)| *k != "format" && *k != "version")
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
             ..Graph::default()
         };
         for t in NodeType::AGENTS {
@@ -214,9 +286,14 @@ impl Graph {
             }
         }
         let name = "m.x".to_string();
-        let (shape, xm) = f.f32(&name, &[None, Some(NODE_FEATURE_DIM)]).map_err(t_err(&name))?;
+        let (shape, xm) = f
+            .f32(&name, &[None, Some(NODE_FEATURE_DIM)])
+            .map_err(t_err(&name))?;
         check_u32(&name, shape[0])?;
-        g.m = xm.chunks_exact(NODE_FEATURE_DIM).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+        g.m = xm
+            .chunks_exact(NODE_FEATURE_DIM)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect();
         known.push(name);
 
         for r in cfg.relations() {
@@ -224,10 +301,17 @@ impl Graph {
             let (shape, idx) = f.i64(&iname, &[Some(2), None]).map_err(t_err(&iname))?;
             let e = shape[1];
             check_u32(&iname, e)?;
-            let (_, attr) = f.f32(&aname, &[Some(e), Some(r.edge_dim())]).map_err(t_err(&aname))?;
+            let (_, attr) = f
+                .f32(&aname, &[Some(e), Some(r.edge_dim())])
+                .map_err(t_err(&aname))?;
             let src = to_u32(&iname, &idx[..e], g.num_nodes(r.src), 0)?;
             let dst = to_u32(&iname, &idx[e..], g.num_nodes(r.dst), 1)?;
-            g.edges.push(EdgeList { src, dst, attr, dim: r.edge_dim() });
+            g.edges.push(EdgeList {
+                src,
+                dst,
+                attr,
+                dim: r.edge_dim(),
+            });
             known.push(iname);
             known.push(aname);
         }
@@ -235,15 +319,28 @@ impl Graph {
         if cfg.anchors {
             let na = g.rb.num_agents();
             let k = cfg.num_modes as usize;
-            let (_, mask) = f.u8("rb.anchor_mask", &[Some(na), Some(k)]).map_err(t_err("rb.anchor_mask"))?;
+            let (_, mask) = f
+                .u8("rb.anchor_mask", &[Some(na), Some(k)])
+                .map_err(t_err("rb.anchor_mask"))?;
             if let Some(i) = mask.iter().position(|&m| m > 1) {
-                return Err(GraphFileError::BadValue { name: "rb.anchor_mask".into(), index: i, detail: "must be 0 or 1".into() });
+                return Err(GraphFileError::BadValue {
+                    name: "rb.anchor_mask".into(),
+                    index: i,
+                    detail: "must be 0 or 1".into(),
+                });
             }
-            let (_, ptr) = f.i64("rb.anchor_ptr", &[Some(na * k + 1)]).map_err(t_err("rb.anchor_ptr"))?;
-            let (shape, xy) = f.f32("rb.anchor_xy", &[None, Some(2)]).map_err(t_err("rb.anchor_xy"))?;
+            let (_, ptr) = f
+                .i64("rb.anchor_ptr", &[Some(na * k + 1)])
+                .map_err(t_err("rb.anchor_ptr"))?;
+            let (shape, xy) = f
+                .f32("rb.anchor_xy", &[None, Some(2)])
+                .map_err(t_err("rb.anchor_xy"))?;
             let n_pts = shape[0];
             check_u32("rb.anchor_xy", n_pts)?;
-            if ptr[0] != 0 || ptr.windows(2).any(|w| w[1] < w[0]) || ptr[ptr.len() - 1] != n_pts as i64 {
+            if ptr[0] != 0
+                || ptr.windows(2).any(|w| w[1] < w[0])
+                || ptr[ptr.len() - 1] != n_pts as i64
+            {
                 return Err(GraphFileError::AnchorPtr {
                     detail: format!("must start at 0, never decrease and end at {n_pts}"),
                 });
@@ -256,11 +353,17 @@ impl Graph {
             known.extend(["rb.anchor_mask", "rb.anchor_ptr", "rb.anchor_xy"].map(String::from));
         }
         if f.contains("scene.origin") {
-            let (_, o) = f.f64("scene.origin", &[Some(2)]).map_err(t_err("scene.origin"))?;
+            let (_, o) = f
+                .f64("scene.origin", &[Some(2)])
+                .map_err(t_err("scene.origin"))?;
             g.origin = Some([o[0], o[1]]);
             known.push("scene.origin".into());
         }
-        let unknown: Vec<String> = f.names().into_iter().filter(|n| !known.contains(n)).collect();
+        let unknown: Vec<String> = f
+            .names()
+            .into_iter()
+            .filter(|n| !known.contains(n))
+            .collect();
         if !unknown.is_empty() {
             return Err(GraphFileError::Unknown { names: unknown });
         }
@@ -270,29 +373,62 @@ impl Graph {
     /// The file bytes in the canonical layout (identical to the reference writer's output).
     pub fn to_bytes(&self, cfg: &ModelConfig) -> Vec<u8> {
         let mut w = TensorFileWriter::new();
-        w.metadata("format", GRAPH_FORMAT).metadata("version", GRAPH_VERSION);
+        w.metadata("format", GRAPH_FORMAT)
+            .metadata("version", GRAPH_VERSION);
         for (k, v) in &self.metadata {
             w.metadata(k, v);
         }
         for t in NodeType::AGENTS {
             let a = self.agents(t);
             let p = t.name();
-            w.f32(&format!("{p}.x"), &[a.num_nodes(), NODE_FEATURE_DIM], a.x.as_flattened());
-            w.i64(&format!("{p}.tau"), &[a.num_nodes()], a.tau.iter().map(|&v| i64::from(v)));
-            w.i64(&format!("{p}.agent"), &[a.num_nodes()], a.agent.iter().map(|&v| i64::from(v)));
-            w.i64(&format!("{p}.cur"), &[a.num_agents()], a.cur.iter().map(|&v| i64::from(v)));
-            w.i64(&format!("{p}.track_id"), &[a.num_agents()], a.track_id.iter().copied());
+            w.f32(
+                &format!("{p}.x"),
+                &[a.num_nodes(), NODE_FEATURE_DIM],
+                a.x.as_flattened(),
+            );
+            w.i64(
+                &format!("{p}.tau"),
+                &[a.num_nodes()],
+                a.tau.iter().map(|&v| i64::from(v)),
+            );
+            w.i64(
+                &format!("{p}.agent"),
+                &[a.num_nodes()],
+                a.agent.iter().map(|&v| i64::from(v)),
+            );
+            w.i64(
+                &format!("{p}.cur"),
+                &[a.num_agents()],
+                a.cur.iter().map(|&v| i64::from(v)),
+            );
+            w.i64(
+                &format!("{p}.track_id"),
+                &[a.num_agents()],
+                a.track_id.iter().copied(),
+            );
             if let Some(bits) = &a.patches {
                 let px = cfg.map_encoder.patch_px as usize;
-                w.u8(&format!("{p}.patch"), &[a.num_nodes(), cfg.map_encoder.channels as usize, px, px / 8], bits);
+                w.u8(
+                    &format!("{p}.patch"),
+                    &[a.num_nodes(), cfg.map_encoder.channels as usize, px, px / 8],
+                    bits,
+                );
             }
             if let Some((xy, mask)) = &a.gt {
                 let f = cfg.future_steps as usize;
-                w.f32(&format!("{p}.gt_xy"), &[a.num_agents(), f, 2], xy.as_flattened());
+                w.f32(
+                    &format!("{p}.gt_xy"),
+                    &[a.num_agents(), f, 2],
+                    xy.as_flattened(),
+                );
                 w.u8(&format!("{p}.gt_mask"), &[a.num_agents(), f], mask);
             }
         }
-        w.f32("m.x", &[self.m.len(), NODE_FEATURE_DIM], self.m.as_flattened());
+        w.f32(
+            "m.x",
+            &[self.m.len(), NODE_FEATURE_DIM],
+            self.m.as_flattened(),
+        );
         for (r, e) in cfg.relations().zip(&self.edges) {
             let (iname, aname) = edge_tensor_names(&r);
             let idx = e.src.iter().chain(&e.dst).map(|&v| i64::from(v));
@@ -302,7 +438,11 @@ impl Graph {
         if let Some(a) = &self.anchors {
             let k = cfg.num_modes as usize;
             w.u8("rb.anchor_mask", &[self.rb.num_agents(), k], &a.mask);
-            w.i64("rb.anchor_ptr", &[a.ptr.len()], a.ptr.iter().map(|&v| i64::from(v)));
+            w.i64(
+                "rb.anchor_ptr",
+                &[a.ptr.len()],
+                a.ptr.iter().map(|&v| i64::from(v)),
+            );
             w.f32("rb.anchor_xy", &[a.xy.len(), 2], a.xy.as_flattened());
         }
         if let Some(o) = self.origin {
@@ -313,14 +453,24 @@ impl Graph {
 
     /// Writes the graph to `path` atomically (temporary file + rename).
     pub fn write(&self, path: &Path, cfg: &ModelConfig) -> Result<(), GraphFileError> {
-        write_atomic(path, &self.to_bytes(cfg)).map_err(|source| GraphFileError::Io { path: path.display().to_string(), source })
+        write_atomic(path, &self.to_bytes(cfg)).map_err(|source| GraphFileError::Io {
+            path: path.display().to_string(),
+            source,
+        })
     }
 }
 
-fn read_agents(f: &TensorFile<'_>, t: NodeType, cfg: &ModelConfig, known: &mut Vec<String>) -> Result<AgentNodes, GraphFileError> {
+fn read_agents(
+    f: &TensorFile<'_>,
+    t: NodeType,
+    cfg: &ModelConfig,
+    known: &mut Vec<String>,
+) -> Result<AgentNodes, GraphFileError> {
     let p = t.name();
     let names = ["x", "tau", "agent", "cur", "track_id"].map(|s| format!("{p}.{s}"));
-    let (shape, x) = f.f32(&names[0], &[None, Some(NODE_FEATURE_DIM)]).map_err(t_err(&names[0]))?;
+    let (shape, x) = f
+        .f32(&names[0], &[None, Some(NODE_FEATURE_DIM)])
+        .map_err(t_err(&names[0]))?;
     let n = shape[0];
     check_u32(&names[0], n)?;
     let (_, tau) = f.i64(&names[1], &[Some(n)]).map_err(t_err(&names[1]))?;
@@ -356,7 +506,9 @@ fn read_agents(f: &TensorFile<'_>, t: NodeType, cfg: &ModelConfig, known: &mut V
                 return Err(GraphFileError::NodeOrder {
                     name: names[1].clone(),
                     index: j.min(n - 1),
-                    detail: format!("agent {expect_agent}'s history must run tau {first}..0 without gaps"),
+                    detail: format!(
+                        "agent {expect_agent}'s history must run tau {first}..0 without gaps"
+                    ),
                 });
             }
         }
@@ -379,7 +531,9 @@ fn read_agents(f: &TensorFile<'_>, t: NodeType, cfg: &ModelConfig, known: &mut V
         });
     }
     let mut nodes = AgentNodes {
-        x: x.chunks_exact(NODE_FEATURE_DIM).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        x: x.chunks_exact(NODE_FEATURE_DIM)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect(),
         tau: tau.iter().map(|&v| v as u32).collect(),
         agent: agent.iter().map(|&v| v as u32).collect(),
         cur: cur.iter().map(|&v| v as u32).collect(),
@@ -390,7 +544,12 @@ fn read_agents(f: &TensorFile<'_>, t: NodeType, cfg: &ModelConfig, known: &mut V
     if cfg.map_ae {
         let name = format!("{p}.patch");
         let px = cfg.map_encoder.patch_px as usize;
-        let shape = [Some(n), Some(cfg.map_encoder.channels as usize), Some(px), Some(px / 8)];
+        let shape = [
+            Some(n),
+            Some(cfg.map_encoder.channels as usize),
+            Some(px),
+            Some(px / 8),
+        ];
         nodes.patches = Some(f.u8(&name, &shape).map_err(t_err(&name))?.1);
         known.push(name);
     }
@@ -399,8 +558,12 @@ fn read_agents(f: &TensorFile<'_>, t: NodeType, cfg: &ModelConfig, known: &mut V
         (false, false) => {}
         (true, true) => {
             let fs = cfg.future_steps as usize;
-            let (_, xy) = f.f32(&xy_name, &[Some(na), Some(fs), Some(2)]).map_err(t_err(&xy_name))?;
-            let (_, mask) = f.u8(&mask_name, &[Some(na), Some(fs)]).map_err(t_err(&mask_name))?;
+            let (_, xy) = f
+                .f32(&xy_name, &[Some(na), Some(fs), Some(2)])
+                .map_err(t_err(&xy_name))?;
+            let (_, mask) = f
+                .u8(&mask_name, &[Some(na), Some(fs)])
+                .map_err(t_err(&mask_name))?;
             nodes.gt = Some((xy.chunks_exact(2).map(|c| [c[0], c[1]]).collect(), mask));
             known.push(xy_name);
             known.push(mask_name);

@@ -21,7 +21,11 @@ pub struct SceneSpec {
 }
 
 /// The benchmark scenes of the CPU-inference issue: small, typical and capacity.
-pub const SCENES: [(&str, usize, usize); 3] = [("small", 8, 300), ("typical", 32, 1500), ("capacity", 128, 6000)];
+pub const SCENES: [(&str, usize, usize); 3] = [
+    ("small", 8, 300),
+    ("typical", 32, 1500),
+    ("capacity", 128, 6000),
+];
 
 fn geom(p_src: [f32; 2], p_dst: [f32; 2]) -> [f32; 3] {
     let (dx, dy) = (p_src[0] - p_dst[0], p_src[1] - p_dst[1]);
@@ -84,8 +88,19 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
         }
     }
 
-    let mut g = Graph { m: (0..n).map(|i| [mid[i][0], mid[i][1], dir[i][0], dir[i][1]]).collect(), ..Graph::default() };
-    g.edges = cfg.relations().map(|r| EdgeList { dim: r.edge_dim(), ..EdgeList::default() }).collect();
+    let mut g = Graph {
+        m: (0..n)
+            .map(|i| [mid[i][0], mid[i][1], dir[i][0], dir[i][1]])
+            .collect(),
+        ..Graph::default()
+    };
+    g.edges = cfg
+        .relations()
+        .map(|r| EdgeList {
+            dim: r.edge_dim(),
+            ..EdgeList::default()
+        })
+        .collect();
 
     // Agents and their history.
     let mut agent_seg: [Vec<Option<usize>>; 2] = [Vec::new(), Vec::new()];
@@ -95,18 +110,42 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
         let on_lane = n > 0 && rng.unit() < 0.8;
         let (p0, hd, segi) = if on_lane {
             let si = rng.below(n);
-            ([f64::from(mid[si][0]) + rng.range(-0.5, 0.5), f64::from(mid[si][1]) + rng.range(-0.5, 0.5)], f64::from(dir[si][1]).atan2(f64::from(dir[si][0])), Some(si))
+            (
+                [
+                    f64::from(mid[si][0]) + rng.range(-0.5, 0.5),
+                    f64::from(mid[si][1]) + rng.range(-0.5, 0.5),
+                ],
+                f64::from(dir[si][1]).atan2(f64::from(dir[si][0])),
+                Some(si),
+            )
         } else {
-            ([rng.range(-half, half), rng.range(-half, half)], rng.range(-3.1, 3.1), None)
+            (
+                [rng.range(-half, half), rng.range(-half, half)],
+                rng.range(-3.1, 3.1),
+                None,
+            )
         };
-        let speed = if t == 0 { rng.range(0.0, 15.0) } else { rng.range(0.0, 2.5) };
-        let steps = if rng.unit() < 0.8 { th } else { 1 + rng.below(th) };
+        let speed = if t == 0 {
+            rng.range(0.0, 15.0)
+        } else {
+            rng.range(0.0, 2.5)
+        };
+        let steps = if rng.unit() < 0.8 {
+            th
+        } else {
+            1 + rng.below(th)
+        };
         let nodes = if t == 0 { &mut g.rb } else { &mut g.nrb };
         let ai = nodes.cur.len() as u32;
         let (vx, vy) = (speed * hd.cos(), speed * hd.sin());
         for k in (0..steps).rev() {
             let tau = k as f64;
-            nodes.x.push([(p0[0] - vx * dt * tau) as f32, (p0[1] - vy * dt * tau) as f32, vx as f32, vy as f32]);
+            nodes.x.push([
+                (p0[0] - vx * dt * tau) as f32,
+                (p0[1] - vy * dt * tau) as f32,
+                vx as f32,
+                vy as f32,
+            ]);
             nodes.tau.push(k as u32);
             nodes.agent.push(ai);
         }
@@ -125,7 +164,9 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
             }
         }
     };
-    let node_heading = |g: &Graph, t: usize, i: usize| -> f64 { heading[t][g.agents(NodeType::AGENTS[t]).agent[i] as usize] };
+    let node_heading = |g: &Graph, t: usize, i: usize| -> f64 {
+        heading[t][g.agents(NodeType::AGENTS[t]).agent[i] as usize]
+    };
 
     for ri in 0..cfg.num_relations() {
         let r = cfg.relation(ri);
@@ -136,7 +177,11 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                 let a = g.agents(ts).clone();
                 for i in 0..a.num_nodes().saturating_sub(1) {
                     if a.agent[i] == a.agent[i + 1] {
-                        let (s, d) = if r.kind == RelKind::Suc { (i, i + 1) } else { (i + 1, i) };
+                        let (s, d) = if r.kind == RelKind::Suc {
+                            (i, i + 1)
+                        } else {
+                            (i + 1, i)
+                        };
                         push_geom(&mut e, s, d, pos(&g, ts, s), pos(&g, td, d));
                     }
                 }
@@ -173,13 +218,20 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                 for s0 in 0..n {
                     let mut frontier = vec![s0 as u32];
                     for _ in 0..k {
-                        let mut next: Vec<u32> = frontier.iter().flat_map(|&f| succ[f as usize].iter().copied()).collect();
+                        let mut next: Vec<u32> = frontier
+                            .iter()
+                            .flat_map(|&f| succ[f as usize].iter().copied())
+                            .collect();
                         next.sort_unstable();
                         next.dedup();
                         frontier = next;
                     }
                     for &d in &frontier {
-                        let (s, d) = if matches!(r.kind, RelKind::MapSuc(_)) { (s0, d as usize) } else { (d as usize, s0) };
+                        let (s, d) = if matches!(r.kind, RelKind::MapSuc(_)) {
+                            (s0, d as usize)
+                        } else {
+                            (d as usize, s0)
+                        };
                         push_geom(&mut e, s, d, pos(&g, ts, s), pos(&g, td, d));
                     }
                 }
@@ -191,7 +243,9 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                     }
                     let other = &lanes[(li + 1) % lanes.len()];
                     for s in l.clone() {
-                        let near = other.clone().min_by(|&x, &y| geom(mid[s], mid[x])[0].total_cmp(&geom(mid[s], mid[y])[0]));
+                        let near = other.clone().min_by(|&x, &y| {
+                            geom(mid[s], mid[x])[0].total_cmp(&geom(mid[s], mid[y])[0])
+                        });
                         if let Some(d) = near {
                             push_geom(&mut e, s, d, mid[s], mid[d]);
                         }
@@ -203,9 +257,15 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                 let ti = agent_t.index();
                 let nodes = g.agents(agent_t).num_nodes();
                 let (radius, max) = if r.kind == RelKind::DrivesOn {
-                    (cfg.graph.drives_on.radius_m as f32, cfg.graph.drives_on.max_edges as usize)
+                    (
+                        cfg.graph.drives_on.radius_m as f32,
+                        cfg.graph.drives_on.max_edges as usize,
+                    )
                 } else {
-                    (cfg.graph.traffic_info.radius_m as f32, cfg.graph.traffic_info.max_edges as usize)
+                    (
+                        cfg.graph.traffic_info.radius_m as f32,
+                        cfg.graph.traffic_info.max_edges as usize,
+                    )
                 };
                 let cos_lim = cfg.graph.drives_on.max_heading_diff_deg.to_radians().cos() as f32;
                 let mut near: Vec<(f32, usize)> = Vec::new();
@@ -217,7 +277,8 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                         let d = geom(p, *m)[0];
                         let heading_ok = r.kind != RelKind::DrivesOn
                             || agent_t != NodeType::Rb
-                            || (hd.cos() as f32 * dir[s][0] + hd.sin() as f32 * dir[s][1]) >= cos_lim;
+                            || (hd.cos() as f32 * dir[s][0] + hd.sin() as f32 * dir[s][1])
+                                >= cos_lim;
                         if d <= radius && heading_ok {
                             near.push((d, s));
                         }
@@ -266,7 +327,10 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
                 an.mask.push(u8::from(seg.is_some()));
                 if let Some(s) = seg {
                     an.xy.push(mid[*s]);
-                    an.xy.push([mid[*s][0] + 100.0 * dir[*s][0], mid[*s][1] + 100.0 * dir[*s][1]]);
+                    an.xy.push([
+                        mid[*s][0] + 100.0 * dir[*s][0],
+                        mid[*s][1] + 100.0 * dir[*s][1],
+                    ]);
                 }
                 an.ptr.push(an.xy.len() as u32);
             }
@@ -304,7 +368,13 @@ pub fn synthetic_graph(cfg: &ModelConfig, spec: SceneSpec) -> Graph {
         }
     }
     g.origin = Some([0.0, 0.0]);
-    g.metadata.insert("generator".into(), format!("trajgraph synthetic agents={} segments={} seed={}", spec.agents, spec.segments, spec.seed));
+    g.metadata.insert(
+        "generator".into(),
+        format!(
+            "trajgraph synthetic agents={} segments={} seed={}",
+            spec.agents, spec.segments, spec.seed
+        ),
+    );
     g
 }
 
@@ -317,15 +387,44 @@ mod tests {
         let mut cfg = ModelConfig::paper();
         cfg.map_encoder.patch_px = 16;
         cfg.map_encoder.n_layers = 1;
-        cfg.map_encoder.layers[0] = trajgraph_core::config::ConvLayer { in_ch: 10, out_ch: 4, kernel: 16, stride: 1, padding: 0, in_px: 16, out_px: 1 };
+        cfg.map_encoder.layers[0] = trajgraph_core::config::ConvLayer {
+            in_ch: 10,
+            out_ch: 4,
+            kernel: 16,
+            stride: 1,
+            padding: 0,
+            in_px: 16,
+            out_px: 1,
+        };
         cfg.validate().unwrap();
         for (agents, segments) in [(0, 0), (1, 0), (0, 30), (9, 120)] {
-            let g = synthetic_graph(&cfg, SceneSpec { agents, segments, seed: 3 });
+            let g = synthetic_graph(
+                &cfg,
+                SceneSpec {
+                    agents,
+                    segments,
+                    seed: 3,
+                },
+            );
             let back = Graph::from_bytes(&g.to_bytes(&cfg), &cfg).unwrap();
             assert_eq!(back, g);
         }
-        let a = synthetic_graph(&cfg, SceneSpec { agents: 9, segments: 120, seed: 4 });
-        let b = synthetic_graph(&cfg, SceneSpec { agents: 9, segments: 120, seed: 4 });
+        let a = synthetic_graph(
+            &cfg,
+            SceneSpec {
+                agents: 9,
+                segments: 120,
+                seed: 4,
+            },
+        );
+        let b = synthetic_graph(
+            &cfg,
+            SceneSpec {
+                agents: 9,
+                segments: 120,
+                seed: 4,
+            },
+        );
         assert_eq!(a, b);
     }
 }

@@ -50,7 +50,18 @@ pub const LAYERS: [Layer; 10] = [
 
 impl Layer {
     pub fn name(self) -> &'static str {
-        ["drivable", "lane", "crosswalk", "walkway", "stop_line", "parking", "road_border", "lane_divider_dashed", "lane_divider_solid", "bicycle_lane"][self as usize]
+        [
+            "drivable",
+            "lane",
+            "crosswalk",
+            "walkway",
+            "stop_line",
+            "parking",
+            "road_border",
+            "lane_divider_dashed",
+            "lane_divider_solid",
+            "bicycle_lane",
+        ][self as usize]
     }
 }
 
@@ -83,7 +94,20 @@ pub fn relation_from_code(c: i64) -> Option<Relation> {
 }
 
 /// Lanelet subtypes with a code (others are `Other`).
-pub const SUBTYPES: [&str; 12] = ["", "road", "highway", "play_street", "emergency_lane", "exit", "bicycle_lane", "walkway", "crosswalk", "stairs", "shared_walkway", "rail"];
+pub const SUBTYPES: [&str; 12] = [
+    "",
+    "road",
+    "highway",
+    "play_street",
+    "emergency_lane",
+    "exit",
+    "bicycle_lane",
+    "walkway",
+    "crosswalk",
+    "stairs",
+    "shared_walkway",
+    "rail",
+];
 pub const SUBTYPE_OTHER: i64 = SUBTYPES.len() as i64;
 
 /// Passability bits: (participant, direction) -> bit `2 * participant + inverted`.
@@ -97,17 +121,47 @@ pub fn pass_bit(p: Participant, inverted: bool) -> i64 {
 }
 
 /// Line-string kinds for rendering.
-pub const LINE_KINDS: [&str; 14] = ["virtual", "line_thin", "line_thick", "curbstone", "road_border", "wall", "fence", "guard_rail", "stop_line", "pedestrian_marking", "zebra_marking", "traffic_light", "traffic_sign", "other"];
+pub const LINE_KINDS: [&str; 14] = [
+    "virtual",
+    "line_thin",
+    "line_thick",
+    "curbstone",
+    "road_border",
+    "wall",
+    "fence",
+    "guard_rail",
+    "stop_line",
+    "pedestrian_marking",
+    "zebra_marking",
+    "traffic_light",
+    "traffic_sign",
+    "other",
+];
 
 pub fn line_kind_code(t: &str) -> i64 {
-    LINE_KINDS.iter().position(|k| *k == t).unwrap_or(LINE_KINDS.len() - 1) as i64
+    LINE_KINDS
+        .iter()
+        .position(|k| *k == t)
+        .unwrap_or(LINE_KINDS.len() - 1) as i64
 }
 
 /// Area kinds for rendering and rasters.
-pub const AREA_KINDS: [&str; 8] = ["parking", "walkway", "exit", "traffic_island", "vegetation", "building", "keepout", "other"];
+pub const AREA_KINDS: [&str; 8] = [
+    "parking",
+    "walkway",
+    "exit",
+    "traffic_island",
+    "vegetation",
+    "building",
+    "keepout",
+    "other",
+];
 
 pub fn area_kind_code(t: &str) -> i64 {
-    AREA_KINDS.iter().position(|k| *k == t).unwrap_or(AREA_KINDS.len() - 1) as i64
+    AREA_KINDS
+        .iter()
+        .position(|k| *k == t)
+        .unwrap_or(AREA_KINDS.len() - 1) as i64
 }
 
 /// Options of the compilation.
@@ -120,7 +174,11 @@ pub struct CompileOptions {
 
 impl Default for CompileOptions {
     fn default() -> Self {
-        CompileOptions { segment_max_m: 2.0, grid_cell_m: 10.0, raster_cell_m: 25.0 }
+        CompileOptions {
+            segment_max_m: 2.0,
+            grid_cell_m: 10.0,
+            raster_cell_m: 25.0,
+        }
     }
 }
 
@@ -139,16 +197,34 @@ pub struct Grid {
 impl Grid {
     /// Builds a grid over `boxes` (each item is listed in every cell its box touches).
     pub fn build(boxes: &[[f64; 4]], cell: f64) -> Grid {
-        let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+        let mut b = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
         for x in boxes {
-            b = [b[0].min(x[0]), b[1].min(x[1]), b[2].max(x[2]), b[3].max(x[3])];
+            b = [
+                b[0].min(x[0]),
+                b[1].min(x[1]),
+                b[2].max(x[2]),
+                b[3].max(x[3]),
+            ];
         }
         if boxes.is_empty() {
             b = [0.0, 0.0, 0.0, 0.0];
         }
         let nx = (((b[2] - b[0]) / cell).floor() as usize + 1).max(1);
         let ny = (((b[3] - b[1]) / cell).floor() as usize + 1).max(1);
-        let mut g = Grid { x0: b[0], y0: b[1], cell, nx, ny, ptr: vec![0; nx * ny + 1], items: Vec::new() };
+        let mut g = Grid {
+            x0: b[0],
+            y0: b[1],
+            cell,
+            nx,
+            ny,
+            ptr: vec![0; nx * ny + 1],
+            items: Vec::new(),
+        };
         let mut cells: Vec<Vec<i64>> = vec![Vec::new(); nx * ny];
         for (i, x) in boxes.iter().enumerate() {
             let (cx0, cy0) = g.cell_of(x[0], x[1]);
@@ -168,18 +244,35 @@ impl Grid {
 
     /// Cell containing a point, clamped to the grid.
     pub fn cell_of(&self, x: f64, y: f64) -> (usize, usize) {
-        let cx = ((x - self.x0) / self.cell).floor().clamp(0.0, (self.nx - 1) as f64) as usize;
-        let cy = ((y - self.y0) / self.cell).floor().clamp(0.0, (self.ny - 1) as f64) as usize;
+        let cx = ((x - self.x0) / self.cell)
+            .floor()
+            .clamp(0.0, (self.nx - 1) as f64) as usize;
+        let cy = ((y - self.y0) / self.cell)
+            .floor()
+            .clamp(0.0, (self.ny - 1) as f64) as usize;
         (cx, cy)
     }
 }
 
 /// Cells at Chebyshev distance exactly `ring` from `(cx, cy)`, clipped to the grid.
-fn ring_cells(cx: usize, cy: usize, ring: usize, nx: usize, ny: usize) -> impl Iterator<Item = (usize, usize)> {
+fn ring_cells(
+    cx: usize,
+    cy: usize,
+    ring: usize,
+    nx: usize,
+    ny: usize,
+) -> impl Iterator<Item = (usize, usize)> {
     let (cx, cy, r) = (cx as isize, cy as isize, ring as isize);
-    (cy - r..=cy + r).flat_map(move |y| (cx - r..=cx + r).map(move |x| (x, y))).filter(move |&(x, y)| {
-        (x - cx).abs().max((y - cy).abs()) == r && x >= 0 && y >= 0 && (x as usize) < nx && (y as usize) < ny
-    }).map(|(x, y)| (x as usize, y as usize))
+    (cy - r..=cy + r)
+        .flat_map(move |y| (cx - r..=cx + r).map(move |x| (x, y)))
+        .filter(move |&(x, y)| {
+            (x - cx).abs().max((y - cy).abs()) == r
+                && x >= 0
+                && y >= 0
+                && (x as usize) < nx
+                && (y as usize) < ny
+        })
+        .map(|(x, y)| (x as usize, y as usize))
 }
 
 /// The compiled map (see the module docs).
@@ -234,8 +327,13 @@ pub fn resample(line: &[P2], n: usize) -> Vec<(P2, f64)> {
     let mut seg = 0usize;
     let mut acc = 0.0f64;
     for k in 0..=n {
-        let s = if k == n { total } else { total * k as f64 / n as f64 };
-        while seg + 1 < line.len() - 1 && acc + super::geometry::dist2(line[seg], line[seg + 1]) < s {
+        let s = if k == n {
+            total
+        } else {
+            total * k as f64 / n as f64
+        };
+        while seg + 1 < line.len() - 1 && acc + super::geometry::dist2(line[seg], line[seg + 1]) < s
+        {
             acc += super::geometry::dist2(line[seg], line[seg + 1]);
             seg += 1;
         }
@@ -244,8 +342,15 @@ pub fn resample(line: &[P2], n: usize) -> Vec<(P2, f64)> {
             continue;
         }
         let l = super::geometry::dist2(line[seg], line[seg + 1]);
-        let t = if l > 0.0 { ((s - acc) / l).clamp(0.0, 1.0) } else { 0.0 };
-        let p = [line[seg][0] + t * (line[seg + 1][0] - line[seg][0]), line[seg][1] + t * (line[seg + 1][1] - line[seg][1])];
+        let t = if l > 0.0 {
+            ((s - acc) / l).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let p = [
+            line[seg][0] + t * (line[seg + 1][0] - line[seg][0]),
+            line[seg][1] + t * (line[seg + 1][1] - line[seg][1]),
+        ];
         out.push((if k == n { line[line.len() - 1] } else { p }, s));
     }
     out
@@ -269,19 +374,40 @@ impl CompiledMap {
             let i = i as u32;
             c.lanelet_id.push(l.id);
             let st = tag(&l.tags, "subtype").unwrap_or("");
-            c.lanelet_subtype.push(SUBTYPES.iter().position(|s| *s == st).map_or(SUBTYPE_OTHER, |p| p as i64));
+            c.lanelet_subtype.push(
+                SUBTYPES
+                    .iter()
+                    .position(|s| *s == st)
+                    .map_or(SUBTYPE_OTHER, |p| p as i64),
+            );
             let mut pass = 0;
-            for p in [Participant::Vehicle, Participant::Pedestrian, Participant::Bicycle] {
+            for p in [
+                Participant::Vehicle,
+                Participant::Pedestrian,
+                Participant::Bicycle,
+            ] {
                 for inv in [false, true] {
-                    if can_pass(map, LaneletRef { index: i, inverted: inv }, p) {
+                    if can_pass(
+                        map,
+                        LaneletRef {
+                            index: i,
+                            inverted: inv,
+                        },
+                        p,
+                    ) {
                         pass |= pass_bit(p, inv);
                     }
                 }
             }
             c.lanelet_pass.push(pass);
-            c.lanelet_left_ls.push(map.linestrings[l.left.ls as usize].id);
-            c.lanelet_right_ls.push(map.linestrings[l.right.ls as usize].id);
-            let center: Vec<P2> = lanelet_centerline(map, i).iter().map(|p| [p[0], p[1]]).collect();
+            c.lanelet_left_ls
+                .push(map.linestrings[l.left.ls as usize].id);
+            c.lanelet_right_ls
+                .push(map.linestrings[l.right.ls as usize].id);
+            let center: Vec<P2> = lanelet_centerline(map, i)
+                .iter()
+                .map(|p| [p[0], p[1]])
+                .collect();
             c.lanelet_length.push(length2d(&center));
             c.lanelet_left.push(c.pool.len() as i64);
             c.pool.extend(map.bound_xy(l.left));
@@ -309,14 +435,23 @@ impl CompiledMap {
         for i in 0..n {
             let center = c.center(i).to_vec();
             let len = length2d(&center);
-            let pieces = if len > 0.0 { (len / opts.segment_max_m).ceil().max(1.0) as usize } else { 0 };
+            let pieces = if len > 0.0 {
+                (len / opts.segment_max_m).ceil().max(1.0) as usize
+            } else {
+                0
+            };
             let cuts = resample(&center, pieces);
             for w in cuts.windows(2) {
                 let ((a, sa), (b, sb)) = (w[0], w[1]);
                 let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
                 let norm = (dx * dx + dy * dy).sqrt();
-                let d = if norm > 0.0 { [dx / norm, dy / norm] } else { [1.0, 0.0] };
-                c.segment.push([(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5, d[0], d[1]]);
+                let d = if norm > 0.0 {
+                    [dx / norm, dy / norm]
+                } else {
+                    [1.0, 0.0]
+                };
+                c.segment
+                    .push([(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5, d[0], d[1]]);
                 c.segment_s.push([sa, sb]);
                 c.segment_lanelet.push(i as i64);
             }
@@ -328,21 +463,24 @@ impl CompiledMap {
         // Raster primitives.
         c.prim_ptr.push(c.pool.len() as i64);
         let mut boxes = Vec::new();
-        let mut prim = |c: &mut CompiledMap, layers: i64, polygon: bool, width: f64, pts: Vec<P2>| {
-            if pts.len() < if polygon { 3 } else { 2 } || layers == 0 {
-                return;
-            }
-            boxes.push(super::geometry::bbox(&pts));
-            c.prim_layers.push(layers);
-            c.prim_polygon.push(i64::from(polygon));
-            c.prim_width.push(width);
-            c.pool.extend(pts);
-            c.prim_ptr.push(c.pool.len() as i64);
-        };
+        let mut prim =
+            |c: &mut CompiledMap, layers: i64, polygon: bool, width: f64, pts: Vec<P2>| {
+                if pts.len() < if polygon { 3 } else { 2 } || layers == 0 {
+                    return;
+                }
+                boxes.push(super::geometry::bbox(&pts));
+                c.prim_layers.push(layers);
+                c.prim_polygon.push(i64::from(polygon));
+                c.prim_width.push(width);
+                c.pool.extend(pts);
+                c.prim_ptr.push(c.pool.len() as i64);
+            };
         let bit = |l: Layer| 1i64 << (l as usize);
         for (i, l) in map.lanelets.iter().enumerate() {
             let st = tag(&l.tags, "subtype").unwrap_or("");
-            let vehicle = c.lanelet_pass[i] & (pass_bit(Participant::Vehicle, false) | pass_bit(Participant::Vehicle, true)) != 0;
+            let vehicle = c.lanelet_pass[i]
+                & (pass_bit(Participant::Vehicle, false) | pass_bit(Participant::Vehicle, true))
+                != 0;
             let mut layers = 0;
             if vehicle {
                 layers |= bit(Layer::Drivable) | bit(Layer::Lane);
@@ -366,7 +504,11 @@ impl CompiledMap {
                 "walkway" => bit(Layer::Walkway),
                 _ => 0,
             };
-            let pts: Vec<P2> = a.outer.iter().map(|&p| [map.points[p as usize].x, map.points[p as usize].y]).collect();
+            let pts: Vec<P2> = a
+                .outer
+                .iter()
+                .map(|&p| [map.points[p as usize].x, map.points[p as usize].y])
+                .collect();
             prim(&mut c, layers, true, 0.0, pts.clone());
             c.area_id.push(a.id);
             c.area_kind.push(area_kind_code(kind));
@@ -375,12 +517,22 @@ impl CompiledMap {
             let (t, st) = ls.kind();
             let layers = match (t, st) {
                 ("stop_line", _) => bit(Layer::StopLine),
-                ("curbstone" | "road_border" | "wall" | "fence" | "guard_rail", _) => bit(Layer::RoadBorder),
-                ("line_thin" | "line_thick", "dashed" | "dashed_solid" | "solid_dashed") => bit(Layer::LaneDividerDashed),
-                ("line_thin" | "line_thick", "solid" | "solid_solid") => bit(Layer::LaneDividerSolid),
+                ("curbstone" | "road_border" | "wall" | "fence" | "guard_rail", _) => {
+                    bit(Layer::RoadBorder)
+                }
+                ("line_thin" | "line_thick", "dashed" | "dashed_solid" | "solid_dashed") => {
+                    bit(Layer::LaneDividerDashed)
+                }
+                ("line_thin" | "line_thick", "solid" | "solid_solid") => {
+                    bit(Layer::LaneDividerSolid)
+                }
                 _ => 0,
             };
-            let pts: Vec<P2> = ls.points.iter().map(|&p| [map.points[p as usize].x, map.points[p as usize].y]).collect();
+            let pts: Vec<P2> = ls
+                .points
+                .iter()
+                .map(|&p| [map.points[p as usize].x, map.points[p as usize].y])
+                .collect();
             prim(&mut c, layers, false, LINE_WIDTH_M, pts);
         }
         c.prim_grid = Grid::build(&boxes, opts.raster_cell_m);
@@ -392,12 +544,20 @@ impl CompiledMap {
             c.ls_id.push(ls.id);
             c.ls_kind.push(line_kind_code(t));
             c.ls_dashed.push(i64::from(st.contains("dashed")));
-            c.pool.extend(ls.points.iter().map(|&p| [map.points[p as usize].x, map.points[p as usize].y]));
+            c.pool.extend(
+                ls.points
+                    .iter()
+                    .map(|&p| [map.points[p as usize].x, map.points[p as usize].y]),
+            );
             c.ls_ptr.push(c.pool.len() as i64);
         }
         c.area_ptr.push(c.pool.len() as i64);
         for a in &map.areas {
-            c.pool.extend(a.outer.iter().map(|&p| [map.points[p as usize].x, map.points[p as usize].y]));
+            c.pool.extend(
+                a.outer
+                    .iter()
+                    .map(|&p| [map.points[p as usize].x, map.points[p as usize].y]),
+            );
             c.area_ptr.push(c.pool.len() as i64);
         }
         c
@@ -449,7 +609,11 @@ impl CompiledMap {
         let y0 = g.y0 + (cy as f64 - r) * g.cell;
         let y1 = g.y0 + (cy as f64 + r + 1.0) * g.cell;
         // Clamped points (outside the grid) are treated as at the grid's edge: the clearance is never overstated.
-        (p[0] - x0).min(x1 - p[0]).min(p[1] - y0).min(y1 - p[1]).max(0.0)
+        (p[0] - x0)
+            .min(x1 - p[0])
+            .min(p[1] - y0)
+            .min(y1 - p[1])
+            .max(0.0)
     }
 
     /// Indices of the segments whose node lies within `radius` of `p`, ascending, into `out` (cleared first; no
@@ -478,7 +642,14 @@ impl CompiledMap {
 
     /// The raster primitives, borrowed for [`super::raster::render_patch`].
     pub fn primitives(&self) -> super::raster::Primitives<'_> {
-        super::raster::Primitives { pool: &self.pool, layers: &self.prim_layers, polygon: &self.prim_polygon, width: &self.prim_width, ptr: &self.prim_ptr, grid: &self.prim_grid }
+        super::raster::Primitives {
+            pool: &self.pool,
+            layers: &self.prim_layers,
+            polygon: &self.prim_polygon,
+            width: &self.prim_width,
+            ptr: &self.prim_ptr,
+            grid: &self.prim_grid,
+        }
     }
 
     pub fn num_lanelets(&self) -> usize {

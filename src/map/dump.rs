@@ -16,12 +16,20 @@ pub const PATH_LENGTH_M: f64 = 100.0;
 pub fn lanelet_centerline(map: &LaneletMap, index: u32) -> Vec<P3> {
     let l = &map.lanelets[index as usize];
     if let Some(ls) = l.centerline_ls {
-        return map.linestrings[ls as usize].points.iter().map(|&p| {
-            let q = &map.points[p as usize];
-            [q.x, q.y, q.z]
-        }).collect();
+        return map.linestrings[ls as usize]
+            .points
+            .iter()
+            .map(|&p| {
+                let q = &map.points[p as usize];
+                [q.x, q.y, q.z]
+            })
+            .collect();
     }
-    let pts = |b| map.bound_points(b).map(|p| (p.id, [p.x, p.y, p.z])).collect::<Vec<_>>();
+    let pts = |b| {
+        map.bound_points(b)
+            .map(|p| (p.id, [p.x, p.y, p.z]))
+            .collect::<Vec<_>>()
+    };
     centerline(&pts(l.left), &pts(l.right))
 }
 
@@ -54,14 +62,34 @@ pub fn dump_json(c: &CompiledMap) -> String {
     };
     let _ = write!(s, "{{\"origin\": {origin}, \"points\": {{");
     for (i, (id, p)) in c.point_id.iter().zip(&c.point_xy).enumerate() {
-        let _ = write!(s, "{}\"{}\": [{}, {}]", if i > 0 { ", " } else { "" }, id, json_f(p[0]), json_f(p[1]));
+        let _ = write!(
+            s,
+            "{}\"{}\": [{}, {}]",
+            if i > 0 { ", " } else { "" },
+            id,
+            json_f(p[0]),
+            json_f(p[1])
+        );
     }
     s.push_str("}, \"lanelets\": [");
-    let parts = [Participant::Vehicle, Participant::Pedestrian, Participant::Bicycle];
+    let parts = [
+        Participant::Vehicle,
+        Participant::Pedestrian,
+        Participant::Bicycle,
+    ];
     for i in 0..c.num_lanelets() {
         let cl2 = c.center(i);
         let pass = |inverted: bool| -> String {
-            let items: Vec<String> = parts.iter().map(|&p| format!("\"{}\": {}", p.name(), c.lanelet_pass[i] & pass_bit(p, inverted) != 0)).collect();
+            let items: Vec<String> = parts
+                .iter()
+                .map(|&p| {
+                    format!(
+                        "\"{}\": {}",
+                        p.name(),
+                        c.lanelet_pass[i] & pass_bit(p, inverted) != 0
+                    )
+                })
+                .collect();
             format!("{{{}}}", items.join(", "))
         };
         let _ = write!(
@@ -78,20 +106,57 @@ pub fn dump_json(c: &CompiledMap) -> String {
         );
         let mut first = true;
         for inverted in [false, true] {
-            let r = LaneletRef { index: i as u32, inverted };
+            let r = LaneletRef {
+                index: i as u32,
+                inverted,
+            };
             let Some(v) = graph.vertex(r) else { continue };
             let ids = |vs: Vec<u32>| -> String {
-                let mut x: Vec<i64> = vs.iter().map(|&u| signed(c, graph.vertices[u as usize])).collect();
+                let mut x: Vec<i64> = vs
+                    .iter()
+                    .map(|&u| signed(c, graph.vertices[u as usize]))
+                    .collect();
                 x.sort_unstable();
-                format!("[{}]", x.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(", "))
+                format!(
+                    "[{}]",
+                    x.iter()
+                        .map(|v| v.to_string())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
             };
             let one = |rel: Relation| -> String {
-                graph.related(v, rel).next().map_or("null".to_string(), |u| signed(c, graph.vertices[u as usize]).to_string())
+                graph
+                    .related(v, rel)
+                    .next()
+                    .map_or("null".to_string(), |u| {
+                        signed(c, graph.vertices[u as usize]).to_string()
+                    })
             };
             let paths = |lc: bool| -> String {
-                let mut ps: Vec<Vec<i64>> = graph.possible_paths(v, PATH_LENGTH_M, lc).iter().map(|p| p.iter().map(|&u| signed(c, graph.vertices[u as usize])).collect()).collect();
+                let mut ps: Vec<Vec<i64>> = graph
+                    .possible_paths(v, PATH_LENGTH_M, lc)
+                    .iter()
+                    .map(|p| {
+                        p.iter()
+                            .map(|&u| signed(c, graph.vertices[u as usize]))
+                            .collect()
+                    })
+                    .collect();
                 ps.sort();
-                format!("[{}]", ps.iter().map(|p| format!("[{}]", p.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "))).collect::<Vec<_>>().join(", "))
+                format!(
+                    "[{}]",
+                    ps.iter()
+                        .map(|p| format!(
+                            "[{}]",
+                            p.iter()
+                                .map(|x| x.to_string())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        ))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
             };
             let _ = write!(
                 s,

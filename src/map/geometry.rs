@@ -30,7 +30,10 @@ pub fn point_is_left_of(a: P2, b: P2, p: P2) -> bool {
 }
 
 fn on_segment(p: P2, q: P2, r: P2) -> bool {
-    p[0].min(r[0]) <= q[0] && q[0] <= p[0].max(r[0]) && p[1].min(r[1]) <= q[1] && q[1] <= p[1].max(r[1])
+    p[0].min(r[0]) <= q[0]
+        && q[0] <= p[0].max(r[0])
+        && p[1].min(r[1]) <= q[1]
+        && q[1] <= p[1].max(r[1])
 }
 
 /// Closed segment intersection (touching counts).
@@ -41,10 +44,15 @@ pub fn segments_intersect(s: (P2, P2), t: (P2, P2)) -> bool {
     let d2 = cross(p3, p4, p2);
     let d3 = cross(p1, p2, p3);
     let d4 = cross(p1, p2, p4);
-    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0)) && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0)) {
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    {
         return true;
     }
-    (d1 == 0.0 && on_segment(p3, p1, p4)) || (d2 == 0.0 && on_segment(p3, p2, p4)) || (d3 == 0.0 && on_segment(p1, p3, p2)) || (d4 == 0.0 && on_segment(p1, p4, p2))
+    (d1 == 0.0 && on_segment(p3, p1, p4))
+        || (d2 == 0.0 && on_segment(p3, p2, p4))
+        || (d3 == 0.0 && on_segment(p1, p3, p2))
+        || (d4 == 0.0 && on_segment(p1, p4, p2))
 }
 
 /// Segments cross at a point interior to both (no touching, no collinear overlap).
@@ -53,9 +61,9 @@ pub fn segments_cross_properly(s: (P2, P2), t: (P2, P2)) -> bool {
     let d2 = cross(t.0, t.1, s.1);
     let d3 = cross(s.0, s.1, t.0);
     let d4 = cross(s.0, s.1, t.1);
-    ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0)) && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
 }
-
 
 fn xyz(p: &Point) -> P3 {
     [p.x, p.y, p.z]
@@ -75,14 +83,32 @@ fn project3(ls: &[P3], p: P3) -> Projection {
         let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
         let ap = [p[0] - a[0], p[1] - a[1], p[2] - a[2]];
         let l2 = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2];
-        let t = if l2 == 0.0 { 0.0 } else { ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2).clamp(0.0, 1.0) };
-        let q = if t == 0.0 { a } else if t == 1.0 { b } else { [a[0] + t * ab[0], a[1] + t * ab[1], a[2] + t * ab[2]] };
+        let t = if l2 == 0.0 {
+            0.0
+        } else {
+            ((ap[0] * ab[0] + ap[1] * ab[1] + ap[2] * ab[2]) / l2).clamp(0.0, 1.0)
+        };
+        let q = if t == 0.0 {
+            a
+        } else if t == 1.0 {
+            b
+        } else {
+            [a[0] + t * ab[0], a[1] + t * ab[1], a[2] + t * ab[2]]
+        };
         let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
         if best.as_ref().is_none_or(|b| d < b.dist) {
-            best = Some(Projection { dist: d, seg: (a, b), proj: q });
+            best = Some(Projection {
+                dist: d,
+                seg: (a, b),
+                proj: q,
+            });
         }
     }
-    best.unwrap_or(Projection { dist: 0.0, seg: (p, p), proj: p })
+    best.unwrap_or(Projection {
+        dist: 0.0,
+        seg: (p, p),
+        proj: p,
+    })
 }
 
 fn left3(a: P3, b: P3, p: P3) -> bool {
@@ -125,7 +151,11 @@ pub fn align(map: &LaneletMap, left: Bound, right: Bound) -> (Bound, Bound) {
             v[v.len() / 2]
         } else {
             let (a, b) = (v[0], v[v.len() - 1]);
-            [(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5, (a[2] + b[2]) * 0.5]
+            [
+                (a[0] + b[0]) * 0.5,
+                (a[1] + b[1]) * 0.5,
+                (a[2] + b[2]) * 0.5,
+            ]
         }
     };
     let right_of_left = signed_distance3(&lp, mid(&rp)) < 0.0;
@@ -152,14 +182,27 @@ pub fn centerline(left: &[(i64, P3)], right: &[(i64, P3)]) -> Vec<P3> {
     let rseg: Vec<(P2, P2)> = r2.windows(2).map(|w| (w[0], w[1])).collect();
     let entry = (r2[0], l2[0]);
     let exit = (l2[nl - 1], r2[nr - 1]);
-    let mid3 = |a: P3, b: P3| [(a[0] + b[0]) * 0.5, (a[1] + b[1]) * 0.5, (a[2] + b[2]) * 0.5];
+    let mid3 = |a: P3, b: P3| {
+        [
+            (a[0] + b[0]) * 0.5,
+            (a[1] + b[1]) * 0.5,
+            (a[2] + b[2]) * 0.5,
+        ]
+    };
     let intersects = |seg: (P2, P2), cp: P2| -> bool {
-        let side = |segs: &[(P2, P2)]| segs.iter().any(|s| segments_intersect(*s, seg) && s.0 != seg.0);
-        side(&lseg) || side(&rseg) || (segments_intersect(seg, entry) && point_is_left_of(entry.0, entry.1, cp)) || (segments_intersect(seg, exit) && point_is_left_of(exit.0, exit.1, cp))
+        let side = |segs: &[(P2, P2)]| {
+            segs.iter()
+                .any(|s| segments_intersect(*s, seg) && s.0 != seg.0)
+        };
+        side(&lseg)
+            || side(&rseg)
+            || (segments_intersect(seg, entry) && point_is_left_of(entry.0, entry.1, cp))
+            || (segments_intersect(seg, exit) && point_is_left_of(exit.0, exit.1, cp))
     };
     let second_crosses = |seg: (P2, P2), is_left: bool| -> bool {
         let segs = if is_left { &lseg } else { &rseg };
-        segs.iter().any(|s| segments_intersect(*s, seg) && s.0 != seg.1 && s.1 != seg.1)
+        segs.iter()
+            .any(|s| segments_intersect(*s, seg) && s.0 != seg.1 && s.1 != seg.1)
     };
     let mut cl = vec![mid3(left[0].1, right[0].1)];
     // Best candidate on `side` (left if is_left) at index >= cur for the other bound's point `other`.
@@ -168,7 +211,11 @@ pub fn centerline(left: &[(i64, P3)], right: &[(i64, P3)]) -> Vec<P3> {
         let last = [cl[cl.len() - 1][0], cl[cl.len() - 1][1]];
         let d_last = dist2(other, last);
         let mut order: Vec<usize> = (0..pts.len()).collect();
-        order.sort_by(|&a, &b| dist2(pts[a], other).total_cmp(&dist2(pts[b], other)).then(a.cmp(&b)));
+        order.sort_by(|&a, &b| {
+            dist2(pts[a], other)
+                .total_cmp(&dist2(pts[b], other))
+                .then(a.cmp(&b))
+        });
         let mut best: Option<(usize, f64)> = None;
         for c in order {
             if c < cur {
@@ -184,7 +231,10 @@ pub fn centerline(left: &[(i64, P3)], right: &[(i64, P3)]) -> Vec<P3> {
                 continue;
             }
             let cp = [(other[0] + pts[c][0]) * 0.5, (other[1] + pts[c][1]) * 0.5];
-            if !intersects((last, cp), cp) && !second_crosses((other, pts[c]), is_left) && !second_crosses((pts[c], other), !is_left) {
+            if !intersects((last, cp), cp)
+                && !second_crosses((other, pts[c]), is_left)
+                && !second_crosses((pts[c], other), !is_left)
+            {
                 best = Some((c, cd));
             }
         }
@@ -243,7 +293,12 @@ pub fn approximated_length2d(left: &[P2]) -> f64 {
 
 /// Axis-aligned bounding box.
 pub fn bbox(pts: &[P2]) -> [f64; 4] {
-    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut b = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for p in pts {
         b[0] = b[0].min(p[0]);
         b[1] = b[1].min(p[1]);
@@ -270,7 +325,9 @@ pub fn strictly_inside(poly: &[P2], p: P2) -> bool {
     let mut j = n - 1;
     for i in 0..n {
         let (pi, pj) = (poly[i], poly[j]);
-        if (pi[1] > p[1]) != (pj[1] > p[1]) && p[0] < (pj[0] - pi[0]) * (p[1] - pi[1]) / (pj[1] - pi[1]) + pi[0] {
+        if (pi[1] > p[1]) != (pj[1] > p[1])
+            && p[0] < (pj[0] - pi[0]) * (p[1] - pi[1]) / (pj[1] - pi[1]) + pi[0]
+        {
             inside = !inside;
         }
         j = i;
@@ -284,19 +341,31 @@ pub fn interiors_intersect(a: &[P2], b: &[P2]) -> bool {
     if a.len() < 3 || b.len() < 3 || !bboxes_overlap(&bbox(a), &bbox(b)) {
         return false;
     }
-    let edges = |p: &[P2]| -> Vec<(P2, P2)> { (0..p.len()).map(|i| (p[i], p[(i + 1) % p.len()])).collect() };
+    let edges = |p: &[P2]| -> Vec<(P2, P2)> {
+        (0..p.len()).map(|i| (p[i], p[(i + 1) % p.len()])).collect()
+    };
     let (ea, eb) = (edges(a), edges(b));
-    if ea.iter().any(|s| eb.iter().any(|t| segments_cross_properly(*s, *t))) {
+    if ea
+        .iter()
+        .any(|s| eb.iter().any(|t| segments_cross_properly(*s, *t)))
+    {
         return true;
     }
     let probes = |p: &[P2], e: &[(P2, P2)]| -> Vec<P2> {
         let mut v: Vec<P2> = p.to_vec();
-        v.extend(e.iter().map(|(s, t)| [(s[0] + t[0]) * 0.5, (s[1] + t[1]) * 0.5]));
+        v.extend(
+            e.iter()
+                .map(|(s, t)| [(s[0] + t[0]) * 0.5, (s[1] + t[1]) * 0.5]),
+        );
         let n = p.len() as f64;
-        v.push([p.iter().map(|q| q[0]).sum::<f64>() / n, p.iter().map(|q| q[1]).sum::<f64>() / n]);
+        v.push([
+            p.iter().map(|q| q[0]).sum::<f64>() / n,
+            p.iter().map(|q| q[1]).sum::<f64>() / n,
+        ]);
         v
     };
-    probes(a, &ea).into_iter().any(|q| strictly_inside(b, q)) || probes(b, &eb).into_iter().any(|q| strictly_inside(a, q))
+    probes(a, &ea).into_iter().any(|q| strictly_inside(b, q))
+        || probes(b, &eb).into_iter().any(|q| strictly_inside(a, q))
 }
 
 #[cfg(test)]
@@ -306,7 +375,9 @@ mod tests {
     #[test]
     fn centerline_of_a_straight_lane() {
         let left: Vec<(i64, P3)> = (0..5).map(|i| (i, [i as f64 * 2.0, 3.5, 0.0])).collect();
-        let right: Vec<(i64, P3)> = (0..3).map(|i| (10 + i, [i as f64 * 4.0, 0.0, 0.0])).collect();
+        let right: Vec<(i64, P3)> = (0..3)
+            .map(|i| (10 + i, [i as f64 * 4.0, 0.0, 0.0]))
+            .collect();
         let c = centerline(&left, &right);
         assert_eq!(c.first().unwrap(), &[0.0, 1.75, 0.0]);
         assert_eq!(c.last().unwrap(), &[8.0, 1.75, 0.0]);
@@ -318,7 +389,9 @@ mod tests {
     fn approximated_length_samples_long_bounds() {
         let short: Vec<P2> = (0..5).map(|i| [i as f64, 0.0]).collect();
         assert_eq!(approximated_length2d(&short), 4.0);
-        let long: Vec<P2> = (0..25).map(|i| [i as f64, if i % 2 == 0 { 0.0 } else { 1.0 }]).collect();
+        let long: Vec<P2> = (0..25)
+            .map(|i| [i as f64, if i % 2 == 0 { 0.0 } else { 1.0 }])
+            .collect();
         assert!(approximated_length2d(&long) < length2d(&long));
     }
 

@@ -30,7 +30,10 @@ pub struct LineString {
 
 impl LineString {
     pub fn kind(&self) -> (&str, &str) {
-        (tag(&self.tags, "type").unwrap_or(""), tag(&self.tags, "subtype").unwrap_or(""))
+        (
+            tag(&self.tags, "type").unwrap_or(""),
+            tag(&self.tags, "subtype").unwrap_or(""),
+        )
     }
 }
 
@@ -43,7 +46,10 @@ pub struct Bound {
 
 impl Bound {
     pub fn invert(self) -> Bound {
-        Bound { ls: self.ls, inverted: !self.inverted }
+        Bound {
+            ls: self.ls,
+            inverted: !self.inverted,
+        }
     }
 }
 
@@ -105,12 +111,22 @@ pub struct LaneletMap {
 pub const MAX_EXTENT_M: f64 = 500_000.0;
 
 fn lerr(id: i64, problem: impl Into<String>) -> MapError {
-    MapError::Element { kind: "relation", id, problem: problem.into() }
+    MapError::Element {
+        kind: "relation",
+        id,
+        problem: problem.into(),
+    }
 }
 
 /// The consistency rules Lanelet2's regulatory element constructors enforce (a map that breaks one does not load
 /// in Lanelet2, so it does not load here either).
-fn check_regulatory(doc: &OsmDoc, id: i64, subtype: &str, tags: &Tags, members: &[super::osm::Member]) -> Result<(), MapError> {
+fn check_regulatory(
+    doc: &OsmDoc,
+    id: i64,
+    subtype: &str,
+    tags: &Tags,
+    members: &[super::osm::Member],
+) -> Result<(), MapError> {
     let count = |r: &str| members.iter().filter(|m| m.role == r).count();
     let fail = |m: &str| Err(lerr(id, format!("{subtype} regulatory element: {m}")));
     match subtype {
@@ -131,9 +147,17 @@ fn check_regulatory(doc: &OsmDoc, id: i64, subtype: &str, tags: &Tags, members: 
             }
         }
         "traffic_sign" | "speed_limit" => match members.iter().find(|m| m.role == "refers") {
-            Some(m) if m.kind == MemberKind::Way && tag(&doc.way(m.id).tags, "subtype").is_none() => return fail("a traffic sign without subtype"),
+            Some(m)
+                if m.kind == MemberKind::Way && tag(&doc.way(m.id).tags, "subtype").is_none() =>
+            {
+                return fail("a traffic sign without subtype")
+            }
             Some(_) => {}
-            None if tag(tags, "sign_type").is_none() => return fail("the type of the traffic sign cannot be determined (no refers, no sign_type)"),
+            None if tag(tags, "sign_type").is_none() => {
+                return fail(
+                    "the type of the traffic sign cannot be determined (no refers, no sign_type)",
+                )
+            }
             None => {}
         },
         "all_way_stop" => {
@@ -156,7 +180,9 @@ impl LaneletMap {
         let frame = match origin {
             Some((lat, lon)) => {
                 if !(-80.0..84.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-                    return Err(MapError::Unsupported { what: format!("origin ({lat}, {lon}) is outside the UTM range") });
+                    return Err(MapError::Unsupported {
+                        what: format!("origin ({lat}, {lon}) is outside the UTM range"),
+                    });
                 }
                 Frame::Utm { lat, lon }
             }
@@ -181,7 +207,17 @@ impl LaneletMap {
             let num = |k: &str| -> Result<Option<f64>, MapError> {
                 match tag(&n.tags, k) {
                     None => Ok(None),
-                    Some(v) => v.trim().parse::<f64>().ok().filter(|x| x.is_finite()).map(Some).ok_or_else(|| MapError::Element { kind: "node", id: n.id, problem: format!("tag {k}={v:?} is not a finite number") }),
+                    Some(v) => v
+                        .trim()
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|x| x.is_finite())
+                        .map(Some)
+                        .ok_or_else(|| MapError::Element {
+                            kind: "node",
+                            id: n.id,
+                            problem: format!("tag {k}={v:?} is not a finite number"),
+                        }),
                 }
             };
             let z = num("ele")?.unwrap_or(0.0);
@@ -189,11 +225,24 @@ impl LaneletMap {
                 Some(p) => p.forward(n.lat, n.lon),
                 None => match (num("local_x")?, num("local_y")?) {
                     (Some(x), Some(y)) => (x, y),
-                    _ => return Err(MapError::Element { kind: "node", id: n.id, problem: "no local_x/local_y tags (give an origin to project lat/lon)".into() }),
+                    _ => {
+                        return Err(MapError::Element {
+                            kind: "node",
+                            id: n.id,
+                            problem: "no local_x/local_y tags (give an origin to project lat/lon)"
+                                .into(),
+                        })
+                    }
                 },
             };
             if x.abs() > MAX_EXTENT_M || y.abs() > MAX_EXTENT_M {
-                return Err(MapError::Element { kind: "node", id: n.id, problem: format!("position ({x:.0}, {y:.0}) m is more than {MAX_EXTENT_M} m from the origin") });
+                return Err(MapError::Element {
+                    kind: "node",
+                    id: n.id,
+                    problem: format!(
+                        "position ({x:.0}, {y:.0}) m is more than {MAX_EXTENT_M} m from the origin"
+                    ),
+                });
             }
             map.point_index.insert(n.id, map.points.len() as u32);
             map.points.push(Point { id: n.id, x, y, z });
@@ -202,24 +251,37 @@ impl LaneletMap {
         ways.sort_by_key(|w| w.id);
         for w in ways {
             if w.nodes.is_empty() {
-                return Err(MapError::Element { kind: "way", id: w.id, problem: "has no nodes".into() });
+                return Err(MapError::Element {
+                    kind: "way",
+                    id: w.id,
+                    problem: "has no nodes".into(),
+                });
             }
             let points = w.nodes.iter().map(|n| map.point_index[n]).collect();
             map.ls_index.insert(w.id, map.linestrings.len() as u32);
-            map.linestrings.push(LineString { id: w.id, points, tags: w.tags.clone() });
+            map.linestrings.push(LineString {
+                id: w.id,
+                points,
+                tags: w.tags.clone(),
+            });
         }
         let mut rels: Vec<_> = doc.relations.iter().collect();
         rels.sort_by_key(|r| r.id);
         let mut reg_index = BTreeMap::new();
         for r in &rels {
             if tag(&r.tags, "type") == Some("regulatory_element") {
-                let subtype = tag(&r.tags, "subtype").ok_or_else(|| lerr(r.id, "regulatory element has no subtype tag"))?;
+                let subtype = tag(&r.tags, "subtype")
+                    .ok_or_else(|| lerr(r.id, "regulatory element has no subtype tag"))?;
                 check_regulatory(doc, r.id, subtype, &r.tags, &r.members)?;
                 reg_index.insert(r.id, map.regulatory.len() as u32);
                 map.regulatory.push(RegulatoryElement {
                     id: r.id,
                     subtype: subtype.to_string(),
-                    members: r.members.iter().map(|m| (m.role.clone(), m.kind, m.id)).collect(),
+                    members: r
+                        .members
+                        .iter()
+                        .map(|m| (m.role.clone(), m.kind, m.id))
+                        .collect(),
                     tags: r.tags.clone(),
                 });
             }
@@ -232,16 +294,38 @@ impl LaneletMap {
                         match ms[..] {
                             [m] if m.kind == MemberKind::Way => Ok(map.ls_index[&m.id]),
                             [_] => Err(lerr(r.id, format!("lanelet {role} bound is not a way"))),
-                            _ => Err(lerr(r.id, format!("lanelet has {} {role} bounds, expected exactly one", ms.len()))),
+                            _ => Err(lerr(
+                                r.id,
+                                format!(
+                                    "lanelet has {} {role} bounds, expected exactly one",
+                                    ms.len()
+                                ),
+                            )),
                         }
                     };
                     let (left, right) = (bound("left")?, bound("right")?);
                     for (ls, role) in [(left, "left"), (right, "right")] {
                         if map.linestrings[ls as usize].points.len() < 2 {
-                            return Err(lerr(r.id, format!("lanelet {role} bound (way {}) has fewer than 2 points", map.linestrings[ls as usize].id)));
+                            return Err(lerr(
+                                r.id,
+                                format!(
+                                    "lanelet {role} bound (way {}) has fewer than 2 points",
+                                    map.linestrings[ls as usize].id
+                                ),
+                            ));
                         }
                     }
-                    let (left, right) = super::geometry::align(&map, Bound { ls: left, inverted: false }, Bound { ls: right, inverted: false });
+                    let (left, right) = super::geometry::align(
+                        &map,
+                        Bound {
+                            ls: left,
+                            inverted: false,
+                        },
+                        Bound {
+                            ls: right,
+                            inverted: false,
+                        },
+                    );
                     let centerline_ls = match r.members.iter().find(|m| m.role == "centerline") {
                         Some(m) if m.kind == MemberKind::Way => Some(map.ls_index[&m.id]),
                         Some(_) => return Err(lerr(r.id, "lanelet centerline is not a way")),
@@ -254,17 +338,39 @@ impl LaneletMap {
                         .map(|m| reg_index.get(&m.id).copied().ok_or_else(|| lerr(r.id, format!("regulatory element {} is not a regulatory_element relation", m.id))))
                         .collect::<Result<Vec<_>, _>>()?;
                     map.lanelet_index.insert(r.id, map.lanelets.len() as u32);
-                    map.lanelets.push(Lanelet { id: r.id, left, right, centerline_ls, tags: r.tags.clone(), regulatory });
+                    map.lanelets.push(Lanelet {
+                        id: r.id,
+                        left,
+                        right,
+                        centerline_ls,
+                        tags: r.tags.clone(),
+                        regulatory,
+                    });
                 }
                 Some("multipolygon") => {
-                    let ring = |role: &str| -> Vec<i64> { r.members.iter().filter(|m| m.role == role && m.kind == MemberKind::Way).map(|m| m.id).collect() };
+                    let ring = |role: &str| -> Vec<i64> {
+                        r.members
+                            .iter()
+                            .filter(|m| m.role == role && m.kind == MemberKind::Way)
+                            .map(|m| m.id)
+                            .collect()
+                    };
                     let outer = ring("outer");
                     if outer.is_empty() {
                         return Err(lerr(r.id, "area has no outer bound"));
                     }
                     let outer = assemble_ring(&map, doc, r.id, &outer)?;
-                    let inners = if ring("inner").is_empty() { Vec::new() } else { vec![assemble_ring(&map, doc, r.id, &ring("inner"))?] };
-                    map.areas.push(Area { id: r.id, outer, inners, tags: r.tags.clone() });
+                    let inners = if ring("inner").is_empty() {
+                        Vec::new()
+                    } else {
+                        vec![assemble_ring(&map, doc, r.id, &ring("inner"))?]
+                    };
+                    map.areas.push(Area {
+                        id: r.id,
+                        outer,
+                        inners,
+                        tags: r.tags.clone(),
+                    });
                 }
                 _ => {}
             }
@@ -273,10 +379,14 @@ impl LaneletMap {
     }
 
     /// Points of a bound in its orientation.
-    pub fn bound_points(&self, b: Bound) -> impl DoubleEndedIterator<Item = &Point> + ExactSizeIterator + '_ {
+    pub fn bound_points(
+        &self,
+        b: Bound,
+    ) -> impl DoubleEndedIterator<Item = &Point> + ExactSizeIterator + '_ {
         let pts = &self.linestrings[b.ls as usize].points;
         let inv = b.inverted;
-        (0..pts.len()).map(move |i| &self.points[pts[if inv { pts.len() - 1 - i } else { i }] as usize])
+        (0..pts.len())
+            .map(move |i| &self.points[pts[if inv { pts.len() - 1 - i } else { i }] as usize])
     }
 
     pub fn bound_xy(&self, b: Bound) -> Vec<[f64; 2]> {
@@ -293,13 +403,23 @@ impl LaneletMap {
 }
 
 /// Chains ways into one closed ring by shared end points (inverting ways as needed).
-fn assemble_ring(map: &LaneletMap, doc: &OsmDoc, area: i64, ways: &[i64]) -> Result<Vec<u32>, MapError> {
+fn assemble_ring(
+    map: &LaneletMap,
+    doc: &OsmDoc,
+    area: i64,
+    ways: &[i64],
+) -> Result<Vec<u32>, MapError> {
     let _ = doc;
-    let mut left: Vec<Vec<u32>> = ways.iter().map(|w| map.linestrings[map.ls_index[w] as usize].points.clone()).collect();
+    let mut left: Vec<Vec<u32>> = ways
+        .iter()
+        .map(|w| map.linestrings[map.ls_index[w] as usize].points.clone())
+        .collect();
     let mut ring = left.remove(0);
     while !left.is_empty() {
         let end = *ring.last().expect("non-empty");
-        let pos = left.iter().position(|w| w[0] == end || *w.last().expect("non-empty") == end);
+        let pos = left
+            .iter()
+            .position(|w| w[0] == end || *w.last().expect("non-empty") == end);
         let Some(pos) = pos else {
             if ring.first() == ring.last() {
                 break;

@@ -10,8 +10,8 @@ pub mod pack;
 pub mod projection;
 pub mod raster;
 pub mod routing;
-pub mod synth;
 pub mod rules;
+pub mod synth;
 pub mod xml;
 
 pub use osm::MapError;
@@ -20,7 +20,11 @@ pub use compiled::{CompileOptions, CompiledMap};
 
 /// Parses, loads and compiles an OSM map. `origin` selects the UTM frame; `None` uses the nodes'
 /// `local_x`/`local_y` tags.
-pub fn compile_osm(bytes: &[u8], origin: Option<(f64, f64)>, opts: &CompileOptions) -> Result<CompiledMap, MapError> {
+pub fn compile_osm(
+    bytes: &[u8],
+    origin: Option<(f64, f64)>,
+    opts: &CompileOptions,
+) -> Result<CompiledMap, MapError> {
     let doc = osm::OsmDoc::parse(bytes)?;
     let map = lanelet::LaneletMap::from_osm(&doc, origin)?;
     let graph = routing::RoutingGraph::build(&map);
@@ -28,11 +32,21 @@ pub fn compile_osm(bytes: &[u8], origin: Option<(f64, f64)>, opts: &CompileOptio
 }
 
 /// [`compile_osm`] on a file; the size limit is checked before anything is read.
-pub fn compile_osm_file(path: &std::path::Path, origin: Option<(f64, f64)>, opts: &CompileOptions) -> Result<CompiledMap, MapError> {
-    let io = |source| MapError::Io { path: path.display().to_string(), source };
+pub fn compile_osm_file(
+    path: &std::path::Path,
+    origin: Option<(f64, f64)>,
+    opts: &CompileOptions,
+) -> Result<CompiledMap, MapError> {
+    let io = |source| MapError::Io {
+        path: path.display().to_string(),
+        source,
+    };
     let len = std::fs::metadata(path).map_err(io)?.len();
     if len > osm::MAX_OSM_BYTES as u64 {
-        return Err(MapError::TooLarge { bytes: usize::try_from(len).unwrap_or(usize::MAX), limit: osm::MAX_OSM_BYTES });
+        return Err(MapError::TooLarge {
+            bytes: usize::try_from(len).unwrap_or(usize::MAX),
+            limit: osm::MAX_OSM_BYTES,
+        });
     }
     compile_osm(&std::fs::read(path).map_err(io)?, origin, opts)
 }

@@ -74,7 +74,10 @@ pub struct OsmDoc {
 #[derive(Debug)]
 pub enum MapError {
     /// The file could not be read or written.
-    Io { path: String, source: std::io::Error },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
     /// Larger than the limit.
     TooLarge { bytes: usize, limit: usize },
     /// Not UTF-8.
@@ -82,11 +85,20 @@ pub enum MapError {
     /// Malformed XML (or a construct the reader refuses, like a DTD).
     Xml(XmlError),
     /// An element is malformed (`kind` node/way/relation, `problem` says how).
-    Element { kind: &'static str, id: i64, problem: String },
+    Element {
+        kind: &'static str,
+        id: i64,
+        problem: String,
+    },
     /// Two elements of one kind share an id.
     DuplicateId { kind: &'static str, id: i64 },
     /// An element refers to one that does not exist.
-    MissingReference { kind: &'static str, id: i64, ref_kind: &'static str, ref_id: i64 },
+    MissingReference {
+        kind: &'static str,
+        id: i64,
+        ref_kind: &'static str,
+        ref_id: i64,
+    },
     /// The map is outside what this build handles (coordinates, counts).
     Unsupported { what: String },
     /// A compiled map pack failed validation.
@@ -97,13 +109,23 @@ impl fmt::Display for MapError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             MapError::Io { path, source } => write!(f, "{path}: {source}"),
-            MapError::TooLarge { bytes, limit } => write!(f, "map file of {bytes} bytes exceeds the limit of {limit}"),
+            MapError::TooLarge { bytes, limit } => {
+                write!(f, "map file of {bytes} bytes exceeds the limit of {limit}")
+            }
             MapError::NotUtf8 { offset } => write!(f, "map file is not UTF-8 (byte {offset})"),
             MapError::Xml(e) => write!(f, "{e}"),
             MapError::Element { kind, id, problem } => write!(f, "{kind} {id}: {problem}"),
             MapError::DuplicateId { kind, id } => write!(f, "{kind} {id} appears twice"),
-            MapError::MissingReference { kind, id, ref_kind, ref_id } => {
-                write!(f, "{kind} {id} refers to {ref_kind} {ref_id}, which does not exist")
+            MapError::MissingReference {
+                kind,
+                id,
+                ref_kind,
+                ref_id,
+            } => {
+                write!(
+                    f,
+                    "{kind} {id} refers to {ref_kind} {ref_id}, which does not exist"
+                )
             }
             MapError::Unsupported { what } => write!(f, "{what}"),
             MapError::Pack(m) => write!(f, "map pack: {m}"),
@@ -120,16 +142,27 @@ impl From<XmlError> for MapError {
 }
 
 fn attr<'s>(attrs: &'s [(&str, String)], key: &str) -> Option<&'s str> {
-    attrs.iter().find(|(k, _)| *k == key).map(|(_, v)| v.as_str())
+    attrs
+        .iter()
+        .find(|(k, _)| *k == key)
+        .map(|(_, v)| v.as_str())
 }
 
 fn elem_err(kind: &'static str, id: i64, problem: impl Into<String>) -> MapError {
-    MapError::Element { kind, id, problem: problem.into() }
+    MapError::Element {
+        kind,
+        id,
+        problem: problem.into(),
+    }
 }
 
 fn parse_id(kind: &'static str, attrs: &[(&str, String)], line: usize) -> Result<i64, MapError> {
-    let raw = attr(attrs, "id").ok_or_else(|| MapError::Unsupported { what: format!("{kind} on line {line} has no id") })?;
-    raw.parse::<i64>().map_err(|_| MapError::Unsupported { what: format!("{kind} on line {line}: id {raw:?} is not an integer") })
+    let raw = attr(attrs, "id").ok_or_else(|| MapError::Unsupported {
+        what: format!("{kind} on line {line} has no id"),
+    })?;
+    raw.parse::<i64>().map_err(|_| MapError::Unsupported {
+        what: format!("{kind} on line {line}: id {raw:?} is not an integer"),
+    })
 }
 
 fn deleted(attrs: &[(&str, String)]) -> bool {
@@ -140,19 +173,34 @@ impl OsmDoc {
     /// Parses OSM XML bytes.
     pub fn parse(bytes: &[u8]) -> Result<OsmDoc, MapError> {
         if bytes.len() > MAX_OSM_BYTES {
-            return Err(MapError::TooLarge { bytes: bytes.len(), limit: MAX_OSM_BYTES });
+            return Err(MapError::TooLarge {
+                bytes: bytes.len(),
+                limit: MAX_OSM_BYTES,
+            });
         }
-        let text = std::str::from_utf8(bytes).map_err(|e| MapError::NotUtf8 { offset: e.valid_up_to() })?;
+        let text = std::str::from_utf8(bytes).map_err(|e| MapError::NotUtf8 {
+            offset: e.valid_up_to(),
+        })?;
         let mut r = Reader::new(text, XmlLimits::default());
         let mut doc = OsmDoc::default();
         match r.next()? {
-            Event::Start { name: "osm", empty, .. } => {
+            Event::Start {
+                name: "osm", empty, ..
+            } => {
                 if empty {
                     return Ok(doc);
                 }
             }
-            Event::Start { name, .. } => return Err(MapError::Unsupported { what: format!("root element is <{name}>, expected <osm>") }),
-            _ => return Err(MapError::Unsupported { what: "no <osm> root element".into() }),
+            Event::Start { name, .. } => {
+                return Err(MapError::Unsupported {
+                    what: format!("root element is <{name}>, expected <osm>"),
+                })
+            }
+            _ => {
+                return Err(MapError::Unsupported {
+                    what: "no <osm> root element".into(),
+                })
+            }
         }
         // The element being filled and whether it is skipped (deleted in the editor).
         enum Open {
@@ -171,7 +219,9 @@ impl OsmDoc {
                     depth -= 1;
                     if depth == 0 {
                         if name != "osm" {
-                            return Err(MapError::Unsupported { what: format!("unexpected </{name}>") });
+                            return Err(MapError::Unsupported {
+                                what: format!("unexpected </{name}>"),
+                            });
                         }
                         continue;
                     }
@@ -192,17 +242,56 @@ impl OsmDoc {
                             "node" => {
                                 let id = parse_id("node", &attrs, line)?;
                                 let coord = |k: &str| -> Result<f64, MapError> {
-                                    let v = attr(&attrs, k).ok_or_else(|| elem_err("node", id, format!("no {k}")))?;
-                                    v.trim().parse::<f64>().ok().filter(|x| x.is_finite()).ok_or_else(|| elem_err("node", id, format!("{k} {v:?} is not a finite number")))
+                                    let v = attr(&attrs, k)
+                                        .ok_or_else(|| elem_err("node", id, format!("no {k}")))?;
+                                    v.trim()
+                                        .parse::<f64>()
+                                        .ok()
+                                        .filter(|x| x.is_finite())
+                                        .ok_or_else(|| {
+                                            elem_err(
+                                                "node",
+                                                id,
+                                                format!("{k} {v:?} is not a finite number"),
+                                            )
+                                        })
                                 };
                                 let (lat, lon) = (coord("lat")?, coord("lon")?);
-                                if !(-90.0..=90.0).contains(&lat) || !(-180.0..=180.0).contains(&lon) {
-                                    return Err(elem_err("node", id, format!("position ({lat:?}, {lon:?}) is not on Earth")));
+                                if !(-90.0..=90.0).contains(&lat)
+                                    || !(-180.0..=180.0).contains(&lon)
+                                {
+                                    return Err(elem_err(
+                                        "node",
+                                        id,
+                                        format!("position ({lat:?}, {lon:?}) is not on Earth"),
+                                    ));
                                 }
-                                Open::Node(OsmNode { id, lat, lon, tags: Vec::new() }, skip)
+                                Open::Node(
+                                    OsmNode {
+                                        id,
+                                        lat,
+                                        lon,
+                                        tags: Vec::new(),
+                                    },
+                                    skip,
+                                )
                             }
-                            "way" => Open::Way(OsmWay { id: parse_id("way", &attrs, line)?, nodes: Vec::new(), tags: Vec::new() }, skip),
-                            "relation" => Open::Relation(OsmRelation { id: parse_id("relation", &attrs, line)?, members: Vec::new(), tags: Vec::new() }, skip),
+                            "way" => Open::Way(
+                                OsmWay {
+                                    id: parse_id("way", &attrs, line)?,
+                                    nodes: Vec::new(),
+                                    tags: Vec::new(),
+                                },
+                                skip,
+                            ),
+                            "relation" => Open::Relation(
+                                OsmRelation {
+                                    id: parse_id("relation", &attrs, line)?,
+                                    members: Vec::new(),
+                                    tags: Vec::new(),
+                                },
+                                skip,
+                            ),
                             _ => Open::Other,
                         };
                         if empty {
@@ -220,8 +309,12 @@ impl OsmDoc {
                             depth += 1;
                         }
                         let tag = || -> Result<(String, String), MapError> {
-                            let k = attr(&attrs, "k").ok_or_else(|| MapError::Unsupported { what: format!("<tag> without k on line {line}") })?;
-                            let v = attr(&attrs, "v").ok_or_else(|| MapError::Unsupported { what: format!("<tag> without v on line {line}") })?;
+                            let k = attr(&attrs, "k").ok_or_else(|| MapError::Unsupported {
+                                what: format!("<tag> without k on line {line}"),
+                            })?;
+                            let v = attr(&attrs, "v").ok_or_else(|| MapError::Unsupported {
+                                what: format!("<tag> without v on line {line}"),
+                            })?;
                             Ok((k.to_string(), v.to_string()))
                         };
                         match (&mut open, name) {
@@ -229,7 +322,15 @@ impl OsmDoc {
                             (Open::Way(w, _), "tag") => w.tags.push(tag()?),
                             (Open::Relation(rel, _), "tag") => rel.tags.push(tag()?),
                             (Open::Way(w, _), "nd") => {
-                                let r = attr(&attrs, "ref").and_then(|v| v.parse::<i64>().ok()).ok_or_else(|| elem_err("way", w.id, format!("<nd> without an integer ref on line {line}")))?;
+                                let r = attr(&attrs, "ref")
+                                    .and_then(|v| v.parse::<i64>().ok())
+                                    .ok_or_else(|| {
+                                        elem_err(
+                                            "way",
+                                            w.id,
+                                            format!("<nd> without an integer ref on line {line}"),
+                                        )
+                                    })?;
                                 w.nodes.push(r);
                             }
                             (Open::Relation(rel, _), "member") => {
@@ -240,8 +341,20 @@ impl OsmDoc {
                                     Some(other) => return Err(elem_err("relation", rel.id, format!("unknown member type {other:?} on line {line} (node, way or relation)"))),
                                     None => return Err(elem_err("relation", rel.id, format!("member without a type on line {line}"))),
                                 };
-                                let id = attr(&attrs, "ref").and_then(|v| v.parse::<i64>().ok()).ok_or_else(|| elem_err("relation", rel.id, format!("member without an integer ref on line {line}")))?;
-                                rel.members.push(Member { kind, id, role: attr(&attrs, "role").unwrap_or("").to_string() });
+                                let id = attr(&attrs, "ref")
+                                    .and_then(|v| v.parse::<i64>().ok())
+                                    .ok_or_else(|| {
+                                        elem_err(
+                                            "relation",
+                                            rel.id,
+                                            format!("member without an integer ref on line {line}"),
+                                        )
+                                    })?;
+                                rel.members.push(Member {
+                                    kind,
+                                    id,
+                                    role: attr(&attrs, "role").unwrap_or("").to_string(),
+                                });
                             }
                             _ => {}
                         }
@@ -255,7 +368,10 @@ impl OsmDoc {
 
     fn push_node(&mut self, n: OsmNode) -> Result<(), MapError> {
         if self.node_index.insert(n.id, self.nodes.len()).is_some() {
-            return Err(MapError::DuplicateId { kind: "node", id: n.id });
+            return Err(MapError::DuplicateId {
+                kind: "node",
+                id: n.id,
+            });
         }
         self.nodes.push(n);
         Ok(())
@@ -263,15 +379,25 @@ impl OsmDoc {
 
     fn push_way(&mut self, w: OsmWay) -> Result<(), MapError> {
         if self.way_index.insert(w.id, self.ways.len()).is_some() {
-            return Err(MapError::DuplicateId { kind: "way", id: w.id });
+            return Err(MapError::DuplicateId {
+                kind: "way",
+                id: w.id,
+            });
         }
         self.ways.push(w);
         Ok(())
     }
 
     fn push_relation(&mut self, r: OsmRelation) -> Result<(), MapError> {
-        if self.relation_index.insert(r.id, self.relations.len()).is_some() {
-            return Err(MapError::DuplicateId { kind: "relation", id: r.id });
+        if self
+            .relation_index
+            .insert(r.id, self.relations.len())
+            .is_some()
+        {
+            return Err(MapError::DuplicateId {
+                kind: "relation",
+                id: r.id,
+            });
         }
         self.relations.push(r);
         Ok(())
@@ -281,7 +407,12 @@ impl OsmDoc {
         for w in &self.ways {
             for &n in &w.nodes {
                 if !self.node_index.contains_key(&n) {
-                    return Err(MapError::MissingReference { kind: "way", id: w.id, ref_kind: "node", ref_id: n });
+                    return Err(MapError::MissingReference {
+                        kind: "way",
+                        id: w.id,
+                        ref_kind: "node",
+                        ref_id: n,
+                    });
                 }
             }
         }
@@ -293,7 +424,12 @@ impl OsmDoc {
                     MemberKind::Relation => self.relation_index.contains_key(&m.id),
                 };
                 if !ok {
-                    return Err(MapError::MissingReference { kind: "relation", id: r.id, ref_kind: m.kind.name(), ref_id: m.id });
+                    return Err(MapError::MissingReference {
+                        kind: "relation",
+                        id: r.id,
+                        ref_kind: m.kind.name(),
+                        ref_id: m.id,
+                    });
                 }
             }
         }
@@ -311,7 +447,9 @@ impl OsmDoc {
 
 /// The value of tag `k`.
 pub fn tag<'t>(tags: &'t Tags, k: &str) -> Option<&'t str> {
-    tags.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str())
+    tags.iter()
+        .find(|(key, _)| key == k)
+        .map(|(_, v)| v.as_str())
 }
 
 #[cfg(test)]
@@ -333,12 +471,26 @@ mod tests {
         assert_eq!(tag(&d.relations[0].tags, "type"), Some("lanelet"));
         let bad = br#"<osm><node id='1' lat='1' lon='1'/><way id='5'><nd ref='2'/></way></osm>"#;
         match OsmDoc::parse(bad).unwrap_err() {
-            MapError::MissingReference { kind: "way", id: 5, ref_kind: "node", ref_id: 2 } => {}
+            MapError::MissingReference {
+                kind: "way",
+                id: 5,
+                ref_kind: "node",
+                ref_id: 2,
+            } => {}
             e => panic!("{e}"),
         }
         let dup = br#"<osm><node id='1' lat='1' lon='1'/><node id='1' lat='1' lon='1'/></osm>"#;
-        assert!(matches!(OsmDoc::parse(dup).unwrap_err(), MapError::DuplicateId { kind: "node", id: 1 }));
+        assert!(matches!(
+            OsmDoc::parse(dup).unwrap_err(),
+            MapError::DuplicateId {
+                kind: "node",
+                id: 1
+            }
+        ));
         let far = br#"<osm><node id='7' lat='91' lon='1'/></osm>"#;
-        assert!(OsmDoc::parse(far).unwrap_err().to_string().contains("node 7"));
+        assert!(OsmDoc::parse(far)
+            .unwrap_err()
+            .to_string()
+            .contains("node 7"));
     }
 }

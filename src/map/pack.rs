@@ -14,7 +14,9 @@ use std::path::Path;
 
 use trajgraph_core::format::crc64::Crc64;
 
-use super::compiled::{relation_from_code, CompiledMap, Grid, AREA_KINDS, LINE_KINDS, SUBTYPE_OTHER};
+use super::compiled::{
+    relation_from_code, CompiledMap, Grid, AREA_KINDS, LINE_KINDS, SUBTYPE_OTHER,
+};
 use super::osm::MapError;
 use crate::tensorfile::{write_atomic, ElemType, TensorFile, TensorFileWriter};
 
@@ -38,30 +40,87 @@ fn arrays(c: &CompiledMap) -> Vec<(&'static str, Arr<'_>)> {
         ("point.id", I(&c.point_id, vec![c.point_id.len()])),
         ("point.xy", F(flat2(&c.point_xy), vec![c.point_xy.len(), 2])),
         ("lanelet.id", I(&c.lanelet_id, vec![c.lanelet_id.len()])),
-        ("lanelet.subtype", I(&c.lanelet_subtype, vec![c.lanelet_subtype.len()])),
-        ("lanelet.pass", I(&c.lanelet_pass, vec![c.lanelet_pass.len()])),
-        ("lanelet.left_ls", I(&c.lanelet_left_ls, vec![c.lanelet_left_ls.len()])),
-        ("lanelet.right_ls", I(&c.lanelet_right_ls, vec![c.lanelet_right_ls.len()])),
-        ("lanelet.left", I(&c.lanelet_left, vec![c.lanelet_left.len()])),
-        ("lanelet.right", I(&c.lanelet_right, vec![c.lanelet_right.len()])),
-        ("lanelet.center", I(&c.lanelet_center, vec![c.lanelet_center.len()])),
-        ("lanelet.length", F(&c.lanelet_length, vec![c.lanelet_length.len()])),
-        ("routing.vertex", I(c.vertex.as_flattened(), vec![c.vertex.len(), 2])),
+        (
+            "lanelet.subtype",
+            I(&c.lanelet_subtype, vec![c.lanelet_subtype.len()]),
+        ),
+        (
+            "lanelet.pass",
+            I(&c.lanelet_pass, vec![c.lanelet_pass.len()]),
+        ),
+        (
+            "lanelet.left_ls",
+            I(&c.lanelet_left_ls, vec![c.lanelet_left_ls.len()]),
+        ),
+        (
+            "lanelet.right_ls",
+            I(&c.lanelet_right_ls, vec![c.lanelet_right_ls.len()]),
+        ),
+        (
+            "lanelet.left",
+            I(&c.lanelet_left, vec![c.lanelet_left.len()]),
+        ),
+        (
+            "lanelet.right",
+            I(&c.lanelet_right, vec![c.lanelet_right.len()]),
+        ),
+        (
+            "lanelet.center",
+            I(&c.lanelet_center, vec![c.lanelet_center.len()]),
+        ),
+        (
+            "lanelet.length",
+            F(&c.lanelet_length, vec![c.lanelet_length.len()]),
+        ),
+        (
+            "routing.vertex",
+            I(c.vertex.as_flattened(), vec![c.vertex.len(), 2]),
+        ),
         ("routing.edge_ptr", I(&c.edge_ptr, vec![c.edge_ptr.len()])),
-        ("routing.edge", I(c.edge.as_flattened(), vec![c.edge.len(), 2])),
-        ("routing.edge_cost", F(&c.edge_cost, vec![c.edge_cost.len()])),
+        (
+            "routing.edge",
+            I(c.edge.as_flattened(), vec![c.edge.len(), 2]),
+        ),
+        (
+            "routing.edge_cost",
+            F(&c.edge_cost, vec![c.edge_cost.len()]),
+        ),
         ("segment.ptr", I(&c.segment_ptr, vec![c.segment_ptr.len()])),
-        ("segment.xy", F(c.segment.as_flattened(), vec![c.segment.len(), 4])),
-        ("segment.s", F(c.segment_s.as_flattened(), vec![c.segment_s.len(), 2])),
-        ("segment.lanelet", I(&c.segment_lanelet, vec![c.segment_lanelet.len()])),
-        ("segment_grid.ptr", I(&c.segment_grid.ptr, vec![c.segment_grid.ptr.len()])),
-        ("segment_grid.items", I(&c.segment_grid.items, vec![c.segment_grid.items.len()])),
+        (
+            "segment.xy",
+            F(c.segment.as_flattened(), vec![c.segment.len(), 4]),
+        ),
+        (
+            "segment.s",
+            F(c.segment_s.as_flattened(), vec![c.segment_s.len(), 2]),
+        ),
+        (
+            "segment.lanelet",
+            I(&c.segment_lanelet, vec![c.segment_lanelet.len()]),
+        ),
+        (
+            "segment_grid.ptr",
+            I(&c.segment_grid.ptr, vec![c.segment_grid.ptr.len()]),
+        ),
+        (
+            "segment_grid.items",
+            I(&c.segment_grid.items, vec![c.segment_grid.items.len()]),
+        ),
         ("prim.layers", I(&c.prim_layers, vec![c.prim_layers.len()])),
-        ("prim.polygon", I(&c.prim_polygon, vec![c.prim_polygon.len()])),
+        (
+            "prim.polygon",
+            I(&c.prim_polygon, vec![c.prim_polygon.len()]),
+        ),
         ("prim.width", F(&c.prim_width, vec![c.prim_width.len()])),
         ("prim.ptr", I(&c.prim_ptr, vec![c.prim_ptr.len()])),
-        ("prim_grid.ptr", I(&c.prim_grid.ptr, vec![c.prim_grid.ptr.len()])),
-        ("prim_grid.items", I(&c.prim_grid.items, vec![c.prim_grid.items.len()])),
+        (
+            "prim_grid.ptr",
+            I(&c.prim_grid.ptr, vec![c.prim_grid.ptr.len()]),
+        ),
+        (
+            "prim_grid.items",
+            I(&c.prim_grid.items, vec![c.prim_grid.items.len()]),
+        ),
         ("ls.id", I(&c.ls_id, vec![c.ls_id.len()])),
         ("ls.kind", I(&c.ls_kind, vec![c.ls_kind.len()])),
         ("ls.dashed", I(&c.ls_dashed, vec![c.ls_dashed.len()])),
@@ -81,12 +140,22 @@ fn parse_grid_meta(s: &str) -> Option<(f64, f64, f64, usize, usize)> {
     if p.len() != 5 {
         return None;
     }
-    Some((p[0].parse().ok()?, p[1].parse().ok()?, p[2].parse().ok()?, p[3].parse().ok()?, p[4].parse().ok()?))
+    Some((
+        p[0].parse().ok()?,
+        p[1].parse().ok()?,
+        p[2].parse().ok()?,
+        p[3].parse().ok()?,
+        p[4].parse().ok()?,
+    ))
 }
 
 fn metadata(c: &CompiledMap) -> Vec<(&'static str, String)> {
     vec![
-        ("origin", c.origin.map_or("local".to_string(), |(a, b)| format!("{a:?},{b:?}"))),
+        (
+            "origin",
+            c.origin
+                .map_or("local".to_string(), |(a, b)| format!("{a:?},{b:?}")),
+        ),
         ("segment_max_m", format!("{:?}", c.segment_max_m)),
         ("segment_grid", grid_meta(&c.segment_grid)),
         ("prim_grid", grid_meta(&c.prim_grid)),
@@ -130,8 +199,12 @@ pub fn to_bytes(c: &CompiledMap) -> Vec<u8> {
     }
     let meta = metadata(c);
     let meta_ref: Vec<(&str, &str)> = meta.iter().map(|(k, v)| (*k, v.as_str())).collect();
-    let sum = checksum(&data.iter().map(|d| d.as_slice()).collect::<Vec<_>>(), &meta_ref);
-    w.metadata("format", PACK_FORMAT).metadata("version", PACK_VERSION);
+    let sum = checksum(
+        &data.iter().map(|d| d.as_slice()).collect::<Vec<_>>(),
+        &meta_ref,
+    );
+    w.metadata("format", PACK_FORMAT)
+        .metadata("version", PACK_VERSION);
     for (k, v) in &meta {
         w.metadata(k, v);
     }
@@ -141,7 +214,10 @@ pub fn to_bytes(c: &CompiledMap) -> Vec<u8> {
 
 /// Writes a pack atomically.
 pub fn write(c: &CompiledMap, path: &Path) -> Result<(), MapError> {
-    write_atomic(path, &to_bytes(c)).map_err(|source| MapError::Io { path: path.display().to_string(), source })
+    write_atomic(path, &to_bytes(c)).map_err(|source| MapError::Io {
+        path: path.display().to_string(),
+        source,
+    })
 }
 
 fn perr(m: impl Into<String>) -> MapError {
@@ -150,13 +226,22 @@ fn perr(m: impl Into<String>) -> MapError {
 
 /// Reads and validates a pack.
 pub fn open(path: &Path) -> Result<CompiledMap, MapError> {
-    let io = |source| MapError::Io { path: path.display().to_string(), source };
+    let io = |source| MapError::Io {
+        path: path.display().to_string(),
+        source,
+    };
     let len = std::fs::metadata(path).map_err(io)?.len();
     if len > MAX_PACK_BYTES {
-        return Err(MapError::TooLarge { bytes: len as usize, limit: MAX_PACK_BYTES as usize });
+        return Err(MapError::TooLarge {
+            bytes: len as usize,
+            limit: MAX_PACK_BYTES as usize,
+        });
     }
     // Read, not mapped: the arrays are copied out after validation anyway, and a read needs no `unsafe`.
-    from_bytes(&std::fs::read(path).map_err(|source| MapError::Io { path: path.display().to_string(), source })?)
+    from_bytes(&std::fs::read(path).map_err(|source| MapError::Io {
+        path: path.display().to_string(),
+        source,
+    })?)
 }
 
 /// Validates pack bytes into a compiled map.
@@ -164,46 +249,84 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
     let f = TensorFile::parse(bytes).map_err(perr)?;
     let meta = f.metadata();
     if meta.get("format").map(String::as_str) != Some(PACK_FORMAT) {
-        return Err(perr(format!("format is {:?}, expected {PACK_FORMAT:?}", meta.get("format"))));
+        return Err(perr(format!(
+            "format is {:?}, expected {PACK_FORMAT:?}",
+            meta.get("format")
+        )));
     }
     if meta.get("version").map(String::as_str) != Some(PACK_VERSION) {
-        return Err(perr(format!("version {:?}, this build reads {PACK_VERSION}", meta.get("version"))));
+        return Err(perr(format!(
+            "version {:?}, this build reads {PACK_VERSION}",
+            meta.get("version")
+        )));
     }
     // Checksum first, over the arrays in file (name) order and the other metadata.
     let names = f.names();
     let mut data = Vec::new();
     for n in &names {
-        let (_, b) = f.get(n, ElemType::I64, &[None]).or_else(|_| f.get(n, ElemType::I64, &[None, None])).or_else(|_| f.get(n, ElemType::F64, &[None])).or_else(|_| f.get(n, ElemType::F64, &[None, None])).map_err(|e| perr(format!("{n}: {e}")))?;
+        let (_, b) = f
+            .get(n, ElemType::I64, &[None])
+            .or_else(|_| f.get(n, ElemType::I64, &[None, None]))
+            .or_else(|_| f.get(n, ElemType::F64, &[None]))
+            .or_else(|_| f.get(n, ElemType::F64, &[None, None]))
+            .map_err(|e| perr(format!("{n}: {e}")))?;
         data.push(b);
     }
-    let others: Vec<(&str, &str)> = meta.iter().filter(|(k, _)| !matches!(k.as_str(), "format" | "version" | "checksum")).map(|(k, v)| (k.as_str(), v.as_str())).collect();
+    let others: Vec<(&str, &str)> = meta
+        .iter()
+        .filter(|(k, _)| !matches!(k.as_str(), "format" | "version" | "checksum"))
+        .map(|(k, v)| (k.as_str(), v.as_str()))
+        .collect();
     let want = meta.get("checksum").ok_or_else(|| perr("no checksum"))?;
     let got = format!("{:016x}", checksum(&data, &others));
     if *want != got {
-        return Err(perr(format!("checksum mismatch: stored {want}, computed {got} (file corrupted)")));
+        return Err(perr(format!(
+            "checksum mismatch: stored {want}, computed {got} (file corrupted)"
+        )));
     }
     let ints = |name: &str, cols: Option<usize>| -> Result<Vec<i64>, MapError> {
         let shape: Vec<Option<usize>> = match cols {
             None => vec![None],
             Some(c) => vec![None, Some(c)],
         };
-        f.i64(name, &shape).map(|(_, v)| v).map_err(|e| perr(format!("{name}: {e}")))
+        f.i64(name, &shape)
+            .map(|(_, v)| v)
+            .map_err(|e| perr(format!("{name}: {e}")))
     };
     let floats = |name: &str, cols: Option<usize>| -> Result<Vec<f64>, MapError> {
         let shape: Vec<Option<usize>> = match cols {
             None => vec![None],
             Some(c) => vec![None, Some(c)],
         };
-        f.f64(name, &shape).map(|(_, v)| v).map_err(|e| perr(format!("{name}: {e}")))
+        f.f64(name, &shape)
+            .map(|(_, v)| v)
+            .map_err(|e| perr(format!("{name}: {e}")))
     };
-    let pairs = |v: Vec<f64>| -> Vec<[f64; 2]> { v.chunks_exact(2).map(|c| [c[0], c[1]]).collect() };
-    let ipairs = |v: Vec<i64>| -> Vec<[i64; 2]> { v.chunks_exact(2).map(|c| [c[0], c[1]]).collect() };
+    let pairs =
+        |v: Vec<f64>| -> Vec<[f64; 2]> { v.chunks_exact(2).map(|c| [c[0], c[1]]).collect() };
+    let ipairs =
+        |v: Vec<i64>| -> Vec<[i64; 2]> { v.chunks_exact(2).map(|c| [c[0], c[1]]).collect() };
     let grid = |key: &str, ptr: Vec<i64>, items: Vec<i64>| -> Result<Grid, MapError> {
-        let (x0, y0, cell, nx, ny) = meta.get(key).and_then(|s| parse_grid_meta(s)).ok_or_else(|| perr(format!("metadata {key} is malformed")))?;
-        if !(x0.is_finite() && y0.is_finite() && cell.is_finite() && cell > 0.0) || nx == 0 || ny == 0 || nx.checked_mul(ny).is_none_or(|c| c + 1 != ptr.len()) {
+        let (x0, y0, cell, nx, ny) = meta
+            .get(key)
+            .and_then(|s| parse_grid_meta(s))
+            .ok_or_else(|| perr(format!("metadata {key} is malformed")))?;
+        if !(x0.is_finite() && y0.is_finite() && cell.is_finite() && cell > 0.0)
+            || nx == 0
+            || ny == 0
+            || nx.checked_mul(ny).is_none_or(|c| c + 1 != ptr.len())
+        {
             return Err(perr(format!("{key}: inconsistent grid")));
         }
-        Ok(Grid { x0, y0, cell, nx, ny, ptr, items })
+        Ok(Grid {
+            x0,
+            y0,
+            cell,
+            nx,
+            ny,
+            ptr,
+            items,
+        })
     };
     let origin = match meta.get("origin").map(String::as_str) {
         Some("local") => None,
@@ -216,7 +339,11 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
         }
         None => return Err(perr("no origin")),
     };
-    let segment_max_m: f64 = meta.get("segment_max_m").and_then(|s| s.parse().ok()).filter(|v: &f64| v.is_finite() && *v > 0.0).ok_or_else(|| perr("segment_max_m is malformed"))?;
+    let segment_max_m: f64 = meta
+        .get("segment_max_m")
+        .and_then(|s| s.parse().ok())
+        .filter(|v: &f64| v.is_finite() && *v > 0.0)
+        .ok_or_else(|| perr("segment_max_m is malformed"))?;
     let c = CompiledMap {
         origin,
         segment_max_m,
@@ -237,15 +364,26 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
         edge: ipairs(ints("routing.edge", Some(2))?),
         edge_cost: floats("routing.edge_cost", None)?,
         segment_ptr: ints("segment.ptr", None)?,
-        segment: floats("segment.xy", Some(4))?.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        segment: floats("segment.xy", Some(4))?
+            .chunks_exact(4)
+            .map(|c| [c[0], c[1], c[2], c[3]])
+            .collect(),
         segment_s: pairs(floats("segment.s", Some(2))?),
         segment_lanelet: ints("segment.lanelet", None)?,
-        segment_grid: grid("segment_grid", ints("segment_grid.ptr", None)?, ints("segment_grid.items", None)?)?,
+        segment_grid: grid(
+            "segment_grid",
+            ints("segment_grid.ptr", None)?,
+            ints("segment_grid.items", None)?,
+        )?,
         prim_layers: ints("prim.layers", None)?,
         prim_polygon: ints("prim.polygon", None)?,
         prim_width: floats("prim.width", None)?,
         prim_ptr: ints("prim.ptr", None)?,
-        prim_grid: grid("prim_grid", ints("prim_grid.ptr", None)?, ints("prim_grid.items", None)?)?,
+        prim_grid: grid(
+            "prim_grid",
+            ints("prim_grid.ptr", None)?,
+            ints("prim_grid.items", None)?,
+        )?,
         ls_id: ints("ls.id", None)?,
         ls_kind: ints("ls.kind", None)?,
         ls_dashed: ints("ls.dashed", None)?,
@@ -261,12 +399,21 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
 /// Every index, pointer and code of a compiled map (see the module docs).
 pub fn validate(c: &CompiledMap) -> Result<(), MapError> {
     let np = c.pool.len() as i64;
-    if c.pool.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) {
+    if c.pool
+        .iter()
+        .any(|p| !p[0].is_finite() || !p[1].is_finite())
+    {
         return Err(perr("pool: non-finite coordinate"));
     }
     let monotone = |name: &str, v: &[i64], len: usize, hi: i64| -> Result<(), MapError> {
-        if v.len() != len || v.first().is_some_and(|&f| f < 0) || v.windows(2).any(|w| w[1] < w[0]) || v.last().is_some_and(|&l| l > hi) {
-            return Err(perr(format!("{name}: pointers must have {len} entries, never decrease and stay within 0..={hi}")));
+        if v.len() != len
+            || v.first().is_some_and(|&f| f < 0)
+            || v.windows(2).any(|w| w[1] < w[0])
+            || v.last().is_some_and(|&l| l > hi)
+        {
+            return Err(perr(format!(
+                "{name}: pointers must have {len} entries, never decrease and stay within 0..={hi}"
+            )));
         }
         Ok(())
     };
@@ -276,26 +423,55 @@ pub fn validate(c: &CompiledMap) -> Result<(), MapError> {
             None => Ok(()),
         }
     };
-    if c.point_id.len() != c.point_xy.len() || c.point_xy.iter().any(|p| !p[0].is_finite() || !p[1].is_finite()) || c.point_id.windows(2).any(|w| w[1] <= w[0]) {
+    if c.point_id.len() != c.point_xy.len()
+        || c.point_xy
+            .iter()
+            .any(|p| !p[0].is_finite() || !p[1].is_finite())
+        || c.point_id.windows(2).any(|w| w[1] <= w[0])
+    {
         return Err(perr("points: ids must ascend, one finite position each"));
     }
     let nl = c.lanelet_id.len();
-    for (name, v) in [("lanelet.subtype", &c.lanelet_subtype), ("lanelet.pass", &c.lanelet_pass), ("lanelet.left_ls", &c.lanelet_left_ls), ("lanelet.right_ls", &c.lanelet_right_ls), ("lanelet.right", &c.lanelet_right), ("lanelet.center", &c.lanelet_center)] {
+    for (name, v) in [
+        ("lanelet.subtype", &c.lanelet_subtype),
+        ("lanelet.pass", &c.lanelet_pass),
+        ("lanelet.left_ls", &c.lanelet_left_ls),
+        ("lanelet.right_ls", &c.lanelet_right_ls),
+        ("lanelet.right", &c.lanelet_right),
+        ("lanelet.center", &c.lanelet_center),
+    ] {
         if v.len() != nl {
-            return Err(perr(format!("{name}: {} entries for {nl} lanelets", v.len())));
+            return Err(perr(format!(
+                "{name}: {} entries for {nl} lanelets",
+                v.len()
+            )));
         }
     }
     if c.lanelet_length.len() != nl || c.lanelet_length.iter().any(|l| !l.is_finite() || *l < 0.0) {
-        return Err(perr("lanelet.length: one finite, non-negative length per lanelet"));
+        return Err(perr(
+            "lanelet.length: one finite, non-negative length per lanelet",
+        ));
     }
     monotone("lanelet.left", &c.lanelet_left, nl + 1, np)?;
     for i in 0..nl {
-        let (l, r, ce, e) = (c.lanelet_left[i], c.lanelet_right[i], c.lanelet_center[i], c.lanelet_left[i + 1]);
+        let (l, r, ce, e) = (
+            c.lanelet_left[i],
+            c.lanelet_right[i],
+            c.lanelet_center[i],
+            c.lanelet_left[i + 1],
+        );
         if !(l <= r && r <= ce && ce <= e) || r - l < 2 || ce - r < 2 {
-            return Err(perr(format!("lanelet {}: polylines out of order or bounds with fewer than 2 points", c.lanelet_id[i])));
+            return Err(perr(format!(
+                "lanelet {}: polylines out of order or bounds with fewer than 2 points",
+                c.lanelet_id[i]
+            )));
         }
     }
-    if c.lanelet_subtype.iter().any(|&s| !(0..=SUBTYPE_OTHER).contains(&s)) || c.lanelet_pass.iter().any(|&p| !(0..64).contains(&p)) {
+    if c.lanelet_subtype
+        .iter()
+        .any(|&s| !(0..=SUBTYPE_OTHER).contains(&s))
+        || c.lanelet_pass.iter().any(|&p| !(0..64).contains(&p))
+    {
         return Err(perr("lanelet subtype or passability code out of range"));
     }
     if c.lanelet_id.windows(2).any(|w| w[1] <= w[0]) {
@@ -304,42 +480,79 @@ pub fn validate(c: &CompiledMap) -> Result<(), MapError> {
     let nv = c.vertex.len();
     for (i, v) in c.vertex.iter().enumerate() {
         if v[0] < 0 || v[0] as usize >= nl || !(0..=1).contains(&v[1]) {
-            return Err(perr(format!("routing.vertex[{i}] is not a lanelet direction")));
+            return Err(perr(format!(
+                "routing.vertex[{i}] is not a lanelet direction"
+            )));
         }
     }
     monotone("routing.edge_ptr", &c.edge_ptr, nv + 1, c.edge.len() as i64)?;
-    if c.edge_ptr.last().copied() != Some(c.edge.len() as i64) || c.edge_cost.len() != c.edge.len() {
+    if c.edge_ptr.last().copied() != Some(c.edge.len() as i64) || c.edge_cost.len() != c.edge.len()
+    {
         return Err(perr("routing edges and costs disagree"));
     }
     for (i, e) in c.edge.iter().enumerate() {
-        if e[0] < 0 || e[0] as usize >= nv || relation_from_code(e[1]).is_none() || !c.edge_cost[i].is_finite() || c.edge_cost[i] < 0.0 {
+        if e[0] < 0
+            || e[0] as usize >= nv
+            || relation_from_code(e[1]).is_none()
+            || !c.edge_cost[i].is_finite()
+            || c.edge_cost[i] < 0.0
+        {
             return Err(perr(format!("routing.edge[{i}] is malformed")));
         }
     }
     let ns = c.segment.len();
     monotone("segment.ptr", &c.segment_ptr, nl + 1, ns as i64)?;
-    if c.segment_ptr.last().copied() != Some(ns as i64) || c.segment_s.len() != ns || c.segment_lanelet.len() != ns {
+    if c.segment_ptr.last().copied() != Some(ns as i64)
+        || c.segment_s.len() != ns
+        || c.segment_lanelet.len() != ns
+    {
         return Err(perr("segment arrays disagree"));
     }
     in_range("segment.lanelet", &c.segment_lanelet, nl)?;
-    if c.segment.iter().any(|s| s.iter().any(|v| !v.is_finite())) || c.segment_s.iter().any(|s| !s[0].is_finite() || !s[1].is_finite()) {
+    if c.segment.iter().any(|s| s.iter().any(|v| !v.is_finite()))
+        || c.segment_s
+            .iter()
+            .any(|s| !s[0].is_finite() || !s[1].is_finite())
+    {
         return Err(perr("segment: non-finite value"));
     }
-    for (name, g, n) in [("segment_grid", &c.segment_grid, ns), ("prim_grid", &c.prim_grid, c.prim_layers.len())] {
-        monotone(&format!("{name}.ptr"), &g.ptr, g.nx * g.ny + 1, g.items.len() as i64)?;
+    for (name, g, n) in [
+        ("segment_grid", &c.segment_grid, ns),
+        ("prim_grid", &c.prim_grid, c.prim_layers.len()),
+    ] {
+        monotone(
+            &format!("{name}.ptr"),
+            &g.ptr,
+            g.nx * g.ny + 1,
+            g.items.len() as i64,
+        )?;
         in_range(&format!("{name}.items"), &g.items, n)?;
     }
     let nk = c.prim_layers.len();
-    if c.prim_polygon.len() != nk || c.prim_width.len() != nk || c.prim_polygon.iter().any(|&p| !(0..=1).contains(&p)) || c.prim_width.iter().any(|w| !w.is_finite() || *w < 0.0) || c.prim_layers.iter().any(|&l| !(0..1024).contains(&l)) {
+    if c.prim_polygon.len() != nk
+        || c.prim_width.len() != nk
+        || c.prim_polygon.iter().any(|&p| !(0..=1).contains(&p))
+        || c.prim_width.iter().any(|w| !w.is_finite() || *w < 0.0)
+        || c.prim_layers.iter().any(|&l| !(0..1024).contains(&l))
+    {
         return Err(perr("raster primitives are malformed"));
     }
     monotone("prim.ptr", &c.prim_ptr, nk + 1, np)?;
     let nls = c.ls_id.len();
-    if c.ls_kind.len() != nls || c.ls_dashed.len() != nls || c.ls_kind.iter().any(|&k| !(0..LINE_KINDS.len() as i64).contains(&k)) {
+    if c.ls_kind.len() != nls
+        || c.ls_dashed.len() != nls
+        || c.ls_kind
+            .iter()
+            .any(|&k| !(0..LINE_KINDS.len() as i64).contains(&k))
+    {
         return Err(perr("line strings are malformed"));
     }
     monotone("ls.ptr", &c.ls_ptr, nls + 1, np)?;
-    if c.area_kind.len() != c.area_id.len() || c.area_kind.iter().any(|&k| !(0..AREA_KINDS.len() as i64).contains(&k)) {
+    if c.area_kind.len() != c.area_id.len()
+        || c.area_kind
+            .iter()
+            .any(|&k| !(0..AREA_KINDS.len() as i64).contains(&k))
+    {
         return Err(perr("areas are malformed"));
     }
     monotone("area.ptr", &c.area_ptr, c.area_id.len() + 1, np)?;

@@ -30,7 +30,10 @@ pub fn standard_zone(lat: f64, lon: f64) -> Zone {
     } else if band == 9 && (0..42).contains(&ilon) {
         zone = 2 * ((ilon + 183) / 12) + 1;
     }
-    Zone { number: zone as u8, north: lat >= 0.0 }
+    Zone {
+        number: zone as u8,
+        north: lat >= 0.0,
+    }
 }
 
 fn series() -> (f64, [f64; 6], f64) {
@@ -39,9 +42,13 @@ fn series() -> (f64, [f64; 6], f64) {
     let (n4, n5, n6) = (n3 * n, n3 * n2, n3 * n3);
     let big_a = A / (1.0 + n) * (1.0 + n2 / 4.0 + n4 / 64.0 + n6 / 256.0);
     let alpha = [
-        n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0 + 7891.0 * n6 / 37800.0,
-        13.0 * n2 / 48.0 - 3.0 * n3 / 5.0 + 557.0 * n4 / 1440.0 + 281.0 * n5 / 630.0 - 1_983_433.0 * n6 / 1_935_360.0,
-        61.0 * n3 / 240.0 - 103.0 * n4 / 140.0 + 15061.0 * n5 / 26880.0 + 167_603.0 * n6 / 181_440.0,
+        n / 2.0 - 2.0 * n2 / 3.0 + 5.0 * n3 / 16.0 + 41.0 * n4 / 180.0 - 127.0 * n5 / 288.0
+            + 7891.0 * n6 / 37800.0,
+        13.0 * n2 / 48.0 - 3.0 * n3 / 5.0 + 557.0 * n4 / 1440.0 + 281.0 * n5 / 630.0
+            - 1_983_433.0 * n6 / 1_935_360.0,
+        61.0 * n3 / 240.0 - 103.0 * n4 / 140.0
+            + 15061.0 * n5 / 26880.0
+            + 167_603.0 * n6 / 181_440.0,
         49561.0 * n4 / 161_280.0 - 179.0 * n5 / 168.0 + 6_601_661.0 * n6 / 7_257_600.0,
         34729.0 * n5 / 80640.0 - 3_418_889.0 * n6 / 1_995_840.0,
         212_378_941.0 * n6 / 319_334_400.0,
@@ -88,7 +95,12 @@ impl UtmProjector {
     pub fn new(origin_lat: f64, origin_lon: f64) -> UtmProjector {
         let zone = standard_zone(origin_lat, origin_lon);
         let offset = utm_forward(origin_lat, origin_lon, zone);
-        UtmProjector { origin_lat, origin_lon, zone, offset }
+        UtmProjector {
+            origin_lat,
+            origin_lon,
+            zone,
+            offset,
+        }
     }
 
     /// Local x, y in metres.
@@ -119,11 +131,41 @@ mod tests {
 
     #[test]
     fn zones_follow_geographiclib() {
-        assert_eq!(standard_zone(49.0, 8.4), Zone { number: 32, north: true });
-        assert_eq!(standard_zone(60.0, 4.0), Zone { number: 32, north: true }); // Norway exception
-        assert_eq!(standard_zone(78.0, 10.0), Zone { number: 33, north: true }); // Svalbard
-        assert_eq!(standard_zone(-33.9, 151.2), Zone { number: 56, north: false });
-        assert_eq!(standard_zone(1.288, 103.78), Zone { number: 48, north: true });
+        assert_eq!(
+            standard_zone(49.0, 8.4),
+            Zone {
+                number: 32,
+                north: true
+            }
+        );
+        assert_eq!(
+            standard_zone(60.0, 4.0),
+            Zone {
+                number: 32,
+                north: true
+            }
+        ); // Norway exception
+        assert_eq!(
+            standard_zone(78.0, 10.0),
+            Zone {
+                number: 33,
+                north: true
+            }
+        ); // Svalbard
+        assert_eq!(
+            standard_zone(-33.9, 151.2),
+            Zone {
+                number: 56,
+                north: false
+            }
+        );
+        assert_eq!(
+            standard_zone(1.288, 103.78),
+            Zone {
+                number: 48,
+                north: true
+            }
+        );
     }
 
     #[test]
@@ -139,10 +181,18 @@ mod tests {
     #[test]
     fn inverse_reprojects_within_a_micrometre() {
         let p = UtmProjector::new(49.0, 8.4);
-        for (x, y) in [(0.0, 0.0), (250.0, -40.0), (-3000.0, 1200.0), (50_000.0, 60_000.0)] {
+        for (x, y) in [
+            (0.0, 0.0),
+            (250.0, -40.0),
+            (-3000.0, 1200.0),
+            (50_000.0, 60_000.0),
+        ] {
             let (lat, lon) = p.inverse(x, y);
             let (gx, gy) = p.forward(lat, lon);
-            assert!((gx - x).abs() < 1e-6 && (gy - y).abs() < 1e-6, "({x}, {y}) -> ({gx}, {gy})");
+            assert!(
+                (gx - x).abs() < 1e-6 && (gy - y).abs() < 1e-6,
+                "({x}, {y}) -> ({gx}, {gy})"
+            );
         }
     }
 
@@ -153,12 +203,20 @@ mod tests {
         //   q = p.forward(lanelet2.core.GPSPoint(lat, lon, 0)); (q.x, q.y)
         let p = UtmProjector::new(49.0, 8.4);
         for (lat, lon, x, y) in [
-            (49.00345654351, 8.42427590707, 1778.502345819783, 370.4953713566065),
+            (
+                49.00345654351,
+                8.42427590707,
+                1778.502345819783,
+                370.4953713566065,
+            ),
             (49.01, 8.39, -722.4865142742638, 1117.4738252870739),
             (48.9, 8.6, 14569.899784130102, -11212.738245786168),
         ] {
             let (gx, gy) = p.forward(lat, lon);
-            assert!((gx - x).abs() < 1e-6 && (gy - y).abs() < 1e-6, "({lat}, {lon}): ({gx}, {gy}) vs ({x}, {y})");
+            assert!(
+                (gx - x).abs() < 1e-6 && (gy - y).abs() < 1e-6,
+                "({lat}, {lon}): ({gx}, {gy}) vs ({x}, {y})"
+            );
         }
     }
 }

@@ -55,7 +55,13 @@ pub struct PatchSpec {
 /// Fills pixel centres of a polygon (vertices in pixel coordinates: x = column, y = row) into one bit plane.
 /// Sets the bits of the pixels of `plane` (`cols` x `rows`, rows of `cols / 8` bytes, most significant bit first)
 /// whose centres lie inside `poly` (pixel coordinates, even-odd rule).
-pub(crate) fn fill_polygon(plane: &mut [u8], cols: usize, rows: usize, poly: &[P2], xs: &mut Vec<f64>) {
+pub(crate) fn fill_polygon(
+    plane: &mut [u8],
+    cols: usize,
+    rows: usize,
+    poly: &[P2],
+    xs: &mut Vec<f64>,
+) {
     let n = poly.len();
     if n < 3 {
         return;
@@ -99,10 +105,23 @@ pub(crate) fn fill_polygon(plane: &mut [u8], cols: usize, rows: usize, poly: &[P
 pub(crate) fn segment_quad(a: P2, b: P2, half: f64) -> [P2; 4] {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let l = (dx * dx + dy * dy).sqrt();
-    let (nx, ny) = if l > 0.0 { (-dy / l * half, dx / l * half) } else { (half, 0.0) };
+    let (nx, ny) = if l > 0.0 {
+        (-dy / l * half, dx / l * half)
+    } else {
+        (half, 0.0)
+    };
     // Extend along the segment by the half width so consecutive quads overlap at the joints.
-    let (ex, ey) = if l > 0.0 { (dx / l * half, dy / l * half) } else { (0.0, half) };
-    [[a[0] - ex + nx, a[1] - ey + ny], [b[0] + ex + nx, b[1] + ey + ny], [b[0] + ex - nx, b[1] + ey - ny], [a[0] - ex - nx, a[1] - ey - ny]]
+    let (ex, ey) = if l > 0.0 {
+        (dx / l * half, dy / l * half)
+    } else {
+        (0.0, half)
+    };
+    [
+        [a[0] - ex + nx, a[1] - ey + ny],
+        [b[0] + ex + nx, b[1] + ey + ny],
+        [b[0] + ex - nx, b[1] + ey - ny],
+        [a[0] - ex - nx, a[1] - ey - ny],
+    ]
 }
 
 /// Pixel coordinates (column, row) of a world point in a patch.
@@ -131,13 +150,28 @@ pub struct PatchScratch {
 impl PatchScratch {
     /// Buffers for primitives of up to `points` points (and as many primitives per patch).
     pub fn with_capacity(points: usize) -> PatchScratch {
-        PatchScratch { pts: Vec::with_capacity(points), seen: Vec::with_capacity(points), xs: Vec::with_capacity(points) }
+        PatchScratch {
+            pts: Vec::with_capacity(points),
+            seen: Vec::with_capacity(points),
+            xs: Vec::with_capacity(points),
+        }
     }
 }
 
-pub fn render_patch(prims: &Primitives<'_>, spec: &PatchSpec, center: P2, heading_rad: f64, out: &mut [u8], scratch: &mut PatchScratch) {
+pub fn render_patch(
+    prims: &Primitives<'_>,
+    spec: &PatchSpec,
+    center: P2,
+    heading_rad: f64,
+    out: &mut [u8],
+    scratch: &mut PatchScratch,
+) {
     let plane_len = spec.px * spec.px / 8;
-    assert_eq!(out.len(), spec.channels * plane_len, "render_patch: output length");
+    assert_eq!(
+        out.len(),
+        spec.channels * plane_len,
+        "render_patch: output length"
+    );
     out.iter_mut().for_each(|b| *b = 0);
     let (c, s) = (heading_rad.cos(), heading_rad.sin());
     let scale = spec.px as f64 / spec.size_m;
@@ -161,7 +195,10 @@ pub fn render_patch(prims: &Primitives<'_>, spec: &PatchSpec, center: P2, headin
                 let pts = prims.points(i);
                 let layers = prims.layers[i];
                 scratch.pts.clear();
-                scratch.pts.extend(pts.iter().map(|&p| to_pixel(p, center, c, s, scale, half_px)));
+                scratch.pts.extend(
+                    pts.iter()
+                        .map(|&p| to_pixel(p, center, c, s, scale, half_px)),
+                );
                 for ch in 0..spec.channels.min(16) {
                     if layers & (1 << ch) == 0 {
                         continue;
@@ -172,7 +209,13 @@ pub fn render_patch(prims: &Primitives<'_>, spec: &PatchSpec, center: P2, headin
                     } else {
                         let half = (prims.width[i] * 0.5 * scale).max(0.5);
                         for w in scratch.pts.windows(2) {
-                            fill_polygon(plane, spec.px, spec.px, &segment_quad(w[0], w[1], half), &mut scratch.xs);
+                            fill_polygon(
+                                plane,
+                                spec.px,
+                                spec.px,
+                                &segment_quad(w[0], w[1], half),
+                                &mut scratch.xs,
+                            );
                         }
                     }
                 }
@@ -197,27 +240,58 @@ impl GlobalRaster {
     /// Rasterises every primitive at `res_m` metres per pixel.
     pub fn build(prims: &Primitives<'_>, channels: usize, res_m: f64) -> GlobalRaster {
         let (x0, y0) = (prims.grid.x0 - 10.0, prims.grid.y0 - 10.0);
-        let mut g = GlobalRaster { res_m, x0, y0, channels, tiles: HashMap::new() };
+        let mut g = GlobalRaster {
+            res_m,
+            x0,
+            y0,
+            channels,
+            tiles: HashMap::new(),
+        };
         let tile_bytes = channels * TILE * TILE / 8;
         let mut xs = Vec::new();
         for i in 0..prims.len() {
             let pts = prims.points(i);
-            let px: Vec<P2> = pts.iter().map(|p| [(p[0] - x0) / res_m, (p[1] - y0) / res_m]).collect();
+            let px: Vec<P2> = pts
+                .iter()
+                .map(|p| [(p[0] - x0) / res_m, (p[1] - y0) / res_m])
+                .collect();
             let shapes: Vec<Vec<P2>> = if prims.polygon[i] == 1 {
                 vec![px]
             } else {
                 let half = (prims.width[i] * 0.5 / res_m).max(0.5);
-                px.windows(2).map(|w| segment_quad(w[0], w[1], half).to_vec()).collect()
+                px.windows(2)
+                    .map(|w| segment_quad(w[0], w[1], half).to_vec())
+                    .collect()
             };
             for shape in shapes {
                 let b = super::geometry::bbox(&shape);
-                for ty in (b[1] / TILE as f64).floor() as i64..=(b[3] / TILE as f64).floor() as i64 {
-                    for tx in (b[0] / TILE as f64).floor() as i64..=(b[2] / TILE as f64).floor() as i64 {
-                        let local: Vec<P2> = shape.iter().map(|p| [p[0] - (tx * TILE as i64) as f64, p[1] - (ty * TILE as i64) as f64]).collect();
-                        let tile = g.tiles.entry((tx, ty)).or_insert_with(|| vec![0u8; tile_bytes]);
+                for ty in (b[1] / TILE as f64).floor() as i64..=(b[3] / TILE as f64).floor() as i64
+                {
+                    for tx in
+                        (b[0] / TILE as f64).floor() as i64..=(b[2] / TILE as f64).floor() as i64
+                    {
+                        let local: Vec<P2> = shape
+                            .iter()
+                            .map(|p| {
+                                [
+                                    p[0] - (tx * TILE as i64) as f64,
+                                    p[1] - (ty * TILE as i64) as f64,
+                                ]
+                            })
+                            .collect();
+                        let tile = g
+                            .tiles
+                            .entry((tx, ty))
+                            .or_insert_with(|| vec![0u8; tile_bytes]);
                         for ch in 0..channels.min(16) {
                             if prims.layers[i] & (1 << ch) != 0 {
-                                fill_polygon(&mut tile[ch * TILE * TILE / 8..(ch + 1) * TILE * TILE / 8], TILE, TILE, &local, &mut xs);
+                                fill_polygon(
+                                    &mut tile[ch * TILE * TILE / 8..(ch + 1) * TILE * TILE / 8],
+                                    TILE,
+                                    TILE,
+                                    &local,
+                                    &mut xs,
+                                );
                             }
                         }
                     }
@@ -239,8 +313,16 @@ impl GlobalRaster {
         }
         let gx = ((wx - self.x0) / self.res_m).floor() as i64;
         let gy = ((wy - self.y0) / self.res_m).floor() as i64;
-        let Some(tile) = self.tiles.get(&(gx.div_euclid(TILE as i64), gy.div_euclid(TILE as i64))) else { return false };
-        let (lx, ly) = (gx.rem_euclid(TILE as i64) as usize, gy.rem_euclid(TILE as i64) as usize);
+        let Some(tile) = self
+            .tiles
+            .get(&(gx.div_euclid(TILE as i64), gy.div_euclid(TILE as i64)))
+        else {
+            return false;
+        };
+        let (lx, ly) = (
+            gx.rem_euclid(TILE as i64) as usize,
+            gy.rem_euclid(TILE as i64) as usize,
+        );
         tile[ch * TILE * TILE / 8 + ly * TILE / 8 + lx / 8] & (0x80 >> (lx % 8)) != 0
     }
 
@@ -260,8 +342,13 @@ impl GlobalRaster {
                 let gx = ((wx - self.x0) / self.res_m).floor() as i64;
                 let gy = ((wy - self.y0) / self.res_m).floor() as i64;
                 let (tx, ty) = (gx.div_euclid(TILE as i64), gy.div_euclid(TILE as i64));
-                let Some(tile) = self.tiles.get(&(tx, ty)) else { continue };
-                let (lx, ly) = (gx.rem_euclid(TILE as i64) as usize, gy.rem_euclid(TILE as i64) as usize);
+                let Some(tile) = self.tiles.get(&(tx, ty)) else {
+                    continue;
+                };
+                let (lx, ly) = (
+                    gx.rem_euclid(TILE as i64) as usize,
+                    gy.rem_euclid(TILE as i64) as usize,
+                );
                 for ch in 0..spec.channels {
                     let t = &tile[ch * TILE * TILE / 8..];
                     if t[ly * TILE / 8 + lx / 8] & (0x80 >> (lx % 8)) != 0 {
@@ -277,9 +364,12 @@ impl GlobalRaster {
 mod tests {
     use super::*;
 
-    fn prims_of(polys: Vec<(i64, bool, Vec<P2>)>) -> (Vec<P2>, Vec<i64>, Vec<i64>, Vec<f64>, Vec<i64>, Grid) {
+    fn prims_of(
+        polys: Vec<(i64, bool, Vec<P2>)>,
+    ) -> (Vec<P2>, Vec<i64>, Vec<i64>, Vec<f64>, Vec<i64>, Grid) {
         let mut pool = Vec::new();
-        let (mut layers, mut polygon, mut width, mut ptr, mut boxes) = (Vec::new(), Vec::new(), Vec::new(), vec![0i64], Vec::new());
+        let (mut layers, mut polygon, mut width, mut ptr, mut boxes) =
+            (Vec::new(), Vec::new(), Vec::new(), vec![0i64], Vec::new());
         for (l, poly, pts) in polys {
             boxes.push(super::super::geometry::bbox(&pts));
             pool.extend(pts);
@@ -295,9 +385,24 @@ mod tests {
     #[test]
     fn a_square_ahead_lands_in_the_top_half_and_rotates_with_the_heading() {
         // A 10 m square 10..20 m east of the agent, layer 0.
-        let (pool, layers, polygon, width, ptr, grid) = prims_of(vec![(1, true, vec![[10.0, -5.0], [20.0, -5.0], [20.0, 5.0], [10.0, 5.0]])]);
-        let prims = Primitives { pool: &pool, layers: &layers, polygon: &polygon, width: &width, ptr: &ptr, grid: &grid };
-        let spec = PatchSpec { px: 128, size_m: 50.0, channels: 2 };
+        let (pool, layers, polygon, width, ptr, grid) = prims_of(vec![(
+            1,
+            true,
+            vec![[10.0, -5.0], [20.0, -5.0], [20.0, 5.0], [10.0, 5.0]],
+        )]);
+        let prims = Primitives {
+            pool: &pool,
+            layers: &layers,
+            polygon: &polygon,
+            width: &width,
+            ptr: &ptr,
+            grid: &grid,
+        };
+        let spec = PatchSpec {
+            px: 128,
+            size_m: 50.0,
+            channels: 2,
+        };
         let mut out = vec![0u8; 2 * 128 * 16];
         let mut scratch = PatchScratch::default();
         let bit = |out: &[u8], r: usize, c: usize| out[r * 16 + c / 8] & (0x80 >> (c % 8)) != 0;
@@ -306,9 +411,19 @@ mod tests {
         let ahead_row = (64.0 - 15.0 * 128.0 / 50.0) as usize;
         assert!(bit(&out, ahead_row, 64));
         assert!(!bit(&out, 96, 64));
-        assert!(out[128 * 16..].iter().all(|&b| b == 0), "layer 1 must stay empty");
+        assert!(
+            out[128 * 16..].iter().all(|&b| b == 0),
+            "layer 1 must stay empty"
+        );
         // Facing north: the square is on the right.
-        render_patch(&prims, &spec, [0.0, 0.0], std::f64::consts::FRAC_PI_2, &mut out, &mut scratch);
+        render_patch(
+            &prims,
+            &spec,
+            [0.0, 0.0],
+            std::f64::consts::FRAC_PI_2,
+            &mut out,
+            &mut scratch,
+        );
         assert!(bit(&out, 64, 64 + 38));
         assert!(!bit(&out, 64, 64 - 38));
         // The global raster agrees on the interior.
@@ -316,7 +431,11 @@ mod tests {
         let mut out2 = vec![0u8; out.len()];
         g.sample_patch(&spec, [0.0, 0.0], std::f64::consts::FRAC_PI_2, &mut out2);
         assert!(bit(&out2, 64, 64 + 38));
-        let differ = out.iter().zip(&out2).map(|(a, b)| (a ^ b).count_ones()).sum::<u32>();
+        let differ = out
+            .iter()
+            .zip(&out2)
+            .map(|(a, b)| (a ^ b).count_ones())
+            .sum::<u32>();
         let set = out.iter().map(|a| a.count_ones()).sum::<u32>();
         assert!(differ * 10 < set, "{differ} of {set} pixels differ");
     }

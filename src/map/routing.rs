@@ -39,8 +39,9 @@ pub const LANE_CHANGE_COST: f64 = 10.0;
 /// max load factor 1), which is how Lanelet2's layers iterate on a GCC build.
 pub fn libstdcxx_order(keys: &[i64]) -> Vec<i64> {
     const PRIMES: [u64; 27] = [
-        13, 29, 59, 127, 257, 541, 1109, 2357, 5087, 10273, 20753, 42043, 85229, 172933, 351061, 712697, 1447153,
-        2938679, 5967347, 12105013, 24567599, 49857187, 101176949, 205316173, 416663201, 845551021, 1715926133,
+        13, 29, 59, 127, 257, 541, 1109, 2357, 5087, 10273, 20753, 42043, 85229, 172933, 351061,
+        712697, 1447153, 2938679, 5967347, 12105013, 24567599, 49857187, 101176949, 205316173,
+        416663201, 845551021, 1715926133,
     ];
     let bucket = |k: i64, n: u64| (k as u64) % n;
     // The list with, per bucket, the position of its first node (buckets are contiguous runs in the list).
@@ -91,13 +92,28 @@ impl RoutingGraph {
         let veh = Participant::Vehicle;
         let mut vertices: Vec<LaneletRef> = order
             .iter()
-            .map(|id| LaneletRef { index: map.lanelet_index[id], inverted: false })
+            .map(|id| LaneletRef {
+                index: map.lanelet_index[id],
+                inverted: false,
+            })
             .filter(|&r| can_pass(map, r, veh))
             .collect();
         let forward = vertices.clone();
-        vertices.extend(forward.iter().map(|r| r.invert()).filter(|&r| can_pass(map, r, veh)));
-        let index: BTreeMap<LaneletRef, u32> = vertices.iter().enumerate().map(|(i, r)| (*r, i as u32)).collect();
-        let length: Vec<f64> = vertices.iter().map(|&r| approximated_length2d(&map.bound_xy(bounds(map, r).0))).collect();
+        vertices.extend(
+            forward
+                .iter()
+                .map(|r| r.invert())
+                .filter(|&r| can_pass(map, r, veh)),
+        );
+        let index: BTreeMap<LaneletRef, u32> = vertices
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (*r, i as u32))
+            .collect();
+        let length: Vec<f64> = vertices
+            .iter()
+            .map(|&r| approximated_length2d(&map.bound_xy(bounds(map, r).0)))
+            .collect();
         // The point-pair search index: (min, max) point ids -> vertices, in insertion (vertex) order.
         let mut by_pair: BTreeMap<(i64, i64), Vec<u32>> = BTreeMap::new();
         let pair = |a: i64, b: i64| (a.min(b), a.max(b));
@@ -105,17 +121,24 @@ impl RoutingGraph {
             let (lb, rb) = bounds(map, r);
             let (lf, lback) = map.bound_ends(lb);
             let (rf, rback) = map.bound_ends(rb);
-            for key in [pair(lf, rf), pair(lback, rback), pair(lf, lback), pair(rf, rback)] {
+            for key in [
+                pair(lf, rf),
+                pair(lback, rback),
+                pair(lf, lback),
+                pair(rf, rback),
+            ] {
                 by_pair.entry(key).or_default().push(v as u32);
             }
         }
         let n = vertices.len();
         let mut out: Vec<Vec<Edge>> = vec![Vec::new(); n];
-        let has_edge = |out: &Vec<Vec<Edge>>, a: u32, b: u32| out[a as usize].iter().any(|e| e.to == b);
+        let has_edge =
+            |out: &Vec<Vec<Edge>>, a: u32, b: u32| out[a as usize].iter().any(|e| e.to == b);
         let follows = |a: LaneletRef, b: LaneletRef| {
             let (al, ar) = bounds(map, a);
             let (bl, br) = bounds(map, b);
-            map.bound_ends(al).1 == map.bound_ends(bl).0 && map.bound_ends(ar).1 == map.bound_ends(br).0
+            map.bound_ends(al).1 == map.bound_ends(bl).0
+                && map.bound_ends(ar).1 == map.bound_ends(br).0
         };
         let polygons: Vec<Vec<P2>> = vertices
             .iter()
@@ -128,23 +151,38 @@ impl RoutingGraph {
             .collect();
         let boxes: Vec<[f64; 4]> = polygons.iter().map(|p| bbox(p)).collect();
         let forward_count = forward.len();
-        let two_way: std::collections::BTreeSet<u32> = vertices[forward_count..].iter().map(|r| r.index).collect();
+        let two_way: std::collections::BTreeSet<u32> =
+            vertices[forward_count..].iter().map(|r| r.index).collect();
         let mut lane_changes: [Vec<(u32, u32)>; 2] = [Vec::new(), Vec::new()];
         for v in 0..n as u32 {
             let r = vertices[v as usize];
             let (lb, rb) = bounds(map, r);
             // Successors.
             let ends = pair(map.bound_ends(lb).1, map.bound_ends(rb).1);
-            let following: Vec<u32> = by_pair.get(&ends).into_iter().flatten().copied().filter(|&c| follows(r, vertices[c as usize])).collect();
+            let following: Vec<u32> = by_pair
+                .get(&ends)
+                .into_iter()
+                .flatten()
+                .copied()
+                .filter(|&c| follows(r, vertices[c as usize]))
+                .collect();
             for c in following {
-                out[v as usize].push(Edge { to: c, cost: (length[v as usize] + length[c as usize]) / 2.0, relation: Relation::Successor });
+                out[v as usize].push(Edge {
+                    to: c,
+                    cost: (length[v as usize] + length[c as usize]) / 2.0,
+                    relation: Relation::Successor,
+                });
             }
             // Sideways: left neighbour shares our left bound as its right bound, and vice versa.
             for (side, bound) in [(0usize, lb), (1, rb)] {
                 let key = pair(map.bound_ends(bound).0, map.bound_ends(bound).1);
                 for &c in by_pair.get(&key).into_iter().flatten() {
                     let cr = vertices[c as usize];
-                    let directly = if side == 0 { left_of(map, cr, r) } else { left_of(map, r, cr) };
+                    let directly = if side == 0 {
+                        left_of(map, cr, r)
+                    } else {
+                        left_of(map, r, cr)
+                    };
                     if c == v || has_edge(&out, v, c) || !directly {
                         continue;
                     }
@@ -153,8 +191,16 @@ impl RoutingGraph {
                             lane_changes[side].push((v, c));
                         }
                     } else {
-                        let relation = if side == 0 { Relation::AdjacentLeft } else { Relation::AdjacentRight };
-                        out[v as usize].push(Edge { to: c, cost: 1.0, relation });
+                        let relation = if side == 0 {
+                            Relation::AdjacentLeft
+                        } else {
+                            Relation::AdjacentRight
+                        };
+                        out[v as usize].push(Edge {
+                            to: c,
+                            cost: 1.0,
+                            relation,
+                        });
                     }
                 }
             }
@@ -166,39 +212,85 @@ impl RoutingGraph {
                 let cr = vertices[c as usize];
                 if two_way.contains(&r.index) && cr.index == r.index && !r.inverted {
                     let inv = index[&r.invert()];
-                    out[v as usize].push(Edge { to: inv, cost: 1.0, relation: Relation::Conflicting });
-                    out[inv as usize].push(Edge { to: v, cost: 1.0, relation: Relation::Conflicting });
+                    out[v as usize].push(Edge {
+                        to: inv,
+                        cost: 1.0,
+                        relation: Relation::Conflicting,
+                    });
+                    out[inv as usize].push(Edge {
+                        to: v,
+                        cost: 1.0,
+                        relation: Relation::Conflicting,
+                    });
                     continue;
                 }
                 if has_edge(&out, v, c) || cr == r {
                     continue;
                 }
                 if overlaps2d(map, r, cr, &polygons[v as usize], &polygons[c as usize]) {
-                    out[v as usize].push(Edge { to: c, cost: 1.0, relation: Relation::Conflicting });
-                    out[c as usize].push(Edge { to: v, cost: 1.0, relation: Relation::Conflicting });
+                    out[v as usize].push(Edge {
+                        to: c,
+                        cost: 1.0,
+                        relation: Relation::Conflicting,
+                    });
+                    out[c as usize].push(Edge {
+                        to: v,
+                        cost: 1.0,
+                        relation: Relation::Conflicting,
+                    });
                 }
             }
         }
         for (side, relation) in [(0usize, Relation::Left), (1, Relation::Right)] {
             for &(f, t) in &lane_changes[side] {
-                out[f as usize].push(Edge { to: t, cost: LANE_CHANGE_COST, relation });
+                out[f as usize].push(Edge {
+                    to: t,
+                    cost: LANE_CHANGE_COST,
+                    relation,
+                });
             }
         }
-        RoutingGraph { vertices, index, out, length }
+        RoutingGraph {
+            vertices,
+            index,
+            out,
+            length,
+        }
     }
 
     /// The graph stored in a compiled map (edges and costs as built).
     pub fn from_compiled(c: &super::compiled::CompiledMap) -> RoutingGraph {
-        let vertices: Vec<LaneletRef> = c.vertex.iter().map(|v| LaneletRef { index: v[0] as u32, inverted: v[1] == 1 }).collect();
-        let index = vertices.iter().enumerate().map(|(i, r)| (*r, i as u32)).collect();
+        let vertices: Vec<LaneletRef> = c
+            .vertex
+            .iter()
+            .map(|v| LaneletRef {
+                index: v[0] as u32,
+                inverted: v[1] == 1,
+            })
+            .collect();
+        let index = vertices
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (*r, i as u32))
+            .collect();
         let out = (0..vertices.len())
             .map(|v| {
                 (c.edge_ptr[v] as usize..c.edge_ptr[v + 1] as usize)
-                    .map(|e| Edge { to: c.edge[e][0] as u32, cost: c.edge_cost[e], relation: super::compiled::relation_from_code(c.edge[e][1]).unwrap_or(Relation::Conflicting) })
+                    .map(|e| Edge {
+                        to: c.edge[e][0] as u32,
+                        cost: c.edge_cost[e],
+                        relation: super::compiled::relation_from_code(c.edge[e][1])
+                            .unwrap_or(Relation::Conflicting),
+                    })
                     .collect()
             })
             .collect();
-        RoutingGraph { vertices, index, out, length: Vec::new() }
+        RoutingGraph {
+            vertices,
+            index,
+            out,
+            length: Vec::new(),
+        }
     }
 
     pub fn vertex(&self, r: LaneletRef) -> Option<u32> {
@@ -207,12 +299,21 @@ impl RoutingGraph {
 
     /// Targets of `v`'s edges of one relation.
     pub fn related(&self, v: u32, relation: Relation) -> impl Iterator<Item = u32> + '_ {
-        self.out[v as usize].iter().filter(move |e| e.relation == relation).map(|e| e.to)
+        self.out[v as usize]
+            .iter()
+            .filter(move |e| e.relation == relation)
+            .map(|e| e.to)
     }
 
     /// Sources of edges of one relation into `v`.
     pub fn previous(&self, v: u32) -> Vec<u32> {
-        (0..self.out.len() as u32).filter(|&u| self.out[u as usize].iter().any(|e| e.to == v && e.relation == Relation::Successor)).collect()
+        (0..self.out.len() as u32)
+            .filter(|&u| {
+                self.out[u as usize]
+                    .iter()
+                    .any(|e| e.to == v && e.relation == Relation::Successor)
+            })
+            .collect()
     }
 
     /// Lanelet2's `possiblePaths(start, minRoutingCost, 0, allowLaneChanges)`: the branches of the shortest-path
@@ -292,7 +393,15 @@ fn overlaps2d(map: &LaneletMap, a: LaneletRef, b: LaneletRef, pa: &[P2], pb: &[P
         let (yl, yr) = bounds(map, y);
         map.bound_ends(xl).1 == map.bound_ends(yl).0 && map.bound_ends(xr).1 == map.bound_ends(yr).0
     };
-    if ar == bl || al == br || al.invert() == bl || ar.invert() == br || follows(a, b) || follows(b, a) || follows(a.invert(), b) || follows(b.invert(), a) {
+    if ar == bl
+        || al == br
+        || al.invert() == bl
+        || ar.invert() == br
+        || follows(a, b)
+        || follows(b, a)
+        || follows(a.invert(), b)
+        || follows(b.invert(), a)
+    {
         return false;
     }
     interiors_intersect(pa, pb)
@@ -306,7 +415,10 @@ struct Heap4 {
 
 impl Heap4 {
     fn new(n: usize) -> Heap4 {
-        Heap4 { data: Vec::new(), pos: vec![usize::MAX; n] }
+        Heap4 {
+            data: Vec::new(),
+            pos: vec![usize::MAX; n],
+        }
     }
 
     fn push(&mut self, v: u32, cost: &[f64]) {
@@ -385,7 +497,10 @@ mod tests {
     #[test]
     fn libstdcxx_order_matches_observed_gcc_order() {
         // Observed with the lanelet2 1.2.3 wheel (GCC): ids 1..8 iterate 8..1; 101..116 as below.
-        assert_eq!(libstdcxx_order(&(1..=8).collect::<Vec<_>>()), (1..=8).rev().collect::<Vec<_>>());
+        assert_eq!(
+            libstdcxx_order(&(1..=8).collect::<Vec<_>>()),
+            (1..=8).rev().collect::<Vec<_>>()
+        );
         let o = libstdcxx_order(&(101..=116).collect::<Vec<_>>());
         assert_eq!(&o[..5], &[116, 115, 114, 101, 102]);
         assert_eq!(o.len(), 16);

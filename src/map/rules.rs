@@ -32,7 +32,10 @@ pub struct LaneletRef {
 
 impl LaneletRef {
     pub fn invert(self) -> LaneletRef {
-        LaneletRef { index: self.index, inverted: !self.inverted }
+        LaneletRef {
+            index: self.index,
+            inverted: !self.inverted,
+        }
     }
 }
 
@@ -68,7 +71,9 @@ fn get_override(tags: &Tags, prefix: &str, over: &str, default: bool) -> bool {
 }
 
 fn attr<'t>(tags: &'t Tags, k: &str) -> Option<&'t str> {
-    tags.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str())
+    tags.iter()
+        .find(|(key, _)| key == k)
+        .map(|(_, v)| v.as_str())
 }
 
 /// Participants allowed on a lanelet subtype (prefix match on the participant name).
@@ -108,7 +113,12 @@ pub fn can_pass(map: &LaneletMap, ll: LaneletRef, p: Participant) -> bool {
         return false;
     }
     if has_override(tags, "participant") {
-        return get_override(tags, "participant", &format!("participant:{}", p.name()), false);
+        return get_override(
+            tags,
+            "participant",
+            &format!("participant:{}", p.name()),
+            false,
+        );
     }
     subtype_allows(attr(tags, "subtype").unwrap_or(""), p)
 }
@@ -141,11 +151,23 @@ fn lane_change_type(map: &LaneletMap, b: Bound) -> ChangeType {
     let tags = &ls.tags;
     let flag = |k: &str| attr(tags, k).and_then(as_bool).unwrap_or(false);
     let hardcoded = if attr(tags, "lane_change").is_some() {
-        Some(if flag("lane_change") { ChangeType::Both } else { ChangeType::None })
+        Some(if flag("lane_change") {
+            ChangeType::Both
+        } else {
+            ChangeType::None
+        })
     } else if attr(tags, "lane_change:left").is_some() && flag("lane_change:left") {
-        Some(if flag("lane_change:right") { ChangeType::Both } else { ChangeType::ToLeft })
+        Some(if flag("lane_change:right") {
+            ChangeType::Both
+        } else {
+            ChangeType::ToLeft
+        })
     } else if attr(tags, "lane_change:right").is_some() {
-        Some(if flag("lane_change:right") { ChangeType::ToRight } else { ChangeType::None })
+        Some(if flag("lane_change:right") {
+            ChangeType::ToRight
+        } else {
+            ChangeType::None
+        })
     } else {
         None
     };
@@ -191,16 +213,53 @@ mod tests {
 
     #[test]
     fn overrides_follow_lanelet2() {
-        let t = |kv: &[(&str, &str)]| -> Tags { kv.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect() };
-        assert!(!get_override(&t(&[("participant:vehicle", "no")]), "participant", "participant:vehicle", false));
-        assert!(get_override(&t(&[("participant:vehicle", "yes")]), "participant", "participant:vehicle", false));
-        assert!(!get_override(&t(&[("participant:bicycle", "yes")]), "participant", "participant:vehicle", false));
-        assert!(has_override(&t(&[("participant:bicycle", "yes")]), "participant"));
-        assert!(is_driving_dir(&t(&[("one_way", "no")]), true, Participant::Vehicle));
-        assert!(!is_driving_dir(&t(&[("one_way", "maybe")]), true, Participant::Vehicle));
-        assert!(is_driving_dir(&t(&[("one_way:vehicle", "no")]), true, Participant::Vehicle));
+        let t = |kv: &[(&str, &str)]| -> Tags {
+            kv.iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        };
+        assert!(!get_override(
+            &t(&[("participant:vehicle", "no")]),
+            "participant",
+            "participant:vehicle",
+            false
+        ));
+        assert!(get_override(
+            &t(&[("participant:vehicle", "yes")]),
+            "participant",
+            "participant:vehicle",
+            false
+        ));
+        assert!(!get_override(
+            &t(&[("participant:bicycle", "yes")]),
+            "participant",
+            "participant:vehicle",
+            false
+        ));
+        assert!(has_override(
+            &t(&[("participant:bicycle", "yes")]),
+            "participant"
+        ));
+        assert!(is_driving_dir(
+            &t(&[("one_way", "no")]),
+            true,
+            Participant::Vehicle
+        ));
+        assert!(!is_driving_dir(
+            &t(&[("one_way", "maybe")]),
+            true,
+            Participant::Vehicle
+        ));
+        assert!(is_driving_dir(
+            &t(&[("one_way:vehicle", "no")]),
+            true,
+            Participant::Vehicle
+        ));
         assert!(!is_driving_dir(&t(&[]), true, Participant::Vehicle));
         assert!(is_driving_dir(&t(&[]), true, Participant::Pedestrian));
-        assert!(subtype_allows("road", Participant::Bicycle) && !subtype_allows("road", Participant::Pedestrian));
+        assert!(
+            subtype_allows("road", Participant::Bicycle)
+                && !subtype_allows("road", Participant::Pedestrian)
+        );
     }
 }

@@ -18,7 +18,12 @@ pub struct XmlLimits {
 
 impl Default for XmlLimits {
     fn default() -> Self {
-        XmlLimits { max_depth: 16, max_attributes: 64, max_name: 256, max_value: 64 * 1024 }
+        XmlLimits {
+            max_depth: 16,
+            max_attributes: 64,
+            max_name: 256,
+            max_value: 64 * 1024,
+        }
     }
 }
 
@@ -32,7 +37,11 @@ pub struct XmlError {
 
 impl fmt::Display for XmlError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "XML line {} (byte {}): {}", self.line, self.offset, self.message)
+        write!(
+            f,
+            "XML line {} (byte {}): {}",
+            self.line, self.offset, self.message
+        )
     }
 }
 
@@ -42,7 +51,11 @@ impl std::error::Error for XmlError {}
 #[derive(Debug, PartialEq)]
 pub enum Event<'a> {
     /// `<name a="v" ...>` (`empty` for `<name .../>`, which has no matching [`Event::End`]).
-    Start { name: &'a str, attrs: Vec<(&'a str, String)>, empty: bool },
+    Start {
+        name: &'a str,
+        attrs: Vec<(&'a str, String)>,
+        empty: bool,
+    },
     /// `</name>`.
     End { name: &'a str },
     /// End of the document.
@@ -69,11 +82,22 @@ impl<'a> Reader<'a> {
     pub fn new(src: &'a str, limits: XmlLimits) -> Self {
         // A byte-order mark is allowed before the declaration.
         let pos = if src.starts_with('\u{feff}') { 3 } else { 0 };
-        Reader { src, pos, stack: Vec::new(), limits, seen_root: false, line_cache: std::cell::Cell::new((0, 0)) }
+        Reader {
+            src,
+            pos,
+            stack: Vec::new(),
+            limits,
+            seen_root: false,
+            line_cache: std::cell::Cell::new((0, 0)),
+        }
     }
 
     fn err(&self, at: usize, message: impl Into<String>) -> XmlError {
-        XmlError { line: self.line_at(at), offset: at, message: message.into() }
+        XmlError {
+            line: self.line_at(at),
+            offset: at,
+            message: message.into(),
+        }
     }
 
     fn line_at(&self, at: usize) -> usize {
@@ -82,7 +106,10 @@ impl<'a> Reader<'a> {
         if at < from {
             (from, count) = (0, 0);
         }
-        count += self.src.as_bytes()[from..at].iter().filter(|&&b| b == b'\n').count();
+        count += self.src.as_bytes()[from..at]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count();
         self.line_cache.set((at, count));
         1 + count
     }
@@ -121,7 +148,10 @@ impl<'a> Reader<'a> {
         while let Some(i) = rest.find('&') {
             out.push_str(&rest[..i]);
             let tail = &rest[i..];
-            let end = tail.find(';').filter(|&e| e <= 12).ok_or_else(|| self.err(at, "unterminated entity reference"))?;
+            let end = tail
+                .find(';')
+                .filter(|&e| e <= 12)
+                .ok_or_else(|| self.err(at, "unterminated entity reference"))?;
             let ent = &tail[1..end];
             let c = match ent {
                 "amp" => '&',
@@ -129,9 +159,21 @@ impl<'a> Reader<'a> {
                 "gt" => '>',
                 "quot" => '"',
                 "apos" => '\'',
-                _ if ent.starts_with("#x") => u32::from_str_radix(&ent[2..], 16).ok().and_then(char::from_u32).ok_or_else(|| self.err(at, format!("bad character reference &{ent};")))?,
-                _ if ent.starts_with('#') => ent[1..].parse::<u32>().ok().and_then(char::from_u32).ok_or_else(|| self.err(at, format!("bad character reference &{ent};")))?,
-                _ => return Err(self.err(at, format!("unknown entity &{ent}; (DTD entities are not supported)"))),
+                _ if ent.starts_with("#x") => u32::from_str_radix(&ent[2..], 16)
+                    .ok()
+                    .and_then(char::from_u32)
+                    .ok_or_else(|| self.err(at, format!("bad character reference &{ent};")))?,
+                _ if ent.starts_with('#') => ent[1..]
+                    .parse::<u32>()
+                    .ok()
+                    .and_then(char::from_u32)
+                    .ok_or_else(|| self.err(at, format!("bad character reference &{ent};")))?,
+                _ => {
+                    return Err(self.err(
+                        at,
+                        format!("unknown entity &{ent}; (DTD entities are not supported)"),
+                    ))
+                }
             };
             out.push(c);
             rest = &tail[end + 1..];
@@ -164,17 +206,24 @@ impl<'a> Reader<'a> {
             let tag = self.pos;
             let rest = &self.src[tag..];
             if rest.starts_with("<?") {
-                let end = rest.find("?>").ok_or_else(|| self.err(tag, "unterminated processing instruction"))?;
+                let end = rest
+                    .find("?>")
+                    .ok_or_else(|| self.err(tag, "unterminated processing instruction"))?;
                 self.pos = tag + end + 2;
                 continue;
             }
             if rest.starts_with("<!--") {
-                let end = rest[4..].find("-->").ok_or_else(|| self.err(tag, "unterminated comment"))?;
+                let end = rest[4..]
+                    .find("-->")
+                    .ok_or_else(|| self.err(tag, "unterminated comment"))?;
                 self.pos = tag + 4 + end + 3;
                 continue;
             }
             if rest.starts_with("<!DOCTYPE") || rest.starts_with("<!ENTITY") {
-                return Err(self.err(tag, "document type declarations are not accepted (no DTD, no entities)"));
+                return Err(self.err(
+                    tag,
+                    "document type declarations are not accepted (no DTD, no entities)",
+                ));
             }
             if rest.starts_with("<![CDATA[") || rest.starts_with("<!") {
                 return Err(self.err(tag, "unsupported markup declaration"));
@@ -215,7 +264,11 @@ impl<'a> Reader<'a> {
                         if self.stack.len() + 1 > self.limits.max_depth {
                             return Err(self.err(tag, "elements nested too deeply"));
                         }
-                        return Ok(Event::Start { name, attrs, empty: true });
+                        return Ok(Event::Start {
+                            name,
+                            attrs,
+                            empty: true,
+                        });
                     }
                     b'>' => {
                         self.pos += 1;
@@ -224,25 +277,39 @@ impl<'a> Reader<'a> {
                             return Err(self.err(tag, "elements nested too deeply"));
                         }
                         self.stack.push(name);
-                        return Ok(Event::Start { name, attrs, empty: false });
+                        return Ok(Event::Start {
+                            name,
+                            attrs,
+                            empty: false,
+                        });
                     }
                     _ => {
                         if self.pos == before {
-                            return Err(self.err(self.pos, "expected whitespace before an attribute"));
+                            return Err(
+                                self.err(self.pos, "expected whitespace before an attribute")
+                            );
                         }
                         let an = self.name()?;
                         self.skip_ws();
                         if self.bytes().get(self.pos) != Some(&b'=') {
-                            return Err(self.err(self.pos, format!("attribute {an} without a value")));
+                            return Err(
+                                self.err(self.pos, format!("attribute {an} without a value"))
+                            );
                         }
                         self.pos += 1;
                         self.skip_ws();
-                        let q = *self.bytes().get(self.pos).ok_or_else(|| self.err(self.pos, "unterminated attribute"))?;
+                        let q = *self
+                            .bytes()
+                            .get(self.pos)
+                            .ok_or_else(|| self.err(self.pos, "unterminated attribute"))?;
                         if q != b'"' && q != b'\'' {
                             return Err(self.err(self.pos, "attribute value must be quoted"));
                         }
                         let vstart = self.pos + 1;
-                        let vend = self.src[vstart..].find(q as char).map(|e| vstart + e).ok_or_else(|| self.err(vstart, "unterminated attribute value"))?;
+                        let vend = self.src[vstart..]
+                            .find(q as char)
+                            .map(|e| vstart + e)
+                            .ok_or_else(|| self.err(vstart, "unterminated attribute value"))?;
                         if vend - vstart > self.limits.max_value {
                             return Err(self.err(vstart, format!("attribute {an} is too long")));
                         }
@@ -280,7 +347,14 @@ mod tests {
         loop {
             match r.next()? {
                 Event::Eof => return Ok(out),
-                Event::Start { name, attrs, empty } => out.push(format!("<{name}{}{}>", attrs.iter().map(|(k, v)| format!(" {k}={v}")).collect::<String>(), if empty { "/" } else { "" })),
+                Event::Start { name, attrs, empty } => out.push(format!(
+                    "<{name}{}{}>",
+                    attrs
+                        .iter()
+                        .map(|(k, v)| format!(" {k}={v}"))
+                        .collect::<String>(),
+                    if empty { "/" } else { "" }
+                )),
                 Event::End { name } => out.push(format!("</{name}>")),
             }
         }
@@ -289,7 +363,10 @@ mod tests {
     #[test]
     fn parses_osm_shapes() {
         let doc = "<?xml version='1.0'?>\n<!-- c -->\n<osm a='1'>\n <node id=\"5\" v='x &amp; y &#65;'/>\n</osm>\n";
-        assert_eq!(all(doc).unwrap(), ["<osm a=1>", "<node id=5 v=x & y A/>", "</osm>"]);
+        assert_eq!(
+            all(doc).unwrap(),
+            ["<osm a=1>", "<node id=5 v=x & y A/>", "</osm>"]
+        );
     }
 
     #[test]

@@ -61,9 +61,17 @@ impl AnchorTable {
     }
 
     /// Anchors of the routing vertices `keep` accepts (the others have none): for tools that look at one area.
-    pub fn build_where(map: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, keep: impl Fn(u32) -> bool) -> AnchorTable {
+    pub fn build_where(
+        map: &CompiledMap,
+        mg: &MapGraph,
+        cfg: &AnchorConfig,
+        keep: impl Fn(u32) -> bool,
+    ) -> AnchorTable {
         let nv = map.vertex.len();
-        let mut t = AnchorTable { ptr: Vec::with_capacity(nv + 1), ..AnchorTable::default() };
+        let mut t = AnchorTable {
+            ptr: Vec::with_capacity(nv + 1),
+            ..AnchorTable::default()
+        };
         t.ptr.push(0);
         for v in 0..nv {
             if !keep(v as u32) {
@@ -71,10 +79,14 @@ impl AnchorTable {
                 continue;
             }
             for a in anchors_for_vertex(map, mg, cfg, v as u32) {
-                let segs: usize = a.vertices.iter().map(|&u| {
-                    let l = map.vertex[u as usize][0] as usize;
-                    (map.segment_ptr[l + 1] - map.segment_ptr[l]) as usize
-                }).sum();
+                let segs: usize = a
+                    .vertices
+                    .iter()
+                    .map(|&u| {
+                        let l = map.vertex[u as usize][0] as usize;
+                        (map.segment_ptr[l + 1] - map.segment_ptr[l]) as usize
+                    })
+                    .sum();
                 t.max_segments = t.max_segments.max(segs);
                 t.max_points = t.max_points.max(a.line.len());
                 t.anchors.push(a);
@@ -104,11 +116,18 @@ impl AnchorTable {
 
 /// Out-edges of `v` with lane changes (Successor, Left, Right), in the graph's order: (target, relation).
 fn following(map: &CompiledMap, v: u32) -> impl Iterator<Item = (u32, Relation)> + '_ {
-    let (a, b) = (map.edge_ptr[v as usize] as usize, map.edge_ptr[v as usize + 1] as usize);
-    map.edge[a..b].iter().filter_map(|e| match relation_from_code(e[1]) {
-        Some(r @ (Relation::Successor | Relation::Left | Relation::Right)) => Some((e[0] as u32, r)),
-        _ => None,
-    })
+    let (a, b) = (
+        map.edge_ptr[v as usize] as usize,
+        map.edge_ptr[v as usize + 1] as usize,
+    );
+    map.edge[a..b]
+        .iter()
+        .filter_map(|e| match relation_from_code(e[1]) {
+            Some(r @ (Relation::Successor | Relation::Left | Relation::Right)) => {
+                Some((e[0] as u32, r))
+            }
+            _ => None,
+        })
 }
 
 fn centre(map: &CompiledMap, v: u32) -> Vec<P2> {
@@ -123,7 +142,12 @@ fn centre(map: &CompiledMap, v: u32) -> Vec<P2> {
 /// The anchors of one start vertex in the package's discovery order (depth first; see the module docs), as
 /// vertex sequences.
 pub fn enumerate(map: &CompiledMap, cfg: &AnchorConfig, start: u32) -> Vec<Vec<u32>> {
-    fn visit(map: &CompiledMap, cfg: &AnchorConfig, path: &mut Vec<(u32, Option<Relation>)>, leaves: &mut Vec<Vec<u32>>) {
+    fn visit(
+        map: &CompiledMap,
+        cfg: &AnchorConfig,
+        path: &mut Vec<(u32, Option<Relation>)>,
+        leaves: &mut Vec<Vec<u32>>,
+    ) {
         let after_start: Vec<u32> = path[1..].iter().map(|p| p.0).collect();
         let len = length(&combined(map, &after_start, cfg));
         let mut children = 0;
@@ -155,7 +179,12 @@ pub fn enumerate(map: &CompiledMap, cfg: &AnchorConfig, start: u32) -> Vec<Vec<u
 }
 
 /// The anchors of one start vertex in diversity order.
-pub fn anchors_for_vertex(map: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, start: u32) -> Vec<Anchor> {
+pub fn anchors_for_vertex(
+    map: &CompiledMap,
+    mg: &MapGraph,
+    cfg: &AnchorConfig,
+    start: u32,
+) -> Vec<Anchor> {
     let _ = mg;
     let leaves = enumerate(map, cfg, start);
     let lines: Vec<Vec<P2>> = leaves.iter().map(|a| combined(map, a, cfg)).collect();
@@ -165,11 +194,23 @@ pub fn anchors_for_vertex(map: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, 
         .map(|i| {
             let line = lines[i].clone();
             let s = arc_lengths(&line);
-            let ids = leaves[i].iter().map(|&v| {
-                let [l, inv] = map.vertex[v as usize];
-                if inv == 1 { -map.lanelet_id[l as usize] } else { map.lanelet_id[l as usize] }
-            }).collect();
-            Anchor { vertices: leaves[i].clone(), lanelet_ids: ids, line, s }
+            let ids = leaves[i]
+                .iter()
+                .map(|&v| {
+                    let [l, inv] = map.vertex[v as usize];
+                    if inv == 1 {
+                        -map.lanelet_id[l as usize]
+                    } else {
+                        map.lanelet_id[l as usize]
+                    }
+                })
+                .collect();
+            Anchor {
+                vertices: leaves[i].clone(),
+                lanelet_ids: ids,
+                line,
+                s,
+            }
         })
         .collect()
 }
@@ -187,7 +228,9 @@ pub(crate) fn arc_lengths(line: &[P2]) -> Vec<f64> {
 }
 
 fn length(line: &[P2]) -> f64 {
-    line.windows(2).map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1])).sum()
+    line.windows(2)
+        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+        .sum()
 }
 
 /// The point at fraction `alpha` of a polyline's length (shapely `interpolate(normalized=True)`).
@@ -199,7 +242,10 @@ fn at_fraction(line: &[P2], alpha: f64) -> P2 {
         let l = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
         if acc + l >= target && l > 0.0 {
             let t = ((target - acc) / l).clamp(0.0, 1.0);
-            return [w[0][0] + t * (w[1][0] - w[0][0]), w[0][1] + t * (w[1][1] - w[0][1])];
+            return [
+                w[0][0] + t * (w[1][0] - w[0][0]),
+                w[0][1] + t * (w[1][1] - w[0][1]),
+            ];
         }
         acc += l;
     }
@@ -287,7 +333,11 @@ pub fn simplify(line: &[P2], tol: f64) -> Vec<P2> {
             stack.push((best.1, b));
         }
     }
-    line.iter().zip(&keep).filter(|(_, &k)| k).map(|(p, _)| *p).collect()
+    line.iter()
+        .zip(&keep)
+        .filter(|(_, &k)| k)
+        .map(|(p, _)| *p)
+        .collect()
 }
 
 /// The first `len` metres of a polyline.
@@ -297,8 +347,15 @@ fn truncate(line: &[P2], len: f64) -> Vec<P2> {
     for w in line.windows(2) {
         let l = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
         if acc + l >= len {
-            let t = if l > 0.0 { ((len - acc) / l).clamp(0.0, 1.0) } else { 0.0 };
-            out.push([w[0][0] + t * (w[1][0] - w[0][0]), w[0][1] + t * (w[1][1] - w[0][1])]);
+            let t = if l > 0.0 {
+                ((len - acc) / l).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            out.push([
+                w[0][0] + t * (w[1][0] - w[0][0]),
+                w[0][1] + t * (w[1][1] - w[0][1]),
+            ]);
             return out;
         }
         acc += l;
@@ -328,7 +385,16 @@ pub fn diversity_order_with(lines: &[Vec<P2>], iou: &dyn Fn(&[P2], &[P2]) -> f64
     let mut removed = Vec::with_capacity(n);
     while alive.len() > 1 {
         // The smallest sum; ties: the earliest in the current order (Python's `min` over the dict).
-        let sums: Vec<f64> = alive.iter().map(|&i| alive.iter().filter(|&&j| j != i).map(|&j| dist[i * n + j]).sum()).collect();
+        let sums: Vec<f64> = alive
+            .iter()
+            .map(|&i| {
+                alive
+                    .iter()
+                    .filter(|&&j| j != i)
+                    .map(|&j| dist[i * n + j])
+                    .sum()
+            })
+            .collect();
         let mut best = 0;
         for k in 1..alive.len() {
             if sums[k] < sums[best] {
@@ -364,7 +430,10 @@ fn capsule_interval(p: P2, q: P2, r: f64, y: f64) -> Option<(f64, f64)> {
         let mut xl = f64::NEG_INFINITY;
         let mut xh = f64::INFINITY;
         let mut ok = true;
-        for (a, b, cl, ch) in [(ux, (y - p[1]) * uy - p[0] * ux, 0.0, l), (nx, (y - p[1]) * ny - p[0] * nx, -r, r)] {
+        for (a, b, cl, ch) in [
+            (ux, (y - p[1]) * uy - p[0] * ux, 0.0, l),
+            (nx, (y - p[1]) * ny - p[0] * nx, -r, r),
+        ] {
             if a.abs() < 1e-15 {
                 if b < cl || b > ch {
                     ok = false;
@@ -414,12 +483,30 @@ fn line_intervals(line: &[P2], r: f64, y: f64, active: &[usize], out: &mut Vec<(
 /// their overall direction (first point to farthest point) runs along the scanlines, which keeps the number of
 /// scanlines small.
 pub fn buffer_iou(a: &[P2], b: &[P2], r: f64) -> f64 {
-    let rotated = |l: &[P2], c: f64, s: f64| -> Vec<P2> { l.iter().map(|p| [p[0] * c + p[1] * s, -p[0] * s + p[1] * c]).collect() };
+    let rotated = |l: &[P2], c: f64, s: f64| -> Vec<P2> {
+        l.iter()
+            .map(|p| [p[0] * c + p[1] * s, -p[0] * s + p[1] * c])
+            .collect()
+    };
     let o = a[0];
-    let far = a.iter().chain(b).copied().max_by(|p, q| (p[0] - o[0]).hypot(p[1] - o[1]).total_cmp(&(q[0] - o[0]).hypot(q[1] - o[1]))).unwrap_or(o);
+    let far = a
+        .iter()
+        .chain(b)
+        .copied()
+        .max_by(|p, q| {
+            (p[0] - o[0])
+                .hypot(p[1] - o[1])
+                .total_cmp(&(q[0] - o[0]).hypot(q[1] - o[1]))
+        })
+        .unwrap_or(o);
     let ang = (far[1] - o[1]).atan2(far[0] - o[0]);
     let (c, s) = (ang.cos(), ang.sin());
-    buffer_iou_scan(&rotated(a, c, s), &rotated(b, c, s), r, r / IOU_ROWS_PER_RADIUS)
+    buffer_iou_scan(
+        &rotated(a, c, s),
+        &rotated(b, c, s),
+        r,
+        r / IOU_ROWS_PER_RADIUS,
+    )
 }
 
 /// Scanlines per buffer radius of [`buffer_iou`]: 20 keeps the distances within about 1e-4 of the exact value
@@ -433,11 +520,29 @@ pub fn buffer_iou_with_step(a: &[P2], b: &[P2], r: f64, h: f64) -> f64 {
 }
 
 fn buffer_iou_scan(a: &[P2], b: &[P2], r: f64, h: f64) -> f64 {
-    let ymin = a.iter().chain(b).map(|p| p[1]).fold(f64::INFINITY, f64::min) - r;
-    let ymax = a.iter().chain(b).map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max) + r;
+    let ymin = a
+        .iter()
+        .chain(b)
+        .map(|p| p[1])
+        .fold(f64::INFINITY, f64::min)
+        - r;
+    let ymax = a
+        .iter()
+        .chain(b)
+        .map(|p| p[1])
+        .fold(f64::NEG_INFINITY, f64::max)
+        + r;
     let rows = ((ymax - ymin) / h).ceil() as usize;
     let segs = |l: &[P2]| -> Vec<(f64, f64, usize)> {
-        let mut v: Vec<(f64, f64, usize)> = (0..l.len().saturating_sub(1)).map(|i| (l[i][1].min(l[i + 1][1]) - r, l[i][1].max(l[i + 1][1]) + r, i)).collect();
+        let mut v: Vec<(f64, f64, usize)> = (0..l.len().saturating_sub(1))
+            .map(|i| {
+                (
+                    l[i][1].min(l[i + 1][1]) - r,
+                    l[i][1].max(l[i + 1][1]) + r,
+                    i,
+                )
+            })
+            .collect();
         v.sort_by(|x, y| x.0.total_cmp(&y.0));
         v
     };
@@ -508,18 +613,28 @@ mod tests {
         // Identical lines: 1; far apart: 0; rotation does not matter.
         assert!((buffer_iou(&a, &a, 1.0) - 1.0).abs() < 1e-12);
         assert_eq!(buffer_iou(&a, &[[0.0, 5.0], [10.0, 5.0]], 1.0), 0.0);
-        let rot = |l: &[P2]| -> Vec<P2> { l.iter().map(|p| [p[0] * 0.6 - p[1] * 0.8 + 3.0, p[0] * 0.8 + p[1] * 0.6 - 7.0]).collect() };
+        let rot = |l: &[P2]| -> Vec<P2> {
+            l.iter()
+                .map(|p| [p[0] * 0.6 - p[1] * 0.8 + 3.0, p[0] * 0.8 + p[1] * 0.6 - 7.0])
+                .collect()
+        };
         assert!((buffer_iou(&rot(&a), &rot(&b), 1.0) - got).abs() < 1e-6);
         // The coarse step (h = r/20, midpoint rule) agrees with a fine one to well below the order's tie scale.
         let c = [[0.0, 0.0], [20.0, 0.0], [40.0, 15.0], [45.0, 40.0]];
         let d = [[0.0, 0.5], [20.0, 1.0], [42.0, 10.0], [60.0, 12.0]];
         let fine = buffer_iou_scan(&c, &d, 1.0, 1.0 / 1000.0);
-        assert!((buffer_iou(&c, &d, 1.0) - fine).abs() < 1e-4, "{} vs {fine}", buffer_iou(&c, &d, 1.0));
+        assert!(
+            (buffer_iou(&c, &d, 1.0) - fine).abs() < 1e-4,
+            "{} vs {fine}",
+            buffer_iou(&c, &d, 1.0)
+        );
     }
 
     #[test]
     fn simplify_keeps_shape_within_tolerance() {
-        let line: Vec<P2> = (0..=100).map(|i| [i as f64, (i as f64 * 0.1).sin()]).collect();
+        let line: Vec<P2> = (0..=100)
+            .map(|i| [i as f64, (i as f64 * 0.1).sin()])
+            .collect();
         let s = simplify(&line, 0.01);
         assert!(s.len() < line.len() && s.len() > 10);
         assert_eq!(s[0], line[0]);
@@ -546,12 +661,22 @@ pub struct Anchors {
 }
 
 impl Anchors {
-    pub fn new(map: &CompiledMap, table: AnchorTable, cfg: &ModelConfig, max_rb: usize, max_matches: usize) -> Anchors {
+    pub fn new(
+        map: &CompiledMap,
+        table: AnchorTable,
+        cfg: &ModelConfig,
+        max_rb: usize,
+        max_matches: usize,
+    ) -> Anchors {
         let a = cfg.graph.anchors;
         let k = cfg.num_modes as usize;
         Anchors {
             table,
-            params: MatchParams { pos_var: a.match_pos_var_m2, kappa: 1.0 / a.match_yaw_std_deg.to_radians(), max_dist: a.match_max_dist_m },
+            params: MatchParams {
+                pos_var: a.match_pos_var_m2,
+                kappa: 1.0 / a.match_yaw_std_deg.to_radians(),
+                max_dist: a.match_max_dist_m,
+            },
             cfg: a,
             k,
             max_matches: max_matches.max(1),
@@ -571,30 +696,59 @@ impl Anchors {
 
     /// Matches, probabilities and the selection of one pose: appends to `agent_matches` and `selected` (K
     /// entries).
-    pub fn select(&mut self, map: &CompiledMap, mg: &MapGraph, pose: [f64; 3], length: f64, width: f64) -> Result<(), SceneError> {
+    pub fn select(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        pose: [f64; 3],
+        length: f64,
+        width: f64,
+    ) -> Result<(), SceneError> {
         let (c, s) = (pose[2].cos(), pose[2].sin());
         let corner = |dl: f64, dw: f64| [pose[0] + dl * c - dw * s, pose[1] + dl * s + dw * c];
         let (hl, hw) = (length * 0.5, width * 0.5);
-        let hull = [corner(-hl, hw), corner(-hl, -hw), corner(hl, -hw), corner(hl, hw)];
-        self.matcher.probabilistic(map, mg, pose, &hull, &self.params, &mut self.matches);
+        let hull = [
+            corner(-hl, hw),
+            corner(-hl, -hw),
+            corner(hl, -hw),
+            corner(hl, hw),
+        ];
+        self.matcher
+            .probabilistic(map, mg, pose, &hull, &self.params, &mut self.matches);
         anchor_probabilities(&self.matches, &self.cfg, &mut self.probs);
         self.probs.truncate(self.max_matches);
         for &(p, mi) in &self.probs {
             let m = &self.matches[mi as usize];
-            push_bounded(&mut self.agent_matches, (m.lanelet, m.inverted, p), "anchor matches")?;
+            push_bounded(
+                &mut self.agent_matches,
+                (m.lanelet, m.inverted, p),
+                "anchor matches",
+            )?;
         }
-        push_bounded(&mut self.match_ptr, self.agent_matches.len() as u32, "anchor matches")?;
+        push_bounded(
+            &mut self.match_ptr,
+            self.agent_matches.len() as u32,
+            "anchor matches",
+        )?;
         // Largest-remainder apportionment of K over the matches that have anchors.
         self.quota.clear();
         let k = self.k;
         for &(p, mi) in &self.probs {
             let m = &self.matches[mi as usize];
-            let v = if m.inverted { mg.vertex_inv[m.lanelet as usize] } else { mg.vertex[m.lanelet as usize] };
+            let v = if m.inverted {
+                mg.vertex_inv[m.lanelet as usize]
+            } else {
+                mg.vertex[m.lanelet as usize]
+            };
             if v == NONE || self.table.of(v).is_empty() {
                 continue;
             }
             let id = map.lanelet_id[m.lanelet as usize];
-            push_bounded(&mut self.quota, (0, p, if m.inverted { -id } else { id }, v), "anchor matches")?;
+            push_bounded(
+                &mut self.quota,
+                (0, p, if m.inverted { -id } else { id }, v),
+                "anchor matches",
+            )?;
         }
         if self.quota.is_empty() {
             for _ in 0..k {
@@ -615,14 +769,17 @@ impl Anchors {
                     let (qa, qb) = (&self.quota[a], &self.quota[b]);
                     let ra = qa.1 / total * k as f64 - qa.0 as f64;
                     let rb = qb.1 / total * k as f64 - qb.0 as f64;
-                    ra.total_cmp(&rb).then(qa.1.total_cmp(&qb.1)).then(qb.2.cmp(&qa.2))
+                    ra.total_cmp(&rb)
+                        .then(qa.1.total_cmp(&qb.1))
+                        .then(qb.2.cmp(&qa.2))
                 })
                 .expect("non-empty");
             self.quota[best].0 += 1;
             given += 1;
         }
         // Order of contribution: by probability (descending), then lanelet id.
-        self.quota.sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.2.cmp(&b.2)));
+        self.quota
+            .sort_unstable_by(|a, b| b.1.total_cmp(&a.1).then(a.2.cmp(&b.2)));
         let start = self.selected.len();
         for qi in 0..self.quota.len() {
             let (c, _, _, v) = self.quota[qi];
@@ -643,7 +800,16 @@ impl Anchors {
 
     /// Selection, polylines, masks and anchor-k edges of the frame's rb agents.
     #[allow(clippy::too_many_arguments)]
-    pub(crate) fn build(&mut self, map: &CompiledMap, mg: &MapGraph, nodes: &[NodeRef], local: &[u32], origin: [f64; 2], edges: &mut [EdgeList], out: &mut GraphAnchors) -> Result<(), SceneError> {
+    pub(crate) fn build(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        nodes: &[NodeRef],
+        local: &[u32],
+        origin: [f64; 2],
+        edges: &mut [EdgeList],
+        out: &mut GraphAnchors,
+    ) -> Result<(), SceneError> {
         self.selected.clear();
         self.agent_matches.clear();
         self.match_ptr.clear();
@@ -653,16 +819,29 @@ impl Anchors {
         out.xy.clear();
         push_bounded(&mut out.ptr, 0, "anchor polylines")?;
         let k = self.k;
-        for n in nodes.iter().filter(|n| n.ty == trajgraph_core::schema::NodeType::Rb && n.state.tau == 0) {
+        for n in nodes
+            .iter()
+            .filter(|n| n.ty == trajgraph_core::schema::NodeType::Rb && n.state.tau == 0)
+        {
             let start = self.selected.len();
-            self.select(map, mg, [n.state.x, n.state.y, n.state.yaw], n.length, n.width)?;
+            self.select(
+                map,
+                mg,
+                [n.state.x, n.state.y, n.state.yaw],
+                n.length,
+                n.width,
+            )?;
             for j in 0..k {
                 let sel = self.selected[start + j];
                 push_bounded(&mut out.mask, u8::from(sel.is_some()), "anchor masks")?;
                 if let Some(ai) = sel {
                     let a = &self.table.anchors[ai as usize];
                     for p in &a.line {
-                        push_bounded(&mut out.xy, [(p[0] - origin[0]) as f32, (p[1] - origin[1]) as f32], "anchor polyline points")?;
+                        push_bounded(
+                            &mut out.xy,
+                            [(p[0] - origin[0]) as f32, (p[1] - origin[1]) as f32],
+                            "anchor polyline points",
+                        )?;
                     }
                     // Edges: segments of the anchor's lanelets near the path, from behind to ahead of the agent.
                     let p_agent = [n.state.x, n.state.y];
@@ -685,7 +864,14 @@ impl Anchors {
                             if e.src.len() > 0 && contains_edge(e, ls, n.index) {
                                 continue;
                             }
-                            geom(e, ls, n.index, [sp[0] - origin[0], sp[1] - origin[1]], [p_agent[0] - origin[0], p_agent[1] - origin[1]], "anchor edges")?;
+                            geom(
+                                e,
+                                ls,
+                                n.index,
+                                [sp[0] - origin[0], sp[1] - origin[1]],
+                                [p_agent[0] - origin[0], p_agent[1] - origin[1]],
+                                "anchor edges",
+                            )?;
                         }
                     }
                 }
@@ -699,5 +885,10 @@ impl Anchors {
 
 fn contains_edge(e: &EdgeList, src: u32, dst: u32) -> bool {
     // Edges of one agent are contiguous at the end of the list.
-    e.src.iter().zip(&e.dst).rev().take_while(|(_, &d)| d == dst).any(|(&s, _)| s == src)
+    e.src
+        .iter()
+        .zip(&e.dst)
+        .rev()
+        .take_while(|(_, &d)| d == dst)
+        .any(|(&s, _)| s == src)
 }

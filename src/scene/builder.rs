@@ -38,7 +38,13 @@ pub struct BuilderOptions {
 
 impl Default for BuilderOptions {
     fn default() -> Self {
-        BuilderOptions { agents: [64, 64], map_nodes: 4096, history: HistoryOptions::default(), max_matches: 4, anchor_points: 1024 }
+        BuilderOptions {
+            agents: [64, 64],
+            map_nodes: 4096,
+            history: HistoryOptions::default(),
+            max_matches: 4,
+            anchor_points: 1024,
+        }
     }
 }
 
@@ -54,10 +60,24 @@ pub struct BuildTimings {
 }
 
 impl BuildTimings {
-    pub const NAMES: [&'static str; 6] = ["history", "map", "agent_edges", "social", "anchors", "patches"];
+    pub const NAMES: [&'static str; 6] = [
+        "history",
+        "map",
+        "agent_edges",
+        "social",
+        "anchors",
+        "patches",
+    ];
 
     pub fn values(&self) -> [f64; 6] {
-        [self.history, self.map, self.agent_edges, self.social, self.anchors, self.patches]
+        [
+            self.history,
+            self.map,
+            self.agent_edges,
+            self.social,
+            self.anchors,
+            self.patches,
+        ]
     }
 
     pub fn total(&self) -> f64 {
@@ -76,11 +96,19 @@ pub struct BuildReport {
 
 /// Default geometric edge feature `[|d|, dx, dy]`, `d = p_src - p_dst` (scene frame).
 #[inline]
-pub(crate) fn geom(e: &mut EdgeList, src: u32, dst: u32, ps: [f64; 2], pd: [f64; 2], what: &'static str) -> Result<(), SceneError> {
+pub(crate) fn geom(
+    e: &mut EdgeList,
+    src: u32,
+    dst: u32,
+    ps: [f64; 2],
+    pd: [f64; 2],
+    what: &'static str,
+) -> Result<(), SceneError> {
     let (dx, dy) = (ps[0] - pd[0], ps[1] - pd[1]);
     push_bounded(&mut e.src, src, what)?;
     e.dst.push(dst);
-    e.attr.extend_from_slice(&[dx.hypot(dy) as f32, dx as f32, dy as f32]);
+    e.attr
+        .extend_from_slice(&[dx.hypot(dy) as f32, dx as f32, dy as f32]);
     Ok(())
 }
 
@@ -131,7 +159,12 @@ fn reserve_edges(cfg: &ModelConfig, cap: &Capacity) -> Vec<EdgeList> {
         .enumerate()
         .map(|(i, r)| {
             let n = cap.edges[i] as usize;
-            EdgeList { src: Vec::with_capacity(n), dst: Vec::with_capacity(n), attr: Vec::with_capacity(n * r.edge_dim()), dim: r.edge_dim() }
+            EdgeList {
+                src: Vec::with_capacity(n),
+                dst: Vec::with_capacity(n),
+                attr: Vec::with_capacity(n * r.edge_dim()),
+                dim: r.edge_dim(),
+            }
         })
         .collect()
 }
@@ -139,39 +172,68 @@ fn reserve_edges(cfg: &ModelConfig, cap: &Capacity) -> Vec<EdgeList> {
 impl GraphBuilder {
     /// A builder for `map` and the configuration `cfg`; everything is allocated here. Anchors of every vehicle
     /// lanelet are enumerated and ordered now (they depend on the map only).
-    pub fn new(map: CompiledMap, cfg: &ConfigFile, opts: BuilderOptions) -> Result<GraphBuilder, SceneError> {
+    pub fn new(
+        map: CompiledMap,
+        cfg: &ConfigFile,
+        opts: BuilderOptions,
+    ) -> Result<GraphBuilder, SceneError> {
         let c = cfg.config;
         let mg = MapGraph::new(&map, c.map_dilations as usize);
-        let table = if c.anchors { AnchorTable::build(&map, &mg, &c.graph.anchors) } else { AnchorTable::default() };
+        let table = if c.anchors {
+            AnchorTable::build(&map, &mg, &c.graph.anchors)
+        } else {
+            AnchorTable::default()
+        };
         Self::with_anchor_table(map, mg, table, cfg, opts)
     }
 
     /// As [`GraphBuilder::new`], with derived tables made before (to share them between builders or tests).
-    pub fn with_anchor_table(map: CompiledMap, mg: MapGraph, table: AnchorTable, cfg: &ConfigFile, opts: BuilderOptions) -> Result<GraphBuilder, SceneError> {
+    pub fn with_anchor_table(
+        map: CompiledMap,
+        mg: MapGraph,
+        table: AnchorTable,
+        cfg: &ConfigFile,
+        opts: BuilderOptions,
+    ) -> Result<GraphBuilder, SceneError> {
         let c = cfg.config;
         let steps = c.history_steps as usize;
         let [na_rb, na_nrb] = opts.agents;
         let nm = opts.map_nodes;
         let fanout = mg.max_fanout.first().copied().unwrap_or(1).max(1);
-        let mut cap = Capacity::for_scene(&c, [na_rb as u32, na_nrb as u32], nm as u32, fanout, table.max_segments().min(nm) as u32);
+        let mut cap = Capacity::for_scene(
+            &c,
+            [na_rb as u32, na_nrb as u32],
+            nm as u32,
+            fanout,
+            table.max_segments().min(nm) as u32,
+        );
         // The map relations' exact worst case from the map: each crop segment has at most max_fanout[i] i-th
         // successors.
         for (i, r) in c.relations().enumerate() {
             match r.kind {
-                RelKind::MapSuc(k) | RelKind::MapPre(k) => cap.edges[i] = (nm as u64 * u64::from(mg.max_fanout[k as usize - 1])).min(u64::from(u32::MAX)) as u32,
+                RelKind::MapSuc(k) | RelKind::MapPre(k) => {
+                    cap.edges[i] = (nm as u64 * u64::from(mg.max_fanout[k as usize - 1]))
+                        .min(u64::from(u32::MAX)) as u32
+                }
                 RelKind::Left | RelKind::Right => cap.edges[i] = nm as u32,
                 _ => {}
             }
         }
         let agent_nodes = |t: usize| opts.agents[t] * steps;
-        let patch_bytes = if c.map_ae { (c.map_encoder.channels * c.map_encoder.patch_px * c.map_encoder.patch_px / 8) as usize } else { 0 };
+        let patch_bytes = if c.map_ae {
+            (c.map_encoder.channels * c.map_encoder.patch_px * c.map_encoder.patch_px / 8) as usize
+        } else {
+            0
+        };
         let nodes = |t: usize| crate::graph::AgentNodes {
             x: Vec::with_capacity(agent_nodes(t)),
             tau: Vec::with_capacity(agent_nodes(t)),
             agent: Vec::with_capacity(agent_nodes(t)),
             cur: Vec::with_capacity(opts.agents[t]),
             track_id: Vec::with_capacity(opts.agents[t]),
-            patches: c.map_ae.then(|| Vec::with_capacity(agent_nodes(t) * patch_bytes)),
+            patches: c
+                .map_ae
+                .then(|| Vec::with_capacity(agent_nodes(t) * patch_bytes)),
             gt: None,
         };
         let k = c.num_modes as usize;
@@ -180,7 +242,11 @@ impl GraphBuilder {
             nrb: nodes(1),
             m: Vec::with_capacity(nm),
             edges: reserve_edges(&c, &cap),
-            anchors: c.anchors.then(|| Anchors { mask: Vec::with_capacity(na_rb * k), ptr: Vec::with_capacity(na_rb * k + 1), xy: Vec::with_capacity(na_rb * k * opts.anchor_points) }),
+            anchors: c.anchors.then(|| Anchors {
+                mask: Vec::with_capacity(na_rb * k),
+                ptr: Vec::with_capacity(na_rb * k + 1),
+                xy: Vec::with_capacity(na_rb * k * opts.anchor_points),
+            }),
             origin: None,
             metadata: Default::default(),
         };
@@ -207,7 +273,9 @@ impl GraphBuilder {
             origin: [0.0; 2],
             patch: PatchScratch::with_capacity(4096),
             social: {
-                let v: Vec<usize> = (0..c.num_relations()).filter(|&i| matches!(c.relation(i).kind, RelKind::Social { .. })).collect();
+                let v: Vec<usize> = (0..c.num_relations())
+                    .filter(|&i| matches!(c.relation(i).kind, RelKind::Social { .. }))
+                    .collect();
                 (v.len() == 4).then(|| [v[0], v[1], v[2], v[3]])
             },
             timings: BuildTimings::default(),
@@ -287,7 +355,8 @@ impl GraphBuilder {
     pub fn build(&mut self) -> Result<&Graph, SceneError> {
         let t0 = Instant::now();
         let steps = self.cfg.history_steps as usize;
-        self.history.sample(self.step_us(), steps, &mut self.sampled)?;
+        self.history
+            .sample(self.step_us(), steps, &mut self.sampled)?;
         self.choose_agents()?;
         let t1 = Instant::now();
         self.timings.history = (t1 - t0).as_secs_f64();
@@ -313,11 +382,18 @@ impl GraphBuilder {
     fn choose_agents(&mut self) -> Result<(), SceneError> {
         let s = &self.sampled;
         if s.agents.is_empty() {
-            return Err(SceneError::NoAgents { timestamp_us: s.timestamp_us });
+            return Err(SceneError::NoAgents {
+                timestamp_us: s.timestamp_us,
+            });
         }
         let cur = |a: &SampledAgent| s.nodes[a.first + a.n - 1];
         let bbox_mid = |it: &mut dyn Iterator<Item = &SampledAgent>| -> [f64; 2] {
-            let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+            let mut b = [
+                f64::INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::NEG_INFINITY,
+            ];
             for a in it {
                 let n = cur(a);
                 b = [b[0].min(n.x), b[1].min(n.y), b[2].max(n.x), b[3].max(n.y)];
@@ -330,12 +406,14 @@ impl GraphBuilder {
             self.order.clear();
             for (i, a) in s.agents.iter().enumerate().filter(|(_, a)| a.ty == *ty) {
                 let n = cur(a);
-                self.order.push(((n.x - all[0]).hypot(n.y - all[1]), a.id, i));
+                self.order
+                    .push(((n.x - all[0]).hypot(n.y - all[1]), a.id, i));
             }
             let limit = self.opts.agents[t];
             if self.order.len() > limit {
                 self.report.dropped_agents += self.order.len() - limit;
-                self.order.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                self.order
+                    .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                 self.order.truncate(limit);
             }
             self.order.sort_unstable_by_key(|e| e.1);
@@ -388,7 +466,9 @@ impl GraphBuilder {
             self.local[s as usize] = k as u32;
             let p = self.map.segment[s as usize];
             let q = self.scene([p[0], p[1]]);
-            self.graph.m.push([q[0] as f32, q[1] as f32, p[2] as f32, p[3] as f32]);
+            self.graph
+                .m
+                .push([q[0] as f32, q[1] as f32, p[2] as f32, p[3] as f32]);
         }
         for e in &mut self.graph.edges {
             e.src.clear();
@@ -413,18 +493,44 @@ impl GraphBuilder {
                                     continue;
                                 }
                                 let ls = self.local[s as usize];
-                                let (a, b) = if matches!(r.kind, RelKind::MapSuc(_)) { (s, t) } else { (t, s) };
-                                let (la, lb) = if matches!(r.kind, RelKind::MapSuc(_)) { (ls, lt) } else { (lt, ls) };
-                                geom(&mut e, la, lb, pos(self, a), pos(self, b), "map successor edges")?;
+                                let (a, b) = if matches!(r.kind, RelKind::MapSuc(_)) {
+                                    (s, t)
+                                } else {
+                                    (t, s)
+                                };
+                                let (la, lb) = if matches!(r.kind, RelKind::MapSuc(_)) {
+                                    (ls, lt)
+                                } else {
+                                    (lt, ls)
+                                };
+                                geom(
+                                    &mut e,
+                                    la,
+                                    lb,
+                                    pos(self, a),
+                                    pos(self, b),
+                                    "map successor edges",
+                                )?;
                             }
                         }
                     }
                     RelKind::Left | RelKind::Right => {
-                        let table = if r.kind == RelKind::Left { &self.mg.left } else { &self.mg.right };
+                        let table = if r.kind == RelKind::Left {
+                            &self.mg.left
+                        } else {
+                            &self.mg.right
+                        };
                         for &s in &self.crop {
                             let t = table[s as usize];
                             if t != NONE && self.local[t as usize] != NONE {
-                                geom(&mut e, self.local[s as usize], self.local[t as usize], pos(self, s), pos(self, t), "left/right edges")?;
+                                geom(
+                                    &mut e,
+                                    self.local[s as usize],
+                                    self.local[t as usize],
+                                    pos(self, s),
+                                    pos(self, t),
+                                    "left/right edges",
+                                )?;
                             }
                         }
                     }
@@ -443,7 +549,11 @@ impl GraphBuilder {
         let min_speed = self.cfg.graph.heading_min_speed_mps;
         self.nodes.clear();
         for (t, ty) in NodeType::AGENTS.iter().enumerate() {
-            let g = if t == 0 { &mut self.graph.rb } else { &mut self.graph.nrb };
+            let g = if t == 0 {
+                &mut self.graph.rb
+            } else {
+                &mut self.graph.nrb
+            };
             g.x.clear();
             g.tau.clear();
             g.agent.clear();
@@ -455,11 +565,31 @@ impl GraphBuilder {
                     let n = self.sampled.nodes[a.first + k];
                     let q = [n.x - self.origin[0], n.y - self.origin[1]];
                     let index = g.x.len() as u32;
-                    push_bounded(&mut g.x, [q[0] as f32, q[1] as f32, n.vx as f32, n.vy as f32], "agent nodes")?;
+                    push_bounded(
+                        &mut g.x,
+                        [q[0] as f32, q[1] as f32, n.vx as f32, n.vy as f32],
+                        "agent nodes",
+                    )?;
                     g.tau.push(n.tau);
                     g.agent.push(ai as u32);
-                    let heading = if n.vx.hypot(n.vy) > min_speed { n.vy.atan2(n.vx) } else { n.yaw };
-                    push_bounded(&mut self.nodes, NodeRef { ty: *ty, index, agent: ai as u32, state: n, heading, length: a.length, width: a.width }, "agent nodes")?;
+                    let heading = if n.vx.hypot(n.vy) > min_speed {
+                        n.vy.atan2(n.vx)
+                    } else {
+                        n.yaw
+                    };
+                    push_bounded(
+                        &mut self.nodes,
+                        NodeRef {
+                            ty: *ty,
+                            index,
+                            agent: ai as u32,
+                            state: n,
+                            heading,
+                            length: a.length,
+                            width: a.width,
+                        },
+                        "agent nodes",
+                    )?;
                 }
                 g.cur.push(g.x.len() as u32 - 1);
                 g.track_id.push(a.id);
@@ -475,22 +605,50 @@ impl GraphBuilder {
                         let g = self.graph.agents(r.src);
                         for i in 0..g.num_nodes() {
                             let (s, d) = match r.kind {
-                                RelKind::Suc if i + 1 < g.num_nodes() && g.agent[i + 1] == g.agent[i] => (i, i + 1),
-                                RelKind::Pre if i + 1 < g.num_nodes() && g.agent[i + 1] == g.agent[i] => (i + 1, i),
+                                RelKind::Suc
+                                    if i + 1 < g.num_nodes() && g.agent[i + 1] == g.agent[i] =>
+                                {
+                                    (i, i + 1)
+                                }
+                                RelKind::Pre
+                                    if i + 1 < g.num_nodes() && g.agent[i + 1] == g.agent[i] =>
+                                {
+                                    (i + 1, i)
+                                }
                                 RelKind::Merge => (i, g.cur[g.agent[i] as usize] as usize),
                                 _ => continue,
                             };
                             let (ps, pd) = (self.node_pos(r.src, s), self.node_pos(r.dst, d));
-                            geom(&mut e, s as u32, d as u32, ps, pd, "temporal and merge edges")?;
+                            geom(
+                                &mut e,
+                                s as u32,
+                                d as u32,
+                                ps,
+                                pd,
+                                "temporal and merge edges",
+                            )?;
                         }
                     }
                     RelKind::DrivesOn | RelKind::TrafficInfo => {
-                        let agent_ty = if r.kind == RelKind::DrivesOn { r.src } else { r.dst };
+                        let agent_ty = if r.kind == RelKind::DrivesOn {
+                            r.src
+                        } else {
+                            r.dst
+                        };
                         let (radius, max, heading_test) = if r.kind == RelKind::DrivesOn {
                             let d = cfg.graph.drives_on;
-                            (d.radius_m, d.max_edges as usize, (agent_ty == NodeType::Rb).then(|| d.max_heading_diff_deg.to_radians()))
+                            (
+                                d.radius_m,
+                                d.max_edges as usize,
+                                (agent_ty == NodeType::Rb)
+                                    .then(|| d.max_heading_diff_deg.to_radians()),
+                            )
                         } else {
-                            (cfg.graph.traffic_info.radius_m, cfg.graph.traffic_info.max_edges as usize, None)
+                            (
+                                cfg.graph.traffic_info.radius_m,
+                                cfg.graph.traffic_info.max_edges as usize,
+                                None,
+                            )
                         };
                         for ni in 0..self.nodes.len() {
                             let n = self.nodes[ni];
@@ -506,15 +664,24 @@ impl GraphBuilder {
                                 }
                                 let seg = self.map.segment[s as usize];
                                 if let Some(max_diff) = heading_test {
-                                    if super::angle_diff(seg[3].atan2(seg[2]), n.heading).abs() > max_diff {
+                                    if super::angle_diff(seg[3].atan2(seg[2]), n.heading).abs()
+                                        > max_diff
+                                    {
                                         continue;
                                     }
                                 }
                                 self.ranked.push(((seg[0] - p[0]).hypot(seg[1] - p[1]), s));
                             }
-                            self.ranked.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                            self.ranked
+                                .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
                             for &(_, s) in self.ranked.iter().take(max) {
-                                let (ls, ps) = (self.local[s as usize], self.scene([self.map.segment[s as usize][0], self.map.segment[s as usize][1]]));
+                                let (ls, ps) = (
+                                    self.local[s as usize],
+                                    self.scene([
+                                        self.map.segment[s as usize][0],
+                                        self.map.segment[s as usize][1],
+                                    ]),
+                                );
                                 let pa = self.scene(p);
                                 if r.kind == RelKind::DrivesOn {
                                     geom(&mut e, n.index, ls, pa, ps, "drives-on edges")?;
@@ -537,7 +704,11 @@ impl GraphBuilder {
     /// Scene position of agent node `i` of type `ty`, from the f64 state (so edge features are rounded once).
     fn node_pos(&self, ty: NodeType, i: usize) -> [f64; 2] {
         // `nodes` holds the rb nodes, then the nrb nodes, each in graph order.
-        let first = if ty == NodeType::Rb { 0 } else { self.graph.rb.num_nodes() };
+        let first = if ty == NodeType::Rb {
+            0
+        } else {
+            self.graph.rb.num_nodes()
+        };
         let n = &self.nodes[first + i];
         debug_assert!(n.index as usize == i && n.ty == ty);
         self.scene([n.state.x, n.state.y])
@@ -545,7 +716,9 @@ impl GraphBuilder {
 
     fn social_edges(&mut self) -> Result<(), SceneError> {
         let cfg = self.cfg;
-        let Some(rels) = self.social else { return Ok(()) };
+        let Some(rels) = self.social else {
+            return Ok(());
+        };
         let mut lists = [
             std::mem::take(&mut self.graph.edges[rels[0]]),
             std::mem::take(&mut self.graph.edges[rels[1]]),
@@ -553,12 +726,32 @@ impl GraphBuilder {
             std::mem::take(&mut self.graph.edges[rels[3]]),
         ];
         let slot = |src: NodeType, dst: NodeType| -> usize {
-            rels.iter().position(|&i| cfg.relation(i).src == src && cfg.relation(i).dst == dst).expect("every type pair")
+            rels.iter()
+                .position(|&i| cfg.relation(i).src == src && cfg.relation(i).dst == dst)
+                .expect("every type pair")
         };
-        let slots = [[slot(NodeType::Rb, NodeType::Rb), slot(NodeType::Rb, NodeType::Nrb)], [slot(NodeType::Nrb, NodeType::Rb), slot(NodeType::Nrb, NodeType::Nrb)]];
+        let slots = [
+            [
+                slot(NodeType::Rb, NodeType::Rb),
+                slot(NodeType::Rb, NodeType::Nrb),
+            ],
+            [
+                slot(NodeType::Nrb, NodeType::Rb),
+                slot(NodeType::Nrb, NodeType::Nrb),
+            ],
+        ];
         let res = match cfg.social {
-            trajgraph_core::config::Social::Ssg => self.ssg.build(&self.map, &self.mg, &self.nodes, self.origin, &mut lists, &slots),
-            trajgraph_core::config::Social::Full => full_social(&self.nodes, self.origin, &mut lists, &slots),
+            trajgraph_core::config::Social::Ssg => self.ssg.build(
+                &self.map,
+                &self.mg,
+                &self.nodes,
+                self.origin,
+                &mut lists,
+                &slots,
+            ),
+            trajgraph_core::config::Social::Full => {
+                full_social(&self.nodes, self.origin, &mut lists, &slots)
+            }
         };
         for (k, &i) in rels.iter().enumerate() {
             self.graph.edges[i] = std::mem::take(&mut lists[k]);
@@ -573,7 +766,15 @@ impl GraphBuilder {
         let range = self.cfg.anchor_relations();
         let graph = &mut self.graph;
         let anchors = graph.anchors.as_mut().expect("anchor variant");
-        self.anchors.build(&self.map, &self.mg, &self.nodes, &self.local, self.origin, &mut graph.edges[range], anchors)
+        self.anchors.build(
+            &self.map,
+            &self.mg,
+            &self.nodes,
+            &self.local,
+            self.origin,
+            &mut graph.edges[range],
+            anchors,
+        )
     }
 
     fn patches(&mut self) -> Result<(), SceneError> {
@@ -581,32 +782,60 @@ impl GraphBuilder {
             return Ok(());
         }
         let me = &self.cfg.map_encoder;
-        let spec = PatchSpec { px: me.patch_px as usize, size_m: f64::from(me.patch_m), channels: me.channels as usize };
+        let spec = PatchSpec {
+            px: me.patch_px as usize,
+            size_m: f64::from(me.patch_m),
+            channels: me.channels as usize,
+        };
         let bytes = spec.channels * spec.px * spec.px / 8;
         let prims = self.map.primitives();
         for t in 0..2 {
-            let g = if t == 0 { &mut self.graph.rb } else { &mut self.graph.nrb };
+            let g = if t == 0 {
+                &mut self.graph.rb
+            } else {
+                &mut self.graph.nrb
+            };
             let out = g.patches.as_mut().expect("MA variant");
             out.clear();
             let n = g.x.len();
             if n * bytes > out.capacity() {
-                return Err(SceneError::Capacity { what: "patch bytes", needed: n * bytes, capacity: out.capacity() });
+                return Err(SceneError::Capacity {
+                    what: "patch bytes",
+                    needed: n * bytes,
+                    capacity: out.capacity(),
+                });
             }
             out.resize(n * bytes, 0);
         }
         for ni in 0..self.nodes.len() {
             let n = self.nodes[ni];
-            let g = if n.ty == NodeType::Rb { &mut self.graph.rb } else { &mut self.graph.nrb };
+            let g = if n.ty == NodeType::Rb {
+                &mut self.graph.rb
+            } else {
+                &mut self.graph.nrb
+            };
             let out = g.patches.as_mut().expect("MA variant");
             let i = n.index as usize;
-            render_patch(&prims, &spec, [n.state.x, n.state.y], n.heading, &mut out[i * bytes..(i + 1) * bytes], &mut self.patch);
+            render_patch(
+                &prims,
+                &spec,
+                [n.state.x, n.state.y],
+                n.heading,
+                &mut out[i * bytes..(i + 1) * bytes],
+                &mut self.patch,
+            );
         }
         Ok(())
     }
 }
 
 /// HG variant: every ordered pair of distinct agents at the same tau, default geometric features.
-fn full_social(nodes: &[NodeRef], origin: [f64; 2], lists: &mut [EdgeList; 4], slots: &[[usize; 2]; 2]) -> Result<(), SceneError> {
+fn full_social(
+    nodes: &[NodeRef],
+    origin: [f64; 2],
+    lists: &mut [EdgeList; 4],
+    slots: &[[usize; 2]; 2],
+) -> Result<(), SceneError> {
     for a in nodes {
         for b in nodes {
             if a.state.tau != b.state.tau || (a.ty == b.ty && a.agent == b.agent) {

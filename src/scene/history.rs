@@ -39,7 +39,12 @@ pub struct HistoryOptions {
 
 impl Default for HistoryOptions {
     fn default() -> Self {
-        HistoryOptions { max_tracks: 512, max_observations: 64, max_gap_us: 1_000_000, drop_after_us: 2_000_000 }
+        HistoryOptions {
+            max_tracks: 512,
+            max_observations: 64,
+            max_gap_us: 1_000_000,
+            drop_after_us: 2_000_000,
+        }
     }
 }
 
@@ -158,7 +163,11 @@ pub struct Sampled {
 
 impl Sampled {
     pub fn with_capacity(agents: usize, steps: usize) -> Sampled {
-        Sampled { timestamp_us: 0, agents: Vec::with_capacity(agents), nodes: Vec::with_capacity(agents * steps) }
+        Sampled {
+            timestamp_us: 0,
+            agents: Vec::with_capacity(agents),
+            nodes: Vec::with_capacity(agents * steps),
+        }
     }
 
     /// The node of `agent` at `tau`, if it has one.
@@ -183,9 +192,21 @@ pub struct History {
 
 impl History {
     pub fn new(classes: ClassTable, opts: HistoryOptions) -> History {
-        let opts = HistoryOptions { max_tracks: opts.max_tracks.max(1), max_observations: opts.max_observations.max(2), ..opts };
+        let opts = HistoryOptions {
+            max_tracks: opts.max_tracks.max(1),
+            max_observations: opts.max_observations.max(2),
+            ..opts
+        };
         let tracks = (0..opts.max_tracks)
-            .map(|_| Track { id: 0, ty: NodeType::Rb, obs: vec![Obs::default(); opts.max_observations], start: 0, len: 0, last_seen: i64::MIN, current: false })
+            .map(|_| Track {
+                id: 0,
+                ty: NodeType::Rb,
+                obs: vec![Obs::default(); opts.max_observations],
+                start: 0,
+                len: 0,
+                last_seen: i64::MIN,
+                current: false,
+            })
             .collect();
         History {
             opts,
@@ -227,18 +248,29 @@ impl History {
     }
 
     /// Adds a frame (see the module docs for the policy).
-    pub fn push(&mut self, frame: &Frame<'_>, history_span_us: i64) -> Result<FrameReport, SceneError> {
+    pub fn push(
+        &mut self,
+        frame: &Frame<'_>,
+        history_span_us: i64,
+    ) -> Result<FrameReport, SceneError> {
         let now = frame.timestamp_us;
         if let Some(prev) = self.last_us {
             if now <= prev {
-                return Err(SceneError::TimeNotIncreasing { previous_us: prev, got_us: now });
+                return Err(SceneError::TimeNotIncreasing {
+                    previous_us: prev,
+                    got_us: now,
+                });
             }
         }
         // Duplicate ids refuse the frame before anything changes.
         self.ids.clear();
         for a in frame.agents {
             if self.ids.len() == self.ids.capacity() {
-                return Err(SceneError::Capacity { what: "agents in one frame", needed: frame.agents.len(), capacity: self.ids.capacity() });
+                return Err(SceneError::Capacity {
+                    what: "agents in one frame",
+                    needed: frame.agents.len(),
+                    capacity: self.ids.capacity(),
+                });
             }
             self.ids.push(a.id);
         }
@@ -258,7 +290,13 @@ impl History {
                 continue;
             };
             let vals = [a.x, a.y, a.vx, a.vy, a.yaw, a.length, a.width];
-            if vals.iter().any(|v| !v.is_finite()) || a.x.abs() > 1e6 || a.y.abs() > 1e6 || a.vx.hypot(a.vy) > 150.0 || a.length < 0.0 || a.width < 0.0 {
+            if vals.iter().any(|v| !v.is_finite())
+                || a.x.abs() > 1e6
+                || a.y.abs() > 1e6
+                || a.vx.hypot(a.vy) > 150.0
+                || a.length < 0.0
+                || a.width < 0.0
+            {
                 report.invalid += 1;
                 continue;
             }
@@ -287,7 +325,16 @@ impl History {
                 t.start = 0;
             }
             t.ty = ty;
-            t.push(Obs { t: now, x: a.x, y: a.y, vx: a.vx, vy: a.vy, yaw: a.yaw, length: a.length, width: a.width });
+            t.push(Obs {
+                t: now,
+                x: a.x,
+                y: a.y,
+                vx: a.vx,
+                vy: a.vy,
+                yaw: a.yaw,
+                length: a.length,
+                width: a.width,
+            });
             t.last_seen = now;
             t.current = true;
             report.accepted += 1;
@@ -316,7 +363,12 @@ impl History {
         if let Some(s) = self.free.pop() {
             return Some(s);
         }
-        let (pos, _) = self.index.iter().enumerate().filter(|(_, e)| !self.tracks[e.1].current).min_by_key(|(_, e)| (self.tracks[e.1].last_seen, e.0))?;
+        let (pos, _) = self
+            .index
+            .iter()
+            .enumerate()
+            .filter(|(_, e)| !self.tracks[e.1].current)
+            .min_by_key(|(_, e)| (self.tracks[e.1].last_seen, e.0))?;
         let (_, s) = self.index.remove(pos);
         Some(s)
     }
@@ -347,19 +399,44 @@ impl History {
                 let cur = t.at(now).expect("seen now");
                 for k in (0..n).rev() {
                     let o = t.at(now - k as i64 * step_us).expect("covered");
-                    push_bounded(&mut out.nodes, NodeState { tau: k as u32, x: o.x, y: o.y, vx: o.vx, vy: o.vy, yaw: o.yaw }, "agent nodes")?;
+                    push_bounded(
+                        &mut out.nodes,
+                        NodeState {
+                            tau: k as u32,
+                            x: o.x,
+                            y: o.y,
+                            vx: o.vx,
+                            vy: o.vy,
+                            yaw: o.yaw,
+                        },
+                        "agent nodes",
+                    )?;
                 }
                 // Finite-difference velocities: backward differences, a forward one at the oldest step.
                 if n > 1 {
                     let nodes = &mut out.nodes[first..first + n];
                     for i in (0..n).rev() {
                         let (a, b) = if i == 0 { (0, 1) } else { (i - 1, i) };
-                        let (vx, vy) = ((nodes[b].x - nodes[a].x) / dt, (nodes[b].y - nodes[a].y) / dt);
+                        let (vx, vy) = (
+                            (nodes[b].x - nodes[a].x) / dt,
+                            (nodes[b].y - nodes[a].y) / dt,
+                        );
                         nodes[i].vx = vx;
                         nodes[i].vy = vy;
                     }
                 }
-                push_bounded(&mut out.agents, SampledAgent { id, ty, first, n, length: cur.length, width: cur.width }, "agents")?;
+                push_bounded(
+                    &mut out.agents,
+                    SampledAgent {
+                        id,
+                        ty,
+                        first,
+                        n,
+                        length: cur.length,
+                        width: cur.width,
+                    },
+                    "agents",
+                )?;
             }
         }
         Ok(())

@@ -20,7 +20,10 @@ impl Csr {
     }
 
     fn from_rows(rows: &[Vec<u32>]) -> Csr {
-        let mut c = Csr { ptr: Vec::with_capacity(rows.len() + 1), items: Vec::new() };
+        let mut c = Csr {
+            ptr: Vec::with_capacity(rows.len() + 1),
+            items: Vec::new(),
+        };
         c.ptr.push(0);
         for r in rows {
             c.items.extend_from_slice(r);
@@ -65,8 +68,15 @@ impl MapGraph {
             }
         }
         let related = |v: u32, rel: Relation| -> Vec<u32> {
-            let (a, b) = (c.edge_ptr[v as usize] as usize, c.edge_ptr[v as usize + 1] as usize);
-            c.edge[a..b].iter().filter(|e| relation_from_code(e[1]) == Some(rel)).map(|e| e[0] as u32).collect()
+            let (a, b) = (
+                c.edge_ptr[v as usize] as usize,
+                c.edge_ptr[v as usize + 1] as usize,
+            );
+            c.edge[a..b]
+                .iter()
+                .filter(|e| relation_from_code(e[1]) == Some(rel))
+                .map(|e| e[0] as u32)
+                .collect()
         };
         let ns = c.segment.len();
         // One step: next segment of the lanelet, or the first segments of the successor lanelets (driven in their
@@ -102,7 +112,10 @@ impl MapGraph {
                 cur = cur
                     .iter()
                     .map(|set| {
-                        let mut n: Vec<u32> = set.iter().flat_map(|&t| next[t as usize].iter().copied()).collect();
+                        let mut n: Vec<u32> = set
+                            .iter()
+                            .flat_map(|&t| next[t as usize].iter().copied())
+                            .collect();
                         n.sort_unstable();
                         n.dedup();
                         n
@@ -119,8 +132,16 @@ impl MapGraph {
             if vertex[l] == NONE {
                 continue;
             }
-            for (rels, out) in [([Relation::Left, Relation::AdjacentLeft], &mut left), ([Relation::Right, Relation::AdjacentRight], &mut right)] {
-                let Some(u) = rels.iter().find_map(|&r| related(vertex[l], r).first().copied()) else { continue };
+            for (rels, out) in [
+                ([Relation::Left, Relation::AdjacentLeft], &mut left),
+                ([Relation::Right, Relation::AdjacentRight], &mut right),
+            ] {
+                let Some(u) = rels
+                    .iter()
+                    .find_map(|&r| related(vertex[l], r).first().copied())
+                else {
+                    continue;
+                };
                 let nl_ = c.vertex[u as usize][0] as usize;
                 let (ta, tb) = (c.segment_ptr[nl_] as usize, c.segment_ptr[nl_ + 1] as usize);
                 if ta == tb {
@@ -129,7 +150,9 @@ impl MapGraph {
                 for s in c.segment_ptr[l] as usize..c.segment_ptr[l + 1] as usize {
                     let p = c.segment[s];
                     let d = |t: usize| (c.segment[t][0] - p[0]).hypot(c.segment[t][1] - p[1]);
-                    out[s] = (ta..tb).min_by(|&x, &y| d(x).total_cmp(&d(y)).then(x.cmp(&y))).map_or(NONE, |t| t as u32);
+                    out[s] = (ta..tb)
+                        .min_by(|&x, &y| d(x).total_cmp(&d(y)).then(x.cmp(&y)))
+                        .map_or(NONE, |t| t as u32);
                 }
             }
         }
@@ -147,7 +170,16 @@ impl MapGraph {
             }
         }
         center_at.push(center_s.len() as u32);
-        MapGraph { succ, left, right, vertex, vertex_inv, center_s, center_at, max_fanout }
+        MapGraph {
+            succ,
+            left,
+            right,
+            vertex,
+            vertex_inv,
+            center_s,
+            center_at,
+            max_fanout,
+        }
     }
 
     /// Arc lengths of the centre-line points of lanelet `l`.
@@ -168,12 +200,21 @@ pub fn project(line: &[P2], s: &[f64], p: P2) -> (f64, f64, f64, usize) {
         let (a, b) = (line[i], line[i + 1]);
         let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
         let l2 = dx * dx + dy * dy;
-        let t = if l2 > 0.0 { (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0) } else { 0.0 };
+        let t = if l2 > 0.0 {
+            (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let q = [a[0] + t * dx, a[1] + t * dy];
         let d = (p[0] - q[0]).hypot(p[1] - q[1]);
         if d < best.2 {
             let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
-            best = (s[i] + t * (s[i + 1] - s[i]), if cross >= 0.0 { d } else { -d }, d, i);
+            best = (
+                s[i] + t * (s[i + 1] - s[i]),
+                if cross >= 0.0 { d } else { -d },
+                d,
+                i,
+            );
         }
     }
     best
@@ -188,7 +229,15 @@ pub fn point_at(line: &[P2], s: &[f64], at: f64) -> (P2, P2) {
     let i = s.partition_point(|&v| v <= at).clamp(1, n - 1) - 1;
     let (a, b) = (line[i], line[i + 1]);
     let len = s[i + 1] - s[i];
-    let t = if len > 0.0 { ((at - s[i]) / len).clamp(0.0, 1.0) } else { 0.0 };
-    let d = if len > 0.0 { [(b[0] - a[0]) / len, (b[1] - a[1]) / len] } else { [1.0, 0.0] };
+    let t = if len > 0.0 {
+        ((at - s[i]) / len).clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let d = if len > 0.0 {
+        [(b[0] - a[0]) / len, (b[1] - a[1]) / len]
+    } else {
+        [1.0, 0.0]
+    };
     ([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])], d)
 }

@@ -77,7 +77,9 @@ fn inside_or_on(poly: &[P2], p: P2) -> bool {
         if point_segment(p, a, b) == 0.0 {
             return true;
         }
-        if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0] {
+        if (a[1] > p[1]) != (b[1] > p[1])
+            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
+        {
             inside = !inside;
         }
     }
@@ -86,11 +88,21 @@ fn inside_or_on(poly: &[P2], p: P2) -> bool {
 
 fn segments_touch(a: P2, b: P2, c: P2, d: P2) -> bool {
     let cross = |o: P2, p: P2, q: P2| (p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0]);
-    let (d1, d2, d3, d4) = (cross(c, d, a), cross(c, d, b), cross(a, b, c), cross(a, b, d));
-    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0)) && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0)) {
+    let (d1, d2, d3, d4) = (
+        cross(c, d, a),
+        cross(c, d, b),
+        cross(a, b, c),
+        cross(a, b, d),
+    );
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
+        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
+    {
         return true;
     }
-    point_segment(a, c, d) == 0.0 || point_segment(b, c, d) == 0.0 || point_segment(c, a, b) == 0.0 || point_segment(d, a, b) == 0.0
+    point_segment(a, c, d) == 0.0
+        || point_segment(b, c, d) == 0.0
+        || point_segment(c, a, b) == 0.0
+        || point_segment(d, a, b) == 0.0
 }
 
 /// Boost's distance between a point/polygon (`obj`, closed implicitly) and a polygon.
@@ -100,10 +112,12 @@ fn distance(obj: &[P2], poly: &[P2]) -> f64 {
         if inside_or_on(poly, obj[0]) {
             return 0.0;
         }
-        return (0..poly.len()).map(|i| {
-            let (a, b) = ring(poly, i);
-            point_segment(obj[0], a, b)
-        }).fold(f64::INFINITY, f64::min);
+        return (0..poly.len())
+            .map(|i| {
+                let (a, b) = ring(poly, i);
+                point_segment(obj[0], a, b)
+            })
+            .fold(f64::INFINITY, f64::min);
     }
     // Polygons: 0 if the boundaries touch or one contains the other.
     for i in 0..obj.len() {
@@ -123,7 +137,11 @@ fn distance(obj: &[P2], poly: &[P2]) -> f64 {
         let (a, b) = ring(obj, i);
         for j in 0..poly.len() {
             let (c, d) = ring(poly, j);
-            best = best.min(point_segment(a, c, d)).min(point_segment(b, c, d)).min(point_segment(c, a, b)).min(point_segment(d, a, b));
+            best = best
+                .min(point_segment(a, c, d))
+                .min(point_segment(b, c, d))
+                .min(point_segment(c, a, b))
+                .min(point_segment(d, a, b));
         }
     }
     best
@@ -141,7 +159,10 @@ fn interpolated(line: &[P2], dist: f64) -> P2 {
                 return w[0];
             }
             let t = rem / len;
-            return [w[0][0] + t * (w[1][0] - w[0][0]), w[0][1] + t * (w[1][1] - w[0][1])];
+            return [
+                w[0][0] + t * (w[1][0] - w[0][0]),
+                w[0][1] + t * (w[1][1] - w[0][1]),
+            ];
         }
     }
     line[line.len() - 1]
@@ -211,7 +232,12 @@ impl Matcher {
         let boxes: Vec<[f64; 4]> = (0..map.num_lanelets())
             .map(|i| crate::map::geometry::bbox(&[map.left(i), map.right(i)].concat()))
             .collect();
-        Matcher { grid: Grid::build(&boxes, 25.0), seen: vec![0; boxes.len()], boxes, epoch: 0 }
+        Matcher {
+            grid: Grid::build(&boxes, 25.0),
+            seen: vec![0; boxes.len()],
+            boxes,
+            epoch: 0,
+        }
     }
 
     pub fn is_empty(&self) -> bool {
@@ -220,7 +246,15 @@ impl Matcher {
 
     /// Probabilistic matches of a pose `[x, y, yaw]` with an optional hull, sorted (see the module docs), into
     /// `out` (cleared first).
-    pub fn probabilistic(&mut self, map: &CompiledMap, mg: &MapGraph, pose: [f64; 3], hull: &[P2], params: &MatchParams, out: &mut Vec<Match>) {
+    pub fn probabilistic(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        pose: [f64; 3],
+        hull: &[P2],
+        params: &MatchParams,
+        out: &mut Vec<Match>,
+    ) {
         out.clear();
         let _ = mg;
         if self.boxes.is_empty() || params.max_dist < 0.0 {
@@ -230,7 +264,12 @@ impl Matcher {
         let obj: &[P2] = if hull.is_empty() { &point } else { hull };
         let mut q = crate::map::geometry::bbox(obj);
         if params.max_dist > 0.0 {
-            q = [q[0] - params.max_dist, q[1] - params.max_dist, q[2] + params.max_dist, q[3] + params.max_dist];
+            q = [
+                q[0] - params.max_dist,
+                q[1] - params.max_dist,
+                q[2] + params.max_dist,
+                q[3] + params.max_dist,
+            ];
         }
         self.epoch = self.epoch.wrapping_add(1);
         if self.epoch == 0 {
@@ -263,12 +302,27 @@ impl Matcher {
                     if center.len() < 2 || out.len() + 2 > out.capacity() {
                         continue;
                     }
-                    out.push(Match { lanelet: l as u32, inverted: false, distance: d, maha_sq: mahalanobis_sq(center, pose, params) });
-                    out.push(Match { lanelet: l as u32, inverted: true, distance: d, maha_sq: mahalanobis_sq_reversed(center, pose, params) });
+                    out.push(Match {
+                        lanelet: l as u32,
+                        inverted: false,
+                        distance: d,
+                        maha_sq: mahalanobis_sq(center, pose, params),
+                    });
+                    out.push(Match {
+                        lanelet: l as u32,
+                        inverted: true,
+                        distance: d,
+                        maha_sq: mahalanobis_sq_reversed(center, pose, params),
+                    });
                 }
             }
         }
-        out.sort_unstable_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)).then(a.inverted.cmp(&b.inverted)));
+        out.sort_unstable_by(|a, b| {
+            a.maha_sq
+                .total_cmp(&b.maha_sq)
+                .then(a.lanelet.cmp(&b.lanelet))
+                .then(a.inverted.cmp(&b.inverted))
+        });
     }
 }
 
@@ -314,7 +368,10 @@ pub fn anchor_probabilities(matches: &[Match], cfg: &AnchorConfig, out: &mut Vec
         return;
     }
     let eps = f64::EPSILON;
-    let dmin = matches.iter().map(|m| m.maha_sq + eps).fold(f64::INFINITY, f64::min);
+    let dmin = matches
+        .iter()
+        .map(|m| m.maha_sq + eps)
+        .fold(f64::INFINITY, f64::min);
     let close = |m: &Match| {
         let d = m.maha_sq + eps;
         let c = 1.0 - (d - dmin) / d;
@@ -331,13 +388,18 @@ pub fn anchor_probabilities(matches: &[Match], cfg: &AnchorConfig, out: &mut Vec
             continue;
         }
         // A later match of the same lanelet replaces the earlier one (the package's dict), keeping its place.
-        match out.iter_mut().find(|e| matches[e.1 as usize].lanelet == m.lanelet) {
+        match out
+            .iter_mut()
+            .find(|e| matches[e.1 as usize].lanelet == m.lanelet)
+        {
             Some(e) => *e = (p, i as u32),
             None => out.push((p, i as u32)),
         }
     }
     out.sort_unstable_by(|a, b| {
         let (ma, mb) = (&matches[a.1 as usize], &matches[b.1 as usize]);
-        b.0.total_cmp(&a.0).then(ma.lanelet.cmp(&mb.lanelet)).then(ma.inverted.cmp(&mb.inverted))
+        b.0.total_cmp(&a.0)
+            .then(ma.lanelet.cmp(&mb.lanelet))
+            .then(ma.inverted.cmp(&mb.inverted))
     });
 }

@@ -50,7 +50,11 @@ pub enum SceneError {
     /// Two agents of one frame share an id (the frame is refused).
     DuplicateId { id: i64 },
     /// A buffer sized at initialisation would overflow: `what` needs `needed`, the capacity is `capacity`.
-    Capacity { what: &'static str, needed: usize, capacity: usize },
+    Capacity {
+        what: &'static str,
+        needed: usize,
+        capacity: usize,
+    },
     /// Nothing to build: no agent of a modelled class has a state at the frame time.
     NoAgents { timestamp_us: i64 },
     /// A frame that was never pushed was asked for.
@@ -60,14 +64,29 @@ pub enum SceneError {
 impl fmt::Display for SceneError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            SceneError::TimeNotIncreasing { previous_us, got_us } => {
-                write!(f, "frame at {got_us} us is not newer than the previous frame at {previous_us} us")
+            SceneError::TimeNotIncreasing {
+                previous_us,
+                got_us,
+            } => {
+                write!(
+                    f,
+                    "frame at {got_us} us is not newer than the previous frame at {previous_us} us"
+                )
             }
             SceneError::DuplicateId { id } => write!(f, "agent id {id} appears twice in one frame"),
-            SceneError::Capacity { what, needed, capacity } => {
-                write!(f, "{what}: {needed} needed, capacity {capacity} (raise the builder's capacity)")
+            SceneError::Capacity {
+                what,
+                needed,
+                capacity,
+            } => {
+                write!(
+                    f,
+                    "{what}: {needed} needed, capacity {capacity} (raise the builder's capacity)"
+                )
             }
-            SceneError::NoAgents { timestamp_us } => write!(f, "no modelled agent at {timestamp_us} us"),
+            SceneError::NoAgents { timestamp_us } => {
+                write!(f, "no modelled agent at {timestamp_us} us")
+            }
             SceneError::NoFrame => write!(f, "no frame has been pushed"),
         }
     }
@@ -78,9 +97,17 @@ impl std::error::Error for SceneError {}
 /// Pushes onto a vector whose capacity was reserved at initialisation, never growing it (growing would allocate
 /// inside the prediction path).
 #[inline]
-pub(crate) fn push_bounded<T>(v: &mut Vec<T>, item: T, what: &'static str) -> Result<(), SceneError> {
+pub(crate) fn push_bounded<T>(
+    v: &mut Vec<T>,
+    item: T,
+    what: &'static str,
+) -> Result<(), SceneError> {
     if v.len() == v.capacity() {
-        return Err(SceneError::Capacity { what, needed: v.len() + 1, capacity: v.capacity() });
+        return Err(SceneError::Capacity {
+            what,
+            needed: v.len() + 1,
+            capacity: v.capacity(),
+        });
     }
     v.push(item);
     Ok(())

@@ -100,12 +100,22 @@ impl Ctx<'_> {
     fn pose(&self, v: u32, s: f64) -> (P2, P2) {
         let (l, inv) = self.lanelet(v);
         let len = self.map.lanelet_length[l];
-        let (p, d) = point_at(self.map.center(l), self.mg.center_s(l), if inv { len - s } else { s });
+        let (p, d) = point_at(
+            self.map.center(l),
+            self.mg.center_s(l),
+            if inv { len - s } else { s },
+        );
         (p, if inv { [-d[0], -d[1]] } else { d })
     }
     fn neighbours(&self, v: u32, want: Relation) -> impl Iterator<Item = u32> + '_ {
-        let (a, b) = (self.map.edge_ptr[v as usize] as usize, self.map.edge_ptr[v as usize + 1] as usize);
-        self.map.edge[a..b].iter().filter(move |e| relation_from_code(e[1]) == Some(want)).map(|e| e[0] as u32)
+        let (a, b) = (
+            self.map.edge_ptr[v as usize] as usize,
+            self.map.edge_ptr[v as usize + 1] as usize,
+        );
+        self.map.edge[a..b]
+            .iter()
+            .filter(move |e| relation_from_code(e[1]) == Some(want))
+            .map(|e| e[0] as u32)
     }
 }
 
@@ -134,12 +144,25 @@ fn curve_speed(line: &[P2], length: f64) -> f64 {
 /// Simulated tracks (see the module docs). Vehicle ids count from 1; pedestrians and cyclists from 100000.
 pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks {
     let mut rng = Rng::new(spec.seed);
-    let mut t = Tracks { rows: Vec::new(), classes: vec!["car".into(), "pedestrian".into(), "bicycle".into()] };
+    let mut t = Tracks {
+        rows: Vec::new(),
+        classes: vec!["car".into(), "pedestrian".into(), "bicycle".into()],
+    };
     let frames = (spec.duration_s * spec.rate_hz).round() as usize + 1;
     let dt = 1.0 / spec.rate_hz;
     let dt_ms = (1000.0 / spec.rate_hz).round() as i64;
-    let near = |l: usize, r: f64| map.center(l).iter().any(|p| (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < r);
-    let ctx = Ctx { map, mg, vmax: (0..map.num_lanelets()).map(|l| curve_speed(map.center(l), map.lanelet_length[l])).collect() };
+    let near = |l: usize, r: f64| {
+        map.center(l)
+            .iter()
+            .any(|p| (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < r)
+    };
+    let ctx = Ctx {
+        map,
+        mg,
+        vmax: (0..map.num_lanelets())
+            .map(|l| curve_speed(map.center(l), map.lanelet_length[l]))
+            .collect(),
+    };
     let starts: Vec<u32> = (0..map.num_lanelets())
         .filter(|&l| mg.vertex[l] != NONE && map.lanelet_length[l] > 3.0 && near(l, spec.radius_m))
         .map(|l| mg.vertex[l])
@@ -150,7 +173,11 @@ pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks 
         for _ in 0..20 {
             let v = *starts.get(rng.below(starts.len()))?;
             let len = ctx.len(v);
-            let s = if anywhere { rng.range(0.0, len) } else { rng.range(0.0, 0.3 * len) };
+            let s = if anywhere {
+                rng.range(0.0, len)
+            } else {
+                rng.range(0.0, 0.3 * len)
+            };
             if cars.iter().any(|c| c.v == v && (c.s - s).abs() < 12.0) {
                 continue;
             }
@@ -184,9 +211,27 @@ pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks 
         for c in &cars {
             let (p, d) = ctx.pose(c.v, c.s);
             let n = [-d[1], d[0]];
-            let (vx, vy) = (c.speed * d[0] - c.lat_rate * n[0], c.speed * d[1] - c.lat_rate * n[1]);
-            let yaw = if c.speed > 0.1 { vy.atan2(vx) } else { d[1].atan2(d[0]) };
-            t.rows.push(TrackRow { id: c.id, timestamp_ms: ts, class: 0, x: p[0] + n[0] * c.lat, y: p[1] + n[1] * c.lat, vx, vy, yaw, length: c.length, width: c.width });
+            let (vx, vy) = (
+                c.speed * d[0] - c.lat_rate * n[0],
+                c.speed * d[1] - c.lat_rate * n[1],
+            );
+            let yaw = if c.speed > 0.1 {
+                vy.atan2(vx)
+            } else {
+                d[1].atan2(d[0])
+            };
+            t.rows.push(TrackRow {
+                id: c.id,
+                timestamp_ms: ts,
+                class: 0,
+                x: p[0] + n[0] * c.lat,
+                y: p[1] + n[1] * c.lat,
+                vx,
+                vy,
+                yaw,
+                length: c.length,
+                width: c.width,
+            });
         }
         for w in &walkers {
             let (p, d) = walker_pose(map, mg, w);
@@ -209,7 +254,8 @@ pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks 
         let before = cars.len();
         cars.retain(|c| {
             let (p, _) = ctx.pose(c.v, c.s);
-            c.s <= ctx.len(c.v) && (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < 1.5 * spec.radius_m
+            c.s <= ctx.len(c.v)
+                && (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < 1.5 * spec.radius_m
         });
         for _ in cars.len()..before {
             if let Some(c) = spawn(&mut rng, &cars, next_id, false) {
@@ -267,7 +313,9 @@ fn step_vehicles(ctx: &Ctx<'_>, cars: &mut [Vehicle], dt: f64, rng: &mut Rng) {
                 continue;
             }
             for &(u, di) in &paths[i] {
-                let Some(&(_, dj)) = paths[j].iter().find(|e| e.0 == u) else { continue };
+                let Some(&(_, dj)) = paths[j].iter().find(|e| e.0 == u) else {
+                    continue;
+                };
                 if dj < di || (dj == di && j < i) {
                     let g = di - dj - (o.length + c.length) / 2.0;
                     if g < gap {
@@ -292,7 +340,10 @@ fn step_vehicles(ctx: &Ctx<'_>, cars: &mut [Vehicle], dt: f64, rng: &mut Rng) {
         }
         let free = 1.0 - (c.speed / v0.max(0.1)).powi(4);
         let inter = if gap.is_finite() {
-            let s_star = IDM_S0 + (c.speed * IDM_T + c.speed * (c.speed - lead_speed) / (2.0 * (IDM_A * IDM_B).sqrt())).max(0.0);
+            let s_star = IDM_S0
+                + (c.speed * IDM_T
+                    + c.speed * (c.speed - lead_speed) / (2.0 * (IDM_A * IDM_B).sqrt()))
+                .max(0.0);
             (s_star / gap.max(0.1)).powi(2)
         } else {
             0.0
@@ -320,16 +371,24 @@ fn step_vehicles(ctx: &Ctx<'_>, cars: &mut [Vehicle], dt: f64, rng: &mut Rng) {
     // Lane changes, one vehicle at a time so that two do not take the same gap.
     for i in 0..cars.len() {
         let c = &cars[i];
-        if c.cooldown > 0.0 || c.lat != 0.0 || c.speed < 3.0 || rng.unit() >= LANE_CHANGE_RATE * dt {
+        if c.cooldown > 0.0 || c.lat != 0.0 || c.speed < 3.0 || rng.unit() >= LANE_CHANGE_RATE * dt
+        {
             continue;
         }
-        let targets: Vec<u32> = ctx.neighbours(c.v, Relation::Left).chain(ctx.neighbours(c.v, Relation::Right)).collect();
+        let targets: Vec<u32> = ctx
+            .neighbours(c.v, Relation::Left)
+            .chain(ctx.neighbours(c.v, Relation::Right))
+            .collect();
         if targets.is_empty() {
             continue;
         }
         let u = targets[rng.below(targets.len())];
         let s_new = c.s / ctx.len(c.v) * ctx.len(u);
-        if ctx.len(u) - s_new < 25.0 || cars.iter().any(|o| o.v == u && o.s - s_new > -15.0 && o.s - s_new < 20.0) {
+        if ctx.len(u) - s_new < 25.0
+            || cars
+                .iter()
+                .any(|o| o.v == u && o.s - s_new > -15.0 && o.s - s_new < 20.0)
+        {
             continue;
         }
         let (p_old, d_old) = ctx.pose(c.v, c.s);
@@ -351,12 +410,18 @@ fn walker_lanelets(map: &CompiledMap, cyclist: bool) -> Vec<usize> {
     let ped = pass_bit(Participant::Pedestrian, false) | pass_bit(Participant::Pedestrian, true);
     let bike = pass_bit(Participant::Bicycle, false) | pass_bit(Participant::Bicycle, true);
     let veh = pass_bit(Participant::Vehicle, false) | pass_bit(Participant::Vehicle, true);
-    let ok = |l: usize, bits: i64| map.lanelet_pass[l] & bits != 0 && map.lanelet_length[l] > 1.0 && map.center(l).len() >= 2;
-    let bikes: Vec<usize> = (0..map.num_lanelets()).filter(|&l| ok(l, bike) && map.lanelet_pass[l] & veh == 0).collect();
+    let ok = |l: usize, bits: i64| {
+        map.lanelet_pass[l] & bits != 0 && map.lanelet_length[l] > 1.0 && map.center(l).len() >= 2
+    };
+    let bikes: Vec<usize> = (0..map.num_lanelets())
+        .filter(|&l| ok(l, bike) && map.lanelet_pass[l] & veh == 0)
+        .collect();
     if cyclist && !bikes.is_empty() {
         return bikes;
     }
-    (0..map.num_lanelets()).filter(|&l| ok(l, ped) && map.lanelet_pass[l] & veh == 0).collect()
+    (0..map.num_lanelets())
+        .filter(|&l| ok(l, ped) && map.lanelet_pass[l] & veh == 0)
+        .collect()
 }
 
 fn walkers(map: &CompiledMap, _mg: &MapGraph, spec: &TrafficSpec, rng: &mut Rng) -> Vec<Walker> {
@@ -364,24 +429,55 @@ fn walkers(map: &CompiledMap, _mg: &MapGraph, spec: &TrafficSpec, rng: &mut Rng)
     for (class, count) in [(1usize, spec.pedestrians), (2, spec.cyclists)] {
         let lanes: Vec<usize> = walker_lanelets(map, class == 2)
             .into_iter()
-            .filter(|&l| map.center(l).iter().any(|p| (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < spec.radius_m))
+            .filter(|&l| {
+                map.center(l)
+                    .iter()
+                    .any(|p| (p[0] - spec.center[0]).hypot(p[1] - spec.center[1]) < spec.radius_m)
+            })
             .collect();
         for _ in 0..count {
             let id = 100_000 + out.len() as i64;
-            let speed = if class == 1 { rng.range(0.9, 1.6) } else { rng.range(3.0, 5.5) };
+            let speed = if class == 1 {
+                rng.range(0.9, 1.6)
+            } else {
+                rng.range(3.0, 5.5)
+            };
             let size = if class == 1 { 0.6 } else { 1.8 };
             if lanes.is_empty() {
                 // No lanelet to walk on: a straight line from a random point near the centre.
                 let a = rng.range(0.0, std::f64::consts::TAU);
                 let r = rng.range(0.0, spec.radius_m);
                 let h = rng.range(0.0, std::f64::consts::TAU);
-                let free = ([spec.center[0] + r * a.cos(), spec.center[1] + r * a.sin()], [h.cos(), h.sin()]);
-                out.push(Walker { id, lanelet: usize::MAX, forward: true, s: 0.0, speed, offset: 0.0, class, size, free });
+                let free = (
+                    [spec.center[0] + r * a.cos(), spec.center[1] + r * a.sin()],
+                    [h.cos(), h.sin()],
+                );
+                out.push(Walker {
+                    id,
+                    lanelet: usize::MAX,
+                    forward: true,
+                    s: 0.0,
+                    speed,
+                    offset: 0.0,
+                    class,
+                    size,
+                    free,
+                });
                 continue;
             }
             let l = lanes[rng.below(lanes.len())];
             let len = map.lanelet_length[l];
-            out.push(Walker { id, lanelet: l, forward: rng.unit() < 0.5, s: rng.range(0.0, len), speed, offset: rng.range(-0.4, 0.4), class, size, free: ([0.0; 2], [1.0, 0.0]) });
+            out.push(Walker {
+                id,
+                lanelet: l,
+                forward: rng.unit() < 0.5,
+                s: rng.range(0.0, len),
+                speed,
+                offset: rng.range(-0.4, 0.4),
+                class,
+                size,
+                free: ([0.0; 2], [1.0, 0.0]),
+            });
         }
     }
     out
@@ -393,17 +489,29 @@ fn walker_pose(map: &CompiledMap, mg: &MapGraph, w: &Walker) -> (P2, P2) {
     }
     let l = w.lanelet;
     let len = map.lanelet_length[l];
-    let (p, d) = point_at(map.center(l), mg.center_s(l), if w.forward { w.s } else { len - w.s });
+    let (p, d) = point_at(
+        map.center(l),
+        mg.center_s(l),
+        if w.forward { w.s } else { len - w.s },
+    );
     (p, if w.forward { d } else { [-d[0], -d[1]] })
 }
 
-fn step_walker(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec, w: &mut Walker, dt: f64, rng: &mut Rng) {
+fn step_walker(
+    map: &CompiledMap,
+    mg: &MapGraph,
+    spec: &TrafficSpec,
+    w: &mut Walker,
+    dt: f64,
+    rng: &mut Rng,
+) {
     if w.lanelet == usize::MAX {
         let (p, d) = w.free;
         w.free.0 = [p[0] + d[0] * w.speed * dt, p[1] + d[1] * w.speed * dt];
         // Turn towards the centre (a new random heading within 60 degrees of it) on leaving the area.
         if (w.free.0[0] - spec.center[0]).hypot(w.free.0[1] - spec.center[1]) > spec.radius_m {
-            let h = (spec.center[1] - w.free.0[1]).atan2(spec.center[0] - w.free.0[0]) + rng.range(-1.0, 1.0);
+            let h = (spec.center[1] - w.free.0[1]).atan2(spec.center[0] - w.free.0[0])
+                + rng.range(-1.0, 1.0);
             w.free.1 = [h.cos(), h.sin()];
         }
         return;
@@ -449,9 +557,23 @@ mod tests {
     #[test]
     fn traffic_is_deterministic_follows_lanes_and_keeps_gaps() {
         let osm = synth_osm(SynthKind::Intersection, 3, DEFAULT_ORIGIN);
-        let map = crate::map::compile_osm(osm.as_bytes(), Some(DEFAULT_ORIGIN), &CompileOptions::default()).expect("synthesised map compiles");
+        let map = crate::map::compile_osm(
+            osm.as_bytes(),
+            Some(DEFAULT_ORIGIN),
+            &CompileOptions::default(),
+        )
+        .expect("synthesised map compiles");
         let mg = MapGraph::new(&map, 1);
-        let spec = TrafficSpec { vehicles: 12, pedestrians: 4, cyclists: 2, seed: 5, duration_s: 30.0, rate_hz: 10.0, center: map_center(&map), radius_m: 80.0 };
+        let spec = TrafficSpec {
+            vehicles: 12,
+            pedestrians: 4,
+            cyclists: 2,
+            seed: 5,
+            duration_s: 30.0,
+            rate_hz: 10.0,
+            center: map_center(&map),
+            radius_m: 80.0,
+        };
         let a = simulate(&map, &mg, &spec);
         let b = simulate(&map, &mg, &spec);
         assert_eq!(a.rows, b.rows);
@@ -460,17 +582,31 @@ mod tests {
         // Every vehicle position is on (near) a vehicle lanelet centre line, and speeds stay plausible.
         for r in a.rows.iter().filter(|r| r.class == 0) {
             let (_, d) = map.nearest_segment([r.x, r.y]).expect("a segment");
-            assert!(d < 4.0, "vehicle {} at {:?} is {d} m from any lane", r.id, (r.x, r.y));
+            assert!(
+                d < 4.0,
+                "vehicle {} at {:?} is {d} m from any lane",
+                r.id,
+                (r.x, r.y)
+            );
             assert!(r.vx.hypot(r.vy) < 16.0);
         }
         // Nobody drives into the vehicle ahead on the same lane: no two vehicles closer than 2 m.
         for ts in a.timestamps() {
-            let cars: Vec<&TrackRow> = a.rows.iter().filter(|r| r.timestamp_ms == ts && r.class == 0).collect();
+            let cars: Vec<&TrackRow> = a
+                .rows
+                .iter()
+                .filter(|r| r.timestamp_ms == ts && r.class == 0)
+                .collect();
             for i in 0..cars.len() {
                 for j in i + 1..cars.len() {
                     let d = (cars[i].x - cars[j].x).hypot(cars[i].y - cars[j].y);
                     let same_heading = (cars[i].yaw - cars[j].yaw).cos() > 0.9;
-                    assert!(!(same_heading && d < 2.0), "vehicles {} and {} {d} m apart at {ts}", cars[i].id, cars[j].id);
+                    assert!(
+                        !(same_heading && d < 2.0),
+                        "vehicles {} and {} {d} m apart at {ts}",
+                        cars[i].id,
+                        cars[j].id
+                    );
                 }
             }
         }

@@ -31,7 +31,7 @@ use trajgraph_core::config::ModelConfig;
 
 use super::builder::NodeRef;
 use super::mapgraph::{point_at, project, MapGraph, NONE};
-use super::matching::{Match, Matcher, MatchParams};
+use super::matching::{Match, MatchParams, Matcher};
 use super::{push_bounded, SceneError};
 use crate::graph::EdgeList;
 use crate::map::compiled::{relation_from_code, CompiledMap};
@@ -95,7 +95,13 @@ pub struct Ssg {
 
 impl Ssg {
     /// `max_agents`: most agents (of both types) in a graph.
-    pub fn new(map: &CompiledMap, mg: &MapGraph, cfg: &ModelConfig, max_agents: usize, max_matches: usize) -> Ssg {
+    pub fn new(
+        map: &CompiledMap,
+        mg: &MapGraph,
+        cfg: &ModelConfig,
+        max_agents: usize,
+        max_matches: usize,
+    ) -> Ssg {
         let s = &cfg.graph.ssg;
         let nv = map.vertex.len();
         let mut conflicts_ptr = vec![0u32];
@@ -111,7 +117,11 @@ impl Ssg {
         let _ = mg;
         let max_ids = max_agents * max_matches.max(1);
         Ssg {
-            params: MatchParams { pos_var: s.match_pos_var_m2, kappa: s.match_kappa, max_dist: s.match_max_dist_m },
+            params: MatchParams {
+                pos_var: s.match_pos_var_m2,
+                kappa: s.match_kappa,
+                max_dist: s.match_max_dist_m,
+            },
             eps: s.match_eps,
             max_path: s.max_path_m,
             max_matches: max_matches.max(1),
@@ -136,16 +146,28 @@ impl Ssg {
     }
 
     /// Builds the SSG edges of every step into `lists` (rb->rb, ... by `slots[src][dst]`).
-    pub fn build(&mut self, map: &CompiledMap, mg: &MapGraph, nodes: &[NodeRef], origin: [f64; 2], lists: &mut [EdgeList; 4], slots: &[[usize; 2]; 2]) -> Result<(), SceneError> {
+    pub fn build(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        nodes: &[NodeRef],
+        origin: [f64; 2],
+        lists: &mut [EdgeList; 4],
+        slots: &[[usize; 2]; 2],
+    ) -> Result<(), SceneError> {
         let max_tau = nodes.iter().map(|n| n.state.tau).max();
-        let Some(max_tau) = max_tau else { return Ok(()) };
+        let Some(max_tau) = max_tau else {
+            return Ok(());
+        };
         for tau in 0..=max_tau {
             self.identities(map, mg, nodes, tau)?;
             self.paths(map)?;
             self.relations(map, mg, nodes)?;
             let m = self.step.len();
             for (idx, best) in self.best.iter().enumerate() {
-                let Some((rel, d, _, _, _)) = *best else { continue };
+                let Some((rel, d, _, _, _)) = *best else {
+                    continue;
+                };
                 let (a, b) = (&nodes[self.step[idx / m]], &nodes[self.step[idx % m]]);
                 let mut feat = [0f32; 5];
                 feat[rel as usize] = 1.0;
@@ -166,7 +188,13 @@ impl Ssg {
         Ok(())
     }
 
-    fn identities(&mut self, map: &CompiledMap, mg: &MapGraph, nodes: &[NodeRef], tau: u32) -> Result<(), SceneError> {
+    fn identities(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        nodes: &[NodeRef],
+        tau: u32,
+    ) -> Result<(), SceneError> {
         self.ids.clear();
         self.step.clear();
         for (ni, n) in nodes.iter().enumerate() {
@@ -175,17 +203,60 @@ impl Ssg {
             }
             let k = self.step.len();
             push_bounded(&mut self.step, ni, "agents in one step")?;
-            self.matcher.probabilistic(map, mg, [n.state.x, n.state.y, n.state.yaw], &[], &self.params, &mut self.matches);
+            self.matcher.probabilistic(
+                map,
+                mg,
+                [n.state.x, n.state.y, n.state.yaw],
+                &[],
+                &self.params,
+                &mut self.matches,
+            );
             // One match per lanelet: the better direction.
-            self.matches.sort_unstable_by(|a, b| a.lanelet.cmp(&b.lanelet).then(a.maha_sq.total_cmp(&b.maha_sq)).then(a.inverted.cmp(&b.inverted)));
+            self.matches.sort_unstable_by(|a, b| {
+                a.lanelet
+                    .cmp(&b.lanelet)
+                    .then(a.maha_sq.total_cmp(&b.maha_sq))
+                    .then(a.inverted.cmp(&b.inverted))
+            });
             self.matches.dedup_by_key(|m| m.lanelet);
-            let total: f64 = self.matches.iter().map(|m| 1.0 / (m.maha_sq + self.eps)).sum();
+            let total: f64 = self
+                .matches
+                .iter()
+                .map(|m| 1.0 / (m.maha_sq + self.eps))
+                .sum();
             // Most probable first (ties: lower lanelet index), keep `max_matches`.
-            self.matches.sort_unstable_by(|a, b| a.maha_sq.total_cmp(&b.maha_sq).then(a.lanelet.cmp(&b.lanelet)));
+            self.matches.sort_unstable_by(|a, b| {
+                a.maha_sq
+                    .total_cmp(&b.maha_sq)
+                    .then(a.lanelet.cmp(&b.lanelet))
+            });
             for m in self.matches.iter().take(self.max_matches) {
-                let vertex = if m.inverted { mg.vertex_inv[m.lanelet as usize] } else { mg.vertex[m.lanelet as usize] };
-                let (s, _) = arc_coordinates(map, mg, m.lanelet as usize, m.inverted, [n.state.x, n.state.y]);
-                push_bounded(&mut self.ids, Identity { node: ni, k, vertex, lanelet: m.lanelet, inverted: m.inverted, s, prob: 1.0 / (m.maha_sq + self.eps) / total, source: usize::MAX }, "SSG identities")?;
+                let vertex = if m.inverted {
+                    mg.vertex_inv[m.lanelet as usize]
+                } else {
+                    mg.vertex[m.lanelet as usize]
+                };
+                let (s, _) = arc_coordinates(
+                    map,
+                    mg,
+                    m.lanelet as usize,
+                    m.inverted,
+                    [n.state.x, n.state.y],
+                );
+                push_bounded(
+                    &mut self.ids,
+                    Identity {
+                        node: ni,
+                        k,
+                        vertex,
+                        lanelet: m.lanelet,
+                        inverted: m.inverted,
+                        s,
+                        prob: 1.0 / (m.maha_sq + self.eps) / total,
+                        source: usize::MAX,
+                    },
+                    "SSG identities",
+                )?;
             }
         }
         Ok(())
@@ -207,7 +278,11 @@ impl Ssg {
             let start = self.reached.len();
             self.dijkstra(map, v)?;
             self.reached[start..].sort_unstable_by_key(|r| r.0);
-            push_bounded(&mut self.sources, (v, start, self.reached.len()), "SSG path sources")?;
+            push_bounded(
+                &mut self.sources,
+                (v, start, self.reached.len()),
+                "SSG path sources",
+            )?;
             self.ids[i].source = self.sources.len() - 1;
         }
         Ok(())
@@ -251,14 +326,27 @@ impl Ssg {
                     self.dist[ui] = nd;
                     self.pred[ui] = (v, rel);
                     if self.heap.len() == self.heap.capacity() {
-                        return Err(SceneError::Capacity { what: "SSG path search", needed: self.heap.len() + 1, capacity: self.heap.capacity() });
+                        return Err(SceneError::Capacity {
+                            what: "SSG path search",
+                            needed: self.heap.len() + 1,
+                            capacity: self.heap.capacity(),
+                        });
                     }
                     self.heap.push(Reverse((key(nd), u)));
                 }
             }
         }
         for &v in &self.touched {
-            push_bounded(&mut self.reached, (v, self.dist[v as usize], self.pred[v as usize].0, self.pred[v as usize].1), "SSG reached lanelets")?;
+            push_bounded(
+                &mut self.reached,
+                (
+                    v,
+                    self.dist[v as usize],
+                    self.pred[v as usize].0,
+                    self.pred[v as usize].1,
+                ),
+                "SSG reached lanelets",
+            )?;
         }
         Ok(())
     }
@@ -283,11 +371,20 @@ impl Ssg {
         self.path.reverse();
     }
 
-    fn relations(&mut self, map: &CompiledMap, mg: &MapGraph, nodes: &[NodeRef]) -> Result<(), SceneError> {
+    fn relations(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        nodes: &[NodeRef],
+    ) -> Result<(), SceneError> {
         let m = self.step.len();
         self.best.clear();
         if m * m > self.best.capacity() {
-            return Err(SceneError::Capacity { what: "SSG agent pairs", needed: m * m, capacity: self.best.capacity() });
+            return Err(SceneError::Capacity {
+                what: "SSG agent pairs",
+                needed: m * m,
+                capacity: self.best.capacity(),
+            });
         }
         self.best.resize(m * m, None);
         for oi in 0..self.ids.len() {
@@ -296,12 +393,19 @@ impl Ssg {
                 if o.k == t.k {
                     continue;
                 }
-                let Some((rel, d)) = self.relation(map, mg, nodes, &o, &t) else { continue };
+                let Some((rel, d)) = self.relation(map, mg, nodes, &o, &t) else {
+                    continue;
+                };
                 let prob = o.prob * t.prob;
                 let slot = &mut self.best[o.k * m + t.k];
                 let better = match *slot {
                     None => true,
-                    Some((_, bd, bp, bo, bt)) => prob > bp || (prob == bp && (d.abs() < bd.abs() || (d.abs() == bd.abs() && (o.lanelet, t.lanelet) < (bo, bt)))),
+                    Some((_, bd, bp, bo, bt)) => {
+                        prob > bp
+                            || (prob == bp
+                                && (d.abs() < bd.abs()
+                                    || (d.abs() == bd.abs() && (o.lanelet, t.lanelet) < (bo, bt))))
+                    }
                 };
                 if better {
                     *slot = Some((rel, d, prob, o.lanelet, t.lanelet));
@@ -311,7 +415,14 @@ impl Ssg {
         Ok(())
     }
 
-    fn relation(&mut self, map: &CompiledMap, mg: &MapGraph, nodes: &[NodeRef], o: &Identity, t: &Identity) -> Option<(SsgRelation, f64)> {
+    fn relation(
+        &mut self,
+        map: &CompiledMap,
+        mg: &MapGraph,
+        nodes: &[NodeRef],
+        o: &Identity,
+        t: &Identity,
+    ) -> Option<(SsgRelation, f64)> {
         if o.lanelet == t.lanelet && o.inverted == t.inverted {
             let d = t.s - o.s;
             return (d >= 0.0).then_some((SsgRelation::Longitudinal, d));
@@ -325,10 +436,14 @@ impl Ssg {
         let (_, a, b) = self.sources[o.source];
         for k in a..b {
             let (c, cost_c, _, _) = self.reached[k];
-            for &dv in &self.conflicts[self.conflicts_ptr[c as usize] as usize..self.conflicts_ptr[c as usize + 1] as usize] {
+            for &dv in &self.conflicts[self.conflicts_ptr[c as usize] as usize
+                ..self.conflicts_ptr[c as usize + 1] as usize]
+            {
                 if let Some(rd) = self.lookup(t.source, dv) {
                     let total = cost_c + rd.1;
-                    if inter.is_none_or(|(best, bc, bd)| total < best || (total == best && (c, dv) < (bc, bd))) {
+                    if inter.is_none_or(|(best, bc, bd)| {
+                        total < best || (total == best && (c, dv) < (bc, bd))
+                    }) {
                         inter = Some((total, c, dv));
                     }
                 }
@@ -353,8 +468,14 @@ impl Ssg {
             (_, Some((_, c, dv))) => {
                 self.trace(o.source, c);
                 let (acc, s_cur) = self.walk(map, mg, o)?;
-                let (cl, ci) = (map.vertex[c as usize][0] as usize, map.vertex[c as usize][1] == 1);
-                let (dl, di) = (map.vertex[dv as usize][0] as usize, map.vertex[dv as usize][1] == 1);
+                let (cl, ci) = (
+                    map.vertex[c as usize][0] as usize,
+                    map.vertex[c as usize][1] == 1,
+                );
+                let (dl, di) = (
+                    map.vertex[dv as usize][0] as usize,
+                    map.vertex[dv as usize][1] == 1,
+                );
                 let (s_c, s_d) = crossing(map, mg, cl, ci, dl, di);
                 // Past the crossing by more than half the agent's length: no longer in conflict.
                 if c == o.vertex && o.s - s_c > 0.5 * nodes[o.node].length {
@@ -374,7 +495,10 @@ impl Ssg {
         let (mut l, mut inv, mut s) = (o.lanelet as usize, o.inverted, o.s);
         let mut acc = 0.0;
         for &(v, rel) in &self.path {
-            let (nl, ninv) = (map.vertex[v as usize][0] as usize, map.vertex[v as usize][1] == 1);
+            let (nl, ninv) = (
+                map.vertex[v as usize][0] as usize,
+                map.vertex[v as usize][1] == 1,
+            );
             if is_lane_change(rel) {
                 let p = point_on(map, mg, l, inv, s);
                 let (ns, lateral) = arc_coordinates(map, mg, nl, ninv, p);
@@ -391,11 +515,20 @@ impl Ssg {
 }
 
 fn is_lane_change(code: u8) -> bool {
-    matches!(relation_from_code(i64::from(code)), Some(Relation::Left | Relation::Right | Relation::AdjacentLeft | Relation::AdjacentRight))
+    matches!(
+        relation_from_code(i64::from(code)),
+        Some(Relation::Left | Relation::Right | Relation::AdjacentLeft | Relation::AdjacentRight)
+    )
 }
 
 /// Arc length and signed lateral offset of `p` on lanelet `l`'s centre line in the given direction.
-pub(crate) fn arc_coordinates(map: &CompiledMap, mg: &MapGraph, l: usize, inverted: bool, p: P2) -> (f64, f64) {
+pub(crate) fn arc_coordinates(
+    map: &CompiledMap,
+    mg: &MapGraph,
+    l: usize,
+    inverted: bool,
+    p: P2,
+) -> (f64, f64) {
     let (s, lat, _, _) = project(map.center(l), mg.center_s(l), p);
     if inverted {
         (map.lanelet_length[l] - s, -lat)
@@ -406,20 +539,34 @@ pub(crate) fn arc_coordinates(map: &CompiledMap, mg: &MapGraph, l: usize, invert
 
 /// The point at arc length `s` of lanelet `l` in the given direction.
 pub(crate) fn point_on(map: &CompiledMap, mg: &MapGraph, l: usize, inverted: bool, s: f64) -> P2 {
-    let at = if inverted { map.lanelet_length[l] - s } else { s };
+    let at = if inverted {
+        map.lanelet_length[l] - s
+    } else {
+        s
+    };
     point_at(map.center(l), mg.center_s(l), at).0
 }
 
 /// Where the centre lines of two lanelets cross: arc lengths on each (in their directions). The first crossing
 /// along the first lanelet; if they do not cross, the closest pair of points (vertex to polyline).
-pub(crate) fn crossing(map: &CompiledMap, mg: &MapGraph, a: usize, ai: bool, b: usize, bi: bool) -> (f64, f64) {
+pub(crate) fn crossing(
+    map: &CompiledMap,
+    mg: &MapGraph,
+    a: usize,
+    ai: bool,
+    b: usize,
+    bi: bool,
+) -> (f64, f64) {
     let (la, sa, lb, sb) = (map.center(a), mg.center_s(a), map.center(b), mg.center_s(b));
     let dir = |l: usize, inv: bool, s: f64| if inv { map.lanelet_length[l] - s } else { s };
     let mut first: Option<(f64, f64)> = None;
     for i in 0..la.len().saturating_sub(1) {
         for j in 0..lb.len().saturating_sub(1) {
             if let Some((t, u)) = seg_intersection(la[i], la[i + 1], lb[j], lb[j + 1]) {
-                let (s1, s2) = (sa[i] + t * (sa[i + 1] - sa[i]), sb[j] + u * (sb[j + 1] - sb[j]));
+                let (s1, s2) = (
+                    sa[i] + t * (sa[i + 1] - sa[i]),
+                    sb[j] + u * (sb[j + 1] - sb[j]),
+                );
                 let key = dir(a, ai, s1);
                 if first.is_none_or(|(k, _)| key < k) {
                     first = Some((key, dir(b, bi, s2)));

@@ -16,16 +16,28 @@ pub const MAX_TRACK_BYTES: u64 = 1 << 30;
 /// Why a track file was refused: the line (1-based) and what is wrong.
 #[derive(Debug)]
 pub enum TrackError {
-    Io { path: String, source: std::io::Error },
-    TooLarge { bytes: u64, limit: u64 },
-    Parse { line: usize, problem: String },
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    TooLarge {
+        bytes: u64,
+        limit: u64,
+    },
+    Parse {
+        line: usize,
+        problem: String,
+    },
 }
 
 impl fmt::Display for TrackError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             TrackError::Io { path, source } => write!(f, "{path}: {source}"),
-            TrackError::TooLarge { bytes, limit } => write!(f, "track file of {bytes} bytes exceeds the limit of {limit}"),
+            TrackError::TooLarge { bytes, limit } => write!(
+                f,
+                "track file of {bytes} bytes exceeds the limit of {limit}"
+            ),
             TrackError::Parse { line, problem } => write!(f, "track file line {line}: {problem}"),
         }
     }
@@ -56,14 +68,32 @@ pub struct Tracks {
     pub classes: Vec<String>,
 }
 
-const COLUMNS: [&str; 11] = ["track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width"];
+const COLUMNS: [&str; 11] = [
+    "track_id",
+    "frame_id",
+    "timestamp_ms",
+    "agent_type",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "psi_rad",
+    "length",
+    "width",
+];
 
 impl Tracks {
     pub fn read(path: &Path) -> Result<Tracks, TrackError> {
-        let io = |source| TrackError::Io { path: path.display().to_string(), source };
+        let io = |source| TrackError::Io {
+            path: path.display().to_string(),
+            source,
+        };
         let len = std::fs::metadata(path).map_err(io)?.len();
         if len > MAX_TRACK_BYTES {
-            return Err(TrackError::TooLarge { bytes: len, limit: MAX_TRACK_BYTES });
+            return Err(TrackError::TooLarge {
+                bytes: len,
+                limit: MAX_TRACK_BYTES,
+            });
         }
         let text = std::fs::read_to_string(path).map_err(io)?;
         Tracks::parse(&text)
@@ -71,9 +101,17 @@ impl Tracks {
 
     pub fn parse(text: &str) -> Result<Tracks, TrackError> {
         let perr = |line: usize, problem: String| TrackError::Parse { line, problem };
-        let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-        let (_, header) = lines.next().ok_or_else(|| perr(1, "empty file (a header line is required)".into()))?;
-        let names: Vec<&str> = header.split(',').map(|h| h.trim().trim_matches('"')).collect();
+        let mut lines = text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty());
+        let (_, header) = lines
+            .next()
+            .ok_or_else(|| perr(1, "empty file (a header line is required)".into()))?;
+        let names: Vec<&str> = header
+            .split(',')
+            .map(|h| h.trim().trim_matches('"'))
+            .collect();
         let mut col = [None; COLUMNS.len()];
         for (i, n) in names.iter().enumerate() {
             if let Some(k) = COLUMNS.iter().position(|c| c == n) {
@@ -83,7 +121,13 @@ impl Tracks {
                 col[k] = Some(i);
             }
         }
-        for (k, req) in [(0, "track_id"), (2, "timestamp_ms"), (3, "agent_type"), (4, "x"), (5, "y")] {
+        for (k, req) in [
+            (0, "track_id"),
+            (2, "timestamp_ms"),
+            (3, "agent_type"),
+            (4, "x"),
+            (5, "y"),
+        ] {
             if col[k].is_none() {
                 return Err(perr(1, format!("no {req} column (header: {header:?})")));
             }
@@ -91,25 +135,53 @@ impl Tracks {
         let mut t = Tracks::default();
         for (ln, line) in lines {
             let line_no = ln + 1;
-            let fields: Vec<&str> = line.split(',').map(|f| f.trim().trim_matches('"')).collect();
+            let fields: Vec<&str> = line
+                .split(',')
+                .map(|f| f.trim().trim_matches('"'))
+                .collect();
             if fields.len() != names.len() {
-                return Err(perr(line_no, format!("{} fields, the header has {}", fields.len(), names.len())));
+                return Err(perr(
+                    line_no,
+                    format!("{} fields, the header has {}", fields.len(), names.len()),
+                ));
             }
             let get = |k: usize| col[k].map(|i| fields[i]).filter(|f| !f.is_empty());
             let num = |k: usize| -> Result<Option<f64>, TrackError> {
                 match get(k) {
                     None => Ok(None),
-                    Some(v) => v.parse::<f64>().ok().filter(|x| x.is_finite()).map(Some).ok_or_else(|| perr(line_no, format!("{} {v:?} is not a finite number", COLUMNS[k]))),
+                    Some(v) => v
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|x| x.is_finite())
+                        .map(Some)
+                        .ok_or_else(|| {
+                            perr(
+                                line_no,
+                                format!("{} {v:?} is not a finite number", COLUMNS[k]),
+                            )
+                        }),
                 }
             };
-            let need = |k: usize| -> Result<f64, TrackError> { num(k)?.ok_or_else(|| perr(line_no, format!("{} is empty", COLUMNS[k]))) };
+            let need = |k: usize| -> Result<f64, TrackError> {
+                num(k)?.ok_or_else(|| perr(line_no, format!("{} is empty", COLUMNS[k])))
+            };
             let raw_id = get(0).ok_or_else(|| perr(line_no, "track_id is empty".into()))?;
             let id = match raw_id.strip_prefix('P') {
                 Some(n) => n.parse::<i64>().ok().filter(|&n| n > 0).map(|n| -n),
                 None => raw_id.parse::<i64>().ok().filter(|&n| n >= 0),
             }
-            .ok_or_else(|| perr(line_no, format!("track_id {raw_id:?} is not a non-negative integer or P<n>")))?;
-            let ts = get(2).and_then(|v| v.parse::<i64>().ok()).filter(|v| (0..1 << 50).contains(v)).ok_or_else(|| perr(line_no, "timestamp_ms is not a non-negative integer".into()))?;
+            .ok_or_else(|| {
+                perr(
+                    line_no,
+                    format!("track_id {raw_id:?} is not a non-negative integer or P<n>"),
+                )
+            })?;
+            let ts = get(2)
+                .and_then(|v| v.parse::<i64>().ok())
+                .filter(|v| (0..1 << 50).contains(v))
+                .ok_or_else(|| {
+                    perr(line_no, "timestamp_ms is not a non-negative integer".into())
+                })?;
             let class_name = get(3).ok_or_else(|| perr(line_no, "agent_type is empty".into()))?;
             let class = match t.classes.iter().position(|c| c == class_name) {
                 Some(i) => i,
@@ -120,13 +192,35 @@ impl Tracks {
             };
             let (x, y) = (need(4)?, need(5)?);
             let (vx, vy) = (num(6)?.unwrap_or(0.0), num(7)?.unwrap_or(0.0));
-            let yaw = num(8)?.unwrap_or(if vx.hypot(vy) > 0.0 { vy.atan2(vx) } else { 0.0 });
+            let yaw = num(8)?.unwrap_or(if vx.hypot(vy) > 0.0 {
+                vy.atan2(vx)
+            } else {
+                0.0
+            });
             let (length, width) = (num(9)?.unwrap_or(4.5), num(10)?.unwrap_or(1.8));
-            t.rows.push(TrackRow { id, timestamp_ms: ts, class, x, y, vx, vy, yaw, length, width });
+            t.rows.push(TrackRow {
+                id,
+                timestamp_ms: ts,
+                class,
+                x,
+                y,
+                vx,
+                vy,
+                yaw,
+                length,
+                width,
+            });
         }
         t.rows.sort_by_key(|r| (r.timestamp_ms, r.id));
-        if let Some(w) = t.rows.windows(2).find(|w| w[0].timestamp_ms == w[1].timestamp_ms && w[0].id == w[1].id) {
-            return Err(perr(0, format!("track {} has two rows at {} ms", w[0].id, w[0].timestamp_ms)));
+        if let Some(w) = t
+            .rows
+            .windows(2)
+            .find(|w| w[0].timestamp_ms == w[1].timestamp_ms && w[0].id == w[1].id)
+        {
+            return Err(perr(
+                0,
+                format!("track {} has two rows at {} ms", w[0].id, w[0].timestamp_ms),
+            ));
         }
         Ok(t)
     }
@@ -142,15 +236,32 @@ impl Tracks {
     pub fn states_at<'a>(&'a self, timestamp_ms: i64, out: &mut Vec<AgentState<'a>>) {
         out.clear();
         let lo = self.rows.partition_point(|r| r.timestamp_ms < timestamp_ms);
-        for r in self.rows[lo..].iter().take_while(|r| r.timestamp_ms == timestamp_ms) {
-            out.push(AgentState { id: r.id, class: &self.classes[r.class], x: r.x, y: r.y, vx: r.vx, vy: r.vy, yaw: r.yaw, length: r.length, width: r.width });
+        for r in self.rows[lo..]
+            .iter()
+            .take_while(|r| r.timestamp_ms == timestamp_ms)
+        {
+            out.push(AgentState {
+                id: r.id,
+                class: &self.classes[r.class],
+                x: r.x,
+                y: r.y,
+                vx: r.vx,
+                vy: r.vy,
+                yaw: r.yaw,
+                length: r.length,
+                width: r.width,
+            });
         }
     }
 
     /// The state of track `id` at `timestamp_ms`, if it has a row then.
     pub fn row(&self, id: i64, timestamp_ms: i64) -> Option<&TrackRow> {
-        let lo = self.rows.partition_point(|r| (r.timestamp_ms, r.id) < (timestamp_ms, id));
-        self.rows.get(lo).filter(|r| r.timestamp_ms == timestamp_ms && r.id == id)
+        let lo = self
+            .rows
+            .partition_point(|r| (r.timestamp_ms, r.id) < (timestamp_ms, id));
+        self.rows
+            .get(lo)
+            .filter(|r| r.timestamp_ms == timestamp_ms && r.id == id)
     }
 
     /// Writes tracks in the layout this module reads (all eleven columns).
@@ -160,10 +271,22 @@ impl Tracks {
         let ts = self.timestamps();
         for r in &self.rows {
             let frame = ts.binary_search(&r.timestamp_ms).unwrap_or(0) + 1;
-            let id = if r.id < 0 { format!("P{}", -r.id) } else { r.id.to_string() };
+            let id = if r.id < 0 {
+                format!("P{}", -r.id)
+            } else {
+                r.id.to_string()
+            };
             s.push_str(&format!(
                 "{id},{frame},{},{},{:.3},{:.3},{:.3},{:.3},{:.4},{:.2},{:.2}\n",
-                r.timestamp_ms, self.classes[r.class], r.x, r.y, r.vx, r.vy, r.yaw, r.length, r.width
+                r.timestamp_ms,
+                self.classes[r.class],
+                r.x,
+                r.y,
+                r.vx,
+                r.vy,
+                r.yaw,
+                r.length,
+                r.width
             ));
         }
         s
@@ -178,7 +301,8 @@ pub struct TrackIndex {
 
 impl TrackIndex {
     pub fn new(t: &Tracks) -> TrackIndex {
-        let mut by_id: std::collections::BTreeMap<i64, Vec<u32>> = std::collections::BTreeMap::new();
+        let mut by_id: std::collections::BTreeMap<i64, Vec<u32>> =
+            std::collections::BTreeMap::new();
         for (i, r) in t.rows.iter().enumerate() {
             by_id.entry(r.id).or_default().push(i as u32);
         }
@@ -195,12 +319,19 @@ impl TrackIndex {
             return Some([after.x, after.y]);
         }
         let before = &t.rows[rows[k.checked_sub(1)?] as usize];
-        let w = (when_ms - before.timestamp_ms) as f64 / (after.timestamp_ms - before.timestamp_ms) as f64;
-        Some([before.x + (after.x - before.x) * w, before.y + (after.y - before.y) * w])
+        let w = (when_ms - before.timestamp_ms) as f64
+            / (after.timestamp_ms - before.timestamp_ms) as f64;
+        Some([
+            before.x + (after.x - before.x) * w,
+            before.y + (after.y - before.y) * w,
+        ])
     }
 }
 
 /// A frame of agent states borrowed from `states`, at `timestamp_ms`.
 pub fn frame<'a>(timestamp_ms: i64, states: &'a [AgentState<'a>]) -> Frame<'a> {
-    Frame { timestamp_us: timestamp_ms * 1000, agents: states }
+    Frame {
+        timestamp_us: timestamp_ms * 1000,
+        agents: states,
+    }
 }

@@ -24,18 +24,30 @@ use crate::scenecmd::{attach_ground_truth, builder_for_tracks};
 
 /// Sampling times of a track file: every `every_ms` from the first frame with a full history window to the last
 /// with a full horizon.
-pub fn sample_times(tracks: &Tracks, cfg: &trajgraph_core::config::ModelConfig, every_ms: i64) -> Vec<i64> {
+pub fn sample_times(
+    tracks: &Tracks,
+    cfg: &trajgraph_core::config::ModelConfig,
+    every_ms: i64,
+) -> Vec<i64> {
     let ts = tracks.timestamps();
-    let (Some(&first), Some(&last)) = (ts.first(), ts.last()) else { return Vec::new() };
+    let (Some(&first), Some(&last)) = (ts.first(), ts.last()) else {
+        return Vec::new();
+    };
     let step = (f64::from(cfg.step_s) * 1000.0).round() as i64;
     let hist = i64::from(cfg.history_steps.saturating_sub(1)) * step;
     let fut = i64::from(cfg.future_steps) * step;
-    ts.iter().copied().filter(|&t| t - first >= hist && t + fut <= last && (t - first - hist) % every_ms == 0).collect()
+    ts.iter()
+        .copied()
+        .filter(|&t| t - first >= hist && t + fut <= last && (t - first - hist) % every_ms == 0)
+        .collect()
 }
 
 pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
     let (i, n) = s.split_once('/').context("--shard wants I/N, e.g. 0/4")?;
-    let (i, n): (usize, usize) = (i.trim().parse().context("--shard I")?, n.trim().parse().context("--shard N")?);
+    let (i, n): (usize, usize) = (
+        i.trim().parse().context("--shard I")?,
+        n.trim().parse().context("--shard N")?,
+    );
     if n == 0 || i >= n {
         bail!("--shard {i}/{n}: N must be positive and I in 0..N");
     }
@@ -43,20 +55,39 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &Path, out: &Path, shard: (usize, usize), every_ms: i64, quiet: bool) -> Result<()> {
+pub fn cmd_build(
+    map: CompiledMap,
+    map_name: &str,
+    config: &Path,
+    tracks_path: &Path,
+    out: &Path,
+    shard: (usize, usize),
+    every_ms: i64,
+    quiet: bool,
+) -> Result<()> {
     let t0 = Instant::now();
     let cfg = load_config_or_weights(config)?;
-    let tracks = Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
+    let tracks =
+        Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
     if every_ms <= 0 {
         bail!("--every-ms must be positive");
     }
     let times = sample_times(&tracks, &cfg.config, every_ms);
     if times.is_empty() {
-        bail!("{}: too short for one sample ({} s of history and {} s of future are needed)", tracks_path.display(),
-            f64::from(cfg.config.history_steps - 1) * f64::from(cfg.config.step_s), f64::from(cfg.config.future_steps) * f64::from(cfg.config.step_s));
+        bail!(
+            "{}: too short for one sample ({} s of history and {} s of future are needed)",
+            tracks_path.display(),
+            f64::from(cfg.config.history_steps - 1) * f64::from(cfg.config.step_s),
+            f64::from(cfg.config.future_steps) * f64::from(cfg.config.step_s)
+        );
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mine: Vec<(usize, i64)> = times.iter().copied().enumerate().filter(|(j, _)| j % shard.1 == shard.0).collect();
+    let mine: Vec<(usize, i64)> = times
+        .iter()
+        .copied()
+        .enumerate()
+        .filter(|(j, _)| j % shard.1 == shard.0)
+        .collect();
     let ts = tracks.timestamps();
     let (from, to) = (ts[0], *mine.last().map(|(_, t)| t).unwrap_or(&ts[0]));
     if shard.0 == 0 {
@@ -64,21 +95,28 @@ pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &
     }
     let mut b = builder_for_tracks(map, &cfg, &tracks, (from, to))?;
     let index = TrackIndex::new(&tracks);
-    let tracks_name = tracks_path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let tracks_name = tracks_path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let mut states: Vec<AgentState> = Vec::new();
     let mut next = 0;
     let mut manifest = String::from("[\n");
     let (mut agents, mut build_s) = ([0usize; 2], 0.0);
     for &t in ts.iter().filter(|&&t| t <= to) {
         tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states)).with_context(|| format!("{}: frame at {t} ms", tracks_path.display()))?;
+        b.push(&frame(t, &states))
+            .with_context(|| format!("{}: frame at {t} ms", tracks_path.display()))?;
         if next >= mine.len() || mine[next].1 != t {
             continue;
         }
         let j = mine[next].0;
         next += 1;
         let tb = Instant::now();
-        let mut g = b.build().with_context(|| format!("building the graph at {t} ms"))?.clone();
+        let mut g = b
+            .build()
+            .with_context(|| format!("building the graph at {t} ms"))?
+            .clone();
         build_s += tb.elapsed().as_secs_f64();
         attach_ground_truth(&mut g, &tracks, &index, t, &cfg.config);
         g.metadata.insert("sample".into(), j.to_string());
@@ -86,7 +124,8 @@ pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &
         g.metadata.insert("tracks".into(), tracks_name.clone());
         g.metadata.insert("map".into(), map_name.to_string());
         let name = format!("sample-{j:06}.safetensors");
-        g.write(&out.join(&name), &cfg.config).with_context(|| format!("writing {}", out.join(&name).display()))?;
+        g.write(&out.join(&name), &cfg.config)
+            .with_context(|| format!("writing {}", out.join(&name).display()))?;
         agents[0] += g.rb.num_agents();
         agents[1] += g.nrb.num_agents();
         let _ = writeln!(manifest, "  {{\"file\": \"{name}\", \"sample\": {j}, \"timestamp_ms\": {t}, \"rb\": {}, \"nrb\": {}}}{}", g.rb.num_agents(), g.nrb.num_agents(), if next < mine.len() { "," } else { "" });
@@ -96,7 +135,8 @@ pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &
     }
     manifest.push_str("]\n");
     let mpath = out.join(format!("shard-{}-of-{}.json", shard.0, shard.1));
-    write_atomic(&mpath, manifest.as_bytes()).with_context(|| format!("writing {}", mpath.display()))?;
+    write_atomic(&mpath, manifest.as_bytes())
+        .with_context(|| format!("writing {}", mpath.display()))?;
     if !quiet {
         eprintln!();
     }
@@ -117,8 +157,12 @@ pub fn cmd_build(map: CompiledMap, map_name: &str, config: &Path, tracks_path: &
 
 /// A model configuration from a JSON file, or the one a weight file (.tgw) carries.
 pub fn load_config_or_weights(path: &Path) -> Result<ConfigFile> {
-    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("tgw")) {
-        let w = trajgraph::weights::Weights::open(path).with_context(|| format!("loading {}", path.display()))?;
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("tgw"))
+    {
+        let w = trajgraph::weights::Weights::open(path)
+            .with_context(|| format!("loading {}", path.display()))?;
         return Ok(w.config_file().clone());
     }
     ConfigFile::load(path).with_context(|| format!("loading {}", path.display()))
@@ -128,18 +172,40 @@ fn progress(done: usize, total: usize, t0: Instant) {
     let w = 30;
     let filled = done * w / total.max(1);
     let el = t0.elapsed().as_secs_f64();
-    let eta = if done > 0 { el / done as f64 * (total - done) as f64 } else { 0.0 };
-    eprint!("\r[{}{}] {done}/{total} samples, {el:.0} s, eta {eta:.0} s ", "#".repeat(filled), ".".repeat(w - filled));
+    let eta = if done > 0 {
+        el / done as f64 * (total - done) as f64
+    } else {
+        0.0
+    };
+    eprint!(
+        "\r[{}{}] {done}/{total} samples, {el:.0} s, eta {eta:.0} s ",
+        "#".repeat(filled),
+        ".".repeat(w - filled)
+    );
     let _ = std::io::stderr().flush();
 }
 
 /// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
 pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::eval::DrivableMask> {
-    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut bb = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for r in &tracks.rows {
-        bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
+        bb = [
+            bb[0].min(r.x),
+            bb[1].min(r.y),
+            bb[2].max(r.x),
+            bb[3].max(r.y),
+        ];
     }
-    trajgraph::eval::DrivableMask::build(map, [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0]).map_err(|e| anyhow::anyhow!("drivable mask of the tracks' area: {e}"))
+    trajgraph::eval::DrivableMask::build(
+        map,
+        [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0],
+    )
+    .map_err(|e| anyhow::anyhow!("drivable mask of the tracks' area: {e}"))
 }
 
 /// The drivable layer (MODEL.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
@@ -149,7 +215,10 @@ pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::ev
 fn write_drivable(map: &CompiledMap, tracks: &Tracks, path: &Path) -> Result<()> {
     let mask = drivable_mask(map, tracks)?;
     let mut w = trajgraph::tensorfile::TensorFileWriter::new();
-    w.metadata("x0", &format!("{}", mask.x0)).metadata("y0", &format!("{}", mask.y0)).metadata("res_m", "0.1");
+    w.metadata("x0", &format!("{}", mask.x0))
+        .metadata("y0", &format!("{}", mask.y0))
+        .metadata("res_m", "0.1");
     w.u8("drivable", &[mask.rows, mask.cols / 8], mask.packed());
-    w.write(path).with_context(|| format!("writing {}", path.display()))
+    w.write(path)
+        .with_context(|| format!("writing {}", path.display()))
 }

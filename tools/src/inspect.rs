@@ -14,19 +14,44 @@ pub fn config_summary(cfg: &ConfigFile) -> String {
         Social::Ssg => "SSG",
         Social::Full => "fully connected (HG)",
     };
-    let _ = writeln!(s, "config {}: hidden {}, {} modes, {} history / {} future steps of {} s", cfg.name, c.hidden,
-        c.num_modes, c.history_steps, c.future_steps, c.step_s);
-    let _ = writeln!(s, "variant: social {social}, anchors {}, map autoencoder {}", c.anchors, c.map_ae);
-    let _ = writeln!(s, "GATv2: {} heads x {} channels; relations: {}", c.gat_heads, c.gat_channels(), c.num_relations());
+    let _ = writeln!(
+        s,
+        "config {}: hidden {}, {} modes, {} history / {} future steps of {} s",
+        cfg.name, c.hidden, c.num_modes, c.history_steps, c.future_steps, c.step_s
+    );
+    let _ = writeln!(
+        s,
+        "variant: social {social}, anchors {}, map autoencoder {}",
+        c.anchors, c.map_ae
+    );
+    let _ = writeln!(
+        s,
+        "GATv2: {} heads x {} channels; relations: {}",
+        c.gat_heads,
+        c.gat_channels(),
+        c.num_relations()
+    );
     for stage in Stage::ALL {
-        let _ = writeln!(s, "  {:<7} {} layer(s), {} relations", stage.name(), c.stage_layers(stage),
-            c.stage_relations(stage).len());
+        let _ = writeln!(
+            s,
+            "  {:<7} {} layer(s), {} relations",
+            stage.name(),
+            c.stage_layers(stage),
+            c.stage_relations(stage).len()
+        );
     }
     if c.map_ae {
         let macs: u64 = c.map_encoder.layers().iter().map(|l| l.macs()).sum();
-        let _ = writeln!(s, "map encoder: {} layers, {}x{}x{} -> {} latent, {:.4} M multiply-adds per patch",
-            c.map_encoder.n_layers, c.map_encoder.channels, c.map_encoder.patch_px, c.map_encoder.patch_px,
-            c.latent_dim(), macs as f64 * 1e-6);
+        let _ = writeln!(
+            s,
+            "map encoder: {} layers, {}x{}x{} -> {} latent, {:.4} M multiply-adds per patch",
+            c.map_encoder.n_layers,
+            c.map_encoder.channels,
+            c.map_encoder.patch_px,
+            c.map_encoder.patch_px,
+            c.latent_dim(),
+            macs as f64 * 1e-6
+        );
     }
     s
 }
@@ -34,18 +59,42 @@ pub fn config_summary(cfg: &ConfigFile) -> String {
 pub fn graph_summary(cfg: &ConfigFile, g: &Graph) -> String {
     let c = &cfg.config;
     let mut s = String::new();
-    let _ = writeln!(s, "rb: {} agents, {} nodes; nrb: {} agents, {} nodes; m: {} segments", g.rb.num_agents(),
-        g.rb.num_nodes(), g.nrb.num_agents(), g.nrb.num_nodes(), g.m.len());
+    let _ = writeln!(
+        s,
+        "rb: {} agents, {} nodes; nrb: {} agents, {} nodes; m: {} segments",
+        g.rb.num_agents(),
+        g.rb.num_nodes(),
+        g.nrb.num_agents(),
+        g.nrb.num_nodes(),
+        g.m.len()
+    );
     for (r, e) in c.relations().zip(&g.edges) {
         let op = match r.op() {
             Op::Egcn => "eGCN",
             Op::Gatv2 => "GATv2",
         };
-        let _ = writeln!(s, "  {:<24} {:>5} {:>7} edges", r.key().to_string(), op, e.len());
+        let _ = writeln!(
+            s,
+            "  {:<24} {:>5} {:>7} edges",
+            r.key().to_string(),
+            op,
+            e.len()
+        );
     }
     if let Some(a) = &g.anchors {
-        let with = (0..g.rb.num_agents()).filter(|&i| a.mask[i * c.num_modes as usize..][..c.num_modes as usize].iter().any(|&m| m == 1)).count();
-        let _ = writeln!(s, "anchors: {with} of {} rb agents, {} polyline points", g.rb.num_agents(), a.xy.len());
+        let with = (0..g.rb.num_agents())
+            .filter(|&i| {
+                a.mask[i * c.num_modes as usize..][..c.num_modes as usize]
+                    .iter()
+                    .any(|&m| m == 1)
+            })
+            .count();
+        let _ = writeln!(
+            s,
+            "anchors: {with} of {} rb agents, {} polyline points",
+            g.rb.num_agents(),
+            a.xy.len()
+        );
     }
     for t in NodeType::AGENTS {
         if g.agents(t).gt.is_some() {
@@ -76,8 +125,15 @@ pub fn weights_report(bytes: &[u8]) -> (String, bool) {
             fingerprint: u64_at(48),
             header_len: u32_at(56),
         };
-        let _ = writeln!(s, "format version {}, {} tensors, data {} bytes at offset {}, fingerprint {:016x}",
-            u32_at(8), p.tensor_count, p.data_len, p.data_offset, p.fingerprint);
+        let _ = writeln!(
+            s,
+            "format version {}, {} tensors, data {} bytes at offset {}, fingerprint {:016x}",
+            u32_at(8),
+            p.tensor_count,
+            p.data_len,
+            p.data_offset,
+            p.fingerprint
+        );
     }
     match Weights::from_bytes(bytes) {
         Err(e) => {
@@ -86,7 +142,11 @@ pub fn weights_report(bytes: &[u8]) -> (String, bool) {
         }
         Ok(w) => {
             s.push_str(&config_summary(w.config_file()));
-            let _ = writeln!(s, "{:<56} {:>5} {:>14} {:>10}", "tensor", "dtype", "shape", "bytes");
+            let _ = writeln!(
+                s,
+                "{:<56} {:>5} {:>14} {:>10}",
+                "tensor", "dtype", "shape", "bytes"
+            );
             let mut by_dtype = std::collections::BTreeMap::<&str, (usize, usize)>::new();
             for i in 0..w.len() {
                 let t = w.tensor_at(i);
@@ -95,14 +155,25 @@ pub fn weights_report(bytes: &[u8]) -> (String, bool) {
                 let e = by_dtype.entry(d.name()).or_default();
                 e.0 += 1;
                 e.1 += nbytes;
-                let _ = writeln!(s, "{:<56} {:>5} {:>14} {:>10}", t.name, d.name(), t.shape.to_string(), nbytes);
+                let _ = writeln!(
+                    s,
+                    "{:<56} {:>5} {:>14} {:>10}",
+                    t.name,
+                    d.name(),
+                    t.shape.to_string(),
+                    nbytes
+                );
             }
             let params: usize = (0..w.len()).map(|i| w.tensor_at(i).data.len()).sum();
             for (d, (n, b)) in by_dtype {
                 let _ = writeln!(s, "{n} tensors in {d}: {b} bytes");
             }
-            let _ = writeln!(s, "parameters: {params}; checksum (CRC-64/XZ) {:016x}; fingerprint {:016x}",
-                w.checksum(), w.preamble().fingerprint);
+            let _ = writeln!(
+                s,
+                "parameters: {params}; checksum (CRC-64/XZ) {:016x}; fingerprint {:016x}",
+                w.checksum(),
+                w.preamble().fingerprint
+            );
             let _ = writeln!(s, "valid: yes");
             (s, true)
         }
@@ -123,10 +194,19 @@ pub struct BenchInfo {
 
 /// A per-stage latency table (milliseconds), or the same as JSON (the layout `python -m trajgraph_ref bench
 /// --json` prints too, so that scripts can compare the two).
-pub fn bench_report(per_stage: &[Vec<f64>], total: &mut [f64], json: bool, info: &BenchInfo) -> String {
+pub fn bench_report(
+    per_stage: &[Vec<f64>],
+    total: &mut [f64],
+    json: bool,
+    info: &BenchInfo,
+) -> String {
     use trajgraph::timing::{Stats, STAGES};
     let ms = |v: f64| v * 1e3;
-    let mut stats: Vec<(&str, Stats)> = STAGES.iter().zip(per_stage).map(|(n, v)| (*n, Stats::of(&mut v.clone()))).collect();
+    let mut stats: Vec<(&str, Stats)> = STAGES
+        .iter()
+        .zip(per_stage)
+        .map(|(n, v)| (*n, Stats::of(&mut v.clone())))
+        .collect();
     stats.push(("total", Stats::of(total)));
     let mut s = String::new();
     if json {
@@ -140,14 +220,44 @@ pub fn bench_report(per_stage: &[Vec<f64>], total: &mut [f64], json: bool, info:
             info.engine, info.detail, info.graph, info.runs, info.agents, info.nodes, info.edges, info.patches, stages.join(", ")
         );
     } else {
-        let _ = writeln!(s, "{} ({}) on {}: {} agents, {} nodes, {} edges, {} patches; {} runs", info.engine, info.detail, info.graph, info.agents, info.nodes, info.edges, info.patches, info.runs);
-        let _ = writeln!(s, "{:<12} {:>11} {:>11} {:>11}", "stage", "median ms", "p99 ms", "max ms");
+        let _ = writeln!(
+            s,
+            "{} ({}) on {}: {} agents, {} nodes, {} edges, {} patches; {} runs",
+            info.engine,
+            info.detail,
+            info.graph,
+            info.agents,
+            info.nodes,
+            info.edges,
+            info.patches,
+            info.runs
+        );
+        let _ = writeln!(
+            s,
+            "{:<12} {:>11} {:>11} {:>11}",
+            "stage", "median ms", "p99 ms", "max ms"
+        );
         for (n, st) in &stats {
-            let _ = writeln!(s, "{:<12} {:>11.3} {:>11.3} {:>11.3}", n, ms(st.median), ms(st.p99), ms(st.max));
+            let _ = writeln!(
+                s,
+                "{:<12} {:>11.3} {:>11.3} {:>11.3}",
+                n,
+                ms(st.median),
+                ms(st.p99),
+                ms(st.max)
+            );
         }
         if info.patches > 0 {
-            let enc = stats.iter().find(|(n, _)| *n == "map_encoder").map(|(_, st)| st.median).unwrap_or(0.0);
-            let _ = writeln!(s, "map encoder per patch: {:.3} ms", ms(enc) / info.patches as f64);
+            let enc = stats
+                .iter()
+                .find(|(n, _)| *n == "map_encoder")
+                .map(|(_, st)| st.median)
+                .unwrap_or(0.0);
+            let _ = writeln!(
+                s,
+                "map encoder per patch: {:.3} ms",
+                ms(enc) / info.patches as f64
+            );
         }
     }
     s
@@ -189,20 +299,37 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
             .iter()
             .map(|(l, m, k, n, kind, g)| format!("{{\"shape\": {l:?}, \"m\": {m}, \"k\": {k}, \"n\": {n}, \"kernel\": \"{kind}\", \"gflops\": {g:.2}}}"))
             .collect();
-        let _ = writeln!(s, "{{\"fma_peak_gflops\": {}, \"results\": [{}]}}", peak.map_or("null".into(), |p| format!("{p:.2}")), items.join(", "));
+        let _ = writeln!(
+            s,
+            "{{\"fma_peak_gflops\": {}, \"results\": [{}]}}",
+            peak.map_or("null".into(), |p| format!("{p:.2}")),
+            items.join(", ")
+        );
     } else {
         match peak {
             Some(p) => {
-                let _ = writeln!(s, "measured FMA peak: {p:.1} GFLOP/s (= 64 FLOP/cycle at {:.2} GHz for AVX-512)", p / 64.0);
+                let _ = writeln!(
+                    s,
+                    "measured FMA peak: {p:.1} GFLOP/s (= 64 FLOP/cycle at {:.2} GHz for AVX-512)",
+                    p / 64.0
+                );
             }
             None => {
                 let _ = writeln!(s, "no SIMD FMA on this CPU: no peak measured");
             }
         }
-        let _ = writeln!(s, "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8} {:>7}", "shape", "m", "k", "n", "kernel", "GFLOP/s", "% peak");
+        let _ = writeln!(
+            s,
+            "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8} {:>7}",
+            "shape", "m", "k", "n", "kernel", "GFLOP/s", "% peak"
+        );
         for (l, m, k, n, kind, g) in &rows {
             let pct = peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
-            let _ = writeln!(s, "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8.1} {:>7}", l, m, k, n, kind, g, pct);
+            let _ = writeln!(
+                s,
+                "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8.1} {:>7}",
+                l, m, k, n, kind, g, pct
+            );
         }
     }
     s

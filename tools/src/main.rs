@@ -8,9 +8,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 use trajgraph::config::ConfigFile;
 use trajgraph::cpu::GemmKind;
 use trajgraph::engine::{capacity_for, graph_input, output_file, Engine, Intermediates};
-use trajgraph::timing::{StageTimer, STAGES};
 use trajgraph::graph::Graph;
 use trajgraph::tensorfile::write_atomic;
+use trajgraph::timing::{StageTimer, STAGES};
 use trajgraph::weights::Weights;
 use trajgraph_core::format::Dtype;
 use trajgraph_tools::{convert, inspect};
@@ -21,7 +21,11 @@ mod predict;
 mod scenecmd;
 
 #[derive(Parser)]
-#[command(name = "trajgraph", version, about = "trajgraph: trajectory prediction engine tools")]
+#[command(
+    name = "trajgraph",
+    version,
+    about = "trajgraph: trajectory prediction engine tools"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Command,
@@ -391,7 +395,8 @@ fn load_config(path: &Path) -> Result<ConfigFile> {
 
 fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg) -> Result<()> {
     let cfg = load_config(config)?;
-    let bytes = std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
+    let bytes =
+        std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
     let dtype = match dtype {
         DtypeArg::F32 => Dtype::F32,
         DtypeArg::F16 => Dtype::F16,
@@ -409,13 +414,20 @@ fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg)
             let _ = std::io::stderr().flush();
         }
     };
-    let out = convert::convert(&bytes, &cfg, dtype, &convert::Limits::default(), &mut progress)
-        .with_context(|| format!("converting {}", checkpoint.display()))?;
+    let out = convert::convert(
+        &bytes,
+        &cfg,
+        dtype,
+        &convert::Limits::default(),
+        &mut progress,
+    )
+    .with_context(|| format!("converting {}", checkpoint.display()))?;
     if show {
         eprintln!();
     }
     // Validate what we are about to write, exactly as the engine will read it.
-    let w = Weights::from_bytes(&out).context("the converted file does not validate (a converter bug)")?;
+    let w = Weights::from_bytes(&out)
+        .context("the converted file does not validate (a converter bug)")?;
     write_atomic(output, &out).with_context(|| format!("writing {}", output.display()))?;
     println!(
         "{}: {} tensors, {} bytes, {}, checksum {:016x}",
@@ -432,7 +444,9 @@ fn kernels(arg: &Option<String>) -> Result<GemmKind> {
     match arg {
         None => Ok(GemmKind::detect()),
         Some(s) => {
-            let k = GemmKind::parse(s).with_context(|| format!("unknown kernels {s:?} (reference, portable, avx2, avx512)"))?;
+            let k = GemmKind::parse(s).with_context(|| {
+                format!("unknown kernels {s:?} (reference, portable, avx2, avx512)")
+            })?;
             if !k.supported() {
                 bail!("this CPU does not support the {s} kernels");
             }
@@ -449,7 +463,13 @@ fn load_engine(weights: &Path, graph: &Path, kind: GemmKind) -> Result<(Engine, 
     Ok((engine, g))
 }
 
-fn cmd_forward(weights: &Path, graph: &Path, output: &Path, intermediates: bool, kind: GemmKind) -> Result<()> {
+fn cmd_forward(
+    weights: &Path,
+    graph: &Path,
+    output: &Path,
+    intermediates: bool,
+    kind: GemmKind,
+) -> Result<()> {
     let (mut engine, g) = load_engine(weights, graph, kind)?;
     let cfg = *engine.config();
     let name = engine.weights().config_file().name.clone();
@@ -462,9 +482,16 @@ fn cmd_forward(weights: &Path, graph: &Path, output: &Path, intermediates: bool,
         let p = engine.forward(&input)?;
         output_file(&p, &cfg, &name, None)
     };
-    file.write(output).with_context(|| format!("writing {}", output.display()))?;
+    file.write(output)
+        .with_context(|| format!("writing {}", output.display()))?;
     let p = engine.prediction();
-    println!("{}: {} rb and {} nrb agents, {} modes", output.display(), p.rb.agents, p.nrb.agents, cfg.num_modes);
+    println!(
+        "{}: {} rb and {} nrb agents, {} modes",
+        output.display(),
+        p.rb.agents,
+        p.nrb.agents,
+        cfg.num_modes
+    );
     Ok(())
 }
 
@@ -488,37 +515,72 @@ fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKi
         }
         total.push(t);
     }
-    let patches = if cfg.map_ae { g.rb.num_nodes() + g.nrb.num_nodes() } else { 0 };
+    let patches = if cfg.map_ae {
+        g.rb.num_nodes() + g.nrb.num_nodes()
+    } else {
+        0
+    };
     let edges: usize = g.edges.iter().map(|e| e.len()).sum();
-    print!("{}", inspect::bench_report(&per_stage, &mut total, json, &inspect::BenchInfo {
-        engine: "trajgraph",
-        detail: engine.kernels().name().to_string(),
-        graph: graph.display().to_string(),
-        runs,
-        agents: g.rb.num_agents() + g.nrb.num_agents(),
-        nodes: g.rb.num_nodes() + g.nrb.num_nodes() + g.m.len(),
-        edges,
-        patches,
-    }));
+    print!(
+        "{}",
+        inspect::bench_report(
+            &per_stage,
+            &mut total,
+            json,
+            &inspect::BenchInfo {
+                engine: "trajgraph",
+                detail: engine.kernels().name().to_string(),
+                graph: graph.display().to_string(),
+                runs,
+                agents: g.rb.num_agents() + g.nrb.num_agents(),
+                nodes: g.rb.num_nodes() + g.nrb.num_nodes() + g.m.len(),
+                edges,
+                patches,
+            }
+        )
+    );
     Ok(())
 }
 
 fn parse_origin(s: &str) -> Result<(f64, f64)> {
     let parts: Vec<&str> = s.split(',').collect();
-    let [lat, lon] = parts[..] else { bail!("origin {s:?}: expected LAT,LON") };
-    let lat: f64 = lat.trim().parse().with_context(|| format!("origin latitude {lat:?}"))?;
-    let lon: f64 = lon.trim().parse().with_context(|| format!("origin longitude {lon:?}"))?;
+    let [lat, lon] = parts[..] else {
+        bail!("origin {s:?}: expected LAT,LON")
+    };
+    let lat: f64 = lat
+        .trim()
+        .parse()
+        .with_context(|| format!("origin latitude {lat:?}"))?;
+    let lon: f64 = lon
+        .trim()
+        .parse()
+        .with_context(|| format!("origin longitude {lon:?}"))?;
     Ok((lat, lon))
 }
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
-        Command::Convert { checkpoint, config, output, dtype } => cmd_convert(&checkpoint, &config, &output, dtype)?,
-        Command::Forward { weights, graph, output, intermediates, kernels: k } => {
-            cmd_forward(&weights, &graph, &output, intermediates, kernels(&k)?)?
-        }
-        Command::Bench { weights, graph, runs, json, kernels: k } => cmd_bench(&weights, &graph, runs, json, kernels(&k)?)?,
+        Command::Convert {
+            checkpoint,
+            config,
+            output,
+            dtype,
+        } => cmd_convert(&checkpoint, &config, &output, dtype)?,
+        Command::Forward {
+            weights,
+            graph,
+            output,
+            intermediates,
+            kernels: k,
+        } => cmd_forward(&weights, &graph, &output, intermediates, kernels(&k)?)?,
+        Command::Bench {
+            weights,
+            graph,
+            runs,
+            json,
+            kernels: k,
+        } => cmd_bench(&weights, &graph, runs, json, kernels(&k)?)?,
         Command::BenchKernels { config, json } => {
             let cfg = match config {
                 Some(p) => load_config(&p)?.config,
@@ -527,7 +589,8 @@ fn main() -> Result<()> {
             print!("{}", inspect::kernel_report(&cfg, json));
         }
         Command::Inspect { file } => {
-            let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let bytes =
+                std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
             let (report, valid) = inspect::weights_report(&bytes);
             print!("{report}");
             if !valid {
@@ -536,24 +599,66 @@ fn main() -> Result<()> {
         }
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
         Command::Map { cmd } => match cmd {
-            MapCommand::Compile { osm, output, origin } => mapcmd::compile(&osm, &output, origin.as_deref().map(parse_origin).transpose()?)?,
+            MapCommand::Compile {
+                osm,
+                output,
+                origin,
+            } => mapcmd::compile(
+                &osm,
+                &output,
+                origin.as_deref().map(parse_origin).transpose()?,
+            )?,
             MapCommand::Inspect { pack, json, output } => {
                 let text = mapcmd::inspect(&pack, json)?;
                 match output {
-                    Some(o) => write_atomic(&o, text.as_bytes()).with_context(|| format!("writing {}", o.display()))?,
+                    Some(o) => write_atomic(&o, text.as_bytes())
+                        .with_context(|| format!("writing {}", o.display()))?,
                     None => print!("{text}"),
                 }
             }
-            MapCommand::Render { pack, output, layers, width } => mapcmd::render(&pack, &output, layers, width)?,
-            MapCommand::Synth { kind, seed, origin, output } => {
+            MapCommand::Render {
+                pack,
+                output,
+                layers,
+                width,
+            } => mapcmd::render(&pack, &output, layers, width)?,
+            MapCommand::Synth {
+                kind,
+                seed,
+                origin,
+                output,
+            } => {
                 use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
                 let k = SynthKind::parse(&kind).with_context(|| format!("unknown map kind {kind:?} (intersection, t-junction, roundabout, highway-merge)"))?;
-                let origin = origin.as_deref().map(parse_origin).transpose()?.unwrap_or(DEFAULT_ORIGIN);
-                write_atomic(&output, synth_osm(k, seed, origin).as_bytes()).with_context(|| format!("writing {}", output.display()))?;
-                println!("{}: {} map, seed {seed}, origin {},{}", output.display(), k.name(), origin.0, origin.1);
+                let origin = origin
+                    .as_deref()
+                    .map(parse_origin)
+                    .transpose()?
+                    .unwrap_or(DEFAULT_ORIGIN);
+                write_atomic(&output, synth_osm(k, seed, origin).as_bytes())
+                    .with_context(|| format!("writing {}", output.display()))?;
+                println!(
+                    "{}: {} map, seed {seed}, origin {},{}",
+                    output.display(),
+                    k.name(),
+                    origin.0,
+                    origin.1
+                );
             }
         },
-        Command::Simulate { map, origin, vehicles, pedestrians, cyclists, seed, center, radius, duration, rate, output } => {
+        Command::Simulate {
+            map,
+            origin,
+            vehicles,
+            pedestrians,
+            cyclists,
+            seed,
+            center,
+            radius,
+            duration,
+            rate,
+            output,
+        } => {
             let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
             let center = match center {
                 Some(c) => {
@@ -565,62 +670,214 @@ fn main() -> Result<()> {
                     [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0]
                 }
             };
-            if !(duration > 0.0 && duration <= 3600.0 && rate > 0.0 && rate <= 100.0 && radius > 0.0) {
-                bail!("--duration must be in (0, 3600] s, --rate in (0, 100] Hz, --radius positive");
+            if !(duration > 0.0
+                && duration <= 3600.0
+                && rate > 0.0
+                && rate <= 100.0
+                && radius > 0.0)
+            {
+                bail!(
+                    "--duration must be in (0, 3600] s, --rate in (0, 100] Hz, --radius positive"
+                );
             }
             let mg = trajgraph::scene::mapgraph::MapGraph::new(&m, 1);
-            let spec = trajgraph::scene::simulate::TrafficSpec { vehicles, pedestrians, cyclists, seed, duration_s: duration, rate_hz: rate, center, radius_m: radius };
+            let spec = trajgraph::scene::simulate::TrafficSpec {
+                vehicles,
+                pedestrians,
+                cyclists,
+                seed,
+                duration_s: duration,
+                rate_hz: rate,
+                center,
+                radius_m: radius,
+            };
             let t = trajgraph::scene::simulate::simulate(&m, &mg, &spec);
-            write_atomic(&output, t.to_csv().as_bytes()).with_context(|| format!("writing {}", output.display()))?;
-            println!("{}: {} rows, {} frames", output.display(), t.rows.len(), t.timestamps().len());
+            write_atomic(&output, t.to_csv().as_bytes())
+                .with_context(|| format!("writing {}", output.display()))?;
+            println!(
+                "{}: {} rows, {} frames",
+                output.display(),
+                t.rows.len(),
+                t.timestamps().len()
+            );
         }
-        Command::Predict { demo, map, origin, weights, tracks, at, stream, json, png, svg } => {
+        Command::Predict {
+            demo,
+            map,
+            origin,
+            weights,
+            tracks,
+            at,
+            stream,
+            json,
+            png,
+            svg,
+        } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {
                 let dir = demo_dir()?;
-                let at = if stream { None } else { Some(at.unwrap_or(DEMO_AT_MS)) };
+                let at = if stream {
+                    None
+                } else {
+                    Some(at.unwrap_or(DEMO_AT_MS))
+                };
                 let png = png.or_else(|| Some(PathBuf::from("demo.png")));
                 let svg = svg.or_else(|| Some(PathBuf::from("demo.svg")));
-                (map.unwrap_or(dir.join("demo-map.osm")), weights.unwrap_or(dir.join("demo.tgw")), tracks.unwrap_or(dir.join("demo-tracks.csv")), at, png, svg)
+                (
+                    map.unwrap_or(dir.join("demo-map.osm")),
+                    weights.unwrap_or(dir.join("demo.tgw")),
+                    tracks.unwrap_or(dir.join("demo-tracks.csv")),
+                    at,
+                    png,
+                    svg,
+                )
             } else {
-                let need = |v: Option<PathBuf>, what: &str| v.with_context(|| format!("--{what} is needed without --demo"));
-                (need(map, "map")?, need(weights, "weights")?, need(tracks, "tracks")?, at, png, svg)
+                let need = |v: Option<PathBuf>, what: &str| {
+                    v.with_context(|| format!("--{what} is needed without --demo"))
+                };
+                (
+                    need(map, "map")?,
+                    need(weights, "weights")?,
+                    need(tracks, "tracks")?,
+                    at,
+                    png,
+                    svg,
+                )
             };
             let m = mapcmd::load_any(&map, origin)?;
-            predict::cmd_predict(predict::PredictArgs { map: m, weights: &weights, tracks: &tracks, at_ms: at, json, png, svg, stream })?;
+            predict::cmd_predict(predict::PredictArgs {
+                map: m,
+                weights: &weights,
+                tracks: &tracks,
+                at_ms: at,
+                json,
+                png,
+                svg,
+                stream,
+            })?;
         }
-        Command::Eval { map, origin, tracks, samples, weights, every_ms, json, details } => {
+        Command::Eval {
+            map,
+            origin,
+            tracks,
+            samples,
+            weights,
+            every_ms,
+            json,
+            details,
+        } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let out = match (samples.is_empty(), tracks.is_empty()) {
                 (false, _) => {
-                    let masks = samples.iter().map(|d| predict::read_mask(&d.join("drivable.safetensors"))).collect::<Result<Vec<_>>>()?;
-                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Samples { dirs: &samples, masks }, weights: &weights, json, details })?
+                    let masks = samples
+                        .iter()
+                        .map(|d| predict::read_mask(&d.join("drivable.safetensors")))
+                        .collect::<Result<Vec<_>>>()?;
+                    predict::cmd_eval(predict::EvalArgs {
+                        input: predict::EvalInput::Samples {
+                            dirs: &samples,
+                            masks,
+                        },
+                        weights: &weights,
+                        json,
+                        details,
+                    })?
                 }
                 (true, false) => {
                     let mpath = map.as_ref().context("--map is needed with --tracks")?;
                     let m = mapcmd::load_any(mpath, origin)?;
                     let mut masks = Vec::new();
                     for t in &tracks {
-                        let tr = trajgraph::scene::tracks::Tracks::read(t).with_context(|| format!("reading {}", t.display()))?;
-                        masks.push(dataset::drivable_mask(&m, &tr).with_context(|| format!("{}", t.display()))?);
+                        let tr = trajgraph::scene::tracks::Tracks::read(t)
+                            .with_context(|| format!("reading {}", t.display()))?;
+                        masks.push(
+                            dataset::drivable_mask(&m, &tr)
+                                .with_context(|| format!("{}", t.display()))?,
+                        );
                     }
-                    predict::cmd_eval(predict::EvalArgs { input: predict::EvalInput::Tracks { map: &m, tracks: &tracks, every_ms, masks }, weights: &weights, json, details })?
+                    predict::cmd_eval(predict::EvalArgs {
+                        input: predict::EvalInput::Tracks {
+                            map: &m,
+                            tracks: &tracks,
+                            every_ms,
+                            masks,
+                        },
+                        weights: &weights,
+                        json,
+                        details,
+                    })?
                 }
                 (true, true) => bail!("eval needs --samples DIR or --map and --tracks"),
             };
             print!("{out}");
         }
-        Command::Dataset { cmd: DatasetCommand::Build { map, origin, tracks, config, output, shard, every_ms, quiet } } => {
+        Command::Dataset {
+            cmd:
+                DatasetCommand::Build {
+                    map,
+                    origin,
+                    tracks,
+                    config,
+                    output,
+                    shard,
+                    every_ms,
+                    quiet,
+                },
+        } => {
             let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
-            let name = map.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = map
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
             let quiet = quiet || !std::io::stderr().is_terminal();
-            dataset::cmd_build(m, &name, &config, &tracks, &output, dataset::parse_shard(&shard)?, every_ms, quiet)?;
+            dataset::cmd_build(
+                m,
+                &name,
+                &config,
+                &tracks,
+                &output,
+                dataset::parse_shard(&shard)?,
+                every_ms,
+                quiet,
+            )?;
         }
-        Command::Graph { cmd: GraphCommand::Build { map, config, tracks, at, output } } => scenecmd::cmd_build(&map, &config, &tracks, at, &output)?,
-        Command::Graph { cmd: GraphCommand::Render { map, config, graph, output, width } } => scenecmd::cmd_render(&map, &config, &graph, &output, width)?,
-        Command::Anchors { map, pose, size, poses, lanelet, length, config, json, output } => {
+        Command::Graph {
+            cmd:
+                GraphCommand::Build {
+                    map,
+                    config,
+                    tracks,
+                    at,
+                    output,
+                },
+        } => scenecmd::cmd_build(&map, &config, &tracks, at, &output)?,
+        Command::Graph {
+            cmd:
+                GraphCommand::Render {
+                    map,
+                    config,
+                    graph,
+                    output,
+                    width,
+                },
+        } => scenecmd::cmd_render(&map, &config, &graph, &output, width)?,
+        Command::Anchors {
+            map,
+            pose,
+            size,
+            poses,
+            lanelet,
+            length,
+            config,
+            json,
+            output,
+        } => {
             let nums = |s: &str, n: usize, what: &str| -> Result<Vec<f64>> {
-                let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().with_context(|| format!("{what} {s:?}"))?;
+                let v: Vec<f64> = s
+                    .split(',')
+                    .map(|x| x.trim().parse::<f64>())
+                    .collect::<Result<_, _>>()
+                    .with_context(|| format!("{what} {s:?}"))?;
                 if v.len() != n || v.iter().any(|x| !x.is_finite()) {
                     bail!("{what} {s:?}: expected {n} finite numbers");
                 }
@@ -633,8 +890,14 @@ fn main() -> Result<()> {
                 list.push([v[0], v[1], v[2], sz[0], sz[1]]);
             }
             if let Some(f) = poses {
-                let text = std::fs::read_to_string(&f).with_context(|| format!("reading {}", f.display()))?;
-                let v: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| format!("{}: expected [[x, y, yaw, length, width], ...]", f.display()))?;
+                let text = std::fs::read_to_string(&f)
+                    .with_context(|| format!("reading {}", f.display()))?;
+                let v: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| {
+                    format!(
+                        "{}: expected [[x, y, yaw, length, width], ...]",
+                        f.display()
+                    )
+                })?;
                 for (i, p) in v.iter().enumerate() {
                     if p.len() != 5 || p.iter().any(|x| !x.is_finite()) {
                         bail!("{}: pose {i} is not 5 finite numbers", f.display());
@@ -645,21 +908,43 @@ fn main() -> Result<()> {
             if list.is_empty() == lanelet.is_none() {
                 bail!("give either --pose/--poses or --lanelet");
             }
-            let text = scenecmd::cmd_anchors(&map, &list, lanelet, config.as_deref(), length, json)?;
+            let text =
+                scenecmd::cmd_anchors(&map, &list, lanelet, config.as_deref(), length, json)?;
             match output {
-                Some(o) => write_atomic(&o, text.as_bytes()).with_context(|| format!("writing {}", o.display()))?,
+                Some(o) => write_atomic(&o, text.as_bytes())
+                    .with_context(|| format!("writing {}", o.display()))?,
                 None => print!("{text}"),
             }
         }
-        Command::Graph { cmd: GraphCommand::Synth { config, agents, segments, seed, output } } => {
+        Command::Graph {
+            cmd:
+                GraphCommand::Synth {
+                    config,
+                    agents,
+                    segments,
+                    seed,
+                    output,
+                },
+        } => {
             let cfg = load_config(&config)?;
-            let g = trajgraph::graph::synthetic::synthetic_graph(&cfg.config, trajgraph::graph::synthetic::SceneSpec { agents, segments, seed });
-            g.write(&output, &cfg.config).with_context(|| format!("writing {}", output.display()))?;
+            let g = trajgraph::graph::synthetic::synthetic_graph(
+                &cfg.config,
+                trajgraph::graph::synthetic::SceneSpec {
+                    agents,
+                    segments,
+                    seed,
+                },
+            );
+            g.write(&output, &cfg.config)
+                .with_context(|| format!("writing {}", output.display()))?;
             print!("{}", inspect::graph_summary(&cfg, &g));
         }
-        Command::Graph { cmd: GraphCommand::Inspect { graph, config } } => {
+        Command::Graph {
+            cmd: GraphCommand::Inspect { graph, config },
+        } => {
             let cfg = load_config(&config)?;
-            let g = Graph::read(&graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
+            let g = Graph::read(&graph, &cfg.config)
+                .with_context(|| format!("reading {}", graph.display()))?;
             print!("{}", inspect::graph_summary(&cfg, &g));
         }
     }

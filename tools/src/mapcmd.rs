@@ -14,10 +14,15 @@ use trajgraph_tools::render::{draw_map, map_bbox, map_svg, Canvas, View};
 
 pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()> {
     let t = Instant::now();
-    let c = compile_osm_file(osm, origin, &CompileOptions::default()).with_context(|| match origin {
-        None => format!("compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)", osm.display()),
-        Some(_) => format!("compiling {}", osm.display()),
-    })?;
+    let c = compile_osm_file(osm, origin, &CompileOptions::default()).with_context(
+        || match origin {
+            None => format!(
+                "compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)",
+                osm.display()
+            ),
+            Some(_) => format!("compiling {}", osm.display()),
+        },
+    )?;
     pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
@@ -36,9 +41,13 @@ pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()>
 
 /// A map pack, or an OSM file compiled in memory (`origin` defaults to the example map's and `map synth`'s).
 pub fn load_any(path: &Path, origin: Option<(f64, f64)>) -> Result<CompiledMap> {
-    if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("osm")) {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
+    {
         let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
-        return compile_osm_file(path, Some(origin), &CompileOptions::default()).with_context(|| format!("compiling {}", path.display()));
+        return compile_osm_file(path, Some(origin), &CompileOptions::default())
+            .with_context(|| format!("compiling {}", path.display()));
     }
     load(path)
 }
@@ -62,16 +71,42 @@ pub fn inspect(path: &Path, json: bool) -> Result<String> {
             let _ = writeln!(s, "local frame from local_x/local_y tags");
         }
     }
-    let _ = writeln!(s, "extent x {:.1}..{:.1} m, y {:.1}..{:.1} m ({:.0} x {:.0} m)", b[0], b[2], b[1], b[3], b[2] - b[0], b[3] - b[1]);
-    let _ = writeln!(s, "{} points, {} line strings, {} areas", c.point_id.len(), c.ls_id.len(), c.area_id.len());
+    let _ = writeln!(
+        s,
+        "extent x {:.1}..{:.1} m, y {:.1}..{:.1} m ({:.0} x {:.0} m)",
+        b[0],
+        b[2],
+        b[1],
+        b[3],
+        b[2] - b[0],
+        b[3] - b[1]
+    );
+    let _ = writeln!(
+        s,
+        "{} points, {} line strings, {} areas",
+        c.point_id.len(),
+        c.ls_id.len(),
+        c.area_id.len()
+    );
     let mut by_sub = std::collections::BTreeMap::<&str, usize>::new();
     for &st in &c.lanelet_subtype {
-        *by_sub.entry(SUBTYPES.get(st as usize).copied().unwrap_or("other")).or_default() += 1;
+        *by_sub
+            .entry(SUBTYPES.get(st as usize).copied().unwrap_or("other"))
+            .or_default() += 1;
     }
-    let subs: Vec<String> = by_sub.iter().map(|(k, v)| format!("{} {}", v, if k.is_empty() { "(no subtype)" } else { k })).collect();
+    let subs: Vec<String> = by_sub
+        .iter()
+        .map(|(k, v)| format!("{} {}", v, if k.is_empty() { "(no subtype)" } else { k }))
+        .collect();
     let _ = writeln!(s, "{} lanelets: {}", c.num_lanelets(), subs.join(", "));
     let total: f64 = c.lanelet_length.iter().sum();
-    let _ = writeln!(s, "centre lines {:.1} km; {} segments of at most {} m", total / 1000.0, c.segment.len(), c.segment_max_m);
+    let _ = writeln!(
+        s,
+        "centre lines {:.1} km; {} segments of at most {} m",
+        total / 1000.0,
+        c.segment.len(),
+        c.segment_max_m
+    );
     let mut rel = [0usize; 6];
     for e in &c.edge {
         rel[e[1] as usize] += 1;
@@ -89,7 +124,10 @@ pub fn inspect(path: &Path, json: bool) -> Result<String> {
             }
         }
     }
-    let layers: Vec<String> = LAYERS.iter().map(|l| format!("{} {}", l.name(), per_layer[*l as usize])).collect();
+    let layers: Vec<String> = LAYERS
+        .iter()
+        .map(|l| format!("{} {}", l.name(), per_layer[*l as usize]))
+        .collect();
     let _ = writeln!(s, "raster primitives per layer: {}", layers.join(", "));
     Ok(s)
 }
@@ -107,7 +145,10 @@ pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()>
                 let res = ((b[2] - b[0]).max(b[3] - b[1]) / (width as f64 / 5.0)).max(0.25);
                 let prims = c.primitives();
                 let g = GlobalRaster::build(&prims, 10, res);
-                let (tw, th) = (((b[2] - b[0]) / res) as usize + 1, ((b[3] - b[1]) / res) as usize + 1);
+                let (tw, th) = (
+                    ((b[2] - b[0]) / res) as usize + 1,
+                    ((b[3] - b[1]) / res) as usize + 1,
+                );
                 let mut cv = Canvas::new(tw * 5 + 4 * 4, th * 2 + 4, [255, 255, 255]);
                 for (k, layer) in LAYERS.iter().enumerate() {
                     let (ox, oy) = ((k % 5) * (tw + 4), (k / 5) * (th + 4));

@@ -43,14 +43,32 @@ fn forecasts(g: &Graph, engine: &Engine, k: usize, f: usize) -> Vec<AgentForecas
     for (t, p) in [(NodeType::Rb, &pred.rb), (NodeType::Nrb, &pred.nrb)] {
         let a = g.agents(t);
         for i in 0..a.num_agents() {
-            let history: Vec<P2> = a.x.iter().zip(&a.agent).filter(|(_, &ag)| ag as usize == i).map(|(x, _)| [f64::from(x[0]) + o[0], f64::from(x[1]) + o[1]]).collect();
-            let prob: Vec<f64> = p.prob[i * k..(i + 1) * k].iter().map(|&v| f64::from(v)).collect();
+            let history: Vec<P2> =
+                a.x.iter()
+                    .zip(&a.agent)
+                    .filter(|(_, &ag)| ag as usize == i)
+                    .map(|(x, _)| [f64::from(x[0]) + o[0], f64::from(x[1]) + o[1]])
+                    .collect();
+            let prob: Vec<f64> = p.prob[i * k..(i + 1) * k]
+                .iter()
+                .map(|&v| f64::from(v))
+                .collect();
             mode_order(&prob, &mut order);
             let modes = order
                 .iter()
                 .map(|&m| {
                     let base = (i * k + m) * f * 2;
-                    (prob[m], (0..f).map(|s| [f64::from(p.traj[base + 2 * s]) + o[0], f64::from(p.traj[base + 2 * s + 1]) + o[1]]).collect())
+                    (
+                        prob[m],
+                        (0..f)
+                            .map(|s| {
+                                [
+                                    f64::from(p.traj[base + 2 * s]) + o[0],
+                                    f64::from(p.traj[base + 2 * s + 1]) + o[1],
+                                ]
+                            })
+                            .collect(),
+                    )
                 })
                 .collect();
             let mut anchors = Vec::new();
@@ -58,11 +76,22 @@ fn forecasts(g: &Graph, engine: &Engine, k: usize, f: usize) -> Vec<AgentForecas
                 for m in 0..k {
                     if an.mask[i * k + m] == 1 {
                         let (lo, hi) = (an.ptr[i * k + m] as usize, an.ptr[i * k + m + 1] as usize);
-                        anchors.push(an.xy[lo..hi].iter().map(|q| [f64::from(q[0]) + o[0], f64::from(q[1]) + o[1]]).collect());
+                        anchors.push(
+                            an.xy[lo..hi]
+                                .iter()
+                                .map(|q| [f64::from(q[0]) + o[0], f64::from(q[1]) + o[1]])
+                                .collect(),
+                        );
                     }
                 }
             }
-            out.push(AgentForecast { id: a.track_id[i], rb: t == NodeType::Rb, history, modes, anchors });
+            out.push(AgentForecast {
+                id: a.track_id[i],
+                rb: t == NodeType::Rb,
+                history,
+                modes,
+                anchors,
+            });
         }
     }
     out
@@ -80,10 +109,12 @@ pub struct PredictArgs<'a> {
 }
 
 pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
-    let weights = Weights::open(a.weights).with_context(|| format!("loading {}", a.weights.display()))?;
+    let weights =
+        Weights::open(a.weights).with_context(|| format!("loading {}", a.weights.display()))?;
     let cfg = weights.config_file().clone();
     let model = cfg.config;
-    let tracks = Tracks::read(a.tracks).with_context(|| format!("reading {}", a.tracks.display()))?;
+    let tracks =
+        Tracks::read(a.tracks).with_context(|| format!("reading {}", a.tracks.display()))?;
     let ts = tracks.timestamps();
     if ts.is_empty() {
         bail!("{}: no rows", a.tracks.display());
@@ -98,14 +129,17 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         for &t in &ts {
             tracks.states_at(t, &mut states);
             let t0 = Instant::now();
-            b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
+            b.push(&frame(t, &states))
+                .with_context(|| format!("frame at {t} ms"))?;
             let g = match b.build() {
                 Ok(g) => g,
                 Err(trajgraph::scene::SceneError::NoAgents { .. }) => continue,
                 Err(e) => return Err(e).with_context(|| format!("building the graph at {t} ms")),
             };
             let t1 = Instant::now();
-            engine.forward(&graph_input(g, &model)).with_context(|| format!("forward pass at {t} ms"))?;
+            engine
+                .forward(&graph_input(g, &model))
+                .with_context(|| format!("forward pass at {t} ms"))?;
             let t2 = Instant::now();
             build.push((t1 - t0).as_secs_f64());
             fwd.push((t2 - t1).as_secs_f64());
@@ -114,9 +148,20 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         let n = total.len();
         let line = |name: &str, v: &mut Vec<f64>| {
             let s = Stats::of(v);
-            format!("{name:<14} p50 {:8.2} ms   p99 {:8.2} ms   max {:8.2} ms", s.median * 1e3, s.p99 * 1e3, s.max * 1e3)
+            format!(
+                "{name:<14} p50 {:8.2} ms   p99 {:8.2} ms   max {:8.2} ms",
+                s.median * 1e3,
+                s.p99 * 1e3,
+                s.max * 1e3
+            )
         };
-        println!("{}: {n} frames streamed ({} ms to {} ms), model {}", a.tracks.display(), ts[0], ts[ts.len() - 1], model_name(&cfg));
+        println!(
+            "{}: {n} frames streamed ({} ms to {} ms), model {}",
+            a.tracks.display(),
+            ts[0],
+            ts[ts.len() - 1],
+            model_name(&cfg)
+        );
         println!("{}", line("graph build", &mut build));
         println!("{}", line("forward", &mut fwd));
         println!("{}", line("frame total", &mut total));
@@ -134,14 +179,20 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let mut states: Vec<AgentState> = Vec::new();
     for &t in ts.iter().filter(|&&t| t <= at && t >= at - span) {
         tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
+        b.push(&frame(t, &states))
+            .with_context(|| format!("frame at {t} ms"))?;
     }
     let t0 = Instant::now();
-    let g = b.build().with_context(|| format!("building the graph at {at} ms"))?.clone();
+    let g = b
+        .build()
+        .with_context(|| format!("building the graph at {at} ms"))?
+        .clone();
     let t1 = Instant::now();
     let mut engine = Engine::new(weights, b.capacity()).context("setting up the engine")?;
     let t2 = Instant::now();
-    engine.forward(&graph_input(&g, &model)).context("forward pass")?;
+    engine
+        .forward(&graph_input(&g, &model))
+        .context("forward pass")?;
     let t3 = Instant::now();
     let fc = forecasts(&g, &engine, k, f);
     println!(
@@ -177,15 +228,18 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     }
     let box_ = scene_box(&fc);
     if let Some(p) = &a.json {
-        write_atomic(p, forecast_json(&fc, at).as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+        write_atomic(p, forecast_json(&fc, at).as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }
     if let Some(p) = &a.png {
-        write_atomic(p, &forecast_png(b.map(), &fc, box_, 1400)).with_context(|| format!("writing {}", p.display()))?;
+        write_atomic(p, &forecast_png(b.map(), &fc, box_, 1400))
+            .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }
     if let Some(p) = &a.svg {
-        write_atomic(p, forecast_svg(b.map(), &fc, box_).as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+        write_atomic(p, forecast_svg(b.map(), &fc, box_).as_bytes())
+            .with_context(|| format!("writing {}", p.display()))?;
         println!("wrote {}", p.display());
     }
     Ok(())
@@ -197,10 +251,24 @@ fn model_name(cfg: &trajgraph::config::ConfigFile) -> String {
 
 /// The area worth drawing: every agent's history and most likely mode, plus a margin.
 fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
-    let mut b = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut b = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for a in fc {
-        for p in a.history.iter().chain(a.modes.iter().flat_map(|m| m.1.iter())) {
-            b = [b[0].min(p[0]), b[1].min(p[1]), b[2].max(p[0]), b[3].max(p[1])];
+        for p in a
+            .history
+            .iter()
+            .chain(a.modes.iter().flat_map(|m| m.1.iter()))
+        {
+            b = [
+                b[0].min(p[0]),
+                b[1].min(p[1]),
+                b[2].max(p[0]),
+                b[3].max(p[1]),
+            ];
         }
     }
     if !b[0].is_finite() {
@@ -210,10 +278,22 @@ fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
 }
 
 fn forecast_json(fc: &[AgentForecast], at: i64) -> String {
-    let line = |l: &[P2]| format!("[{}]", l.iter().map(|p| format!("[{:.3},{:.3}]", p[0], p[1])).collect::<Vec<_>>().join(","));
+    let line = |l: &[P2]| {
+        format!(
+            "[{}]",
+            l.iter()
+                .map(|p| format!("[{:.3},{:.3}]", p[0], p[1]))
+                .collect::<Vec<_>>()
+                .join(",")
+        )
+    };
     let mut s = format!("{{\"timestamp_ms\":{at},\"agents\":[");
     for (i, a) in fc.iter().enumerate() {
-        let modes: Vec<String> = a.modes.iter().map(|(p, l)| format!("{{\"probability\":{p:.6},\"path\":{}}}", line(l))).collect();
+        let modes: Vec<String> = a
+            .modes
+            .iter()
+            .map(|(p, l)| format!("{{\"probability\":{p:.6},\"path\":{}}}", line(l)))
+            .collect();
         let anchors: Vec<String> = a.anchors.iter().map(|l| line(l)).collect();
         let _ = write!(
             s,
@@ -280,7 +360,12 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
     if s.ends_with(tail) {
         s.truncate(s.len() - tail.len());
     }
-    let pts = |l: &[P2]| l.iter().map(|q| format!("{:.2},{:.2}", q[0], q[1])).collect::<Vec<_>>().join(" ");
+    let pts = |l: &[P2]| {
+        l.iter()
+            .map(|q| format!("{:.2},{:.2}", q[0], q[1]))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     let rgb = |c: Rgb| format!("rgb({},{},{})", c[0], c[1], c[2]);
     for a in fc {
         for an in &a.anchors {
@@ -299,8 +384,21 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
     for a in fc {
         let c = if a.rb { RB_COLOR } else { NRB_COLOR };
         let now = *a.history.last().unwrap_or(&[0.0, 0.0]);
-        let _ = writeln!(s, "<polyline points='{}' fill='none' stroke='{}' stroke-width='0.6'/>", pts(&a.history), rgb(c));
-        let _ = writeln!(s, "<circle cx='{:.2}' cy='{:.2}' r='1' fill='{}'><title>agent {} ({})</title></circle>", now[0], now[1], rgb(c), a.id, if a.rb { "rb" } else { "nrb" });
+        let _ = writeln!(
+            s,
+            "<polyline points='{}' fill='none' stroke='{}' stroke-width='0.6'/>",
+            pts(&a.history),
+            rgb(c)
+        );
+        let _ = writeln!(
+            s,
+            "<circle cx='{:.2}' cy='{:.2}' r='1' fill='{}'><title>agent {} ({})</title></circle>",
+            now[0],
+            now[1],
+            rgb(c),
+            a.id,
+            if a.rb { "rb" } else { "nrb" }
+        );
     }
     s.push_str(tail);
     s
@@ -313,9 +411,17 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
 pub enum EvalInput<'a> {
     /// Built here from track files (every `every_ms`), with each weight file's own configuration; one drivable
     /// mask per track file.
-    Tracks { map: &'a CompiledMap, tracks: &'a [PathBuf], every_ms: i64, masks: Vec<DrivableMask> },
+    Tracks {
+        map: &'a CompiledMap,
+        tracks: &'a [PathBuf],
+        every_ms: i64,
+        masks: Vec<DrivableMask>,
+    },
     /// Sample directories of `trajgraph dataset build` (built for one configuration), each with its drivable mask.
-    Samples { dirs: &'a [PathBuf], masks: Vec<DrivableMask> },
+    Samples {
+        dirs: &'a [PathBuf],
+        masks: Vec<DrivableMask>,
+    },
 }
 
 pub const KS: [usize; 3] = [1, 5, 10];
@@ -335,20 +441,36 @@ fn samples_from_dir(dir: &Path, cfg: &trajgraph_core::config::ModelConfig) -> Re
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("sample-") && n.ends_with(".safetensors")))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("sample-") && n.ends_with(".safetensors"))
+        })
         .collect();
     files.sort();
     if files.is_empty() {
         bail!("{}: no sample-*.safetensors", dir.display());
     }
-    files.iter().map(|f| Graph::read(f, cfg).with_context(|| format!("reading {}", f.display()))).collect()
+    files
+        .iter()
+        .map(|f| Graph::read(f, cfg).with_context(|| format!("reading {}", f.display())))
+        .collect()
 }
 
-fn samples_from_tracks(map: &CompiledMap, cfg: &trajgraph::config::ConfigFile, tracks_path: &Path, every_ms: i64) -> Result<Vec<Graph>> {
-    let tracks = Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
+fn samples_from_tracks(
+    map: &CompiledMap,
+    cfg: &trajgraph::config::ConfigFile,
+    tracks_path: &Path,
+    every_ms: i64,
+) -> Result<Vec<Graph>> {
+    let tracks =
+        Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
     let times = crate::dataset::sample_times(&tracks, &cfg.config, every_ms);
     if times.is_empty() {
-        bail!("{}: too short for one sample (2 s history + 6 s future)", tracks_path.display());
+        bail!(
+            "{}: too short for one sample (2 s history + 6 s future)",
+            tracks_path.display()
+        );
     }
     let ts = tracks.timestamps();
     let mut b = builder_for_tracks(map.clone(), cfg, &tracks, (ts[0], times[times.len() - 1]))?;
@@ -358,10 +480,14 @@ fn samples_from_tracks(map: &CompiledMap, cfg: &trajgraph::config::ConfigFile, t
     let mut next = 0;
     for &t in ts.iter().filter(|&&t| t <= times[times.len() - 1]) {
         tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
+        b.push(&frame(t, &states))
+            .with_context(|| format!("frame at {t} ms"))?;
         if next < times.len() && times[next] == t {
             next += 1;
-            let mut g = b.build().with_context(|| format!("building the graph at {t} ms"))?.clone();
+            let mut g = b
+                .build()
+                .with_context(|| format!("building the graph at {t} ms"))?
+                .clone();
             attach_ground_truth(&mut g, &tracks, &index, t, &cfg.config);
             out.push(g);
         }
@@ -370,7 +496,11 @@ fn samples_from_tracks(map: &CompiledMap, cfg: &trajgraph::config::ConfigFile, t
 }
 
 /// `cap` grown to hold `g`.
-fn max_capacity(mut cap: Capacity, g: &Graph, cfg: &trajgraph_core::config::ModelConfig) -> Capacity {
+fn max_capacity(
+    mut cap: Capacity,
+    g: &Graph,
+    cfg: &trajgraph_core::config::ModelConfig,
+) -> Capacity {
     let c = capacity_for(g, cfg);
     for i in 0..2 {
         cap.agents[i] = cap.agents[i].max(c.agents[i]);
@@ -391,7 +521,14 @@ fn targets(g: &Graph, f: usize) -> Vec<(NodeType, usize, Vec<P2>)> {
         let Some((xy, mask)) = &a.gt else { continue };
         for i in 0..a.num_agents() {
             if mask[i * f..(i + 1) * f].iter().all(|&m| m == 1) {
-                out.push((t, i, xy[i * f..(i + 1) * f].iter().map(|p| [f64::from(p[0]) + o[0], f64::from(p[1]) + o[1]]).collect()));
+                out.push((
+                    t,
+                    i,
+                    xy[i * f..(i + 1) * f]
+                        .iter()
+                        .map(|p| [f64::from(p[0]) + o[0], f64::from(p[1]) + o[1]])
+                        .collect(),
+                ));
             }
         }
     }
@@ -413,16 +550,26 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
     let mut rows: Vec<Row> = Vec::new();
     let mut n_samples = 0;
     for (wi, wpath) in a.weights.iter().enumerate() {
-        let weights = Weights::open(wpath).with_context(|| format!("loading {}", wpath.display()))?;
+        let weights =
+            Weights::open(wpath).with_context(|| format!("loading {}", wpath.display()))?;
         let cfg = weights.config_file().clone();
         let model = cfg.config;
         let (k, f) = (model.num_modes as usize, model.future_steps as usize);
         // Every sample with the index of its mask.
         let mut graphs: Vec<(Graph, usize)> = Vec::new();
         match &a.input {
-            EvalInput::Tracks { map, tracks, every_ms, .. } => {
+            EvalInput::Tracks {
+                map,
+                tracks,
+                every_ms,
+                ..
+            } => {
                 for (ti, t) in tracks.iter().enumerate() {
-                    graphs.extend(samples_from_tracks(map, &cfg, t, *every_ms)?.into_iter().map(|g| (g, ti)));
+                    graphs.extend(
+                        samples_from_tracks(map, &cfg, t, *every_ms)?
+                            .into_iter()
+                            .map(|g| (g, ti)),
+                    );
                 }
             }
             EvalInput::Samples { dirs, .. } => {
@@ -432,12 +579,25 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
             }
         }
         let masks: Vec<&DrivableMask> = match &a.input {
-            EvalInput::Tracks { masks, .. } | EvalInput::Samples { masks, .. } => masks.iter().collect(),
+            EvalInput::Tracks { masks, .. } | EvalInput::Samples { masks, .. } => {
+                masks.iter().collect()
+            }
         };
         n_samples = graphs.len();
-        let cap = graphs.iter().fold(Capacity::uniform([1, 1], 1, 0), |c, (g, _)| max_capacity(c, g, &model));
+        let cap = graphs
+            .iter()
+            .fold(Capacity::uniform([1, 1], 1, 0), |c, (g, _)| {
+                max_capacity(c, g, &model)
+            });
         let mut engine = Engine::new(weights, cap).context("setting up the engine")?;
-        names.push(format!("{} ({})", cfg.name, wpath.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()));
+        names.push(format!(
+            "{} ({})",
+            cfg.name,
+            wpath
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        ));
         let mut order = Vec::new();
         for (si, (g, gi)) in graphs.iter().enumerate() {
             let mask = masks.get(*gi).copied();
@@ -445,30 +605,67 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
             if tg.is_empty() {
                 continue;
             }
-            engine.forward(&graph_input(g, &model)).with_context(|| format!("forward pass on sample {si}"))?;
+            engine
+                .forward(&graph_input(g, &model))
+                .with_context(|| format!("forward pass on sample {si}"))?;
             let pred = engine.prediction();
             let o = g.origin.unwrap_or([0.0, 0.0]);
             for (t, i, gt) in &tg {
-                let p = if *t == NodeType::Rb { &pred.rb } else { &pred.nrb };
-                let prob: Vec<f64> = p.prob[i * k..(i + 1) * k].iter().map(|&v| f64::from(v)).collect();
+                let p = if *t == NodeType::Rb {
+                    &pred.rb
+                } else {
+                    &pred.nrb
+                };
+                let prob: Vec<f64> = p.prob[i * k..(i + 1) * k]
+                    .iter()
+                    .map(|&v| f64::from(v))
+                    .collect();
                 let modes: Vec<Vec<P2>> = (0..k)
-                    .map(|m| (0..f).map(|s| [f64::from(p.traj[((i * k + m) * f + s) * 2]) + o[0], f64::from(p.traj[((i * k + m) * f + s) * 2 + 1]) + o[1]]).collect())
+                    .map(|m| {
+                        (0..f)
+                            .map(|s| {
+                                [
+                                    f64::from(p.traj[((i * k + m) * f + s) * 2]) + o[0],
+                                    f64::from(p.traj[((i * k + m) * f + s) * 2 + 1]) + o[1],
+                                ]
+                            })
+                            .collect()
+                    })
                     .collect();
                 mode_order(&prob, &mut order);
                 let m = sample_metrics(&modes, &prob, gt, &KS, mask, MISS_M);
                 let rb = *t == NodeType::Rb;
                 let id = g.agents(*t).track_id[*i];
-                rows.push(Row { model: wi + 1, sample: si, rb, id, order: order.clone(), m });
+                rows.push(Row {
+                    model: wi + 1,
+                    sample: si,
+                    rb,
+                    id,
+                    order: order.clone(),
+                    m,
+                });
                 if wi == 0 {
                     // Constant velocity from the current node (position and finite-difference velocity).
                     let ag = g.agents(*t);
                     let x = ag.x[ag.cur[*i] as usize];
                     let step = f64::from(model.step_s);
                     let path: Vec<P2> = (1..=f)
-                        .map(|s| [f64::from(x[0]) + o[0] + f64::from(x[2]) * s as f64 * step, f64::from(x[1]) + o[1] + f64::from(x[3]) * s as f64 * step])
+                        .map(|s| {
+                            [
+                                f64::from(x[0]) + o[0] + f64::from(x[2]) * s as f64 * step,
+                                f64::from(x[1]) + o[1] + f64::from(x[3]) * s as f64 * step,
+                            ]
+                        })
                         .collect();
                     let m = sample_metrics(&[path], &[1.0], gt, &KS, mask, MISS_M);
-                    rows.push(Row { model: 0, sample: si, rb, id, order: vec![0], m });
+                    rows.push(Row {
+                        model: 0,
+                        sample: si,
+                        rb,
+                        id,
+                        order: vec![0],
+                        m,
+                    });
                 }
             }
         }
@@ -476,7 +673,12 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
     if let Some(p) = &a.details {
         let mut s = String::from("[\n");
         for (i, r) in rows.iter().enumerate() {
-            let v = |x: &[f64]| x.iter().map(|v| format!("{v:.6}")).collect::<Vec<_>>().join(",");
+            let v = |x: &[f64]| {
+                x.iter()
+                    .map(|v| format!("{v:.6}"))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            };
             let _ = writeln!(
                 s,
                 "  {{\"model\":{},\"sample\":{},\"type\":\"{}\",\"id\":{},\"order\":[{}],\"ade\":[{}],\"fde\":[{}],\"miss\":[{}],\"orr\":{}}}{}",
@@ -499,16 +701,40 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
     let mut table = Vec::new();
     for (mi, name) in names.iter().enumerate() {
         for (split, keep) in [("all", None), ("rb", Some(true)), ("nrb", Some(false))] {
-            let items: Vec<SampleMetrics> = rows.iter().filter(|r| r.model == mi && keep.is_none_or(|k| r.rb == k)).map(|r| r.m.clone()).collect();
+            let items: Vec<SampleMetrics> = rows
+                .iter()
+                .filter(|r| r.model == mi && keep.is_none_or(|k| r.rb == k))
+                .map(|r| r.m.clone())
+                .collect();
             table.push((name.clone(), split, Summary::of(&items, KS.len())));
         }
     }
-    Ok(if a.json { eval_json(&table, n_samples) } else { eval_text(&table, n_samples) })
+    Ok(if a.json {
+        eval_json(&table, n_samples)
+    } else {
+        eval_text(&table, n_samples)
+    })
 }
 
 fn eval_text(table: &[(String, &str, Summary)], n_samples: usize) -> String {
     let mut s = format!("{n_samples} samples; metrics of MODEL.md section 8 (nuScenes devkit semantics), k = 1, 5, 10\n");
-    let _ = writeln!(s, "{:<34} {:>5} {:>6} | {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>5} {:>5} {:>5} | {:>5}", "model", "split", "agents", "ADE1", "ADE5", "ADE10", "FDE1", "FDE5", "FDE10", "MR1", "MR5", "MR10", "ORR");
+    let _ = writeln!(
+        s,
+        "{:<34} {:>5} {:>6} | {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>5} {:>5} {:>5} | {:>5}",
+        "model",
+        "split",
+        "agents",
+        "ADE1",
+        "ADE5",
+        "ADE10",
+        "FDE1",
+        "FDE5",
+        "FDE10",
+        "MR1",
+        "MR5",
+        "MR10",
+        "ORR"
+    );
     for (name, split, m) in table {
         if m.samples == 0 {
             continue;
@@ -524,8 +750,23 @@ fn eval_text(table: &[(String, &str, Summary)], n_samples: usize) -> String {
 }
 
 fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
-    let num = |v: f64| if v.is_finite() { format!("{v:.6}") } else { "null".to_string() };
-    let ks = |v: &[f64]| format!("{{{}}}", KS.iter().zip(v).map(|(k, x)| format!("\"{k}\":{}", num(*x))).collect::<Vec<_>>().join(","));
+    let num = |v: f64| {
+        if v.is_finite() {
+            format!("{v:.6}")
+        } else {
+            "null".to_string()
+        }
+    };
+    let ks = |v: &[f64]| {
+        format!(
+            "{{{}}}",
+            KS.iter()
+                .zip(v)
+                .map(|(k, x)| format!("\"{k}\":{}", num(*x)))
+                .collect::<Vec<_>>()
+                .join(",")
+        )
+    };
     let rows: Vec<String> = table
         .iter()
         .map(|(name, split, m)| {
@@ -540,16 +781,27 @@ fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
             )
         })
         .collect();
-    format!("{{\"samples\":{n_samples},\"rows\":[\n  {}\n]}}\n", rows.join(",\n  "))
+    format!(
+        "{{\"samples\":{n_samples},\"rows\":[\n  {}\n]}}\n",
+        rows.join(",\n  ")
+    )
 }
 
 /// The drivable mask of a sample directory (`drivable.safetensors` of `dataset build`).
 pub fn read_mask(path: &Path) -> Result<DrivableMask> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let f = trajgraph::tensorfile::TensorFile::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let f = trajgraph::tensorfile::TensorFile::parse(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let meta = f.metadata();
-    let num = |k: &str| -> Result<f64> { meta.get(k).and_then(|v| v.parse().ok()).with_context(|| format!("{}: metadata {k}", path.display())) };
+    let num = |k: &str| -> Result<f64> {
+        meta.get(k)
+            .and_then(|v| v.parse().ok())
+            .with_context(|| format!("{}: metadata {k}", path.display()))
+    };
     let (x0, y0) = (num("x0")?, num("y0")?);
-    let (shape, data) = f.u8("drivable", &[None, None]).map_err(|e| anyhow::anyhow!("{}: tensor drivable: {e:?}", path.display()))?;
-    DrivableMask::from_packed(x0, y0, shape[0], shape[1] * 8, &data).map_err(|e| anyhow::anyhow!("{}: drivable mask: {e}", path.display()))
+    let (shape, data) = f
+        .u8("drivable", &[None, None])
+        .map_err(|e| anyhow::anyhow!("{}: tensor drivable: {e:?}", path.display()))?;
+    DrivableMask::from_packed(x0, y0, shape[0], shape[1] * 8, &data)
+        .map_err(|e| anyhow::anyhow!("{}: drivable mask: {e}", path.display()))
 }

@@ -26,7 +26,8 @@ impl Canvas {
     fn blend(&mut self, x: usize, y: usize, c: Rgb, alpha: f64) {
         let i = (y * self.w + x) * 3;
         for k in 0..3 {
-            self.px[i + k] = (f64::from(self.px[i + k]) * (1.0 - alpha) + f64::from(c[k]) * alpha).round() as u8;
+            self.px[i + k] =
+                (f64::from(self.px[i + k]) * (1.0 - alpha) + f64::from(c[k]) * alpha).round() as u8;
         }
     }
 
@@ -35,8 +36,16 @@ impl Canvas {
         if poly.len() < 3 {
             return;
         }
-        let ymin = poly.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min).max(0.0);
-        let ymax = poly.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max).min(self.h as f64 - 1.0);
+        let ymin = poly
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::INFINITY, f64::min)
+            .max(0.0);
+        let ymax = poly
+            .iter()
+            .map(|p| p[1])
+            .fold(f64::NEG_INFINITY, f64::max)
+            .min(self.h as f64 - 1.0);
         if ymax < ymin {
             return;
         }
@@ -96,7 +105,16 @@ impl Canvas {
                 let p0 = [a[0] + ux * t0, a[1] + uy * t0];
                 let p1 = [a[0] + ux * t1, a[1] + uy * t1];
                 let (nx, ny) = (-uy * half, ux * half);
-                self.fill(&[[p0[0] + nx, p0[1] + ny], [p1[0] + nx, p1[1] + ny], [p1[0] - nx, p1[1] - ny], [p0[0] - nx, p0[1] - ny]], c, 1.0);
+                self.fill(
+                    &[
+                        [p0[0] + nx, p0[1] + ny],
+                        [p1[0] + nx, p1[1] + ny],
+                        [p1[0] - nx, p1[1] - ny],
+                        [p0[0] - nx, p0[1] - ny],
+                    ],
+                    c,
+                    1.0,
+                );
             }
             along += l;
         }
@@ -105,10 +123,12 @@ impl Canvas {
     /// A filled disc.
     pub fn dot(&mut self, p: [f64; 2], r: f64, c: Rgb) {
         let n = 16;
-        let poly: Vec<[f64; 2]> = (0..n).map(|i| {
-            let a = i as f64 * std::f64::consts::TAU / n as f64;
-            [p[0] + r * a.cos(), p[1] + r * a.sin()]
-        }).collect();
+        let poly: Vec<[f64; 2]> = (0..n)
+            .map(|i| {
+                let a = i as f64 * std::f64::consts::TAU / n as f64;
+                [p[0] + r * a.cos(), p[1] + r * a.sin()]
+            })
+            .collect();
         self.fill(&poly, c, 1.0);
     }
 
@@ -154,7 +174,13 @@ impl View {
     pub fn fit(b: [f64; 4], max_px: usize, margin_m: f64) -> View {
         let (w_m, h_m) = (b[2] - b[0] + 2.0 * margin_m, b[3] - b[1] + 2.0 * margin_m);
         let scale = max_px as f64 / w_m.max(h_m).max(1.0);
-        View { x0: b[0] - margin_m, y1: b[3] + margin_m, scale, w: (w_m * scale).ceil().max(1.0) as usize, h: (h_m * scale).ceil().max(1.0) as usize }
+        View {
+            x0: b[0] - margin_m,
+            y1: b[3] + margin_m,
+            scale,
+            w: (w_m * scale).ceil().max(1.0) as usize,
+            h: (h_m * scale).ceil().max(1.0) as usize,
+        }
     }
 
     pub fn px(&self, p: [f64; 2]) -> [f64; 2] {
@@ -203,23 +229,42 @@ pub fn line_style(kind: &str, dashed: bool) -> Option<(Rgb, f64, bool)> {
 /// Draws a compiled map into a canvas under `view`.
 pub fn draw_map(cv: &mut Canvas, m: &CompiledMap, v: &View) {
     for (i, &k) in m.area_kind.iter().enumerate() {
-        let pts: Vec<[f64; 2]> = m.pool[m.area_ptr[i] as usize..m.area_ptr[i + 1] as usize].iter().map(|&p| v.px(p)).collect();
+        let pts: Vec<[f64; 2]> = m.pool[m.area_ptr[i] as usize..m.area_ptr[i + 1] as usize]
+            .iter()
+            .map(|&p| v.px(p))
+            .collect();
         cv.fill(&pts, area_color(AREA_KINDS[k as usize]), 1.0);
     }
     for i in 0..m.num_lanelets() {
         let mut poly: Vec<[f64; 2]> = m.left(i).iter().map(|&p| v.px(p)).collect();
         poly.extend(m.right(i).iter().rev().map(|&p| v.px(p)));
-        let st = SUBTYPES.get(m.lanelet_subtype[i] as usize).copied().unwrap_or("other");
+        let st = SUBTYPES
+            .get(m.lanelet_subtype[i] as usize)
+            .copied()
+            .unwrap_or("other");
         cv.fill(&poly, lanelet_color(st), 1.0);
         if st == "crosswalk" {
-            cv.line(&m.center(i).iter().map(|&p| v.px(p)).collect::<Vec<_>>(), 2.5 * v.scale, [200, 200, 200], Some(0.6 * v.scale));
+            cv.line(
+                &m.center(i).iter().map(|&p| v.px(p)).collect::<Vec<_>>(),
+                2.5 * v.scale,
+                [200, 200, 200],
+                Some(0.6 * v.scale),
+            );
         }
     }
     for i in 0..m.ls_id.len() {
         let kind = LINE_KINDS[m.ls_kind[i] as usize];
         if let Some((c, w, dashed)) = line_style(kind, m.ls_dashed[i] == 1) {
-            let pts: Vec<[f64; 2]> = m.pool[m.ls_ptr[i] as usize..m.ls_ptr[i + 1] as usize].iter().map(|&p| v.px(p)).collect();
-            cv.line(&pts, (w * v.scale).max(1.0), c, dashed.then_some((3.0 * v.scale).max(3.0)));
+            let pts: Vec<[f64; 2]> = m.pool[m.ls_ptr[i] as usize..m.ls_ptr[i + 1] as usize]
+                .iter()
+                .map(|&p| v.px(p))
+                .collect();
+            cv.line(
+                &pts,
+                (w * v.scale).max(1.0),
+                c,
+                dashed.then_some((3.0 * v.scale).max(3.0)),
+            );
         }
     }
 }
@@ -229,26 +274,65 @@ pub fn map_svg(m: &CompiledMap, b: [f64; 4]) -> String {
     let mut s = String::new();
     let (w, h) = (b[2] - b[0] + 20.0, b[3] - b[1] + 20.0);
     let _ = writeln!(s, "<svg xmlns='http://www.w3.org/2000/svg' viewBox='0 0 {w:.1} {h:.1}' width='{:.0}' height='{:.0}'>", w * 2.0, h * 2.0);
-    let _ = writeln!(s, "<rect width='100%' height='100%' fill='rgb(245,245,240)'/>");
-    let _ = writeln!(s, "<g transform='translate({:.3},{:.3}) scale(1,-1)'>", -b[0] + 10.0, b[3] + 10.0);
-    let pts = |p: &[[f64; 2]]| p.iter().map(|q| format!("{:.2},{:.2}", q[0], q[1])).collect::<Vec<_>>().join(" ");
+    let _ = writeln!(
+        s,
+        "<rect width='100%' height='100%' fill='rgb(245,245,240)'/>"
+    );
+    let _ = writeln!(
+        s,
+        "<g transform='translate({:.3},{:.3}) scale(1,-1)'>",
+        -b[0] + 10.0,
+        b[3] + 10.0
+    );
+    let pts = |p: &[[f64; 2]]| {
+        p.iter()
+            .map(|q| format!("{:.2},{:.2}", q[0], q[1]))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
     let rgb = |c: Rgb| format!("rgb({},{},{})", c[0], c[1], c[2]);
     for (i, &k) in m.area_kind.iter().enumerate() {
         let p = &m.pool[m.area_ptr[i] as usize..m.area_ptr[i + 1] as usize];
-        let _ = writeln!(s, "<polygon points='{}' fill='{}'><title>area {} {}</title></polygon>", pts(p), rgb(area_color(AREA_KINDS[k as usize])), m.area_id[i], AREA_KINDS[k as usize]);
+        let _ = writeln!(
+            s,
+            "<polygon points='{}' fill='{}'><title>area {} {}</title></polygon>",
+            pts(p),
+            rgb(area_color(AREA_KINDS[k as usize])),
+            m.area_id[i],
+            AREA_KINDS[k as usize]
+        );
     }
     for i in 0..m.num_lanelets() {
         let mut poly = m.left(i).to_vec();
         poly.extend(m.right(i).iter().rev());
-        let st = SUBTYPES.get(m.lanelet_subtype[i] as usize).copied().unwrap_or("other");
-        let _ = writeln!(s, "<polygon points='{}' fill='{}'><title>lanelet {} {}</title></polygon>", pts(&poly), rgb(lanelet_color(st)), m.lanelet_id[i], st);
+        let st = SUBTYPES
+            .get(m.lanelet_subtype[i] as usize)
+            .copied()
+            .unwrap_or("other");
+        let _ = writeln!(
+            s,
+            "<polygon points='{}' fill='{}'><title>lanelet {} {}</title></polygon>",
+            pts(&poly),
+            rgb(lanelet_color(st)),
+            m.lanelet_id[i],
+            st
+        );
     }
     for i in 0..m.ls_id.len() {
         let kind = LINE_KINDS[m.ls_kind[i] as usize];
         if let Some((c, w, dashed)) = line_style(kind, m.ls_dashed[i] == 1) {
             let p = &m.pool[m.ls_ptr[i] as usize..m.ls_ptr[i + 1] as usize];
-            let dash = if dashed { " stroke-dasharray='3 3'" } else { "" };
-            let _ = writeln!(s, "<polyline points='{}' fill='none' stroke='{}' stroke-width='{w}'{dash}/>", pts(p), rgb(c));
+            let dash = if dashed {
+                " stroke-dasharray='3 3'"
+            } else {
+                ""
+            };
+            let _ = writeln!(
+                s,
+                "<polyline points='{}' fill='none' stroke='{}' stroke-width='{w}'{dash}/>",
+                pts(p),
+                rgb(c)
+            );
         }
     }
     s.push_str("</g>\n</svg>\n");
@@ -257,6 +341,10 @@ pub fn map_svg(m: &CompiledMap, b: [f64; 4]) -> String {
 
 /// Bounding box of everything in a map.
 pub fn map_bbox(m: &CompiledMap) -> [f64; 4] {
-    let pts = if m.point_xy.is_empty() { &m.pool } else { &m.point_xy };
+    let pts = if m.point_xy.is_empty() {
+        &m.pool
+    } else {
+        &m.point_xy
+    };
     trajgraph::map::geometry::bbox(pts)
 }

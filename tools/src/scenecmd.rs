@@ -20,39 +20,72 @@ use trajgraph_tools::render::{draw_map, Canvas, Rgb, View};
 
 /// Builds the graph of `tracks` at `at_ms` (every earlier frame goes through the history first) and attaches the
 /// ground truth of the following frames when the file has them.
-pub fn build_graph(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, at_ms: i64) -> Result<(GraphBuilder, Graph)> {
+pub fn build_graph(
+    map: CompiledMap,
+    cfg: &ConfigFile,
+    tracks: &Tracks,
+    at_ms: i64,
+) -> Result<(GraphBuilder, Graph)> {
     let ts = tracks.timestamps();
     if ts.binary_search(&at_ms).is_err() {
         let near = ts.iter().min_by_key(|&&t| (t - at_ms).abs()).copied();
         bail!("no frame at {at_ms} ms in the tracks (nearest: {near:?} ms)");
     }
-    let span = i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
+    let span =
+        i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
     let window = (at_ms - span, at_ms);
     let mut b = builder_for_tracks(map, cfg, tracks, window)?;
     let mut states: Vec<AgentState> = Vec::new();
     for &t in ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span) {
         tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states)).with_context(|| format!("frame at {t} ms"))?;
+        b.push(&frame(t, &states))
+            .with_context(|| format!("frame at {t} ms"))?;
     }
-    let mut g = b.build().with_context(|| format!("building the graph at {at_ms} ms"))?.clone();
+    let mut g = b
+        .build()
+        .with_context(|| format!("building the graph at {at_ms} ms"))?
+        .clone();
     attach_ground_truth(&mut g, tracks, &TrackIndex::new(tracks), at_ms, &cfg.config);
     Ok((b, g))
 }
 
 /// A graph builder sized for the rows of `tracks` in the time window `[from, to]` ms: capacity for the most agents
 /// in one frame, anchors only for the lanelets near them (the full table is for the car, built once at start-up).
-pub fn builder_for_tracks(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, (from, to): (i64, i64)) -> Result<GraphBuilder> {
-    let rows = || tracks.rows.iter().filter(|r| r.timestamp_ms >= from && r.timestamp_ms <= to);
+pub fn builder_for_tracks(
+    map: CompiledMap,
+    cfg: &ConfigFile,
+    tracks: &Tracks,
+    (from, to): (i64, i64),
+) -> Result<GraphBuilder> {
+    let rows = || {
+        tracks
+            .rows
+            .iter()
+            .filter(|r| r.timestamp_ms >= from && r.timestamp_ms <= to)
+    };
     let mut per_frame = std::collections::BTreeMap::<i64, usize>::new();
-    let mut bb = [f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY];
+    let mut bb = [
+        f64::INFINITY,
+        f64::INFINITY,
+        f64::NEG_INFINITY,
+        f64::NEG_INFINITY,
+    ];
     for r in rows() {
         *per_frame.entry(r.timestamp_ms).or_default() += 1;
-        bb = [bb[0].min(r.x), bb[1].min(r.y), bb[2].max(r.x), bb[3].max(r.y)];
+        bb = [
+            bb[0].min(r.x),
+            bb[1].min(r.y),
+            bb[2].max(r.x),
+            bb[3].max(r.y),
+        ];
     }
     let agents = per_frame.values().copied().max().unwrap_or(0).max(1);
     let opts = BuilderOptions {
         agents: [agents, agents],
-        history: trajgraph::scene::history::HistoryOptions { max_tracks: (3 * agents).max(16), ..Default::default() },
+        history: trajgraph::scene::history::HistoryOptions {
+            max_tracks: (3 * agents).max(16),
+            ..Default::default()
+        },
         ..BuilderOptions::default()
     };
     let mg = MapGraph::new(&map, cfg.config.map_dilations as usize);
@@ -60,24 +93,43 @@ pub fn builder_for_tracks(map: CompiledMap, cfg: &ConfigFile, tracks: &Tracks, (
         let near = |v: u32| {
             let l = map.vertex[v as usize][0] as usize;
             let lb = trajgraph::map::geometry::bbox(map.center(l));
-            lb[0] <= bb[2] + 5.0 && lb[2] >= bb[0] - 5.0 && lb[1] <= bb[3] + 5.0 && lb[3] >= bb[1] - 5.0
+            lb[0] <= bb[2] + 5.0
+                && lb[2] >= bb[0] - 5.0
+                && lb[1] <= bb[3] + 5.0
+                && lb[3] >= bb[1] - 5.0
         };
-        trajgraph::scene::anchors::AnchorTable::build_where(&map, &mg, &cfg.config.graph.anchors, near)
+        trajgraph::scene::anchors::AnchorTable::build_where(
+            &map,
+            &mg,
+            &cfg.config.graph.anchors,
+            near,
+        )
     } else {
         Default::default()
     };
-    GraphBuilder::with_anchor_table(map, mg, table, cfg, opts).context("setting up the graph builder")
+    GraphBuilder::with_anchor_table(map, mg, table, cfg, opts)
+        .context("setting up the graph builder")
 }
 
 /// Future positions (scene frame) of every agent at `at + k * step`, k = 1..=F, where the tracks have them
 /// (interpolated between rows; a step outside the track's time span is masked out).
-pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, index: &TrackIndex, at_ms: i64, cfg: &ModelConfig) {
+pub fn attach_ground_truth(
+    g: &mut Graph,
+    tracks: &Tracks,
+    index: &TrackIndex,
+    at_ms: i64,
+    cfg: &ModelConfig,
+) {
     let origin = g.origin.unwrap_or([0.0, 0.0]);
     let step = (f64::from(cfg.step_s) * 1000.0).round() as i64;
     let f = cfg.future_steps as usize;
     let mut any = false;
     for t in [NodeType::Rb, NodeType::Nrb] {
-        let nodes = if t == NodeType::Rb { &mut g.rb } else { &mut g.nrb };
+        let nodes = if t == NodeType::Rb {
+            &mut g.rb
+        } else {
+            &mut g.nrb
+        };
         let mut xy = vec![[0f32; 2]; nodes.num_agents() * f];
         let mut mask = vec![0u8; nodes.num_agents() * f];
         for (a, &id) in nodes.track_id.iter().enumerate() {
@@ -97,12 +149,19 @@ pub fn attach_ground_truth(g: &mut Graph, tracks: &Tracks, index: &TrackIndex, a
     }
 }
 
-pub fn cmd_build(map: &Path, config: &Path, tracks: &Path, at_ms: i64, output: &Path) -> Result<()> {
+pub fn cmd_build(
+    map: &Path,
+    config: &Path,
+    tracks: &Path,
+    at_ms: i64,
+    output: &Path,
+) -> Result<()> {
     let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
     let m = crate::mapcmd::load(map)?;
     let tr = Tracks::read(tracks).with_context(|| format!("reading {}", tracks.display()))?;
     let (b, g) = build_graph(m, &cfg, &tr, at_ms)?;
-    g.write(output, &cfg.config).with_context(|| format!("writing {}", output.display()))?;
+    g.write(output, &cfg.config)
+        .with_context(|| format!("writing {}", output.display()))?;
     let edges: usize = g.edges.iter().map(|e| e.len()).sum();
     let t = b.timings();
     println!(
@@ -125,7 +184,10 @@ pub fn cmd_build(map: &Path, config: &Path, tracks: &Path, at_ms: i64, output: &
         t.patches * 1e3
     );
     if b.report().dropped_agents > 0 {
-        println!("{} agents were left out (capacity)", b.report().dropped_agents);
+        println!(
+            "{} agents were left out (capacity)",
+            b.report().dropped_agents
+        );
     }
     Ok(())
 }
@@ -147,13 +209,24 @@ fn relation_color(k: RelKind) -> Option<(Rgb, f64)> {
 /// Draws a graph over its map: map nodes, edges by relation (suc-1, left/right, drives-on, social edges of the
 /// current step, temporal, merge; the dilated and traffic-info edges are left out to keep it readable), agent nodes (rb blue, nrb
 /// orange, the current step larger), anchors (one colour per k).
-pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width: usize) -> Result<()> {
+pub fn cmd_render(
+    map: &Path,
+    config: &Path,
+    graph: &Path,
+    output: &Path,
+    width: usize,
+) -> Result<()> {
     let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
     let m = crate::mapcmd::load(map)?;
-    let g = Graph::read(graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
+    let g =
+        Graph::read(graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
     let o = g.origin.unwrap_or([0.0, 0.0]);
     let half = cfg.config.graph.crop_m / 2.0;
-    let view = View::fit([o[0] - half, o[1] - half, o[0] + half, o[1] + half], width, 0.0);
+    let view = View::fit(
+        [o[0] - half, o[1] - half, o[0] + half, o[1] + half],
+        width,
+        0.0,
+    );
     let mut cv = Canvas::new(view.w, view.h, [245, 245, 240]);
     draw_map(&mut cv, &m, &view);
     let px = |p: [f32; 2]| view.px([f64::from(p[0]) + o[0], f64::from(p[1]) + o[1]]);
@@ -171,7 +244,9 @@ pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width:
     };
     for (ri, e) in g.edges.iter().enumerate() {
         let r = cfg.config.relation(ri);
-        let Some((c, w)) = relation_color(r.kind) else { continue };
+        let Some((c, w)) = relation_color(r.kind) else {
+            continue;
+        };
         for (&s, &d) in e.src.iter().zip(&e.dst) {
             // Social edges of the current step only (every step has its own, and they would hide everything).
             if matches!(r.kind, RelKind::Social { .. }) && g.agents(r.src).tau[s as usize] != 0 {
@@ -181,14 +256,31 @@ pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width:
         }
     }
     if let Some(a) = &g.anchors {
-        let palette: [Rgb; 10] = [[230, 25, 75], [60, 180, 75], [255, 180, 0], [0, 130, 200], [245, 130, 48], [145, 30, 180], [70, 200, 200], [240, 50, 230], [128, 128, 0], [0, 0, 128]];
+        let palette: [Rgb; 10] = [
+            [230, 25, 75],
+            [60, 180, 75],
+            [255, 180, 0],
+            [0, 130, 200],
+            [245, 130, 48],
+            [145, 30, 180],
+            [70, 200, 200],
+            [240, 50, 230],
+            [128, 128, 0],
+            [0, 0, 128],
+        ];
         let k = cfg.config.num_modes as usize;
         for i in 0..a.ptr.len().saturating_sub(1) {
-            let pts: Vec<[f64; 2]> = a.xy[a.ptr[i] as usize..a.ptr[i + 1] as usize].iter().map(|&p| px(p)).collect();
+            let pts: Vec<[f64; 2]> = a.xy[a.ptr[i] as usize..a.ptr[i + 1] as usize]
+                .iter()
+                .map(|&p| px(p))
+                .collect();
             cv.line(&pts, 1.5, palette[(i % k) % palette.len()], Some(6.0));
         }
     }
-    for (t, c) in [(NodeType::Rb, [30, 70, 200]), (NodeType::Nrb, [240, 130, 20])] {
+    for (t, c) in [
+        (NodeType::Rb, [30, 70, 200]),
+        (NodeType::Nrb, [240, 130, 20]),
+    ] {
         let a = g.agents(t);
         for (i, x) in a.x.iter().enumerate() {
             let r = if a.tau[i] == 0 { 3.5 } else { 2.0 };
@@ -201,7 +293,13 @@ pub fn cmd_render(map: &Path, config: &Path, graph: &Path, output: &Path, width:
 
 fn anchor_config(config: Option<&Path>, length: Option<f64>) -> Result<AnchorConfig> {
     let mut a = match config {
-        Some(p) => ConfigFile::load(p).with_context(|| format!("loading {}", p.display()))?.config.graph.anchors,
+        Some(p) => {
+            ConfigFile::load(p)
+                .with_context(|| format!("loading {}", p.display()))?
+                .config
+                .graph
+                .anchors
+        }
         None => ModelConfig::paper().graph.anchors,
     };
     if let Some(l) = length {
@@ -214,33 +312,75 @@ fn anchor_config(config: Option<&Path>, length: Option<f64>) -> Result<AnchorCon
 }
 
 fn json_line(line: &[[f64; 2]]) -> String {
-    format!("[{}]", line.iter().map(|p| format!("[{:?},{:?}]", p[0], p[1])).collect::<Vec<_>>().join(","))
+    format!(
+        "[{}]",
+        line.iter()
+            .map(|p| format!("[{:?},{:?}]", p[0], p[1]))
+            .collect::<Vec<_>>()
+            .join(",")
+    )
 }
 
 /// The anchors of a start lanelet as JSON: `[{"lanelets": [...], "polyline": [[x, y], ...]}, ...]`.
 fn anchors_json(m: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, v: u32) -> String {
     let a = anchors_for_vertex(m, mg, cfg, v);
-    let items: Vec<String> = a.iter().map(|x| format!("{{\"lanelets\":[{}],\"polyline\":{}}}", x.lanelet_ids.iter().map(|i| i.to_string()).collect::<Vec<_>>().join(","), json_line(&x.line))).collect();
+    let items: Vec<String> = a
+        .iter()
+        .map(|x| {
+            format!(
+                "{{\"lanelets\":[{}],\"polyline\":{}}}",
+                x.lanelet_ids
+                    .iter()
+                    .map(|i| i.to_string())
+                    .collect::<Vec<_>>()
+                    .join(","),
+                json_line(&x.line)
+            )
+        })
+        .collect();
     format!("[{}]", items.join(","))
 }
 
 /// `trajgraph anchors`: one pose (`x, y, yaw, length, width`), many poses from a JSON file, or one lanelet.
-pub fn cmd_anchors(map: &Path, poses: &[[f64; 5]], lanelet: Option<i64>, config: Option<&Path>, length: Option<f64>, json: bool) -> Result<String> {
+pub fn cmd_anchors(
+    map: &Path,
+    poses: &[[f64; 5]],
+    lanelet: Option<i64>,
+    config: Option<&Path>,
+    length: Option<f64>,
+    json: bool,
+) -> Result<String> {
     let m = crate::mapcmd::load(map)?;
     let mg = MapGraph::new(&m, 1);
     let acfg = anchor_config(config, length)?;
     let mut out = String::new();
     if let Some(id) = lanelet {
-        let l = m.lanelet_id.binary_search(&id).map_err(|_| anyhow::anyhow!("lanelet {id} is not in the map"))?;
+        let l = m
+            .lanelet_id
+            .binary_search(&id)
+            .map_err(|_| anyhow::anyhow!("lanelet {id} is not in the map"))?;
         let v = mg.vertex[l];
         if v == NONE {
             bail!("lanelet {id} is not passable for vehicles in its direction");
         }
         if json {
-            return Ok(format!("{{\"lanelet\":{id},\"anchors\":{}}}\n", anchors_json(&m, &mg, &acfg, v)));
+            return Ok(format!(
+                "{{\"lanelet\":{id},\"anchors\":{}}}\n",
+                anchors_json(&m, &mg, &acfg, v)
+            ));
         }
         for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
-            let _ = writeln!(out, "{i:>3}: {} ({:.1} m, {} points)", a.lanelet_ids.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" -> "), a.s.last().copied().unwrap_or(0.0), a.line.len());
+            let _ = writeln!(
+                out,
+                "{i:>3}: {} ({:.1} m, {} points)",
+                a.lanelet_ids
+                    .iter()
+                    .map(|x| x.to_string())
+                    .collect::<Vec<_>>()
+                    .join(" -> "),
+                a.s.last().copied().unwrap_or(0.0),
+                a.line.len()
+            );
         }
         return Ok(out);
     }
@@ -253,26 +393,54 @@ pub fn cmd_anchors(map: &Path, poses: &[[f64; 5]], lanelet: Option<i64>, config:
         state.match_ptr.clear();
         state.match_ptr.push(0);
         state.selected.clear();
-        state.select(&m, &mg, [pose[0], pose[1], pose[2]], pose[3], pose[4]).map_err(|e| anyhow::anyhow!("{e}"))?;
+        state
+            .select(&m, &mg, [pose[0], pose[1], pose[2]], pose[3], pose[4])
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         let mut matches = Vec::new();
         let mut per = Vec::new();
         for &(l, inv, p) in &state.agent_matches {
             let id = m.lanelet_id[l as usize];
-            matches.push(format!("{{\"lanelet\":{id},\"inverted\":{inv},\"probability\":{p:?}}}"));
+            matches.push(format!(
+                "{{\"lanelet\":{id},\"inverted\":{inv},\"probability\":{p:?}}}"
+            ));
             let v = mg.vertex[l as usize];
             if v != NONE {
                 per.push(format!("\"{id}\":{}", anchors_json(&m, &mg, &acfg, v)));
             }
             if !json {
-                let _ = writeln!(out, "pose ({:.2}, {:.2}, {:.3}): lanelet {id}{} p = {p:.4}", pose[0], pose[1], pose[2], if inv { " (inverted)" } else { "" });
+                let _ = writeln!(
+                    out,
+                    "pose ({:.2}, {:.2}, {:.3}): lanelet {id}{} p = {p:.4}",
+                    pose[0],
+                    pose[1],
+                    pose[2],
+                    if inv { " (inverted)" } else { "" }
+                );
                 if v != NONE {
                     for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
-                        let _ = writeln!(out, "  {i:>3}: {}", a.lanelet_ids.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" -> "));
+                        let _ = writeln!(
+                            out,
+                            "  {i:>3}: {}",
+                            a.lanelet_ids
+                                .iter()
+                                .map(|x| x.to_string())
+                                .collect::<Vec<_>>()
+                                .join(" -> ")
+                        );
                     }
                 }
             }
         }
-        items.push(format!("{{\"pose\":[{:?},{:?},{:?},{:?},{:?}],\"matches\":[{}],\"anchors\":{{{}}}}}", pose[0], pose[1], pose[2], pose[3], pose[4], matches.join(","), per.join(",")));
+        items.push(format!(
+            "{{\"pose\":[{:?},{:?},{:?},{:?},{:?}],\"matches\":[{}],\"anchors\":{{{}}}}}",
+            pose[0],
+            pose[1],
+            pose[2],
+            pose[3],
+            pose[4],
+            matches.join(","),
+            per.join(",")
+        ));
     }
     if json {
         return Ok(format!("[{}]\n", items.join(",\n")));

@@ -14,7 +14,10 @@ use trajgraph_tools::convert::{convert, mapping, ConvertError, Limits};
 const GOLDEN: [&str; 3] = ["golden_full", "golden_hg", "golden_mixed"];
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 fn config(name: &str) -> ConfigFile {
@@ -34,7 +37,10 @@ fn golden_checkpoints_convert_to_the_committed_weight_files() {
     for name in GOLDEN {
         let cfg = config(name);
         let out = run(&golden(&format!("{name}.pt")), &cfg, Dtype::F32).unwrap();
-        assert!(out == golden(&format!("{name}.tgw")), "{name}: conversion differs from weights/golden/{name}.tgw (regenerate?)");
+        assert!(
+            out == golden(&format!("{name}.tgw")),
+            "{name}: conversion differs from weights/golden/{name}.tgw (regenerate?)"
+        );
         Weights::from_bytes(&out).unwrap();
     }
 }
@@ -46,9 +52,16 @@ fn pt_and_safetensors_give_identical_checkpoints_and_weight_files() {
     let st = golden("golden_mixed.safetensors");
     let a = read_pt(&pt, &Limits::default()).unwrap();
     let b = read_safetensors(&st, &Limits::default()).unwrap();
-    assert_eq!(a.tensors, b.tensors, "our .pt reader and the safetensors crate disagree");
+    assert_eq!(
+        a.tensors, b.tensors,
+        "our .pt reader and the safetensors crate disagree"
+    );
     for dtype in [Dtype::F32, Dtype::F16, Dtype::Bf16] {
-        assert_eq!(run(&pt, &cfg, dtype).unwrap(), run(&st, &cfg, dtype).unwrap(), "{dtype:?}");
+        assert_eq!(
+            run(&pt, &cfg, dtype).unwrap(),
+            run(&st, &cfg, dtype).unwrap(),
+            "{dtype:?}"
+        );
     }
 }
 
@@ -60,7 +73,12 @@ fn f32s(t: &CkptTensor) -> &[f32] {
 }
 
 /// The engine views against the checkpoint, through the documented mapping, read independently of the converter.
-fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f32) -> f32, cfg: &ConfigFile) {
+fn check_views(
+    w: &Weights,
+    sd: &BTreeMap<String, CkptTensor>,
+    round: impl Fn(f32) -> f32,
+    cfg: &ConfigFile,
+) {
     let h = cfg.config.hidden as usize;
     let mut checked = 0;
     for i in 0..w.len() {
@@ -72,10 +90,17 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
             let layer: usize = name.split('.').nth(1).unwrap().parse().unwrap();
             let bn = format!("map_encoder.blocks.{layer}.bn");
             let conv = format!("map_encoder.blocks.{layer}.conv");
-            let (g, v, m, beta) = (get(&format!("{bn}.weight")), get(&format!("{bn}.running_var")), get(&format!("{bn}.running_mean")), get(&format!("{bn}.bias")));
+            let (g, v, m, beta) = (
+                get(&format!("{bn}.weight")),
+                get(&format!("{bn}.running_var")),
+                get(&format!("{bn}.running_mean")),
+                get(&format!("{bn}.bias")),
+            );
             let eps = f64::from(cfg.config.map_encoder.bn_eps);
             let out = g.len();
-            let scale: Vec<f64> = (0..out).map(|o| f64::from(g[o]) / (f64::from(v[o]) + eps).sqrt()).collect();
+            let scale: Vec<f64> = (0..out)
+                .map(|o| f64::from(g[o]) / (f64::from(v[o]) + eps).sqrt())
+                .collect();
             if name.ends_with(".wt") {
                 let cw = get(&format!("{conv}.weight"));
                 let shape = &sd[&format!("{conv}.weight")].shape;
@@ -84,7 +109,10 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
                     for ci in 0..c {
                         for ky in 0..k {
                             for kx in 0..k {
-                                let want = round((f64::from(cw[((o * c + ci) * k + ky) * k + kx]) * scale[o]) as f32);
+                                let want = round(
+                                    (f64::from(cw[((o * c + ci) * k + ky) * k + kx]) * scale[o])
+                                        as f32,
+                                );
                                 let row = (ky * k + kx) * c + ci;
                                 assert_eq!(t.data[row * out + o], want, "{name}[{row},{o}]");
                             }
@@ -94,7 +122,10 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
             } else {
                 let cb = get(&format!("{conv}.bias"));
                 for o in 0..out {
-                    let want = round(((f64::from(cb[o]) - f64::from(m[o])) * scale[o] + f64::from(beta[o])) as f32);
+                    let want = round(
+                        ((f64::from(cb[o]) - f64::from(m[o])) * scale[o] + f64::from(beta[o]))
+                            as f32,
+                    );
                     assert_eq!(t.data[o], want, "{name}[{o}]");
                 }
             }
@@ -104,13 +135,23 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
         let mapped = mapping_name(name);
         if name == "time_table" {
             let src = get("time_table");
-            assert!(t.data.iter().zip(src).all(|(a, &b)| *a == round(b)), "{name}");
-        } else if let Some(src) = name.strip_suffix(".lin_msg_h.wt").or(name.strip_suffix(".lin_msg_e.wt")) {
+            assert!(
+                t.data.iter().zip(src).all(|(a, &b)| *a == round(b)),
+                "{name}"
+            );
+        } else if let Some(src) = name
+            .strip_suffix(".lin_msg_h.wt")
+            .or(name.strip_suffix(".lin_msg_e.wt"))
+        {
             let wsrc = get(&format!("{}.lin_msg.weight", mapping_name(src)));
             let col0 = if name.ends_with("_h.wt") { 0 } else { h };
             for r in 0..h {
                 for o in 0..h {
-                    assert_eq!(t.data[r * h + o], round(wsrc[o * 2 * h + col0 + r]), "{name}[{r},{o}]");
+                    assert_eq!(
+                        t.data[r * h + o],
+                        round(wsrc[o * 2 * h + col0 + r]),
+                        "{name}[{r},{o}]"
+                    );
                 }
             }
         } else if let Some(src) = name.strip_suffix(".wt") {
@@ -118,7 +159,11 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
             let (inp, out) = (t.shape.dims()[0] as usize, t.shape.dims()[1] as usize);
             for r in 0..inp {
                 for o in 0..out {
-                    assert_eq!(t.data[r * out + o], round(wsrc[o * inp + r]), "{name}[{r},{o}]");
+                    assert_eq!(
+                        t.data[r * out + o],
+                        round(wsrc[o * inp + r]),
+                        "{name}[{r},{o}]"
+                    );
                 }
             }
         } else if let Some(src) = name.strip_suffix(".b") {
@@ -127,7 +172,10 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
         } else {
             let src = get(&mapped);
             assert_eq!(src.len(), t.data.len(), "{name}");
-            assert!(t.data.iter().zip(src).all(|(a, &x)| *a == round(x)), "{name}");
+            assert!(
+                t.data.iter().zip(src).all(|(a, &x)| *a == round(x)),
+                "{name}"
+            );
         }
         checked += 1;
     }
@@ -137,15 +185,28 @@ fn check_views(w: &Weights, sd: &BTreeMap<String, CkptTensor>, round: impl Fn(f3
 /// The documented engine-name -> state-dict-name rule, restated independently here.
 fn mapping_name(engine: &str) -> String {
     let parts: Vec<&str> = engine.split('.').collect();
-    let rest = |i: usize| if parts.len() > i { format!(".{}", parts[i..].join(".")) } else { String::new() };
+    let rest = |i: usize| {
+        if parts.len() > i {
+            format!(".{}", parts[i..].join("."))
+        } else {
+            String::new()
+        }
+    };
     match parts[0] {
-        "agent" | "map" | "fusion" | "merge" if parts[2] == "norm" => format!("{}_stage.{}.norms{}", parts[0], parts[1], rest(3)),
+        "agent" | "map" | "fusion" | "merge" if parts[2] == "norm" => {
+            format!("{}_stage.{}.norms{}", parts[0], parts[1], rest(3))
+        }
         "agent" | "map" | "fusion" | "merge" => {
             let (s, r, d) = {
                 let k: Vec<&str> = parts[2].split("__").collect();
                 (k[0], k[1], k[2])
             };
-            format!("{}_stage.{}.conv.convs.<{s}___{r}___{d}>{}", parts[0], parts[1], rest(3))
+            format!(
+                "{}_stage.{}.conv.convs.<{s}___{r}___{d}>{}",
+                parts[0],
+                parts[1],
+                rest(3)
+            )
         }
         "anchor" => format!("anchor_convs{}", rest(1)),
         _ => engine.to_string(),
@@ -160,7 +221,13 @@ fn engine_views_equal_the_checkpoint_values() {
         let sd = read_pt(&pt, &Limits::default()).unwrap().tensors;
         let w = Weights::from_bytes(&golden(&format!("{name}.tgw"))).unwrap();
         check_views(&w, &sd, |x| x, &cfg);
-        for (dtype, round) in [(Dtype::F16, (|x| f16::from_f32(x).to_f32()) as fn(f32) -> f32), (Dtype::Bf16, |x| bf16::from_f32(x).to_f32())] {
+        for (dtype, round) in [
+            (
+                Dtype::F16,
+                (|x| f16::from_f32(x).to_f32()) as fn(f32) -> f32,
+            ),
+            (Dtype::Bf16, |x| bf16::from_f32(x).to_f32()),
+        ] {
             let w = Weights::from_bytes(&run(&pt, &cfg, dtype).unwrap()).unwrap();
             assert!((0..w.len()).all(|i| w.stored_dtype(i) == dtype));
             check_views(&w, &sd, round, &cfg);
@@ -168,8 +235,15 @@ fn engine_views_equal_the_checkpoint_values() {
     }
     // The safetensors checkpoint, read by the safetensors crate, against our .pt-derived weight file.
     let cfg = config("golden_mixed");
-    let sd = read_safetensors(&golden("golden_mixed.safetensors"), &Limits::default()).unwrap().tensors;
-    check_views(&Weights::from_bytes(&golden("golden_mixed.tgw")).unwrap(), &sd, |x| x, &cfg);
+    let sd = read_safetensors(&golden("golden_mixed.safetensors"), &Limits::default())
+        .unwrap()
+        .tensors;
+    check_views(
+        &Weights::from_bytes(&golden("golden_mixed.tgw")).unwrap(),
+        &sd,
+        |x| x,
+        &cfg,
+    );
 }
 
 #[test]
@@ -184,9 +258,15 @@ fn state_dict_mismatches_are_all_listed_in_one_error() {
     let e = mapping::build_engine_tensors(&cfg, &ck, &mut |_, _| {}).unwrap_err();
     assert_eq!(e.missing, vec![(removed, vec![8])]);
     assert_eq!(e.unexpected, vec!["extra.weight".to_string()]);
-    assert_eq!(e.misshaped, vec![("heads.rb.0.traj.0.bias".to_string(), vec![8], vec![3, 3])]);
+    assert_eq!(
+        e.misshaped,
+        vec![("heads.rb.0.traj.0.bias".to_string(), vec![8], vec![3, 3])]
+    );
     let msg = e.to_string();
-    assert!(msg.contains("1 missing, 1 unexpected, 1 misshaped"), "{msg}");
+    assert!(
+        msg.contains("1 missing, 1 unexpected, 1 misshaped"),
+        "{msg}"
+    );
 }
 
 #[test]
@@ -205,7 +285,12 @@ fn a_checkpoint_for_another_config_is_rejected() {
 fn f16_overflow_is_an_error_not_an_infinity() {
     let cfg = config("golden_mixed");
     let mut ck = read_pt(&golden("golden_mixed.pt"), &Limits::default()).unwrap();
-    if let Values::F32(v) = &mut ck.tensors.get_mut("heads.nrb.1.score.2.bias").unwrap().values {
+    if let Values::F32(v) = &mut ck
+        .tensors
+        .get_mut("heads.nrb.1.score.2.bias")
+        .unwrap()
+        .values
+    {
         v[0] = 1e6;
     }
     let tensors = mapping::build_engine_tensors(&cfg, &ck, &mut |_, _| {}).unwrap();
@@ -234,14 +319,31 @@ fn command_line_convert_and_inspect() {
         .args(["--dtype", "bf16"])
         .output()
         .unwrap();
-    assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
     let w = Weights::open(&out).unwrap();
     assert_eq!(w.stored_dtype(0), Dtype::Bf16);
-    let inspect = Command::new(bin()).arg("inspect").arg(&out).output().unwrap();
+    let inspect = Command::new(bin())
+        .arg("inspect")
+        .arg(&out)
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&inspect.stdout);
     assert!(inspect.status.success());
-    for needle in ["config golden_full", "node_embed.rb.0.wt", "bf16", "checksum (CRC-64/XZ)", "valid: yes"] {
-        assert!(text.contains(needle), "inspect output lacks {needle:?}:\n{text}");
+    for needle in [
+        "config golden_full",
+        "node_embed.rb.0.wt",
+        "bf16",
+        "checksum (CRC-64/XZ)",
+        "valid: yes",
+    ] {
+        assert!(
+            text.contains(needle),
+            "inspect output lacks {needle:?}:\n{text}"
+        );
     }
     // A corrupted file: inspect reports it and fails.
     let mut bytes = std::fs::read(&out).unwrap();
@@ -249,7 +351,11 @@ fn command_line_convert_and_inspect() {
     bytes[n / 2] ^= 0x10;
     let bad = dir.join("bad.tgw");
     std::fs::write(&bad, &bytes).unwrap();
-    let inspect = Command::new(bin()).arg("inspect").arg(&bad).output().unwrap();
+    let inspect = Command::new(bin())
+        .arg("inspect")
+        .arg(&bad)
+        .output()
+        .unwrap();
     assert!(!inspect.status.success());
     assert!(String::from_utf8_lossy(&inspect.stdout).contains("checksum mismatch"));
     // A failed conversion leaves an existing output untouched and no temporary file behind.
@@ -265,7 +371,10 @@ fn command_line_convert_and_inspect() {
         .unwrap();
     assert!(!fail.status.success());
     assert_eq!(std::fs::read(&out).unwrap(), before);
-    let names: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let names: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert_eq!(names.len(), 2, "{names:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -11,12 +11,20 @@ fn root() -> PathBuf {
 }
 
 fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_trajgraph")).args(args).current_dir(root()).output().expect("runs")
+    Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .args(args)
+        .current_dir(root())
+        .output()
+        .expect("runs")
 }
 
 fn ok(args: &[&str]) -> String {
     let o = run(args);
-    assert!(o.status.success(), "trajgraph {args:?} failed: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "trajgraph {args:?} failed: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
@@ -24,8 +32,18 @@ fn samples(dir: &Path) -> Vec<(String, Vec<u8>)> {
     let mut v: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
         .unwrap()
         .map(|e| e.unwrap().path())
-        .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("sample-"))
-        .map(|p| (p.file_name().unwrap().to_string_lossy().into_owned(), std::fs::read(&p).unwrap()))
+        .filter(|p| {
+            p.file_name()
+                .unwrap()
+                .to_string_lossy()
+                .starts_with("sample-")
+        })
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
         .collect();
     v.sort();
     v
@@ -37,51 +55,206 @@ fn simulate_dataset_predict_eval() {
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).unwrap();
     let p = |n: &str| tmp.join(n).to_string_lossy().into_owned();
-    let weights = root().join("weights/demo.tgw").to_string_lossy().into_owned();
-    ok(&["map", "synth", "--kind", "t-junction", "--seed", "5", "-o", &p("map.osm")]);
-    ok(&["simulate", "--map", &p("map.osm"), "--duration", "12", "--seed", "3", "--vehicles", "8", "-o", &p("t.csv")]);
-    ok(&["simulate", "--map", &p("map.osm"), "--duration", "12", "--seed", "3", "--vehicles", "8", "-o", &p("t2.csv")]);
-    assert_eq!(std::fs::read(p("t.csv")).unwrap(), std::fs::read(p("t2.csv")).unwrap(), "simulation is deterministic");
+    let weights = root()
+        .join("weights/demo.tgw")
+        .to_string_lossy()
+        .into_owned();
+    ok(&[
+        "map",
+        "synth",
+        "--kind",
+        "t-junction",
+        "--seed",
+        "5",
+        "-o",
+        &p("map.osm"),
+    ]);
+    ok(&[
+        "simulate",
+        "--map",
+        &p("map.osm"),
+        "--duration",
+        "12",
+        "--seed",
+        "3",
+        "--vehicles",
+        "8",
+        "-o",
+        &p("t.csv"),
+    ]);
+    ok(&[
+        "simulate",
+        "--map",
+        &p("map.osm"),
+        "--duration",
+        "12",
+        "--seed",
+        "3",
+        "--vehicles",
+        "8",
+        "-o",
+        &p("t2.csv"),
+    ]);
+    assert_eq!(
+        std::fs::read(p("t.csv")).unwrap(),
+        std::fs::read(p("t2.csv")).unwrap(),
+        "simulation is deterministic"
+    );
 
     // All samples at once, and in two shards: the same files.
-    ok(&["dataset", "build", "--map", &p("map.osm"), "--tracks", &p("t.csv"), "--config", &weights, "--quiet", "-o", &p("all")]);
+    ok(&[
+        "dataset",
+        "build",
+        "--map",
+        &p("map.osm"),
+        "--tracks",
+        &p("t.csv"),
+        "--config",
+        &weights,
+        "--quiet",
+        "-o",
+        &p("all"),
+    ]);
     for s in ["0/2", "1/2"] {
-        ok(&["dataset", "build", "--map", &p("map.osm"), "--tracks", &p("t.csv"), "--config", &weights, "--shard", s, "--quiet", "-o", &p("sharded")]);
+        ok(&[
+            "dataset",
+            "build",
+            "--map",
+            &p("map.osm"),
+            "--tracks",
+            &p("t.csv"),
+            "--config",
+            &weights,
+            "--shard",
+            s,
+            "--quiet",
+            "-o",
+            &p("sharded"),
+        ]);
     }
     let all = samples(&tmp.join("all"));
     // 12 s of tracks, 2 s of history and 6 s of future: samples at 2.0, 2.5, ..., 6.0 s.
     assert_eq!(all.len(), 9);
     assert_eq!(all, samples(&tmp.join("sharded")));
-    assert!(tmp.join("sharded/shard-0-of-2.json").is_file() && tmp.join("sharded/shard-1-of-2.json").is_file());
+    assert!(
+        tmp.join("sharded/shard-0-of-2.json").is_file()
+            && tmp.join("sharded/shard-1-of-2.json").is_file()
+    );
     assert!(tmp.join("all/drivable.safetensors").is_file());
 
     // Predict one frame: picture, SVG and JSON; and a stream with latencies.
-    let out = ok(&["predict", "--map", &p("map.osm"), "--weights", &weights, "--tracks", &p("t.csv"), "--at", "5000", "--json", &p("f.json"), "--png", &p("f.png"), "--svg", &p("f.svg")]);
+    let out = ok(&[
+        "predict",
+        "--map",
+        &p("map.osm"),
+        "--weights",
+        &weights,
+        "--tracks",
+        &p("t.csv"),
+        "--at",
+        "5000",
+        "--json",
+        &p("f.json"),
+        "--png",
+        &p("f.png"),
+        "--svg",
+        &p("f.svg"),
+    ]);
     assert!(out.contains("rb and"), "{out}");
     let png = std::fs::read(p("f.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
-    assert!(std::fs::read_to_string(p("f.svg")).unwrap().contains("<polyline"));
+    assert!(std::fs::read_to_string(p("f.svg"))
+        .unwrap()
+        .contains("<polyline"));
     let json = std::fs::read_to_string(p("f.json")).unwrap();
     assert!(json.contains("\"probability\"") && json.contains("\"anchors\""));
-    let out = ok(&["predict", "--map", &p("map.osm"), "--weights", &weights, "--tracks", &p("t.csv"), "--stream"]);
+    let out = ok(&[
+        "predict",
+        "--map",
+        &p("map.osm"),
+        "--weights",
+        &weights,
+        "--tracks",
+        &p("t.csv"),
+        "--stream",
+    ]);
     assert!(out.contains("frame total") && out.contains("p99"), "{out}");
 
     // Eval on the samples and straight from the tracks: the same numbers (the same graphs).
-    let a = ok(&["eval", "--samples", &p("all"), "--weights", &weights, "--json"]);
-    let b = ok(&["eval", "--map", &p("map.osm"), "--tracks", &p("t.csv"), "--weights", &weights, "--json"]);
+    let a = ok(&[
+        "eval",
+        "--samples",
+        &p("all"),
+        "--weights",
+        &weights,
+        "--json",
+    ]);
+    let b = ok(&[
+        "eval",
+        "--map",
+        &p("map.osm"),
+        "--tracks",
+        &p("t.csv"),
+        "--weights",
+        &weights,
+        "--json",
+    ]);
     assert_eq!(a, b);
-    assert!(a.contains("\"constant velocity\"") && a.contains("\"minADE\""), "{a}");
+    assert!(
+        a.contains("\"constant velocity\"") && a.contains("\"minADE\""),
+        "{a}"
+    );
     assert!(!a.contains("NaN"));
 
     // Bad input: a clear message, no panic.
-    let o = run(&["dataset", "build", "--map", &p("map.osm"), "--tracks", &p("t.csv"), "--config", &weights, "--shard", "2/2", "-o", &p("x")]);
+    let o = run(&[
+        "dataset",
+        "build",
+        "--map",
+        &p("map.osm"),
+        "--tracks",
+        &p("t.csv"),
+        "--config",
+        &weights,
+        "--shard",
+        "2/2",
+        "-o",
+        &p("x"),
+    ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("--shard"));
     std::fs::write(p("short.csv"), "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n1,1,0,car,0,0,1,0,0,4,2\n").unwrap();
-    let o = run(&["dataset", "build", "--map", &p("map.osm"), "--tracks", &p("short.csv"), "--config", &weights, "-o", &p("x")]);
+    let o = run(&[
+        "dataset",
+        "build",
+        "--map",
+        &p("map.osm"),
+        "--tracks",
+        &p("short.csv"),
+        "--config",
+        &weights,
+        "-o",
+        &p("x"),
+    ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("too short"));
-    let o = run(&["predict", "--map", &p("map.osm"), "--weights", &weights, "--tracks", &p("t.csv"), "--at", "5050"]);
+    let o = run(&[
+        "predict",
+        "--map",
+        &p("map.osm"),
+        "--weights",
+        &weights,
+        "--tracks",
+        &p("t.csv"),
+        "--at",
+        "5050",
+    ]);
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("no frame at 5050"));
-    let o = run(&["eval", "--samples", &p("nonexistent"), "--weights", &weights]);
+    let o = run(&[
+        "eval",
+        "--samples",
+        &p("nonexistent"),
+        "--weights",
+        &weights,
+    ]);
     assert!(!o.status.success());
     let _ = std::fs::remove_dir_all(&tmp);
 }

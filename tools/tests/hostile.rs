@@ -27,7 +27,13 @@ fn hostile_checkpoints_are_rejected_without_executing_anything() {
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap()).unwrap();
     let marker = manifest["marker"].as_str().unwrap().to_string();
-    let cfg = ConfigFile::load(&root.parent().unwrap().join("tools/reference/configs/golden_mixed.json")).unwrap();
+    let cfg = ConfigFile::load(
+        &root
+            .parent()
+            .unwrap()
+            .join("tools/reference/configs/golden_mixed.json"),
+    )
+    .unwrap();
     let errors = manifest["errors"].as_object().unwrap();
     assert!(errors.len() >= 20);
     let mut report = Vec::new();
@@ -42,16 +48,26 @@ fn hostile_checkpoints_are_rejected_without_executing_anything() {
             Ok(_) => panic!("{file}: accepted"),
             Err(e) => e.to_string(),
         };
-        assert!(err.contains(want.as_str().unwrap()), "{file}: error {err:?} does not mention {want}");
+        assert!(
+            err.contains(want.as_str().unwrap()),
+            "{file}: error {err:?} does not mention {want}"
+        );
         assert!(grown < MEMORY_BOUND, "{file}: {grown} bytes allocated");
-        report.push(format!("{file:<34} {:>8.3} ms {:>9} B peak  {err}", elapsed.as_secs_f64() * 1e3, grown));
+        report.push(format!(
+            "{file:<34} {:>8.3} ms {:>9} B peak  {err}",
+            elapsed.as_secs_f64() * 1e3,
+            grown
+        ));
     }
     println!("{}", report.join("\n"));
 
     // The command line, run from a scratch directory: every file fails and no payload runs.
     let scratch = std::env::temp_dir().join(format!("trajgraph-hostile-{}", std::process::id()));
     std::fs::create_dir_all(&scratch).unwrap();
-    let cfg_path = root.parent().unwrap().join("tools/reference/configs/golden_mixed.json");
+    let cfg_path = root
+        .parent()
+        .unwrap()
+        .join("tools/reference/configs/golden_mixed.json");
     for file in errors.keys() {
         let out = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
             .current_dir(&scratch)
@@ -62,10 +78,19 @@ fn hostile_checkpoints_are_rejected_without_executing_anything() {
             .args(["-o", "out.tgw"])
             .output()
             .unwrap();
-        assert!(!out.status.success(), "{file}: the command line accepted it");
-        assert!(!String::from_utf8_lossy(&out.stderr).contains("panicked"), "{file}: panic");
+        assert!(
+            !out.status.success(),
+            "{file}: the command line accepted it"
+        );
+        assert!(
+            !String::from_utf8_lossy(&out.stderr).contains("panicked"),
+            "{file}: panic"
+        );
     }
-    let left: Vec<_> = std::fs::read_dir(&scratch).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let left: Vec<_> = std::fs::read_dir(&scratch)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     assert!(left.is_empty(), "files appeared: {left:?}");
     assert!(!scratch.join(&marker).exists() && !PathBuf::from(&marker).exists());
     std::fs::remove_dir_all(&scratch).unwrap();

@@ -55,7 +55,15 @@ fn walk(io: &mut impl FieldIo, c: &mut ModelConfig, bad: &mut bool) {
     io.f32(&mut m.dropout);
     io.u32(&mut m.n_layers);
     for l in m.layers.iter_mut() {
-        let ConvLayer { in_ch, out_ch, kernel, stride, padding, in_px, out_px } = l;
+        let ConvLayer {
+            in_ch,
+            out_ch,
+            kernel,
+            stride,
+            padding,
+            in_px,
+            out_px,
+        } = l;
         for v in [in_ch, out_ch, kernel, stride, padding, in_px, out_px] {
             io.u32(v);
         }
@@ -70,7 +78,13 @@ fn walk(io: &mut impl FieldIo, c: &mut ModelConfig, bad: &mut bool) {
     io.f64(&mut g.traffic_info.radius_m);
     io.u32(&mut g.traffic_info.max_edges);
     let s = &mut g.ssg;
-    for v in [&mut s.match_kappa, &mut s.match_pos_var_m2, &mut s.match_max_dist_m, &mut s.match_eps, &mut s.max_path_m] {
+    for v in [
+        &mut s.match_kappa,
+        &mut s.match_pos_var_m2,
+        &mut s.match_max_dist_m,
+        &mut s.match_eps,
+        &mut s.max_path_m,
+    ] {
         io.f64(v);
     }
     let a = &mut g.anchors;
@@ -90,7 +104,13 @@ fn walk(io: &mut impl FieldIo, c: &mut ModelConfig, bad: &mut bool) {
     io.u32(&mut a.blend_samples);
     io.f64(&mut a.simplify_tol_m);
     let l = &mut c.loss;
-    for v in [&mut l.smooth_l1_beta, &mut l.score_margin, &mut l.w_score, &mut l.w_yaw, &mut l.yaw_min_step_m] {
+    for v in [
+        &mut l.smooth_l1_beta,
+        &mut l.score_margin,
+        &mut l.w_score,
+        &mut l.w_yaw,
+        &mut l.yaw_min_step_m,
+    ] {
         io.f32(v);
     }
 }
@@ -156,7 +176,14 @@ pub fn encode(cfg: &ModelConfig) -> [u8; CONFIG_RECORD_LEN] {
     let mut out = [0u8; CONFIG_RECORD_LEN];
     let mut c = *cfg;
     let mut bad = false;
-    walk(&mut Writer { out: &mut out, pos: 0 }, &mut c, &mut bad);
+    walk(
+        &mut Writer {
+            out: &mut out,
+            pos: 0,
+        },
+        &mut c,
+        &mut bad,
+    );
     out
 }
 

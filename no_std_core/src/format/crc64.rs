@@ -49,7 +49,8 @@ impl Crc64 {
         let mut c = self.state;
         let mut chunks = bytes.chunks_exact(8);
         for ch in &mut chunks {
-            let v = c ^ u64::from_le_bytes([ch[0], ch[1], ch[2], ch[3], ch[4], ch[5], ch[6], ch[7]]);
+            let v =
+                c ^ u64::from_le_bytes([ch[0], ch[1], ch[2], ch[3], ch[4], ch[5], ch[6], ch[7]]);
             c = t[7][(v & 0xff) as usize]
                 ^ t[6][((v >> 8) & 0xff) as usize]
                 ^ t[5][((v >> 16) & 0xff) as usize]
@@ -106,7 +107,9 @@ mod tests {
 
     #[test]
     fn slicing_matches_bitwise_and_is_incremental() {
-        let data: std::vec::Vec<u8> = (0..1000u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+        let data: std::vec::Vec<u8> = (0..1000u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
         for n in [0, 1, 7, 8, 9, 63, 1000] {
             assert_eq!(crc64(&data[..n]), bitwise(&data[..n]), "{n}");
         }

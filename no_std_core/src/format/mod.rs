@@ -109,7 +109,11 @@ pub enum EntryProblem {
     /// Data offset not a multiple of 64.
     Misaligned { offset: u64 },
     /// Data range beyond the data section.
-    OutOfBounds { offset: u64, len: u64, data_len: u64 },
+    OutOfBounds {
+        offset: u64,
+        len: u64,
+        data_len: u64,
+    },
     /// Data range starts before the previous tensor's end (overlap or unsorted).
     Overlap { offset: u64, previous_end: u64 },
     /// The reserved field is not zero.
@@ -124,9 +128,18 @@ pub enum ArchMismatch {
     /// A different number of tensors.
     Count { expected: u64, found: u64 },
     /// Entry `index` has another name than expected.
-    Name { index: u32, expected: NameBuf, found: NameBuf },
+    Name {
+        index: u32,
+        expected: NameBuf,
+        found: NameBuf,
+    },
     /// Entry `index` has another shape than expected.
-    Shape { index: u32, name: NameBuf, expected: Shape, found: Shape },
+    Shape {
+        index: u32,
+        name: NameBuf,
+        expected: Shape,
+        found: Shape,
+    },
 }
 
 /// Why a weight file was rejected.
@@ -168,17 +181,34 @@ impl fmt::Display for EntryProblem {
             EntryProblem::NameOutOfBounds => write!(f, "name lies outside the names region"),
             EntryProblem::BadName => write!(f, "name is empty, longer than 96 bytes or not UTF-8"),
             EntryProblem::BadDtype(c) => write!(f, "unknown dtype code {c}"),
-            EntryProblem::BadRank(r) => write!(f, "rank {r} (expected 1 to 4, unused dimensions 0)"),
+            EntryProblem::BadRank(r) => {
+                write!(f, "rank {r} (expected 1 to 4, unused dimensions 0)")
+            }
             EntryProblem::ShapeOverflow => write!(f, "element count overflows"),
             EntryProblem::SizeMismatch { expected, found } => {
                 write!(f, "{found} data bytes, shape and dtype need {expected}")
             }
-            EntryProblem::Misaligned { offset } => write!(f, "data offset {offset} is not a multiple of 64"),
-            EntryProblem::OutOfBounds { offset, len, data_len } => {
-                write!(f, "data {offset}..{offset}+{len} exceeds the {data_len}-byte data section")
+            EntryProblem::Misaligned { offset } => {
+                write!(f, "data offset {offset} is not a multiple of 64")
             }
-            EntryProblem::Overlap { offset, previous_end } => {
-                write!(f, "data offset {offset} overlaps the previous tensor (ends at {previous_end})")
+            EntryProblem::OutOfBounds {
+                offset,
+                len,
+                data_len,
+            } => {
+                write!(
+                    f,
+                    "data {offset}..{offset}+{len} exceeds the {data_len}-byte data section"
+                )
+            }
+            EntryProblem::Overlap {
+                offset,
+                previous_end,
+            } => {
+                write!(
+                    f,
+                    "data offset {offset} overlaps the previous tensor (ends at {previous_end})"
+                )
             }
             EntryProblem::ReservedNonZero => write!(f, "reserved field is not zero"),
         }
@@ -403,7 +433,9 @@ fn name_of(s: &str) -> NameBuf {
 
 fn nonzero_at(bytes: &[u8], base: u64) -> Result<(), FormatError> {
     match bytes.iter().position(|&b| b != 0) {
-        Some(i) => Err(FormatError::PaddingNonZero { offset: base + i as u64 }),
+        Some(i) => Err(FormatError::PaddingNonZero {
+            offset: base + i as u64,
+        }),
         None => Ok(()),
     }
 }
@@ -424,7 +456,10 @@ impl<'a> WeightFile<'a> {
         }
         let file_len = u64_at(bytes, 16);
         if file_len != len {
-            return Err(FormatError::LengthMismatch { recorded: file_len, actual: len });
+            return Err(FormatError::LengthMismatch {
+                recorded: file_len,
+                actual: len,
+            });
         }
         let body = &bytes[..bytes.len() - CHECKSUM_LEN];
         let stored = u64_at(bytes, bytes.len() - CHECKSUM_LEN);
@@ -448,26 +483,34 @@ impl<'a> WeightFile<'a> {
             header_len: u32_at(bytes, 56),
         };
         if p.tensor_count > MAX_TENSORS {
-            return Err(FormatError::BadHeader { field: "tensor_count" });
+            return Err(FormatError::BadHeader {
+                field: "tensor_count",
+            });
         }
         if p.json_len > MAX_JSON_LEN {
             return Err(FormatError::BadHeader { field: "json_len" });
         }
         let body_len = len - CHECKSUM_LEN as u64;
         if p.data_offset % ALIGN as u64 != 0 || p.data_offset > body_len {
-            return Err(FormatError::BadHeader { field: "data_offset" });
+            return Err(FormatError::BadHeader {
+                field: "data_offset",
+            });
         }
         if p.data_offset.checked_add(p.data_len) != Some(body_len) {
             return Err(FormatError::BadHeader { field: "data_len" });
         }
         let header_end = PREAMBLE_LEN as u64 + u64::from(p.header_len);
         if header_end > p.data_offset {
-            return Err(FormatError::BadHeader { field: "header_len" });
+            return Err(FormatError::BadHeader {
+                field: "header_len",
+            });
         }
         let table_len = u64::from(p.tensor_count) * ENTRY_LEN as u64;
         let fixed = CONFIG_RECORD_LEN as u64 + table_len + u64::from(p.json_len);
         if fixed > u64::from(p.header_len) {
-            return Err(FormatError::BadHeader { field: "header_len" });
+            return Err(FormatError::BadHeader {
+                field: "header_len",
+            });
         }
         // Everything below indexes within the header, whose bounds were just checked.
         let header = &bytes[PREAMBLE_LEN..header_end as usize];
@@ -481,10 +524,22 @@ impl<'a> WeightFile<'a> {
         let names = &header[names_start..names_start + names_len];
         let json_bytes = &header[names_start + names_len..];
         let json = core::str::from_utf8(json_bytes).map_err(|_| FormatError::JsonNotUtf8)?;
-        nonzero_at(&bytes[header_end as usize..p.data_offset as usize], header_end)?;
+        nonzero_at(
+            &bytes[header_end as usize..p.data_offset as usize],
+            header_end,
+        )?;
         let data = &bytes[p.data_offset as usize..body_len as usize];
 
-        let wf = WeightFile { bytes, preamble: p, config, table, names, json, data, checksum: stored };
+        let wf = WeightFile {
+            bytes,
+            preamble: p,
+            config,
+            table,
+            names,
+            json,
+            data,
+            checksum: stored,
+        };
         wf.check_entries()?;
         wf.check_architecture()?;
         wf.check_finite()?;
@@ -498,8 +553,13 @@ impl<'a> WeightFile<'a> {
     fn entry_name(&self, index: u32, r: &EntryRecord) -> Result<&'a str, FormatError> {
         let err = |problem| FormatError::Entry { index, problem };
         let start = r.name_off as usize;
-        let end = start.checked_add(r.name_len as usize).ok_or(err(EntryProblem::NameOutOfBounds))?;
-        let b = self.names.get(start..end).ok_or(err(EntryProblem::NameOutOfBounds))?;
+        let end = start
+            .checked_add(r.name_len as usize)
+            .ok_or(err(EntryProblem::NameOutOfBounds))?;
+        let b = self
+            .names
+            .get(start..end)
+            .ok_or(err(EntryProblem::NameOutOfBounds))?;
         let s = core::str::from_utf8(b).map_err(|_| err(EntryProblem::BadName))?;
         if s.is_empty() || s.len() > crate::name::NAME_CAP {
             return Err(err(EntryProblem::BadName));
@@ -524,32 +584,55 @@ impl<'a> WeightFile<'a> {
             if rank == 0 || rank > MAX_DIMS || r.dims[rank..].iter().any(|&d| d != 0) {
                 return Err(err(EntryProblem::BadRank(r.rank)));
             }
-            let numel = Shape::new(&r.dims[..rank]).numel().ok_or(err(EntryProblem::ShapeOverflow))?;
-            let expected = numel.checked_mul(dtype.size() as u64).ok_or(err(EntryProblem::ShapeOverflow))?;
+            let numel = Shape::new(&r.dims[..rank])
+                .numel()
+                .ok_or(err(EntryProblem::ShapeOverflow))?;
+            let expected = numel
+                .checked_mul(dtype.size() as u64)
+                .ok_or(err(EntryProblem::ShapeOverflow))?;
             if expected != r.nbytes {
-                return Err(err(EntryProblem::SizeMismatch { expected, found: r.nbytes }));
+                return Err(err(EntryProblem::SizeMismatch {
+                    expected,
+                    found: r.nbytes,
+                }));
             }
             if r.offset % ALIGN as u64 != 0 {
                 return Err(err(EntryProblem::Misaligned { offset: r.offset }));
             }
-            let end = r.offset.checked_add(r.nbytes).filter(|&e| e <= data_len).ok_or(err(EntryProblem::OutOfBounds {
-                offset: r.offset,
-                len: r.nbytes,
-                data_len,
-            }))?;
+            let end = r
+                .offset
+                .checked_add(r.nbytes)
+                .filter(|&e| e <= data_len)
+                .ok_or(err(EntryProblem::OutOfBounds {
+                    offset: r.offset,
+                    len: r.nbytes,
+                    data_len,
+                }))?;
             if r.offset < prev_end {
-                return Err(err(EntryProblem::Overlap { offset: r.offset, previous_end: prev_end }));
+                return Err(err(EntryProblem::Overlap {
+                    offset: r.offset,
+                    previous_end: prev_end,
+                }));
             }
-            nonzero_at(&self.data[prev_end as usize..r.offset as usize], self.preamble.data_offset + prev_end)?;
+            nonzero_at(
+                &self.data[prev_end as usize..r.offset as usize],
+                self.preamble.data_offset + prev_end,
+            )?;
             prev_end = end;
         }
-        nonzero_at(&self.data[prev_end as usize..], self.preamble.data_offset + prev_end)?;
+        nonzero_at(
+            &self.data[prev_end as usize..],
+            self.preamble.data_offset + prev_end,
+        )?;
         // Duplicate names; quadratic, but over at most a few thousand short names at load time.
         for i in 0..n {
             let a = self.entry_name(i as u32, &self.record(i))?;
             for j in 0..i {
                 if self.entry_name(j as u32, &self.record(j))? == a {
-                    return Err(FormatError::DuplicateName { index: i as u32, name: name_of(a) });
+                    return Err(FormatError::DuplicateName {
+                        index: i as u32,
+                        name: name_of(a),
+                    });
                 }
             }
         }
@@ -559,12 +642,18 @@ impl<'a> WeightFile<'a> {
     fn check_architecture(&self) -> Result<(), FormatError> {
         let computed = manifest::fingerprint(&self.config);
         if computed != self.preamble.fingerprint {
-            return Err(FormatError::Architecture(ArchMismatch::Fingerprint { stored: self.preamble.fingerprint, computed }));
+            return Err(FormatError::Architecture(ArchMismatch::Fingerprint {
+                stored: self.preamble.fingerprint,
+                computed,
+            }));
         }
         let expected = manifest::num_tensors(&self.config) as u64;
         let found = u64::from(self.preamble.tensor_count);
         if expected != found {
-            return Err(FormatError::Architecture(ArchMismatch::Count { expected, found }));
+            return Err(FormatError::Architecture(ArchMismatch::Count {
+                expected,
+                found,
+            }));
         }
         let mut i = 0usize;
         manifest::visit(&self.config, &mut |spec| {
@@ -572,11 +661,20 @@ impl<'a> WeightFile<'a> {
             let index = i as u32;
             let name = self.entry_name(index, &r)?;
             if spec.name.as_str() != name {
-                return Err(FormatError::Architecture(ArchMismatch::Name { index, expected: spec.name, found: name_of(name) }));
+                return Err(FormatError::Architecture(ArchMismatch::Name {
+                    index,
+                    expected: spec.name,
+                    found: name_of(name),
+                }));
             }
             let found = Shape::new(&r.dims[..r.rank as usize]);
             if found != spec.shape {
-                return Err(FormatError::Architecture(ArchMismatch::Shape { index, name: spec.name, expected: spec.shape, found }));
+                return Err(FormatError::Architecture(ArchMismatch::Shape {
+                    index,
+                    name: spec.name,
+                    expected: spec.shape,
+                    found,
+                }));
             }
             i += 1;
             Ok(())
@@ -587,12 +685,24 @@ impl<'a> WeightFile<'a> {
         for i in 0..self.len() {
             let t = self.tensor(i);
             let bad = match t.dtype {
-                Dtype::F32 => t.bytes.chunks_exact(4).position(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()),
-                Dtype::F16 => t.bytes.chunks_exact(2).position(|b| !f16::from_le_bytes([b[0], b[1]]).is_finite()),
-                Dtype::Bf16 => t.bytes.chunks_exact(2).position(|b| !bf16::from_le_bytes([b[0], b[1]]).is_finite()),
+                Dtype::F32 => t
+                    .bytes
+                    .chunks_exact(4)
+                    .position(|b| !f32::from_le_bytes([b[0], b[1], b[2], b[3]]).is_finite()),
+                Dtype::F16 => t
+                    .bytes
+                    .chunks_exact(2)
+                    .position(|b| !f16::from_le_bytes([b[0], b[1]]).is_finite()),
+                Dtype::Bf16 => t
+                    .bytes
+                    .chunks_exact(2)
+                    .position(|b| !bf16::from_le_bytes([b[0], b[1]]).is_finite()),
             };
             if let Some(e) = bad {
-                return Err(FormatError::NonFinite { tensor: name_of(t.name), element: e as u64 });
+                return Err(FormatError::NonFinite {
+                    tensor: name_of(t.name),
+                    element: e as u64,
+                });
             }
         }
         Ok(())
@@ -640,7 +750,10 @@ impl<'a> WeightFile<'a> {
         assert!(i < self.len(), "tensor index {i} out of range");
         let r = self.record(i);
         // Validated at parse time: name in bounds and UTF-8, dtype known, data in bounds.
-        let name = core::str::from_utf8(&self.names[r.name_off as usize..r.name_off as usize + r.name_len as usize]).unwrap_or("");
+        let name = core::str::from_utf8(
+            &self.names[r.name_off as usize..r.name_off as usize + r.name_len as usize],
+        )
+        .unwrap_or("");
         let dtype = Dtype::from_code(r.dtype).unwrap_or(Dtype::F32);
         TensorRef {
             name,
@@ -652,6 +765,8 @@ impl<'a> WeightFile<'a> {
 
     /// The tensor called `name` (binary search is not possible: file order is the manifest's, so this is linear).
     pub fn find(&self, name: &str) -> Option<(usize, TensorRef<'a>)> {
-        (0..self.len()).map(|i| (i, self.tensor(i))).find(|(_, t)| t.name == name)
+        (0..self.len())
+            .map(|i| (i, self.tensor(i)))
+            .find(|(_, t)| t.name == name)
     }
 }

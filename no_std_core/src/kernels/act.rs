@@ -25,7 +25,11 @@ pub fn leaky_relu(x: &mut [f32], slope: f32) {
 #[inline]
 pub fn leaky(x: f32, slope: f32) -> f32 {
     let neg = x * slope;
-    if x < 0.0 { neg } else { x }
+    if x < 0.0 {
+        neg
+    } else {
+        x
+    }
 }
 
 /// Adds `bias` (length `w`) to every row of `x` (`rows x w`, row stride `ld`).
@@ -34,8 +38,15 @@ pub fn leaky(x: f32, slope: f32) -> f32 {
 /// If `bias.len() != w`, `ld < w`, or `x` is too short.
 #[track_caller]
 pub fn add_bias(x: &mut [f32], rows: usize, w: usize, ld: usize, bias: &[f32]) {
-    assert!(bias.len() == w && ld >= w, "add_bias: bias {} for width {w}, stride {ld}", bias.len());
-    assert!(rows == 0 || x.len() >= (rows - 1) * ld + w, "add_bias: x too short");
+    assert!(
+        bias.len() == w && ld >= w,
+        "add_bias: bias {} for width {w}, stride {ld}",
+        bias.len()
+    );
+    assert!(
+        rows == 0 || x.len() >= (rows - 1) * ld + w,
+        "add_bias: x too short"
+    );
     for r in 0..rows {
         for (v, &b) in x[r * ld..r * ld + w].iter_mut().zip(bias) {
             *v += b;

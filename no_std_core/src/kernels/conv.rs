@@ -21,9 +21,25 @@ pub fn im2col_len(out_px: usize, k: usize, ch: usize) -> usize {
 /// If `input` or `cols` has the wrong length.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn im2col(cols: &mut [f32], input: &[f32], in_px: usize, ch: usize, k: usize, stride: usize, pad: usize, out_px: usize) {
-    assert!(input.len() == in_px * in_px * ch, "im2col: input of {} for {in_px}x{in_px}x{ch}", input.len());
-    assert!(cols.len() >= im2col_len(out_px, k, ch), "im2col: cols too short");
+pub fn im2col(
+    cols: &mut [f32],
+    input: &[f32],
+    in_px: usize,
+    ch: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    out_px: usize,
+) {
+    assert!(
+        input.len() == in_px * in_px * ch,
+        "im2col: input of {} for {in_px}x{in_px}x{ch}",
+        input.len()
+    );
+    assert!(
+        cols.len() >= im2col_len(out_px, k, ch),
+        "im2col: cols too short"
+    );
     let row_len = k * k * ch;
     for oy in 0..out_px {
         for ox in 0..out_px {
@@ -66,7 +82,15 @@ pub fn tap_offsets_len(out_px: usize, k: usize) -> usize {
 /// [`PAD`] outside the image: the indirection that lets [`Gemm::gemm_indirect`] skip im2col. It depends only on
 /// the layer geometry, so it is built once per forward pass and reused for every patch.
 pub fn tap_offsets(offsets: &mut [u32], geom: &ConvGeom) {
-    let ConvGeom { in_px, in_ch, out_px, k, stride, pad, .. } = *geom;
+    let ConvGeom {
+        in_px,
+        in_ch,
+        out_px,
+        k,
+        stride,
+        pad,
+        ..
+    } = *geom;
     for oy in 0..out_px {
         for ox in 0..out_px {
             for ky in 0..k {
@@ -74,8 +98,11 @@ pub fn tap_offsets(offsets: &mut [u32], geom: &ConvGeom) {
                     let iy = (oy * stride + ky) as isize - pad as isize;
                     let ix = (ox * stride + kx) as isize - pad as isize;
                     let inside = iy >= 0 && ix >= 0 && iy < in_px as isize && ix < in_px as isize;
-                    offsets[((oy * out_px + ox) * k + ky) * k + kx] =
-                        if inside { ((iy as usize * in_px + ix as usize) * in_ch) as u32 } else { PAD };
+                    offsets[((oy * out_px + ox) * k + ky) * k + kx] = if inside {
+                        ((iy as usize * in_px + ix as usize) * in_ch) as u32
+                    } else {
+                        PAD
+                    };
                 }
             }
         }
@@ -89,18 +116,61 @@ pub fn tap_offsets(offsets: &mut [u32], geom: &ConvGeom) {
 /// On inconsistent shapes or short scratch.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeom, wt: &[f32], b: &[f32], slope: f32, cols: &mut [f32], offsets: &[u32]) {
-    let ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad } = *geom;
+pub fn conv2d<G: Gemm>(
+    g: &mut G,
+    out: &mut [f32],
+    input: &[f32],
+    geom: &ConvGeom,
+    wt: &[f32],
+    b: &[f32],
+    slope: f32,
+    cols: &mut [f32],
+    offsets: &[u32],
+) {
+    let ConvGeom {
+        in_px,
+        in_ch,
+        out_px,
+        out_ch,
+        k,
+        stride,
+        pad,
+    } = *geom;
     let rows = out_px * out_px;
     let kk = k * k * in_ch;
     if g.prefers_indirect() {
         let y = &mut out[..rows * out_ch];
-        g.gemm_indirect(rows, out_ch, k * k, in_ch, input, offsets, rows, 0, wt, out_ch, y, out_ch);
+        g.gemm_indirect(
+            rows,
+            out_ch,
+            k * k,
+            in_ch,
+            input,
+            offsets,
+            rows,
+            0,
+            wt,
+            out_ch,
+            y,
+            out_ch,
+        );
         super::act::add_bias(y, rows, out_ch, out_ch, b);
         super::linear::apply(Act::LeakyRelu(slope), y, rows, out_ch, out_ch);
     } else {
         im2col(cols, input, in_px, in_ch, k, stride, pad, out_px);
-        linear(g, &mut out[..rows * out_ch], out_ch, &cols[..rows * kk], kk, rows, wt, kk, out_ch, Some(b), Act::LeakyRelu(slope));
+        linear(
+            g,
+            &mut out[..rows * out_ch],
+            out_ch,
+            &cols[..rows * kk],
+            kk,
+            rows,
+            wt,
+            kk,
+            out_ch,
+            Some(b),
+            Act::LeakyRelu(slope),
+        );
     }
 }
 
@@ -111,7 +181,10 @@ pub fn conv2d<G: Gemm>(g: &mut G, out: &mut [f32], input: &[f32], geom: &ConvGeo
 /// If the lengths do not match `px x px x ch`.
 #[track_caller]
 pub fn unpack_patch(out: &mut [f32], bits: &[u8], ch: usize, px: usize) {
-    assert!(px % 8 == 0 && bits.len() == ch * px * px / 8 && out.len() == px * px * ch, "unpack_patch: shapes");
+    assert!(
+        px % 8 == 0 && bits.len() == ch * px * px / 8 && out.len() == px * px * ch,
+        "unpack_patch: shapes"
+    );
     let bpr = px / 8;
     // Pixel-major, so every output write is sequential: per 8-pixel group, fetch one byte from each channel plane.
     for y in 0..px {
@@ -130,8 +203,23 @@ pub fn unpack_patch(out: &mut [f32], bits: &[u8], ch: usize, px: usize) {
 
 /// Reference: direct convolution in f64 on CHW data with PyTorch's weight layout `[out][in][k][k]`.
 #[allow(clippy::too_many_arguments)]
-pub fn conv2d_ref_chw(out: &mut [f32], input: &[f32], geom: &ConvGeom, w_oikk: &[f32], b: &[f32], slope: f32) {
-    let ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad } = *geom;
+pub fn conv2d_ref_chw(
+    out: &mut [f32],
+    input: &[f32],
+    geom: &ConvGeom,
+    w_oikk: &[f32],
+    b: &[f32],
+    slope: f32,
+) {
+    let ConvGeom {
+        in_px,
+        in_ch,
+        out_px,
+        out_ch,
+        k,
+        stride,
+        pad,
+    } = *geom;
     for o in 0..out_ch {
         for oy in 0..out_px {
             for ox in 0..out_px {
@@ -145,7 +233,8 @@ pub fn conv2d_ref_chw(out: &mut [f32], input: &[f32], geom: &ConvGeom, w_oikk: &
                                 continue;
                             }
                             let x = input[(c * in_px + iy as usize) * in_px + ix as usize];
-                            s += f64::from(x) * f64::from(w_oikk[((o * in_ch + c) * k + ky) * k + kx]);
+                            s += f64::from(x)
+                                * f64::from(w_oikk[((o * in_ch + c) * k + ky) * k + kx]);
                         }
                     }
                 }
@@ -176,8 +265,17 @@ mod tests {
             (1, 1, 1, 1, 1, 0),
             (16, 10, 8, 3, 2, 0),
         ] {
-            let out_px = conv_out_px(in_px as u32, k as u32, stride as u32, pad as u32).unwrap() as usize;
-            let geom = ConvGeom { in_px, in_ch, out_px, out_ch, k, stride, pad };
+            let out_px =
+                conv_out_px(in_px as u32, k as u32, stride as u32, pad as u32).unwrap() as usize;
+            let geom = ConvGeom {
+                in_px,
+                in_ch,
+                out_px,
+                out_ch,
+                k,
+                stride,
+                pad,
+            };
             let chw = rng.vec(in_px * in_px * in_ch);
             let w = rng.vec(out_ch * in_ch * k * k);
             let b = rng.vec(out_ch);
@@ -193,7 +291,8 @@ mod tests {
                 for c in 0..in_ch {
                     for ky in 0..k {
                         for kx in 0..k {
-                            wt[((ky * k + kx) * in_ch + c) * out_ch + o] = w[((o * in_ch + c) * k + ky) * k + kx];
+                            wt[((ky * k + kx) * in_ch + c) * out_ch + o] =
+                                w[((o * in_ch + c) * k + ky) * k + kx];
                         }
                     }
                 }
@@ -202,17 +301,59 @@ mod tests {
             let mut offsets = vec![0u32; tap_offsets_len(out_px, k)];
             tap_offsets(&mut offsets, &geom);
             let mut out = vec![0.0; out_px * out_px * out_ch];
-            conv2d(&mut Portable, &mut out, &hwc, &geom, &wt, &b, 0.2, &mut cols, &offsets);
+            conv2d(
+                &mut Portable,
+                &mut out,
+                &hwc,
+                &geom,
+                &wt,
+                &b,
+                0.2,
+                &mut cols,
+                &offsets,
+            );
             // The indirect product (the reference implementation) agrees with im2col.
             let mut out2 = vec![0.0; out.len()];
-            crate::kernels::gemm::Reference.gemm_indirect(out_px * out_px, out_ch, k * k, in_ch, &hwc, &offsets, out_px * out_px, 0, &wt, out_ch, &mut out2, out_ch);
+            crate::kernels::gemm::Reference.gemm_indirect(
+                out_px * out_px,
+                out_ch,
+                k * k,
+                in_ch,
+                &hwc,
+                &offsets,
+                out_px * out_px,
+                0,
+                &wt,
+                out_ch,
+                &mut out2,
+                out_ch,
+            );
             crate::kernels::act::add_bias(&mut out2, out_px * out_px, out_ch, out_ch, &b);
             crate::kernels::act::leaky_relu(&mut out2, 0.2);
-            assert_close(&out2, &out, Tol::Close { abs: 1e-5, rel: 1e-5 }, "indirect conv");
+            assert_close(
+                &out2,
+                &out,
+                Tol::Close {
+                    abs: 1e-5,
+                    rel: 1e-5,
+                },
+                "indirect conv",
+            );
             let mut want = vec![0.0; out.len()];
             conv2d_ref_chw(&mut want, &chw, &geom, &w, &b, 0.2);
-            let got_chw: Vec<f32> = (0..out_ch).flat_map(|o| (0..out_px * out_px).map(move |p| (o, p))).map(|(o, p)| out[p * out_ch + o]).collect();
-            assert_close(&got_chw, &want, Tol::Close { abs: 1e-5, rel: 1e-5 }, "conv2d");
+            let got_chw: Vec<f32> = (0..out_ch)
+                .flat_map(|o| (0..out_px * out_px).map(move |p| (o, p)))
+                .map(|(o, p)| out[p * out_ch + o])
+                .collect();
+            assert_close(
+                &got_chw,
+                &want,
+                Tol::Close {
+                    abs: 1e-5,
+                    rel: 1e-5,
+                },
+                "conv2d",
+            );
         }
     }
 

@@ -18,16 +18,33 @@ pub fn csr_scratch(n_src: usize, n_dst: usize, n_edges: usize) -> usize {
 /// If the slices disagree in length, `rowptr` is not `n_dst + 1` long, scratch is short, or an index is out of
 /// range (callers validate data first; out-of-range here is a programming error).
 #[track_caller]
-pub fn build_csr(rowptr: &mut [u32], perm: &mut [u32], src: &[u32], dst: &[u32], n_src: usize, n_dst: usize, scratch: &mut [u32]) {
+pub fn build_csr(
+    rowptr: &mut [u32],
+    perm: &mut [u32],
+    src: &[u32],
+    dst: &[u32],
+    n_src: usize,
+    n_dst: usize,
+    scratch: &mut [u32],
+) {
     let e = src.len();
-    assert!(dst.len() == e && perm.len() == e && rowptr.len() == n_dst + 1, "build_csr: shapes");
-    assert!(scratch.len() >= csr_scratch(n_src, n_dst, e), "build_csr: scratch too short");
+    assert!(
+        dst.len() == e && perm.len() == e && rowptr.len() == n_dst + 1,
+        "build_csr: shapes"
+    );
+    assert!(
+        scratch.len() >= csr_scratch(n_src, n_dst, e),
+        "build_csr: scratch too short"
+    );
     let (count, rest) = scratch.split_at_mut(n_src.max(n_dst) + 1);
     let by_src = &mut rest[..e];
     // Pass 1: stable counting sort by source.
     count[..n_src + 1].iter_mut().for_each(|c| *c = 0);
     for &s in src {
-        assert!((s as usize) < n_src, "build_csr: source {s} out of range {n_src}");
+        assert!(
+            (s as usize) < n_src,
+            "build_csr: source {s} out of range {n_src}"
+        );
         count[s as usize + 1] += 1;
     }
     for i in 0..n_src {
@@ -41,7 +58,10 @@ pub fn build_csr(rowptr: &mut [u32], perm: &mut [u32], src: &[u32], dst: &[u32],
     // Pass 2: stable counting sort of that order by destination.
     rowptr.iter_mut().for_each(|c| *c = 0);
     for &d in dst {
-        assert!((d as usize) < n_dst, "build_csr: destination {d} out of range {n_dst}");
+        assert!(
+            (d as usize) < n_dst,
+            "build_csr: destination {d} out of range {n_dst}"
+        );
         rowptr[d as usize + 1] += 1;
     }
     for i in 0..n_dst {
@@ -65,16 +85,33 @@ mod tests {
     #[test]
     fn sorted_by_destination_then_source_then_position() {
         let mut rng = Rng::new(11);
-        for &(n_src, n_dst, e) in &[(0usize, 0usize, 0usize), (1, 1, 0), (7, 3, 17), (17, 17, 129), (3, 129, 7), (2, 1, 50)] {
+        for &(n_src, n_dst, e) in &[
+            (0usize, 0usize, 0usize),
+            (1, 1, 0),
+            (7, 3, 17),
+            (17, 17, 129),
+            (3, 129, 7),
+            (2, 1, 50),
+        ] {
             let (src, dst): (Vec<u32>, Vec<u32>) = if n_src == 0 || n_dst == 0 {
                 (vec![], vec![])
             } else {
-                (0..e).map(|_| (rng.below(n_src) as u32, rng.below(n_dst) as u32)).unzip()
+                (0..e)
+                    .map(|_| (rng.below(n_src) as u32, rng.below(n_dst) as u32))
+                    .unzip()
             };
             let mut rowptr = vec![0u32; n_dst + 1];
             let mut perm = vec![0u32; src.len()];
             let mut scratch = vec![0u32; csr_scratch(n_src, n_dst, src.len())];
-            build_csr(&mut rowptr, &mut perm, &src, &dst, n_src, n_dst, &mut scratch);
+            build_csr(
+                &mut rowptr,
+                &mut perm,
+                &src,
+                &dst,
+                n_src,
+                n_dst,
+                &mut scratch,
+            );
             let mut want: Vec<u32> = (0..src.len() as u32).collect();
             want.sort_by_key(|&i| (dst[i as usize], src[i as usize], i));
             assert_eq!(perm, want);

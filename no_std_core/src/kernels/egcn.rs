@@ -21,7 +21,10 @@ use super::gemm::Gemm;
 #[track_caller]
 pub fn mean_gather(out: &mut [f32], ld: usize, x: &[f32], rowptr: &[u32], col: &[u32], w: usize) {
     let n = rowptr.len().saturating_sub(1);
-    assert!(ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w), "mean_gather: output too short");
+    assert!(
+        ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w),
+        "mean_gather: output too short"
+    );
     for i in 0..n {
         let row = &mut out[i * ld..i * ld + w];
         row.iter_mut().for_each(|v| *v = 0.0);
@@ -47,8 +50,14 @@ pub fn mean_gather(out: &mut [f32], ld: usize, x: &[f32], rowptr: &[u32], col: &
 #[track_caller]
 pub fn mean_rows(out: &mut [f32], ld: usize, xe: &[f32], rowptr: &[u32], w: usize) {
     let n = rowptr.len().saturating_sub(1);
-    assert!(ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w), "mean_rows: output too short");
-    assert!(xe.len() >= rowptr.last().copied().unwrap_or(0) as usize * w, "mean_rows: edge rows too short");
+    assert!(
+        ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w),
+        "mean_rows: output too short"
+    );
+    assert!(
+        xe.len() >= rowptr.last().copied().unwrap_or(0) as usize * w,
+        "mean_rows: edge rows too short"
+    );
     for i in 0..n {
         let row = &mut out[i * ld..i * ld + w];
         row.iter_mut().for_each(|v| *v = 0.0);
@@ -98,9 +107,23 @@ pub struct EgcnWeights<'w> {
 /// On inconsistent shapes or short scratch.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn egcn<G: Gemm>(g: &mut G, out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], rowptr: &[u32], col: &[u32], w: &EgcnWeights<'_>, h: usize, scratch: &mut [f32]) {
+pub fn egcn<G: Gemm>(
+    g: &mut G,
+    out: &mut [f32],
+    h_src: &[f32],
+    h_dst: &[f32],
+    e: &[f32],
+    rowptr: &[u32],
+    col: &[u32],
+    w: &EgcnWeights<'_>,
+    h: usize,
+    scratch: &mut [f32],
+) {
     let n = rowptr.len() - 1;
-    assert!(scratch.len() >= egcn_scratch(n, h), "egcn: scratch too short");
+    assert!(
+        scratch.len() >= egcn_scratch(n, h),
+        "egcn: scratch too short"
+    );
     let (mh, me) = scratch.split_at_mut(n * h);
     mean_gather(mh, h, h_src, rowptr, col, h);
     mean_rows(&mut me[..n * h], h, e, rowptr, h);
@@ -112,7 +135,17 @@ pub fn egcn<G: Gemm>(g: &mut G, out: &mut [f32], h_src: &[f32], h_dst: &[f32], e
 
 /// Reference: the contract literally, one message per edge (`m = [h_j ; e_ji] . [wh ; we] + b`), then the mean.
 #[allow(clippy::too_many_arguments)]
-pub fn egcn_ref(out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], src: &[u32], dst: &[u32], w: &EgcnWeights<'_>, h: usize, n_dst: usize) {
+pub fn egcn_ref(
+    out: &mut [f32],
+    h_src: &[f32],
+    h_dst: &[f32],
+    e: &[f32],
+    src: &[u32],
+    dst: &[u32],
+    w: &EgcnWeights<'_>,
+    h: usize,
+    n_dst: usize,
+) {
     for i in 0..n_dst {
         let mut acc = [0.0f64; 512];
         let mut deg = 0usize;
@@ -159,21 +192,49 @@ mod tests {
                 for (src, dst) in edge_cases(&mut rng, n_src, n_dst) {
                     let hs = rng.vec(n_src * h);
                     let hd = rng.vec(n_dst * h);
-                    let (wh, we, b, wroot) = (rng.vec(h * h), rng.vec(h * h), rng.vec(h), rng.vec(h * h));
-                    let w = EgcnWeights { wh: &wh, we: &we, b: &b, wroot: &wroot };
+                    let (wh, we, b, wroot) =
+                        (rng.vec(h * h), rng.vec(h * h), rng.vec(h), rng.vec(h * h));
+                    let w = EgcnWeights {
+                        wh: &wh,
+                        we: &we,
+                        b: &b,
+                        wroot: &wroot,
+                    };
                     let e_in = rng.vec(src.len() * h);
                     let mut rowptr = vec![0u32; n_dst + 1];
                     let mut perm = vec![0u32; src.len()];
                     let mut s = vec![0u32; csr_scratch(n_src, n_dst, src.len())];
                     build_csr(&mut rowptr, &mut perm, &src, &dst, n_src, n_dst, &mut s);
                     let col: Vec<u32> = perm.iter().map(|&p| src[p as usize]).collect();
-                    let e_csr: Vec<f32> = perm.iter().flat_map(|&p| e_in[p as usize * h..(p as usize + 1) * h].to_vec()).collect();
+                    let e_csr: Vec<f32> = perm
+                        .iter()
+                        .flat_map(|&p| e_in[p as usize * h..(p as usize + 1) * h].to_vec())
+                        .collect();
                     let mut out = vec![0.0; n_dst * h];
                     let mut scratch = vec![0.0; egcn_scratch(n_dst, h)];
-                    egcn(&mut Portable, &mut out, &hs, &hd, &e_csr, &rowptr, &col, &w, h, &mut scratch);
+                    egcn(
+                        &mut Portable,
+                        &mut out,
+                        &hs,
+                        &hd,
+                        &e_csr,
+                        &rowptr,
+                        &col,
+                        &w,
+                        h,
+                        &mut scratch,
+                    );
                     let mut want = vec![0.0; n_dst * h];
                     egcn_ref(&mut want, &hs, &hd, &e_in, &src, &dst, &w, h, n_dst);
-                    assert_close(&out, &want, Tol::Close { abs: 1e-5, rel: 1e-5 }, "egcn");
+                    assert_close(
+                        &out,
+                        &want,
+                        Tol::Close {
+                            abs: 1e-5,
+                            rel: 1e-5,
+                        },
+                        "egcn",
+                    );
                 }
             }
         }

@@ -54,9 +54,24 @@ fn head_score(att: &[f32], xl: &[f32], xr: &[f32], ee: &[f32], slope: f32) -> f3
 /// On inconsistent shapes or short scratch.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn gatv2_aggregate(out: &mut [f32], xl: &[f32], xr: &[f32], ee: &[f32], rowptr: &[u32], col: &[u32], active: &[u32], att: &[f32], heads: usize, slope: f32, scratch: &mut [f32]) {
+pub fn gatv2_aggregate(
+    out: &mut [f32],
+    xl: &[f32],
+    xr: &[f32],
+    ee: &[f32],
+    rowptr: &[u32],
+    col: &[u32],
+    active: &[u32],
+    att: &[f32],
+    heads: usize,
+    slope: f32,
+    scratch: &mut [f32],
+) {
     let h = att.len();
-    assert!(heads > 0 && heads <= MAX_HEADS && h % heads == 0, "gatv2: {h} channels over {heads} heads");
+    assert!(
+        heads > 0 && heads <= MAX_HEADS && h % heads == 0,
+        "gatv2: {h} channels over {heads} heads"
+    );
     assert!(xr.len() >= active.len() * h, "gatv2: xr too short");
     let c = h / heads;
     for (p, &row) in active.iter().enumerate() {
@@ -66,7 +81,10 @@ pub fn gatv2_aggregate(out: &mut [f32], xl: &[f32], xr: &[f32], ee: &[f32], rowp
         if deg == 0 {
             continue;
         }
-        assert!(scratch.len() >= deg * heads, "gatv2: scratch for degree {deg}");
+        assert!(
+            scratch.len() >= deg * heads,
+            "gatv2: scratch for degree {deg}"
+        );
         let xri = &xr[p * h..(p + 1) * h];
         // Sweep 1: scores and per-head maxima.
         let mut maxes = [f32::NEG_INFINITY; MAX_HEADS];
@@ -75,7 +93,13 @@ pub fn gatv2_aggregate(out: &mut [f32], xl: &[f32], xr: &[f32], ee: &[f32], rowp
             let xlj = &xl[j * h..(j + 1) * h];
             let eej = &ee[e * h..(e + 1) * h];
             for hd in 0..heads {
-                let s = head_score(&att[hd * c..(hd + 1) * c], &xlj[hd * c..(hd + 1) * c], &xri[hd * c..(hd + 1) * c], &eej[hd * c..(hd + 1) * c], slope);
+                let s = head_score(
+                    &att[hd * c..(hd + 1) * c],
+                    &xlj[hd * c..(hd + 1) * c],
+                    &xri[hd * c..(hd + 1) * c],
+                    &eej[hd * c..(hd + 1) * c],
+                    slope,
+                );
                 scratch[k * heads + hd] = s;
                 if s > maxes[hd] {
                     maxes[hd] = s;
@@ -122,7 +146,14 @@ pub struct GatWeights<'w> {
 }
 
 /// Floats of scratch [`gatv2`] needs.
-pub fn gatv2_full_scratch(n_src: usize, n_dst: usize, n_edges: usize, max_degree: usize, h: usize, heads: usize) -> usize {
+pub fn gatv2_full_scratch(
+    n_src: usize,
+    n_dst: usize,
+    n_edges: usize,
+    max_degree: usize,
+    h: usize,
+    heads: usize,
+) -> usize {
     (n_src + n_dst + n_edges) * h + gatv2_scratch(max_degree, heads)
 }
 
@@ -133,7 +164,20 @@ pub fn gatv2_full_scratch(n_src: usize, n_dst: usize, n_edges: usize, max_degree
 /// On inconsistent shapes or short scratch.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn gatv2<G: Gemm>(g: &mut G, out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], rowptr: &[u32], col: &[u32], active: &[u32], w: &GatWeights<'_>, heads: usize, slope: f32, scratch: &mut [f32]) {
+pub fn gatv2<G: Gemm>(
+    g: &mut G,
+    out: &mut [f32],
+    h_src: &[f32],
+    h_dst: &[f32],
+    e: &[f32],
+    rowptr: &[u32],
+    col: &[u32],
+    active: &[u32],
+    w: &GatWeights<'_>,
+    heads: usize,
+    slope: f32,
+    scratch: &mut [f32],
+) {
     let h = w.bias.len();
     let (n_src, n_dst, ne) = (h_src.len() / h.max(1), rowptr.len() - 1, col.len());
     let (xl, rest) = scratch.split_at_mut(n_src * h);
@@ -145,13 +189,26 @@ pub fn gatv2<G: Gemm>(g: &mut G, out: &mut [f32], h_src: &[f32], h_dst: &[f32], 
     add_bias(xr, n_dst, h, h, w.br);
     g.gemm(ne, h, h, e, h, w.we, h, ee, h, false);
     out[..n_dst * h].iter_mut().for_each(|v| *v = 0.0);
-    gatv2_aggregate(out, xl, xr, ee, rowptr, col, active, w.att, heads, slope, rest);
+    gatv2_aggregate(
+        out, xl, xr, ee, rowptr, col, active, w.att, heads, slope, rest,
+    );
     add_bias(out, n_dst, h, h, w.bias);
 }
 
 /// Reference in f64, straight from the formula (edges in input order, no CSR).
 #[allow(clippy::too_many_arguments)]
-pub fn gatv2_ref(out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], src: &[u32], dst: &[u32], w: &GatWeights<'_>, heads: usize, slope: f32, n_dst: usize) {
+pub fn gatv2_ref(
+    out: &mut [f32],
+    h_src: &[f32],
+    h_dst: &[f32],
+    e: &[f32],
+    src: &[u32],
+    dst: &[u32],
+    w: &GatWeights<'_>,
+    heads: usize,
+    slope: f32,
+    n_dst: usize,
+) {
     let h = w.bias.len();
     let c = h / heads;
     let proj = |x: &[f32], wt: &[f32], b: Option<&[f32]>, o: usize| -> f64 {
@@ -165,7 +222,9 @@ pub fn gatv2_ref(out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], src: 
         let j = src[k] as usize;
         let mut s = 0.0f64;
         for ch in hd * c..(hd + 1) * c {
-            let z = proj(&h_src[j * h..], w.wl, Some(w.bl), ch) + proj(&h_dst[i * h..], w.wr, Some(w.br), ch) + proj(&e[k * h..], w.we, None, ch);
+            let z = proj(&h_src[j * h..], w.wl, Some(w.bl), ch)
+                + proj(&h_dst[i * h..], w.wr, Some(w.br), ch)
+                + proj(&e[k * h..], w.we, None, ch);
             let z = if z < 0.0 { z * f64::from(slope) } else { z };
             s += f64::from(w.att[ch]) * z;
         }
@@ -174,11 +233,16 @@ pub fn gatv2_ref(out: &mut [f32], h_src: &[f32], h_dst: &[f32], e: &[f32], src: 
     for i in 0..n_dst {
         let edges = || (0..src.len()).filter(move |&k| dst[k] as usize == i);
         for hd in 0..heads {
-            let m = edges().map(|k| score(k, i, hd)).fold(f64::NEG_INFINITY, f64::max);
+            let m = edges()
+                .map(|k| score(k, i, hd))
+                .fold(f64::NEG_INFINITY, f64::max);
             let denom: f64 = edges().map(|k| libm::exp(score(k, i, hd) - m)).sum::<f64>() + 1e-16;
             for ch in hd * c..(hd + 1) * c {
                 let v: f64 = edges()
-                    .map(|k| libm::exp(score(k, i, hd) - m) / denom * proj(&h_src[src[k] as usize * h..], w.wl, Some(w.bl), ch))
+                    .map(|k| {
+                        libm::exp(score(k, i, hd) - m) / denom
+                            * proj(&h_src[src[k] as usize * h..], w.wl, Some(w.bl), ch)
+                    })
                     .sum();
                 out[i * h + ch] = (v + f64::from(w.bias[ch])) as f32;
             }
@@ -205,26 +269,80 @@ mod tests {
                         let hs = rng.vec(n_src * h);
                         let hd = rng.vec(n_dst * h);
                         let e_in = rng.vec(src.len() * h);
-                        let ws: Vec<Vec<f32>> = vec![rng.vec(h * h), rng.vec(h), rng.vec(h * h), rng.vec(h), rng.vec(h * h), rng.vec(h).iter().map(|v| v * 4.0).collect(), rng.vec(h)];
-                        let w = GatWeights { wl: &ws[0], bl: &ws[1], wr: &ws[2], br: &ws[3], we: &ws[4], att: &ws[5], bias: &ws[6] };
+                        let ws: Vec<Vec<f32>> = vec![
+                            rng.vec(h * h),
+                            rng.vec(h),
+                            rng.vec(h * h),
+                            rng.vec(h),
+                            rng.vec(h * h),
+                            rng.vec(h).iter().map(|v| v * 4.0).collect(),
+                            rng.vec(h),
+                        ];
+                        let w = GatWeights {
+                            wl: &ws[0],
+                            bl: &ws[1],
+                            wr: &ws[2],
+                            br: &ws[3],
+                            we: &ws[4],
+                            att: &ws[5],
+                            bias: &ws[6],
+                        };
                         let mut rowptr = vec![0u32; n_dst + 1];
                         let mut perm = vec![0u32; src.len()];
                         let mut s = vec![0u32; csr_scratch(n_src, n_dst, src.len())];
                         build_csr(&mut rowptr, &mut perm, &src, &dst, n_src, n_dst, &mut s);
                         let col: Vec<u32> = perm.iter().map(|&p| src[p as usize]).collect();
-                        let e_csr: Vec<f32> = perm.iter().flat_map(|&p| e_in[p as usize * h..(p as usize + 1) * h].to_vec()).collect();
+                        let e_csr: Vec<f32> = perm
+                            .iter()
+                            .flat_map(|&p| e_in[p as usize * h..(p as usize + 1) * h].to_vec())
+                            .collect();
                         let active: Vec<u32> = (0..n_dst as u32).collect();
-                        let max_deg = (0..n_dst).map(|i| (rowptr[i + 1] - rowptr[i]) as usize).max().unwrap_or(0);
-                        let mut scratch = vec![0.0; gatv2_full_scratch(n_src, n_dst, src.len(), max_deg, h, heads)];
+                        let max_deg = (0..n_dst)
+                            .map(|i| (rowptr[i + 1] - rowptr[i]) as usize)
+                            .max()
+                            .unwrap_or(0);
+                        let mut scratch =
+                            vec![
+                                0.0;
+                                gatv2_full_scratch(n_src, n_dst, src.len(), max_deg, h, heads)
+                            ];
                         let mut out = vec![0.0; n_dst * h];
-                        gatv2(&mut Portable, &mut out, &hs, &hd, &e_csr, &rowptr, &col, &active, &w, heads, 0.2, &mut scratch);
+                        gatv2(
+                            &mut Portable,
+                            &mut out,
+                            &hs,
+                            &hd,
+                            &e_csr,
+                            &rowptr,
+                            &col,
+                            &active,
+                            &w,
+                            heads,
+                            0.2,
+                            &mut scratch,
+                        );
                         let mut want = vec![0.0; n_dst * h];
-                        gatv2_ref(&mut want, &hs, &hd, &e_in, &src, &dst, &w, heads, 0.2, n_dst);
-                        assert_close(&out, &want, Tol::Close { abs: 1e-5, rel: 1e-4 }, "gatv2");
+                        gatv2_ref(
+                            &mut want, &hs, &hd, &e_in, &src, &dst, &w, heads, 0.2, n_dst,
+                        );
+                        assert_close(
+                            &out,
+                            &want,
+                            Tol::Close {
+                                abs: 1e-5,
+                                rel: 1e-4,
+                            },
+                            "gatv2",
+                        );
                         // Isolated destinations output exactly the bias.
                         for i in 0..n_dst {
                             if rowptr[i] == rowptr[i + 1] {
-                                assert_close(&out[i * h..(i + 1) * h], w.bias, Tol::Exact, "isolated");
+                                assert_close(
+                                    &out[i * h..(i + 1) * h],
+                                    w.bias,
+                                    Tol::Exact,
+                                    "isolated",
+                                );
                             }
                         }
                     }

@@ -17,7 +17,19 @@ pub trait Gemm {
     /// # Panics
     /// If a slice is too short for its shape and stride, or a stride is smaller than the row length.
     #[allow(clippy::too_many_arguments)]
-    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool);
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    );
 
     /// `C = A . B` where `A` is given indirectly (a convolution without materialising im2col), for a batch of
     /// images: row `r` belongs to image `r / img_rows` and is the concatenation over taps `t` of
@@ -34,8 +46,24 @@ pub trait Gemm {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn gemm_indirect(&mut self, m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
-        gemm_indirect_ref(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+    fn gemm_indirect(
+        &mut self,
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: &[f32],
+        offsets: &[u32],
+        img_rows: usize,
+        img_stride: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        gemm_indirect_ref(
+            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+        );
     }
 }
 
@@ -45,19 +73,45 @@ pub const PAD: u32 = u32::MAX;
 /// Checks the indirect product's contract.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn check_indirect(m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &[f32], ldc: usize) {
+pub fn check_indirect(
+    m: usize,
+    n: usize,
+    taps: usize,
+    ch: usize,
+    input: &[f32],
+    offsets: &[u32],
+    img_rows: usize,
+    img_stride: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &[f32],
+    ldc: usize,
+) {
     let k = taps * ch;
     if m == 0 {
         return;
     }
-    assert!(img_rows > 0 && offsets.len() >= img_rows.min(m) * taps, "gemm_indirect: {} offsets for {img_rows} rows of {taps} taps", offsets.len());
+    assert!(
+        img_rows > 0 && offsets.len() >= img_rows.min(m) * taps,
+        "gemm_indirect: {} offsets for {img_rows} rows of {taps} taps",
+        offsets.len()
+    );
     let images = m.div_ceil(img_rows);
     assert!(ldb >= n && ldc >= n, "gemm_indirect: strides");
-    assert!(k == 0 || n == 0 || b.len() >= (k - 1) * ldb + n, "gemm_indirect: B too short");
-    assert!(m == 0 || n == 0 || c.len() >= (m - 1) * ldc + n, "gemm_indirect: C too short");
+    assert!(
+        k == 0 || n == 0 || b.len() >= (k - 1) * ldb + n,
+        "gemm_indirect: B too short"
+    );
+    assert!(
+        m == 0 || n == 0 || c.len() >= (m - 1) * ldc + n,
+        "gemm_indirect: C too short"
+    );
     let last_base = (images - 1) * img_stride;
     for &o in &offsets[..img_rows.min(m) * taps] {
-        assert!(o == PAD || last_base + o as usize + ch <= input.len(), "gemm_indirect: offset {o} beyond the input");
+        assert!(
+            o == PAD || last_base + o as usize + ch <= input.len(),
+            "gemm_indirect: offset {o} beyond the input"
+        );
     }
 }
 
@@ -65,8 +119,23 @@ pub fn check_indirect(m: usize, n: usize, taps: usize, ch: usize, input: &[f32],
 /// materialised rows.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_indirect_ref(m: usize, n: usize, taps: usize, ch: usize, input: &[f32], offsets: &[u32], img_rows: usize, img_stride: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) {
-    check_indirect(m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc);
+pub fn gemm_indirect_ref(
+    m: usize,
+    n: usize,
+    taps: usize,
+    ch: usize,
+    input: &[f32],
+    offsets: &[u32],
+    img_rows: usize,
+    img_stride: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+) {
+    check_indirect(
+        m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+    );
     for i in 0..m {
         let base = (i / img_rows) * img_stride;
         for j in 0..n {
@@ -74,7 +143,11 @@ pub fn gemm_indirect_ref(m: usize, n: usize, taps: usize, ch: usize, input: &[f3
             for t in 0..taps {
                 let o = offsets[(i % img_rows) * taps + t];
                 for ci in 0..ch {
-                    let a = if o == PAD { 0.0 } else { input[base + o as usize + ci] };
+                    let a = if o == PAD {
+                        0.0
+                    } else {
+                        input[base + o as usize + ci]
+                    };
                     acc += a * b[(t * ch + ci) * ldb + j];
                 }
             }
@@ -86,18 +159,63 @@ pub fn gemm_indirect_ref(m: usize, n: usize, taps: usize, ch: usize, input: &[f3
 /// Checks the shape contract shared by every implementation.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn check_shapes(m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &[f32], ldc: usize) {
-    let need = |rows: usize, cols: usize, ld: usize| if rows == 0 || cols == 0 { 0 } else { (rows - 1) * ld + cols };
-    assert!(lda >= k && ldb >= n && ldc >= n, "gemm: strides ({lda}, {ldb}, {ldc}) below row lengths ({k}, {n}, {n})");
-    assert!(a.len() >= need(m, k, lda), "gemm: A has {} elements, needs {}", a.len(), need(m, k, lda));
-    assert!(b.len() >= need(k, n, ldb), "gemm: B has {} elements, needs {}", b.len(), need(k, n, ldb));
-    assert!(c.len() >= need(m, n, ldc), "gemm: C has {} elements, needs {}", c.len(), need(m, n, ldc));
+pub fn check_shapes(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &[f32],
+    ldc: usize,
+) {
+    let need = |rows: usize, cols: usize, ld: usize| {
+        if rows == 0 || cols == 0 {
+            0
+        } else {
+            (rows - 1) * ld + cols
+        }
+    };
+    assert!(
+        lda >= k && ldb >= n && ldc >= n,
+        "gemm: strides ({lda}, {ldb}, {ldc}) below row lengths ({k}, {n}, {n})"
+    );
+    assert!(
+        a.len() >= need(m, k, lda),
+        "gemm: A has {} elements, needs {}",
+        a.len(),
+        need(m, k, lda)
+    );
+    assert!(
+        b.len() >= need(k, n, ldb),
+        "gemm: B has {} elements, needs {}",
+        b.len(),
+        need(k, n, ldb)
+    );
+    assert!(
+        c.len() >= need(m, n, ldc),
+        "gemm: C has {} elements, needs {}",
+        c.len(),
+        need(m, n, ldc)
+    );
 }
 
 /// The plain triple loop: the reference every implementation is tested against.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_ref(m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+pub fn gemm_ref(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+    ldb: usize,
+    c: &mut [f32],
+    ldc: usize,
+    accumulate: bool,
+) {
     check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
     for i in 0..m {
         for j in 0..n {
@@ -121,7 +239,19 @@ const NR: usize = 16;
 
 impl Gemm for Portable {
     #[track_caller]
-    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
         check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
         let mut i = 0;
         while i < m {
@@ -132,7 +262,9 @@ impl Gemm for Portable {
                 let mut acc = [[0.0f32; NR]; MR];
                 if mr == MR && nr == NR {
                     for p in 0..k {
-                        let brow: &[f32; NR] = b[p * ldb + j..p * ldb + j + NR].try_into().expect("NR elements");
+                        let brow: &[f32; NR] = b[p * ldb + j..p * ldb + j + NR]
+                            .try_into()
+                            .expect("NR elements");
                         for (r, acc_r) in acc.iter_mut().enumerate() {
                             let av = a[(i + r) * lda + p];
                             for (x, &bv) in acc_r.iter_mut().zip(brow) {
@@ -173,7 +305,19 @@ impl Gemm for Portable {
 pub struct Reference;
 
 impl Gemm for Reference {
-    fn gemm(&mut self, m: usize, n: usize, k: usize, a: &[f32], lda: usize, b: &[f32], ldb: usize, c: &mut [f32], ldc: usize, accumulate: bool) {
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
         gemm_ref(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
     }
 }
@@ -215,16 +359,27 @@ pub mod suite {
                             for j in 0..ldc {
                                 let (x, y) = (c1[i * ldc + j], c2[i * ldc + j]);
                                 if j >= n {
-                                    assert_eq!(x.to_bits(), y.to_bits(), "gemm wrote outside the row (m {m} n {n} k {k})");
+                                    assert_eq!(
+                                        x.to_bits(),
+                                        y.to_bits(),
+                                        "gemm wrote outside the row (m {m} n {n} k {k})"
+                                    );
                                     continue;
                                 }
                                 if exact {
-                                    assert_eq!(x.to_bits(), y.to_bits(), "m {m} n {n} k {k} acc {accumulate} at ({i}, {j})");
+                                    assert_eq!(
+                                        x.to_bits(),
+                                        y.to_bits(),
+                                        "m {m} n {n} k {k} acc {accumulate} at ({i}, {j})"
+                                    );
                                 } else {
                                     let err = (x - y).abs() / (1.0 + y.abs());
                                     worst = worst.max(err);
                                     // Both sum k products of magnitude <= 1: a few ulps of sqrt(k) is generous.
-                                    assert!(err <= 1e-5 * libm::sqrtf(1.0 + k as f32), "m {m} n {n} k {k}: {x} vs {y}");
+                                    assert!(
+                                        err <= 1e-5 * libm::sqrtf(1.0 + k as f32),
+                                        "m {m} n {n} k {k}: {x} vs {y}"
+                                    );
                                 }
                             }
                         }
@@ -253,29 +408,64 @@ pub mod suite {
         for v in input.iter_mut().chain(b.iter_mut()) {
             *v = ((next() >> 40) as f32 / (1u64 << 23) as f32) - 1.0;
         }
-        for &(m, n, taps, ch) in &[(0usize, 5usize, 4usize, 3usize), (1, 1, 1, 1), (7, 33, 16, 10), (17, 32, 9, 7), (129, 40, 4, 40), (13, 16, 16, 10)] {
+        for &(m, n, taps, ch) in &[
+            (0usize, 5usize, 4usize, 3usize),
+            (1, 1, 1, 1),
+            (7, 33, 16, 10),
+            (17, 32, 9, 7),
+            (129, 40, 4, 40),
+            (13, 16, 16, 10),
+        ] {
             for r in 0..m * taps {
-                offsets[r] = if next() % 5 == 0 { PAD } else { (next() % (600 - ch as u64)) as u32 };
+                offsets[r] = if next() % 5 == 0 {
+                    PAD
+                } else {
+                    (next() % (600 - ch as u64)) as u32
+                };
             }
             let k = taps * ch;
             for i in 0..m {
                 for t in 0..taps {
                     let o = offsets[i * taps + t];
                     for ci in 0..ch {
-                        rows[i * k + t * ch + ci] = if o == PAD { 0.0 } else { input[o as usize + ci] };
+                        rows[i * k + t * ch + ci] = if o == PAD {
+                            0.0
+                        } else {
+                            input[o as usize + ci]
+                        };
                     }
                 }
             }
             // As one image, and as images of `m / 2` rows stacked 10 floats apart.
-            g.gemm_indirect(m, n, taps, ch, &input, &offsets, m.max(1), 0, &b, 40, &mut c1, 40);
+            g.gemm_indirect(
+                m,
+                n,
+                taps,
+                ch,
+                &input,
+                &offsets,
+                m.max(1),
+                0,
+                &b,
+                40,
+                &mut c1,
+                40,
+            );
             gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
             for i in 0..m {
                 for j in 0..n {
                     let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
                     if exact {
-                        assert_eq!(x.to_bits(), y.to_bits(), "indirect m {m} n {n} taps {taps} ch {ch} at ({i}, {j})");
+                        assert_eq!(
+                            x.to_bits(),
+                            y.to_bits(),
+                            "indirect m {m} n {n} taps {taps} ch {ch} at ({i}, {j})"
+                        );
                     } else {
-                        assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32), "indirect ({i}, {j}): {x} vs {y}");
+                        assert!(
+                            (x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32),
+                            "indirect ({i}, {j}): {x} vs {y}"
+                        );
                     }
                 }
             }
@@ -286,18 +476,32 @@ pub mod suite {
                     for t in 0..taps {
                         let o = offsets[row * taps + t];
                         for ci in 0..ch {
-                            rows[r * k + t * ch + ci] = if o == PAD || img * 10 + o as usize + ci >= 700 { 0.0 } else { input[img * 10 + o as usize + ci] };
+                            rows[r * k + t * ch + ci] =
+                                if o == PAD || img * 10 + o as usize + ci >= 700 {
+                                    0.0
+                                } else {
+                                    input[img * 10 + o as usize + ci]
+                                };
                         }
                     }
                 }
-                let fits = (0..half * taps).all(|q| offsets[q] == PAD || (m.div_ceil(half) - 1) * 10 + offsets[q] as usize + ch <= 700);
+                let fits = (0..half * taps).all(|q| {
+                    offsets[q] == PAD
+                        || (m.div_ceil(half) - 1) * 10 + offsets[q] as usize + ch <= 700
+                });
                 if fits {
-                    g.gemm_indirect(m, n, taps, ch, &input, &offsets, half, 10, &b, 40, &mut c1, 40);
+                    g.gemm_indirect(
+                        m, n, taps, ch, &input, &offsets, half, 10, &b, 40, &mut c1, 40,
+                    );
                     gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
                     for i in 0..m {
                         for j in 0..n {
                             let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
-                            assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32), "batched indirect ({i}, {j}): {x} vs {y}");
+                            assert!(
+                                (x - y).abs()
+                                    <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32),
+                                "batched indirect ({i}, {j}): {x} vs {y}"
+                            );
                         }
                     }
                 }

@@ -47,8 +47,17 @@ fn norm_row(x: &mut [f32], gamma: &[f32], beta: &[f32], eps: f32) {
 /// If `gamma`/`beta` are not `w` long or `x` is not `rows * w` long.
 #[track_caller]
 pub fn layer_norm(x: &mut [f32], rows: usize, w: usize, gamma: &[f32], beta: &[f32], eps: f32) {
-    assert!(gamma.len() == w && beta.len() == w, "layer_norm: affine parameters of {} and {}, width {w}", gamma.len(), beta.len());
-    assert!(x.len() == rows * w, "layer_norm: {} elements for {rows} x {w}", x.len());
+    assert!(
+        gamma.len() == w && beta.len() == w,
+        "layer_norm: affine parameters of {} and {}, width {w}",
+        gamma.len(),
+        beta.len()
+    );
+    assert!(
+        x.len() == rows * w,
+        "layer_norm: {} elements for {rows} x {w}",
+        x.len()
+    );
     if w == 0 {
         return;
     }
@@ -62,8 +71,19 @@ pub fn layer_norm(x: &mut [f32], rows: usize, w: usize, gamma: &[f32], beta: &[f
 /// # Panics
 /// If the slices disagree with `rows x w`.
 #[track_caller]
-pub fn residual_relu_norm(h: &mut [f32], delta: &[f32], rows: usize, w: usize, gamma: &[f32], beta: &[f32], eps: f32) {
-    assert!(h.len() == rows * w && delta.len() == rows * w, "residual_relu_norm: shapes");
+pub fn residual_relu_norm(
+    h: &mut [f32],
+    delta: &[f32],
+    rows: usize,
+    w: usize,
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    assert!(
+        h.len() == rows * w && delta.len() == rows * w,
+        "residual_relu_norm: shapes"
+    );
     for (hv, &d) in h.iter_mut().zip(delta) {
         *hv += if d < 0.0 { 0.0 } else { d };
     }
@@ -75,7 +95,11 @@ pub fn layer_norm_ref(x: &mut [f32], rows: usize, w: usize, gamma: &[f32], beta:
     for r in 0..rows {
         let row = &mut x[r * w..(r + 1) * w];
         let mean = row.iter().map(|&v| f64::from(v)).sum::<f64>() / w as f64;
-        let var = row.iter().map(|&v| (f64::from(v) - mean) * (f64::from(v) - mean)).sum::<f64>() / w as f64;
+        let var = row
+            .iter()
+            .map(|&v| (f64::from(v) - mean) * (f64::from(v) - mean))
+            .sum::<f64>()
+            / w as f64;
         let inv = 1.0 / libm::sqrt(var + f64::from(eps));
         for (i, v) in row.iter_mut().enumerate() {
             *v = ((f64::from(*v) - mean) * inv * f64::from(gamma[i]) + f64::from(beta[i])) as f32;
@@ -93,13 +117,22 @@ mod tests {
         let mut rng = Rng::new(3);
         for &rows in &ODD_SIZES {
             for &w in &[1usize, 7, 16, 128] {
-                let mut x: std::vec::Vec<f32> = rng.vec(rows * w).iter().map(|v| v * 10.0 + 3.0).collect();
+                let mut x: std::vec::Vec<f32> =
+                    rng.vec(rows * w).iter().map(|v| v * 10.0 + 3.0).collect();
                 let g = rng.vec(w);
                 let b = rng.vec(w);
                 let mut y = x.clone();
                 layer_norm(&mut x, rows, w, &g, &b, 1e-5);
                 layer_norm_ref(&mut y, rows, w, &g, &b, 1e-5);
-                assert_close(&x, &y, Tol::Close { abs: 2e-5, rel: 2e-5 }, "layer_norm");
+                assert_close(
+                    &x,
+                    &y,
+                    Tol::Close {
+                        abs: 2e-5,
+                        rel: 2e-5,
+                    },
+                    "layer_norm",
+                );
             }
         }
     }

@@ -38,8 +38,24 @@ pub fn apply(act: Act, y: &mut [f32], rows: usize, w: usize, ld: usize) {
 /// On a shape mismatch (see [`Gemm::gemm`]) or if `b.len() != dout`.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
-pub fn linear<G: Gemm>(g: &mut G, y: &mut [f32], ldy: usize, x: &[f32], ldx: usize, rows: usize, wt: &[f32], din: usize, dout: usize, b: Option<&[f32]>, act: Act) {
-    assert!(wt.len() == din * dout, "linear: weight has {} elements, expected {din} x {dout}", wt.len());
+pub fn linear<G: Gemm>(
+    g: &mut G,
+    y: &mut [f32],
+    ldy: usize,
+    x: &[f32],
+    ldx: usize,
+    rows: usize,
+    wt: &[f32],
+    din: usize,
+    dout: usize,
+    b: Option<&[f32]>,
+    act: Act,
+) {
+    assert!(
+        wt.len() == din * dout,
+        "linear: weight has {} elements, expected {din} x {dout}",
+        wt.len()
+    );
     g.gemm(rows, dout, din, x, ldx, wt, dout, y, ldy, false);
     if let Some(b) = b {
         add_bias(y, rows, dout, ldy, b);
@@ -49,7 +65,18 @@ pub fn linear<G: Gemm>(g: &mut G, y: &mut [f32], ldy: usize, x: &[f32], ldx: usi
 
 /// Reference: per element `act(b + sum_k x[k] wt[k])`, summed in `k` order.
 #[allow(clippy::too_many_arguments)]
-pub fn linear_ref(y: &mut [f32], ldy: usize, x: &[f32], ldx: usize, rows: usize, wt: &[f32], din: usize, dout: usize, b: Option<&[f32]>, act: Act) {
+pub fn linear_ref(
+    y: &mut [f32],
+    ldy: usize,
+    x: &[f32],
+    ldx: usize,
+    rows: usize,
+    wt: &[f32],
+    din: usize,
+    dout: usize,
+    b: Option<&[f32]>,
+    act: Act,
+) {
     for r in 0..rows {
         for o in 0..dout {
             let mut s = 0.0f32;
@@ -61,7 +88,13 @@ pub fn linear_ref(y: &mut [f32], ldy: usize, x: &[f32], ldx: usize, rows: usize,
             }
             y[r * ldy + o] = match act {
                 Act::None => s,
-                Act::Relu => if s < 0.0 { 0.0 } else { s },
+                Act::Relu => {
+                    if s < 0.0 {
+                        0.0
+                    } else {
+                        s
+                    }
+                }
                 Act::LeakyRelu(sl) => super::act::leaky(s, sl),
             };
         }
@@ -86,7 +119,19 @@ mod tests {
                     let b = rng.vec(dout);
                     let mut y1 = vec![0.0; rows * dout];
                     let mut y2 = vec![0.0; rows * dout];
-                    linear(&mut Portable, &mut y1, dout, &x, din, rows, &wt, din, dout, Some(&b), act);
+                    linear(
+                        &mut Portable,
+                        &mut y1,
+                        dout,
+                        &x,
+                        din,
+                        rows,
+                        &wt,
+                        din,
+                        dout,
+                        Some(&b),
+                        act,
+                    );
                     linear_ref(&mut y2, dout, &x, din, rows, &wt, din, dout, Some(&b), act);
                     // Bias added after the sum in both: identical.
                     assert_close(&y1, &y2, Tol::Exact, "linear");

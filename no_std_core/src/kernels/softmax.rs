@@ -8,7 +8,10 @@ use super::act::exp;
 /// If the slices are not `rows * w` long.
 #[track_caller]
 pub fn softmax_rows(out: &mut [f32], x: &[f32], rows: usize, w: usize) {
-    assert!(out.len() == rows * w && x.len() == rows * w, "softmax_rows: shapes");
+    assert!(
+        out.len() == rows * w && x.len() == rows * w,
+        "softmax_rows: shapes"
+    );
     if w == 0 {
         return;
     }

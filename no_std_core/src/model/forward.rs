@@ -60,13 +60,33 @@ impl Probe for NoProbe {}
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ForwardError {
     /// More of `what` than the plan's capacity.
-    Capacity { what: &'static str, relation: Option<usize>, count: usize, capacity: usize },
+    Capacity {
+        what: &'static str,
+        relation: Option<usize>,
+        count: usize,
+        capacity: usize,
+    },
     /// An input slice has the wrong length.
-    Shape { what: &'static str, relation: Option<usize>, len: usize, expected: usize },
+    Shape {
+        what: &'static str,
+        relation: Option<usize>,
+        len: usize,
+        expected: usize,
+    },
     /// An index points outside its node type (`what` names the tensor, `index` the element).
-    Index { what: &'static str, relation: Option<usize>, index: usize, value: u32, bound: usize },
+    Index {
+        what: &'static str,
+        relation: Option<usize>,
+        index: usize,
+        value: u32,
+        bound: usize,
+    },
     /// A non-finite feature.
-    NotFinite { what: &'static str, relation: Option<usize>, index: usize },
+    NotFinite {
+        what: &'static str,
+        relation: Option<usize>,
+        index: usize,
+    },
     /// The arenas or output buffers are smaller than the plan.
     Arena,
 }
@@ -78,22 +98,42 @@ impl fmt::Display for ForwardError {
             None => Ok(()),
         };
         match self {
-            ForwardError::Capacity { what, relation, count, capacity } => {
+            ForwardError::Capacity {
+                what,
+                relation,
+                count,
+                capacity,
+            } => {
                 write!(f, "{count} {what}")?;
                 rel(f, relation)?;
                 write!(f, " exceed the capacity of {capacity}")
             }
-            ForwardError::Shape { what, relation, len, expected } => {
+            ForwardError::Shape {
+                what,
+                relation,
+                len,
+                expected,
+            } => {
                 write!(f, "{what}")?;
                 rel(f, relation)?;
                 write!(f, " has {len} elements, expected {expected}")
             }
-            ForwardError::Index { what, relation, index, value, bound } => {
+            ForwardError::Index {
+                what,
+                relation,
+                index,
+                value,
+                bound,
+            } => {
                 write!(f, "{what}[{index}]")?;
                 rel(f, relation)?;
                 write!(f, " = {value} is outside 0..{bound}")
             }
-            ForwardError::NotFinite { what, relation, index } => {
+            ForwardError::NotFinite {
+                what,
+                relation,
+                index,
+            } => {
                 write!(f, "{what}[{index}]")?;
                 rel(f, relation)?;
                 write!(f, " is not finite")
@@ -105,32 +145,67 @@ impl fmt::Display for ForwardError {
 
 impl core::error::Error for ForwardError {}
 
-fn cap_err(what: &'static str, relation: Option<usize>, count: usize, capacity: usize) -> Result<(), ForwardError> {
+fn cap_err(
+    what: &'static str,
+    relation: Option<usize>,
+    count: usize,
+    capacity: usize,
+) -> Result<(), ForwardError> {
     if count > capacity {
-        Err(ForwardError::Capacity { what, relation, count, capacity })
+        Err(ForwardError::Capacity {
+            what,
+            relation,
+            count,
+            capacity,
+        })
     } else {
         Ok(())
     }
 }
 
-fn shape_err(what: &'static str, relation: Option<usize>, len: usize, expected: usize) -> Result<(), ForwardError> {
+fn shape_err(
+    what: &'static str,
+    relation: Option<usize>,
+    len: usize,
+    expected: usize,
+) -> Result<(), ForwardError> {
     if len != expected {
-        Err(ForwardError::Shape { what, relation, len, expected })
+        Err(ForwardError::Shape {
+            what,
+            relation,
+            len,
+            expected,
+        })
     } else {
         Ok(())
     }
 }
 
-fn index_err(what: &'static str, relation: Option<usize>, v: &[u32], bound: usize) -> Result<(), ForwardError> {
+fn index_err(
+    what: &'static str,
+    relation: Option<usize>,
+    v: &[u32],
+    bound: usize,
+) -> Result<(), ForwardError> {
     match v.iter().position(|&x| x as usize >= bound) {
-        Some(index) => Err(ForwardError::Index { what, relation, index, value: v[index], bound }),
+        Some(index) => Err(ForwardError::Index {
+            what,
+            relation,
+            index,
+            value: v[index],
+            bound,
+        }),
         None => Ok(()),
     }
 }
 
 fn finite_err(what: &'static str, relation: Option<usize>, v: &[f32]) -> Result<(), ForwardError> {
     match v.iter().position(|x| !x.is_finite()) {
-        Some(index) => Err(ForwardError::NotFinite { what, relation, index }),
+        Some(index) => Err(ForwardError::NotFinite {
+            what,
+            relation,
+            index,
+        }),
         None => Ok(()),
     }
 }
@@ -138,7 +213,10 @@ fn finite_err(what: &'static str, relation: Option<usize>, v: &[f32]) -> Result<
 /// Node counts `[rb, nrb, m]` of a graph that passed [`check_input`].
 fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize; 3], ForwardError> {
     let cfg = &m.cfg;
-    let names = [("rb.x", "rb.tau", "rb.cur", "rb.patch"), ("nrb.x", "nrb.tau", "nrb.cur", "nrb.patch")];
+    let names = [
+        ("rb.x", "rb.tau", "rb.cur", "rb.patch"),
+        ("nrb.x", "nrb.tau", "nrb.cur", "nrb.patch"),
+    ];
     let mut n = [0usize; 3];
     for t in 0..2 {
         let a = g.agents(t);
@@ -153,7 +231,12 @@ fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize;
         finite_err(xn, None, a.x)?;
         if cfg.map_ae {
             let px = cfg.map_encoder.patch_px as usize;
-            shape_err(pn, None, a.patches.len(), nodes * cfg.map_encoder.channels as usize * px * px / 8)?;
+            shape_err(
+                pn,
+                None,
+                a.patches.len(),
+                nodes * cfg.map_encoder.channels as usize * px * px / 8,
+            )?;
         }
         n[t] = nodes;
     }
@@ -167,13 +250,23 @@ fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize;
         let e = &g.edges[i];
         cap_err("edges", Some(i), e.src.len(), plan.cap.edges[i] as usize)?;
         shape_err("edge dst", Some(i), e.dst.len(), e.src.len())?;
-        shape_err("edge attr", Some(i), e.attr.len(), e.src.len() * r.edge_dim())?;
+        shape_err(
+            "edge attr",
+            Some(i),
+            e.attr.len(),
+            e.src.len() * r.edge_dim(),
+        )?;
         index_err("edge src", Some(i), e.src, n[r.src.index()])?;
         index_err("edge dst", Some(i), e.dst, n[r.dst.index()])?;
         finite_err("edge attr", Some(i), e.attr)?;
     }
     if cfg.anchors {
-        shape_err("rb.anchor_mask", None, g.anchor_mask.len(), g.rb.cur.len() * cfg.num_modes as usize)?;
+        shape_err(
+            "rb.anchor_mask",
+            None,
+            g.anchor_mask.len(),
+            g.rb.cur.len() * cfg.num_modes as usize,
+        )?;
     }
     Ok(n)
 }
@@ -248,7 +341,10 @@ pub fn forward<G: Gemm, P: Probe>(
     }
     let lens = plan.output_lens(cfg);
     for t in 0..2 {
-        if out.traj[t].len() < lens[t].0 || out.score[t].len() < lens[t].1 || out.prob[t].len() < lens[t].1 {
+        if out.traj[t].len() < lens[t].0
+            || out.score[t].len() < lens[t].1
+            || out.prob[t].len() < lens[t].1
+        {
             return Err(ForwardError::Arena);
         }
     }
@@ -256,14 +352,35 @@ pub fn forward<G: Gemm, P: Probe>(
     let h = cfg.hidden as usize;
     let nrel = cfg.num_relations();
     let hid_span = plan.hid[0].start..plan.hid[nrel - 1].end;
-    let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] = carve(
-        arena,
-        [
-            &plan.h[0], &plan.h[1], &plan.h[2], &plan.acc[0], &plan.acc[1], &plan.acc[2], &hid_span, &plan.t1, &plan.xl,
-            &plan.xr, &plan.ee, &plan.scores, &plan.patch, &plan.cols, &plan.act[0], &plan.act[1], &plan.z[0],
-            &plan.z[1], &plan.z_agent[0], &plan.z_agent[1], &plan.z_anchor, &plan.head_hid, &plan.head_out,
-        ],
-    );
+    let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] =
+        carve(
+            arena,
+            [
+                &plan.h[0],
+                &plan.h[1],
+                &plan.h[2],
+                &plan.acc[0],
+                &plan.acc[1],
+                &plan.acc[2],
+                &hid_span,
+                &plan.t1,
+                &plan.xl,
+                &plan.xr,
+                &plan.ee,
+                &plan.scores,
+                &plan.patch,
+                &plan.cols,
+                &plan.act[0],
+                &plan.act[1],
+                &plan.z[0],
+                &plan.z[1],
+                &plan.z_agent[0],
+                &plan.z_agent[1],
+                &plan.z_anchor,
+                &plan.head_hid,
+                &plan.head_out,
+            ],
+        );
     let mut b = Bufs {
         h: [h0, h1, h2],
         acc: [a0, a1, a2],
@@ -290,13 +407,33 @@ pub fn forward<G: Gemm, P: Probe>(
         let (ns, nd, ne) = (n[r.src.index()], n[r.dst.index()], e.src.len());
         let [rowptr, perm, col, ccol, slist, active, smap, scratch] = carve(
             iarena,
-            [&plan.rowptr[i], &plan.perm[i], &plan.col[i], &plan.ccol[i], &plan.src_list[i], &plan.active[i], &plan.src_map, &plan.csr_scratch],
+            [
+                &plan.rowptr[i],
+                &plan.perm[i],
+                &plan.col[i],
+                &plan.ccol[i],
+                &plan.src_list[i],
+                &plan.active[i],
+                &plan.src_map,
+                &plan.csr_scratch,
+            ],
         );
-        build_csr(&mut rowptr[..nd + 1], &mut perm[..ne], e.src, e.dst, ns, nd, scratch);
+        build_csr(
+            &mut rowptr[..nd + 1],
+            &mut perm[..ne],
+            e.src,
+            e.dst,
+            ns,
+            nd,
+            scratch,
+        );
         for k in 0..ne {
             col[k] = e.src[perm[k] as usize];
         }
-        let mut run = RelRun { edges: ne, ..RelRun::default() };
+        let mut run = RelRun {
+            edges: ne,
+            ..RelRun::default()
+        };
         if r.op() == Op::Gatv2 {
             const NONE: u32 = u32::MAX;
             for &s in &col[..ne] {
@@ -321,7 +458,10 @@ pub fn forward<G: Gemm, P: Probe>(
         runs[i] = run;
         // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
         let d = r.edge_dim();
-        let (w1, b1) = (m.t(m.idx.edge_embed + 4 * i), m.t(m.idx.edge_embed + 4 * i + 1));
+        let (w1, b1) = (
+            m.t(m.idx.edge_embed + 4 * i),
+            m.t(m.idx.edge_embed + 4 * i + 1),
+        );
         let base = plan.hid[i].start - hid_span.start;
         let out_rows = &mut hid[base..base + ne * h];
         for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
@@ -342,7 +482,10 @@ pub fn forward<G: Gemm, P: Probe>(
     }
     probe.mark(Mark::Graph);
     // From here on the edge hidden layers are only read.
-    let hid = Hidden { data: &*hid, base: hid_span.start };
+    let hid = Hidden {
+        data: &*hid,
+        base: hid_span.start,
+    };
 
     // Node embedding: relu(x . W1 + b1) . W2 + b2, plus the time encoding for agents.
     for t in NodeType::ALL {
@@ -364,7 +507,10 @@ pub fn forward<G: Gemm, P: Probe>(
             let te = m.d(m.der.te[ti], cfg.history_steps as usize * h);
             let tau = g.agents(ti).tau;
             for (row, &tv) in dst.chunks_exact_mut(h).zip(tau) {
-                for (v, &e) in row.iter_mut().zip(&te[tv as usize * h..(tv as usize + 1) * h]) {
+                for (v, &e) in row
+                    .iter_mut()
+                    .zip(&te[tv as usize * h..(tv as usize + 1) * h])
+                {
                     *v += e;
                 }
             }
@@ -373,11 +519,21 @@ pub fn forward<G: Gemm, P: Probe>(
     }
     probe.mark(Mark::Embedding);
 
-    for (stage, mark) in [(Stage::Agent, Mark::Agent), (Stage::Map, Mark::Map), (Stage::Fusion, Mark::Fusion)] {
+    for (stage, mark) in [
+        (Stage::Agent, Mark::Agent),
+        (Stage::Map, Mark::Map),
+        (Stage::Fusion, Mark::Fusion),
+    ] {
         for l in 0..cfg.stage_layers(stage) {
             hetero_layer(m, plan, stage, l, &n, &runs, iarena, &hid, &mut b, gemm);
             for t in cfg.stage_dst_types(stage) {
-                record(probe, format_args!("{}.{l}.{}", stage.name(), t.name()), n[t.index()], h, b.h[t.index()]);
+                record(
+                    probe,
+                    format_args!("{}.{l}.{}", stage.name(), t.name()),
+                    n[t.index()],
+                    h,
+                    b.h[t.index()],
+                );
             }
         }
         probe.mark(mark);
@@ -393,9 +549,26 @@ pub fn forward<G: Gemm, P: Probe>(
     }
 
     for l in 0..cfg.stage_layers(Stage::Merge) {
-        hetero_layer(m, plan, Stage::Merge, l, &n, &runs, iarena, &hid, &mut b, gemm);
+        hetero_layer(
+            m,
+            plan,
+            Stage::Merge,
+            l,
+            &n,
+            &runs,
+            iarena,
+            &hid,
+            &mut b,
+            gemm,
+        );
         for t in NodeType::AGENTS {
-            record(probe, format_args!("merge.{l}.{}", t.name()), n[t.index()], h, b.h[t.index()]);
+            record(
+                probe,
+                format_args!("merge.{l}.{}", t.name()),
+                n[t.index()],
+                h,
+                b.h[t.index()],
+            );
         }
     }
     probe.mark(Mark::Merge);
@@ -404,14 +577,27 @@ pub fn forward<G: Gemm, P: Probe>(
     for t in 0..2 {
         let cur = g.agents(t).cur;
         for (a, &c) in cur.iter().enumerate() {
-            b.z_agent[t][a * h..(a + 1) * h].copy_from_slice(&b.h[t][c as usize * h..(c as usize + 1) * h]);
+            b.z_agent[t][a * h..(a + 1) * h]
+                .copy_from_slice(&b.h[t][c as usize * h..(c as usize + 1) * h]);
         }
-        record(probe, format_args!("z_agent.{}", NodeType::AGENTS[t].name()), na[t], h, b.z_agent[t]);
+        record(
+            probe,
+            format_args!("z_agent.{}", NodeType::AGENTS[t].name()),
+            na[t],
+            h,
+            b.z_agent[t],
+        );
     }
 
     if cfg.anchors {
         anchors(m, plan, g, &n, &runs, iarena, &hid, &mut b, gemm);
-        record(probe, format_args!("z_anchor.rb"), na[0] * cfg.num_modes as usize, h, b.z_anchor);
+        record(
+            probe,
+            format_args!("z_anchor.rb"),
+            na[0] * cfg.num_modes as usize,
+            h,
+            b.z_anchor,
+        );
         probe.mark(Mark::Anchors);
     }
 
@@ -421,7 +607,18 @@ pub fn forward<G: Gemm, P: Probe>(
 }
 
 #[allow(clippy::too_many_arguments)]
-fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: &[usize; 3], runs: &[RelRun], iarena: &[u32], hid: &Hidden<'_>, b: &mut Bufs<'_>, gemm: &mut G) {
+fn hetero_layer<G: Gemm>(
+    m: &Model<'_>,
+    plan: &Plan,
+    stage: Stage,
+    l: usize,
+    n: &[usize; 3],
+    runs: &[RelRun],
+    iarena: &[u32],
+    hid: &Hidden<'_>,
+    b: &mut Bufs<'_>,
+    gemm: &mut G,
+) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let heads = cfg.gat_heads as usize;
@@ -455,7 +652,18 @@ fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: 
                 if n[d] > 0 {
                     mean_rows(&mut pair[h..], 2 * h, hid, rowptr, h);
                 }
-                gemm.gemm(n[d], h, 2 * h, pair, 2 * h, m.d(fold, 2 * h * h), h, &mut b.acc[d][..n[d] * h], h, true);
+                gemm.gemm(
+                    n[d],
+                    h,
+                    2 * h,
+                    pair,
+                    2 * h,
+                    m.d(fold, 2 * h * h),
+                    h,
+                    &mut b.acc[d][..n[d] * h],
+                    h,
+                    true,
+                );
                 add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
             }
             Op::Gatv2 => {
@@ -465,7 +673,20 @@ fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: 
                 gat_relation(
                     gemm,
                     b,
-                    GatArgs { s, d, n_dst: n[d], rowptr, ccol, slist, active, hid, wt: off, fold, heads, slope },
+                    GatArgs {
+                        s,
+                        d,
+                        n_dst: n[d],
+                        rowptr,
+                        ccol,
+                        slist,
+                        active,
+                        hid,
+                        wt: off,
+                        fold,
+                        heads,
+                        slope,
+                    },
                     m,
                     true,
                 );
@@ -476,7 +697,15 @@ fn hetero_layer<G: Gemm>(m: &Model<'_>, plan: &Plan, stage: Stage, l: usize, n: 
     for (p, &t) in cfg.stage_dst_types(stage).iter().enumerate() {
         let ti = t.index();
         let (gamma, beta) = (m.t(off + 2 * p), m.t(off + 2 * p + 1));
-        residual_relu_norm(&mut b.h[ti][..n[ti] * h], &b.acc[ti][..n[ti] * h], n[ti], h, gamma, beta, cfg.layer_norm_eps);
+        residual_relu_norm(
+            &mut b.h[ti][..n[ti] * h],
+            &b.acc[ti][..n[ti] * h],
+            n[ti],
+            h,
+            gamma,
+            beta,
+            cfg.layer_norm_eps,
+        );
     }
 }
 
@@ -511,7 +740,13 @@ struct GatArgs<'a> {
 }
 
 /// One GATv2 relation added into `b.acc[d]`; with `bias_all`, its bias is added to every destination row.
-fn gat_relation<G: Gemm>(gemm: &mut G, b: &mut Bufs<'_>, a: GatArgs<'_>, m: &Model<'_>, bias_all: bool) {
+fn gat_relation<G: Gemm>(
+    gemm: &mut G,
+    b: &mut Bufs<'_>,
+    a: GatArgs<'_>,
+    m: &Model<'_>,
+    bias_all: bool,
+) {
     let h = m.cfg.hidden as usize;
     let (nc, na, ne) = (a.slist.len(), a.active.len(), a.ccol.len());
     // Sources that appear in the relation's edges, projected with lin_l (bias included: it is the message).
@@ -530,7 +765,19 @@ fn gat_relation<G: Gemm>(gemm: &mut G, b: &mut Bufs<'_>, a: GatArgs<'_>, m: &Mod
     gemm.gemm(ne, h, h, a.hid, h, m.d(a.fold, h * h), h, b.ee, h, false);
     add_bias(b.ee, ne, h, h, m.d(a.fold + h * h, h));
     let acc = &mut b.acc[a.d][..a.n_dst * h];
-    gatv2_aggregate(acc, b.xl, b.xr, b.ee, a.rowptr, a.ccol, a.active, m.t(a.wt + 5), a.heads, a.slope, b.scores);
+    gatv2_aggregate(
+        acc,
+        b.xl,
+        b.xr,
+        b.ee,
+        a.rowptr,
+        a.ccol,
+        a.active,
+        m.t(a.wt + 5),
+        a.heads,
+        a.slope,
+        b.scores,
+    );
     if bias_all {
         add_bias(acc, a.n_dst, h, h, m.t(a.wt + 6));
     }
@@ -549,7 +796,16 @@ fn conv_geom(l: &crate::config::ConvLayer) -> ConvGeom {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 3], iarena: &[u32], b: &mut Bufs<'_>, gemm: &mut G, probe: &mut P) {
+fn map_context<G: Gemm, P: Probe>(
+    m: &Model<'_>,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+    n: &[usize; 3],
+    iarena: &[u32],
+    b: &mut Bufs<'_>,
+    gemm: &mut G,
+    probe: &mut P,
+) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let me = &cfg.map_encoder;
@@ -565,7 +821,12 @@ fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>
             let nb = PATCH_BATCH.min(n[t] - start);
             for p in 0..nb {
                 let node = start + p;
-                unpack_patch(&mut b.patch[p * in0..(p + 1) * in0], &patches[node * bytes..(node + 1) * bytes], ch, px);
+                unpack_patch(
+                    &mut b.patch[p * in0..(p + 1) * in0],
+                    &patches[node * bytes..(node + 1) * bytes],
+                    ch,
+                    px,
+                );
             }
             // Ping-pong: layer i reads the patch batch or act[1 - cur] and writes act[cur].
             let mut cur = 0usize;
@@ -583,12 +844,35 @@ fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>
                     _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
                 };
                 if gemm.prefers_indirect() {
-                    gemm.gemm_indirect(nb * rows, geom.out_ch, geom.k * geom.k, geom.in_ch, src, offsets, rows, in_len, wt, geom.out_ch, dst, geom.out_ch);
+                    gemm.gemm_indirect(
+                        nb * rows,
+                        geom.out_ch,
+                        geom.k * geom.k,
+                        geom.in_ch,
+                        src,
+                        offsets,
+                        rows,
+                        in_len,
+                        wt,
+                        geom.out_ch,
+                        dst,
+                        geom.out_ch,
+                    );
                     add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
                     crate::kernels::act::leaky_relu(dst, me.leaky_slope);
                 } else {
                     for p in 0..nb {
-                        conv2d(gemm, &mut dst[p * out_len..(p + 1) * out_len], &src[p * in_len..(p + 1) * in_len], &geom, wt, bias, me.leaky_slope, b.cols, offsets);
+                        conv2d(
+                            gemm,
+                            &mut dst[p * out_len..(p + 1) * out_len],
+                            &src[p * in_len..(p + 1) * in_len],
+                            &geom,
+                            wt,
+                            bias,
+                            me.leaky_slope,
+                            b.cols,
+                            offsets,
+                        );
                     }
                 }
                 if i + 1 < layers.len() {
@@ -610,24 +894,68 @@ fn map_context<G: Gemm, P: Probe>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>
             }
             start += nb;
         }
-        record(probe, format_args!("zmap.{}", NodeType::AGENTS[t].name()), n[t], latent, b.z[t]);
+        record(
+            probe,
+            format_args!("zmap.{}", NodeType::AGENTS[t].name()),
+            n[t],
+            latent,
+            b.z[t],
+        );
         // h <- relu([h ; z] . W1 + b1) . W2 + b2, with W1 split into its h rows and z rows.
         let base = m.idx.map_ctx + 4 * t;
         let (w1, b1, w2, b2) = (m.t(base), m.t(base + 1), m.t(base + 2), m.t(base + 3));
         let rows = n[t];
         let hidden = &mut b.t1[..rows * h];
         gemm.gemm(rows, h, h, b.h[t], h, &w1[..h * h], h, hidden, h, false);
-        gemm.gemm(rows, h, latent, b.z[t], latent, &w1[h * h..], h, hidden, h, true);
+        gemm.gemm(
+            rows,
+            h,
+            latent,
+            b.z[t],
+            latent,
+            &w1[h * h..],
+            h,
+            hidden,
+            h,
+            true,
+        );
         add_bias(hidden, rows, h, h, b1);
         crate::kernels::act::relu(hidden);
-        gemm.gemm(rows, h, h, hidden, h, w2, h, &mut b.h[t][..rows * h], h, false);
+        gemm.gemm(
+            rows,
+            h,
+            h,
+            hidden,
+            h,
+            w2,
+            h,
+            &mut b.h[t][..rows * h],
+            h,
+            false,
+        );
         add_bias(&mut b.h[t][..rows * h], rows, h, h, b2);
-        record(probe, format_args!("ctx.{}", NodeType::AGENTS[t].name()), rows, h, b.h[t]);
+        record(
+            probe,
+            format_args!("ctx.{}", NodeType::AGENTS[t].name()),
+            rows,
+            h,
+            b.h[t],
+        );
     }
 }
 
 #[allow(clippy::too_many_arguments)]
-fn anchors<G: Gemm>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 3], runs: &[RelRun], iarena: &[u32], hid: &Hidden<'_>, b: &mut Bufs<'_>, gemm: &mut G) {
+fn anchors<G: Gemm>(
+    m: &Model<'_>,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+    n: &[usize; 3],
+    runs: &[RelRun],
+    iarena: &[u32],
+    hid: &Hidden<'_>,
+    b: &mut Bufs<'_>,
+    gemm: &mut G,
+) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let k_modes = cfg.num_modes as usize;
@@ -637,7 +965,9 @@ fn anchors<G: Gemm>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 
         let rb = NodeType::Rb.index();
         // The rows that matter are the agents' tau = 0 nodes; zero them, aggregate, add the bias.
         for &c in cur {
-            b.acc[rb][c as usize * h..(c as usize + 1) * h].iter_mut().for_each(|v| *v = 0.0);
+            b.acc[rb][c as usize * h..(c as usize + 1) * h]
+                .iter_mut()
+                .for_each(|v| *v = 0.0);
         }
         let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[rb] + 1];
         let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
@@ -668,7 +998,11 @@ fn anchors<G: Gemm>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 
             if g.anchor_mask[a * k_modes + k] == 0 {
                 z.iter_mut().for_each(|v| *v = 0.0);
             } else {
-                for ((zv, &av), &bv) in z.iter_mut().zip(&acc[c as usize * h..(c as usize + 1) * h]).zip(bias) {
+                for ((zv, &av), &bv) in z
+                    .iter_mut()
+                    .zip(&acc[c as usize * h..(c as usize + 1) * h])
+                    .zip(bias)
+                {
                     *zv = av + bv;
                 }
             }
@@ -676,7 +1010,14 @@ fn anchors<G: Gemm>(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>, n: &[usize; 
     }
 }
 
-fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut Bufs<'_>, gemm: &mut G, out: &mut OutputBuffers<'_>) {
+fn decode<G: Gemm>(
+    m: &Model<'_>,
+    g: &GraphInput<'_>,
+    na: &[usize; 2],
+    b: &mut Bufs<'_>,
+    gemm: &mut G,
+    out: &mut OutputBuffers<'_>,
+) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let (k_modes, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
@@ -691,12 +1032,39 @@ fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut B
         for k in 0..k_modes {
             let base = m.idx.heads + (t * k_modes + k) * 8;
             for (which, width) in [(0usize, 2 * f), (4, 1)] {
-                let (w0, b0, w2, b2) = (m.t(base + which), m.t(base + which + 1), m.t(base + which + 2), m.t(base + which + 3));
+                let (w0, b0, w2, b2) = (
+                    m.t(base + which),
+                    m.t(base + which + 1),
+                    m.t(base + which + 2),
+                    m.t(base + which + 3),
+                );
                 let hidden = &mut b.head_hid[..rows * h];
-                gemm.gemm(rows, h, h, b.z_agent[t], h, &w0[..h * h], h, hidden, h, false);
+                gemm.gemm(
+                    rows,
+                    h,
+                    h,
+                    b.z_agent[t],
+                    h,
+                    &w0[..h * h],
+                    h,
+                    hidden,
+                    h,
+                    false,
+                );
                 if with_anchor {
                     // z_anchor rows of mode k are strided by K rows.
-                    gemm.gemm(rows, h, h, &b.z_anchor[k * h..], k_modes * h, &w0[h * h..], h, hidden, h, true);
+                    gemm.gemm(
+                        rows,
+                        h,
+                        h,
+                        &b.z_anchor[k * h..],
+                        k_modes * h,
+                        &w0[h * h..],
+                        h,
+                        hidden,
+                        h,
+                        true,
+                    );
                 }
                 add_bias(hidden, rows, h, h, b0);
                 crate::kernels::act::relu(hidden);
@@ -706,7 +1074,8 @@ fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut B
                 if which == 0 {
                     for a in 0..rows {
                         let (px, py) = (x[cur[a] as usize * 4], x[cur[a] as usize * 4 + 1]);
-                        let dst = &mut out.traj[t][(a * k_modes + k) * 2 * f..(a * k_modes + k + 1) * 2 * f];
+                        let dst = &mut out.traj[t]
+                            [(a * k_modes + k) * 2 * f..(a * k_modes + k + 1) * 2 * f];
                         for s in 0..f {
                             dst[2 * s] = px + o[a * width + 2 * s];
                             dst[2 * s + 1] = py + o[a * width + 2 * s + 1];
@@ -719,6 +1088,11 @@ fn decode<G: Gemm>(m: &Model<'_>, g: &GraphInput<'_>, na: &[usize; 2], b: &mut B
                 }
             }
         }
-        softmax_rows(&mut out.prob[t][..rows * k_modes], &out.score[t][..rows * k_modes], rows, k_modes);
+        softmax_rows(
+            &mut out.prob[t][..rows * k_modes],
+            &out.score[t][..rows * k_modes],
+            rows,
+            k_modes,
+        );
     }
 }

@@ -50,7 +50,11 @@ pub enum ModelError {
     /// Tensor `index` is not the expected one.
     TensorName { index: usize, expected: NameBuf },
     /// Tensor `index` has the wrong number of elements.
-    TensorSize { index: usize, expected: usize, found: usize },
+    TensorSize {
+        index: usize,
+        expected: usize,
+        found: usize,
+    },
     /// The derived buffer is shorter than [`Model::derived_len`].
     DerivedTooShort { needed: usize, found: usize },
     /// The configuration needs more heads than the GATv2 kernel supports.
@@ -60,12 +64,25 @@ pub enum ModelError {
 impl fmt::Display for ModelError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            ModelError::TensorCount { expected, found } => write!(f, "{found} tensors, the model has {expected}"),
-            ModelError::TensorName { index, expected } => write!(f, "tensor {index} is not {expected}"),
-            ModelError::TensorSize { index, expected, found } => {
-                write!(f, "tensor {index} has {found} elements, expected {expected}")
+            ModelError::TensorCount { expected, found } => {
+                write!(f, "{found} tensors, the model has {expected}")
             }
-            ModelError::DerivedTooShort { needed, found } => write!(f, "derived buffer of {found}, needs {needed}"),
+            ModelError::TensorName { index, expected } => {
+                write!(f, "tensor {index} is not {expected}")
+            }
+            ModelError::TensorSize {
+                index,
+                expected,
+                found,
+            } => {
+                write!(
+                    f,
+                    "tensor {index} has {found} elements, expected {expected}"
+                )
+            }
+            ModelError::DerivedTooShort { needed, found } => {
+                write!(f, "derived buffer of {found}, needs {needed}")
+            }
             ModelError::TooManyHeads => write!(f, "more GATv2 heads than the kernel supports"),
         }
     }
@@ -121,17 +138,29 @@ fn layout(cfg: &ModelConfig) -> (Index, Derived) {
     let time_table = time_enc + 4;
     let mut next = time_table + 1;
     let mut layer = [[0usize; MAX_LAYERS]; 4];
-    let mut d = Derived { te: [0, cfg.history_steps as usize * h], root: [[[usize::MAX; 3]; MAX_LAYERS]; 4], fold: [[0; MAX_LAYERS]; 4], anchor_fold: 0, len: 0 };
+    let mut d = Derived {
+        te: [0, cfg.history_steps as usize * h],
+        root: [[[usize::MAX; 3]; MAX_LAYERS]; 4],
+        fold: [[0; MAX_LAYERS]; 4],
+        anchor_fold: 0,
+        len: 0,
+    };
     let mut dn = 2 * cfg.history_steps as usize * h;
     for stage in Stage::ALL {
         let si = stage_index(stage);
         let rels = cfg.stage_relations(stage);
         for l in 0..cfg.stage_layers(stage) {
             layer[si][l] = next;
-            next += rels.clone().map(|i| rel_len(cfg.relation(i).op())).sum::<usize>();
+            next += rels
+                .clone()
+                .map(|i| rel_len(cfg.relation(i).op()))
+                .sum::<usize>();
             next += 2 * cfg.stage_dst_types(stage).len();
             for t in NodeType::ALL {
-                if rels.clone().any(|i| cfg.relation(i).op() == Op::Egcn && cfg.relation(i).dst == t) {
+                if rels
+                    .clone()
+                    .any(|i| cfg.relation(i).op() == Op::Egcn && cfg.relation(i).dst == t)
+                {
                     d.root[si][l][t.index()] = dn;
                     dn += h * h;
                 }
@@ -142,12 +171,34 @@ fn layout(cfg: &ModelConfig) -> (Index, Derived) {
     }
     let map_ctx = next;
     let map_enc = map_ctx + if cfg.map_ae { 8 } else { 0 };
-    let anchor = map_enc + if cfg.map_ae { 2 * cfg.map_encoder.n_layers as usize } else { 0 };
-    let heads = anchor + if cfg.anchors { 7 * cfg.num_modes as usize } else { 0 };
+    let anchor = map_enc
+        + if cfg.map_ae {
+            2 * cfg.map_encoder.n_layers as usize
+        } else {
+            0
+        };
+    let heads = anchor
+        + if cfg.anchors {
+            7 * cfg.num_modes as usize
+        } else {
+            0
+        };
     d.anchor_fold = dn;
     dn += cfg.anchor_relations().len() * (h * h + h);
     d.len = dn;
-    (Index { edge_embed, time_enc, time_table, layer, map_ctx, map_enc, anchor, heads }, d)
+    (
+        Index {
+            edge_embed,
+            time_enc,
+            time_table,
+            layer,
+            map_ctx,
+            map_enc,
+            anchor,
+            heads,
+        },
+        d,
+    )
 }
 
 /// Where everything of a bound model lives: tensor groups in manifest order and the derived tensors. Plain data
@@ -177,23 +228,38 @@ impl<'w> Model<'w> {
 
     /// Checks that tensor `i` is `flat[ranges[i].0 ..][.. ranges[i].1]` and named as the manifest of `cfg` says,
     /// and returns the binding. `name_of(i)` is tensor `i`'s name.
-    pub fn bind<'n>(cfg: &ModelConfig, flat: &[f32], ranges: &[(usize, usize)], name_of: impl Fn(usize) -> &'n str) -> Result<Binding, ModelError> {
+    pub fn bind<'n>(
+        cfg: &ModelConfig,
+        flat: &[f32],
+        ranges: &[(usize, usize)],
+        name_of: impl Fn(usize) -> &'n str,
+    ) -> Result<Binding, ModelError> {
         if cfg.gat_heads as usize > crate::kernels::gatv2::MAX_HEADS {
             return Err(ModelError::TooManyHeads);
         }
         let expected = manifest::num_tensors(cfg);
         if ranges.len() != expected {
-            return Err(ModelError::TensorCount { expected, found: ranges.len() });
+            return Err(ModelError::TensorCount {
+                expected,
+                found: ranges.len(),
+            });
         }
         let mut i = 0usize;
         manifest::visit(cfg, &mut |spec| {
             let n = spec.shape.numel().unwrap_or(0) as usize;
             if name_of(i) != spec.name.as_str() {
-                return Err(ModelError::TensorName { index: i, expected: spec.name });
+                return Err(ModelError::TensorName {
+                    index: i,
+                    expected: spec.name,
+                });
             }
             let (start, len) = ranges[i];
             if len != n || start.checked_add(len).is_none_or(|e| e > flat.len()) {
-                return Err(ModelError::TensorSize { index: i, expected: n, found: len });
+                return Err(ModelError::TensorSize {
+                    index: i,
+                    expected: n,
+                    found: len,
+                });
             }
             i += 1;
             Ok(())
@@ -207,7 +273,10 @@ impl<'w> Model<'w> {
                 Err(ModelError::TensorName { index, expected })
             }
         };
-        check(idx.edge_embed, crate::name!("edge_embed.{}.0.wt", cfg.relation(0).key()))?;
+        check(
+            idx.edge_embed,
+            crate::name!("edge_embed.{}.0.wt", cfg.relation(0).key()),
+        )?;
         check(idx.time_enc, crate::name!("time_enc.rb.wt"))?;
         check(idx.time_table, crate::name!("time_table"))?;
         for stage in Stage::ALL {
@@ -216,11 +285,25 @@ impl<'w> Model<'w> {
                 let mut off = idx.layer[si][l];
                 for ri in cfg.stage_relations(stage) {
                     let r = cfg.relation(ri);
-                    let first = if r.op() == Op::Egcn { "lin_msg_h.wt" } else { "lin_l.wt" };
-                    check(off, crate::name!("{}.{l}.{}.{first}", stage.name(), r.key()))?;
+                    let first = if r.op() == Op::Egcn {
+                        "lin_msg_h.wt"
+                    } else {
+                        "lin_l.wt"
+                    };
+                    check(
+                        off,
+                        crate::name!("{}.{l}.{}.{first}", stage.name(), r.key()),
+                    )?;
                     off += rel_len(r.op());
                 }
-                check(off, crate::name!("{}.{l}.norm.{}.weight", stage.name(), cfg.stage_dst_types(stage)[0].name()))?;
+                check(
+                    off,
+                    crate::name!(
+                        "{}.{l}.norm.{}.weight",
+                        stage.name(),
+                        cfg.stage_dst_types(stage)[0].name()
+                    ),
+                )?;
             }
         }
         if cfg.map_ae {
@@ -231,14 +314,27 @@ impl<'w> Model<'w> {
             check(idx.anchor, crate::name!("anchor.0.lin_l.wt"))?;
         }
         check(idx.heads, crate::name!("heads.rb.0.traj.0.wt"))?;
-        check(ranges.len() - 1, crate::name!("heads.nrb.{}.score.2.b", cfg.num_modes - 1))?;
+        check(
+            ranges.len() - 1,
+            crate::name!("heads.nrb.{}.score.2.b", cfg.num_modes - 1),
+        )?;
         Ok(Binding { idx, der })
     }
 
     /// Computes the derived tensors (see the module docs) into `derived`.
-    pub fn fill_derived<G: Gemm>(cfg: &ModelConfig, b: &Binding, flat: &[f32], ranges: &[(usize, usize)], derived: &mut [f32], gemm: &mut G) -> Result<(), ModelError> {
+    pub fn fill_derived<G: Gemm>(
+        cfg: &ModelConfig,
+        b: &Binding,
+        flat: &[f32],
+        ranges: &[(usize, usize)],
+        derived: &mut [f32],
+        gemm: &mut G,
+    ) -> Result<(), ModelError> {
         if derived.len() < b.der.len {
-            return Err(ModelError::DerivedTooShort { needed: b.der.len, found: derived.len() });
+            return Err(ModelError::DerivedTooShort {
+                needed: b.der.len,
+                found: derived.len(),
+            });
         }
         let t = |i: usize| &flat[ranges[i].0..ranges[i].0 + ranges[i].1];
         fill_derived(cfg, &t, &b.idx, &b.der, derived, gemm);
@@ -247,8 +343,21 @@ impl<'w> Model<'w> {
 
     /// The view over bound parts (no checks: `b` must come from [`Model::bind`] over the same `flat`/`ranges`,
     /// and `derived` from [`Model::fill_derived`]).
-    pub fn from_parts(cfg: &ModelConfig, b: &Binding, flat: &'w [f32], ranges: &'w [(usize, usize)], derived: &'w [f32]) -> Model<'w> {
-        Model { cfg: *cfg, flat, ranges, derived, idx: b.idx, der: b.der }
+    pub fn from_parts(
+        cfg: &ModelConfig,
+        b: &Binding,
+        flat: &'w [f32],
+        ranges: &'w [(usize, usize)],
+        derived: &'w [f32],
+    ) -> Model<'w> {
+        Model {
+            cfg: *cfg,
+            flat,
+            ranges,
+            derived,
+            idx: b.idx,
+            der: b.der,
+        }
     }
 
     pub(crate) fn t(&self, i: usize) -> &'w [f32] {
@@ -261,7 +370,14 @@ impl<'w> Model<'w> {
     }
 }
 
-fn fill_derived<'t, G: Gemm>(cfg: &ModelConfig, t: &dyn Fn(usize) -> &'t [f32], idx: &Index, der: &Derived, out: &mut [f32], g: &mut G) {
+fn fill_derived<'t, G: Gemm>(
+    cfg: &ModelConfig,
+    t: &dyn Fn(usize) -> &'t [f32],
+    idx: &Index,
+    der: &Derived,
+    out: &mut [f32],
+    g: &mut G,
+) {
     let h = cfg.hidden as usize;
     let th = cfg.history_steps as usize;
     let tt = t(idx.time_table);
@@ -295,9 +411,16 @@ fn fill_derived<'t, G: Gemm>(cfg: &ModelConfig, t: &dyn Fn(usize) -> &'t [f32], 
                     Op::Egcn => {
                         // [W_h ; D] then c.
                         out[at..at + h * h].copy_from_slice(t(off));
-                        fold(&mut out[at + h * h..at + 2 * h * h + h], ri, t(off + 1), Some(t(off + 2)));
+                        fold(
+                            &mut out[at + h * h..at + 2 * h * h + h],
+                            ri,
+                            t(off + 1),
+                            Some(t(off + 2)),
+                        );
                         let root = der.root[si][l][r.dst.index()];
-                        let first = cfg.stage_relations(stage).find(|&j| cfg.relation(j).op() == Op::Egcn && cfg.relation(j).dst == r.dst) == Some(ri);
+                        let first = cfg.stage_relations(stage).find(|&j| {
+                            cfg.relation(j).op() == Op::Egcn && cfg.relation(j).dst == r.dst
+                        }) == Some(ri);
                         let dst = &mut out[root..root + h * h];
                         if first {
                             dst.copy_from_slice(t(off + 3));
@@ -315,6 +438,11 @@ fn fill_derived<'t, G: Gemm>(cfg: &ModelConfig, t: &dyn Fn(usize) -> &'t [f32], 
     }
     for (k, ri) in cfg.anchor_relations().enumerate() {
         let at = der.anchor_fold + k * (h * h + h);
-        fold(&mut out[at..at + h * h + h], ri, t(idx.anchor + 7 * k + 4), None);
+        fold(
+            &mut out[at..at + h * h + h],
+            ri,
+            t(idx.anchor + 7 * k + 4),
+            None,
+        );
     }
 }

@@ -25,17 +25,31 @@ pub struct Capacity {
 impl Capacity {
     /// A capacity with the same edge bound for every relation.
     pub fn uniform(agents: [u32; 2], map_nodes: u32, edges_per_relation: u32) -> Capacity {
-        Capacity { agents, map_nodes, edges: [edges_per_relation; MAX_RELATIONS] }
+        Capacity {
+            agents,
+            map_nodes,
+            edges: [edges_per_relation; MAX_RELATIONS],
+        }
     }
 
     /// Bounds every relation can be shown to respect for scenes of `agents` and `map_nodes`, from the graph rules
     /// of the configuration (MODEL.md section 3): temporal and merge edges by the node count, social edges by full
     /// connection per step (twice that for the SSG, which adds reverse edges), agent-map edges by their neighbour limits, map relations by `fanout^i` successors
     /// (and at most 2 neighbours for left/right), anchors by `anchor_segments` per rb agent.
-    pub fn for_scene(cfg: &ModelConfig, agents: [u32; 2], map_nodes: u32, fanout: u32, anchor_segments: u32) -> Capacity {
+    pub fn for_scene(
+        cfg: &ModelConfig,
+        agents: [u32; 2],
+        map_nodes: u32,
+        fanout: u32,
+        anchor_segments: u32,
+    ) -> Capacity {
         let t = cfg.history_steps;
         let nodes = [agents[0] * t, agents[1] * t];
-        let mut c = Capacity { agents, map_nodes, edges: [0; MAX_RELATIONS] };
+        let mut c = Capacity {
+            agents,
+            map_nodes,
+            edges: [0; MAX_RELATIONS],
+        };
         for i in 0..cfg.num_relations() {
             let r = cfg.relation(i);
             let (s, d) = (r.src.index(), r.dst.index());
@@ -43,8 +57,15 @@ impl Capacity {
             let bound: u64 = match r.kind {
                 Suc | Pre => u64::from(nodes[s]),
                 // Full connection per step; the SSG adds a reverse edge for every edge, so twice that.
-                Social { ssg } => (1 + u64::from(ssg)) * u64::from(t) * u64::from(agents[s]) * u64::from(agents[d]),
-                MapSuc(k) | MapPre(k) => u64::from(map_nodes) * u64::from(fanout).saturating_pow(u32::from(k)),
+                Social { ssg } => {
+                    (1 + u64::from(ssg))
+                        * u64::from(t)
+                        * u64::from(agents[s])
+                        * u64::from(agents[d])
+                }
+                MapSuc(k) | MapPre(k) => {
+                    u64::from(map_nodes) * u64::from(fanout).saturating_pow(u32::from(k))
+                }
                 Left | Right => 2 * u64::from(map_nodes),
                 DrivesOn => u64::from(nodes[s]) * u64::from(cfg.graph.drives_on.max_edges),
                 TrafficInfo => u64::from(nodes[d]) * u64::from(cfg.graph.traffic_info.max_edges),
@@ -148,7 +169,11 @@ impl Plan {
         let nrel = cfg.num_relations();
         let edges = |i: usize| cap.edges[i] as usize;
         let max_edges = (0..nrel).map(edges).max().unwrap_or(0);
-        let max_gat_edges = (0..nrel).filter(|&i| cfg.relation(i).op() == Op::Gatv2).map(edges).max().unwrap_or(0);
+        let max_gat_edges = (0..nrel)
+            .filter(|&i| cfg.relation(i).op() == Op::Gatv2)
+            .map(edges)
+            .max()
+            .unwrap_or(0);
         let agents = [cap.agents[0] as usize, cap.agents[1] as usize];
         let k = cfg.num_modes as usize;
 
@@ -171,14 +196,29 @@ impl Plan {
             let px = m.patch_px as usize;
             patch = f.take(PATCH_BATCH * px * px * m.channels as usize);
             let layers = m.layers();
-            let max_cols = layers.iter().map(|l| im2col_len(l.out_px as usize, l.kernel as usize, l.in_ch as usize)).max().unwrap_or(0);
-            let max_act = layers.iter().map(|l| (l.out_px * l.out_px * l.out_ch) as usize).max().unwrap_or(0);
+            let max_cols = layers
+                .iter()
+                .map(|l| im2col_len(l.out_px as usize, l.kernel as usize, l.in_ch as usize))
+                .max()
+                .unwrap_or(0);
+            let max_act = layers
+                .iter()
+                .map(|l| (l.out_px * l.out_px * l.out_ch) as usize)
+                .max()
+                .unwrap_or(0);
             cols = f.take(max_cols);
             act = [f.take(PATCH_BATCH * max_act), f.take(PATCH_BATCH * max_act)];
-            z = [f.take(nodes[0] * cfg.latent_dim()), f.take(nodes[1] * cfg.latent_dim())];
+            z = [
+                f.take(nodes[0] * cfg.latent_dim()),
+                f.take(nodes[1] * cfg.latent_dim()),
+            ];
         }
         let z_agent = [f.take(agents[0] * h), f.take(agents[1] * h)];
-        let z_anchor = if cfg.anchors { f.take(agents[0] * k * h) } else { 0..0 };
+        let z_anchor = if cfg.anchors {
+            f.take(agents[0] * k * h)
+        } else {
+            0..0
+        };
         let max_agents = agents[0].max(agents[1]);
         let head_hid = f.take(max_agents * h);
         let head_out = f.take(max_agents * 2 * cfg.future_steps as usize);
@@ -243,6 +283,11 @@ impl Plan {
     /// Output buffer lengths per agent type: (trajectories, scores) for the capacity.
     pub fn output_lens(&self, cfg: &ModelConfig) -> [(usize, usize); 2] {
         let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
-        [0, 1].map(|t| (self.cap.agents[t] as usize * k * f * 2, self.cap.agents[t] as usize * k))
+        [0, 1].map(|t| {
+            (
+                self.cap.agents[t] as usize * k * f * 2,
+                self.cap.agents[t] as usize * k,
+            )
+        })
     }
 }

@@ -89,9 +89,13 @@ impl fmt::Display for CheckpointError {
             CheckpointError::Layout(m) => write!(f, "not a torch.save archive: {m}"),
             CheckpointError::NotAStateDict(m) => write!(f, "not a state dict: {m}"),
             CheckpointError::Storage { tensor, detail } => write!(f, "tensor {tensor}: {detail}"),
-            CheckpointError::TooLarge { what, limit } => write!(f, "{what} exceeds the {limit} limit"),
+            CheckpointError::TooLarge { what, limit } => {
+                write!(f, "{what} exceeds the {limit} limit")
+            }
             CheckpointError::Safetensors(m) => write!(f, "safetensors: {m}"),
-            CheckpointError::Dtype { tensor, dtype } => write!(f, "tensor {tensor}: dtype {dtype} is not supported"),
+            CheckpointError::Dtype { tensor, dtype } => {
+                write!(f, "tensor {tensor}: dtype {dtype} is not supported")
+            }
             CheckpointError::UnknownFormat(m) => write!(f, "{m}"),
         }
     }
@@ -130,25 +134,68 @@ fn decode(d: StorageDtype, b: &[u8], n: usize, index: impl Fn(usize) -> usize) -
     let s = d.size();
     let at = |i: usize| &b[index(i) * s..index(i) * s + s];
     match d {
-        StorageDtype::F32 => Values::F32((0..n).map(|i| f32::from_le_bytes(at(i).try_into().expect("4"))).collect()),
-        StorageDtype::F64 => Values::F32((0..n).map(|i| f64::from_le_bytes(at(i).try_into().expect("8")) as f32).collect()),
-        StorageDtype::F16 => Values::F32((0..n).map(|i| f16::from_le_bytes(at(i).try_into().expect("2")).to_f32()).collect()),
-        StorageDtype::Bf16 => Values::F32((0..n).map(|i| bf16::from_le_bytes(at(i).try_into().expect("2")).to_f32()).collect()),
-        StorageDtype::I64 => Values::I64((0..n).map(|i| i64::from_le_bytes(at(i).try_into().expect("8"))).collect()),
-        StorageDtype::I32 => Values::I64((0..n).map(|i| i64::from(i32::from_le_bytes(at(i).try_into().expect("4")))).collect()),
-        StorageDtype::I16 => Values::I64((0..n).map(|i| i64::from(i16::from_le_bytes(at(i).try_into().expect("2")))).collect()),
+        StorageDtype::F32 => Values::F32(
+            (0..n)
+                .map(|i| f32::from_le_bytes(at(i).try_into().expect("4")))
+                .collect(),
+        ),
+        StorageDtype::F64 => Values::F32(
+            (0..n)
+                .map(|i| f64::from_le_bytes(at(i).try_into().expect("8")) as f32)
+                .collect(),
+        ),
+        StorageDtype::F16 => Values::F32(
+            (0..n)
+                .map(|i| f16::from_le_bytes(at(i).try_into().expect("2")).to_f32())
+                .collect(),
+        ),
+        StorageDtype::Bf16 => Values::F32(
+            (0..n)
+                .map(|i| bf16::from_le_bytes(at(i).try_into().expect("2")).to_f32())
+                .collect(),
+        ),
+        StorageDtype::I64 => Values::I64(
+            (0..n)
+                .map(|i| i64::from_le_bytes(at(i).try_into().expect("8")))
+                .collect(),
+        ),
+        StorageDtype::I32 => Values::I64(
+            (0..n)
+                .map(|i| i64::from(i32::from_le_bytes(at(i).try_into().expect("4"))))
+                .collect(),
+        ),
+        StorageDtype::I16 => Values::I64(
+            (0..n)
+                .map(|i| i64::from(i16::from_le_bytes(at(i).try_into().expect("2"))))
+                .collect(),
+        ),
         StorageDtype::I8 => Values::I64((0..n).map(|i| i64::from(at(i)[0] as i8)).collect()),
-        StorageDtype::U8 | StorageDtype::Bool => Values::I64((0..n).map(|i| i64::from(at(i)[0])).collect()),
+        StorageDtype::U8 | StorageDtype::Bool => {
+            Values::I64((0..n).map(|i| i64::from(at(i)[0])).collect())
+        }
     }
 }
 
 /// Materialises a strided view as a contiguous tensor after checking it lies inside its storage.
-fn materialise(name: &str, t: &TensorDesc, storage: &[u8], limits: &Limits) -> Result<CkptTensor, CheckpointError> {
-    let serr = |detail: String| CheckpointError::Storage { tensor: name.to_string(), detail };
+fn materialise(
+    name: &str,
+    t: &TensorDesc,
+    storage: &[u8],
+    limits: &Limits,
+) -> Result<CkptTensor, CheckpointError> {
+    let serr = |detail: String| CheckpointError::Storage {
+        tensor: name.to_string(),
+        detail,
+    };
     let elem = t.storage.dtype.size() as u64;
     // CVE-2026-24747 was a storage smaller than the tensor read from it: the archive entry must hold exactly the
     // element count the persistent id declares.
-    if storage.len() as u64 != t.storage.numel.checked_mul(elem).ok_or_else(|| serr("storage size overflows".into()))? {
+    if storage.len() as u64
+        != t.storage
+            .numel
+            .checked_mul(elem)
+            .ok_or_else(|| serr("storage size overflows".into()))?
+    {
         return Err(serr(format!(
             "storage {} has {} bytes, its declaration needs {} elements of {} bytes",
             t.storage.key,
@@ -157,16 +204,25 @@ fn materialise(name: &str, t: &TensorDesc, storage: &[u8], limits: &Limits) -> R
             elem
         )));
     }
-    let numel = t.size.iter().try_fold(1u64, |a, &d| a.checked_mul(d)).ok_or_else(|| serr("element count overflows".into()))?;
+    let numel = t
+        .size
+        .iter()
+        .try_fold(1u64, |a, &d| a.checked_mul(d))
+        .ok_or_else(|| serr("element count overflows".into()))?;
     if numel > limits.max_tensor_elements {
-        return Err(CheckpointError::TooLarge { what: format!("tensor {name} ({numel} elements)"), limit: "tensor elements" });
+        return Err(CheckpointError::TooLarge {
+            what: format!("tensor {name} ({numel} elements)"),
+            limit: "tensor elements",
+        });
     }
     if numel > 0 {
         let span = t
             .size
             .iter()
             .zip(&t.stride)
-            .try_fold(t.offset, |a, (&d, &s)| (d - 1).checked_mul(s).and_then(|x| a.checked_add(x)))
+            .try_fold(t.offset, |a, (&d, &s)| {
+                (d - 1).checked_mul(s).and_then(|x| a.checked_add(x))
+            })
             .ok_or_else(|| serr("view extent overflows".into()))?;
         if span >= t.storage.numel {
             return Err(serr(format!(
@@ -199,65 +255,101 @@ fn materialise(name: &str, t: &TensorDesc, storage: &[u8], limits: &Limits) -> R
             idx
         })
     };
-    Ok(CkptTensor { shape: t.size.clone(), values, stored: dtype_name(t.storage.dtype) })
+    Ok(CkptTensor {
+        shape: t.size.clone(),
+        values,
+        stored: dtype_name(t.storage.dtype),
+    })
 }
 
 /// Reads a `torch.save` zip archive holding a state dict.
 pub fn read_pt(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, CheckpointError> {
     let zip = ZipArchive::parse(bytes, limits.zip)?;
-    let pkls: Vec<&str> = zip.entries().iter().map(|e| e.name.as_str()).filter(|n| n.ends_with("/data.pkl")).collect();
+    let pkls: Vec<&str> = zip
+        .entries()
+        .iter()
+        .map(|e| e.name.as_str())
+        .filter(|n| n.ends_with("/data.pkl"))
+        .collect();
     let [pkl] = pkls[..] else {
-        return Err(CheckpointError::Layout(format!("expected one <archive>/data.pkl, found {}", pkls.len())));
+        return Err(CheckpointError::Layout(format!(
+            "expected one <archive>/data.pkl, found {}",
+            pkls.len()
+        )));
     };
     let prefix = &pkl[..pkl.len() - "data.pkl".len()];
     if prefix.len() < 2 || prefix[..prefix.len() - 1].contains('/') {
-        return Err(CheckpointError::Layout(format!("data.pkl at {pkl:?} is not in a top-level folder")));
+        return Err(CheckpointError::Layout(format!(
+            "data.pkl at {pkl:?} is not in a top-level folder"
+        )));
     }
     if let Some(e) = zip.entries().iter().find(|e| !e.name.starts_with(prefix)) {
-        return Err(CheckpointError::Layout(format!("entry {:?} is outside the archive folder {prefix:?}", e.name)));
+        return Err(CheckpointError::Layout(format!(
+            "entry {:?} is outside the archive folder {prefix:?}",
+            e.name
+        )));
     }
     if zip.entry(&format!("{prefix}byteorder")).is_some() {
         let bo = zip.read(&format!("{prefix}byteorder"))?;
         if &bo[..] != b"little" {
-            return Err(CheckpointError::Layout(format!("byte order {:?} is not little", String::from_utf8_lossy(&bo))));
+            return Err(CheckpointError::Layout(format!(
+                "byte order {:?} is not little",
+                String::from_utf8_lossy(&bo)
+            )));
         }
     }
     let pickle_bytes = zip.read(pkl)?;
     let top = pickle::load(&pickle_bytes, limits.pickle)?;
     let Value::Dict(items) = top else {
-        return Err(CheckpointError::NotAStateDict("the pickle's result is not a dict".into()));
+        return Err(CheckpointError::NotAStateDict(
+            "the pickle's result is not a dict".into(),
+        ));
     };
     let items = items.borrow();
     if items.len() > limits.max_tensors {
-        return Err(CheckpointError::TooLarge { what: format!("{} tensors", items.len()), limit: "tensor count" });
+        return Err(CheckpointError::TooLarge {
+            what: format!("{} tensors", items.len()),
+            limit: "tensor count",
+        });
     }
     let mut storages: HashMap<String, Cow<'_, [u8]>> = HashMap::new();
     let mut out = Checkpoint::default();
     let mut total = 0u64;
     for (k, v) in items.iter() {
         let Value::Str(name) = k else {
-            return Err(CheckpointError::NotAStateDict("a key is not a string".into()));
+            return Err(CheckpointError::NotAStateDict(
+                "a key is not a string".into(),
+            ));
         };
         let Value::Tensor(t) = v else {
-            return Err(CheckpointError::NotAStateDict(format!("value of {name:?} is not a tensor")));
+            return Err(CheckpointError::NotAStateDict(format!(
+                "value of {name:?} is not a tensor"
+            )));
         };
         if !storages.contains_key(&t.storage.key) {
-            let data = zip.read(&format!("{prefix}data/{}", t.storage.key)).map_err(|e| match e {
-                ZipError::NotFound { name: entry } => CheckpointError::Storage {
-                    tensor: name.to_string(),
-                    detail: format!("storage entry {entry} is missing"),
-                },
-                other => CheckpointError::Zip(other),
-            })?;
+            let data = zip
+                .read(&format!("{prefix}data/{}", t.storage.key))
+                .map_err(|e| match e {
+                    ZipError::NotFound { name: entry } => CheckpointError::Storage {
+                        tensor: name.to_string(),
+                        detail: format!("storage entry {entry} is missing"),
+                    },
+                    other => CheckpointError::Zip(other),
+                })?;
             storages.insert(t.storage.key.clone(), data);
         }
         let tensor = materialise(name, t, &storages[&t.storage.key], limits)?;
         total += tensor.shape.iter().product::<u64>();
         if total > limits.max_total_elements {
-            return Err(CheckpointError::TooLarge { what: "the checkpoint's tensors".into(), limit: "total elements" });
+            return Err(CheckpointError::TooLarge {
+                what: "the checkpoint's tensors".into(),
+                limit: "total elements",
+            });
         }
         if out.tensors.insert(name.to_string(), tensor).is_some() {
-            return Err(CheckpointError::NotAStateDict(format!("key {name:?} appears twice")));
+            return Err(CheckpointError::NotAStateDict(format!(
+                "key {name:?} appears twice"
+            )));
         }
     }
     Ok(out)
@@ -271,7 +363,10 @@ pub fn read_safetensors(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, Che
     let st = SafeTensors::deserialize(bytes).map_err(err)?;
     let names = st.names();
     if names.len() > limits.max_tensors {
-        return Err(CheckpointError::TooLarge { what: format!("{} tensors", names.len()), limit: "tensor count" });
+        return Err(CheckpointError::TooLarge {
+            what: format!("{} tensors", names.len()),
+            limit: "tensor count",
+        });
     }
     let mut out = Checkpoint::default();
     if let Some(m) = meta.metadata() {
@@ -290,13 +385,22 @@ pub fn read_safetensors(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, Che
             Dtype::I8 => StorageDtype::I8,
             Dtype::U8 => StorageDtype::U8,
             Dtype::BOOL => StorageDtype::Bool,
-            other => return Err(CheckpointError::Dtype { tensor: name.to_string(), dtype: format!("{other:?}") }),
+            other => {
+                return Err(CheckpointError::Dtype {
+                    tensor: name.to_string(),
+                    dtype: format!("{other:?}"),
+                })
+            }
         };
         let shape: Vec<u64> = v.shape().iter().map(|&d| d as u64).collect();
         let n = v.data().len() / dt.size();
         out.tensors.insert(
             name.to_string(),
-            CkptTensor { shape, values: decode(dt, v.data(), n, |i| i), stored: dtype_name(dt) },
+            CkptTensor {
+                shape,
+                values: decode(dt, v.data(), n, |i| i),
+                stored: dtype_name(dt),
+            },
         );
     }
     Ok(out)
@@ -313,6 +417,8 @@ pub fn read_checkpoint(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, Chec
             "legacy (non-zip) torch pickle; re-save it with torch.save's default zip format",
         ))
     } else {
-        Err(CheckpointError::UnknownFormat("neither a torch.save zip archive nor a safetensors file"))
+        Err(CheckpointError::UnknownFormat(
+            "neither a torch.save zip archive nor a safetensors file",
+        ))
     }
 }

@@ -24,11 +24,28 @@ enum Rule {
     /// A Linear weight [out, in] stored as [in, out].
     Transpose { src: String, out: u64, inp: u64 },
     /// Columns `col..col+width` of a Linear weight [out, cols], transposed to [width, out].
-    TransposeCols { src: String, out: u64, cols: u64, col: u64, width: u64 },
+    TransposeCols {
+        src: String,
+        out: u64,
+        cols: u64,
+        col: u64,
+        width: u64,
+    },
     /// The first `rows` rows of a [total_rows, width] table.
-    Rows { src: String, total_rows: u64, rows: u64, width: u64 },
+    Rows {
+        src: String,
+        total_rows: u64,
+        rows: u64,
+        width: u64,
+    },
     /// Conv weight [out, in, k, k] with BatchNorm folded, stored as [k*k*in, out], rows in (ky, kx, c) order.
-    FoldWeight { conv: String, bn: String, out: u64, inp: u64, k: u64 },
+    FoldWeight {
+        conv: String,
+        bn: String,
+        out: u64,
+        inp: u64,
+        k: u64,
+    },
     /// Conv bias with BatchNorm folded.
     FoldBias { conv: String, bn: String, out: u64 },
 }
@@ -47,7 +64,13 @@ impl fmt::Display for MappingError {
         // Long lists are cut: the counts below say how many there are in all.
         const SHOW: usize = 25;
         writeln!(f, "the checkpoint does not match the configuration:")?;
-        let more = |f: &mut fmt::Formatter<'_>, n: usize| if n > SHOW { writeln!(f, "  ... and {} more", n - SHOW) } else { Ok(()) };
+        let more = |f: &mut fmt::Formatter<'_>, n: usize| {
+            if n > SHOW {
+                writeln!(f, "  ... and {} more", n - SHOW)
+            } else {
+                Ok(())
+            }
+        };
         for (n, s) in self.missing.iter().take(SHOW) {
             writeln!(f, "  missing    {n} {s:?}")?;
         }
@@ -82,7 +105,12 @@ const STAGES: [&str; 4] = ["agent", "map", "fusion", "merge"];
 /// The state-dict prefix of an engine tensor-name prefix (everything before the last component(s)).
 fn sd_prefix(engine: &str) -> String {
     let parts: Vec<&str> = engine.split('.').collect();
-    let tail = |from: usize| parts[from..].iter().map(|p| format!(".{p}")).collect::<String>();
+    let tail = |from: usize| {
+        parts[from..]
+            .iter()
+            .map(|p| format!(".{p}"))
+            .collect::<String>()
+    };
     if parts.len() >= 3 && STAGES.contains(&parts[0]) {
         let (stage, layer) = (parts[0], parts[1]);
         if parts[2] == "norm" {
@@ -103,32 +131,75 @@ fn rules(cfg: &ModelConfig) -> Vec<(String, Vec<u32>, Rule)> {
     let _ = manifest::visit::<()>(cfg, &mut |spec| {
         let name = spec.name.as_str();
         let dims: Vec<u64> = spec.shape.dims().iter().map(|&d| u64::from(d)).collect();
-        let rule = if let Some(i) = name.strip_prefix("map_encoder.").and_then(|r| r.split('.').next()) {
+        let rule = if let Some(i) = name
+            .strip_prefix("map_encoder.")
+            .and_then(|r| r.split('.').next())
+        {
             let i: usize = i.parse().expect("manifest index");
             let l = cfg.map_encoder.layers()[i];
             let conv = format!("map_encoder.blocks.{i}.conv");
             let bn = format!("map_encoder.blocks.{i}.bn");
             if name.ends_with(".wt") {
-                Rule::FoldWeight { conv, bn, out: u64::from(l.out_ch), inp: u64::from(l.in_ch), k: u64::from(l.kernel) }
+                Rule::FoldWeight {
+                    conv,
+                    bn,
+                    out: u64::from(l.out_ch),
+                    inp: u64::from(l.in_ch),
+                    k: u64::from(l.kernel),
+                }
             } else {
-                Rule::FoldBias { conv, bn, out: u64::from(l.out_ch) }
+                Rule::FoldBias {
+                    conv,
+                    bn,
+                    out: u64::from(l.out_ch),
+                }
             }
         } else if name == "time_table" {
-            Rule::Rows { src: "time_table".into(), total_rows: u64::from(cfg.time_table_len), rows: dims[0], width: h }
+            Rule::Rows {
+                src: "time_table".into(),
+                total_rows: u64::from(cfg.time_table_len),
+                rows: dims[0],
+                width: h,
+            }
         } else if let Some(p) = name.strip_suffix(".lin_msg_h.wt") {
-            Rule::TransposeCols { src: format!("{}.lin_msg.weight", sd_prefix(p)), out: h, cols: 2 * h, col: 0, width: h }
+            Rule::TransposeCols {
+                src: format!("{}.lin_msg.weight", sd_prefix(p)),
+                out: h,
+                cols: 2 * h,
+                col: 0,
+                width: h,
+            }
         } else if let Some(p) = name.strip_suffix(".lin_msg_e.wt") {
-            Rule::TransposeCols { src: format!("{}.lin_msg.weight", sd_prefix(p)), out: h, cols: 2 * h, col: h, width: h }
+            Rule::TransposeCols {
+                src: format!("{}.lin_msg.weight", sd_prefix(p)),
+                out: h,
+                cols: 2 * h,
+                col: h,
+                width: h,
+            }
         } else if let Some(p) = name.strip_suffix(".wt") {
-            Rule::Transpose { src: format!("{}.weight", sd_prefix(p)), out: dims[1], inp: dims[0] }
+            Rule::Transpose {
+                src: format!("{}.weight", sd_prefix(p)),
+                out: dims[1],
+                inp: dims[0],
+            }
         } else if let Some(p) = name.strip_suffix(".b") {
-            Rule::Copy { src: format!("{}.bias", sd_prefix(p)), src_shape: dims }
+            Rule::Copy {
+                src: format!("{}.bias", sd_prefix(p)),
+                src_shape: dims,
+            }
         } else if let Some(p) = name.strip_suffix(".att") {
             let heads = u64::from(cfg.gat_heads);
-            Rule::Copy { src: format!("{}.att", sd_prefix(p)), src_shape: vec![1, heads, h / heads] }
+            Rule::Copy {
+                src: format!("{}.att", sd_prefix(p)),
+                src_shape: vec![1, heads, h / heads],
+            }
         } else {
             // GATv2 `bias`, LayerNorm `weight`/`bias`: same values and shape.
-            Rule::Copy { src: sd_prefix(name), src_shape: dims }
+            Rule::Copy {
+                src: sd_prefix(name),
+                src_shape: dims,
+            }
         };
         out.push((name.to_string(), spec.shape.dims().to_vec(), rule));
         Ok(())
@@ -150,10 +221,17 @@ pub fn expected_state_dict(cfg: &ModelConfig) -> BTreeMap<String, Vec<u64>> {
             Rule::TransposeCols { src, out, cols, .. } => {
                 sd.insert(src, vec![out, cols]);
             }
-            Rule::Rows { src, total_rows, width, .. } => {
+            Rule::Rows {
+                src,
+                total_rows,
+                width,
+                ..
+            } => {
                 sd.insert(src, vec![total_rows, width]);
             }
-            Rule::FoldWeight { conv, out, inp, k, .. } => {
+            Rule::FoldWeight {
+                conv, out, inp, k, ..
+            } => {
                 sd.insert(format!("{conv}.weight"), vec![out, inp, k, k]);
             }
             Rule::FoldBias { conv, bn, out } => {
@@ -189,15 +267,27 @@ pub fn build_engine_tensors(
     for (name, shape) in &expected {
         match ck.tensors.get(name) {
             None => err.missing.push((name.clone(), shape.clone())),
-            Some(t) if &t.shape != shape => err.misshaped.push((name.clone(), shape.clone(), t.shape.clone())),
-            Some(CkptTensor { values: Values::I64(_), stored, .. }) if !name.ends_with("num_batches_tracked") => {
+            Some(t) if &t.shape != shape => {
+                err.misshaped
+                    .push((name.clone(), shape.clone(), t.shape.clone()))
+            }
+            Some(CkptTensor {
+                values: Values::I64(_),
+                stored,
+                ..
+            }) if !name.ends_with("num_batches_tracked") => {
                 err.wrong_dtype.push((name.clone(), stored))
             }
             Some(_) => {}
         }
     }
     let known: BTreeSet<&String> = expected.keys().collect();
-    err.unexpected = ck.tensors.keys().filter(|k| !known.contains(k)).cloned().collect();
+    err.unexpected = ck
+        .tensors
+        .keys()
+        .filter(|k| !known.contains(k))
+        .cloned()
+        .collect();
     if err != MappingError::default() {
         return Err(err);
     }
@@ -214,13 +304,32 @@ pub fn build_engine_tensors(
                 let (o, n) = (*out as usize, *inp as usize);
                 (0..n * o).map(|j| w[(j % o) * n + j / o]).collect()
             }
-            Rule::TransposeCols { src, out, cols, col, width } => {
+            Rule::TransposeCols {
+                src,
+                out,
+                cols,
+                col,
+                width,
+            } => {
                 let w = f32s(ck, src);
-                let (o, c, c0, wd) = (*out as usize, *cols as usize, *col as usize, *width as usize);
+                let (o, c, c0, wd) = (
+                    *out as usize,
+                    *cols as usize,
+                    *col as usize,
+                    *width as usize,
+                );
                 (0..wd * o).map(|j| w[(j % o) * c + c0 + j / o]).collect()
             }
-            Rule::Rows { src, rows, width, .. } => f32s(ck, src)[..(*rows * *width) as usize].to_vec(),
-            Rule::FoldWeight { conv, bn, out, inp, k } => {
+            Rule::Rows {
+                src, rows, width, ..
+            } => f32s(ck, src)[..(*rows * *width) as usize].to_vec(),
+            Rule::FoldWeight {
+                conv,
+                bn,
+                out,
+                inp,
+                k,
+            } => {
                 // PyTorch [out][c][ky][kx] -> engine row (ky, kx, c), column out.
                 let w = f32s(ck, &format!("{conv}.weight"));
                 let scale = bn_scale(ck, bn, eps);
@@ -245,11 +354,18 @@ pub fn build_engine_tensors(
                 let mean = f32s(ck, &format!("{bn}.running_mean"));
                 let beta = f32s(ck, &format!("{bn}.bias"));
                 (0..b.len())
-                    .map(|o| ((f64::from(b[o]) - f64::from(mean[o])) * scale[o] + f64::from(beta[o])) as f32)
+                    .map(|o| {
+                        ((f64::from(b[o]) - f64::from(mean[o])) * scale[o] + f64::from(beta[o]))
+                            as f32
+                    })
                     .collect()
             }
         };
-        out.push(EngineTensor { name, shape, values });
+        out.push(EngineTensor {
+            name,
+            shape,
+            values,
+        });
         progress(i + 1, total);
     }
     Ok(out)
@@ -259,7 +375,11 @@ pub fn build_engine_tensors(
 fn bn_scale(ck: &Checkpoint, bn: &str, eps: f64) -> Vec<f64> {
     let gamma = f32s(ck, &format!("{bn}.weight"));
     let var = f32s(ck, &format!("{bn}.running_var"));
-    gamma.iter().zip(var).map(|(&g, &v)| f64::from(g) / (f64::from(v) + eps).sqrt()).collect()
+    gamma
+        .iter()
+        .zip(var)
+        .map(|(&g, &v)| f64::from(g) / (f64::from(v) + eps).sqrt())
+        .collect()
 }
 
 #[cfg(test)]
@@ -268,10 +388,16 @@ mod tests {
 
     #[test]
     fn prefixes_follow_the_module_tree() {
-        assert_eq!(sd_prefix("fusion.1.m__traffic_info__rb.lin_l"), "fusion_stage.1.conv.convs.<m___traffic_info___rb>.lin_l");
+        assert_eq!(
+            sd_prefix("fusion.1.m__traffic_info__rb.lin_l"),
+            "fusion_stage.1.conv.convs.<m___traffic_info___rb>.lin_l"
+        );
         assert_eq!(sd_prefix("agent.0.norm.rb"), "agent_stage.0.norms.rb");
         assert_eq!(sd_prefix("anchor.3.lin_edge"), "anchor_convs.3.lin_edge");
         assert_eq!(sd_prefix("heads.rb.2.traj.0"), "heads.rb.2.traj.0");
-        assert_eq!(sd_prefix("map.1.m__suc2__m"), "map_stage.1.conv.convs.<m___suc2___m>");
+        assert_eq!(
+            sd_prefix("map.1.m__suc2__m"),
+            "map_stage.1.conv.convs.<m___suc2___m>"
+        );
     }
 }

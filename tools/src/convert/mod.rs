@@ -28,7 +28,9 @@ pub enum ConvertError {
     Mapping(MappingError),
     Write(WriteError),
     /// The checkpoint records a configuration that differs from the one given.
-    ConfigDiffers { detail: String },
+    ConfigDiffers {
+        detail: String,
+    },
 }
 
 impl fmt::Display for ConvertError {
@@ -37,7 +39,10 @@ impl fmt::Display for ConvertError {
             ConvertError::Checkpoint(e) => write!(f, "{e}"),
             ConvertError::Mapping(e) => write!(f, "{e}"),
             ConvertError::Write(e) => write!(f, "{e}"),
-            ConvertError::ConfigDiffers { detail } => write!(f, "the checkpoint was saved with another configuration: {detail}"),
+            ConvertError::ConfigDiffers { detail } => write!(
+                f,
+                "the checkpoint was saved with another configuration: {detail}"
+            ),
         }
     }
 }
@@ -54,11 +59,16 @@ pub fn convert(
 ) -> Result<Vec<u8>, ConvertError> {
     let ck = read_checkpoint(ckpt, limits).map_err(ConvertError::Checkpoint)?;
     if let Some(json) = ck.metadata.get(CONFIG_METADATA_KEY) {
-        let recorded = ConfigFile::parse(json).map_err(|e| ConvertError::ConfigDiffers { detail: e.to_string() })?;
+        let recorded = ConfigFile::parse(json).map_err(|e| ConvertError::ConfigDiffers {
+            detail: e.to_string(),
+        })?;
         if recorded.config != config.config {
-            return Err(ConvertError::ConfigDiffers { detail: format!("recorded config {:?} differs", recorded.name) });
+            return Err(ConvertError::ConfigDiffers {
+                detail: format!("recorded config {:?} differs", recorded.name),
+            });
         }
     }
-    let tensors = mapping::build_engine_tensors(config, &ck, progress).map_err(ConvertError::Mapping)?;
+    let tensors =
+        mapping::build_engine_tensors(config, &ck, progress).map_err(ConvertError::Mapping)?;
     encode_weight_file(config, &tensors, dtype).map_err(ConvertError::Write)
 }

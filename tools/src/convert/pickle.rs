@@ -146,11 +146,23 @@ pub enum PickleError {
     /// The input ended inside an opcode or before STOP.
     Truncated { offset: usize },
     /// An opcode outside the closed set (for example INST, OBJ, NEWOBJ).
-    ForbiddenOpcode { opcode: u8, name: &'static str, offset: usize },
+    ForbiddenOpcode {
+        opcode: u8,
+        name: &'static str,
+        offset: usize,
+    },
     /// A global outside the allowlist (for example os.system, builtins.eval).
-    ForbiddenGlobal { module: String, name: String, offset: usize },
+    ForbiddenGlobal {
+        module: String,
+        name: String,
+        offset: usize,
+    },
     /// A REDUCE/BUILD/persistent id whose arguments are not the expected form.
-    BadCall { what: &'static str, detail: String, offset: usize },
+    BadCall {
+        what: &'static str,
+        detail: String,
+        offset: usize,
+    },
     /// A stack or container operation on the wrong value types, or an empty stack.
     BadStack { detail: String, offset: usize },
     /// A memo reference to an index never stored.
@@ -169,19 +181,47 @@ impl fmt::Display for PickleError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             PickleError::Truncated { offset } => write!(f, "pickle truncated at byte {offset}"),
-            PickleError::ForbiddenOpcode { opcode, name, offset } => {
-                write!(f, "pickle opcode {name} (0x{opcode:02x}) at byte {offset} is not allowed")
+            PickleError::ForbiddenOpcode {
+                opcode,
+                name,
+                offset,
+            } => {
+                write!(
+                    f,
+                    "pickle opcode {name} (0x{opcode:02x}) at byte {offset} is not allowed"
+                )
             }
-            PickleError::ForbiddenGlobal { module, name, offset } => {
+            PickleError::ForbiddenGlobal {
+                module,
+                name,
+                offset,
+            } => {
                 write!(f, "pickle global {module}.{name} at byte {offset} is not allowed (nothing is imported)")
             }
-            PickleError::BadCall { what, detail, offset } => write!(f, "pickle {what} at byte {offset}: {detail}"),
-            PickleError::BadStack { detail, offset } => write!(f, "pickle at byte {offset}: {detail}"),
-            PickleError::BadMemo { index, offset } => write!(f, "pickle at byte {offset}: memo entry {index} does not exist"),
-            PickleError::Limit { limit, offset } => write!(f, "pickle at byte {offset} exceeds the {limit} limit"),
-            PickleError::TrailingData { offset } => write!(f, "pickle has data after STOP at byte {offset}"),
-            PickleError::BadUtf8 { offset } => write!(f, "pickle string at byte {offset} is not UTF-8"),
-            PickleError::UnsupportedProtocol { version } => write!(f, "pickle protocol {version} is not supported"),
+            PickleError::BadCall {
+                what,
+                detail,
+                offset,
+            } => write!(f, "pickle {what} at byte {offset}: {detail}"),
+            PickleError::BadStack { detail, offset } => {
+                write!(f, "pickle at byte {offset}: {detail}")
+            }
+            PickleError::BadMemo { index, offset } => write!(
+                f,
+                "pickle at byte {offset}: memo entry {index} does not exist"
+            ),
+            PickleError::Limit { limit, offset } => {
+                write!(f, "pickle at byte {offset} exceeds the {limit} limit")
+            }
+            PickleError::TrailingData { offset } => {
+                write!(f, "pickle has data after STOP at byte {offset}")
+            }
+            PickleError::BadUtf8 { offset } => {
+                write!(f, "pickle string at byte {offset} is not UTF-8")
+            }
+            PickleError::UnsupportedProtocol { version } => {
+                write!(f, "pickle protocol {version} is not supported")
+            }
         }
     }
 }
@@ -231,7 +271,11 @@ struct Machine<'p> {
 
 impl<'p> Machine<'p> {
     fn take(&mut self, n: usize) -> Result<&'p [u8], PickleError> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.data.len()).ok_or(PickleError::Truncated { offset: self.pos })?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.data.len())
+            .ok_or(PickleError::Truncated { offset: self.pos })?;
         let s = &self.data[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -252,12 +296,17 @@ impl<'p> Machine<'p> {
     }
 
     fn u64(&mut self) -> Result<u64, PickleError> {
-        Ok(u64::from_le_bytes(self.take(8)?.try_into().expect("8 bytes")))
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
     }
 
     fn string(&mut self, len: u64) -> Result<Value, PickleError> {
         if len > self.limits.max_string as u64 {
-            return Err(PickleError::Limit { limit: "string length", offset: self.op_at });
+            return Err(PickleError::Limit {
+                limit: "string length",
+                offset: self.op_at,
+            });
         }
         let at = self.pos;
         let b = self.take(len as usize)?;
@@ -267,14 +316,20 @@ impl<'p> Machine<'p> {
 
     fn bytes(&mut self, len: u64) -> Result<Value, PickleError> {
         if len > self.limits.max_string as u64 {
-            return Err(PickleError::Limit { limit: "bytes length", offset: self.op_at });
+            return Err(PickleError::Limit {
+                limit: "bytes length",
+                offset: self.op_at,
+            });
         }
         Ok(Value::Bytes(Rc::from(self.take(len as usize)?)))
     }
 
     fn push(&mut self, v: Value) -> Result<(), PickleError> {
         if self.stack.len() >= self.limits.max_stack {
-            return Err(PickleError::Limit { limit: "stack depth", offset: self.op_at });
+            return Err(PickleError::Limit {
+                limit: "stack depth",
+                offset: self.op_at,
+            });
         }
         self.stack.push(v);
         Ok(())
@@ -283,7 +338,10 @@ impl<'p> Machine<'p> {
     fn pop(&mut self) -> Result<Value, PickleError> {
         let floor = self.marks.last().copied().unwrap_or(0);
         if self.stack.len() <= floor {
-            return Err(PickleError::BadStack { detail: "pop from an empty stack (or past a mark)".into(), offset: self.op_at });
+            return Err(PickleError::BadStack {
+                detail: "pop from an empty stack (or past a mark)".into(),
+                offset: self.op_at,
+            });
         }
         Ok(self.stack.pop().expect("non-empty"))
     }
@@ -291,27 +349,39 @@ impl<'p> Machine<'p> {
     fn top(&self) -> Result<&Value, PickleError> {
         let floor = self.marks.last().copied().unwrap_or(0);
         if self.stack.len() <= floor {
-            return Err(PickleError::BadStack { detail: "empty stack".into(), offset: self.op_at });
+            return Err(PickleError::BadStack {
+                detail: "empty stack".into(),
+                offset: self.op_at,
+            });
         }
         Ok(self.stack.last().expect("non-empty"))
     }
 
     fn pop_mark(&mut self) -> Result<Vec<Value>, PickleError> {
-        let m = self.marks.pop().ok_or(PickleError::BadStack { detail: "no MARK to pop to".into(), offset: self.op_at })?;
+        let m = self.marks.pop().ok_or(PickleError::BadStack {
+            detail: "no MARK to pop to".into(),
+            offset: self.op_at,
+        })?;
         Ok(self.stack.split_off(m))
     }
 
     fn memo_put(&mut self, index: u64) -> Result<(), PickleError> {
         let v = self.top()?.clone();
         if !self.memo.contains_key(&index) && self.memo.len() >= self.limits.max_memo {
-            return Err(PickleError::Limit { limit: "memo size", offset: self.op_at });
+            return Err(PickleError::Limit {
+                limit: "memo size",
+                offset: self.op_at,
+            });
         }
         self.memo.insert(index, v);
         Ok(())
     }
 
     fn memo_get(&mut self, index: u64) -> Result<(), PickleError> {
-        let v = self.memo.get(&index).cloned().ok_or(PickleError::BadMemo { index, offset: self.op_at })?;
+        let v = self.memo.get(&index).cloned().ok_or(PickleError::BadMemo {
+            index,
+            offset: self.op_at,
+        })?;
         self.push(v)
     }
 
@@ -323,18 +393,29 @@ impl<'p> Machine<'p> {
             ("torch", cls) => StorageDtype::from_class(cls).map(Global::Storage),
             _ => None,
         };
-        g.ok_or_else(|| PickleError::ForbiddenGlobal { module: module.to_string(), name: name.to_string(), offset: self.op_at })
+        g.ok_or_else(|| PickleError::ForbiddenGlobal {
+            module: module.to_string(),
+            name: name.to_string(),
+            offset: self.op_at,
+        })
     }
 
     fn bad_call(&self, what: &'static str, detail: impl Into<String>) -> PickleError {
-        PickleError::BadCall { what, detail: detail.into(), offset: self.op_at }
+        PickleError::BadCall {
+            what,
+            detail: detail.into(),
+            offset: self.op_at,
+        }
     }
 
     fn reduce(&mut self) -> Result<(), PickleError> {
         let args = self.pop()?;
         let callable = self.pop()?;
         let Value::Tuple(args) = args else {
-            return Err(self.bad_call("REDUCE", format!("arguments are a {}, not a tuple", args.kind())));
+            return Err(self.bad_call(
+                "REDUCE",
+                format!("arguments are a {}, not a tuple", args.kind()),
+            ));
         };
         let v = match callable {
             Value::Global(Global::OrderedDict) => {
@@ -346,32 +427,52 @@ impl<'p> Machine<'p> {
             Value::Global(Global::RebuildTensorV2) => self.rebuild_tensor(&args)?,
             Value::Global(Global::RebuildParameter) => match args.first() {
                 Some(Value::Tensor(t)) if args.len() == 3 => Value::Tensor(t.clone()),
-                _ => return Err(self.bad_call("REDUCE", "_rebuild_parameter expects (tensor, requires_grad, hooks)")),
+                _ => {
+                    return Err(self.bad_call(
+                        "REDUCE",
+                        "_rebuild_parameter expects (tensor, requires_grad, hooks)",
+                    ))
+                }
             },
-            other => return Err(self.bad_call("REDUCE", format!("a {} is not callable here", other.kind()))),
+            other => {
+                return Err(
+                    self.bad_call("REDUCE", format!("a {} is not callable here", other.kind()))
+                )
+            }
         };
         self.push(v)
     }
 
     fn uint_list(&self, v: &Value, what: &str) -> Result<Vec<u64>, PickleError> {
         let Value::Tuple(items) = v else {
-            return Err(self.bad_call("_rebuild_tensor_v2", format!("{what} is a {}, not a tuple", v.kind())));
+            return Err(self.bad_call(
+                "_rebuild_tensor_v2",
+                format!("{what} is a {}, not a tuple", v.kind()),
+            ));
         };
         if items.len() > 16 {
-            return Err(self.bad_call("_rebuild_tensor_v2", format!("{what} has {} dimensions", items.len())));
+            return Err(self.bad_call(
+                "_rebuild_tensor_v2",
+                format!("{what} has {} dimensions", items.len()),
+            ));
         }
         items
             .iter()
             .map(|x| match x {
                 Value::Int(i) if *i >= 0 => Ok(*i as u64),
-                other => Err(self.bad_call("_rebuild_tensor_v2", format!("{what} holds {other:?}"))),
+                other => {
+                    Err(self.bad_call("_rebuild_tensor_v2", format!("{what} holds {other:?}")))
+                }
             })
             .collect()
     }
 
     fn rebuild_tensor(&self, args: &[Value]) -> Result<Value, PickleError> {
         if !(6..=7).contains(&args.len()) {
-            return Err(self.bad_call("_rebuild_tensor_v2", format!("{} arguments, expected 6 or 7", args.len())));
+            return Err(self.bad_call(
+                "_rebuild_tensor_v2",
+                format!("{} arguments, expected 6 or 7", args.len()),
+            ));
         }
         let Value::Storage(storage) = &args[0] else {
             return Err(self.bad_call("_rebuild_tensor_v2", "first argument is not a storage"));
@@ -387,7 +488,12 @@ impl<'p> Machine<'p> {
         if size.len() != stride.len() {
             return Err(self.bad_call("_rebuild_tensor_v2", "size and stride differ in length"));
         }
-        Ok(Value::Tensor(Rc::new(TensorDesc { storage: (**storage).clone(), offset: offset as u64, size, stride })))
+        Ok(Value::Tensor(Rc::new(TensorDesc {
+            storage: (**storage).clone(),
+            offset: offset as u64,
+            size,
+            stride,
+        })))
     }
 
     fn persistent_load(&mut self) -> Result<(), PickleError> {
@@ -396,33 +502,55 @@ impl<'p> Machine<'p> {
             return Err(self.bad_call("BINPERSID", format!("persistent id is a {}", pid.kind())));
         };
         let form = "expected ('storage', StorageType, key, location, numel) with a plain key";
-        let [Value::Str(tag), Value::Global(Global::Storage(dtype)), Value::Str(key), _, Value::Int(numel)] = &t[..] else {
+        let [Value::Str(tag), Value::Global(Global::Storage(dtype)), Value::Str(key), _, Value::Int(numel)] =
+            &t[..]
+        else {
             return Err(self.bad_call("BINPERSID", form));
         };
-        let plain = !key.is_empty() && key.len() <= 64 && key.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
+        let plain = !key.is_empty()
+            && key.len() <= 64
+            && key.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_');
         if &**tag != "storage" || *numel < 0 || !plain {
             return Err(self.bad_call("BINPERSID", form));
         }
-        let s = StorageRef { dtype: *dtype, key: key.to_string(), numel: *numel as u64 };
+        let s = StorageRef {
+            dtype: *dtype,
+            key: key.to_string(),
+            numel: *numel as u64,
+        };
         self.push(Value::Storage(Rc::new(s)))
     }
 
-    fn add_items(&mut self, target: &Value, items: Vec<Value>, pairs: bool) -> Result<(), PickleError> {
+    fn add_items(
+        &mut self,
+        target: &Value,
+        items: Vec<Value>,
+        pairs: bool,
+    ) -> Result<(), PickleError> {
         match (target, pairs) {
             (Value::List(l), false) => {
                 let mut l = l.borrow_mut();
                 if l.len() + items.len() > self.limits.max_items {
-                    return Err(PickleError::Limit { limit: "container size", offset: self.op_at });
+                    return Err(PickleError::Limit {
+                        limit: "container size",
+                        offset: self.op_at,
+                    });
                 }
                 l.extend(items);
             }
             (Value::Dict(d), true) => {
                 if items.len() % 2 != 0 {
-                    return Err(PickleError::BadStack { detail: "odd number of dict items".into(), offset: self.op_at });
+                    return Err(PickleError::BadStack {
+                        detail: "odd number of dict items".into(),
+                        offset: self.op_at,
+                    });
                 }
                 let mut d = d.borrow_mut();
                 if d.len() + items.len() / 2 > self.limits.max_items {
-                    return Err(PickleError::Limit { limit: "container size", offset: self.op_at });
+                    return Err(PickleError::Limit {
+                        limit: "container size",
+                        offset: self.op_at,
+                    });
                 }
                 let mut it = items.into_iter();
                 while let (Some(k), Some(v)) = (it.next(), it.next()) {
@@ -430,7 +558,10 @@ impl<'p> Machine<'p> {
                 }
             }
             (other, _) => {
-                return Err(PickleError::BadStack { detail: format!("cannot add items to a {}", other.kind()), offset: self.op_at })
+                return Err(PickleError::BadStack {
+                    detail: format!("cannot add items to a {}", other.kind()),
+                    offset: self.op_at,
+                })
             }
         }
         Ok(())
@@ -453,7 +584,10 @@ impl<'p> Machine<'p> {
                 b'.' => {
                     let v = self.pop()?;
                     if !self.marks.is_empty() || !self.stack.is_empty() {
-                        return Err(PickleError::BadStack { detail: "values left on the stack at STOP".into(), offset: self.op_at });
+                        return Err(PickleError::BadStack {
+                            detail: "values left on the stack at STOP".into(),
+                            offset: self.op_at,
+                        });
                     }
                     if self.pos != self.data.len() {
                         return Err(PickleError::TrailingData { offset: self.pos });
@@ -462,7 +596,10 @@ impl<'p> Machine<'p> {
                 }
                 b'(' => {
                     if self.marks.len() >= self.limits.max_marks {
-                        return Err(PickleError::Limit { limit: "mark depth", offset: self.op_at });
+                        return Err(PickleError::Limit {
+                            limit: "mark depth",
+                            offset: self.op_at,
+                        });
                     }
                     self.marks.push(self.stack.len());
                 }
@@ -553,7 +690,9 @@ impl<'p> Machine<'p> {
                 }
                 b'G' => {
                     let b = self.take(8)?;
-                    self.push(Value::Float(f64::from_be_bytes(b.try_into().expect("8 bytes"))))?;
+                    self.push(Value::Float(f64::from_be_bytes(
+                        b.try_into().expect("8 bytes"),
+                    )))?;
                 }
                 b'N' => self.push(Value::None)?,
                 0x88 => self.push(Value::Bool(true))?,
@@ -598,7 +737,9 @@ impl<'p> Machine<'p> {
                     let name = self.pop()?;
                     let module = self.pop()?;
                     let (Value::Str(m), Value::Str(n)) = (&module, &name) else {
-                        return Err(self.bad_call("STACK_GLOBAL", "module and name must be strings"));
+                        return Err(
+                            self.bad_call("STACK_GLOBAL", "module and name must be strings")
+                        );
                     };
                     let g = self.global(m, n)?;
                     self.push(Value::Global(g))?;
@@ -609,12 +750,19 @@ impl<'p> Machine<'p> {
                     // BUILD on the state dict's OrderedDict sets its `_metadata` attribute; it carries no weights
                     // and is dropped. BUILD on anything else would call __setstate__: refused.
                     if !matches!(self.top()?, Value::Dict(_)) {
-                        return Err(self.bad_call("BUILD", format!("target is a {}, not a dict", self.top()?.kind())));
+                        return Err(self.bad_call(
+                            "BUILD",
+                            format!("target is a {}, not a dict", self.top()?.kind()),
+                        ));
                     }
                 }
                 b'Q' => self.persistent_load()?,
                 other => {
-                    return Err(PickleError::ForbiddenOpcode { opcode: other, name: forbidden_name(other), offset: self.op_at });
+                    return Err(PickleError::ForbiddenOpcode {
+                        opcode: other,
+                        name: forbidden_name(other),
+                        offset: self.op_at,
+                    });
                 }
             }
         }
@@ -624,12 +772,20 @@ impl<'p> Machine<'p> {
     fn line(&mut self) -> Result<String, PickleError> {
         let start = self.pos;
         let rest = &self.data[start..];
-        let n = rest.iter().take(257).position(|&b| b == b'\n').ok_or(if rest.len() < 257 {
-            PickleError::Truncated { offset: start }
-        } else {
-            PickleError::Limit { limit: "global name length", offset: start }
-        })?;
-        let s = std::str::from_utf8(&rest[..n]).map_err(|_| PickleError::BadUtf8 { offset: start })?;
+        let n = rest
+            .iter()
+            .take(257)
+            .position(|&b| b == b'\n')
+            .ok_or(if rest.len() < 257 {
+                PickleError::Truncated { offset: start }
+            } else {
+                PickleError::Limit {
+                    limit: "global name length",
+                    offset: start,
+                }
+            })?;
+        let s =
+            std::str::from_utf8(&rest[..n]).map_err(|_| PickleError::BadUtf8 { offset: start })?;
         self.pos += n + 1;
         Ok(s.to_string())
     }
@@ -638,7 +794,10 @@ impl<'p> Machine<'p> {
 /// Runs the pickle in `data` and returns the top-level value.
 pub fn load(data: &[u8], limits: PickleLimits) -> Result<Value, PickleError> {
     if data.len() > limits.max_bytes {
-        return Err(PickleError::Limit { limit: "pickle size", offset: 0 });
+        return Err(PickleError::Limit {
+            limit: "pickle size",
+            offset: 0,
+        });
     }
     let mut m = Machine {
         data,
@@ -664,7 +823,11 @@ mod tests {
     fn forbidden_globals_are_refused_where_they_appear() {
         let p = b"\x80\x02cos\nsystem\nq\x00X\x05\x00\x00\x00touch\x85R.";
         match run(p) {
-            Err(PickleError::ForbiddenGlobal { module, name, offset: 2 }) => assert_eq!((module.as_str(), name.as_str()), ("os", "system")),
+            Err(PickleError::ForbiddenGlobal {
+                module,
+                name,
+                offset: 2,
+            }) => assert_eq!((module.as_str(), name.as_str()), ("os", "system")),
             other => panic!("{other:?}"),
         }
     }
@@ -683,7 +846,13 @@ mod tests {
     #[test]
     fn huge_lengths_fail_before_allocating() {
         let p = b"\x80\x02X\xff\xff\xff\x7f";
-        assert!(matches!(run(p), Err(PickleError::Limit { limit: "string length", .. })));
+        assert!(matches!(
+            run(p),
+            Err(PickleError::Limit {
+                limit: "string length",
+                ..
+            })
+        ));
         let p = b"\x80\x04\x8d\xff\xff\xff\xff\xff\xff\xff\xff";
         assert!(matches!(run(p), Err(PickleError::Limit { .. })));
     }
@@ -691,7 +860,9 @@ mod tests {
     #[test]
     fn small_values_and_containers() {
         let p = b"\x80\x02}q\x00(X\x01\x00\x00\x00aK\x07X\x01\x00\x00\x00b]q\x01(K\x01K\x02eu.";
-        let Value::Dict(d) = run(p).unwrap() else { panic!() };
+        let Value::Dict(d) = run(p).unwrap() else {
+            panic!()
+        };
         let d = d.borrow();
         assert_eq!(d.len(), 2);
         assert!(matches!(d[0].1, Value::Int(7)));

@@ -25,7 +25,12 @@ pub struct ZipLimits {
 
 impl Default for ZipLimits {
     fn default() -> Self {
-        ZipLimits { max_entries: 1 << 20, max_entry_bytes: 16 << 30, max_total_bytes: 32 << 30, max_ratio: 100 }
+        ZipLimits {
+            max_entries: 1 << 20,
+            max_entry_bytes: 16 << 30,
+            max_total_bytes: 32 << 30,
+            max_ratio: 100,
+        }
     }
 }
 
@@ -53,9 +58,18 @@ pub enum ZipError {
     /// Two entries' data overlap, or an entry overlaps the central directory.
     Overlap { name: String },
     /// An entry's declared or actual size exceeds a limit (`limit` names which).
-    TooLarge { name: String, bytes: u64, limit: &'static str },
+    TooLarge {
+        name: String,
+        bytes: u64,
+        limit: &'static str,
+    },
     /// A deflated entry expands more than the ratio limit.
-    RatioExceeded { name: String, compressed: u64, uncompressed: u64, max_ratio: u64 },
+    RatioExceeded {
+        name: String,
+        compressed: u64,
+        uncompressed: u64,
+        max_ratio: u64,
+    },
     /// The deflate stream is corrupt or does not produce the declared size.
     Inflate { name: String },
     /// The data does not match the entry's CRC-32.
@@ -126,7 +140,13 @@ fn rd64(b: &[u8], o: usize) -> u64 {
 }
 
 fn slice<'b>(b: &'b [u8], start: u64, len: u64, what: &'static str) -> Result<&'b [u8], ZipError> {
-    let end = start.checked_add(len).filter(|&e| e <= b.len() as u64).ok_or(ZipError::Malformed { what, offset: start })?;
+    let end = start
+        .checked_add(len)
+        .filter(|&e| e <= b.len() as u64)
+        .ok_or(ZipError::Malformed {
+            what,
+            offset: start,
+        })?;
     Ok(&b[start as usize..end as usize])
 }
 
@@ -159,7 +179,9 @@ impl<'a> ZipArchive<'a> {
         let mut eocd = None;
         let mut pos = bytes.len() - 22;
         loop {
-            if rd32(bytes, pos) == EOCD_SIG && pos + 22 + rd16(bytes, pos + 20) as usize == bytes.len() {
+            if rd32(bytes, pos) == EOCD_SIG
+                && pos + 22 + rd16(bytes, pos + 20) as usize == bytes.len()
+            {
                 eocd = Some(pos);
                 break;
             }
@@ -178,14 +200,23 @@ impl<'a> ZipArchive<'a> {
         let mut cd_off = u64::from(rd32(e, 16));
         let mut cd_end_limit = eocd as u64;
         if count == 0xFFFF || cd_size == 0xFFFF_FFFF || cd_off == 0xFFFF_FFFF {
-            let loc = eocd.checked_sub(20).ok_or(ZipError::Malformed { what: "ZIP64 locator", offset: eocd as u64 })?;
+            let loc = eocd.checked_sub(20).ok_or(ZipError::Malformed {
+                what: "ZIP64 locator",
+                offset: eocd as u64,
+            })?;
             if rd32(bytes, loc) != EOCD64_LOC_SIG {
-                return Err(ZipError::Malformed { what: "ZIP64 locator", offset: loc as u64 });
+                return Err(ZipError::Malformed {
+                    what: "ZIP64 locator",
+                    offset: loc as u64,
+                });
             }
             let rec_off = rd64(bytes, loc + 8);
             let rec = slice(bytes, rec_off, 56, "ZIP64 end record")?;
             if rd32(rec, 0) != EOCD64_SIG {
-                return Err(ZipError::Malformed { what: "ZIP64 end record", offset: rec_off });
+                return Err(ZipError::Malformed {
+                    what: "ZIP64 end record",
+                    offset: rec_off,
+                });
             }
             if rd32(rec, 16) != 0 || rd32(rec, 20) != 0 || rd64(rec, 24) != rd64(rec, 32) {
                 return Err(ZipError::MultiDisk);
@@ -196,11 +227,17 @@ impl<'a> ZipArchive<'a> {
             cd_end_limit = rec_off;
         }
         if count > limits.max_entries as u64 {
-            return Err(ZipError::TooManyEntries { count, max: limits.max_entries });
+            return Err(ZipError::TooManyEntries {
+                count,
+                max: limits.max_entries,
+            });
         }
         let cd = slice(bytes, cd_off, cd_size, "central directory")?;
         if cd_off + cd_size > cd_end_limit {
-            return Err(ZipError::Malformed { what: "central directory", offset: cd_off });
+            return Err(ZipError::Malformed {
+                what: "central directory",
+                offset: cd_off,
+            });
         }
         let mut entries = Vec::with_capacity(count as usize);
         let mut by_name = BTreeMap::new();
@@ -209,32 +246,43 @@ impl<'a> ZipArchive<'a> {
             let off = cd_off + p as u64;
             let h = slice(cd, p as u64, 46, "central directory entry")?;
             if rd32(h, 0) != CDH_SIG {
-                return Err(ZipError::Malformed { what: "central directory entry", offset: off });
+                return Err(ZipError::Malformed {
+                    what: "central directory entry",
+                    offset: off,
+                });
             }
             let flags = rd16(h, 8);
             let method = rd16(h, 10);
             let crc32 = rd32(h, 16);
             let mut compressed = u64::from(rd32(h, 20));
             let mut uncompressed = u64::from(rd32(h, 24));
-            let (n_len, x_len, c_len) = (rd16(h, 28) as u64, rd16(h, 30) as u64, rd16(h, 32) as u64);
+            let (n_len, x_len, c_len) =
+                (rd16(h, 28) as u64, rd16(h, 30) as u64, rd16(h, 32) as u64);
             let disk = rd16(h, 34);
             let mut header_start = u64::from(rd32(h, 42));
             let name_bytes = slice(cd, p as u64 + 46, n_len, "entry name")?;
             let extra = slice(cd, p as u64 + 46 + n_len, x_len, "entry extra field")?;
             slice(cd, p as u64 + 46 + n_len + x_len, c_len, "entry comment")?;
-            let name = String::from_utf8(name_bytes.to_vec()).map_err(|_| ZipError::UnsafeName {
-                name: String::from_utf8_lossy(name_bytes).into_owned(),
-            })?;
+            let name =
+                String::from_utf8(name_bytes.to_vec()).map_err(|_| ZipError::UnsafeName {
+                    name: String::from_utf8_lossy(name_bytes).into_owned(),
+                })?;
             // ZIP64 extra field: the 0xFFFFFFFF fields follow in order.
             let mut x = 0usize;
             while x + 4 <= extra.len() {
                 let (id, size) = (rd16(extra, x), rd16(extra, x + 2) as usize);
-                let body = extra.get(x + 4..x + 4 + size).ok_or(ZipError::Malformed { what: "extra field", offset: off })?;
+                let body = extra.get(x + 4..x + 4 + size).ok_or(ZipError::Malformed {
+                    what: "extra field",
+                    offset: off,
+                })?;
                 if id == 0x0001 {
                     let mut q = 0usize;
                     let mut next = |v: &mut u64| -> Result<(), ZipError> {
                         if *v == 0xFFFF_FFFF {
-                            let b = body.get(q..q + 8).ok_or(ZipError::Malformed { what: "ZIP64 extra field", offset: off })?;
+                            let b = body.get(q..q + 8).ok_or(ZipError::Malformed {
+                                what: "ZIP64 extra field",
+                                offset: off,
+                            })?;
                             *v = u64::from_le_bytes(b.try_into().expect("8 bytes"));
                             q += 8;
                         }
@@ -259,17 +307,29 @@ impl<'a> ZipArchive<'a> {
                 return Err(ZipError::UnsupportedMethod { name, method });
             }
             if uncompressed > limits.max_entry_bytes {
-                return Err(ZipError::TooLarge { name, bytes: uncompressed, limit: "entry size" });
+                return Err(ZipError::TooLarge {
+                    name,
+                    bytes: uncompressed,
+                    limit: "entry size",
+                });
             }
             if method == 0 && compressed != uncompressed {
                 return Err(ZipError::HeaderMismatch { name });
             }
             if method == 8 && uncompressed > compressed.max(1).saturating_mul(limits.max_ratio) {
-                return Err(ZipError::RatioExceeded { name, compressed, uncompressed, max_ratio: limits.max_ratio });
+                return Err(ZipError::RatioExceeded {
+                    name,
+                    compressed,
+                    uncompressed,
+                    max_ratio: limits.max_ratio,
+                });
             }
             let lfh = slice(bytes, header_start, 30, "local header")?;
             if rd32(lfh, 0) != LFH_SIG {
-                return Err(ZipError::Malformed { what: "local header", offset: header_start });
+                return Err(ZipError::Malformed {
+                    what: "local header",
+                    offset: header_start,
+                });
             }
             let (ln, lx) = (rd16(lfh, 26) as u64, rd16(lfh, 28) as u64);
             let lname = slice(bytes, header_start + 30, ln, "local header name")?;
@@ -281,21 +341,40 @@ impl<'a> ZipArchive<'a> {
             if by_name.insert(name.clone(), entries.len()).is_some() {
                 return Err(ZipError::DuplicateName { name });
             }
-            entries.push(ZipEntry { name, method, crc32, compressed, uncompressed, data_start, header_start });
+            entries.push(ZipEntry {
+                name,
+                method,
+                crc32,
+                compressed,
+                uncompressed,
+                data_start,
+                header_start,
+            });
             p += 46 + (n_len + x_len + c_len) as usize;
         }
         // Entries (local header through data) must not overlap each other or the central directory.
-        let mut spans: Vec<(u64, u64, usize)> =
-            entries.iter().enumerate().map(|(i, e)| (e.header_start, e.data_start + e.compressed, i)).collect();
+        let mut spans: Vec<(u64, u64, usize)> = entries
+            .iter()
+            .enumerate()
+            .map(|(i, e)| (e.header_start, e.data_start + e.compressed, i))
+            .collect();
         spans.push((cd_off, cd_off + cd_size.max(1), usize::MAX));
         spans.sort();
         for w in spans.windows(2) {
             if w[1].0 < w[0].1 {
                 let i = if w[1].2 == usize::MAX { w[0].2 } else { w[1].2 };
-                return Err(ZipError::Overlap { name: entries[i].name.clone() });
+                return Err(ZipError::Overlap {
+                    name: entries[i].name.clone(),
+                });
             }
         }
-        Ok(ZipArchive { bytes, entries, by_name, limits, inflated: std::cell::Cell::new(0) })
+        Ok(ZipArchive {
+            bytes,
+            entries,
+            by_name,
+            limits,
+            inflated: std::cell::Cell::new(0),
+        })
     }
 
     pub fn entries(&self) -> &[ZipEntry] {
@@ -309,25 +388,38 @@ impl<'a> ZipArchive<'a> {
     /// The uncompressed bytes of `name`, CRC-checked. Borrowed for stored entries, inflated (within the limits)
     /// for deflated ones.
     pub fn read(&self, name: &str) -> Result<std::borrow::Cow<'a, [u8]>, ZipError> {
-        let e = self.entry(name).ok_or_else(|| ZipError::NotFound { name: name.to_string() })?;
+        let e = self.entry(name).ok_or_else(|| ZipError::NotFound {
+            name: name.to_string(),
+        })?;
         let raw = &self.bytes[e.data_start as usize..(e.data_start + e.compressed) as usize];
         let total = self.inflated.get().saturating_add(e.uncompressed);
         if total > self.limits.max_total_bytes {
-            return Err(ZipError::TooLarge { name: e.name.clone(), bytes: total, limit: "total size" });
+            return Err(ZipError::TooLarge {
+                name: e.name.clone(),
+                bytes: total,
+                limit: "total size",
+            });
         }
         let data: std::borrow::Cow<'a, [u8]> = if e.method == 0 {
             std::borrow::Cow::Borrowed(raw)
         } else {
             // Inflate into a buffer bounded by the declared size: a stream that produces more is rejected.
-            let out = miniz_oxide::inflate::decompress_to_vec_with_limit(raw, e.uncompressed as usize)
-                .map_err(|_| ZipError::Inflate { name: e.name.clone() })?;
+            let out =
+                miniz_oxide::inflate::decompress_to_vec_with_limit(raw, e.uncompressed as usize)
+                    .map_err(|_| ZipError::Inflate {
+                        name: e.name.clone(),
+                    })?;
             if out.len() as u64 != e.uncompressed {
-                return Err(ZipError::Inflate { name: e.name.clone() });
+                return Err(ZipError::Inflate {
+                    name: e.name.clone(),
+                });
             }
             std::borrow::Cow::Owned(out)
         };
         if crc32(&data) != e.crc32 {
-            return Err(ZipError::Crc { name: e.name.clone() });
+            return Err(ZipError::Crc {
+                name: e.name.clone(),
+            });
         }
         self.inflated.set(total);
         Ok(data)
@@ -341,7 +433,11 @@ const fn crc32_table() -> [u32; 256] {
         let mut c = i as u32;
         let mut k = 0;
         while k < 8 {
-            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+            c = if c & 1 != 0 {
+                0xEDB8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
             k += 1;
         }
         t[i] = c;
@@ -372,7 +468,17 @@ mod tests {
 
     #[test]
     fn unsafe_names() {
-        for n in ["../x", "a/../b", "/etc/passwd", "a\\b", "C:x", "", "a//b", "./a", "a\0b"] {
+        for n in [
+            "../x",
+            "a/../b",
+            "/etc/passwd",
+            "a\\b",
+            "C:x",
+            "",
+            "a//b",
+            "./a",
+            "a\0b",
+        ] {
             assert!(!name_is_safe(n), "{n:?}");
         }
         for n in ["archive/data.pkl", "archive/data/0", "a/", "x"] {
