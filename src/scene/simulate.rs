@@ -204,7 +204,9 @@ pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks 
             next_id += 1;
         }
     }
-    let mut walkers = walkers(map, mg, spec, &mut rng);
+    // Lanelets pedestrians (0) and cyclists (1) may use, found once.
+    let walk_lanes = [walker_lanelets(map, false), walker_lanelets(map, true)];
+    let mut walkers = walkers(map, spec, &walk_lanes, &mut rng);
     for f in 0..frames {
         let ts = f as i64 * dt_ms;
         // Emit the current states.
@@ -264,7 +266,7 @@ pub fn simulate(map: &CompiledMap, mg: &MapGraph, spec: &TrafficSpec) -> Tracks 
             }
         }
         for w in &mut walkers {
-            step_walker(map, mg, spec, w, dt, &mut rng);
+            step_walker(map, mg, spec, &walk_lanes[w.class - 1], w, dt, &mut rng);
         }
     }
     t.rows.sort_by_key(|r| (r.timestamp_ms, r.id));
@@ -424,11 +426,17 @@ fn walker_lanelets(map: &CompiledMap, cyclist: bool) -> Vec<usize> {
         .collect()
 }
 
-fn walkers(map: &CompiledMap, _mg: &MapGraph, spec: &TrafficSpec, rng: &mut Rng) -> Vec<Walker> {
+fn walkers(
+    map: &CompiledMap,
+    spec: &TrafficSpec,
+    walk_lanes: &[Vec<usize>; 2],
+    rng: &mut Rng,
+) -> Vec<Walker> {
     let mut out = Vec::new();
     for (class, count) in [(1usize, spec.pedestrians), (2, spec.cyclists)] {
-        let lanes: Vec<usize> = walker_lanelets(map, class == 2)
-            .into_iter()
+        let lanes: Vec<usize> = walk_lanes[class - 1]
+            .iter()
+            .copied()
             .filter(|&l| {
                 map.center(l)
                     .iter()
@@ -501,6 +509,7 @@ fn step_walker(
     map: &CompiledMap,
     mg: &MapGraph,
     spec: &TrafficSpec,
+    lanes: &[usize],
     w: &mut Walker,
     dt: f64,
     rng: &mut Rng,
@@ -523,9 +532,8 @@ fn step_walker(
     }
     // At the end: continue on a lanelet that starts or ends within 3 m, else turn round.
     let (end, _) = walker_pose(map, mg, &Walker { s: len, ..*w });
-    let lanes = walker_lanelets(map, w.class == 2);
     let mut options: Vec<(usize, bool)> = Vec::new();
-    for &l in &lanes {
+    for &l in lanes {
         if l == w.lanelet {
             continue;
         }

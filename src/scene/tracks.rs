@@ -225,6 +225,18 @@ impl Tracks {
         Ok(t)
     }
 
+    /// Bounding box `[xmin, ymin, xmax, ymax]` of the positions of rows between `from_ms` and `to_ms`
+    /// (inclusive); `None` without such rows.
+    pub fn bbox(&self, from_ms: i64, to_ms: i64) -> Option<[f64; 4]> {
+        let pts: Vec<[f64; 2]> = self
+            .rows
+            .iter()
+            .filter(|r| r.timestamp_ms >= from_ms && r.timestamp_ms <= to_ms)
+            .map(|r| [r.x, r.y])
+            .collect();
+        (!pts.is_empty()).then(|| crate::map::geometry::bbox(&pts))
+    }
+
     /// The distinct timestamps, ascending.
     pub fn timestamps(&self) -> Vec<i64> {
         let mut ts: Vec<i64> = self.rows.iter().map(|r| r.timestamp_ms).collect();

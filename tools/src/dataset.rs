@@ -15,6 +15,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use trajgraph::config::ConfigFile;
+use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::scene::tracks::{frame, TrackIndex, Tracks};
 use trajgraph::scene::AgentState;
@@ -88,37 +89,18 @@ pub fn cmd_build(
         .enumerate()
         .filter(|(j, _)| j % shard.1 == shard.0)
         .collect();
-    let ts = tracks.timestamps();
-    let (from, to) = (ts[0], *mine.last().map(|(_, t)| t).unwrap_or(&ts[0]));
     if shard.0 == 0 {
         write_drivable(&map, &tracks, &out.join("drivable.safetensors"))?;
     }
-    let mut b = builder_for_tracks(map, &cfg, &tracks, (from, to))?;
-    let index = TrackIndex::new(&tracks);
     let tracks_name = tracks_path
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let mut states: Vec<AgentState> = Vec::new();
-    let mut next = 0;
     let mut manifest = String::from("[\n");
-    let (mut agents, mut build_s) = ([0usize; 2], 0.0);
-    for &t in ts.iter().filter(|&&t| t <= to) {
-        tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states))
-            .with_context(|| format!("{}: frame at {t} ms", tracks_path.display()))?;
-        if next >= mine.len() || mine[next].1 != t {
-            continue;
-        }
-        let j = mine[next].0;
-        next += 1;
-        let tb = Instant::now();
-        let mut g = b
-            .build()
-            .with_context(|| format!("building the graph at {t} ms"))?
-            .clone();
-        build_s += tb.elapsed().as_secs_f64();
-        attach_ground_truth(&mut g, &tracks, &index, t, &cfg.config);
+    let mut agents = [0usize; 2];
+    let mut done = 0;
+    let build_s = build_samples(map, &cfg, &tracks, &mine, |j, t, mut g| {
+        done += 1;
         g.metadata.insert("sample".into(), j.to_string());
         g.metadata.insert("timestamp_ms".into(), t.to_string());
         g.metadata.insert("tracks".into(), tracks_name.clone());
@@ -128,11 +110,13 @@ pub fn cmd_build(
             .with_context(|| format!("writing {}", out.join(&name).display()))?;
         agents[0] += g.rb.num_agents();
         agents[1] += g.nrb.num_agents();
-        let _ = writeln!(manifest, "  {{\"file\": \"{name}\", \"sample\": {j}, \"timestamp_ms\": {t}, \"rb\": {}, \"nrb\": {}}}{}", g.rb.num_agents(), g.nrb.num_agents(), if next < mine.len() { "," } else { "" });
+        let _ = writeln!(manifest, "  {{\"file\": \"{name}\", \"sample\": {j}, \"timestamp_ms\": {t}, \"rb\": {}, \"nrb\": {}}}{}", g.rb.num_agents(), g.nrb.num_agents(), if done < mine.len() { "," } else { "" });
         if !quiet {
-            progress(next, mine.len(), t0);
+            progress(done, mine.len(), t0);
         }
-    }
+        Ok(())
+    })
+    .with_context(|| format!("{}", tracks_path.display()))?;
     manifest.push_str("]\n");
     let mpath = out.join(format!("shard-{}-of-{}.json", shard.0, shard.1));
     write_atomic(&mpath, manifest.as_bytes())
@@ -153,6 +137,46 @@ pub fn cmd_build(
         t0.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// Streams every frame of `tracks` up to the last wanted sample through a graph builder sized for them (as the
+/// car would) and hands `each` the graph, with ground truth attached, at every wanted `(sample index, time)`
+/// (ascending). What `dataset build` writes and `eval --tracks` evaluates. Returns the seconds spent in building.
+pub fn build_samples(
+    map: CompiledMap,
+    cfg: &ConfigFile,
+    tracks: &Tracks,
+    wanted: &[(usize, i64)],
+    mut each: impl FnMut(usize, i64, Graph) -> Result<()>,
+) -> Result<f64> {
+    let ts = tracks.timestamps();
+    let (Some(&from), Some(&(_, to))) = (ts.first(), wanted.last()) else {
+        return Ok(0.0);
+    };
+    let mut b = builder_for_tracks(map, cfg, tracks, (from, to))?;
+    let index = TrackIndex::new(tracks);
+    let mut states: Vec<AgentState> = Vec::new();
+    let mut next = 0;
+    let mut build_s = 0.0;
+    for &t in ts.iter().filter(|&&t| t <= to) {
+        tracks.states_at(t, &mut states);
+        b.push(&frame(t, &states))
+            .with_context(|| format!("frame at {t} ms"))?;
+        if next >= wanted.len() || wanted[next].1 != t {
+            continue;
+        }
+        let j = wanted[next].0;
+        next += 1;
+        let tb = Instant::now();
+        let mut g = b
+            .build()
+            .with_context(|| format!("building the graph at {t} ms"))?
+            .clone();
+        build_s += tb.elapsed().as_secs_f64();
+        attach_ground_truth(&mut g, tracks, &index, t, &cfg.config);
+        each(j, t, g)?;
+    }
+    Ok(build_s)
 }
 
 /// A model configuration from a JSON file, or the one a weight file (.tgw) carries.
@@ -187,20 +211,7 @@ fn progress(done: usize, total: usize, t0: Instant) {
 
 /// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
 pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::eval::DrivableMask> {
-    let mut bb = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
-    for r in &tracks.rows {
-        bb = [
-            bb[0].min(r.x),
-            bb[1].min(r.y),
-            bb[2].max(r.x),
-            bb[3].max(r.y),
-        ];
-    }
+    let bb = tracks.bbox(i64::MIN, i64::MAX).context("no rows")?;
     trajgraph::eval::DrivableMask::build(
         map,
         [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0],

@@ -11,7 +11,7 @@ use trajgraph::eval::{mode_order, sample_metrics, DrivableMask, SampleMetrics, S
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::geometry::P2;
-use trajgraph::scene::tracks::{frame, TrackIndex, Tracks};
+use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::Stats;
@@ -20,7 +20,7 @@ use trajgraph_core::model::Capacity;
 use trajgraph_core::schema::NodeType;
 use trajgraph_tools::render::{draw_map, map_svg, Canvas, Rgb, View};
 
-use crate::scenecmd::{attach_ground_truth, builder_for_tracks};
+use crate::scenecmd::builder_for_tracks;
 
 /// One agent's prediction in the map frame.
 pub struct AgentForecast {
@@ -32,6 +32,26 @@ pub struct AgentForecast {
     pub modes: Vec<(f64, Vec<P2>)>,
     /// Anchor paths (rb agents), in mode order of the model.
     pub anchors: Vec<Vec<P2>>,
+}
+
+/// Mode `m` of agent `i` (K modes, F steps) of an engine output, in the map frame (scene + `origin`).
+fn mode_path(
+    p: &trajgraph::engine::AgentPrediction<'_>,
+    i: usize,
+    m: usize,
+    k: usize,
+    f: usize,
+    origin: [f64; 2],
+) -> Vec<P2> {
+    let base = (i * k + m) * f * 2;
+    (0..f)
+        .map(|s| {
+            [
+                f64::from(p.traj[base + 2 * s]) + origin[0],
+                f64::from(p.traj[base + 2 * s + 1]) + origin[1],
+            ]
+        })
+        .collect()
 }
 
 /// Forecasts of every agent of a graph from the engine's last output.
@@ -56,20 +76,7 @@ fn forecasts(g: &Graph, engine: &Engine, k: usize, f: usize) -> Vec<AgentForecas
             mode_order(&prob, &mut order);
             let modes = order
                 .iter()
-                .map(|&m| {
-                    let base = (i * k + m) * f * 2;
-                    (
-                        prob[m],
-                        (0..f)
-                            .map(|s| {
-                                [
-                                    f64::from(p.traj[base + 2 * s]) + o[0],
-                                    f64::from(p.traj[base + 2 * s + 1]) + o[1],
-                                ]
-                            })
-                            .collect(),
-                    )
-                })
+                .map(|&m| (prob[m], mode_path(p, i, m, k, f, o)))
                 .collect();
             let mut anchors = Vec::new();
             if let (NodeType::Rb, Some(an)) = (t, &g.anchors) {
@@ -160,7 +167,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             a.tracks.display(),
             ts[0],
             ts[ts.len() - 1],
-            model_name(&cfg)
+            cfg.name
         );
         println!("{}", line("graph build", &mut build));
         println!("{}", line("forward", &mut fwd));
@@ -198,7 +205,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     println!(
         "{} at {at} ms, model {}: {} rb and {} nrb agents, {} map nodes; graph build {:.1} ms, forward {:.1} ms (engine set-up {:.1} ms)",
         a.tracks.display(),
-        model_name(&cfg),
+        cfg.name,
         g.rb.num_agents(),
         g.nrb.num_agents(),
         g.m.len(),
@@ -245,35 +252,21 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     Ok(())
 }
 
-fn model_name(cfg: &trajgraph::config::ConfigFile) -> String {
-    cfg.name.clone()
-}
-
 /// The area worth drawing: every agent's history and most likely mode, plus a margin.
 fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
-    let mut b = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
-    for a in fc {
-        for p in a
-            .history
-            .iter()
-            .chain(a.modes.iter().flat_map(|m| m.1.iter()))
-        {
-            b = [
-                b[0].min(p[0]),
-                b[1].min(p[1]),
-                b[2].max(p[0]),
-                b[3].max(p[1]),
-            ];
-        }
-    }
-    if !b[0].is_finite() {
+    let pts: Vec<P2> = fc
+        .iter()
+        .flat_map(|a| {
+            a.history
+                .iter()
+                .chain(a.modes.iter().flat_map(|m| m.1.iter()))
+                .copied()
+        })
+        .collect();
+    if pts.is_empty() {
         return [0.0, 0.0, 1.0, 1.0];
     }
+    let b = trajgraph::map::geometry::bbox(&pts);
     [b[0] - 10.0, b[1] - 10.0, b[2] + 10.0, b[3] + 10.0]
 }
 
@@ -472,26 +465,13 @@ fn samples_from_tracks(
             tracks_path.display()
         );
     }
-    let ts = tracks.timestamps();
-    let mut b = builder_for_tracks(map.clone(), cfg, &tracks, (ts[0], times[times.len() - 1]))?;
-    let index = TrackIndex::new(&tracks);
-    let mut states: Vec<AgentState> = Vec::new();
+    let wanted: Vec<(usize, i64)> = times.into_iter().enumerate().collect();
     let mut out = Vec::new();
-    let mut next = 0;
-    for &t in ts.iter().filter(|&&t| t <= times[times.len() - 1]) {
-        tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states))
-            .with_context(|| format!("frame at {t} ms"))?;
-        if next < times.len() && times[next] == t {
-            next += 1;
-            let mut g = b
-                .build()
-                .with_context(|| format!("building the graph at {t} ms"))?
-                .clone();
-            attach_ground_truth(&mut g, &tracks, &index, t, &cfg.config);
-            out.push(g);
-        }
-    }
+    crate::dataset::build_samples(map.clone(), cfg, &tracks, &wanted, |_, _, g| {
+        out.push(g);
+        Ok(())
+    })
+    .with_context(|| format!("{}", tracks_path.display()))?;
     Ok(out)
 }
 
@@ -620,18 +600,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                     .iter()
                     .map(|&v| f64::from(v))
                     .collect();
-                let modes: Vec<Vec<P2>> = (0..k)
-                    .map(|m| {
-                        (0..f)
-                            .map(|s| {
-                                [
-                                    f64::from(p.traj[((i * k + m) * f + s) * 2]) + o[0],
-                                    f64::from(p.traj[((i * k + m) * f + s) * 2 + 1]) + o[1],
-                                ]
-                            })
-                            .collect()
-                    })
-                    .collect();
+                let modes: Vec<Vec<P2>> = (0..k).map(|m| mode_path(p, *i, m, k, f, o)).collect();
                 mode_order(&prob, &mut order);
                 let m = sample_metrics(&modes, &prob, gt, &KS, mask, MISS_M);
                 let rb = *t == NodeType::Rb;

@@ -57,28 +57,16 @@ pub fn builder_for_tracks(
     tracks: &Tracks,
     (from, to): (i64, i64),
 ) -> Result<GraphBuilder> {
-    let rows = || {
-        tracks
-            .rows
-            .iter()
-            .filter(|r| r.timestamp_ms >= from && r.timestamp_ms <= to)
-    };
     let mut per_frame = std::collections::BTreeMap::<i64, usize>::new();
-    let mut bb = [
-        f64::INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::NEG_INFINITY,
-    ];
-    for r in rows() {
+    for r in tracks
+        .rows
+        .iter()
+        .filter(|r| r.timestamp_ms >= from && r.timestamp_ms <= to)
+    {
         *per_frame.entry(r.timestamp_ms).or_default() += 1;
-        bb = [
-            bb[0].min(r.x),
-            bb[1].min(r.y),
-            bb[2].max(r.x),
-            bb[3].max(r.y),
-        ];
     }
+    let bb = tracks.bbox(from, to).unwrap_or([0.0; 4]);
+    let near_box = [bb[0] - 5.0, bb[1] - 5.0, bb[2] + 5.0, bb[3] + 5.0];
     let agents = per_frame.values().copied().max().unwrap_or(0).max(1);
     let opts = BuilderOptions {
         agents: [agents, agents],
@@ -92,11 +80,10 @@ pub fn builder_for_tracks(
     let table = if cfg.config.anchors {
         let near = |v: u32| {
             let l = map.vertex[v as usize][0] as usize;
-            let lb = trajgraph::map::geometry::bbox(map.center(l));
-            lb[0] <= bb[2] + 5.0
-                && lb[2] >= bb[0] - 5.0
-                && lb[1] <= bb[3] + 5.0
-                && lb[3] >= bb[1] - 5.0
+            trajgraph::map::geometry::bboxes_overlap(
+                &trajgraph::map::geometry::bbox(map.center(l)),
+                &near_box,
+            )
         };
         trajgraph::scene::anchors::AnchorTable::build_where(
             &map,
