@@ -510,14 +510,9 @@ pub fn buffer_iou(a: &[P2], b: &[P2], r: f64) -> f64 {
 }
 
 /// Scanlines per buffer radius of [`buffer_iou`]: 20 keeps the distances within about 1e-4 of the exact value
-/// (GEOS's 16-segment arcs differ from exact circles by about as much) and never changed a diversity order on
-/// the example map against 200 (tests/anchors.rs).
+/// (the unit test below checks 1e-4 against a 50x finer step), the size of the difference between exact circles
+/// and GEOS's 16-segment arcs. Near-ties can order differently at any step (docs/scene.md, tie rule).
 pub const IOU_ROWS_PER_RADIUS: f64 = 20.0;
-
-/// [`buffer_iou`] with a given scanline step (for accuracy checks).
-pub fn buffer_iou_with_step(a: &[P2], b: &[P2], r: f64, h: f64) -> f64 {
-    buffer_iou_scan(a, b, r, h)
-}
 
 fn buffer_iou_scan(a: &[P2], b: &[P2], r: f64, h: f64) -> f64 {
     let ymin = a
