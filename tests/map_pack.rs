@@ -17,13 +17,65 @@ fn example() -> CompiledMap {
         .expect("the example map compiles")
 }
 
+/// A small synthesised map with its anchor table (paper settings), as `map compile` makes it.
 fn small() -> CompiledMap {
     compile_osm(
         synth_osm(SynthKind::TJunction, 3, DEFAULT_ORIGIN).as_bytes(),
         Some(DEFAULT_ORIGIN),
-        &CompileOptions::default(),
+        &CompileOptions {
+            anchors: Some(trajgraph_core::config::ModelConfig::paper().graph.anchors),
+            ..CompileOptions::default()
+        },
     )
     .unwrap()
+}
+
+#[test]
+fn anchor_table_round_trips_bit_for_bit_and_does_not_depend_on_threads() {
+    let c = small();
+    assert!(
+        c.anchors.anchors.len() > 10,
+        "{} anchors",
+        c.anchors.anchors.len()
+    );
+    let back = pack::from_bytes(&pack::to_bytes(&c)).unwrap();
+    assert_eq!(
+        back.anchors, c.anchors,
+        "every anchor, arc length and segment projection"
+    );
+    let acfg = trajgraph_core::config::ModelConfig::paper().graph.anchors;
+    assert!(back.anchors.matches(&acfg));
+    let mut other = acfg;
+    other.length_m = 50.0;
+    assert!(!back.anchors.matches(&other));
+    let one = trajgraph::map::anchor_table::AnchorTable::build(&c, &acfg, 1);
+    let three = trajgraph::map::anchor_table::AnchorTable::build(&c, &acfg, 3);
+    assert_eq!(one, c.anchors);
+    assert_eq!(three, c.anchors);
+    // Without settings the table is empty and stays so.
+    let mut plain = c.clone();
+    plain.anchors = Default::default();
+    let back = pack::from_bytes(&pack::to_bytes(&plain)).unwrap();
+    assert_eq!(back.anchors, Default::default());
+}
+
+#[test]
+fn version_1_packs_are_refused_with_a_hint_to_recompile() {
+    let bytes = pack::to_bytes(&small());
+    let header = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let text = std::str::from_utf8(&bytes[8..header]).unwrap();
+    let at = text
+        .find("\"version\":\"2\"")
+        .expect("version in the header")
+        + 8
+        + 11;
+    let mut old = bytes.clone();
+    old[at] = b'1';
+    let err = pack::from_bytes(&old).unwrap_err().to_string();
+    assert!(
+        err.contains("version 1") && err.contains("map compile"),
+        "{err}"
+    );
 }
 
 struct Rng(u64);
@@ -177,6 +229,35 @@ fn inconsistent_packs_with_valid_checksums_are_rejected() {
             "lanelet",
         ),
         ("unknown line kind", |c| c.ls_kind[0] = 99, "line strings"),
+        (
+            "anchor through no vertex",
+            |c| c.anchors.anchors[0].vertices[0] = c.vertex.len() as u32,
+            "anchor.path",
+        ),
+        (
+            "anchor pointer table of the wrong size",
+            |c| {
+                c.anchors.ptr.pop();
+            },
+            "anchor.ptr",
+        ),
+        (
+            "NaN anchor projection",
+            |c| c.anchors.anchors[1].seg_s[0] = f64::NAN,
+            "anchor.seg_s",
+        ),
+        (
+            "missing anchor projection",
+            |c| {
+                c.anchors.anchors[2].seg_s.pop();
+            },
+            "anchor.seg_s",
+        ),
+        (
+            "anchor without points",
+            |c| c.anchors.anchors[3].line.clear(),
+            "anchor.line_ptr",
+        ),
         (
             "unknown area kind",
             |c| {

@@ -41,7 +41,7 @@ fn example() -> &'static (CompiledMap, MapGraph, AnchorTable) {
         .unwrap();
         let cfg = config();
         let mg = MapGraph::new(&map, cfg.config.map_dilations as usize);
-        let table = AnchorTable::build(&map, &mg, &cfg.config.graph.anchors);
+        let table = AnchorTable::build(&map, &cfg.config.graph.anchors, 2);
         (map, mg, table)
     })
 }

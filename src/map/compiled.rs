@@ -170,6 +170,11 @@ pub struct CompileOptions {
     pub segment_max_m: f64,
     pub grid_cell_m: f64,
     pub raster_cell_m: f64,
+    /// Build and store the anchor table with these settings (`map compile` does; seconds to minutes on a
+    /// large map, so in-memory compiles for tools and tests leave it out).
+    pub anchors: Option<trajgraph_core::config::AnchorConfig>,
+    /// Threads for the anchor table (the table does not depend on it).
+    pub threads: usize,
 }
 
 impl Default for CompileOptions {
@@ -178,6 +183,8 @@ impl Default for CompileOptions {
             segment_max_m: 2.0,
             grid_cell_m: 10.0,
             raster_cell_m: 25.0,
+            anchors: None,
+            threads: 2,
         }
     }
 }
@@ -315,6 +322,8 @@ pub struct CompiledMap {
     pub area_id: Vec<i64>,
     pub area_kind: Vec<i64>,
     pub area_ptr: Vec<i64>,
+    /// Every routing vertex's anchor paths (empty, without settings, when compiled without them).
+    pub anchors: super::anchor_table::AnchorTable,
 }
 
 /// Cuts a polyline into `n` pieces of equal arc length; returns the `n + 1` cut points with their arc lengths.

@@ -1,6 +1,7 @@
 //! Lanelet2 HD maps: OSM ingestion, projection, lanelets and their geometry, the routing graph, map segments,
 //! raster layers, and the compiled, memory-mappable map pack.
 
+pub mod anchor_table;
 pub mod compiled;
 pub mod dump;
 pub mod geometry;
@@ -28,7 +29,11 @@ pub fn compile_osm(
     let doc = osm::OsmDoc::parse(bytes)?;
     let map = lanelet::LaneletMap::from_osm(&doc, origin)?;
     let graph = routing::RoutingGraph::build(&map);
-    Ok(CompiledMap::compile(&map, &graph, opts))
+    let mut c = CompiledMap::compile(&map, &graph, opts);
+    if let Some(a) = &opts.anchors {
+        c.anchors = anchor_table::AnchorTable::build(&c, a, opts.threads);
+    }
+    Ok(c)
 }
 
 /// [`compile_osm`] on a file; the size limit is checked before anything is read.

@@ -5,6 +5,8 @@
 //! the file could be memory-mapped and viewed in place (this build reads it and copies the arrays out). Metadata: `format = trajgraph.map`, `version = 1`, the
 //! origin, the segment length, and `checksum`: CRC-64/XZ over every array's bytes (in file order) and every other
 //! metadata value (in key order). The array names and meanings are those of [`CompiledMap`]'s fields (docs/maps.md).
+//! Version 2 added the anchor table (`anchor.*` arrays and the `anchor_settings` metadata); version 1 packs are
+//! refused with a message that says to recompile them.
 //!
 //! [`open`] reads the file, checks the container, the checksum, every shape, every index against what it
 //! indexes, pointer arrays for monotonicity and bounds, relation and kind codes, and the finiteness of every
@@ -14,6 +16,7 @@ use std::path::Path;
 
 use trajgraph_core::format::crc64::Crc64;
 
+use super::anchor_table::{Anchor, AnchorSettings, AnchorTable};
 use super::compiled::{
     relation_from_code, CompiledMap, Grid, AREA_KINDS, LINE_KINDS, SUBTYPE_OTHER,
 };
@@ -21,7 +24,7 @@ use super::osm::MapError;
 use crate::tensorfile::{write_atomic, ElemType, TensorFile, TensorFileWriter};
 
 pub const PACK_FORMAT: &str = "trajgraph.map";
-pub const PACK_VERSION: &str = "1";
+pub const PACK_VERSION: &str = "2";
 /// Largest pack accepted.
 pub const MAX_PACK_BYTES: u64 = 4 << 30;
 
@@ -159,7 +162,55 @@ fn metadata(c: &CompiledMap) -> Vec<(&'static str, String)> {
         ("segment_max_m", format!("{:?}", c.segment_max_m)),
         ("segment_grid", grid_meta(&c.segment_grid)),
         ("prim_grid", grid_meta(&c.prim_grid)),
+        (
+            "anchor_settings",
+            c.anchors.settings.map_or("none".to_string(), |v| {
+                format!("{:?},{:?},{:?},{:?}", v[0], v[1], v[2], v[3])
+            }),
+        ),
     ]
+}
+
+/// The anchor table as flat arrays: `anchor.ptr` (per routing vertex, into the anchors), `anchor.path_ptr` /
+/// `anchor.path` (each anchor's routing vertices), `anchor.line_ptr` / `anchor.line` (its polyline) and
+/// `anchor.seg_s` (its segment projections; the count per anchor follows from its lanelets).
+fn anchor_arrays(t: &AnchorTable) -> [(&'static str, Owned); 6] {
+    let mut path_ptr = vec![0i64];
+    let mut line_ptr = vec![0i64];
+    let (mut path, mut line, mut seg_s) = (Vec::new(), Vec::new(), Vec::new());
+    for a in &t.anchors {
+        path.extend(a.vertices.iter().map(|&v| i64::from(v)));
+        path_ptr.push(path.len() as i64);
+        line.extend(a.line.iter().flat_map(|p| [p[0], p[1]]));
+        line_ptr.push((line.len() / 2) as i64);
+        seg_s.extend_from_slice(&a.seg_s);
+    }
+    let nl = line.len() / 2;
+    [
+        (
+            "anchor.ptr",
+            Owned::I(
+                t.ptr.iter().map(|&v| i64::from(v)).collect(),
+                vec![t.ptr.len()],
+            ),
+        ),
+        (
+            "anchor.path_ptr",
+            Owned::I(path_ptr.clone(), vec![path_ptr.len()]),
+        ),
+        ("anchor.path", Owned::I(path.clone(), vec![path.len()])),
+        (
+            "anchor.line_ptr",
+            Owned::I(line_ptr.clone(), vec![line_ptr.len()]),
+        ),
+        ("anchor.line", Owned::F(line, vec![nl, 2])),
+        ("anchor.seg_s", Owned::F(seg_s.clone(), vec![seg_s.len()])),
+    ]
+}
+
+enum Owned {
+    I(Vec<i64>, Vec<usize>),
+    F(Vec<f64>, Vec<usize>),
 }
 
 fn checksum(data: &[&[u8]], meta: &[(&str, &str)]) -> u64 {
@@ -181,19 +232,26 @@ fn checksum(data: &[&[u8]], meta: &[(&str, &str)]) -> u64 {
 /// The pack bytes of a compiled map.
 pub fn to_bytes(c: &CompiledMap) -> Vec<u8> {
     let mut w = TensorFileWriter::new();
-    let arrs = arrays(c);
-    let mut sorted: Vec<_> = arrs.iter().collect();
-    sorted.sort_by_key(|(n, _)| *n);
+    let le_i = |v: &[i64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+    let le_f = |v: &[f64]| -> Vec<u8> { v.iter().flat_map(|x| x.to_le_bytes()).collect() };
+    let mut all: Vec<(&str, ElemType, Vec<usize>, Vec<u8>)> = arrays(c)
+        .into_iter()
+        .map(|(name, a)| match a {
+            Arr::I(v, s) => (name, ElemType::I64, s, le_i(v)),
+            Arr::F(v, s) => (name, ElemType::F64, s, le_f(v)),
+        })
+        .collect();
+    all.extend(
+        anchor_arrays(&c.anchors)
+            .into_iter()
+            .map(|(name, a)| match a {
+                Owned::I(v, s) => (name, ElemType::I64, s, le_i(&v)),
+                Owned::F(v, s) => (name, ElemType::F64, s, le_f(&v)),
+            }),
+    );
+    all.sort_by_key(|a| a.0);
     let mut data: Vec<Vec<u8>> = Vec::new();
-    for (name, a) in &sorted {
-        let bytes: Vec<u8> = match a {
-            Arr::I(v, _) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            Arr::F(v, _) => v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-        };
-        let (ty, shape) = match a {
-            Arr::I(_, s) => (ElemType::I64, s.clone()),
-            Arr::F(_, s) => (ElemType::F64, s.clone()),
-        };
+    for (name, ty, shape, bytes) in all {
         w.raw(name, ty, &shape, bytes.clone());
         data.push(bytes);
     }
@@ -254,11 +312,19 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
             meta.get("format")
         )));
     }
-    if meta.get("version").map(String::as_str) != Some(PACK_VERSION) {
-        return Err(perr(format!(
-            "version {:?}, this build reads {PACK_VERSION}",
-            meta.get("version")
-        )));
+    match meta.get("version").map(String::as_str) {
+        Some(PACK_VERSION) => {}
+        Some("1") => {
+            return Err(perr(format!(
+                "version 1 pack: it has no stored anchor table (this build reads version {PACK_VERSION}); \
+                 recompile it from the .osm with `trajgraph map compile`"
+            )))
+        }
+        v => {
+            return Err(perr(format!(
+                "version {v:?}, this build reads {PACK_VERSION}"
+            )))
+        }
     }
     // Checksum first, over the arrays in file (name) order and the other metadata.
     let names = f.names();
@@ -391,9 +457,129 @@ pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
         area_id: ints("area.id", None)?,
         area_kind: ints("area.kind", None)?,
         area_ptr: ints("area.ptr", None)?,
+        anchors: AnchorTable::default(),
     };
     validate(&c)?;
-    Ok(c)
+    let settings = match meta.get("anchor_settings").map(String::as_str) {
+        Some("none") => None,
+        Some(s) => {
+            let v: Vec<f64> = s.split(',').filter_map(|x| x.parse().ok()).collect();
+            match v[..] {
+                [a, b, n, t] if v.iter().all(|x| x.is_finite()) => Some([a, b, n, t]),
+                _ => return Err(perr("metadata anchor_settings is malformed")),
+            }
+        }
+        None => return Err(perr("no anchor_settings")),
+    };
+    let anchors = read_anchors(
+        &c,
+        settings,
+        [
+            ints("anchor.ptr", None)?,
+            ints("anchor.path_ptr", None)?,
+            ints("anchor.path", None)?,
+            ints("anchor.line_ptr", None)?,
+        ],
+        floats("anchor.line", Some(2))?,
+        floats("anchor.seg_s", None)?,
+    )?;
+    Ok(CompiledMap { anchors, ..c })
+}
+
+/// The anchor table from its arrays, every pointer, index and value checked against the (validated) map.
+fn read_anchors(
+    c: &CompiledMap,
+    settings: Option<AnchorSettings>,
+    [ptr, path_ptr, path, line_ptr]: [Vec<i64>; 4],
+    line: Vec<f64>,
+    seg_s: Vec<f64>,
+) -> Result<AnchorTable, MapError> {
+    let nv = c.vertex.len();
+    if settings.is_none() {
+        if !ptr.is_empty()
+            || path_ptr != [0]
+            || !path.is_empty()
+            || line_ptr != [0]
+            || !seg_s.is_empty()
+        {
+            return Err(perr("anchor arrays without anchor_settings"));
+        }
+        return Ok(AnchorTable::default());
+    }
+    let na = path_ptr
+        .len()
+        .checked_sub(1)
+        .ok_or_else(|| perr("anchor.path_ptr is empty"))?;
+    // Pointers from 0, never decreasing, ending at the length of what they index; `strict`: no empty range.
+    let ptrs = |name: &str, v: &[i64], end: usize, strict: bool| -> Result<(), MapError> {
+        let ok = v.first() == Some(&0)
+            && v.last() == Some(&(end as i64))
+            && v.windows(2)
+                .all(|w| if strict { w[1] > w[0] } else { w[1] >= w[0] });
+        if ok {
+            Ok(())
+        } else {
+            Err(perr(format!(
+                "{name}: pointers must start at 0, {} and end at {end}",
+                if strict { "increase" } else { "never decrease" }
+            )))
+        }
+    };
+    if ptr.len() != nv + 1 {
+        return Err(perr(format!(
+            "anchor.ptr has {} entries, the map has {nv} routing vertices (+1)",
+            ptr.len()
+        )));
+    }
+    ptrs("anchor.ptr", &ptr, na, false)?;
+    ptrs("anchor.path_ptr", &path_ptr, path.len(), true)?;
+    ptrs("anchor.line_ptr", &line_ptr, line.len() / 2, true)?;
+    if let Some(i) = path.iter().position(|&v| v < 0 || v as usize >= nv) {
+        return Err(perr(format!(
+            "anchor.path[{i}] = {} is not a routing vertex (0..{nv})",
+            path[i]
+        )));
+    }
+    if line.iter().chain(&seg_s).any(|v| !v.is_finite()) {
+        return Err(perr("anchor.line / anchor.seg_s: non-finite value"));
+    }
+    let mut anchors = Vec::with_capacity(na);
+    let mut seg_at = 0usize;
+    for a in 0..na {
+        let vertices: Vec<u32> = path[path_ptr[a] as usize..path_ptr[a + 1] as usize]
+            .iter()
+            .map(|&v| v as u32)
+            .collect();
+        let segs: usize = vertices
+            .iter()
+            .map(|&v| {
+                let l = c.vertex[v as usize][0] as usize;
+                (c.segment_ptr[l + 1] - c.segment_ptr[l]) as usize
+            })
+            .sum();
+        let s_of = seg_s
+            .get(seg_at..seg_at + segs)
+            .ok_or_else(|| perr(format!("anchor.seg_s ends before anchor {a}'s segments")))?;
+        seg_at += segs;
+        let pts: Vec<[f64; 2]> = line[2 * line_ptr[a] as usize..2 * line_ptr[a + 1] as usize]
+            .chunks_exact(2)
+            .map(|q| [q[0], q[1]])
+            .collect();
+        let mut an = Anchor::with_segment_projections(c, vertices, pts, s_of.to_vec());
+        an.seg_s.shrink_to_fit();
+        anchors.push(an);
+    }
+    if seg_at != seg_s.len() {
+        return Err(perr(format!(
+            "anchor.seg_s has {} values, the anchors' lanelets have {seg_at} segments",
+            seg_s.len()
+        )));
+    }
+    Ok(AnchorTable {
+        settings,
+        ptr: ptr.iter().map(|&v| v as u32).collect(),
+        anchors,
+    })
 }
 
 /// Every index, pointer and code of a compiled map (see the module docs).

@@ -170,19 +170,21 @@ fn reserve_edges(cfg: &ModelConfig, cap: &Capacity) -> Vec<EdgeList> {
 }
 
 impl GraphBuilder {
-    /// A builder for `map` and the configuration `cfg`; everything is allocated here. Anchors of every vehicle
-    /// lanelet are enumerated and ordered now (they depend on the map only).
+    /// A builder for `map` and the configuration `cfg`; everything is allocated here. The anchor table is the
+    /// map's stored one (`map compile`) when its settings are the configuration's; otherwise it is built now
+    /// (seconds to minutes on a large map: a car uses a compiled pack).
     pub fn new(
-        map: CompiledMap,
+        mut map: CompiledMap,
         cfg: &ConfigFile,
         opts: BuilderOptions,
     ) -> Result<GraphBuilder, SceneError> {
         let c = cfg.config;
         let mg = MapGraph::new(&map, c.map_dilations as usize);
-        let table = if c.anchors {
-            AnchorTable::build(&map, &mg, &c.graph.anchors)
-        } else {
-            AnchorTable::default()
+        let stored = std::mem::take(&mut map.anchors);
+        let table = match c.anchors {
+            false => AnchorTable::default(),
+            true if stored.matches(&c.graph.anchors) => stored,
+            true => AnchorTable::build(&map, &c.graph.anchors, 2),
         };
         Self::with_anchor_table(map, mg, table, cfg, opts)
     }

@@ -4,7 +4,7 @@
 //! projections, and per-vertex routing adjacency.
 
 use crate::map::compiled::{relation_from_code, CompiledMap};
-use crate::map::geometry::P2;
+pub use crate::map::geometry::{point_at, project};
 use crate::map::routing::Relation;
 
 /// Compressed rows: the items of row `i` are `items[ptr[i]..ptr[i + 1]]`.
@@ -186,58 +186,4 @@ impl MapGraph {
     pub fn center_s(&self, l: usize) -> &[f64] {
         &self.center_s[self.center_at[l] as usize..self.center_at[l + 1] as usize]
     }
-}
-
-/// Projection of `p` onto a polyline: (arc length, signed lateral offset (left positive), distance, segment
-/// index). The nearest point over all segments; ties go to the earlier segment.
-pub fn project(line: &[P2], s: &[f64], p: P2) -> (f64, f64, f64, usize) {
-    if line.len() == 1 {
-        let d = (p[0] - line[0][0]).hypot(p[1] - line[0][1]);
-        return (0.0, 0.0, d, 0);
-    }
-    let mut best = (0.0, 0.0, f64::INFINITY, 0);
-    for i in 0..line.len() - 1 {
-        let (a, b) = (line[i], line[i + 1]);
-        let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
-        let l2 = dx * dx + dy * dy;
-        let t = if l2 > 0.0 {
-            (((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / l2).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let q = [a[0] + t * dx, a[1] + t * dy];
-        let d = (p[0] - q[0]).hypot(p[1] - q[1]);
-        if d < best.2 {
-            let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
-            best = (
-                s[i] + t * (s[i + 1] - s[i]),
-                if cross >= 0.0 { d } else { -d },
-                d,
-                i,
-            );
-        }
-    }
-    best
-}
-
-/// The point at arc length `at` of a polyline (clamped to its ends) and the direction there.
-pub fn point_at(line: &[P2], s: &[f64], at: f64) -> (P2, P2) {
-    let n = line.len();
-    if n == 1 {
-        return (line[0], [1.0, 0.0]);
-    }
-    let i = s.partition_point(|&v| v <= at).clamp(1, n - 1) - 1;
-    let (a, b) = (line[i], line[i + 1]);
-    let len = s[i + 1] - s[i];
-    let t = if len > 0.0 {
-        ((at - s[i]) / len).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
-    let d = if len > 0.0 {
-        [(b[0] - a[0]) / len, (b[1] - a[1]) / len]
-    } else {
-        [1.0, 0.0]
-    };
-    ([a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1])], d)
 }

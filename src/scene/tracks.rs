@@ -4,6 +4,9 @@
 //! absent or empty (INTERACTION's pedestrian files have no heading or size): a missing velocity is 0, a missing
 //! heading is the direction of the velocity (0 when standing), a missing size is 4.5 m x 1.8 m. Track ids may be
 //! integers or `P<n>` (pedestrians: the id becomes `-n`, so it cannot collide with a vehicle id).
+//!
+//! One recording may come as several files (INTERACTION's `vehicle_tracks_NNN.csv` and `pedestrian_tracks_NNN.csv`):
+//! [`Tracks::read_list`] takes them comma-separated and merges them into one scene ([`Tracks::merge`]).
 
 use std::fmt;
 use std::path::Path;
@@ -99,6 +102,70 @@ impl Tracks {
         Tracks::parse(&text)
     }
 
+    /// Reads the comma-separated track files of one recording (`vehicles.csv,pedestrians.csv`; a single path
+    /// without a comma is one file) and merges them with [`Tracks::merge`]. A file that fails names itself.
+    pub fn read_list(paths: &str) -> Result<Tracks, TrackError> {
+        let mut parts = Vec::new();
+        for p in paths.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+            let t = Tracks::read(Path::new(p)).map_err(|e| match e {
+                TrackError::Parse { line, problem } => TrackError::Parse {
+                    line,
+                    problem: format!("{p}: {problem}"),
+                },
+                other => other,
+            })?;
+            parts.push(t);
+        }
+        if parts.is_empty() {
+            return Err(TrackError::Parse {
+                line: 0,
+                problem: format!("no track file in {paths:?}"),
+            });
+        }
+        Tracks::merge(parts)
+    }
+
+    /// One scene from several track files: rows of all of them, classes unified by name, sorted by
+    /// (timestamp, id). Two files with a row of the same track id at the same timestamp are refused (the ids of
+    /// a recording's files must be distinct, as INTERACTION's `P<n>` pedestrian ids are).
+    pub fn merge(parts: Vec<Tracks>) -> Result<Tracks, TrackError> {
+        let mut out = Tracks::default();
+        let mut by_name = std::collections::HashMap::<String, usize>::new();
+        for part in parts {
+            let remap: Vec<usize> = part
+                .classes
+                .iter()
+                .map(|c| {
+                    *by_name.entry(c.clone()).or_insert_with(|| {
+                        out.classes.push(c.clone());
+                        out.classes.len() - 1
+                    })
+                })
+                .collect();
+            out.rows.extend(part.rows.into_iter().map(|mut r| {
+                r.class = remap[r.class];
+                r
+            }));
+        }
+        out.rows.sort_by_key(|r| (r.timestamp_ms, r.id));
+        out.check_unique()?;
+        Ok(out)
+    }
+
+    fn check_unique(&self) -> Result<(), TrackError> {
+        match self
+            .rows
+            .windows(2)
+            .find(|w| w[0].timestamp_ms == w[1].timestamp_ms && w[0].id == w[1].id)
+        {
+            Some(w) => Err(TrackError::Parse {
+                line: 0,
+                problem: format!("track {} has two rows at {} ms", w[0].id, w[0].timestamp_ms),
+            }),
+            None => Ok(()),
+        }
+    }
+
     pub fn parse(text: &str) -> Result<Tracks, TrackError> {
         let perr = |line: usize, problem: String| TrackError::Parse { line, problem };
         let mut lines = text
@@ -133,6 +200,8 @@ impl Tracks {
             }
         }
         let mut t = Tracks::default();
+        // Class name -> index into `t.classes`: a file may name many classes (hostile input: 100k of them).
+        let mut class_index = std::collections::HashMap::<&str, usize>::new();
         for (ln, line) in lines {
             let line_no = ln + 1;
             let fields: Vec<&str> = line
@@ -183,13 +252,10 @@ impl Tracks {
                     perr(line_no, "timestamp_ms is not a non-negative integer".into())
                 })?;
             let class_name = get(3).ok_or_else(|| perr(line_no, "agent_type is empty".into()))?;
-            let class = match t.classes.iter().position(|c| c == class_name) {
-                Some(i) => i,
-                None => {
-                    t.classes.push(class_name.to_string());
-                    t.classes.len() - 1
-                }
-            };
+            let class = *class_index.entry(class_name).or_insert_with(|| {
+                t.classes.push(class_name.to_string());
+                t.classes.len() - 1
+            });
             let (x, y) = (need(4)?, need(5)?);
             let (vx, vy) = (num(6)?.unwrap_or(0.0), num(7)?.unwrap_or(0.0));
             let yaw = num(8)?.unwrap_or(if vx.hypot(vy) > 0.0 {
@@ -212,16 +278,7 @@ impl Tracks {
             });
         }
         t.rows.sort_by_key(|r| (r.timestamp_ms, r.id));
-        if let Some(w) = t
-            .rows
-            .windows(2)
-            .find(|w| w[0].timestamp_ms == w[1].timestamp_ms && w[0].id == w[1].id)
-        {
-            return Err(perr(
-                0,
-                format!("track {} has two rows at {} ms", w[0].id, w[0].timestamp_ms),
-            ));
-        }
+        t.check_unique()?;
         Ok(t)
     }
 
@@ -345,5 +402,76 @@ pub fn frame<'a>(timestamp_ms: i64, states: &'a [AgentState<'a>]) -> Frame<'a> {
     Frame {
         timestamp_us: timestamp_ms * 1000,
         agents: states,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const VEHICLES: &str =
+        "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n\
+        1,1,100,car,10.0,5.0,1.0,0.0,0.0,4.1,1.7\n\
+        1,2,200,car,10.1,5.0,1.0,0.0,0.0,4.1,1.7\n";
+    const PEDESTRIANS: &str = "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy\n\
+        P4,1,100,pedestrian/bicycle,3.0,4.0,0.0,1.0\n\
+        P4,2,200,pedestrian/bicycle,3.0,4.1,0.0,1.0\n";
+
+    #[test]
+    fn interaction_vehicle_and_pedestrian_files_merge_into_one_scene() {
+        let t = Tracks::merge(vec![
+            Tracks::parse(VEHICLES).unwrap(),
+            Tracks::parse(PEDESTRIANS).unwrap(),
+        ])
+        .unwrap();
+        assert_eq!(t.classes, ["car", "pedestrian/bicycle"]);
+        assert_eq!(t.timestamps(), [100, 200]);
+        let mut states = Vec::new();
+        t.states_at(100, &mut states);
+        let ids: Vec<i64> = states.iter().map(|s| s.id).collect();
+        assert_eq!(ids, [-4, 1]);
+        assert_eq!(states[0].class, "pedestrian/bicycle");
+        // No heading column: the direction of the velocity.
+        assert!((states[0].yaw - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn merging_a_file_with_itself_is_refused_as_duplicate_rows() {
+        let e = Tracks::merge(vec![
+            Tracks::parse(VEHICLES).unwrap(),
+            Tracks::parse(VEHICLES).unwrap(),
+        ])
+        .unwrap_err();
+        assert!(e.to_string().contains("two rows"), "{e}");
+    }
+
+    #[test]
+    fn read_list_names_the_failing_file() {
+        let dir = std::env::temp_dir().join(format!("trajgraph-tracks-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (a, b) = (dir.join("v.csv"), dir.join("p.csv"));
+        std::fs::write(&a, VEHICLES).unwrap();
+        std::fs::write(
+            &b,
+            "track_id,timestamp_ms,agent_type,x,y\nP1,100,pedestrian,nan,0\n",
+        )
+        .unwrap();
+        let list = format!("{},{}", a.display(), b.display());
+        let e = Tracks::read_list(&list).unwrap_err().to_string();
+        assert!(e.contains("p.csv") && e.contains("finite"), "{e}");
+        std::fs::write(&b, PEDESTRIANS).unwrap();
+        assert_eq!(Tracks::read_list(&list).unwrap().rows.len(), 4);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn many_distinct_classes_parse_in_linear_time() {
+        let mut s = String::from("track_id,timestamp_ms,agent_type,x,y\n");
+        for i in 0..100_000 {
+            s.push_str(&format!("{i},100,class{i},0,0\n"));
+        }
+        let t = Tracks::parse(&s).unwrap();
+        assert_eq!(t.classes.len(), 100_000);
+        assert_eq!(t.rows[99_999].class, 99_999);
     }
 }

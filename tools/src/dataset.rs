@@ -68,8 +68,8 @@ pub fn cmd_build(
 ) -> Result<()> {
     let t0 = Instant::now();
     let cfg = load_config_or_weights(config)?;
-    let tracks =
-        Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
+    let tracks = Tracks::read_list(&tracks_path.to_string_lossy())
+        .with_context(|| format!("reading {}", tracks_path.display()))?;
     if every_ms <= 0 {
         bail!("--every-ms must be positive");
     }

@@ -183,6 +183,7 @@ enum Command {
         origin: Option<String>,
         #[arg(long, required_unless_present = "demo")]
         weights: Option<PathBuf>,
+        /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long, required_unless_present = "demo")]
         tracks: Option<PathBuf>,
         /// The frame to predict from, ms.
@@ -206,7 +207,7 @@ enum Command {
         map: Option<PathBuf>,
         #[arg(long)]
         origin: Option<String>,
-        /// Track files (repeatable; the samples of all of them are pooled).
+        /// Track files (repeatable; the samples of all of them are pooled); one recording's files comma-separated.
         #[arg(long, requires = "map")]
         tracks: Vec<PathBuf>,
         /// `dataset build` directories instead of --map/--tracks (repeatable; each one's drivable.safetensors
@@ -250,6 +251,10 @@ enum MapCommand {
         /// Origin of the local frame (UTM projection), LAT,LON; without it the nodes' local_x/local_y tags are used.
         #[arg(long)]
         origin: Option<String>,
+        /// Model configuration (.json) or weights (.tgw) whose anchor settings the stored anchor table uses
+        /// (default: the paper configuration's).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Print a map pack's counts and extents; with --json every lanelet with its centre line, length and routing
     /// relations (docs/maps.md has the schema).
@@ -314,6 +319,7 @@ enum DatasetCommand {
         map: PathBuf,
         #[arg(long)]
         origin: Option<String>,
+        /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long)]
         tracks: PathBuf,
         /// The model configuration (JSON), or a weight file (.tgw) whose configuration to use.
@@ -352,6 +358,7 @@ enum GraphCommand {
         map: PathBuf,
         #[arg(long)]
         config: PathBuf,
+        /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long)]
         tracks: PathBuf,
         /// The frame's timestamp (ms), which must be in the track file.
@@ -603,10 +610,12 @@ fn main() -> Result<()> {
                 osm,
                 output,
                 origin,
+                config,
             } => mapcmd::compile(
                 &osm,
                 &output,
                 origin.as_deref().map(parse_origin).transpose()?,
+                config.as_deref(),
             )?,
             MapCommand::Inspect { pack, json, output } => {
                 let text = mapcmd::inspect(&pack, json)?;
@@ -788,7 +797,7 @@ fn main() -> Result<()> {
                     let m = mapcmd::load_any(mpath, origin)?;
                     let mut masks = Vec::new();
                     for t in &tracks {
-                        let tr = trajgraph::scene::tracks::Tracks::read(t)
+                        let tr = trajgraph::scene::tracks::Tracks::read_list(&t.to_string_lossy())
                             .with_context(|| format!("reading {}", t.display()))?;
                         masks.push(
                             dataset::drivable_mask(&m, &tr)

@@ -12,27 +12,46 @@ use trajgraph::tensorfile::write_atomic;
 
 use trajgraph_tools::render::{draw_map, map_bbox, map_svg, Canvas, View};
 
-pub fn compile(osm: &Path, out: &Path, origin: Option<(f64, f64)>) -> Result<()> {
+/// `map compile`: the pack with its anchor table, made with the anchor settings of `config` (a model
+/// configuration or weight file; default: the paper configuration's, which every shipped model uses).
+pub fn compile(
+    osm: &Path,
+    out: &Path,
+    origin: Option<(f64, f64)>,
+    config: Option<&Path>,
+) -> Result<()> {
     let t = Instant::now();
-    let c = compile_osm_file(osm, origin, &CompileOptions::default()).with_context(
-        || match origin {
-            None => format!(
-                "compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)",
-                osm.display()
-            ),
-            Some(_) => format!("compiling {}", osm.display()),
-        },
-    )?;
+    let anchors = match config {
+        Some(p) => {
+            crate::dataset::load_config_or_weights(p)?
+                .config
+                .graph
+                .anchors
+        }
+        None => trajgraph_core::config::ModelConfig::paper().graph.anchors,
+    };
+    let opts = CompileOptions {
+        anchors: Some(anchors),
+        ..CompileOptions::default()
+    };
+    let c = compile_osm_file(osm, origin, &opts).with_context(|| match origin {
+        None => format!(
+            "compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)",
+            osm.display()
+        ),
+        Some(_) => format!("compiling {}", osm.display()),
+    })?;
     pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
     println!(
-        "{}: {} lanelets, {} routing vertices, {} edges, {} segments, {} raster primitives; {} bytes in {:.0} ms",
+        "{}: {} lanelets, {} routing vertices, {} edges, {} segments, {} raster primitives, {} anchors; {} bytes in {:.0} ms",
         out.display(),
         c.num_lanelets(),
         c.vertex.len(),
         c.edge.len(),
         c.segment.len(),
         c.prim_layers.len(),
+        c.anchors.anchors.len(),
         size,
         t.elapsed().as_secs_f64() * 1e3
     );

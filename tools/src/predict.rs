@@ -120,8 +120,8 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         Weights::open(a.weights).with_context(|| format!("loading {}", a.weights.display()))?;
     let cfg = weights.config_file().clone();
     let model = cfg.config;
-    let tracks =
-        Tracks::read(a.tracks).with_context(|| format!("reading {}", a.tracks.display()))?;
+    let tracks = Tracks::read_list(&a.tracks.to_string_lossy())
+        .with_context(|| format!("reading {}", a.tracks.display()))?;
     let ts = tracks.timestamps();
     if ts.is_empty() {
         bail!("{}: no rows", a.tracks.display());
@@ -456,8 +456,8 @@ fn samples_from_tracks(
     tracks_path: &Path,
     every_ms: i64,
 ) -> Result<Vec<Graph>> {
-    let tracks =
-        Tracks::read(tracks_path).with_context(|| format!("reading {}", tracks_path.display()))?;
+    let tracks = Tracks::read_list(&tracks_path.to_string_lossy())
+        .with_context(|| format!("reading {}", tracks_path.display()))?;
     let times = crate::dataset::sample_times(&tracks, &cfg.config, every_ms);
     if times.is_empty() {
         bail!(

@@ -50,9 +50,10 @@ pub fn build_graph(
 }
 
 /// A graph builder sized for the rows of `tracks` in the time window `[from, to]` ms: capacity for the most agents
-/// in one frame, anchors only for the lanelets near them (the full table is for the car, built once at start-up).
+/// in one frame; the map pack's anchor table when it has one for the configuration's settings, else anchors only
+/// for the lanelets near the tracks (an OSM file compiled in memory has no table).
 pub fn builder_for_tracks(
-    map: CompiledMap,
+    mut map: CompiledMap,
     cfg: &ConfigFile,
     tracks: &Tracks,
     (from, to): (i64, i64),
@@ -77,7 +78,13 @@ pub fn builder_for_tracks(
         ..BuilderOptions::default()
     };
     let mg = MapGraph::new(&map, cfg.config.map_dilations as usize);
-    let table = if cfg.config.anchors {
+    let acfg = &cfg.config.graph.anchors;
+    let stored = std::mem::take(&mut map.anchors);
+    let table = if !cfg.config.anchors {
+        Default::default()
+    } else if stored.matches(acfg) {
+        stored
+    } else {
         let near = |v: u32| {
             let l = map.vertex[v as usize][0] as usize;
             trajgraph::map::geometry::bboxes_overlap(
@@ -85,14 +92,7 @@ pub fn builder_for_tracks(
                 &near_box,
             )
         };
-        trajgraph::scene::anchors::AnchorTable::build_where(
-            &map,
-            &mg,
-            &cfg.config.graph.anchors,
-            near,
-        )
-    } else {
-        Default::default()
+        trajgraph::scene::anchors::AnchorTable::build_where(&map, acfg, near)
     };
     GraphBuilder::with_anchor_table(map, mg, table, cfg, opts)
         .context("setting up the graph builder")
@@ -145,7 +145,8 @@ pub fn cmd_build(
 ) -> Result<()> {
     let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
     let m = crate::mapcmd::load(map)?;
-    let tr = Tracks::read(tracks).with_context(|| format!("reading {}", tracks.display()))?;
+    let tr = Tracks::read_list(&tracks.to_string_lossy())
+        .with_context(|| format!("reading {}", tracks.display()))?;
     let (b, g) = build_graph(m, &cfg, &tr, at_ms)?;
     g.write(output, &cfg.config)
         .with_context(|| format!("writing {}", output.display()))?;
@@ -309,8 +310,8 @@ fn json_line(line: &[[f64; 2]]) -> String {
 }
 
 /// The anchors of a start lanelet as JSON: `[{"lanelets": [...], "polyline": [[x, y], ...]}, ...]`.
-fn anchors_json(m: &CompiledMap, mg: &MapGraph, cfg: &AnchorConfig, v: u32) -> String {
-    let a = anchors_for_vertex(m, mg, cfg, v);
+fn anchors_json(m: &CompiledMap, cfg: &AnchorConfig, v: u32) -> String {
+    let a = anchors_for_vertex(m, cfg, v);
     let items: Vec<String> = a
         .iter()
         .map(|x| {
@@ -353,10 +354,10 @@ pub fn cmd_anchors(
         if json {
             return Ok(format!(
                 "{{\"lanelet\":{id},\"anchors\":{}}}\n",
-                anchors_json(&m, &mg, &acfg, v)
+                anchors_json(&m, &acfg, v)
             ));
         }
-        for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
+        for (i, a) in anchors_for_vertex(&m, &acfg, v).iter().enumerate() {
             let _ = writeln!(
                 out,
                 "{i:>3}: {} ({:.1} m, {} points)",
@@ -392,7 +393,7 @@ pub fn cmd_anchors(
             ));
             let v = mg.vertex[l as usize];
             if v != NONE {
-                per.push(format!("\"{id}\":{}", anchors_json(&m, &mg, &acfg, v)));
+                per.push(format!("\"{id}\":{}", anchors_json(&m, &acfg, v)));
             }
             if !json {
                 let _ = writeln!(
@@ -404,7 +405,7 @@ pub fn cmd_anchors(
                     if inv { " (inverted)" } else { "" }
                 );
                 if v != NONE {
-                    for (i, a) in anchors_for_vertex(&m, &mg, &acfg, v).iter().enumerate() {
+                    for (i, a) in anchors_for_vertex(&m, &acfg, v).iter().enumerate() {
                         let _ = writeln!(
                             out,
                             "  {i:>3}: {}",

@@ -12,7 +12,7 @@ import torch
 from .checkpoint import load_checkpoint, save_pt, save_safetensors
 from .config import ConfigError, load_config
 from .graphio import GraphError, load_graph, save_graph, validate_graph
-from .losses import compute_losses
+from .losses import SCORE_LOSSES, compute_losses
 from .model import init_model
 from .random_graph import random_graph
 
@@ -130,18 +130,41 @@ def main(argv=None) -> int:
     s.add_argument("--graph", required=True)
     s.set_defaults(fn=cmd_loss)
 
-    s = sub.add_parser("train", help="train on sample directories from `trajgraph dataset build` (MODEL.md section 7)")
-    s.add_argument("--config", required=True)
+    s = sub.add_parser("train", help="train on sample directories from `trajgraph dataset build` (MODEL.md section 7)",
+                       description="Train on sample directories from `trajgraph dataset build`; the module docstring "
+                       "of trajgraph_ref/train.py describes the procedure and its deviations from MODEL.md 6-7.")
+    s.add_argument("--config", required=True, help="model configuration (JSON); its train block gives lr, schedule "
+                   "and batch")
     s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable)")
-    s.add_argument("--val", action="append", help="a validation sample directory (repeatable)")
-    s.add_argument("--epochs", type=int, default=40)
-    s.add_argument("--seed", type=int, default=1)
-    s.add_argument("--threads", type=int, default=1)
+    s.add_argument("--val", action="append", help="a validation sample directory (repeatable); metrics per epoch")
+    s.add_argument("--val-max", type=int, metavar="N", help="use at most N validation scenes, evenly spaced")
+    s.add_argument("--epochs", type=int, default=40, help="train until this many epochs are done (default 40)")
+    s.add_argument("--seed", type=int, default=1, help="initialisation, shuffling and augmentation (default 1)")
+    s.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    s.add_argument("--lr", type=float, help="initial learning rate (default: the config's train.lr)")
+    s.add_argument("--lr-step-epochs", type=int, metavar="N",
+                   help="multiply the lr by train.lr_gamma every N epochs (default: the config's train.lr_step_epochs)")
+    s.add_argument("--weight-decay", type=float, default=1e-4,
+                   help="AdamW's decoupled weight decay; replaces the config's train.weight_decay (default 1e-4)")
+    s.add_argument("--score-loss", choices=SCORE_LOSSES, default="ce",
+                   help="mode-score loss: ce = cross-entropy of softmax(scores) against the best mode, hinge = "
+                   "MODEL.md's max-margin, both = their sum (default ce)")
+    s.add_argument("--wta-eps", type=float, default=0.05,
+                   help="relaxed winner-takes-all: the other modes share this weight of the regression loss, "
+                   "0 = pure winner-takes-all (default 0.05)")
+    s.add_argument("--rotate", action="store_true",
+                   help="rotate each training scene by a uniform random angle about its origin")
+    s.add_argument("--translate-m", type=float, default=0.0, metavar="S",
+                   help="shift each training scene by a normal random offset of std S metres (default 0)")
     s.add_argument("--time-budget-min", type=float, help="stop after the epoch that passes this many minutes")
-    s.add_argument("--log", help="append one line per epoch to this file")
+    s.add_argument("--log", help="append the settings and one line per epoch to this file")
+    s.add_argument("--checkpoint-min", type=float, default=10.0, metavar="M",
+                   help="write the training state OUTPUT.state.pt every M minutes and after every epoch (default 10)")
+    s.add_argument("--resume-state", metavar="FILE|auto",
+                   help="continue exactly where this training state left off; auto: OUTPUT.state.pt if it exists")
     s.add_argument("--resume", help="start from these weights (.pt) ...")
     s.add_argument("--start-epoch", type=int, default=0, help="... as after this many epochs (learning-rate schedule, shuffling)")
-    s.add_argument("-o", "--output", required=True, help="checkpoint (.pt), written after every epoch")
+    s.add_argument("-o", "--output", required=True, help="model state dict (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
 
     s = sub.add_parser("eval", help="reference metrics on `dataset build` samples; optionally compare with the engine's")

@@ -70,36 +70,46 @@ def agent_metrics(modes: np.ndarray, prob: np.ndarray, gt: np.ndarray, mask) -> 
             "prob": prob}
 
 
+def constant_velocity(cfg, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """The constant-velocity baseline [A, F, 2]: current positions [A, 2] extrapolated with velocities [A, 2]."""
+    steps = np.arange(1, cfg.future_steps + 1)[:, None] * cfg.step_s
+    return pos[:, None, :] + vel[:, None, :] * steps
+
+
+def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
+    """Metric rows of one scene: per agent with a complete horizon, the model's (model 1) and the constant-velocity
+    baseline's (model 0). `mask` None skips the off-road rate."""
+    rows = []
+    o = np.asarray(g.get("scene.origin", np.zeros(2)), dtype=np.float64)
+    with torch.no_grad():
+        out = model(g)
+    for t in ("rb", "nrb"):
+        if f"{t}.gt_mask" not in g:
+            continue
+        full = np.asarray(g[f"{t}.gt_mask"]).astype(bool).all(axis=1)
+        traj = out[f"traj_{t}"].numpy().astype(np.float64) + o
+        prob = torch.softmax(out[f"score_{t}"], dim=-1).numpy().astype(np.float64)
+        gt = np.asarray(g[f"{t}.gt_xy"]).astype(np.float64) + o
+        x = np.asarray(g[f"{t}.x"]).astype(np.float64)
+        cur = np.asarray(g[f"{t}.cur"])
+        cv = constant_velocity(cfg, x[cur, :2] + o, x[cur, 2:])
+        ids = np.asarray(g[f"{t}.track_id"])
+        for a in np.nonzero(full)[0]:
+            r = agent_metrics(traj[a], prob[a], gt[a], mask)
+            rows.append({"model": 1, "sample": sample, "type": t, "id": int(ids[a]), **r})
+            rows.append({"model": 0, "sample": sample, "type": t, "id": int(ids[a]),
+                         **agent_metrics(cv[a][None], np.ones(1), gt[a], mask)})
+    return rows
+
+
 def evaluate(cfg, model, dirs) -> list[dict]:
     from .graphio import load_graph
     rows = []
     sample = 0
-    f_steps = cfg.future_steps
     for d in dirs:
         mask = load_mask(os.path.join(d, "drivable.safetensors"))
         for f in sorted(glob.glob(os.path.join(d, "sample-*.safetensors"))):
-            g = load_graph(f, cfg)
-            o = np.asarray(g.get("scene.origin", np.zeros(2)), dtype=np.float64)
-            with torch.no_grad():
-                out = model(g)
-            for t in ("rb", "nrb"):
-                if f"{t}.gt_mask" not in g:
-                    continue
-                full = np.asarray(g[f"{t}.gt_mask"]).astype(bool).all(axis=1)
-                traj = out[f"traj_{t}"].numpy().astype(np.float64) + o
-                prob = torch.softmax(out[f"score_{t}"], dim=-1).numpy().astype(np.float64)
-                gt = np.asarray(g[f"{t}.gt_xy"]).astype(np.float64) + o
-                x = np.asarray(g[f"{t}.x"]).astype(np.float64)
-                cur = np.asarray(g[f"{t}.cur"])
-                ids = np.asarray(g[f"{t}.track_id"])
-                for a in np.nonzero(full)[0]:
-                    r = agent_metrics(traj[a], prob[a], gt[a], mask)
-                    rows.append({"model": 1, "sample": sample, "type": t, "id": int(ids[a]), **r})
-                    p, v = x[cur[a], :2] + o, x[cur[a], 2:]
-                    steps = np.arange(1, f_steps + 1)[:, None] * cfg.step_s
-                    cv = (p + v * steps)[None]
-                    rows.append({"model": 0, "sample": sample, "type": t, "id": int(ids[a]),
-                                 **agent_metrics(cv, np.ones(1), gt[a], mask)})
+            rows.extend(scene_rows(cfg, model, load_graph(f, cfg), mask, sample))
             sample += 1
     return rows
 
@@ -112,7 +122,7 @@ def summary(rows, model: int, split: str | None) -> dict | None:
     return {"agents": len(sel), "minADE": {str(k): mean("ade", i) for i, k in enumerate(KS)},
             "minFDE": {str(k): mean("fde", i) for i, k in enumerate(KS)},
             "MR": {str(k): mean("miss", i) for i, k in enumerate(KS)},
-            "ORR": float(np.mean([r["orr"] for r in sel]))}
+            "ORR": float(np.mean([r["orr"] for r in sel])) if sel[0]["orr"] is not None else None}
 
 
 def compare(rows, engine_rows) -> list[str]:

@@ -2,10 +2,20 @@
 
 Every term is a mean over the agents that take part in it: agents with at least one valid future step for the
 regression and score terms (rb and nrb pooled), rb agents with anchors for the yaw term.
+
+`LossOptions` selects two deviations from section 6 (the defaults are section 6 exactly; the trainer's command line
+turns them on):
+- `score`: "hinge" is section 6's max-margin term; "ce" is the cross-entropy -log softmax_K(s)[k*] of the mode
+  scores against the best mode k*, the same softmax over K that turns scores into the engine's probabilities
+  (model.py `prob_t`), so that the probabilities are calibrated; "both" adds the two.
+- `wta_eps`: relaxed winner-takes-all. With eps > 0 the regression term of an agent is
+  (1 - eps) L_k* + eps / (K - 1) sum_{k != k*} L_k, L_k being mode k's smooth-L1 loss over the valid steps (the same
+  masking and normalisation as L_k*), so that modes that never win still get a gradient towards the ground truth.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Dict
 
 import numpy as np
@@ -15,6 +25,21 @@ from torch import Tensor
 
 from .config import AGENT_TYPES, ModelConfig
 from .graphio import Graph
+
+
+SCORE_LOSSES = ("hinge", "ce", "both")
+
+
+@dataclass(frozen=True)
+class LossOptions:
+    score: str = "hinge"
+    wta_eps: float = 0.0
+
+    def __post_init__(self):
+        if self.score not in SCORE_LOSSES:
+            raise ValueError(f"score loss {self.score!r}: expected one of {', '.join(SCORE_LOSSES)}")
+        if not 0.0 <= self.wta_eps < 1.0:
+            raise ValueError(f"wta_eps {self.wta_eps}: expected 0 <= eps < 1")
 
 
 def best_mode(traj: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
@@ -74,7 +99,8 @@ def yaw_loss(cfg: ModelConfig, traj: Tensor, g: Graph, cur_pos: Tensor) -> tuple
     return total, count
 
 
-def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph) -> Dict[str, Tensor]:
+def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph,
+                   opts: LossOptions = LossOptions()) -> Dict[str, Tensor]:
     beta = cfg.loss["smooth_l1_beta"]
     margin = cfg.loss["score_margin"]
     reg_sum = torch.zeros(())
@@ -98,16 +124,26 @@ def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph) -> Dict[s
         traj, score, gt, mask = traj[valid], score[valid], gt[valid], mask[valid]
         k_star = best_mode(traj, gt, mask)
         rows = torch.arange(traj.shape[0])
-        best = traj[rows, k_star]
-        per = F.smooth_l1_loss(best, gt, beta=beta, reduction="none").sum(-1)
-        m = mask.to(per.dtype)
-        reg_sum = reg_sum + ((per * m).sum(1) / (2.0 * m.sum(1))).sum()
         k = score.shape[1]
+        m = mask.to(traj.dtype)
+        if opts.wta_eps > 0.0 and k > 1:
+            # Every mode's loss [A, K]; the best mode weighs 1 - eps, the others share eps.
+            per = F.smooth_l1_loss(traj, gt[:, None].expand_as(traj), beta=beta, reduction="none").sum(-1)
+            per_mode = (per * m[:, None]).sum(-1) / (2.0 * m.sum(1, keepdim=True))
+            w = torch.full_like(per_mode, opts.wta_eps / (k - 1))
+            w[rows, k_star] = 1.0 - opts.wta_eps
+            reg_sum = reg_sum + (w * per_mode).sum()
+        else:
+            per = F.smooth_l1_loss(traj[rows, k_star], gt, beta=beta, reduction="none").sum(-1)
+            reg_sum = reg_sum + ((per * m).sum(1) / (2.0 * m.sum(1))).sum()
         if k > 1:
-            s_best = score[rows, k_star]
-            hinge = F.relu(score - s_best[:, None] + margin)
-            hinge = hinge.masked_fill(F.one_hot(k_star, k).bool(), 0.0)
-            score_sum = score_sum + (hinge.sum(1) / (k - 1)).sum()
+            if opts.score in ("hinge", "both"):
+                s_best = score[rows, k_star]
+                hinge = F.relu(score - s_best[:, None] + margin)
+                hinge = hinge.masked_fill(F.one_hot(k_star, k).bool(), 0.0)
+                score_sum = score_sum + (hinge.sum(1) / (k - 1)).sum()
+            if opts.score in ("ce", "both"):
+                score_sum = score_sum + F.cross_entropy(score, k_star, reduction="sum")
         n_agents += traj.shape[0]
     reg = reg_sum / max(n_agents, 1)
     sc = score_sum / max(n_agents, 1)

@@ -1,19 +1,45 @@
 """Training (MODEL.md section 7) on sample directories written by `trajgraph dataset build`.
 
-    python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR] \\
-        --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M]
+    python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
+        --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
+        [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR]
 
-- Adam, lr 1e-3 multiplied by 0.5 every 5 epochs (the config's `train` block), weight decay as Adam's L2 term.
 - One sample is one scene with many agents. The batch is counted in agents with ground truth: consecutive scenes
   are joined into one graph (disjoint union) until `train.batch` agents are in it, then one forward pass, the
-  losses (means over the batch's agents) and one optimiser step.
-- Deterministic for a seed on one thread: initialisation from the seed, shuffling with `random.Random(seed + epoch)`.
+  losses (means over the batch's agents) and one optimiser step. Scenes without ground truth are dropped. All
+  scenes are loaded into memory up front (the log says how long that took).
+- Deterministic for a seed on one thread: initialisation from the seed, shuffling with `random.Random(seed + epoch)`,
+  augmentation from `numpy.random.default_rng((seed, epoch, position in the epoch's order))`.
 - The map autoencoder (MA) is pretrained separately and frozen in the paper; this trainer trains configurations
   without MA (the demo config) and refuses MA configs rather than training the encoder end to end silently.
-- `--resume CKPT --start-epoch N` continues a run from its epoch-N weights (the learning rate where the schedule
-  has it; Adam's moments start afresh).
-- The checkpoint is written after every epoch (temporary file, then rename); the log gets one line per epoch:
-  losses, learning rate, time, and with `--val` the validation minADE_10 / minFDE_1 of the reference model.
+
+Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
+- Optimiser: AdamW (decoupled weight decay, `--weight-decay`, default 1e-4) instead of Adam with the config's L2
+  term of 5e-3, which shrank the weights to a fraction of their initial norm. lr and its StepLR schedule come from
+  the config's `train` block unless `--lr` / `--lr-step-epochs` override them.
+- Score loss (`--score-loss`, default ce): cross-entropy of the softmax over the K mode scores (the engine's
+  probabilities) against the best mode k*, instead of section 6's max-margin hinge, which left the probabilities
+  uncalibrated; `both` adds the two, `hinge` is section 6.
+- Relaxed winner-takes-all (`--wta-eps`, default 0.05): the regression term is (1 - eps) L(k*) + eps / (K - 1) times
+  the sum of the other modes' L (losses.py), so that modes that never win still learn; eps 0 is section 6.
+- Augmentation: `--rotate` rotates each training scene about the scene origin by a uniform random angle,
+  `--translate-m S` then shifts it by a normal offset of std S metres (transform_scene: node positions and
+  velocities / directions, geometric edge features [|d|, dx, dy], anchors and ground truth; SSG edge features and
+  the heading-up map patches are invariant; `scene.origin` is left as it is, so an augmented scene no longer maps
+  to the map frame, which training does not use).
+
+Checkpoints and resuming:
+- `-o` gets the model's state dict after every epoch (temporary file, then rename; the converter reads it).
+- `<output>.state.pt` gets the whole training state (model, optimiser, scheduler, epoch, position in the epoch's
+  shuffled order, cumulative loss sums, torch's RNG state) every `--checkpoint-min` minutes and after every epoch.
+  `--resume-state FILE` (or `auto`: `<output>.state.pt` if it exists) continues exactly where that state was
+  written (the command line must give the same data, seed and training options; the state file names any
+  difference).
+- `--resume CKPT --start-epoch N` continues from plain epoch-N weights (the learning rate where the schedule has
+  it; the optimiser's moments start afresh).
+- The log (`--log`, appended) gets the options and settings, one line per epoch (losses, learning rate, time, and
+  with `--val` the validation metrics of the model and of the constant-velocity baseline: minADE_1, minADE_10,
+  minFDE_1, minFDE_10 and MR_10, pooled and per agent type) and a line for each resume.
 """
 
 from __future__ import annotations
@@ -28,9 +54,10 @@ import numpy as np
 import torch
 
 from .checkpoint import save_pt
-from .config import load_config
-from .graphio import load_graph
-from .losses import compute_losses
+from .config import GEOM_EDGE_DIM, NODE_TYPES, load_config
+from .evaluate import scene_rows, summary
+from .graphio import edge_attr_name, load_graph
+from .losses import LossOptions, compute_losses
 from .model import init_model
 
 
@@ -88,27 +115,69 @@ def collate(graphs: list) -> dict:
     return out
 
 
-def quick_val(model, graphs) -> tuple[float, float]:
-    """Mean minADE_10 and minFDE_1 (probability-ranked) over agents with a complete horizon."""
-    ade, fde = [], []
-    with torch.no_grad():
-        for g in graphs:
-            out = model(g)
-            for t in ("rb", "nrb"):
-                if f"{t}.gt_mask" not in g:
-                    continue
-                mask = np.asarray(g[f"{t}.gt_mask"]).astype(bool)
-                full = mask.all(axis=1)
-                if not full.any():
-                    continue
-                traj = out[f"traj_{t}"].numpy()[full]
-                score = out[f"score_{t}"].numpy()[full]
-                gt = np.asarray(g[f"{t}.gt_xy"])[full]
-                d = np.linalg.norm(traj - gt[:, None], axis=-1)
-                ade.extend(d.mean(-1).min(-1))
-                top = score.argmax(-1)
-                fde.extend(d[np.arange(len(top)), top, -1])
-    return (float(np.mean(ade)) if ade else math.nan, float(np.mean(fde)) if fde else math.nan)
+def transform_scene(cfg, g: dict, angle: float, shift) -> dict:
+    """Scene `g` rotated by `angle` (radians, counter-clockwise) about the scene origin, then shifted by `shift`
+    [2] metres. Positions (node x, y; anchor polylines; ground truth) rotate and shift; velocities, map directions
+    and the [dx, dy] of geometric edge features rotate; everything else (|d|, SSG features, indices, masks,
+    patches, which are heading-up per node, and scene.origin) is shared with `g` unchanged."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot_t = np.array([[c, s], [-s, c]])  # v @ rot_t rotates row vectors v by angle
+    shift = np.asarray(shift, dtype=np.float64)
+
+    def turn(v, move=False):
+        return (np.asarray(v, dtype=np.float64) @ rot_t + (shift if move else 0.0)).astype(np.float32)
+
+    out = dict(g)
+    for t in NODE_TYPES:
+        x = g[f"{t}.x"]
+        out[f"{t}.x"] = np.concatenate([turn(x[:, :2], move=True), turn(x[:, 2:])], axis=1)
+    for rel in cfg.all_relations():
+        if rel.edge_dim == GEOM_EDGE_DIM:
+            attr = g[edge_attr_name(rel.key)]
+            out[edge_attr_name(rel.key)] = np.concatenate([attr[:, :1], turn(attr[:, 1:])], axis=1)
+    for k in ("rb.anchor_xy", "rb.gt_xy", "nrb.gt_xy"):
+        if k in g:
+            out[k] = turn(g[k], move=True)
+    return out
+
+
+def augment(cfg, g: dict, a, epoch: int, position: int) -> dict:
+    """The training copy of the scene at `position` of epoch `epoch`'s order (`--rotate`, `--translate-m`)."""
+    if not (a.rotate or a.translate_m):
+        return g
+    rng = np.random.default_rng((a.seed, epoch, position))
+    angle = rng.uniform(-math.pi, math.pi) if a.rotate else 0.0
+    shift = rng.normal(0.0, a.translate_m, size=2) if a.translate_m else np.zeros(2)
+    return transform_scene(cfg, g, angle, shift)
+
+
+def validation_text(cfg, model, graphs) -> str:
+    """minADE_1/10, minFDE_1/10 and MR_10 of the model and of the constant-velocity baseline (evaluate.py), pooled
+    and per agent type, over the agents with a complete horizon."""
+    model.eval()
+    rows = [r for i, g in enumerate(graphs) for r in scene_rows(cfg, model, g, None, i)]
+    model.train()
+    parts = []
+    for split in (None, "rb", "nrb"):
+        m, cv = summary(rows, 1, split), summary(rows, 0, split)
+        if m is None:
+            continue
+        f = lambda s: (f"ADE {s['minADE']['1']:.3f}/{s['minADE']['10']:.3f} FDE {s['minFDE']['1']:.3f}/"
+                       f"{s['minFDE']['10']:.3f} MR {s['MR']['10']:.3f}")
+        parts.append(f"{split or 'all'} {m['agents']}: {f(m)} (cv {f(cv)})")
+    return "; ".join(parts) if parts else "no agents with a complete horizon"
+
+
+def save_state(path: str, state: dict) -> None:
+    tmp = path + ".tmp"
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def evenly_spaced(items: list, n) -> list:
+    if not n or len(items) <= n:
+        return items
+    return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
 
 
 def main_train(a) -> int:
@@ -123,22 +192,52 @@ def main_train(a) -> int:
     files = sample_files(a.samples)
     if not files:
         raise SystemExit("no sample-*.safetensors under " + ", ".join(a.samples))
-    graphs = [load_graph(f, cfg) for f in files]
-    graphs = [g for g in graphs if agents_with_truth(g) > 0]
-    val = [load_graph(f, cfg) for f in sample_files(a.val)] if a.val else []
+    t_load = time.time()
+    graphs = [g for g in (load_graph(f, cfg) for f in files) if agents_with_truth(g) > 0]
+    val_files = sample_files(a.val) if a.val else []
+    val = [load_graph(f, cfg) for f in evenly_spaced(val_files, a.val_max)]
+    t_load = time.time() - t_load
+    counts = [agents_with_truth(g) for g in graphs]
     tc = cfg.raw["train"]
+    batch = int(tc["batch"])
+    opts = LossOptions(a.score_loss, a.wta_eps)
+    # What a resumed run must share with the run that wrote the state.
+    settings = {"scenes": len(graphs), "agents": sum(counts), "seed": a.seed, "batch": batch,
+                "lr": tc["lr"] if a.lr is None else a.lr, "lr_step_epochs": a.lr_step_epochs or tc["lr_step_epochs"],
+                "lr_gamma": tc["lr_gamma"], "weight_decay": a.weight_decay, "score_loss": opts.score,
+                "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
+    state_path = a.output + ".state.pt"
+    resume_path = a.resume_state
+    if resume_path == "auto":
+        resume_path = state_path if os.path.exists(state_path) else None
+    state = torch.load(resume_path, map_location="cpu", weights_only=True) if resume_path else None
+    if state and a.resume:
+        raise SystemExit("--resume and --resume-state: give one")
+    if state and state["settings"] != settings:
+        diff = {k: (state["settings"].get(k), v) for k, v in settings.items() if state["settings"].get(k) != v}
+        raise SystemExit(f"{resume_path}: written with other settings (state, now): {diff}")
+
     model = init_model(cfg, a.seed)
     if a.resume:
         model.load_state_dict(torch.load(a.resume, map_location="cpu", weights_only=True), strict=True)
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=tc["lr"], weight_decay=tc["weight_decay"])
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=tc["lr_step_epochs"], gamma=tc["lr_gamma"])
-    batch = int(tc["batch"])
-    import warnings
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for _ in range(a.start_epoch):
-            sched.step()
+    opt = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=a.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=settings["lr_step_epochs"], gamma=settings["lr_gamma"])
+    new_progress = lambda: {"sums": {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0}, "seen": 0, "steps": 0,
+                            "epoch_s": 0.0}
+    epoch, pos, progress = a.start_epoch, 0, new_progress()
+    if state:
+        model.load_state_dict(state["model"], strict=True)
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        epoch, pos, progress = state["epoch"], state["position"], state["progress"]
+    else:
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            for _ in range(a.start_epoch):
+                sched.step()
     log = open(a.log, "a") if a.log else None
 
     def say(line: str) -> None:
@@ -147,50 +246,67 @@ def main_train(a) -> int:
             log.write(line + "\n")
             log.flush()
 
-    say(f"train {cfg.name}: {len(graphs)} scenes ({sum(agents_with_truth(g) for g in graphs)} agents with ground truth) "
-        f"from {len(a.samples)} directories, {len(val)} validation scenes; epochs {a.epochs}, seed {a.seed}, "
-        f"batch {batch} agents, Adam lr {tc['lr']} x{tc['lr_gamma']} every {tc['lr_step_epochs']} epochs, "
-        f"weight decay {tc['weight_decay']}")
-    if a.resume:
-        say(f"resumed from {a.resume} at epoch {a.start_epoch + 1} (model weights; Adam's moments start afresh), "
-            f"lr {opt.param_groups[0]['lr']:.2e}")
-    start = time.time()
-    for epoch in range(a.start_epoch, a.epochs):
-        t0 = time.time()
+    def state_now() -> dict:
+        return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "epoch": epoch, "position": pos, "progress": {**progress, "epoch_s": time.time() - t0},
+                "torch_rng": torch.get_rng_state(), "settings": settings}
+
+    say("options: " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("cmd", "fn")))
+    say(f"train {cfg.name}: {len(graphs)} scenes ({sum(counts)} agents with ground truth) from {len(a.samples)} "
+        f"directories, {len(val)} validation scenes (of {len(val_files)}), loaded in {t_load:.1f} s; "
+        f"epochs {a.epochs}, seed {a.seed}, batch {batch} agents")
+    say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
+        f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
+        f"relaxed WTA eps {opts.wta_eps}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
+        f"{a.translate_m} m; state every {a.checkpoint_min} min -> {state_path}")
+    if state:
+        say(f"resumed from {resume_path}: epoch {epoch + 1}, scene {pos} of {len(graphs)} in its order, after "
+            f"{progress['steps']} steps of it; lr {opt.param_groups[0]['lr']:.2e}")
+    elif a.resume:
+        say(f"resumed from {a.resume} at epoch {a.start_epoch + 1} (model weights; the optimiser's moments start "
+            f"afresh), lr {opt.param_groups[0]['lr']:.2e}")
+    if val:
+        say("val columns: minADE_1/minADE_10 m, minFDE_1/minFDE_10 m, MR_10 (2 m) of the model; cv = constant velocity")
+    start = last_save = time.time()
+    while epoch < a.epochs:
+        t0 = time.time() - progress["epoch_s"]
+        sums = progress["sums"]
         order = list(range(len(graphs)))
         random.Random(a.seed + epoch).shuffle(order)
-        sums = {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0}
-        seen = 0
-        pending = []
-        steps = 0
-        for idx in order:
-            g = graphs[idx]
-            pending.append((g, agents_with_truth(g)))
-            if sum(p[1] for p in pending) < batch and idx != order[-1]:
-                continue
-            nn = sum(p[1] for p in pending)
-            gg = collate([p[0] for p in pending])
+        while pos < len(order):
+            end, nn = pos, 0
+            while end < len(order) and nn < batch:
+                nn += counts[order[end]]
+                end += 1
+            gg = collate([augment(cfg, graphs[order[i]], a, epoch, i) for i in range(pos, end)])
             opt.zero_grad()
-            losses = compute_losses(cfg, model(gg), gg)
+            losses = compute_losses(cfg, model(gg), gg, opts)
             losses["total"].backward()
             for k in sums:
                 sums[k] += float(losses[k].detach()) * nn
-            seen += nn
+            progress["seen"] += nn
+            progress["steps"] += 1
             opt.step()
-            steps += 1
-            pending = []
+            pos = end
+            if pos < len(order) and time.time() - last_save >= 60.0 * a.checkpoint_min:
+                save_state(state_path, state_now())
+                last_save = time.time()
         sched.step()
-        model.eval()
-        v = quick_val(model, val) if val else (math.nan, math.nan)
-        model.train()
+        v = f"; val {validation_text(cfg, model, val)}" if val else ""
         tmp = a.output + ".tmp"
         save_pt(model, tmp)
         os.replace(tmp, a.output)
-        say(f"epoch {epoch + 1:3d}/{a.epochs}: loss {sums['total'] / seen:.4f} (reg {sums['reg'] / seen:.4f}, "
-            f"score {sums['score'] / seen:.4f}, yaw {sums['yaw'] / seen:.4f}), {steps} steps, "
-            f"lr {opt.param_groups[0]['lr']:.2e}, {time.time() - t0:.0f} s; val minADE_10 {v[0]:.3f} m, minFDE_1 {v[1]:.3f} m")
+        n = max(progress["seen"], 1)
+        say(f"epoch {epoch + 1:3d}/{a.epochs}: loss {sums['total'] / n:.4f} (reg {sums['reg'] / n:.4f}, "
+            f"score {sums['score'] / n:.4f}, yaw {sums['yaw'] / n:.4f}), {progress['steps']} steps, "
+            f"lr {opt.param_groups[0]['lr']:.2e}, {time.time() - t0:.0f} s{v}")
+        epoch, pos = epoch + 1, 0
+        progress = new_progress()
+        t0 = time.time()
+        save_state(state_path, state_now())
+        last_save = time.time()
         if a.time_budget_min and (time.time() - start) / 60.0 > a.time_budget_min:
-            say(f"stopping after epoch {epoch + 1}: time budget of {a.time_budget_min} min used")
+            say(f"stopping after epoch {epoch}: time budget of {a.time_budget_min} min used")
             break
     say(f"done in {(time.time() - start) / 60.0:.1f} min -> {a.output}")
     return 0
