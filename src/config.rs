@@ -74,9 +74,24 @@ impl std::error::Error for ConfigFileError {
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct ClassTable {
     map: BTreeMap<String, NodeType>,
+    /// The names in ascending order: a class's index is its position here.
+    names: Vec<String>,
 }
 
 impl ClassTable {
+    /// The index of a class name (its rank among the table's names), or `None` if it is not modelled.
+    pub fn index_of(&self, class: &str) -> Option<u16> {
+        self.names
+            .binary_search_by(|n| n.as_str().cmp(class))
+            .ok()
+            .map(|i| i as u16)
+    }
+
+    /// The name of class `i` (see [`ClassTable::index_of`]); empty if out of range.
+    pub fn name(&self, i: u16) -> &str {
+        self.names.get(usize::from(i)).map_or("", String::as_str)
+    }
+
     /// The node type of a class name (nuScenes or INTERACTION style), or `None` if the class is not modelled.
     pub fn node_type(&self, class: &str) -> Option<NodeType> {
         self.map.get(class).copied()
@@ -534,5 +549,6 @@ fn parse_classes(o: &Obj<'_>) -> Result<ClassTable, ConfigFileError> {
             }
         }
     }
-    Ok(ClassTable { map })
+    let names = map.keys().cloned().collect();
+    Ok(ClassTable { map, names })
 }

@@ -8,8 +8,8 @@ use std::fmt;
 
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::model::{
-    forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput, Model, ModelError,
-    NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
+    encode_patches, forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput,
+    Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
 use crate::cpu::{CpuGemm, GemmKind};
@@ -171,6 +171,24 @@ impl Engine {
         Ok(self.prediction())
     }
 
+    /// Map latents (`[patch][latent]`, into `z`) of bit-packed patches, exactly as [`Engine::forward`] computes
+    /// them, whatever batch they come in (for callers that cache latents across frames). Allocation-free.
+    pub fn encode_patches(&mut self, patches: &[u8], z: &mut [f32]) -> Result<(), ForwardError> {
+        let _fp = crate::cpu::fpmode::FlushSubnormals::new();
+        let cfg = *self.weights.config();
+        let flat = self.weights.flat_storage();
+        let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);
+        encode_patches(
+            &model,
+            &self.plan,
+            patches,
+            z,
+            &mut self.arena,
+            &mut self.iarena,
+            &mut self.gemm,
+        )
+    }
+
     /// The predictions of the last successful forward pass.
     pub fn prediction(&self) -> Prediction<'_> {
         let (k, f) = (
@@ -200,6 +218,7 @@ pub fn graph_input<'g>(g: &'g Graph, cfg: &ModelConfig) -> GraphInput<'g> {
         tau: &a.tau,
         cur: &a.cur,
         patches: a.patches.as_deref().unwrap_or(&[]),
+        z_map: &[],
     };
     let mut input = GraphInput {
         rb: agents(&g.rb),

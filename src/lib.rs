@@ -27,9 +27,12 @@ pub mod engine;
 pub mod eval;
 pub mod graph;
 pub mod map;
+pub mod predictor;
 mod rng;
 pub mod scene;
 pub mod tensorfile;
 pub mod timing;
 #[allow(unsafe_code)]
 pub mod weights;
+
+pub use predictor::{Forecasts, Predictor, PredictorError, PredictorOptions};

@@ -34,6 +34,9 @@ pub struct BuilderOptions {
     pub max_matches: usize,
     /// Most points of one anchor polyline.
     pub anchor_points: usize,
+    /// Render every agent node's map patch into the graph (MA variant). Off for a caller that renders and
+    /// encodes only the patches it has not seen (`crate::predictor`), from [`GraphBuilder::nodes`].
+    pub render_patches: bool,
 }
 
 impl Default for BuilderOptions {
@@ -44,6 +47,7 @@ impl Default for BuilderOptions {
             history: HistoryOptions::default(),
             max_matches: 4,
             anchor_points: 1024,
+            render_patches: true,
         }
     }
 }
@@ -152,6 +156,8 @@ pub struct GraphBuilder {
     social: Option<[usize; 4]>,
     timings: BuildTimings,
     report: BuildReport,
+    /// Over capacity, keep the agents nearest to this point (map frame); `None`: the centre of all agents.
+    focus: Option<[f64; 2]>,
 }
 
 fn reserve_edges(cfg: &ModelConfig, cap: &Capacity) -> Vec<EdgeList> {
@@ -233,9 +239,13 @@ impl GraphBuilder {
             agent: Vec::with_capacity(agent_nodes(t)),
             cur: Vec::with_capacity(opts.agents[t]),
             track_id: Vec::with_capacity(opts.agents[t]),
-            patches: c
-                .map_ae
-                .then(|| Vec::with_capacity(agent_nodes(t) * patch_bytes)),
+            patches: c.map_ae.then(|| {
+                Vec::with_capacity(if opts.render_patches {
+                    agent_nodes(t) * patch_bytes
+                } else {
+                    0
+                })
+            }),
             gt: None,
         };
         let k = c.num_modes as usize;
@@ -282,6 +292,7 @@ impl GraphBuilder {
             },
             timings: BuildTimings::default(),
             report: BuildReport::default(),
+            focus: None,
         })
     }
 
@@ -338,6 +349,17 @@ impl GraphBuilder {
         &self.anchors
     }
 
+    /// The time of the last built graph (the latest frame), microseconds.
+    pub fn time_us(&self) -> i64 {
+        self.sampled.timestamp_us
+    }
+
+    /// Over capacity, keep the agents nearest to `focus` (the ego vehicle's position, map frame) rather than
+    /// nearest to the centre of all agents.
+    pub fn set_focus(&mut self, focus: Option<[f64; 2]>) {
+        self.focus = focus;
+    }
+
     /// Forgets the history (a new drive; the map tables stay).
     pub fn reset(&mut self) {
         self.history.clear();
@@ -380,7 +402,8 @@ impl GraphBuilder {
         Ok(&self.graph)
     }
 
-    /// Picks at most the capacity per type (nearest to the origin of all agents), ordered by id; sets the origin.
+    /// Picks at most the capacity per type (nearest to the focus, or to the centre of all agents), ordered by id;
+    /// sets the origin.
     fn choose_agents(&mut self) -> Result<(), SceneError> {
         let s = &self.sampled;
         if s.agents.is_empty() {
@@ -402,7 +425,8 @@ impl GraphBuilder {
             }
             [(b[0] + b[2]) * 0.5, (b[1] + b[3]) * 0.5]
         };
-        let all = bbox_mid(&mut s.agents.iter());
+        let centre = bbox_mid(&mut s.agents.iter());
+        let all = self.focus.unwrap_or(centre);
         self.report.dropped_agents = 0;
         for (t, ty) in NodeType::AGENTS.iter().enumerate() {
             self.order.clear();
@@ -425,7 +449,7 @@ impl GraphBuilder {
             }
         }
         self.origin = if self.report.dropped_agents == 0 {
-            all
+            centre
         } else {
             let chosen = &self.chosen;
             bbox_mid(&mut chosen.iter().flatten().map(|&i| &s.agents[i]))
@@ -781,6 +805,12 @@ impl GraphBuilder {
 
     fn patches(&mut self) -> Result<(), SceneError> {
         if !self.cfg.map_ae {
+            return Ok(());
+        }
+        if !self.opts.render_patches {
+            for g in [&mut self.graph.rb, &mut self.graph.nrb] {
+                g.patches.as_mut().expect("MA variant").clear();
+            }
             return Ok(());
         }
         let me = &self.cfg.map_encoder;

@@ -65,6 +65,8 @@ struct Obs {
 struct Track {
     id: i64,
     ty: NodeType,
+    /// Index in the class table ([`ClassTable::index_of`]).
+    class: u16,
     /// Ring of observations, oldest first from `start`.
     obs: Vec<Obs>,
     start: usize,
@@ -201,6 +203,7 @@ impl History {
             .map(|_| Track {
                 id: 0,
                 ty: NodeType::Rb,
+                class: 0,
                 obs: vec![Obs::default(); opts.max_observations],
                 start: 0,
                 len: 0,
@@ -238,6 +241,19 @@ impl History {
     }
 
     /// Forgets everything.
+    /// The class-table index of live track `id`.
+    pub fn class_of(&self, id: i64) -> Option<u16> {
+        self.index
+            .binary_search_by_key(&id, |e| e.0)
+            .ok()
+            .map(|i| self.tracks[self.index[i].1].class)
+    }
+
+    /// The class table the history maps names with.
+    pub fn classes(&self) -> &ClassTable {
+        &self.classes
+    }
+
     pub fn clear(&mut self) {
         for &(_, s) in &self.index {
             self.tracks[s].len = 0;
@@ -285,17 +301,46 @@ impl History {
         let mut report = FrameReport::default();
         let keep_from = now.saturating_sub(history_span_us.saturating_add(self.opts.max_gap_us));
         for a in frame.agents {
-            let Some(ty) = self.classes.node_type(a.class) else {
+            let (Some(ty), Some(class)) = (
+                self.classes.node_type(a.class),
+                self.classes.index_of(a.class),
+            ) else {
                 report.unknown_class += 1;
                 continue;
             };
-            let vals = [a.x, a.y, a.vx, a.vy, a.yaw, a.length, a.width];
+            // Walkers and cyclists may come without heading or size: the velocity's direction and the default size.
+            let (yaw, length, width) = if ty == NodeType::Nrb {
+                (
+                    if a.yaw.is_nan() {
+                        if a.vx.hypot(a.vy) > 0.0 {
+                            a.vy.atan2(a.vx)
+                        } else {
+                            0.0
+                        }
+                    } else {
+                        a.yaw
+                    },
+                    if a.length.is_nan() {
+                        super::DEFAULT_LENGTH_M
+                    } else {
+                        a.length
+                    },
+                    if a.width.is_nan() {
+                        super::DEFAULT_WIDTH_M
+                    } else {
+                        a.width
+                    },
+                )
+            } else {
+                (a.yaw, a.length, a.width)
+            };
+            let vals = [a.x, a.y, a.vx, a.vy, yaw, length, width];
             if vals.iter().any(|v| !v.is_finite())
                 || a.x.abs() > 1e6
                 || a.y.abs() > 1e6
                 || a.vx.hypot(a.vy) > 150.0
-                || a.length < 0.0
-                || a.width < 0.0
+                || length < 0.0
+                || width < 0.0
             {
                 report.invalid += 1;
                 continue;
@@ -325,15 +370,16 @@ impl History {
                 t.start = 0;
             }
             t.ty = ty;
+            t.class = class;
             t.push(Obs {
                 t: now,
                 x: a.x,
                 y: a.y,
                 vx: a.vx,
                 vy: a.vy,
-                yaw: a.yaw,
-                length: a.length,
-                width: a.width,
+                yaw,
+                length,
+                width,
             });
             t.last_seen = now;
             t.current = true;

@@ -18,7 +18,12 @@ pub mod tracks;
 
 use std::fmt;
 
-/// One agent's state in a frame: map frame, metres, m/s, radians.
+/// Size assumed for an agent without one (INTERACTION's pedestrian files have none), metres.
+pub const DEFAULT_LENGTH_M: f64 = 4.5;
+pub const DEFAULT_WIDTH_M: f64 = 1.8;
+
+/// One agent's state in a frame: map frame, metres, m/s, radians. Walkers and cyclists (nrb classes) may leave
+/// `yaw`, `length` and `width` NaN (unknown): the history then uses the velocity's direction and the default size.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AgentState<'a> {
     /// Track id, stable over frames.

@@ -263,7 +263,10 @@ impl Tracks {
             } else {
                 0.0
             });
-            let (length, width) = (num(9)?.unwrap_or(4.5), num(10)?.unwrap_or(1.8));
+            let (length, width) = (
+                num(9)?.unwrap_or(super::DEFAULT_LENGTH_M),
+                num(10)?.unwrap_or(super::DEFAULT_WIDTH_M),
+            );
             t.rows.push(TrackRow {
                 id,
                 timestamp_ms: ts,

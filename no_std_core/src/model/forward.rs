@@ -229,7 +229,11 @@ fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize;
         index_err(tn, None, a.tau, cfg.history_steps as usize)?;
         index_err(cn, None, a.cur, nodes)?;
         finite_err(xn, None, a.x)?;
-        if cfg.map_ae {
+        if cfg.map_ae && !a.z_map.is_empty() {
+            let zn = if t == 0 { "rb.z_map" } else { "nrb.z_map" };
+            shape_err(zn, None, a.z_map.len(), nodes * cfg.latent_dim())?;
+            finite_err(zn, None, a.z_map)?;
+        } else if cfg.map_ae {
             let px = cfg.map_encoder.patch_px as usize;
             shape_err(
                 pn,
@@ -540,10 +544,7 @@ pub fn forward<G: Gemm, P: Probe>(
     }
 
     if cfg.map_ae {
-        for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            let geom = conv_geom(l);
-            crate::kernels::conv::tap_offsets(&mut iarena[plan.taps[i].clone()], &geom);
-        }
+        fill_taps(cfg, plan, iarena);
         map_context(m, plan, g, &n, iarena, &mut b, gemm, probe);
         probe.mark(Mark::MapEncoder);
     }
@@ -808,91 +809,28 @@ fn map_context<G: Gemm, P: Probe>(
 ) {
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
-    let me = &cfg.map_encoder;
-    let (ch, px) = (me.channels as usize, me.patch_px as usize);
     let latent = cfg.latent_dim();
-    let bytes = ch * px * px / 8;
-    let layers = me.layers();
-    let in0 = px * px * ch;
     for t in 0..2 {
-        let patches = g.agents(t).patches;
-        let mut start = 0;
-        while start < n[t] {
-            let nb = PATCH_BATCH.min(n[t] - start);
-            for p in 0..nb {
-                let node = start + p;
-                unpack_patch(
-                    &mut b.patch[p * in0..(p + 1) * in0],
-                    &patches[node * bytes..(node + 1) * bytes],
-                    ch,
-                    px,
-                );
-            }
-            // Ping-pong: layer i reads the patch batch or act[1 - cur] and writes act[cur].
-            let mut cur = 0usize;
-            for (i, l) in layers.iter().enumerate() {
-                let geom = conv_geom(l);
-                let in_len = geom.in_px * geom.in_px * geom.in_ch;
-                let rows = geom.out_px * geom.out_px;
-                let out_len = rows * geom.out_ch;
-                let (wt, bias) = (m.t(m.idx.map_enc + 2 * i), m.t(m.idx.map_enc + 2 * i + 1));
-                let offsets = &iarena[plan.taps[i].clone()];
-                let [a0, a1] = &mut b.act;
-                let (src, dst): (&[f32], &mut [f32]) = match (i, cur) {
-                    (0, _) => (&b.patch[..nb * in_len], &mut a0[..nb * out_len]),
-                    (_, 0) => (&a1[..nb * in_len], &mut a0[..nb * out_len]),
-                    _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
-                };
-                if gemm.prefers_indirect() {
-                    gemm.gemm_indirect(
-                        nb * rows,
-                        geom.out_ch,
-                        geom.k * geom.k,
-                        geom.in_ch,
-                        src,
-                        offsets,
-                        rows,
-                        in_len,
-                        wt,
-                        geom.out_ch,
-                        dst,
-                        geom.out_ch,
-                    );
-                    add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
-                    crate::kernels::act::leaky_relu(dst, me.leaky_slope);
-                } else {
-                    for p in 0..nb {
-                        conv2d(
-                            gemm,
-                            &mut dst[p * out_len..(p + 1) * out_len],
-                            &src[p * in_len..(p + 1) * in_len],
-                            &geom,
-                            wt,
-                            bias,
-                            me.leaky_slope,
-                            b.cols,
-                            offsets,
-                        );
-                    }
-                }
-                if i + 1 < layers.len() {
-                    cur = 1 - cur;
-                }
-            }
-            // Flatten each last HWC activation in PyTorch's CHW order.
-            let last = layers[layers.len() - 1];
-            let (op, oc) = ((last.out_px * last.out_px) as usize, last.out_ch as usize);
-            let act = &b.act[cur];
-            for p in 0..nb {
-                let z = &mut b.z[t][(start + p) * latent..(start + p + 1) * latent];
-                let a = &act[p * op * oc..(p + 1) * op * oc];
-                for c in 0..oc {
-                    for q in 0..op {
-                        z[c * op + q] = a[q * oc + c];
-                    }
-                }
-            }
-            start += nb;
+        let a = g.agents(t);
+        if a.z_map.is_empty() {
+            let [act0, act1] = &mut b.act;
+            let enc = EncoderBufs {
+                patch: &mut *b.patch,
+                cols: &mut *b.cols,
+                act: [&mut **act0, &mut **act1],
+            };
+            encode_into(
+                m,
+                plan,
+                iarena,
+                a.patches,
+                n[t],
+                &mut b.z[t][..n[t] * latent],
+                enc,
+                gemm,
+            );
+        } else {
+            b.z[t][..n[t] * latent].copy_from_slice(a.z_map);
         }
         record(
             probe,
@@ -1095,4 +1033,160 @@ fn decode<G: Gemm>(
             k_modes,
         );
     }
+}
+
+/// The map-encoder scratch regions of the arena.
+struct EncoderBufs<'a> {
+    patch: &'a mut [f32],
+    cols: &'a mut [f32],
+    act: [&'a mut [f32]; 2],
+}
+
+fn fill_taps(cfg: &crate::config::ModelConfig, plan: &Plan, iarena: &mut [u32]) {
+    for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
+        crate::kernels::conv::tap_offsets(&mut iarena[plan.taps[i].clone()], &conv_geom(l));
+    }
+}
+
+/// Encodes `n` bit-packed patches into `z` (`[n][latent]`), in batches of [`PATCH_BATCH`]. Every output element
+/// of every layer is one reduction in a fixed order over that patch's own inputs, so a patch's latent does not
+/// depend on the batch it is in.
+#[allow(clippy::too_many_arguments)]
+fn encode_into<G: Gemm>(
+    m: &Model<'_>,
+    plan: &Plan,
+    iarena: &[u32],
+    patches: &[u8],
+    n: usize,
+    z: &mut [f32],
+    b: EncoderBufs<'_>,
+    gemm: &mut G,
+) {
+    let cfg = &m.cfg;
+    let me = &cfg.map_encoder;
+    let (ch, px) = (me.channels as usize, me.patch_px as usize);
+    let latent = cfg.latent_dim();
+    let bytes = ch * px * px / 8;
+    let layers = me.layers();
+    let in0 = px * px * ch;
+    let EncoderBufs { patch, cols, act } = b;
+    let [a0, a1] = act;
+    let mut start = 0;
+    while start < n {
+        let nb = PATCH_BATCH.min(n - start);
+        for p in 0..nb {
+            let node = start + p;
+            unpack_patch(
+                &mut patch[p * in0..(p + 1) * in0],
+                &patches[node * bytes..(node + 1) * bytes],
+                ch,
+                px,
+            );
+        }
+        // Ping-pong: layer i reads the patch batch or act[1 - cur] and writes act[cur].
+        let mut cur = 0usize;
+        for (i, l) in layers.iter().enumerate() {
+            let geom = conv_geom(l);
+            let in_len = geom.in_px * geom.in_px * geom.in_ch;
+            let rows = geom.out_px * geom.out_px;
+            let out_len = rows * geom.out_ch;
+            let (wt, bias) = (m.t(m.idx.map_enc + 2 * i), m.t(m.idx.map_enc + 2 * i + 1));
+            let offsets = &iarena[plan.taps[i].clone()];
+            let (src, dst): (&[f32], &mut [f32]) = match (i, cur) {
+                (0, _) => (&patch[..nb * in_len], &mut a0[..nb * out_len]),
+                (_, 0) => (&a1[..nb * in_len], &mut a0[..nb * out_len]),
+                _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
+            };
+            if gemm.prefers_indirect() {
+                gemm.gemm_indirect(
+                    nb * rows,
+                    geom.out_ch,
+                    geom.k * geom.k,
+                    geom.in_ch,
+                    src,
+                    offsets,
+                    rows,
+                    in_len,
+                    wt,
+                    geom.out_ch,
+                    dst,
+                    geom.out_ch,
+                );
+                add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
+                crate::kernels::act::leaky_relu(dst, me.leaky_slope);
+            } else {
+                for p in 0..nb {
+                    conv2d(
+                        gemm,
+                        &mut dst[p * out_len..(p + 1) * out_len],
+                        &src[p * in_len..(p + 1) * in_len],
+                        &geom,
+                        wt,
+                        bias,
+                        me.leaky_slope,
+                        cols,
+                        offsets,
+                    );
+                }
+            }
+            if i + 1 < layers.len() {
+                cur = 1 - cur;
+            }
+        }
+        // Flatten each last HWC activation in PyTorch's CHW order.
+        let last = layers[layers.len() - 1];
+        let (op, oc) = ((last.out_px * last.out_px) as usize, last.out_ch as usize);
+        let act: &[f32] = if cur == 0 { a0 } else { a1 };
+        for p in 0..nb {
+            let zp = &mut z[(start + p) * latent..(start + p + 1) * latent];
+            let a = &act[p * op * oc..(p + 1) * op * oc];
+            for c in 0..oc {
+                for q in 0..op {
+                    zp[c * op + q] = a[q * oc + c];
+                }
+            }
+        }
+        start += nb;
+    }
+}
+
+/// Map latents of `n` bit-packed patches (`[node][channel][row][px / 8]`) into `z` (`[n][latent]`), with the
+/// arena of a forward pass as scratch: exactly the latents [`forward`] computes for those patches, whatever
+/// batch they come in. For callers that cache latents across frames.
+pub fn encode_patches<G: Gemm>(
+    m: &Model<'_>,
+    plan: &Plan,
+    patches: &[u8],
+    z: &mut [f32],
+    arena: &mut [f32],
+    iarena: &mut [u32],
+    gemm: &mut G,
+) -> Result<(), ForwardError> {
+    let cfg = &m.cfg;
+    if !cfg.map_ae {
+        return Err(ForwardError::Shape {
+            what: "patches (the model has no map encoder)",
+            relation: None,
+            len: patches.len(),
+            expected: 0,
+        });
+    }
+    if arena.len() < plan.f32_len || iarena.len() < plan.u32_len {
+        return Err(ForwardError::Arena);
+    }
+    let me = &cfg.map_encoder;
+    let bytes = (me.channels * me.patch_px * me.patch_px / 8) as usize;
+    let n = patches.len() / bytes.max(1);
+    shape_err("patches", None, patches.len(), n * bytes)?;
+    shape_err("z_map", None, z.len(), n * cfg.latent_dim())?;
+    fill_taps(cfg, plan, iarena);
+    let [patch, cols, act0, act1] =
+        carve(arena, [&plan.patch, &plan.cols, &plan.act[0], &plan.act[1]]);
+    let enc = EncoderBufs {
+        patch,
+        cols,
+        act: [act0, act1],
+    };
+    encode_into(m, plan, iarena, patches, n, z, enc, gemm);
+    Ok(())
 }

@@ -13,6 +13,10 @@ pub struct AgentInput<'g> {
     pub cur: &'g [u32],
     /// Bit-packed map patches `[node][channel][row][px / 8]` (map-AE variant; empty otherwise).
     pub patches: &'g [u8],
+    /// Map latents computed before, `[node][latent]` (map-AE variant, optional): when given they are used
+    /// instead of encoding `patches`, which may then be empty. A latent depends on its patch alone and is the
+    /// same bits however it was batched ([`crate::model::encode_patches`]), so a caller may cache them.
+    pub z_map: &'g [f32],
 }
 
 /// The edges of one relation (any order; the engine sorts them).

@@ -27,7 +27,7 @@ use crate::manifest;
 use crate::name::NameBuf;
 use crate::schema::{NodeType, Op, Stage};
 
-pub use forward::{forward, ForwardError, Mark, NoProbe, Probe};
+pub use forward::{encode_patches, forward, ForwardError, Mark, NoProbe, Probe};
 pub use input::{AgentInput, EdgeInput, GraphInput, OutputBuffers, OutputCounts};
 pub use plan::{Capacity, Plan};
 

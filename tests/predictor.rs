@@ -1,0 +1,335 @@
+//! The streaming [`Predictor`] on real INTERACTION traffic (read from ../shared, never committed): every frame's
+//! network output equals, bit for bit, a from-scratch computation of that frame (a separate graph builder that
+//! renders every patch, and a separate engine that encodes them all); no allocation in push + predict after the
+//! first frames (counted per thread); typed errors and documented policies for bad frames and bad set-ups.
+
+#[path = "support/counting.rs"]
+mod counting;
+
+#[global_allocator]
+static A: counting::Counting = counting::Counting;
+
+use std::path::{Path, PathBuf};
+
+use trajgraph::config::ConfigFile;
+use trajgraph::engine::{graph_input, Engine, Prediction};
+use trajgraph::map::compiled::CompiledMap;
+use trajgraph::map::{compile_osm_file, CompileOptions};
+use trajgraph::predictor::{Predictor, PredictorError, PredictorOptions};
+use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
+use trajgraph::scene::history::HistoryOptions;
+use trajgraph::scene::tracks::{frame, Tracks};
+use trajgraph::scene::{AgentState, Frame, SceneError};
+use trajgraph::weights::Weights;
+use trajgraph_core::config::ModelConfig;
+use trajgraph_core::schema::NodeType;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn interaction() -> PathBuf {
+    root().join("../shared/data/interaction")
+}
+
+/// An INTERACTION map compiled as `map compile` does (anchor table with the paper settings).
+fn map(location: &str) -> CompiledMap {
+    compile_osm_file(
+        &interaction().join(format!("maps/{location}.osm")),
+        Some((0.0, 0.0)),
+        &CompileOptions {
+            anchors: Some(ModelConfig::paper().graph.anchors),
+            ..CompileOptions::default()
+        },
+    )
+    .unwrap()
+}
+
+fn golden(name: &str) -> Weights {
+    Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap()
+}
+
+fn options() -> PredictorOptions {
+    PredictorOptions {
+        max_agents: [64, 64],
+        max_tracks: 256,
+        max_map_nodes: 4096,
+        ..PredictorOptions::default()
+    }
+}
+
+fn bits(p: &Prediction<'_>) -> Vec<u32> {
+    [p.rb, p.nrb]
+        .iter()
+        .flat_map(|a| a.traj.iter().chain(a.prob).chain(a.score))
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+#[test]
+fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
+    let dir = interaction().join("recorded_trackfiles/DR_USA_Intersection_EP0");
+    let tracks = Tracks::read_list(&format!(
+        "{},{}",
+        dir.join("vehicle_tracks_000.csv").display(),
+        dir.join("pedestrian_tracks_000.csv").display()
+    ))
+    .unwrap();
+    let m = map("DR_USA_Intersection_EP0");
+    let cfg = ConfigFile::load(&root().join("tools/reference/configs/golden_full.json")).unwrap();
+    let opts = options();
+    let mut p = Predictor::new(m.clone(), golden("golden_full"), opts).unwrap();
+    // From scratch: its own builder (every patch rendered into the graph) and its own engine.
+    let mut b = GraphBuilder::new(
+        m,
+        &cfg,
+        BuilderOptions {
+            agents: opts.max_agents,
+            map_nodes: opts.max_map_nodes,
+            history: HistoryOptions {
+                max_tracks: opts.max_tracks,
+                ..HistoryOptions::default()
+            },
+            ..BuilderOptions::default()
+        },
+    )
+    .unwrap();
+    let mut e = Engine::new(golden("golden_full"), b.capacity()).unwrap();
+    let mut states: Vec<AgentState> = Vec::with_capacity(1024);
+    let (mut frames, mut compared, mut nodes, mut hits, mut allocs) = (0, 0, 0, 0, 0);
+    for &t in tracks.timestamps().iter().take(1200) {
+        tracks.states_at(t, &mut states);
+        let f = frame(t, &states);
+        let before = counting::thread_allocations();
+        p.push(&f).unwrap();
+        let got = p.predict().map(|_| ());
+        if frames >= 30 {
+            allocs += counting::thread_allocations() - before;
+        }
+        frames += 1;
+        b.push(&f).unwrap();
+        let want = b.build().map(|g| graph_input(g, &cfg.config));
+        match (got, want) {
+            (Ok(()), Ok(input)) => {
+                let reference = bits(&e.forward(&input).unwrap());
+                assert_eq!(
+                    bits(&p.engine().prediction()),
+                    reference,
+                    "frame at {t} ms differs from the from-scratch computation"
+                );
+                compared += 1;
+                nodes += p.cache_stats().nodes;
+                hits += p.cache_stats().hits;
+                check_forecasts(&p, &e);
+            }
+            (
+                Err(PredictorError::Scene(SceneError::NoAgents { .. })),
+                Err(SceneError::NoAgents { .. }),
+            ) => {}
+            (got, want) => panic!(
+                "frame at {t} ms: predictor {got:?}, from scratch {:?}",
+                want.err()
+            ),
+        }
+    }
+    println!(
+        "{compared} of {frames} frames compared; latent cache: {hits} of {nodes} agent nodes ({:.0}%)",
+        100.0 * hits as f64 / nodes.max(1) as f64
+    );
+    assert!(compared >= 1000, "only {compared} frames with agents");
+    assert!(
+        hits * 2 > nodes,
+        "the cache should serve most nodes at 10 Hz: {hits} of {nodes}"
+    );
+    assert_eq!(
+        allocs, 0,
+        "{allocs} allocations in push + predict after warm-up"
+    );
+}
+
+/// Forecasts are the engine's output in the map frame, modes by probability, anchors from the table.
+fn check_forecasts(p: &Predictor, e: &Engine) {
+    let f = p.forecasts();
+    let g = p.builder().graph();
+    let o = g.origin.unwrap();
+    let pred = e.prediction();
+    let (k, (steps, _)) = (f.num_modes(), f.steps());
+    assert_eq!(f.len(), g.rb.num_agents() + g.nrb.num_agents());
+    for (i, a) in f.iter().enumerate() {
+        let (t, j) = if i < g.rb.num_agents() {
+            (NodeType::Rb, i)
+        } else {
+            (NodeType::Nrb, i - g.rb.num_agents())
+        };
+        assert_eq!(a.kind(), t);
+        assert_eq!(a.track_id(), g.agents(t).track_id[j]);
+        assert!(!a.class().is_empty());
+        let pr = if t == NodeType::Rb { pred.rb } else { pred.nrb };
+        let mut last = f32::INFINITY;
+        for (r, mode) in a.modes().enumerate() {
+            assert!(
+                mode.probability <= last,
+                "rank {r} more probable than rank {}",
+                r - 1
+            );
+            last = mode.probability;
+            let m = mode.model_mode;
+            assert_eq!(mode.probability, pr.prob[j * k + m]);
+            let s = steps - 1;
+            let q = &pr.traj[((j * k + m) * steps + s) * 2..][..2];
+            assert_eq!(mode.path[s].x, f64::from(q[0]) + o[0]);
+            assert_eq!(mode.path[s].y, f64::from(q[1]) + o[1]);
+            assert!(mode.path.iter().all(|q| q.heading.is_finite()));
+            if t == NodeType::Nrb {
+                assert!(mode.anchor_lanelets.is_empty());
+            }
+        }
+        let sum: f32 = a.modes().map(|m| m.probability).sum();
+        assert!((sum - 1.0).abs() < 1e-4, "probabilities sum to {sum}");
+    }
+}
+
+fn agent(id: i64, class: &'static str, x: f64, y: f64) -> AgentState<'static> {
+    AgentState {
+        id,
+        class,
+        x,
+        y,
+        vx: 1.0,
+        vy: 0.0,
+        yaw: 0.0,
+        length: 4.5,
+        width: 1.8,
+    }
+}
+
+#[test]
+fn bad_frames_and_set_ups_get_typed_errors() {
+    let m = map("DR_DEU_Merging_MT");
+    let (x, y) = {
+        let s = m.segment[m.segment.len() / 2];
+        (s[0], s[1])
+    };
+    let mut p = Predictor::new(m.clone(), golden("golden_full"), options()).unwrap();
+    assert!(matches!(
+        p.predict(),
+        Err(PredictorError::Scene(SceneError::NoFrame))
+    ));
+    let a = [agent(1, "car", x, y), agent(2, "car", x + 8.0, y)];
+    p.push(&Frame {
+        timestamp_us: 1_000_000,
+        agents: &a,
+    })
+    .unwrap();
+    // Time not increasing: refused, nothing changes.
+    let e = p
+        .push(&Frame {
+            timestamp_us: 1_000_000,
+            agents: &a,
+        })
+        .unwrap_err();
+    assert!(
+        matches!(
+            e,
+            PredictorError::Scene(SceneError::TimeNotIncreasing { .. })
+        ),
+        "{e}"
+    );
+    // A repeated id: refused.
+    let dup = [agent(1, "car", x, y), agent(1, "car", x + 3.0, y)];
+    let e = p
+        .push(&Frame {
+            timestamp_us: 1_100_000,
+            agents: &dup,
+        })
+        .unwrap_err();
+    assert!(
+        matches!(e, PredictorError::Scene(SceneError::DuplicateId { id: 1 })),
+        "{e}"
+    );
+    // Non-finite and absurd values: the agent is left out and counted; unknown classes are counted.
+    let mut bad = [
+        agent(1, "car", x + 0.1, y),
+        agent(2, "car", f64::NAN, y),
+        agent(3, "car", 1e30, y),
+        agent(4, "spaceship", x, y),
+        agent(5, "pedestrian/bicycle", x + 2.0, y + 2.0),
+    ];
+    bad[4].yaw = f64::NAN; // walkers may come without heading or size
+    bad[4].length = f64::NAN;
+    bad[4].width = f64::NAN;
+    let r = p
+        .push(&Frame {
+            timestamp_us: 1_100_000,
+            agents: &bad,
+        })
+        .unwrap();
+    assert_eq!((r.accepted, r.invalid, r.unknown_class), (2, 2, 1));
+    let f = p.predict().unwrap();
+    assert_eq!(f.len(), 2);
+    let walker = f.iter().find(|a| a.track_id() == 5).unwrap();
+    assert_eq!(walker.kind(), NodeType::Nrb);
+    assert_eq!(walker.class(), "pedestrian/bicycle");
+    // A pack without an anchor table (or for other settings) is refused with a hint to recompile.
+    let mut plain = m.clone();
+    plain.anchors = Default::default();
+    let e = Predictor::new(plain, golden("golden_full"), options())
+        .err()
+        .unwrap();
+    assert!(
+        matches!(e, PredictorError::AnchorTable { pack: None, .. }),
+        "{e}"
+    );
+    assert!(e.to_string().contains("map compile"), "{e}");
+    let e = Predictor::new(
+        m.clone(),
+        golden("golden_full"),
+        PredictorOptions {
+            max_agents: [0, 0],
+            ..options()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(matches!(e, PredictorError::Options(_)), "{e}");
+    let e = Predictor::open(Path::new("/nonexistent.tgm"), Path::new("x.tgw"), options())
+        .err()
+        .unwrap();
+    assert!(matches!(e, PredictorError::Map(_)), "{e}");
+}
+
+#[test]
+fn over_capacity_the_agents_nearest_the_focus_are_kept() {
+    let m = map("DR_DEU_Merging_MT");
+    let s = m.segment[m.segment.len() / 2];
+    let mut p = Predictor::new(
+        m,
+        golden("golden_full"),
+        PredictorOptions {
+            max_agents: [3, 1],
+            ..options()
+        },
+    )
+    .unwrap();
+    let agents: Vec<AgentState> = (0..8)
+        .map(|i| agent(i, "car", s[0] + 6.0 * i as f64, s[1]))
+        .collect();
+    p.set_focus(Some([s[0] + 42.0, s[1]]));
+    p.push(&Frame {
+        timestamp_us: 0,
+        agents: &agents,
+    })
+    .unwrap();
+    let f = p.predict().unwrap();
+    assert_eq!(f.dropped(), 5);
+    let ids: Vec<i64> = f.iter().map(|a| a.track_id()).collect();
+    assert_eq!(ids, [5, 6, 7]);
+    let mem = p.memory();
+    assert!(mem.engine > 0 && mem.latents > 0 && mem.anchor_table > 0 && mem.total() > mem.engine);
+}
+
+#[test]
+fn a_predictor_can_move_to_another_thread() {
+    fn is_send<T: Send>() {}
+    is_send::<Predictor>();
+}
