@@ -9,35 +9,10 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec, SCENES};
-use trajgraph::weights::{encode_weight_file, EngineTensor, Weights};
-use trajgraph_core::format::Dtype;
-use trajgraph_core::manifest;
+use trajgraph::weights::Weights;
 
-/// Deterministic weights of the right shapes, scaled like a trained network's (timing ignores the values, but
-/// the magnitudes keep activations normal, away from denormals).
 fn weights(cfg: &ConfigFile) -> Weights {
-    let mut tensors = Vec::new();
-    let mut state = 0x1234_5678_9abc_def0u64;
-    manifest::visit::<()>(&cfg.config, &mut |s| {
-        let n = s.shape.numel().unwrap() as usize;
-        let fan_in = s.shape.dims()[0].max(1) as f32;
-        let values = (0..n)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                (((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5) * 2.0 / fan_in.sqrt()
-            })
-            .collect();
-        tensors.push(EngineTensor {
-            name: s.name.as_str().into(),
-            shape: s.shape.dims().to_vec(),
-            values,
-        });
-        Ok(())
-    })
-    .unwrap();
-    Weights::from_bytes(&encode_weight_file(cfg, &tensors, Dtype::F32).unwrap()).unwrap()
+    trajgraph::graph::synthetic::synthetic_weights(cfg)
 }
 
 fn bench_forward(c: &mut Criterion) {

@@ -428,3 +428,34 @@ mod tests {
         assert_eq!(a, b);
     }
 }
+
+/// Deterministic weights of the right shapes for `cfg`, scaled like a trained network's (uniform in
+/// `±1/sqrt(fan_in)`), so activations stay normal: for benchmarks of paper-sized models, which time the
+/// arithmetic and ignore the values.
+pub fn synthetic_weights(cfg: &crate::config::ConfigFile) -> crate::weights::Weights {
+    use crate::weights::{encode_weight_file, EngineTensor, Weights};
+    let mut tensors = Vec::new();
+    let mut state = 0x1234_5678_9abc_def0u64;
+    trajgraph_core::manifest::visit::<()>(&cfg.config, &mut |s| {
+        let n = s.shape.numel().expect("manifest shapes are finite") as usize;
+        let fan_in = s.shape.dims()[0].max(1) as f32;
+        let values = (0..n)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5) * 2.0 / fan_in.sqrt()
+            })
+            .collect();
+        tensors.push(EngineTensor {
+            name: s.name.as_str().into(),
+            shape: s.shape.dims().to_vec(),
+            values,
+        });
+        Ok(())
+    })
+    .expect("the manifest visits every tensor");
+    let bytes = encode_weight_file(cfg, &tensors, trajgraph_core::format::Dtype::F32)
+        .expect("synthetic tensors have the manifest's shapes");
+    Weights::from_bytes(&bytes).expect("a freshly encoded weight file is valid")
+}

@@ -189,9 +189,15 @@ enum Command {
         /// The frame to predict from, ms.
         #[arg(long)]
         at: Option<i64>,
-        /// Every frame of the track file in order (10 Hz), printing p50/p99/max latency per frame.
+        /// Every frame of the track file in order through the predictor, printing min/p50/p99/p99.9/max latency
+        /// per stage (the first, cold frame apart).
         #[arg(long)]
         stream: bool,
+        /// Most agents per type (road-bound, non-road-bound) in one prediction; more are left out, the farthest
+        /// from the centre of all agents first.
+        #[arg(long, default_value = "64")]
+        max_agents: usize,
+        /// Write the forecasts (with --at) or the latency statistics (with --stream) as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
         #[arg(long)]
@@ -718,6 +724,7 @@ fn main() -> Result<()> {
             tracks,
             at,
             stream,
+            max_agents,
             json,
             png,
             svg,
@@ -753,8 +760,15 @@ fn main() -> Result<()> {
                     svg,
                 )
             };
-            let m = mapcmd::load_any(&map, origin)?;
+            let anchors = dataset::load_config_or_weights(&weights)?
+                .config
+                .graph
+                .anchors;
+            let t = std::time::Instant::now();
+            let m = mapcmd::load_for_model(&map, origin, &anchors)?;
             predict::cmd_predict(predict::PredictArgs {
+                map_load_s: t.elapsed().as_secs_f64(),
+                max_agents,
                 map: m,
                 weights: &weights,
                 tracks: &tracks,

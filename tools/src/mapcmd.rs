@@ -71,6 +71,28 @@ pub fn load_any(path: &Path, origin: Option<(f64, f64)>) -> Result<CompiledMap> 
     load(path)
 }
 
+/// A map for the predictor: a pack as it is, or an OSM file compiled in memory with its anchor table (seconds on a
+/// large map; `map compile` it once to start in milliseconds).
+pub fn load_for_model(
+    path: &Path,
+    origin: Option<(f64, f64)>,
+    anchors: &trajgraph_core::config::AnchorConfig,
+) -> Result<CompiledMap> {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
+    {
+        let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
+        let opts = CompileOptions {
+            anchors: Some(*anchors),
+            ..CompileOptions::default()
+        };
+        return compile_osm_file(path, Some(origin), &opts)
+            .with_context(|| format!("compiling {}", path.display()));
+    }
+    load(path)
+}
+
 pub fn load(path: &Path) -> Result<CompiledMap> {
     pack::open(path).with_context(|| format!("opening {}", path.display()))
 }

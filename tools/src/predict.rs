@@ -11,8 +11,10 @@ use trajgraph::eval::{mode_order, sample_metrics, DrivableMask, SampleMetrics, S
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::geometry::P2;
+use trajgraph::predictor::{Pose, Predictor, PredictorError, PredictorOptions, StageTimes};
 use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::AgentState;
+use trajgraph::scene::SceneError;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::Stats;
 use trajgraph::weights::Weights;
@@ -20,88 +22,70 @@ use trajgraph_core::model::Capacity;
 use trajgraph_core::schema::NodeType;
 use trajgraph_tools::render::{draw_map, map_svg, Canvas, Rgb, View};
 
-use crate::scenecmd::builder_for_tracks;
-
-/// One agent's prediction in the map frame.
+/// One agent's prediction in the map frame, for pictures and JSON.
 pub struct AgentForecast {
     pub id: i64,
     pub rb: bool,
+    pub class: String,
     /// Observed positions of the history window, oldest first.
     pub history: Vec<P2>,
-    /// Modes by probability, descending: (probability, path).
-    pub modes: Vec<(f64, Vec<P2>)>,
+    /// Modes by probability, descending: (probability, path of (x, y, heading), anchor lanelet ids).
+    pub modes: Vec<(f64, Vec<Pose>, Vec<i64>)>,
     /// Anchor paths (rb agents), in mode order of the model.
     pub anchors: Vec<Vec<P2>>,
 }
 
-/// Mode `m` of agent `i` (K modes, F steps) of an engine output, in the map frame (scene + `origin`).
-fn mode_path(
-    p: &trajgraph::engine::AgentPrediction<'_>,
-    i: usize,
-    m: usize,
-    k: usize,
-    f: usize,
-    origin: [f64; 2],
-) -> Vec<P2> {
-    let base = (i * k + m) * f * 2;
-    (0..f)
-        .map(|s| {
-            [
-                f64::from(p.traj[base + 2 * s]) + origin[0],
-                f64::from(p.traj[base + 2 * s + 1]) + origin[1],
-            ]
-        })
-        .collect()
-}
-
-/// Forecasts of every agent of a graph from the engine's last output.
-fn forecasts(g: &Graph, engine: &Engine, k: usize, f: usize) -> Vec<AgentForecast> {
+/// The predictor's last forecasts, with each agent's history and anchor polylines from its last graph.
+fn forecasts(p: &Predictor) -> Vec<AgentForecast> {
+    let g = p.builder().graph();
     let o = g.origin.unwrap_or([0.0, 0.0]);
-    let pred = engine.prediction();
-    let mut out = Vec::new();
-    let mut order = Vec::new();
-    for (t, p) in [(NodeType::Rb, &pred.rb), (NodeType::Nrb, &pred.nrb)] {
-        let a = g.agents(t);
-        for i in 0..a.num_agents() {
-            let history: Vec<P2> =
-                a.x.iter()
-                    .zip(&a.agent)
-                    .filter(|(_, &ag)| ag as usize == i)
-                    .map(|(x, _)| [f64::from(x[0]) + o[0], f64::from(x[1]) + o[1]])
-                    .collect();
-            let prob: Vec<f64> = p.prob[i * k..(i + 1) * k]
+    let k = p.forecasts().num_modes();
+    let scene = |q: &[f32; 2]| [f64::from(q[0]) + o[0], f64::from(q[1]) + o[1]];
+    p.forecasts()
+        .iter()
+        .map(|a| {
+            let t = a.kind();
+            let nodes = g.agents(t);
+            let j = nodes
+                .track_id
                 .iter()
-                .map(|&v| f64::from(v))
-                .collect();
-            mode_order(&prob, &mut order);
-            let modes = order
+                .position(|&id| id == a.track_id())
+                .expect("forecast agents are the graph's");
+            let history = nodes
+                .x
                 .iter()
-                .map(|&m| (prob[m], mode_path(p, i, m, k, f, o)))
+                .zip(&nodes.agent)
+                .filter(|(_, &ag)| ag as usize == j)
+                .map(|(x, _)| scene(&[x[0], x[1]]))
                 .collect();
             let mut anchors = Vec::new();
             if let (NodeType::Rb, Some(an)) = (t, &g.anchors) {
                 for m in 0..k {
-                    if an.mask[i * k + m] == 1 {
-                        let (lo, hi) = (an.ptr[i * k + m] as usize, an.ptr[i * k + m + 1] as usize);
-                        anchors.push(
-                            an.xy[lo..hi]
-                                .iter()
-                                .map(|q| [f64::from(q[0]) + o[0], f64::from(q[1]) + o[1]])
-                                .collect(),
-                        );
+                    if an.mask[j * k + m] == 1 {
+                        let (lo, hi) = (an.ptr[j * k + m] as usize, an.ptr[j * k + m + 1] as usize);
+                        anchors.push(an.xy[lo..hi].iter().map(scene).collect());
                     }
                 }
             }
-            out.push(AgentForecast {
-                id: a.track_id[i],
+            AgentForecast {
+                id: a.track_id(),
                 rb: t == NodeType::Rb,
+                class: a.class().to_string(),
                 history,
-                modes,
+                modes: a
+                    .modes()
+                    .map(|m| {
+                        (
+                            f64::from(m.probability),
+                            m.path.to_vec(),
+                            m.anchor_lanelets.to_vec(),
+                        )
+                    })
+                    .collect(),
                 anchors,
-            });
-        }
-    }
-    out
+            }
+        })
+        .collect()
 }
 
 pub struct PredictArgs<'a> {
@@ -113,65 +97,159 @@ pub struct PredictArgs<'a> {
     pub png: Option<PathBuf>,
     pub svg: Option<PathBuf>,
     pub stream: bool,
+    /// Capacity per agent type (road-bound, non-road-bound); more are dropped by the predictor's policy.
+    pub max_agents: usize,
+    /// Seconds it took to open (or compile) the map.
+    pub map_load_s: f64,
+}
+
+/// Latency of each stage over a stream, the first (cold) frame apart.
+#[derive(Default)]
+struct StreamStats {
+    stages: [Vec<f64>; 6],
+    total: Vec<f64>,
+    cold: Option<f64>,
+    nodes: usize,
+    hits: usize,
+    skipped: usize,
+}
+
+impl StreamStats {
+    fn add(&mut self, p: &Predictor) {
+        let t = p.times();
+        if self.cold.is_none() {
+            self.cold = Some(t.total());
+            return;
+        }
+        for (v, x) in self.stages.iter_mut().zip(t.values()) {
+            v.push(x);
+        }
+        self.total.push(t.total());
+        self.nodes += p.cache_stats().nodes;
+        self.hits += p.cache_stats().hits;
+    }
+
+    fn text(&mut self, header: String) -> String {
+        let mut s = header;
+        let line = |name: &str, st: Stats| {
+            format!(
+                "  {name:<8} min {:8.2}  p50 {:8.2}  p99 {:8.2}  p99.9 {:8.2}  max {:8.2} ms\n",
+                st.min * 1e3,
+                st.median * 1e3,
+                st.p99 * 1e3,
+                st.p999 * 1e3,
+                st.max * 1e3
+            )
+        };
+        for (name, v) in StageTimes::NAMES.iter().zip(self.stages.iter_mut()) {
+            s.push_str(&line(name, Stats::of(v)));
+        }
+        let total = Stats::of(&mut self.total);
+        s.push_str(&line("total", total));
+        let _ = writeln!(
+            s,
+            "  cold first frame {:.2} ms; max/p50 {:.2}; map latents reused for {:.0}% of agent nodes",
+            self.cold.unwrap_or(0.0) * 1e3,
+            total.max / total.median.max(1e-12),
+            100.0 * self.hits as f64 / self.nodes.max(1) as f64
+        );
+        s
+    }
+
+    fn json(&mut self, threads: usize, setup_s: f64) -> serde_json::Value {
+        let ms = |x: f64| (x * 1e6).round() / 1e3;
+        let mut stages = serde_json::Map::new();
+        for (name, v) in StageTimes::NAMES.iter().zip(self.stages.iter_mut()) {
+            let st = Stats::of(v);
+            stages.insert(
+                name.to_string(),
+                serde_json::json!({"p50_ms": ms(st.median), "p99_ms": ms(st.p99), "max_ms": ms(st.max)}),
+            );
+        }
+        let t = Stats::of(&mut self.total);
+        serde_json::json!({
+            "frames": self.total.len(),
+            "threads": threads,
+            "stages": stages,
+            "total": {"min_ms": ms(t.min), "p50_ms": ms(t.median), "p99_ms": ms(t.p99), "p999_ms": ms(t.p999), "max_ms": ms(t.max)},
+            "cold_ms": ms(self.cold.unwrap_or(0.0)),
+            "setup_ms": ms(setup_s),
+            "skipped_frames": self.skipped,
+            "latent_reuse": self.hits as f64 / self.nodes.max(1) as f64,
+        })
+    }
+}
+
+fn frame_of<'a>(
+    tracks: &'a Tracks,
+    t: i64,
+    states: &'a mut Vec<AgentState<'a>>,
+) -> trajgraph::scene::Frame<'a> {
+    tracks.states_at(t, states);
+    frame(t, states)
 }
 
 pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
+    let t_w = Instant::now();
     let weights =
         Weights::open(a.weights).with_context(|| format!("loading {}", a.weights.display()))?;
-    let cfg = weights.config_file().clone();
-    let model = cfg.config;
+    let weights_s = t_w.elapsed().as_secs_f64();
+    let name = weights.config_file().name.clone();
+    let model = *weights.config();
     let tracks = Tracks::read_list(&a.tracks.to_string_lossy())
         .with_context(|| format!("reading {}", a.tracks.display()))?;
     let ts = tracks.timestamps();
     if ts.is_empty() {
         bail!("{}: no rows", a.tracks.display());
     }
-    let (k, f) = (model.num_modes as usize, model.future_steps as usize);
-    let span = i64::from(model.history_steps) * (f64::from(model.step_s) * 1000.0) as i64 + 1000;
+    let opts = PredictorOptions {
+        max_agents: [a.max_agents, a.max_agents],
+        ..PredictorOptions::default()
+    };
+    let t_new = Instant::now();
+    let mut p = Predictor::new(a.map, weights, opts).context("setting up the predictor")?;
+    let new_s = t_new.elapsed().as_secs_f64();
+    let setup = format!(
+        "set-up: map {:.1} ms, weights {:.1} ms, Predictor::new {:.1} ms",
+        a.map_load_s * 1e3,
+        weights_s * 1e3,
+        new_s * 1e3
+    );
     if a.stream {
-        let mut b = builder_for_tracks(a.map, &cfg, &tracks, (ts[0], ts[ts.len() - 1]))?;
-        let mut engine = Engine::new(weights, b.capacity()).context("setting up the engine")?;
-        let mut states: Vec<AgentState> = Vec::new();
-        let (mut build, mut fwd, mut total) = (Vec::new(), Vec::new(), Vec::new());
+        let mut st = StreamStats::default();
         for &t in &ts {
-            tracks.states_at(t, &mut states);
-            let t0 = Instant::now();
-            b.push(&frame(t, &states))
+            let mut states = Vec::new();
+            p.push(&frame_of(&tracks, t, &mut states))
                 .with_context(|| format!("frame at {t} ms"))?;
-            let g = match b.build() {
-                Ok(g) => g,
-                Err(trajgraph::scene::SceneError::NoAgents { .. }) => continue,
-                Err(e) => return Err(e).with_context(|| format!("building the graph at {t} ms")),
-            };
-            let t1 = Instant::now();
-            engine
-                .forward(&graph_input(g, &model))
-                .with_context(|| format!("forward pass at {t} ms"))?;
-            let t2 = Instant::now();
-            build.push((t1 - t0).as_secs_f64());
-            fwd.push((t2 - t1).as_secs_f64());
-            total.push((t2 - t0).as_secs_f64());
+            match p.predict() {
+                Ok(_) => st.add(&p),
+                Err(PredictorError::Scene(SceneError::NoAgents { .. })) => st.skipped += 1,
+                Err(e) => return Err(e).with_context(|| format!("predicting at {t} ms")),
+            }
         }
-        let n = total.len();
-        let line = |name: &str, v: &mut Vec<f64>| {
-            let s = Stats::of(v);
-            format!(
-                "{name:<14} p50 {:8.2} ms   p99 {:8.2} ms   max {:8.2} ms",
-                s.median * 1e3,
-                s.p99 * 1e3,
-                s.max * 1e3
-            )
-        };
-        println!(
-            "{}: {n} frames streamed ({} ms to {} ms), model {}",
+        if st.total.is_empty() {
+            bail!(
+                "{}: no frame had a modelled agent (classes the model knows: see `trajgraph inspect`)",
+                a.tracks.display()
+            );
+        }
+        let header = format!(
+            "{}: {} frames streamed ({} ms to {} ms, {} without agents), model {name}, 1 thread; {setup}; per frame:\n",
             a.tracks.display(),
+            st.total.len() + 1,
             ts[0],
             ts[ts.len() - 1],
-            cfg.name
+            st.skipped,
         );
-        println!("{}", line("graph build", &mut build));
-        println!("{}", line("forward", &mut fwd));
-        println!("{}", line("frame total", &mut total));
+        if let Some(path) = &a.json {
+            let v = st.json(1, a.map_load_s + weights_s + new_s);
+            write_atomic(path, format!("{v:#}\n").as_bytes())
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        print!("{}", st.text(header));
+        if let Some(path) = &a.json {
+            println!("wrote {}", path.display());
+        }
         return Ok(());
     }
     let at = match a.at_ms {
@@ -179,43 +257,46 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         None => bail!("--at TIMESTAMP_MS is needed (or --stream)"),
     };
     if ts.binary_search(&at).is_err() {
-        let near = ts.iter().min_by_key(|&&t| (t - at).abs()).copied();
-        bail!("no frame at {at} ms in the tracks (nearest: {near:?} ms)");
+        let near = ts
+            .iter()
+            .min_by_key(|&&t| (t - at).abs())
+            .copied()
+            .unwrap_or(0);
+        bail!("no frame at {at} ms in the tracks (the nearest is at {near} ms)");
     }
-    let mut b = builder_for_tracks(a.map, &cfg, &tracks, (at - span, at))?;
-    let mut states: Vec<AgentState> = Vec::new();
+    let span = i64::from(model.history_steps) * (f64::from(model.step_s) * 1000.0) as i64 + 1000;
     for &t in ts.iter().filter(|&&t| t <= at && t >= at - span) {
-        tracks.states_at(t, &mut states);
-        b.push(&frame(t, &states))
+        let mut states = Vec::new();
+        p.push(&frame_of(&tracks, t, &mut states))
             .with_context(|| format!("frame at {t} ms"))?;
     }
-    let t0 = Instant::now();
-    let g = b
-        .build()
-        .with_context(|| format!("building the graph at {at} ms"))?
-        .clone();
-    let t1 = Instant::now();
-    let mut engine = Engine::new(weights, b.capacity()).context("setting up the engine")?;
-    let t2 = Instant::now();
-    engine
-        .forward(&graph_input(&g, &model))
-        .context("forward pass")?;
-    let t3 = Instant::now();
-    let fc = forecasts(&g, &engine, k, f);
+    p.predict()
+        .with_context(|| format!("predicting at {at} ms"))?;
+    let times = *p.times();
+    let fc = forecasts(&p);
+    let g = p.builder().graph();
     println!(
-        "{} at {at} ms, model {}: {} rb and {} nrb agents, {} map nodes; graph build {:.1} ms, forward {:.1} ms (engine set-up {:.1} ms)",
+        "{} at {at} ms, model {name}: {} rb and {} nrb agents, {} map nodes; graph {:.1} ms, patches {:.1} ms, \
+         map encoder {:.1} ms, network {:.1} ms ({setup})",
         a.tracks.display(),
-        cfg.name,
         g.rb.num_agents(),
         g.nrb.num_agents(),
         g.m.len(),
-        (t1 - t0).as_secs_f64() * 1e3,
-        (t3 - t2).as_secs_f64() * 1e3,
-        (t2 - t1).as_secs_f64() * 1e3
+        times.graph * 1e3,
+        times.patches * 1e3,
+        times.encode * 1e3,
+        times.forward * 1e3,
     );
+    if p.forecasts().dropped() > 0 {
+        println!(
+            "  {} agents left out (capacity {} per type; --max-agents)",
+            p.forecasts().dropped(),
+            a.max_agents
+        );
+    }
     for af in fc.iter().take(8) {
-        let (p, path) = &af.modes[0];
-        let end = path.last().copied().unwrap_or([0.0, 0.0]);
+        let (p, path, _) = &af.modes[0];
+        let end = path.last().map_or([0.0, 0.0], |q| [q.x, q.y]);
         let now = af.history.last().copied().unwrap_or([0.0, 0.0]);
         println!(
             "  {:>4} {:<3} at ({:7.1}, {:7.1}): top mode p = {:.2}, in 6 s at ({:7.1}, {:7.1}), {:5.1} m away; {} anchors",
@@ -234,20 +315,21 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         println!("  ... and {} more agents", fc.len() - 8);
     }
     let box_ = scene_box(&fc);
-    if let Some(p) = &a.json {
-        write_atomic(p, forecast_json(&fc, at).as_bytes())
-            .with_context(|| format!("writing {}", p.display()))?;
-        println!("wrote {}", p.display());
+    let map = p.builder().map();
+    if let Some(path) = &a.json {
+        write_atomic(path, format!("{:#}\n", forecast_json(&fc, at)).as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
-    if let Some(p) = &a.png {
-        write_atomic(p, &forecast_png(b.map(), &fc, box_, 1400))
-            .with_context(|| format!("writing {}", p.display()))?;
-        println!("wrote {}", p.display());
+    if let Some(path) = &a.png {
+        write_atomic(path, &forecast_png(map, &fc, box_, 1400))
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
-    if let Some(p) = &a.svg {
-        write_atomic(p, forecast_svg(b.map(), &fc, box_).as_bytes())
-            .with_context(|| format!("writing {}", p.display()))?;
-        println!("wrote {}", p.display());
+    if let Some(path) = &a.svg {
+        write_atomic(path, forecast_svg(map, &fc, box_).as_bytes())
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("wrote {}", path.display());
     }
     Ok(())
 }
@@ -259,8 +341,8 @@ fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
         .flat_map(|a| {
             a.history
                 .iter()
-                .chain(a.modes.iter().flat_map(|m| m.1.iter()))
                 .copied()
+                .chain(a.modes.iter().flat_map(|m| m.1.iter().map(|q| [q.x, q.y])))
         })
         .collect();
     if pts.is_empty() {
@@ -270,37 +352,35 @@ fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
     [b[0] - 10.0, b[1] - 10.0, b[2] + 10.0, b[3] + 10.0]
 }
 
-fn forecast_json(fc: &[AgentForecast], at: i64) -> String {
-    let line = |l: &[P2]| {
-        format!(
-            "[{}]",
-            l.iter()
-                .map(|p| format!("[{:.3},{:.3}]", p[0], p[1]))
-                .collect::<Vec<_>>()
-                .join(",")
-        )
-    };
-    let mut s = format!("{{\"timestamp_ms\":{at},\"agents\":[");
-    for (i, a) in fc.iter().enumerate() {
-        let modes: Vec<String> = a
-            .modes
-            .iter()
-            .map(|(p, l)| format!("{{\"probability\":{p:.6},\"path\":{}}}", line(l)))
-            .collect();
-        let anchors: Vec<String> = a.anchors.iter().map(|l| line(l)).collect();
-        let _ = write!(
-            s,
-            "{}{{\"id\":{},\"type\":\"{}\",\"history\":{},\"modes\":[{}],\"anchors\":[{}]}}",
-            if i > 0 { "," } else { "" },
-            a.id,
-            if a.rb { "rb" } else { "nrb" },
-            line(&a.history),
-            modes.join(","),
-            anchors.join(",")
-        );
-    }
-    s.push_str("]}\n");
-    s
+/// The forecast file of `predict --json` (schema in docs/predictor.md).
+fn forecast_json(fc: &[AgentForecast], at: i64) -> serde_json::Value {
+    let r3 = |v: f64| (v * 1e3).round() / 1e3;
+    let line = |l: &[P2]| -> Vec<[f64; 2]> { l.iter().map(|p| [r3(p[0]), r3(p[1])]).collect() };
+    let agents: Vec<serde_json::Value> = fc
+        .iter()
+        .map(|a| {
+            let modes: Vec<serde_json::Value> = a
+                .modes
+                .iter()
+                .map(|(p, path, ids)| {
+                    serde_json::json!({
+                        "probability": (p * 1e6).round() / 1e6,
+                        "path": path.iter().map(|q| [r3(q.x), r3(q.y), r3(q.heading)]).collect::<Vec<_>>(),
+                        "anchor_lanelets": ids,
+                    })
+                })
+                .collect();
+            serde_json::json!({
+                "id": a.id,
+                "type": if a.rb { "rb" } else { "nrb" },
+                "class": a.class,
+                "history": line(&a.history),
+                "modes": modes,
+                "anchors": a.anchors.iter().map(|l| line(l)).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    serde_json::json!({"timestamp_ms": at, "agents": agents})
 }
 
 const RB_COLOR: Rgb = [30, 70, 200];
@@ -328,12 +408,12 @@ pub fn forecast_png(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4], width:
     for a in fc {
         let now = *a.history.last().unwrap_or(&[0.0, 0.0]);
         // Least likely first, so the likely ones are on top.
-        for (p, path) in a.modes.iter().rev() {
+        for (p, path, _) in a.modes.iter().rev() {
             let mut l = vec![now];
-            l.extend_from_slice(path);
+            l.extend(path.iter().map(|q| [q.x, q.y]));
             let (c, _) = shade(*p);
             cv.line(&px(&l), 1.0 + 2.5 * p.clamp(0.0, 1.0), c, None);
-            cv.dot(view.px(*path.last().unwrap_or(&now)), 1.5 + 2.0 * p, c);
+            cv.dot(view.px(*l.last().unwrap_or(&now)), 1.5 + 2.0 * p, c);
         }
     }
     for a in fc {
@@ -367,9 +447,9 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
     }
     for a in fc {
         let now = *a.history.last().unwrap_or(&[0.0, 0.0]);
-        for (p, path) in a.modes.iter().rev() {
+        for (p, path, _) in a.modes.iter().rev() {
             let mut l = vec![now];
-            l.extend_from_slice(path);
+            l.extend(path.iter().map(|q| [q.x, q.y]));
             let (c, op) = shade(*p);
             let _ = writeln!(s, "<polyline points='{}' fill='none' stroke='{}' stroke-opacity='{op:.2}' stroke-width='{:.2}'><title>agent {} p={p:.3}</title></polyline>", pts(&l), rgb(c), 0.3 + 0.7 * p, a.id);
         }
@@ -399,6 +479,26 @@ pub fn forecast_svg(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4]) -> Str
 
 // ---------------------------------------------------------------------------------------------------------------
 // eval
+
+/// Mode `m` of agent `i` (K modes, F steps) of an engine output, in the map frame (scene + `origin`).
+fn mode_path(
+    p: &trajgraph::engine::AgentPrediction<'_>,
+    i: usize,
+    m: usize,
+    k: usize,
+    f: usize,
+    origin: [f64; 2],
+) -> Vec<P2> {
+    let base = (i * k + m) * f * 2;
+    (0..f)
+        .map(|s| {
+            [
+                f64::from(p.traj[base + 2 * s]) + origin[0],
+                f64::from(p.traj[base + 2 * s + 1]) + origin[1],
+            ]
+        })
+        .collect()
+}
 
 /// Where the samples come from.
 pub enum EvalInput<'a> {

@@ -166,8 +166,18 @@ fn simulate_dataset_predict_eval() {
     assert!(std::fs::read_to_string(p("f.svg"))
         .unwrap()
         .contains("<polyline"));
-    let json = std::fs::read_to_string(p("f.json")).unwrap();
-    assert!(json.contains("\"probability\"") && json.contains("\"anchors\""));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("f.json")).unwrap()).unwrap();
+    let first = &json["agents"][0];
+    assert!(
+        first["modes"][0]["probability"].is_number() && first["anchors"].is_array(),
+        "{first}"
+    );
+    assert_eq!(
+        first["modes"][0]["path"][0].as_array().unwrap().len(),
+        3,
+        "x, y, heading"
+    );
     let out = ok(&[
         "predict",
         "--map",
@@ -177,8 +187,30 @@ fn simulate_dataset_predict_eval() {
         "--tracks",
         &p("t.csv"),
         "--stream",
+        "--json",
+        &p("stream.json"),
     ]);
-    assert!(out.contains("frame total") && out.contains("p99"), "{out}");
+    assert!(
+        out.contains("total") && out.contains("p99.9") && out.contains("cold first frame"),
+        "{out}"
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("stream.json")).unwrap()).unwrap();
+    for key in ["frames", "threads", "cold_ms"] {
+        assert!(stats[key].is_number(), "{key} in {stats}");
+    }
+    for key in ["p50_ms", "p99_ms", "p999_ms", "max_ms"] {
+        assert!(
+            stats["total"][key].as_f64().unwrap() > 0.0,
+            "total.{key} in {stats}"
+        );
+    }
+    for stage in ["graph", "forward"] {
+        assert!(
+            stats["stages"][stage]["p50_ms"].as_f64().unwrap() > 0.0,
+            "{stage} in {stats}"
+        );
+    }
 
     // Eval on the samples and straight from the tracks: the same numbers (the same graphs).
     let a = ok(&[
