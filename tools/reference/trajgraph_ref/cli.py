@@ -164,8 +164,33 @@ def main(argv=None) -> int:
                    help="continue exactly where this training state left off; auto: OUTPUT.state.pt if it exists")
     s.add_argument("--resume", help="start from these weights (.pt) ...")
     s.add_argument("--start-epoch", type=int, default=0, help="... as after this many epochs (learning-rate schedule, shuffling)")
+    s.add_argument("--map-encoder", metavar="MA.pt",
+                   help="MA configs: the pretrained map encoder (`pretrain-ma` output), loaded, frozen (eval-mode "
+                   "BatchNorm) and run once per node at load time")
     s.add_argument("-o", "--output", required=True, help="model state dict (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
+
+    from .map_ae import DEFAULT_BATCH, DEFAULT_EPOCHS, DEFAULT_PATCHES, PAPER
+    s = sub.add_parser("pretrain-ma", help="pretrain the map autoencoder on the patches of MA samples (MODEL.md 4.7)",
+                       description="Pretrain the map autoencoder (encoder + mirrored decoder, MSE) on the rb/nrb "
+                       "patches of `dataset build` samples; the module docstring of trajgraph_ref/map_ae.py "
+                       "describes data, split and output.")
+    s.add_argument("--config", required=True, help="an MA model configuration (its map_encoder block)")
+    s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable)")
+    s.add_argument("--patches", type=int, default=DEFAULT_PATCHES, metavar="N",
+                   help=f"use at most N patches, evenly spaced over all agent nodes (default {DEFAULT_PATCHES})")
+    s.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS,
+                   help=f"default {DEFAULT_EPOCHS} (paper: {PAPER['epochs']}, on a GPU)")
+    s.add_argument("--lr", type=float, default=PAPER["lr"], help=f"Adam learning rate (default {PAPER['lr']})")
+    s.add_argument("--batch", type=int, default=DEFAULT_BATCH, help=f"patches per step (default {DEFAULT_BATCH})")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    s.add_argument("--log", help="append the settings and one line per epoch to this file")
+    s.add_argument("--resume-state", metavar="FILE|auto",
+                   help="continue after the last epoch of this state; auto: OUTPUT.state.pt if it exists")
+    s.add_argument("-o", "--output", required=True,
+                   help="state dict (.pt): map_encoder.* (the full model's names) and map_decoder.*")
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.map_ae", fromlist=["main_pretrain"]).main_pretrain(a))
 
     s = sub.add_parser("eval", help="reference metrics on `dataset build` samples; optionally compare with the engine's")
     s.add_argument("--config", required=True)

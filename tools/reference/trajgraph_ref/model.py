@@ -30,6 +30,8 @@ from .graphio import Graph, edge_attr_name, edge_index_name, unpack_patches
 
 # Patches are decoded and encoded in chunks so that capacity-sized scenes fit in memory.
 PATCH_CHUNK = 64
+# Optional in-memory graph key with precomputed map-AE latents per agent node (not part of the file format).
+ZMAP_KEY = "{}.zmap"
 
 
 def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
@@ -78,7 +80,12 @@ class HeteroLayer(nn.Module):
 
 
 class MapEncoder(nn.Module):
-    """Conv2d -> BatchNorm2d -> LeakyReLU per configured layer; output flattened to the latent."""
+    """Conv2d -> BatchNorm2d -> LeakyReLU per configured layer; output flattened to the latent.
+
+    `freeze()` (used with a pretrained encoder, map_ae.py) turns gradients off and pins the module in eval mode:
+    a later `.train()` of the enclosing model leaves it in eval mode, so BatchNorm keeps its running statistics."""
+
+    frozen = False
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -90,11 +97,31 @@ class MapEncoder(nn.Module):
             blocks.append(b)
         self.blocks = nn.ModuleList(blocks)
         self.slope = cfg.ma_leaky_slope
+        self.latent_dim = cfg.latent_dim
 
     def forward(self, x: Tensor) -> Tensor:
         for b in self.blocks:
             x = F.leaky_relu(b.bn(b.conv(x)), self.slope)
         return x.flatten(1)
+
+    def freeze(self) -> "MapEncoder":
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self.frozen = True
+        return self.eval()
+
+    def train(self, mode: bool = True) -> "MapEncoder":
+        return super().train(mode and not self.frozen)
+
+    def encode_packed(self, packed: np.ndarray) -> Tensor:
+        """Latents [N, latent] of bit-packed patches [N, C, P, P/8], without gradient, in chunks of PATCH_CHUNK."""
+        n = packed.shape[0]
+        out = torch.zeros(n, self.latent_dim)
+        with torch.no_grad():
+            for s in range(0, n, PATCH_CHUNK):
+                x = torch.from_numpy(unpack_patches(packed[s:s + PATCH_CHUNK]))
+                out[s:s + PATCH_CHUNK] = self(x)
+        return out
 
 
 class Head(nn.Module):
@@ -132,18 +159,16 @@ class TrajGraphModel(nn.Module):
     # ------------------------------------------------------------------------------------------------------
     def encode_patches(self, packed: np.ndarray) -> Tensor:
         """Map-AE latent for bit-packed patches [N, C, P, P/8]; the encoder is frozen (no gradient)."""
-        n = packed.shape[0]
-        out = torch.zeros(n, self.cfg.latent_dim)
-        with torch.no_grad():
-            for s in range(0, n, PATCH_CHUNK):
-                x = torch.from_numpy(unpack_patches(packed[s:s + PATCH_CHUNK]))
-                out[s:s + PATCH_CHUNK] = self.map_encoder(x)
-        return out
+        return self.map_encoder.encode_packed(packed)
 
     def forward(self, g: Graph, intermediates: Optional[Dict[str, Tensor]] = None,
                 marks: Optional[list] = None) -> Dict[str, Tensor]:
         """Outputs for graph `g`. `intermediates` collects per-stage tensors; `marks` collects (stage, time) pairs
-        at the same stage boundaries the engine reports (for `bench`)."""
+        at the same stage boundaries the engine reports (for `bench`).
+
+        MA: where `g` carries `<t>.zmap` [N_t, latent] float32 (map-AE latents computed beforehand, e.g. the
+        trainer's cache from map_ae.cache_zmap), those are used and the encoder is skipped; otherwise the latents
+        are encoded from `<t>.patch`. Dropout applies to either after the lookup."""
         import time
         cfg = self.cfg
         rec = intermediates if intermediates is not None else None
@@ -183,7 +208,8 @@ class TrajGraphModel(nn.Module):
 
         if cfg.map_ae:
             for t in AGENT_TYPES:
-                z = self.encode_patches(np.asarray(g[f"{t}.patch"]))
+                zk = ZMAP_KEY.format(t)
+                z = torch.from_numpy(np.asarray(g[zk])) if zk in g else self.encode_patches(np.asarray(g[f"{t}.patch"]))
                 keep(f"zmap.{t}", z)
                 h[t] = self.map_ctx[t](torch.cat([h[t], self.map_dropout(z)], dim=-1))
                 keep(f"ctx.{t}", h[t])

@@ -2,7 +2,8 @@
 
     python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
         --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
-        [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR]
+        [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR] \\
+        [--map-encoder MA.pt]
 
 - One sample is one scene with many agents. The batch is counted in agents with ground truth: consecutive scenes
   are joined into one graph (disjoint union) until `train.batch` agents are in it, then one forward pass, the
@@ -10,8 +11,13 @@
   scenes are loaded into memory up front (the log says how long that took).
 - Deterministic for a seed on one thread: initialisation from the seed, shuffling with `random.Random(seed + epoch)`,
   augmentation from `numpy.random.default_rng((seed, epoch, position in the epoch's order))`.
-- The map autoencoder (MA) is pretrained separately and frozen in the paper; this trainer trains configurations
-  without MA (the demo config) and refuses MA configs rather than training the encoder end to end silently.
+- The map autoencoder (MA) is pretrained separately and frozen, as in the paper: MA configs need
+  `--map-encoder MA.pt` (the output of `pretrain-ma`, map_ae.py) and are refused without it rather than training
+  the encoder end to end silently. The encoder's weights are loaded into the model's map encoder and frozen (no
+  gradients, not given to the optimiser, BatchNorm kept in eval mode while the rest trains, so its running
+  statistics stay those of pretraining). Every agent node's z_map is computed once when its scene is loaded and
+  kept in the scene as `<t>.zmap` (the patches are then dropped from memory); the forward pass uses it and skips
+  the encoder. Dropout on z_map still applies per step. The encoder's weights (unchanged) are part of `-o`.
 
 Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
 - Optimiser: AdamW (decoupled weight decay, `--weight-decay`, default 1e-4) instead of Adam with the config's L2
@@ -25,8 +31,8 @@ Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configu
 - Augmentation: `--rotate` rotates each training scene about the scene origin by a uniform random angle,
   `--translate-m S` then shifts it by a normal offset of std S metres (transform_scene: node positions and
   velocities / directions, geometric edge features [|d|, dx, dy], anchors and ground truth; SSG edge features and
-  the heading-up map patches are invariant; `scene.origin` is left as it is, so an augmented scene no longer maps
-  to the map frame, which training does not use).
+  the heading-up map patches and their cached z_map are invariant; `scene.origin` is left as it is, so an
+  augmented scene no longer maps to the map frame, which training does not use).
 
 Checkpoints and resuming:
 - `-o` gets the model's state dict after every epoch (temporary file, then rename; the converter reads it).
@@ -58,6 +64,7 @@ from .config import GEOM_EDGE_DIM, NODE_TYPES, load_config
 from .evaluate import scene_rows, summary
 from .graphio import edge_attr_name, load_graph
 from .losses import LossOptions, compute_losses
+from .map_ae import cache_zmap, encoder_digest, load_map_encoder
 from .model import init_model
 
 
@@ -119,7 +126,10 @@ def transform_scene(cfg, g: dict, angle: float, shift) -> dict:
     """Scene `g` rotated by `angle` (radians, counter-clockwise) about the scene origin, then shifted by `shift`
     [2] metres. Positions (node x, y; anchor polylines; ground truth) rotate and shift; velocities, map directions
     and the [dx, dy] of geometric edge features rotate; everything else (|d|, SSG features, indices, masks,
-    patches, which are heading-up per node, and scene.origin) is shared with `g` unchanged."""
+    patches, which are heading-up per node, and scene.origin) is shared with `g` unchanged. That includes the
+    cached map latents `<t>.zmap` of `train --map-encoder`: each is the encoder's output for a patch rendered in
+    the node's own heading-up frame, so it does not depend on the orientation or origin of the scene frame and
+    stays valid for the rotated, shifted scene."""
     c, s = math.cos(angle), math.sin(angle)
     rot_t = np.array([[c, s], [-s, c]])  # v @ rot_t rotates row vectors v by angle
     shift = np.asarray(shift, dtype=np.float64)
@@ -186,16 +196,33 @@ def main_train(a) -> int:
     torch.set_flush_denormal(True)
     torch.manual_seed(a.seed)
     cfg = load_config(a.config)
-    if cfg.map_ae:
-        raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (MODEL.md section 7); "
-                         "train a configuration without map_ae")
+    ma_path = getattr(a, "map_encoder", None)
+    if cfg.map_ae and not ma_path:
+        raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (MODEL.md section 7); give its "
+                         "weights with --map-encoder MA.pt (from `python -m trajgraph_ref pretrain-ma`), or train a "
+                         "configuration without map_ae")
+    if ma_path and not cfg.map_ae:
+        raise SystemExit(f"--map-encoder: {a.config} has no map autoencoder (variant.map_ae is off)")
     files = sample_files(a.samples)
     if not files:
         raise SystemExit("no sample-*.safetensors under " + ", ".join(a.samples))
+    encoder = load_map_encoder(cfg, ma_path) if cfg.map_ae else None
+    t_zmap = [0.0, 0]
+
+    def prepared(g):
+        """MA: the scene with its z_map cache instead of its patches (map_ae.cache_zmap), timed."""
+        if encoder is None:
+            return g
+        t = time.time()
+        g = cache_zmap(encoder, g)
+        t_zmap[0] += time.time() - t
+        t_zmap[1] += 1
+        return g
+
     t_load = time.time()
-    graphs = [g for g in (load_graph(f, cfg) for f in files) if agents_with_truth(g) > 0]
+    graphs = [prepared(g) for g in (load_graph(f, cfg) for f in files) if agents_with_truth(g) > 0]
     val_files = sample_files(a.val) if a.val else []
-    val = [load_graph(f, cfg) for f in evenly_spaced(val_files, a.val_max)]
+    val = [prepared(load_graph(f, cfg)) for f in evenly_spaced(val_files, a.val_max)]
     t_load = time.time() - t_load
     counts = [agents_with_truth(g) for g in graphs]
     tc = cfg.raw["train"]
@@ -206,6 +233,8 @@ def main_train(a) -> int:
                 "lr": tc["lr"] if a.lr is None else a.lr, "lr_step_epochs": a.lr_step_epochs or tc["lr_step_epochs"],
                 "lr_gamma": tc["lr_gamma"], "weight_decay": a.weight_decay, "score_loss": opts.score,
                 "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
+    if encoder is not None:
+        settings["map_encoder"] = encoder_digest(encoder)
     state_path = a.output + ".state.pt"
     resume_path = a.resume_state
     if resume_path == "auto":
@@ -220,8 +249,13 @@ def main_train(a) -> int:
     model = init_model(cfg, a.seed)
     if a.resume:
         model.load_state_dict(torch.load(a.resume, map_location="cpu", weights_only=True), strict=True)
+    if encoder is not None:
+        # The pretrained encoder replaces the initial (or --resume) one; frozen, it stays in eval mode.
+        model.map_encoder.load_state_dict(encoder.state_dict(), strict=True)
+        model.map_encoder.freeze()
     model.train()
-    opt = torch.optim.AdamW(model.parameters(), lr=settings["lr"], weight_decay=a.weight_decay)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=settings["lr"],
+                            weight_decay=a.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=settings["lr_step_epochs"], gamma=settings["lr_gamma"])
     new_progress = lambda: {"sums": {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0}, "seen": 0, "steps": 0,
                             "epoch_s": 0.0}
@@ -255,6 +289,12 @@ def main_train(a) -> int:
     say(f"train {cfg.name}: {len(graphs)} scenes ({sum(counts)} agents with ground truth) from {len(a.samples)} "
         f"directories, {len(val)} validation scenes (of {len(val_files)}), loaded in {t_load:.1f} s; "
         f"epochs {a.epochs}, seed {a.seed}, batch {batch} agents")
+    if encoder is not None:
+        nodes = sum(len(g[f"{t}.x"]) for g in graphs + val for t in ("rb", "nrb"))
+        say(f"map encoder {ma_path} (digest {settings['map_encoder']}): frozen, eval-mode BatchNorm; z_map of "
+            f"{nodes} agent nodes in {t_zmap[1]} scenes cached at load in {t_zmap[0]:.1f} s "
+            f"({1000.0 * t_zmap[0] / max(t_zmap[1], 1):.1f} ms per scene, "
+            f"{1000.0 * t_zmap[0] / max(nodes, 1):.2f} ms per node)")
     say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
         f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
         f"relaxed WTA eps {opts.wta_eps}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "

@@ -1,0 +1,215 @@
+"""The map autoencoder: decoder shapes, pretraining, the saved encoder in the full model, and the trainer's frozen,
+cached encoder (`train --map-encoder`)."""
+
+import copy
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import config
+from trajgraph_ref import cli, map_ae
+from trajgraph_ref.config import parse_config
+from trajgraph_ref.graphio import pack_patches, save_graph
+from trajgraph_ref.losses import LossOptions, compute_losses
+from trajgraph_ref.map_ae import MapAutoencoder, cache_zmap, held_out_mse, load_map_encoder, train_epoch
+from trajgraph_ref.model import ZMAP_KEY, init_model
+from trajgraph_ref.random_graph import random_graph
+from trajgraph_ref.train import collate, transform_scene
+
+
+def banded_patches(cfg, n, seed):
+    """`n` bit-packed patches, each channel one random band of columns (or rows): structure a small latent holds."""
+    rng = np.random.default_rng(seed)
+    p, c = cfg.ma_patch_px, cfg.ma_channels
+    lo = rng.integers(0, p // 2, size=(n, c, 1))
+    band = (np.arange(p) >= lo) & (np.arange(p) < lo + rng.integers(2, p // 2, size=(n, c, 1)))
+    bits = np.broadcast_to(band[:, :, None, :], (n, c, p, p)).copy()
+    flip = rng.random(n) < 0.5
+    bits[flip] = bits[flip].transpose(0, 1, 3, 2)
+    return pack_patches(bits)
+
+
+def pretrained(cfg, seed=3):
+    """An autoencoder after a few steps, with BatchNorm running statistics away from their initial 0 / 1."""
+    torch.manual_seed(seed)
+    ae = MapAutoencoder(cfg)
+    opt = torch.optim.Adam(ae.parameters(), lr=1e-3)
+    train_epoch(ae, opt, banded_patches(cfg, 24, seed), 8, np.random.default_rng(seed))
+    return ae
+
+
+# ---- the decoder -----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", ["golden_full", "golden_mixed", "paper"])
+def test_decoder_mirrors_the_encoder_back_to_the_patch(name):
+    cfg = config(name)
+    ae = MapAutoencoder(cfg).eval()
+    n = len(cfg.ma_layers)
+    assert len(ae.map_decoder.blocks) == n
+    # n - 1 deconv + BN + ReLU layers, then a deconv with tanh and no BN (paper: 5 + 1 for six encoder layers).
+    assert [hasattr(b, "bn") for b in ae.map_decoder.blocks] == [True] * (n - 1) + [False]
+    x = torch.from_numpy(np.unpackbits(banded_patches(cfg, 2, 1), axis=-1).astype(np.float32) * 2 - 1)
+    with torch.no_grad():
+        z = ae.map_encoder(x)
+        y = ae.map_decoder(z)
+    assert z.shape == (2, cfg.latent_dim)
+    assert y.shape == (2, cfg.ma_channels, cfg.ma_patch_px, cfg.ma_patch_px)
+    assert float(y.abs().max()) < 1.0
+    if name == "paper":
+        assert x.shape == (2, 10, 128, 128) and cfg.latent_dim == 128 and n == 6
+
+
+# ---- pretraining -------------------------------------------------------------------------------------------------
+def test_a_few_pretraining_steps_reduce_the_mse():
+    cfg = config("golden_full")
+    packed = banded_patches(cfg, 32, 7)
+    torch.manual_seed(1)
+    ae = MapAutoencoder(cfg)
+    opt = torch.optim.Adam(ae.parameters(), lr=5e-3)
+    before = held_out_mse(ae, packed)
+    rng = np.random.default_rng(1)
+    for _ in range(8):  # 32 steps of 8 patches
+        train_epoch(ae, opt, packed, 8, rng)
+    after = held_out_mse(ae, packed)
+    # From about 1 (untrained) to below the mean image's error.
+    assert after < 0.75 * before and after < held_out_mse(ae, packed, map_ae.mean_image(packed)), (before, after)
+
+
+@pytest.fixture()
+def ma_data(tmp_path):
+    """A small MA config (golden_full, batch 12) and random MA scenes written as sample files."""
+    raw = copy.deepcopy(config("golden_full").raw)
+    raw["train"]["batch"] = 12
+    cfg_path = tmp_path / "cfg.json"
+    cfg_path.write_text(json.dumps(raw))
+    cfg = parse_config(raw)
+    for split, seeds in (("train", range(10, 16)), ("val", range(30, 32))):
+        os.makedirs(tmp_path / split)
+        for i, s in enumerate(seeds):
+            save_graph(str(tmp_path / split / f"sample-{i:06d}.safetensors"), random_graph(cfg, s, agents=6, segments=30))
+    return tmp_path, cfg
+
+
+def run_pretrain(d, out, *extra):
+    argv = ["pretrain-ma", "--config", str(d / "cfg.json"), "--samples", str(d / "train"), "--patches", "60",
+            "--epochs", "2", "--batch", "16", "--lr", "2e-3", "--seed", "1", "--log", str(out) + ".log", "-o",
+            str(out), *extra]
+    assert cli.main(argv) == 0
+
+
+def test_pretrain_command_writes_the_encoder_under_the_full_models_names_and_resumes(ma_data):
+    d, cfg = ma_data
+    out = d / "ma.pt"
+    run_pretrain(d, out)
+    log = open(str(out) + ".log").read()
+    assert "60 of " in log and "Adam lr 0.002" in log and "paper: 100 epochs" in log
+    epochs = [l for l in log.splitlines() if l.startswith("epoch ")]
+    assert len(epochs) == 2 and all("train MSE" in l and "held-out MSE" in l for l in epochs)
+    sd = torch.load(out, weights_only=True)
+    model = init_model(cfg, 1)
+    enc_keys = {k for k in model.state_dict() if k.startswith("map_encoder.")}
+    assert {k for k in sd if k.startswith("map_encoder.")} == enc_keys
+    assert all(k.startswith("map_encoder.") or k.startswith("map_decoder.") for k in sd)
+    assert any(k.startswith("map_decoder.") for k in sd)
+    # Strict for the encoder part: nothing unexpected, and only non-encoder tensors missing.
+    res = model.load_state_dict({k: v for k, v in sd.items() if k.startswith("map_encoder.")}, strict=False)
+    assert not res.unexpected_keys and not (set(res.missing_keys) & enc_keys)
+    enc = load_map_encoder(cfg, str(out))
+    assert all(torch.equal(v, sd["map_encoder." + k]) for k, v in enc.state_dict().items())
+    # An encoder of another layer list is refused.
+    with pytest.raises(SystemExit, match="does not fit"):
+        load_map_encoder(config("golden_mixed"), str(out))
+    # Resuming after epoch 2 for a third epoch gives what three epochs in one go give.
+    run_pretrain(d, out, "--epochs", "3", "--resume-state", "auto")
+    three = d / "three.pt"
+    run_pretrain(d, three, "--epochs", "3")
+    a, b = torch.load(out, weights_only=True), torch.load(three, weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(SystemExit, match="batch"):
+        run_pretrain(d, out, "--epochs", "4", "--resume-state", "auto", "--batch", "8")
+
+
+# ---- the frozen encoder and the z_map cache ------------------------------------------------------------------------
+def model_with_pretrained_encoder(cfg):
+    model = init_model(cfg, 2)
+    model.map_encoder.load_state_dict(pretrained(cfg).map_encoder.state_dict(), strict=True)
+    model.map_encoder.freeze()
+    return model
+
+
+@pytest.mark.parametrize("name", ["golden_full", "golden_mixed"])
+def test_cached_zmap_gives_the_uncached_outputs(name):
+    cfg = config(name)
+    model = model_with_pretrained_encoder(cfg)
+    model.eval()
+    graphs = [random_graph(cfg, s, agents=8, segments=40) for s in (1, 2)]
+    cached = [cache_zmap(model.map_encoder, g) for g in graphs]
+    for c in cached:
+        assert not any(k.endswith(".patch") for k in c)
+        assert all(c[ZMAP_KEY.format(t)].shape == (len(c[f"{t}.x"]), cfg.latent_dim) for t in ("rb", "nrb"))
+    pairs = [(g, c) for g, c in zip(graphs, cached)]
+    # Also through collate and the rotation/translation augmentation (z_map is heading-up, hence unchanged).
+    pairs.append((collate(graphs), collate(cached)))
+    pairs.append((transform_scene(cfg, graphs[0], 0.9, (3.0, -2.0)), transform_scene(cfg, cached[0], 0.9, (3.0, -2.0))))
+    with torch.no_grad():
+        for g, c in pairs:
+            want, got = model(g), model(c)
+            for k in want:
+                torch.testing.assert_close(got[k], want[k], rtol=0, atol=1e-5, msg=k)
+
+
+def test_frozen_encoder_is_unchanged_by_a_training_step():
+    cfg = config("golden_full")
+    model = model_with_pretrained_encoder(cfg)
+    model.train()
+    assert not model.map_encoder.training and all(not m.training for m in model.map_encoder.modules())
+    assert model.map_ctx["rb"][0].training
+    before = {k: v.clone() for k, v in model.map_encoder.state_dict().items()}
+    others = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("map_ctx.")}
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
+    g = random_graph(cfg, 4, agents=8, segments=40)
+    for graph in (g, cache_zmap(model.map_encoder, g)):  # the encoder runs (uncached), then the cache is used
+        opt.zero_grad()
+        compute_losses(cfg, model(graph), graph, LossOptions("ce", 0.05))["total"].backward()
+        assert all(p.grad is None for p in model.map_encoder.parameters())
+        opt.step()
+    assert all(torch.equal(v, before[k]) for k, v in model.map_encoder.state_dict().items())
+    assert any(not torch.equal(v, others[k]) for k, v in model.state_dict().items() if k in others)
+    # The check has teeth: an encoder that is not frozen updates its BatchNorm statistics in training mode.
+    loose = init_model(cfg, 2)
+    loose.train()
+    mean0 = loose.map_encoder.blocks[0].bn.running_mean.clone()
+    loose(g)
+    assert not torch.equal(loose.map_encoder.blocks[0].bn.running_mean, mean0)
+
+
+def test_train_with_map_encoder_end_to_end(ma_data):
+    d, cfg = ma_data
+    ma = d / "ma.pt"
+    run_pretrain(d, ma, "--epochs", "1")
+    out = d / "m.pt"
+    base = ["train", "--config", str(d / "cfg.json"), "--samples", str(d / "train"), "--val", str(d / "val"),
+            "--epochs", "1", "--rotate", "--checkpoint-min", "0", "-o", str(out)]
+    with pytest.raises(SystemExit, match="--map-encoder"):
+        cli.main(base)
+    assert cli.main(base + ["--map-encoder", str(ma), "--log", str(out) + ".log"]) == 0
+    log = open(str(out) + ".log").read()
+    assert "frozen, eval-mode BatchNorm" in log and "cached at load" in log and "val all " in log
+    # The trained model carries the pretrained encoder unchanged and loads strictly.
+    sd, enc = torch.load(out, weights_only=True), torch.load(ma, weights_only=True)
+    assert all(torch.equal(sd[k], v) for k, v in enc.items() if k.startswith("map_encoder."))
+    init_model(cfg, 1).load_state_dict(sd, strict=True)
+    # A training state is tied to its encoder.
+    other = d / "other.pt"
+    run_pretrain(d, other, "--epochs", "1", "--seed", "2")
+    with pytest.raises(SystemExit, match="map_encoder"):
+        cli.main(base + ["--epochs", "2", "--map-encoder", str(other), "--resume-state", "auto"])
+    # --map-encoder on a configuration without MA is refused.
+    raw = json.loads((d / "cfg.json").read_text())
+    raw["variant"]["map_ae"] = False
+    (d / "no_ma.json").write_text(json.dumps(raw))
+    with pytest.raises(SystemExit, match="no map autoencoder"):
+        cli.main(["train", "--config", str(d / "no_ma.json"), "--samples", str(d / "train"), "--epochs", "1",
+                  "--map-encoder", str(ma), "-o", str(d / "x.pt")])
