@@ -2,7 +2,8 @@
 //! allocator, 1,000 graphs of varying size (empty to the capacity of the test) across every golden config, and a
 //! few paper-sized ones.
 //!
-//! One test function: the counter is process-wide.
+//! Allocations are counted on the test's own thread (libtest's "running for over 60 seconds" notice allocates on
+//! another one and was once counted here).
 
 use std::path::PathBuf;
 
@@ -33,13 +34,13 @@ fn run(weights: Weights, cfg: &ConfigFile, graphs: &[Graph]) -> usize {
     let mut engine = Engine::new(weights, cap).unwrap();
     let inputs: Vec<_> = graphs.iter().map(|g| graph_input(g, &cfg.config)).collect();
     engine.forward(&inputs[0]).unwrap();
-    let before = counting::allocations();
+    let before = counting::thread_allocations();
     let mut agents = 0;
     for input in &inputs {
         let p = engine.forward(input).unwrap();
         agents += p.rb.agents + p.nrb.agents;
     }
-    let allocs = counting::allocations() - before;
+    let allocs = counting::thread_allocations() - before;
     assert_eq!(
         allocs,
         0,

@@ -2,7 +2,8 @@
 //! map crop and edges, agent-map edges, SSG, anchors, patches), then running the engine on them, counted by a
 //! global allocator over hundreds of frames of simulated traffic on the real map.
 //!
-//! One test function: the counter is process-wide.
+//! Allocations are counted on the test's own thread (libtest's "running for over 60 seconds" notice allocates on
+//! another one and was once counted here).
 
 #[path = "support/counting.rs"]
 mod counting;
@@ -101,12 +102,12 @@ fn building_graphs_does_not_allocate_after_warm_up() {
     for f in &frames {
         drive(&mut b, &mut engine, f);
     }
-    let before = counting::allocations();
+    let before = counting::thread_allocations();
     let mut built = 0;
     for f in &frames {
         built += drive(&mut b, &mut engine, f);
     }
-    let allocs = counting::allocations() - before;
+    let allocs = counting::thread_allocations() - before;
     assert!(built >= 240, "{built} frames");
     assert_eq!(
         allocs, 0,

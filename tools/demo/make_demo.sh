@@ -30,5 +30,6 @@ done
 train_dirs=$(for d in "$W"/train/*; do printf -- '--samples %s ' "$d"; done)
 val_dirs=$(for d in "$W"/val/*; do printf -- '--val %s ' "$d"; done)
 "$PY" -m trajgraph_ref train --config "$CFG" $train_dirs $val_dirs --epochs "$EPOCHS" --seed 1 \
+    --weight-decay 0.005 --score-loss hinge --wta-eps 0 \
     --time-budget-min "$BUDGET" --log "$W/$NAME.train.log" -o "$W/$NAME.pt"
 $TG convert "$W/$NAME.pt" --config "$CFG" -o "$W/$NAME.tgw"

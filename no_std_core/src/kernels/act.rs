@@ -3,21 +3,19 @@
 //! `libm` supplies the transcendental functions: `core` has none, and using one implementation on every target
 //! keeps the ECU build and the host build bit-identical.
 
-/// ReLU in place: `x = max(x, 0)` (NaN stays NaN, like PyTorch).
+/// ReLU in place: `x = max(x, 0)` (NaN stays NaN, like PyTorch). A select rather than a conditional store, so
+/// the loop vectorises; the same bits as `if x < 0 { x = 0 }` for every input, -0 and NaN included.
 pub fn relu(x: &mut [f32]) {
     for v in x {
-        if *v < 0.0 {
-            *v = 0.0;
-        }
+        *v = if *v < 0.0 { 0.0 } else { *v };
     }
 }
 
-/// LeakyReLU in place: `x = x` if `x >= 0`, else `slope * x`.
+/// LeakyReLU in place: `x = x` if `x >= 0`, else `slope * x`; branch-free ([`leaky`]), the same bits as the
+/// conditional form.
 pub fn leaky_relu(x: &mut [f32], slope: f32) {
     for v in x {
-        if *v < 0.0 {
-            *v *= slope;
-        }
+        *v = leaky(*v, slope);
     }
 }
 
@@ -67,6 +65,43 @@ pub fn sqrt(x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn branch_free_activations_give_the_bits_of_the_conditional_forms() {
+        let special = [
+            0.0f32,
+            -0.0,
+            1.5,
+            -2.25,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+            1e-40,
+            -1e-40,
+            f32::NAN,
+            -f32::NAN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::MAX,
+            f32::MIN,
+        ];
+        let mut vals = [0.0f32; 4096];
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        for (i, v) in vals.iter_mut().enumerate() {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            *v = special.get(i).copied().unwrap_or(f32::from_bits(s as u32));
+        }
+        let (mut r, mut l) = (vals, vals);
+        relu(&mut r);
+        leaky_relu(&mut l, 0.2);
+        for (i, &v) in vals.iter().enumerate() {
+            let want_r: f32 = if v < 0.0 { 0.0 } else { v };
+            let want_l: f32 = if v < 0.0 { v * 0.2 } else { v };
+            assert_eq!(r[i].to_bits(), want_r.to_bits(), "relu({v:e})");
+            assert_eq!(l[i].to_bits(), want_l.to_bits(), "leaky_relu({v:e})");
+        }
+    }
 
     #[test]
     fn activations() {
