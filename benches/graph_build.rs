@@ -2,6 +2,9 @@
 //! scenes of the engine benchmark, on Lanelet2's example map with simulated traffic and the paper configuration;
 //! then the median time of each part (history, map crop and edges, agent-map edges, SSG, anchors, patches).
 
+#[path = "support/frames.rs"]
+mod support;
+
 use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -10,7 +13,6 @@ use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::scene::builder::{BuildTimings, BuilderOptions, GraphBuilder};
 use trajgraph::scene::simulate::{simulate, TrafficSpec};
 use trajgraph::scene::tracks::frame;
-use trajgraph::scene::AgentState;
 
 fn bench(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -52,15 +54,7 @@ fn bench(c: &mut Criterion) {
                 radius_m: 90.0,
             },
         );
-        let frames: Vec<(i64, Vec<AgentState>)> = tracks
-            .timestamps()
-            .into_iter()
-            .map(|ms| {
-                let mut v = Vec::new();
-                tracks.states_at(ms, &mut v);
-                (ms, v)
-            })
-            .collect();
+        let frames = support::frames(&tracks);
         b.reset();
         // Fill the history (2 s) before timing.
         let mut k = 0;

@@ -3,6 +3,9 @@
 //! typical (32 agents) and capacity (128 agents) scenes. Beside it, the same frames computed from scratch (latent
 //! reuse off), so the printed ratio is what frame-to-frame reuse buys.
 
+#[path = "support/frames.rs"]
+mod support;
+
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -14,7 +17,6 @@ use trajgraph::predictor::{Predictor, PredictorOptions};
 use trajgraph::scene::mapgraph::MapGraph;
 use trajgraph::scene::simulate::{simulate, TrafficSpec};
 use trajgraph::scene::tracks::frame;
-use trajgraph::scene::AgentState;
 
 fn bench(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
@@ -49,15 +51,7 @@ fn bench(c: &mut Criterion) {
                 radius_m: 90.0,
             },
         );
-        let frames: Vec<(i64, Vec<AgentState>)> = tracks
-            .timestamps()
-            .into_iter()
-            .map(|ms| {
-                let mut v = Vec::new();
-                tracks.states_at(ms, &mut v);
-                (ms, v)
-            })
-            .collect();
+        let frames = support::frames(&tracks);
         for (mode, cache) in [
             ("reuse", PredictorOptions::default().latent_cache),
             ("from scratch", 0),

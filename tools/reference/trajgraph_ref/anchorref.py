@@ -30,6 +30,11 @@ from .l2ref import hausdorff
 
 # Largest accepted gap between the summed distance of the anchor the engine removes and the package's minimum.
 TIE_TOLERANCE = 5e-4
+# Largest accepted difference of a match probability (relative). Both sides compute in double precision but in
+# different orders (Eigen in lanelet2 vs the engine's sums); at parity seed 1797404039 two poses near (1118, 565)
+# on the example map differed by 6e-9 relative (0.501627115 vs 0.501627118), beyond the former absolute 1e-9. A
+# rule difference moves probabilities by orders of magnitude more.
+PROB_TOLERANCE = 1e-7
 
 
 def greedy_gap(lanelet_seqs, engine_order, distance) -> float:
@@ -126,7 +131,7 @@ def main(a) -> int:
             problems.append(f"{tag}: matched lanelets {sorted(got_m)} vs {sorted(ref_m)}")
         for lid in set(ref_m) & set(got_m):
             n_matches += 1
-            if ref_m[lid][0] != got_m[lid][0] or abs(ref_m[lid][1] - got_m[lid][1]) > 1e-9:
+            if ref_m[lid][0] != got_m[lid][0] or abs(ref_m[lid][1] - got_m[lid][1]) > PROB_TOLERANCE * ref_m[lid][1]:
                 problems.append(f"{tag}: lanelet {lid} match {got_m[lid]} vs {ref_m[lid]}")
         for lid_s, anchors in got["anchors"].items():
             lid = int(lid_s)

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .runlog import run_log
 from .config import AGENT_TYPES, ModelConfig, load_config
 from .graphio import Graph, unpack_patches
 from .model import PATCH_CHUNK, ZMAP_KEY, MapEncoder
@@ -246,13 +247,7 @@ def main_pretrain(a) -> int:
     files = sample_files(a.samples)
     if not files:
         raise SystemExit("no sample-*.safetensors under " + ", ".join(a.samples))
-    log = open(a.log, "a") if a.log else None
-
-    def say(line: str) -> None:
-        print(line, flush=True)
-        if log:
-            log.write(line + "\n")
-            log.flush()
+    say = run_log(a.log)
 
     t_load = time.time()
     train, held, desc = select_patches(cfg, files, a.patches, a.seed)

@@ -59,6 +59,7 @@ import time
 import numpy as np
 import torch
 
+from .runlog import run_log
 from .checkpoint import save_pt
 from .config import GEOM_EDGE_DIM, NODE_TYPES, load_config
 from .evaluate import scene_rows, summary
@@ -272,13 +273,7 @@ def main_train(a) -> int:
             warnings.simplefilter("ignore")
             for _ in range(a.start_epoch):
                 sched.step()
-    log = open(a.log, "a") if a.log else None
-
-    def say(line: str) -> None:
-        print(line, flush=True)
-        if log:
-            log.write(line + "\n")
-            log.flush()
+    say = run_log(a.log)
 
     def state_now() -> dict:
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
