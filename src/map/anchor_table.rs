@@ -41,15 +41,14 @@ impl Anchor {
     /// An anchor from its vertices and polyline; the lanelet ids, arc lengths and segment projections are derived
     /// from the map (the same way at compile time and when a pack is opened, so both give the same bits).
     pub fn new(map: &CompiledMap, vertices: Vec<u32>, line: Vec<P2>) -> Anchor {
-        let s = arc_lengths(&line);
-        let mut seg_s = Vec::new();
-        for &v in &vertices {
+        let mut a = Self::with_segment_projections(map, vertices, line, Vec::new());
+        for &v in &a.vertices {
             let l = map.vertex[v as usize][0] as usize;
             for sg in &map.segment[map.segment_ptr[l] as usize..map.segment_ptr[l + 1] as usize] {
-                seg_s.push(project(&line, &s, [sg[0], sg[1]]).0);
+                a.seg_s.push(project(&a.line, &a.s, [sg[0], sg[1]]).0);
             }
         }
-        Self::with_segment_projections(map, vertices, line, seg_s)
+        a
     }
 
     /// An anchor whose segment projections were computed before (a pack stores them).

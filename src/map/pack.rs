@@ -185,26 +185,22 @@ fn anchor_arrays(t: &AnchorTable) -> [(&'static str, Owned); 6] {
         line_ptr.push((line.len() / 2) as i64);
         seg_s.extend_from_slice(&a.seg_s);
     }
+    let owned_i = |v: Vec<i64>| {
+        let n = v.len();
+        Owned::I(v, vec![n])
+    };
     let nl = line.len() / 2;
+    let ns = seg_s.len();
     [
         (
             "anchor.ptr",
-            Owned::I(
-                t.ptr.iter().map(|&v| i64::from(v)).collect(),
-                vec![t.ptr.len()],
-            ),
+            owned_i(t.ptr.iter().map(|&v| i64::from(v)).collect()),
         ),
-        (
-            "anchor.path_ptr",
-            Owned::I(path_ptr.clone(), vec![path_ptr.len()]),
-        ),
-        ("anchor.path", Owned::I(path.clone(), vec![path.len()])),
-        (
-            "anchor.line_ptr",
-            Owned::I(line_ptr.clone(), vec![line_ptr.len()]),
-        ),
+        ("anchor.path_ptr", owned_i(path_ptr)),
+        ("anchor.path", owned_i(path)),
+        ("anchor.line_ptr", owned_i(line_ptr)),
         ("anchor.line", Owned::F(line, vec![nl, 2])),
-        ("anchor.seg_s", Owned::F(seg_s.clone(), vec![seg_s.len()])),
+        ("anchor.seg_s", Owned::F(seg_s, vec![ns])),
     ]
 }
 
@@ -565,9 +561,12 @@ fn read_anchors(
             .chunks_exact(2)
             .map(|q| [q[0], q[1]])
             .collect();
-        let mut an = Anchor::with_segment_projections(c, vertices, pts, s_of.to_vec());
-        an.seg_s.shrink_to_fit();
-        anchors.push(an);
+        anchors.push(Anchor::with_segment_projections(
+            c,
+            vertices,
+            pts,
+            s_of.to_vec(),
+        ));
     }
     if seg_at != seg_s.len() {
         return Err(perr(format!(
