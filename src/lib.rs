@@ -20,6 +20,9 @@
 // Unsafe code is confined to the memory map of `weights` and the SIMD kernels of `cpu` (see their SAFETY notes).
 #![deny(unsafe_code)]
 
+#[cfg(feature = "capi")]
+#[allow(unsafe_code)]
+pub mod capi;
 pub mod config;
 #[allow(unsafe_code)]
 pub mod cpu;

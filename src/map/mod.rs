@@ -55,3 +55,24 @@ pub fn compile_osm_file(
     }
     compile_osm(&std::fs::read(path).map_err(io)?, origin, opts)
 }
+
+/// A map for a model: a pack (`.tgm`) as it is, or an OSM file (`.osm`, by extension) compiled in memory with the
+/// anchor table for `anchors` (seconds on a large map; `trajgraph map compile` it once to start in milliseconds).
+/// `origin` selects the UTM frame of an OSM file (`None`: the nodes' `local_x`/`local_y` tags).
+pub fn open_for_model(
+    path: &std::path::Path,
+    origin: Option<(f64, f64)>,
+    anchors: &trajgraph_core::config::AnchorConfig,
+) -> Result<CompiledMap, MapError> {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
+    {
+        let opts = CompileOptions {
+            anchors: Some(*anchors),
+            ..CompileOptions::default()
+        };
+        return compile_osm_file(path, origin, &opts);
+    }
+    pack::open(path)
+}

@@ -78,19 +78,9 @@ pub fn load_for_model(
     origin: Option<(f64, f64)>,
     anchors: &trajgraph_core::config::AnchorConfig,
 ) -> Result<CompiledMap> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
-    {
-        let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
-        let opts = CompileOptions {
-            anchors: Some(*anchors),
-            ..CompileOptions::default()
-        };
-        return compile_osm_file(path, Some(origin), &opts)
-            .with_context(|| format!("compiling {}", path.display()));
-    }
-    load(path)
+    let origin = origin.or(Some(trajgraph::map::synth::DEFAULT_ORIGIN));
+    trajgraph::map::open_for_model(path, origin, anchors)
+        .with_context(|| format!("opening {}", path.display()))
 }
 
 pub fn load(path: &Path) -> Result<CompiledMap> {
