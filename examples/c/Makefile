@@ -1,0 +1,26 @@
+# Builds and runs the C example against the static library:
+#   cargo build --release --features capi && make -C examples/c run
+# CC, CFLAGS and LDFLAGS are overridable (CI adds -fsanitize=address,undefined to both); LIBDIR picks another
+# build of the library (e.g. ../../target/aarch64-unknown-linux-gnu/release).
+ROOT    := ../..
+LIBDIR  ?= $(ROOT)/target/release
+CC      ?= cc
+CFLAGS  ?= -O2 -g
+LDFLAGS ?=
+WARN    := -std=c11 -Wall -Wextra -Werror -pedantic
+# What the Rust standard library needs from the system (`cargo rustc --release --features capi -- --print
+# native-static-libs` lists it for a target).
+SYSLIBS := -lgcc_s -lutil -lrt -lpthread -lm -ldl -lc
+BUILD   := build
+
+run: $(BUILD)/demo_c
+	./$(BUILD)/demo_c
+
+$(BUILD)/demo_c: main.c demo_tracks.c demo_tracks.h $(ROOT)/src/capi/trajgraph.h $(LIBDIR)/libtrajgraph.a
+	mkdir -p $(BUILD)
+	$(CC) $(WARN) $(CFLAGS) -I$(ROOT)/src/capi -I. main.c demo_tracks.c $(LIBDIR)/libtrajgraph.a $(LDFLAGS) $(SYSLIBS) -o $@
+
+clean:
+	rm -rf $(BUILD)
+
+.PHONY: run clean
