@@ -17,6 +17,8 @@ use trajgraph_core::manifest;
 
 #[path = "support/counting.rs"]
 mod counting;
+#[path = "support/emulated.rs"]
+mod emulated;
 
 #[global_allocator]
 static A: counting::Counting = counting::Counting;
@@ -61,7 +63,7 @@ fn forward_passes_do_not_allocate() {
     ] {
         let cfg =
             ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
-        let graphs: Vec<Graph> = (0..count)
+        let graphs: Vec<Graph> = (0..emulated::scaled(count))
             .map(|i| {
                 synthetic_graph(
                     &cfg.config,
@@ -95,7 +97,14 @@ fn forward_passes_do_not_allocate() {
     })
     .unwrap();
     let w = Weights::from_bytes(&encode_weight_file(&cfg, &tensors, Dtype::F32).unwrap()).unwrap();
-    let graphs: Vec<Graph> = [(0, 0), (8, 300), (3, 50), (16, 600)]
+    // Under emulation the paper-sized map encoder (0.22 GFLOP per agent node) would take minutes per graph: one
+    // small graph still runs every stage.
+    let sizes: &[(usize, usize)] = if emulated::scaled(10) < 10 {
+        &[(0, 0), (1, 20)]
+    } else {
+        &[(0, 0), (8, 300), (3, 50), (16, 600)]
+    };
+    let graphs: Vec<Graph> = sizes
         .iter()
         .enumerate()
         .map(|(i, &(agents, segments))| {
@@ -111,5 +120,5 @@ fn forward_passes_do_not_allocate() {
         .collect();
     run(w, &cfg, &graphs);
     total += graphs.len();
-    assert!(total >= 1000);
+    assert!(total >= emulated::scaled(1000));
 }

@@ -3,6 +3,9 @@
 
 use std::path::PathBuf;
 
+#[path = "support/emulated.rs"]
+mod emulated;
+
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec};
@@ -61,7 +64,7 @@ fn repeated_and_interleaved_runs_are_bit_identical() {
         let mut a = Engine::new(w(), cap).unwrap();
         let first = bits(&a.forward(&graph_input(&target, &cfg.config)).unwrap());
         assert!(!first.is_empty());
-        for i in 0..100 {
+        for i in 0..emulated::scaled(100) {
             let o = &others[i % others.len()];
             a.forward(&graph_input(o, &cfg.config)).unwrap();
             assert_eq!(

@@ -2,10 +2,12 @@
 //! and benchmarks), so a given engine always runs the same code: results are bit-identical across runs.
 //!
 //! Default per CPU (measured by `benches/kernels.rs`, table in docs/performance.md): AVX-512F where available,
-//! else AVX2 + FMA, else the portable kernel. Every implementation passes the same test suite
+//! else AVX2 + FMA; NEON on aarch64; else the portable kernel. Every implementation passes the same test suite
 //! (`trajgraph_core::kernels::gemm::suite`) against the reference triple loop.
 
 pub mod fpmode;
+#[cfg(target_arch = "aarch64")]
+pub mod neon;
 #[cfg(target_arch = "x86_64")]
 pub mod x86;
 
@@ -22,12 +24,14 @@ pub enum GemmKind {
     Avx2,
     /// x86_64 AVX-512F, 12 x 32 tiles.
     Avx512,
+    /// aarch64 NEON, 8 x 8 tiles.
+    Neon,
 }
 
 impl GemmKind {
     /// The fastest kind this CPU supports.
     pub fn detect() -> GemmKind {
-        for kind in [GemmKind::Avx512, GemmKind::Avx2] {
+        for kind in [GemmKind::Avx512, GemmKind::Avx2, GemmKind::Neon] {
             if kind.supported() {
                 return kind;
             }
@@ -43,23 +47,30 @@ impl GemmKind {
             GemmKind::Avx2 => x86::Isa::Avx2.supported(),
             #[cfg(target_arch = "x86_64")]
             GemmKind::Avx512 => x86::Isa::Avx512.supported(),
+            #[cfg(target_arch = "aarch64")]
+            GemmKind::Neon => neon::supported(),
             #[cfg(not(target_arch = "x86_64"))]
-            _ => false,
+            GemmKind::Avx2 | GemmKind::Avx512 => false,
+            #[cfg(not(target_arch = "aarch64"))]
+            GemmKind::Neon => false,
         }
     }
 
     /// Every kind this CPU supports.
     pub fn all_supported() -> Vec<GemmKind> {
-        [
-            GemmKind::Reference,
-            GemmKind::Portable,
-            GemmKind::Avx2,
-            GemmKind::Avx512,
-        ]
-        .into_iter()
-        .filter(|k| k.supported())
-        .collect()
+        GemmKind::ALL
+            .into_iter()
+            .filter(|k| k.supported())
+            .collect()
     }
+
+    pub const ALL: [GemmKind; 5] = [
+        GemmKind::Reference,
+        GemmKind::Portable,
+        GemmKind::Avx2,
+        GemmKind::Avx512,
+        GemmKind::Neon,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -67,18 +78,12 @@ impl GemmKind {
             GemmKind::Portable => "portable",
             GemmKind::Avx2 => "avx2",
             GemmKind::Avx512 => "avx512",
+            GemmKind::Neon => "neon",
         }
     }
 
     pub fn parse(s: &str) -> Option<GemmKind> {
-        [
-            GemmKind::Reference,
-            GemmKind::Portable,
-            GemmKind::Avx2,
-            GemmKind::Avx512,
-        ]
-        .into_iter()
-        .find(|k| k.name() == s)
+        GemmKind::ALL.into_iter().find(|k| k.name() == s)
     }
 }
 
@@ -88,6 +93,8 @@ enum Imp {
     Portable,
     #[cfg(target_arch = "x86_64")]
     X86(x86::X86Gemm),
+    #[cfg(target_arch = "aarch64")]
+    Neon(neon::NeonGemm),
 }
 
 /// A matrix-product implementation chosen at init.
@@ -117,7 +124,9 @@ impl CpuGemm {
             GemmKind::Avx512 => {
                 x86::X86Gemm::new(x86::Isa::Avx512, max_k).map_or(Imp::Portable, Imp::X86)
             }
-            #[cfg(not(target_arch = "x86_64"))]
+            #[cfg(target_arch = "aarch64")]
+            GemmKind::Neon => neon::NeonGemm::new(max_k).map_or(Imp::Portable, Imp::Neon),
+            #[allow(unreachable_patterns)]
             _ => Imp::Portable,
         };
         let _ = max_k;
@@ -149,6 +158,8 @@ impl Gemm for CpuGemm {
             Imp::Portable => Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
             #[cfg(target_arch = "x86_64")]
             Imp::X86(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+            #[cfg(target_arch = "aarch64")]
+            Imp::Neon(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
         }
     }
 
@@ -156,6 +167,8 @@ impl Gemm for CpuGemm {
         match &self.imp {
             #[cfg(target_arch = "x86_64")]
             Imp::X86(_) => true,
+            #[cfg(target_arch = "aarch64")]
+            Imp::Neon(_) => true,
             _ => false,
         }
     }
@@ -178,6 +191,10 @@ impl Gemm for CpuGemm {
         match &mut self.imp {
             #[cfg(target_arch = "x86_64")]
             Imp::X86(g) => g.gemm_indirect(
+                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+            ),
+            #[cfg(target_arch = "aarch64")]
+            Imp::Neon(g) => g.gemm_indirect(
                 m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
             ),
             _ => trajgraph_core::kernels::gemm::gemm_indirect_ref(
