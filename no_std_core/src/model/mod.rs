@@ -14,6 +14,7 @@
 //!
 //! [`forward`] then runs over one arena planned by [`plan::Plan`]; it allocates nothing.
 
+pub mod footprint;
 pub mod forward;
 pub mod input;
 pub mod plan;
@@ -27,6 +28,7 @@ use crate::manifest;
 use crate::name::NameBuf;
 use crate::schema::{NodeType, Op, Stage};
 
+pub use footprint::{ArenaParts, ArenaTooSmall, Footprint};
 pub use forward::{encode_patches, forward, ForwardError, Mark, NoProbe, Probe};
 pub use input::{AgentInput, EdgeInput, GraphInput, OutputBuffers, OutputCounts};
 pub use plan::{Capacity, Plan};
