@@ -334,3 +334,96 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
     }
     s
 }
+
+/// `trajgraph plan`: the footprint of one forward pass at a capacity, part by part.
+pub fn plan_summary(
+    model: &std::path::Path,
+    agents: u32,
+    segments: u32,
+    fanout: u32,
+    anchor_segments: u32,
+) -> anyhow::Result<String> {
+    use anyhow::Context;
+    use trajgraph_core::model::{Capacity, Footprint, Plan};
+    let is_tgw = model
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("tgw"));
+    let (cfg, weight_bytes) = if is_tgw {
+        let w = trajgraph::weights::Weights::open(model)
+            .with_context(|| format!("opening {}", model.display()))?;
+        (w.config_file().clone(), Some(w.file_len()))
+    } else {
+        let c = ConfigFile::load(model).with_context(|| format!("loading {}", model.display()))?;
+        (c, None)
+    };
+    let c = &cfg.config;
+    let cap = Capacity::for_scene(c, [agents, agents], segments, fanout, anchor_segments);
+    let plan = Plan::new(c, &cap);
+    let fp = Footprint::new(c, &plan);
+    let mb = |elems: usize| 4.0 * elems as f64 / 1e6;
+    let tensors = trajgraph_core::manifest::num_tensors(c);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "model {}: capacity {agents} rb + {agents} nrb agents ({} + {} nodes), {segments} map segments, \
+         fanout {fanout}, {anchor_segments} segments per anchor",
+        cfg.name,
+        cap.nodes(c, NodeType::Rb),
+        cap.nodes(c, NodeType::Nrb)
+    );
+    let outputs: usize = fp.outputs.iter().flatten().sum();
+    for (what, elems, why) in [
+        (
+            "derived",
+            fp.derived,
+            "folded weights (time tables, root sums, edge MLPs)",
+        ),
+        (
+            "arena f32",
+            fp.arena_f32,
+            "activations, per-edge hidden rows, map-encoder batch",
+        ),
+        ("arena u32", fp.arena_u32, "sorted edges (CSR), tap offsets"),
+        ("outputs", outputs, "trajectories, scores, probabilities"),
+    ] {
+        let _ = writeln!(
+            s,
+            "  {what:<10} {:>12} bytes ({:>8.2} MB)  {why}",
+            4 * elems,
+            mb(elems)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "  {:<10} {:>12} bytes ({:>8.2} MB)  one caller arena (Footprint::bytes, 64-byte aligned parts)",
+        "total",
+        fp.bytes(),
+        fp.bytes() as f64 / 1e6
+    );
+    let _ = writeln!(
+        s,
+        "  plus the weights{} and a table of {tensors} (start, len) tensor ranges ({} bytes)",
+        weight_bytes.map_or(String::new(), |b| format!(
+            " ({b} bytes, read in place when f32)"
+        )),
+        tensors * 2 * std::mem::size_of::<usize>()
+    );
+    let mut heavy: Vec<(usize, &str)> = vec![
+        (
+            plan.hid.iter().map(|r| r.len()).sum(),
+            "per-edge hidden rows (all relations)",
+        ),
+        (plan.cols.len(), "map-encoder columns"),
+        (
+            plan.act.iter().map(|r| r.len()).sum(),
+            "map-encoder activations",
+        ),
+        (plan.h.iter().map(|r| r.len()).sum(), "node features"),
+    ];
+    heavy.sort_by(|a, b| b.0.cmp(&a.0));
+    let _ = writeln!(s, "largest f32 regions:");
+    for (elems, what) in heavy {
+        let _ = writeln!(s, "  {:>8.2} MB  {what}", mb(elems));
+    }
+    Ok(s)
+}

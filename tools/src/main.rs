@@ -101,6 +101,25 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// The memory one forward pass needs at a capacity (the arena a no_std build reserves; formula in
+    /// no_std_core/src/model/footprint.rs), and what the std engine allocates for it.
+    Plan {
+        /// The model: a weight file (.tgw) or a JSON configuration.
+        #[arg(long)]
+        weights: PathBuf,
+        /// Most agents per type (road-bound and non-road-bound each).
+        #[arg(long, default_value_t = 64)]
+        agents: u32,
+        /// Most map segments in one graph.
+        #[arg(long, default_value_t = 1500)]
+        segments: u32,
+        /// Most i-th successors of a segment (bounds the map relations; the map pack knows its own).
+        #[arg(long, default_value_t = 2)]
+        fanout: u32,
+        /// Most segments of one anchor path (bounds the anchor relations).
+        #[arg(long, default_value_t = 60)]
+        anchor_segments: u32,
+    },
     /// Validate a model configuration and print what it implies.
     Config {
         /// The JSON model configuration.
@@ -610,6 +629,16 @@ fn main() -> Result<()> {
                 bail!("{} does not validate", file.display());
             }
         }
+        Command::Plan {
+            weights,
+            agents,
+            segments,
+            fanout,
+            anchor_segments,
+        } => print!(
+            "{}",
+            inspect::plan_summary(&weights, agents, segments, fanout, anchor_segments)?
+        ),
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
         Command::Map { cmd } => match cmd {
             MapCommand::Compile {

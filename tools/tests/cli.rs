@@ -31,3 +31,30 @@ fn process_restarts_give_identical_output_files() {
     assert_eq!(run("a.safetensors"), run("b.safetensors"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `trajgraph plan` prints the arena the core's Footprint asks for, for the weights' configuration.
+#[test]
+fn plan_prints_the_footprint_of_a_capacity() {
+    use trajgraph_core::model::{Capacity, Footprint, Plan};
+    let w = root().join("weights/golden/golden_full.tgw");
+    let out = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .args(["plan", "--weights"])
+        .arg(&w)
+        .args(["--agents", "8", "--segments", "300"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let cfg = *trajgraph::weights::Weights::open(&w).unwrap().config();
+    let plan = Plan::new(&cfg, &Capacity::for_scene(&cfg, [8, 8], 300, 2, 60));
+    let total = Footprint::new(&cfg, &plan).bytes();
+    assert!(
+        text.lines()
+            .any(|l| l.trim_start().starts_with("total") && l.contains(&format!(" {total} bytes"))),
+        "{text}"
+    );
+}
