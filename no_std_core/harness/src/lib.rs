@@ -4,6 +4,7 @@
 //! ([`trajgraph_core::model::Footprint`]). The result is a line of text in the caller's buffer.
 #![no_std]
 
+#[rustfmt::skip]
 mod fixture;
 
 use core::fmt::Write;
