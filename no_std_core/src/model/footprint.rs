@@ -77,7 +77,8 @@ impl Footprint {
         let f32s = self.derived + self.arena_f32 + self.output_elems();
         // f32 parts, then (64-aligned) the u32 arena.
         let f32_bytes = 4 * f32s;
-        let u32_at = (skip + f32_bytes).next_multiple_of(PART_ALIGN);
+        // `skip` aligns the start; offsets from there that are multiples of the alignment stay aligned.
+        let u32_at = skip + f32_bytes.next_multiple_of(PART_ALIGN);
         let end = u32_at + 4 * self.arena_u32;
         if skip > buf.len() || end > buf.len() || self.bytes() > buf.len() {
             return Err(too_small);

@@ -156,6 +156,9 @@ def corpus() -> dict:
     files["view_out_of_storage.pt"] = (_archive(_tensor_pickle(4, (4, 4), (4, 1)), good_storage), "reaches element")
     files["view_offset_overflow.pt"] = (_archive(
         _tensor_pickle(4, (2,), (2**31 - 1,), offset=2**31 - 1), good_storage), "reaches element")
+    # A stride-0 (expanded) view: 4 stored floats claimed as 2^28 elements (1 GiB once materialised).
+    files["expanded_view_1gib.pt"] = (_archive(_tensor_pickle(4, (1 << 14, 1 << 14), (0, 0)), good_storage),
+                                      "view expansion")
     files["missing_storage.pt"] = (_archive(_tensor_pickle(4, (4,), (1,), key="7"), good_storage), "missing")
     files["zip_bomb.pt"] = (_archive(_tensor_pickle(4, (4,), (1,)), {"0": bytes(64 << 20)}, deflate={"archive/data/0"}),
                             "zip bomb")

@@ -44,6 +44,9 @@ pub struct Limits {
     pub max_tensor_elements: u64,
     /// Most elements materialised over the whole checkpoint.
     pub max_total_elements: u64,
+    /// Most elements a view may have per element of its storage: a stride-0 (expanded) view of a tiny storage
+    /// would otherwise be materialised to gigabytes.
+    pub max_view_expansion: u64,
 }
 
 impl Default for Limits {
@@ -54,6 +57,7 @@ impl Default for Limits {
             max_tensors: 1 << 16,
             max_tensor_elements: 1 << 30,
             max_total_elements: 4 << 30,
+            max_view_expansion: 16,
         }
     }
 }
@@ -231,11 +235,26 @@ fn materialise(
             )));
         }
     }
+    if numel
+        > t.storage
+            .numel
+            .max(1)
+            .saturating_mul(limits.max_view_expansion)
+    {
+        return Err(CheckpointError::TooLarge {
+            what: format!(
+                "tensor {name}: a view of {numel} elements over a {}-element storage",
+                t.storage.numel
+            ),
+            limit: "view expansion",
+        });
+    }
     let n = numel as usize;
     let rank = t.size.len();
     let mut contiguous_stride = vec![1u64; rank];
     for d in (0..rank.saturating_sub(1)).rev() {
-        contiguous_stride[d] = contiguous_stride[d + 1] * t.size[d + 1];
+        // Saturating: a stride that does not fit is not the contiguous one, whatever the view says.
+        contiguous_stride[d] = contiguous_stride[d + 1].saturating_mul(t.size[d + 1]);
     }
     let contiguous = (0..rank).all(|d| t.size[d] <= 1 || t.stride[d] == contiguous_stride[d]);
     let values = if contiguous {

@@ -460,9 +460,16 @@ impl<'p> Machine<'p> {
             .iter()
             .map(|x| match x {
                 Value::Int(i) if *i >= 0 => Ok(*i as u64),
-                other => {
-                    Err(self.bad_call("_rebuild_tensor_v2", format!("{what} holds {other:?}")))
-                }
+                Value::Int(i) => Err(self.bad_call(
+                    "_rebuild_tensor_v2",
+                    format!("{what} holds the negative integer {i}"),
+                )),
+                // The kind only: a value can contain itself (a list appended to itself), so printing it could
+                // recurse without end.
+                other => Err(self.bad_call(
+                    "_rebuild_tensor_v2",
+                    format!("{what} holds a {}, not an integer", other.kind()),
+                )),
             })
             .collect()
     }
@@ -817,6 +824,36 @@ mod tests {
 
     fn run(bytes: &[u8]) -> Result<Value, PickleError> {
         load(bytes, PickleLimits::default())
+    }
+
+    #[test]
+    fn a_size_holding_a_self_containing_list_is_named_not_printed() {
+        // EMPTY_LIST, MEMOIZE-by-BINPUT 0, BINGET 0, APPEND: a list that contains itself, inside a 1-tuple.
+        let p = b"\x80\x02]q\x00h\x00a\x85.";
+        let Value::Tuple(t) = run(p).unwrap() else {
+            panic!("not a tuple")
+        };
+        let Value::List(l) = &t[0] else {
+            panic!("not a list")
+        };
+        assert!(matches!(&l.borrow()[0], Value::List(inner) if Rc::ptr_eq(inner, l)));
+        let vm = Machine {
+            data: p,
+            pos: 0,
+            op_at: 0,
+            stack: Vec::new(),
+            marks: Vec::new(),
+            memo: std::collections::HashMap::new(),
+            limits: PickleLimits::default(),
+        };
+        let err = vm.uint_list(&Value::Tuple(t.clone()), "size").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("size holds a list, not an integer"),
+            "{err}"
+        );
+        // Break the cycle so that the test does not leak it.
+        l.borrow_mut().clear();
     }
 
     #[test]
