@@ -6,6 +6,8 @@
 
 #[path = "support/counting.rs"]
 mod counting;
+#[path = "support/generated.rs"]
+mod generated;
 
 #[global_allocator]
 static A: counting::Counting = counting::Counting;
@@ -59,18 +61,11 @@ fn generated_header() -> String {
 
 #[test]
 fn the_checked_in_header_is_what_cbindgen_generates() {
-    let path = root().join("src/capi/trajgraph.h");
     let want = generated_header();
-    if std::env::var_os("TRAJGRAPH_BLESS").is_some() {
-        let tmp = path.with_extension("h.tmp");
-        std::fs::write(&tmp, &want).unwrap();
-        std::fs::rename(&tmp, &path).unwrap();
-    }
-    let have = std::fs::read_to_string(&path).unwrap_or_default();
-    assert!(
-        have == want,
-        "src/capi/trajgraph.h is stale: regenerate it with \
-         `TRAJGRAPH_BLESS=1 cargo test --release --features capi --test capi` and commit it"
+    generated::check_generated(
+        &root().join("src/capi/trajgraph.h"),
+        &want,
+        "TRAJGRAPH_BLESS=1 cargo test --release --features capi --test capi",
     );
     assert!(want.contains("TG_STATUS_OK = 0") && want.contains("tg_predictor_push"));
 }

@@ -3,6 +3,9 @@
 //! graph file). This test regenerates the file from weights/golden and fails when the checked-in one differs;
 //! `TRAJGRAPH_BLESS=1 cargo test --release --test nostd_fixture` rewrites it.
 
+#[path = "support/generated.rs"]
+mod generated;
+
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -97,17 +100,9 @@ fn generate() -> String {
 
 #[test]
 fn the_nostd_harness_fixture_is_current() {
-    let path = root().join("no_std_core/harness/src/fixture.rs");
-    let want = generate();
-    if std::env::var_os("TRAJGRAPH_BLESS").is_some() {
-        let tmp = path.with_extension("rs.tmp");
-        std::fs::write(&tmp, &want).unwrap();
-        std::fs::rename(&tmp, &path).unwrap();
-    }
-    let have = std::fs::read_to_string(&path).unwrap_or_default();
-    assert!(
-        have == want,
-        "no_std_core/harness/src/fixture.rs is stale: regenerate it with \
-         `TRAJGRAPH_BLESS=1 cargo test --release --test nostd_fixture` and commit it"
+    generated::check_generated(
+        &root().join("no_std_core/harness/src/fixture.rs"),
+        &generate(),
+        "TRAJGRAPH_BLESS=1 cargo test --release --test nostd_fixture",
     );
 }

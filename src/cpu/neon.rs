@@ -48,6 +48,44 @@ impl NeonGemm {
         })
     }
 
+    /// Every panel of 8 columns: packs it, then runs its row blocks.
+    ///
+    /// # Safety
+    /// `rows` is valid for rows `0..m` (`k` floats each over its segments); `c` holds rows `0..m` of `n` floats at
+    /// stride `ldc`; `b` was checked for `k` rows of `n` at stride `ldb`; `k * NR <= pack.len()`.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn panels<R: Rows>(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        rows: &R,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        let mut j = 0;
+        while j < n {
+            let w = NR.min(n - j);
+            self.pack_panel(k, b, ldb, j, w);
+            // SAFETY: forwarded from the caller; `pack` holds k * NR floats.
+            unsafe {
+                panel(
+                    m,
+                    rows,
+                    self.pack.as_ptr(),
+                    c.as_mut_ptr().add(j),
+                    ldc,
+                    w,
+                    accumulate,
+                )
+            };
+            j += NR;
+        }
+    }
+
     fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
         for p in 0..k {
             let dst = &mut self.pack[p * NR..(p + 1) * NR];
@@ -145,25 +183,9 @@ impl Gemm for NeonGemm {
             lda,
             k,
         };
-        let mut j = 0;
-        while j < n {
-            let w = NR.min(n - j);
-            self.pack_panel(k, b, ldb, j, w);
-            // SAFETY: check_shapes guarantees rows 0..m of A (k floats at stride lda) and of C (columns j..j+w at
-            // stride ldc) are in bounds; `pack` holds k * NR floats.
-            unsafe {
-                panel(
-                    m,
-                    &rows,
-                    self.pack.as_ptr(),
-                    c.as_mut_ptr().add(j),
-                    ldc,
-                    w,
-                    accumulate,
-                )
-            };
-            j += NR;
-        }
+        // SAFETY: check_shapes guarantees rows 0..m of A (k floats at stride lda) and the rows and columns of C are
+        // in bounds.
+        unsafe { self.panels(m, n, k, &rows, b, ldb, c, ldc, accumulate) };
     }
 
     fn prefers_indirect(&self) -> bool {
@@ -206,25 +228,9 @@ impl Gemm for NeonGemm {
             img_rows,
             img_stride,
         };
-        let mut j = 0;
-        while j < n {
-            let w = NR.min(n - j);
-            self.pack_panel(k, b, ldb, j, w);
-            // SAFETY: check_indirect guarantees every non-PAD offset has `ch` floats inside `input`; `zeros` holds
-            // at least `ch`; C rows 0..m and columns j..j+w are in bounds; `pack` holds k * NR floats.
-            unsafe {
-                panel(
-                    m,
-                    &rows,
-                    self.pack.as_ptr(),
-                    c.as_mut_ptr().add(j),
-                    ldc,
-                    w,
-                    false,
-                )
-            };
-            j += NR;
-        }
+        // SAFETY: check_indirect guarantees every non-PAD offset has `ch` floats inside `input` and the rows and
+        // columns of C are in bounds; `zeros` holds at least `ch`.
+        unsafe { self.panels(m, n, k, &rows, b, ldb, c, ldc, false) };
     }
 }
 
