@@ -333,14 +333,7 @@ pub unsafe extern "C" fn tg_predictor_destroy(p: *mut TgPredictor) {
 /// `p` is a live handle; `info` points to writable memory for a `TgInfo`.
 #[no_mangle]
 pub unsafe extern "C" fn tg_predictor_info(p: *const TgPredictor, info: *mut TgInfo) -> TgStatus {
-    // SAFETY: the caller passes a live handle or null.
-    let Some(h) = (unsafe { p.as_ref() }) else {
-        return fail(TgStatus::InvalidArgument, format_args!("p is null"));
-    };
-    if h.poisoned {
-        return poisoned();
-    }
-    guard(|| {
+    with_handle_ref(p, |h| {
         let out = out_ptr(info, "info")?;
         let cfg = h.inner.config();
         put(
