@@ -24,6 +24,10 @@
 //! - No allocation in push, predict or the read calls after the predictor was made (the agent buffer is
 //!   reserved for `max_tracks` agents; tests/capi.rs counts).
 
+// `Failure` carries the predictor's error by value: reporting a failure allocates nothing (the message goes into a
+// fixed thread-local buffer), at the cost of a large `Err` variant.
+#![allow(clippy::result_large_err)]
+
 use std::ffi::{c_char, CStr, CString};
 use std::fmt::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -699,7 +703,7 @@ fn fail(status: TgStatus, msg: std::fmt::Arguments<'_>) -> TgStatus {
     LAST_ERROR.with(|cell| {
         let mut buf = cell.borrow_mut();
         let mut w = Fixed {
-            buf: &mut *buf,
+            buf: &mut buf,
             len: 0,
         };
         let _ = w.write_fmt(msg);
