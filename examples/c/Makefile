@@ -1,7 +1,8 @@
 # Builds and runs the C example against the static library:
 #   cargo build --release --features capi && make -C examples/c run
 # CC, CFLAGS and LDFLAGS are overridable (CI adds -fsanitize=address,undefined to both); LIBDIR picks another
-# build of the library (e.g. ../../target/aarch64-unknown-linux-gnu/release).
+# build of the library (e.g. ../../target/aarch64-unknown-linux-gnu/release); RUNNER runs the program (e.g.
+# "qemu-aarch64 -L /usr/aarch64-linux-gnu") and ARGS are its arguments (MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES).
 ROOT    := ../..
 LIBDIR  ?= $(ROOT)/target/release
 CC      ?= cc
@@ -12,9 +13,11 @@ WARN    := -std=c11 -Wall -Wextra -Werror -pedantic
 # native-static-libs` lists it for a target).
 SYSLIBS := -lgcc_s -lutil -lrt -lpthread -lm -ldl -lc
 BUILD   := build
+RUNNER  ?=
+ARGS    ?=
 
 run: $(BUILD)/demo_c
-	./$(BUILD)/demo_c
+	$(RUNNER) ./$(BUILD)/demo_c $(ARGS)
 
 $(BUILD)/demo_c: main.c demo_tracks.c demo_tracks.h $(ROOT)/src/capi/trajgraph.h $(LIBDIR)/libtrajgraph.a
 	mkdir -p $(BUILD)

@@ -2,7 +2,8 @@
  *
  *   cargo build --release --features capi && make -C examples/c run
  *
- * Arguments (all optional): MAP WEIGHTS TRACKS [PRINT_AT_MS]; the defaults are the repository's weights/ files.
+ * Arguments (all optional): MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES; the defaults are the repository's weights/
+ * files, 12000 ms and every frame.
  * The demo map is an OSM file (compiled in memory at start-up; a car would load a pack made by
  * `trajgraph map compile`), projected with the origin 49, 8.4. */
 #define _POSIX_C_SOURCE 199309L
@@ -61,6 +62,7 @@ int main(int argc, char **argv) {
   const char *weights = argc > 2 ? argv[2] : "../../weights/demo.tgw";
   const char *tracks_path = argc > 3 ? argv[3] : "../../weights/demo-tracks.csv";
   long long print_at_ms = argc > 4 ? atoll(argv[4]) : 12000;
+  size_t max_frames = argc > 5 ? (size_t)atoll(argv[5]) : (size_t)-1;
 
   if (tg_abi_version() != TG_ABI_VERSION) {
     fprintf(stderr, "header ABI %d, library ABI %u\n", TG_ABI_VERSION, tg_abi_version());
@@ -88,7 +90,7 @@ int main(int argc, char **argv) {
   double *lat = (double *)malloc((tracks.len + 1) * sizeof *lat);
   size_t frames = 0, predicted = 0;
   int ok = frame && lat;
-  for (size_t i = 0; ok && i < tracks.len;) {
+  for (size_t i = 0; ok && i < tracks.len && frames < max_frames;) {
     int64_t t = tracks.rows[i].timestamp_ms;
     size_t n = 0;
     for (; i < tracks.len && tracks.rows[i].timestamp_ms == t; i++) {
