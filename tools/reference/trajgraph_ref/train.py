@@ -179,6 +179,21 @@ def validation_text(cfg, model, graphs) -> str:
     return "; ".join(parts) if parts else "no agents with a complete horizon"
 
 
+def completed_epochs(log_path: str | None) -> int:
+    """The highest `epoch N/M:` line of a training log (0 without a log)."""
+    if not log_path or not os.path.exists(log_path):
+        return 0
+    done = 0
+    with open(log_path) as f:
+        for line in f:
+            if line.startswith("epoch ") and "/" in line and ":" in line:
+                try:
+                    done = max(done, int(line.split()[1].split("/")[0]))
+                except ValueError:
+                    pass
+    return done
+
+
 def save_state(path: str, state: dict) -> None:
     tmp = path + ".tmp"
     torch.save(state, tmp)
@@ -243,6 +258,13 @@ def main_train(a) -> int:
     state = torch.load(resume_path, map_location="cpu", weights_only=True) if resume_path else None
     if state and a.resume:
         raise SystemExit("--resume and --resume-state: give one")
+    done = completed_epochs(a.log)
+    if state and state["epoch"] < done:
+        # The log records more finished epochs than the state has seen: the state is older than the model in
+        # `output` (a session kept the model but not the 87 MB state). Resuming would train the old model again.
+        raise SystemExit(f"{resume_path} is from epoch {state['epoch'] + 1} but {a.log} records {done} finished "
+                         f"epochs: continue from the model with --resume {a.output} --start-epoch {done} "
+                         f"(tools/interaction/train.sh: START_EPOCH={done})")
     if state and state["settings"] != settings:
         diff = {k: (state["settings"].get(k), v) for k, v in settings.items() if state["settings"].get(k) != v}
         raise SystemExit(f"{resume_path}: written with other settings (state, now): {diff}")
