@@ -849,21 +849,16 @@ fn make(
         latent_cache: o.latent_cache as usize,
     };
     let inner = Predictor::new(map, weights, opts)?;
-    let class_names = {
-        let table = inner.builder().history().classes();
-        let mut v = Vec::new();
-        for i in 0..=u16::MAX {
-            let name = table.name(i);
-            if name.is_empty() {
-                break;
-            }
-            v.push(
-                CString::new(name)
-                    .map_err(|_| Failure::Arg(format!("class name {name:?} holds a NUL")))?,
-            );
-        }
-        v
-    };
+    // The table iterates its names in ascending order, which is the order of its class indices.
+    let class_names = inner
+        .builder()
+        .history()
+        .classes()
+        .iter()
+        .map(|(name, _)| {
+            CString::new(name).map_err(|_| Failure::Arg(format!("class name {name:?} holds a NUL")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
     Ok(TgPredictor {
         inner,
         opts,

@@ -204,6 +204,24 @@ impl Gemm for CpuGemm {
     }
 }
 
+/// Packs `B[.., j..j + w]` (`k` rows at stride `ldb`) into `pack` as `k` rows of `nr` floats, zero-padded past
+/// `w`: the contiguous column panel the SIMD kernels stream (x86 and NEON alike).
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) fn pack_panel(
+    pack: &mut [f32],
+    nr: usize,
+    k: usize,
+    b: &[f32],
+    ldb: usize,
+    j: usize,
+    w: usize,
+) {
+    for (p, dst) in pack.chunks_exact_mut(nr).take(k).enumerate() {
+        dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
+        dst[w..].iter_mut().for_each(|v| *v = 0.0);
+    }
+}
+
 /// The largest inner dimension of any product the forward pass of `cfg` runs.
 pub fn max_inner_dim(cfg: &trajgraph_core::config::ModelConfig) -> usize {
     let h = cfg.hidden as usize;

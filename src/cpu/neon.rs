@@ -87,11 +87,7 @@ impl NeonGemm {
     }
 
     fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
-        for p in 0..k {
-            let dst = &mut self.pack[p * NR..(p + 1) * NR];
-            dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
-            dst[w..].iter_mut().for_each(|v| *v = 0.0);
-        }
+        super::pack_panel(&mut self.pack, NR, k, b, ldb, j, w);
     }
 }
 

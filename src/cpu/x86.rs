@@ -248,12 +248,7 @@ unsafe fn avx512_small(
 
 impl X86Gemm {
     fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
-        let nr = self.isa.nr();
-        for p in 0..k {
-            let dst = &mut self.pack[p * nr..(p + 1) * nr];
-            dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
-            dst[w..].iter_mut().for_each(|v| *v = 0.0);
-        }
+        super::pack_panel(&mut self.pack, self.isa.nr(), k, b, ldb, j, w);
     }
 
     #[track_caller]

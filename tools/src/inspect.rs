@@ -337,25 +337,14 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
 
 /// `trajgraph plan`: the footprint of one forward pass at a capacity, part by part.
 pub fn plan_summary(
-    model: &std::path::Path,
+    cfg: &ConfigFile,
+    weight_bytes: Option<u64>,
     agents: u32,
     segments: u32,
     fanout: u32,
     anchor_segments: u32,
-) -> anyhow::Result<String> {
-    use anyhow::Context;
+) -> String {
     use trajgraph_core::model::{Capacity, Footprint, Plan};
-    let is_tgw = model
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("tgw"));
-    let (cfg, weight_bytes) = if is_tgw {
-        let w = trajgraph::weights::Weights::open(model)
-            .with_context(|| format!("opening {}", model.display()))?;
-        (w.config_file().clone(), Some(w.file_len()))
-    } else {
-        let c = ConfigFile::load(model).with_context(|| format!("loading {}", model.display()))?;
-        (c, None)
-    };
     let c = &cfg.config;
     let cap = Capacity::for_scene(c, [agents, agents], segments, fanout, anchor_segments);
     let plan = Plan::new(c, &cap);
@@ -425,5 +414,5 @@ pub fn plan_summary(
     for (elems, what) in heavy {
         let _ = writeln!(s, "  {:>8.2} MB  {what}", mb(elems));
     }
-    Ok(s)
+    s
 }

@@ -635,10 +635,17 @@ fn main() -> Result<()> {
             segments,
             fanout,
             anchor_segments,
-        } => print!(
-            "{}",
-            inspect::plan_summary(&weights, agents, segments, fanout, anchor_segments)?
-        ),
+        } => {
+            let cfg = dataset::load_config_or_weights(&weights)?;
+            let is_tgw = weights
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("tgw"));
+            let bytes = is_tgw.then(|| std::fs::metadata(&weights).map(|m| m.len()).unwrap_or(0));
+            print!(
+                "{}",
+                inspect::plan_summary(&cfg, bytes, agents, segments, fanout, anchor_segments)
+            )
+        }
         Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
         Command::Map { cmd } => match cmd {
             MapCommand::Compile {
