@@ -122,7 +122,17 @@ impl Weights {
     /// file do not affect the loaded weights.
     pub fn open(path: &Path) -> Result<Weights, WeightsError> {
         let mut f = File::open(path).map_err(io_err(path))?;
-        let len = f.metadata().map_err(io_err(path))?.len() as usize;
+        let len = f.metadata().map_err(io_err(path))?.len();
+        if len > MAX_WEIGHT_FILE_BYTES {
+            return Err(WeightsError::Io {
+                path: path.display().to_string(),
+                source: std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("{len} bytes exceed the limit of {MAX_WEIGHT_FILE_BYTES} bytes"),
+                ),
+            });
+        }
+        let len = len as usize;
         let mut buf = MmapMut::map_anon(len.max(1)).map_err(io_err(path))?;
         f.read_exact(&mut buf[..len]).map_err(io_err(path))?;
         let mut extra = [0u8; 1];
@@ -342,12 +352,25 @@ pub enum WriteError {
         value: f32,
         dtype: Dtype,
     },
+    /// A finite value larger in magnitude than [`MAX_WEIGHT_MAGNITUDE`].
+    Magnitude {
+        tensor: String,
+        element: usize,
+        value: f32,
+    },
     /// The output could not be written.
     Io {
         path: String,
         source: std::io::Error,
     },
 }
+
+/// Largest weight file opened (the paper-sized model is 28 MB in f32).
+pub const MAX_WEIGHT_FILE_BYTES: u64 = 1 << 30;
+
+/// Largest weight magnitude written. Trained weights of this model stay below 10 (the shipped ones below 2.4); a
+/// finite but huge value (3e38) overflowed most outputs of a forward pass to infinity or NaN.
+pub const MAX_WEIGHT_MAGNITUDE: f32 = 1e6;
 
 impl fmt::Display for WriteError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -371,6 +394,15 @@ impl fmt::Display for WriteError {
                     dtype.name()
                 )
             }
+            WriteError::Magnitude {
+                tensor,
+                element,
+                value,
+            } => write!(
+                f,
+                "tensor {tensor}: element {element} = {value:e} exceeds the magnitude limit of \
+                 {MAX_WEIGHT_MAGNITUDE:e} (no trained weight is that large; it would overflow the forward pass)"
+            ),
             WriteError::Io { path, source } => write!(f, "{path}: {source}"),
         }
     }
@@ -390,6 +422,13 @@ fn encode_values(t: &EngineTensor, dtype: Dtype, out: &mut Vec<u8>) -> Result<()
         dtype,
     };
     for (i, &v) in t.values.iter().enumerate() {
+        if v.is_finite() && v.abs() > MAX_WEIGHT_MAGNITUDE {
+            return Err(WriteError::Magnitude {
+                tensor: t.name.clone(),
+                element: i,
+                value: v,
+            });
+        }
         match dtype {
             Dtype::F32 => {
                 if !v.is_finite() {

@@ -363,6 +363,39 @@ fn non_finite_weights_are_rejected_in_every_dtype() {
     }
 }
 
+/// Regression (hostile files): finite but huge weights (3e38) converted and loaded, and a forward pass then gave
+/// 720 of 936 outputs non-finite. Writing them is refused; the forward pass's own check is in engine_inputs.rs.
+#[test]
+fn huge_finite_weights_are_refused_when_written() {
+    let cfg = config("golden_hg");
+    let mut tensors = Vec::new();
+    manifest::visit::<()>(&cfg.config, &mut |spec| {
+        let n = spec.shape.numel().unwrap() as usize;
+        tensors.push(EngineTensor {
+            name: spec.name.as_str().to_string(),
+            shape: spec.shape.dims().to_vec(),
+            values: vec![0.5; n],
+        });
+        Ok(())
+    })
+    .unwrap();
+    encode_weight_file(&cfg, &tensors, Dtype::F32).unwrap();
+    for (value, ok) in [(1e6f32, true), (-1e6, true), (1.5e6, false), (-3e38, false)] {
+        tensors[3].values[1] = value;
+        let r = encode_weight_file(&cfg, &tensors, Dtype::F32);
+        assert_eq!(r.is_ok(), ok, "{value}");
+        if let Err(e) = r {
+            assert!(
+                e.to_string().starts_with(&format!(
+                    "tensor {}: element 1 = {value:e} exceeds the magnitude limit",
+                    tensors[3].name
+                )),
+                "{e}"
+            );
+        }
+    }
+}
+
 #[test]
 fn files_for_another_architecture_are_rejected() {
     let good = golden_tgw("golden_mixed");

@@ -144,12 +144,13 @@ def corpus() -> dict:
     files["newobj_ordereddict.pt"] = (_archive(b"\x80\x02ccollections\nOrderedDict\n)\x81."), "NEWOBJ")
     files["huge_binunicode.pt"] = (_archive(b"\x80\x02X\xff\xff\xff\x7fabc"), "string length")
     files["huge_binbytes8.pt"] = (_archive(b"\x80\x04\x8e" + struct.pack("<Q", 1 << 62) + b"abc"), "bytes length")
-    # Billion laughs: 40 nested lists of 10 references each to the previous one.
+    # Billion laughs: 40 nested lists of 10 references each to the previous one (stopped at the nesting depth
+    # limit, 32, before any sharing is walked).
     laughs = b"\x80\x02" + _str("lol") + b"q\x000"
     for i in range(40):
         laughs += b"(" + (b"h" + bytes([i])) * 10 + b"l" + b"q" + bytes([i + 1]) + b"0"
     laughs += b"h" + bytes([40]) + b"."
-    files["memo_amplification.pt"] = (_archive(laughs), "not a dict")
+    files["memo_amplification.pt"] = (_archive(laughs), "nesting depth")
     files["deep_marks.pt"] = (_archive(b"\x80\x02" + b"(" * 100_000 + b"."), "mark depth")
     files["storage_smaller_than_tensor.pt"] = (_archive(
         _tensor_pickle(1_000_000, (1000, 1000), (1000, 1)), good_storage), "storage 0 has 16 bytes")

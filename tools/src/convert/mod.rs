@@ -49,6 +49,9 @@ impl fmt::Display for ConvertError {
 
 impl std::error::Error for ConvertError {}
 
+/// Largest checkpoint file read (the paper-sized model's `.pt` is 29 MB).
+pub const MAX_CHECKPOINT_BYTES: u64 = 2 << 30;
+
 /// Converts checkpoint bytes into weight-file bytes.
 pub fn convert(
     ckpt: &[u8],

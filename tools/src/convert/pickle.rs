@@ -8,8 +8,9 @@
 //! text `PERSID`), are errors at the point they appear. Lengths are checked against the remaining input before
 //! anything is allocated, and the stack depth, mark depth, memo size and container sizes are bounded.
 
-use std::cell::RefCell;
+use std::cell::{Cell, RefCell};
 use std::fmt;
+use std::ops::Deref;
 use std::rc::Rc;
 
 /// Bounds applied while reading a pickle.
@@ -21,6 +22,7 @@ pub struct PickleLimits {
     pub max_memo: usize,
     pub max_string: usize,
     pub max_items: usize,
+    pub max_depth: u32,
 }
 
 impl Default for PickleLimits {
@@ -32,6 +34,8 @@ impl Default for PickleLimits {
             max_memo: 1 << 20,
             max_string: 1 << 16,
             max_items: 1 << 20,
+            // A state dict nests about 4 deep (dict, REDUCE arguments, persistent id tuple).
+            max_depth: 32,
         }
     }
 }
@@ -104,6 +108,37 @@ pub struct TensorDesc {
     pub stride: Vec<u64>,
 }
 
+/// A container with its nesting depth (1 + the deepest container inside it; scalars count 0).
+///
+/// A list or dict is *sealed* once it has been placed inside another container: adding to it afterwards is refused.
+/// `torch.save` fills every container before it nests it, and sealing is what keeps the recorded depth exact (an
+/// unsealed container only holds sealed ones, so its depth is the maximum over its items) and rules out cycles (a
+/// container can only come to contain itself directly, which is refused). Depth is bounded by
+/// [`PickleLimits::max_depth`], so dropping, printing or walking a value never recurses more than that.
+#[derive(Debug)]
+pub struct Node<T> {
+    depth: Cell<u32>,
+    sealed: Cell<bool>,
+    items: T,
+}
+
+impl<T> Node<T> {
+    fn new(items: T, depth: u32) -> Rc<Self> {
+        Rc::new(Node {
+            depth: Cell::new(depth),
+            sealed: Cell::new(false),
+            items,
+        })
+    }
+}
+
+impl<T> Deref for Node<T> {
+    type Target = T;
+    fn deref(&self) -> &T {
+        &self.items
+    }
+}
+
 /// A value on the pickle stack.
 #[derive(Clone, Debug)]
 pub enum Value {
@@ -113,9 +148,9 @@ pub enum Value {
     Float(f64),
     Str(Rc<str>),
     Bytes(Rc<[u8]>),
-    Tuple(Rc<[Value]>),
-    List(Rc<RefCell<Vec<Value>>>),
-    Dict(Rc<RefCell<Vec<(Value, Value)>>>),
+    Tuple(Rc<Node<Vec<Value>>>),
+    List(Rc<Node<RefCell<Vec<Value>>>>),
+    Dict(Rc<Node<RefCell<Vec<(Value, Value)>>>>),
     Global(Global),
     Storage(Rc<StorageRef>),
     Tensor(Rc<TensorDesc>),
@@ -137,6 +172,27 @@ impl Value {
             Value::Storage(_) => "storage",
             Value::Tensor(_) => "tensor",
         }
+    }
+
+    /// The nesting depth: 0 for scalars, 1 + the deepest item for containers.
+    fn depth(&self) -> u32 {
+        match self {
+            Value::Tuple(n) => n.depth.get(),
+            Value::List(n) => n.depth.get(),
+            Value::Dict(n) => n.depth.get(),
+            _ => 0,
+        }
+    }
+
+    /// Marks a list or dict as placed inside `into` (sealed from then on); whether it is `into` itself.
+    fn seal_into(&self, into: *const ()) -> bool {
+        let (sealed, at) = match self {
+            Value::List(n) => (&n.sealed, Rc::as_ptr(n) as *const ()),
+            Value::Dict(n) => (&n.sealed, Rc::as_ptr(n) as *const ()),
+            _ => return false,
+        };
+        sealed.set(true);
+        at == into
     }
 }
 
@@ -422,7 +478,7 @@ impl<'p> Machine<'p> {
                 if !args.is_empty() {
                     return Err(self.bad_call("REDUCE", "OrderedDict takes no arguments here"));
                 }
-                Value::Dict(Rc::new(RefCell::new(Vec::new())))
+                Value::Dict(Node::new(RefCell::new(Vec::new()), 1))
             }
             Value::Global(Global::RebuildTensorV2) => self.rebuild_tensor(&args)?,
             Value::Global(Global::RebuildParameter) => match args.first() {
@@ -528,12 +584,59 @@ impl<'p> Machine<'p> {
         self.push(Value::Storage(Rc::new(s)))
     }
 
+    /// The depth of a container about to hold `items` (and seals the lists and dicts among them); `into` is the
+    /// container itself, which may not be among them.
+    fn nest(&self, items: &[Value], into: *const (), kind: &str) -> Result<u32, PickleError> {
+        let mut depth = 0;
+        for v in items {
+            if v.seal_into(into) {
+                return Err(PickleError::BadStack {
+                    detail: format!("a {kind} cannot contain itself"),
+                    offset: self.op_at,
+                });
+            }
+            depth = depth.max(v.depth());
+        }
+        if depth >= self.limits.max_depth {
+            return Err(PickleError::Limit {
+                limit: "nesting depth",
+                offset: self.op_at,
+            });
+        }
+        Ok(depth + 1)
+    }
+
+    fn tuple(&self, items: Vec<Value>) -> Result<Value, PickleError> {
+        let depth = self.nest(&items, std::ptr::null(), "tuple")?;
+        Ok(Value::Tuple(Node::new(items, depth)))
+    }
+
     fn add_items(
         &mut self,
         target: &Value,
         items: Vec<Value>,
         pairs: bool,
     ) -> Result<(), PickleError> {
+        let (depth, sealed, at) = match target {
+            Value::List(n) => (&n.depth, n.sealed.get(), Rc::as_ptr(n) as *const ()),
+            Value::Dict(n) => (&n.depth, n.sealed.get(), Rc::as_ptr(n) as *const ()),
+            other => {
+                return Err(PickleError::BadStack {
+                    detail: format!("cannot add items to a {}", other.kind()),
+                    offset: self.op_at,
+                })
+            }
+        };
+        if sealed {
+            return Err(PickleError::BadStack {
+                detail: format!(
+                    "items added to a {} after it was placed in another container",
+                    target.kind()
+                ),
+                offset: self.op_at,
+            });
+        }
+        depth.set(depth.get().max(self.nest(&items, at, target.kind())?));
         match (target, pairs) {
             (Value::List(l), false) => {
                 let mut l = l.borrow_mut();
@@ -616,12 +719,13 @@ impl<'p> Machine<'p> {
                 b'1' => {
                     self.pop_mark()?;
                 }
-                b'}' => self.push(Value::Dict(Rc::new(RefCell::new(Vec::new()))))?,
-                b']' => self.push(Value::List(Rc::new(RefCell::new(Vec::new()))))?,
-                b')' => self.push(Value::Tuple(Rc::from(Vec::new())))?,
+                b'}' => self.push(Value::Dict(Node::new(RefCell::new(Vec::new()), 1)))?,
+                b']' => self.push(Value::List(Node::new(RefCell::new(Vec::new()), 1)))?,
+                b')' => self.push(Value::Tuple(Node::new(Vec::new(), 1)))?,
                 b't' => {
                     let items = self.pop_mark()?;
-                    self.push(Value::Tuple(Rc::from(items)))?;
+                    let t = self.tuple(items)?;
+                    self.push(t)?;
                 }
                 0x85..=0x87 => {
                     let n = (op - 0x84) as usize;
@@ -630,15 +734,18 @@ impl<'p> Machine<'p> {
                         items.push(self.pop()?);
                     }
                     items.reverse();
-                    self.push(Value::Tuple(Rc::from(items)))?;
+                    let t = self.tuple(items)?;
+                    self.push(t)?;
                 }
                 b'l' => {
                     let items = self.pop_mark()?;
-                    self.push(Value::List(Rc::new(RefCell::new(items))))?;
+                    let l = Value::List(Node::new(RefCell::new(Vec::new()), 1));
+                    self.add_items(&l, items, false)?;
+                    self.push(l)?;
                 }
                 b'd' => {
                     let items = self.pop_mark()?;
-                    let d = Value::Dict(Rc::new(RefCell::new(Vec::new())));
+                    let d = Value::Dict(Node::new(RefCell::new(Vec::new()), 1));
                     self.add_items(&d, items, true)?;
                     self.push(d)?;
                 }
@@ -827,18 +934,24 @@ mod tests {
     }
 
     #[test]
-    fn a_size_holding_a_self_containing_list_is_named_not_printed() {
-        // EMPTY_LIST, MEMOIZE-by-BINPUT 0, BINGET 0, APPEND: a list that contains itself, inside a 1-tuple.
-        let p = b"\x80\x02]q\x00h\x00a\x85.";
-        let Value::Tuple(t) = run(p).unwrap() else {
+    fn a_self_containing_list_is_refused_where_it_is_made() {
+        // EMPTY_LIST, BINPUT 0, BINGET 0, APPEND, TUPLE1: the 413-byte crash's core, a list that contains itself
+        // (whose Debug print recursed until the stack overflowed) inside a size tuple.
+        let err = run(b"\x80\x02]q\x00h\x00a\x85.").unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "pickle at byte 7: a list cannot contain itself"
+        );
+    }
+
+    #[test]
+    fn a_size_holding_a_list_is_named_not_printed() {
+        // A 1-tuple holding an empty list, read as a size: the error names the item's kind.
+        let Value::Tuple(t) = run(b"\x80\x02]\x85.").unwrap() else {
             panic!("not a tuple")
         };
-        let Value::List(l) = &t[0] else {
-            panic!("not a list")
-        };
-        assert!(matches!(&l.borrow()[0], Value::List(inner) if Rc::ptr_eq(inner, l)));
         let vm = Machine {
-            data: p,
+            data: b"",
             pos: 0,
             op_at: 0,
             stack: Vec::new(),
@@ -846,14 +959,54 @@ mod tests {
             memo: std::collections::HashMap::new(),
             limits: PickleLimits::default(),
         };
-        let err = vm.uint_list(&Value::Tuple(t.clone()), "size").unwrap_err();
+        let err = vm.uint_list(&Value::Tuple(t), "size").unwrap_err();
         assert!(
             err.to_string()
                 .contains("size holds a list, not an integer"),
             "{err}"
         );
-        // Break the cycle so that the test does not leak it.
-        l.borrow_mut().clear();
+    }
+
+    /// One memo slot reused: EMPTY_LIST, BINGET 0, APPEND, BINPUT 0, POP wraps the previous list in a new one, 7
+    /// bytes a level. A million levels overflowed the stack when the value was dropped.
+    fn nested_lists(levels: usize) -> Vec<u8> {
+        let mut p = b"\x80\x02]q\x000".to_vec();
+        for _ in 0..levels {
+            p.extend_from_slice(b"]h\x00aq\x000");
+        }
+        p.extend_from_slice(b"h\x00.");
+        p
+    }
+
+    #[test]
+    fn a_million_nested_lists_stop_at_the_nesting_depth_limit() {
+        let err = run(&nested_lists(if cfg!(miri) { 10_000 } else { 1_000_000 })).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                PickleError::Limit {
+                    limit: "nesting depth",
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        // The limit itself: max_depth levels of lists are accepted, one more is not.
+        let max = PickleLimits::default().max_depth as usize;
+        assert!(run(&nested_lists(max - 1)).is_ok());
+        assert!(run(&nested_lists(max)).is_err());
+    }
+
+    #[test]
+    fn a_list_cannot_grow_after_it_is_nested() {
+        // EMPTY_LIST q0, EMPTY_LIST q1, BINGET 0 APPEND (list 0 now inside list 1), BINGET 0, K 1, APPEND: growing a
+        // nested list would make its recorded depth (and its parent's) stale, and is how a cycle would be built.
+        let err = run(b"\x80\x02]q\x00]q\x01h\x00ah\x00K\x01a0.").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("items added to a list after it was placed in another container"),
+            "{err}"
+        );
     }
 
     #[test]
