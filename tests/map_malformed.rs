@@ -86,7 +86,48 @@ fn corpus() -> Vec<(&'static str, Vec<u8>, Option<(f64, f64)>, Vec<&'static str>
             )
             .into_bytes()
     };
+    // Lanelet 20's left bound made of 4,097 points (nodes 1 and 2 alternating): over the bound-point limit.
+    let long_bound = edit(
+        r#"<way id="10"><nd ref="1"/><nd ref="2"/>"#,
+        &format!(
+            r#"<way id="10">{}<nd ref="1"/>"#,
+            r#"<nd ref="1"/><nd ref="2"/>"#.repeat(2048)
+        ),
+    );
+    // 514 copies of lanelet 20 on their own nodes, each shifted by 0.07 mm: every copy overlaps all the others,
+    // more than the conflicting-relation limit allows one lanelet.
+    let stacked = {
+        let mut extra = String::new();
+        for i in 0..514 {
+            let (n, w, r) = (1000 + 4 * i, 10_000 + 2 * i, 50_000 + i);
+            let dx = 1e-9 * f64::from(i);
+            for (k, (lat, lon)) in [
+                (0, (49.0, 8.4)),
+                (1, (49.0001, 8.4)),
+                (2, (49.0, 8.40005)),
+                (3, (49.0001, 8.40005)),
+            ] {
+                extra.push_str(&format!(
+                    "  <node id=\"{}\" lat=\"{lat}\" lon=\"{}\"/>\n",
+                    n + k,
+                    lon + dx
+                ));
+            }
+            extra.push_str(&format!(
+                "  <way id=\"{w}\"><nd ref=\"{n}\"/><nd ref=\"{}\"/></way>\n  <way id=\"{}\"><nd ref=\"{}\"/><nd ref=\"{}\"/></way>\n",
+                n + 1, w + 1, n + 2, n + 3
+            ));
+            extra.push_str(&format!(
+                "  <relation id=\"{r}\"><member type=\"way\" ref=\"{w}\" role=\"left\"/><member type=\"way\" ref=\"{}\" role=\"right\"/><tag k=\"type\" v=\"lanelet\"/><tag k=\"subtype\" v=\"road\"/><tag k=\"one_way\" v=\"yes\"/></relation>\n",
+                w + 1
+            ));
+        }
+        BASE.replacen("</osm>", &format!("{extra}</osm>"), 1)
+            .into_bytes()
+    };
     vec![
+        ("bound over the point limit", long_bound, ORIGIN, vec!["relation 20", "4097 points", "limit of 4096"]),
+        ("lanelet overlapping too many others", stacked, ORIGIN, vec!["overlaps more than 512 other lanelets"]),
         ("missing node reference", edit(r#"<nd ref="1"/><nd ref="2"/>"#, r#"<nd ref="1"/><nd ref="99"/>"#), ORIGIN, vec!["way 10", "node 99"]),
         ("missing member way", edit(r#"ref="11" role="right""#, r#"ref="77" role="right""#), ORIGIN, vec!["relation 20", "way 77"]),
         ("missing member relation", edit(r#"ref="30" role="regulatory_element""#, r#"ref="88" role="regulatory_element""#), ORIGIN, vec!["relation 20", "relation 88"]),
@@ -209,4 +250,56 @@ fn malformed_maps_fail_with_errors_naming_the_element() {
         &["absent.osm"],
     );
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Regression (hostile maps): the map-pack size grew with the extent squared: a 1.3 KB OSM with two lanelets 42 km
+/// apart gave a 167 MB pack of empty 10 m grid cells (60 km: 225 MB; 200 km asked for 5.2 GB and aborted). The
+/// grids now coarsen past a cell budget; queries answer as before.
+#[test]
+fn lanelets_far_apart_make_a_small_pack_and_queries_still_answer() {
+    use trajgraph::map::compiled::{MAX_GRID_CELLS, MAX_GRID_ENTRIES};
+    // Lanelet 21 moved 0.3 degrees north and east (about 33 km and 22 km).
+    let far = BASE
+        .replace(r#"<node id="3" lat="49.0002" lon="8.4000"/>"#, r#"<node id="3" lat="49.3002" lon="8.7000"/>"#)
+        .replace(r#"<node id="6" lat="49.0002" lon="8.40005"/>"#, r#"<node id="6" lat="49.3002" lon="8.70005"/>"#)
+        .replace(r#"<node id="2" lat="49.0001" lon="8.4000"/>"#, r#"<node id="2" lat="49.0001" lon="8.4000"/><node id="40" lat="49.3001" lon="8.7000"/>"#)
+        .replace(r#"<node id="5" lat="49.0001" lon="8.40005"/>"#, r#"<node id="5" lat="49.0001" lon="8.40005"/><node id="41" lat="49.3001" lon="8.70005"/>"#)
+        .replace(r#"<way id="12"><nd ref="2"/>"#, r#"<way id="12"><nd ref="40"/>"#)
+        .replace(r#"<way id="13"><nd ref="5"/>"#, r#"<way id="13"><nd ref="41"/>"#)
+        .replace(r#"<way id="16"><nd ref="3"/><nd ref="6"/><nd ref="8"/><nd ref="3"/></way>"#, r#"<way id="16"><nd ref="1"/><nd ref="4"/><nd ref="8"/><nd ref="1"/></way>"#);
+    let c = compile_osm(far.as_bytes(), ORIGIN, &CompileOptions::default()).unwrap();
+    let bytes = trajgraph::map::pack::to_bytes(&c);
+    assert!(bytes.len() < 16 << 20, "{} bytes", bytes.len());
+    for g in [&c.segment_grid, &c.prim_grid] {
+        assert!(g.nx * g.ny <= MAX_GRID_CELLS && g.items.len() <= MAX_GRID_ENTRIES);
+    }
+    assert!(
+        c.segment_grid.cell > 10.0,
+        "the cell grew: {}",
+        c.segment_grid.cell
+    );
+    // Nearest segment from points near each lanelet and in between: the brute-force answer.
+    let far_end = c
+        .segment
+        .iter()
+        .fold([f64::MIN; 2], |m, s| [m[0].max(s[0]), m[1].max(s[1])]);
+    for p in [
+        [0.0, 0.0],
+        [3.0, 12.0],
+        far_end,
+        [far_end[0] / 2.0, far_end[1] / 3.0],
+        [-500.0, 9e3],
+    ] {
+        let brute = c
+            .segment
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (i, (s[0] - p[0]).hypot(s[1] - p[1])))
+            .min_by(|a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)))
+            .unwrap();
+        assert_eq!(c.nearest_segment(p), Some(brute), "{p:?}");
+    }
+    // And the pack round-trips.
+    let back = trajgraph::map::pack::from_bytes(&bytes).unwrap();
+    assert_eq!(back.segment_grid, c.segment_grid);
 }

@@ -189,6 +189,15 @@ impl Default for CompileOptions {
     }
 }
 
+/// Most cells of a [`Grid`]. Past it the cell doubles until it fits: the table of a map whose few lanelets lie
+/// tens of kilometres apart stays small (a 1.3 KB OSM with two lanelets 42 km apart made a 167 MB pack of empty
+/// 10 m cells). Every query gives the same candidates whatever the cell size.
+pub const MAX_GRID_CELLS: usize = 1 << 20;
+
+/// Most (cell, item) entries of a [`Grid`] (an item is listed in every cell its box touches); the cell doubles
+/// past it, as for [`MAX_GRID_CELLS`].
+pub const MAX_GRID_ENTRIES: usize = 1 << 22;
+
 /// A uniform grid of item indices (CSR over cells).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Grid {
@@ -202,8 +211,9 @@ pub struct Grid {
 }
 
 impl Grid {
-    /// Builds a grid over `boxes` (each item is listed in every cell its box touches).
-    pub fn build(boxes: &[[f64; 4]], cell: f64) -> Grid {
+    /// Builds a grid over `boxes` (each item is listed in every cell its box touches), with cells of `cell` metres,
+    /// or of `cell` doubled as often as [`MAX_GRID_CELLS`] and [`MAX_GRID_ENTRIES`] need.
+    pub fn build(boxes: &[[f64; 4]], mut cell: f64) -> Grid {
         let mut b = [
             f64::INFINITY,
             f64::INFINITY,
@@ -221,8 +231,23 @@ impl Grid {
         if boxes.is_empty() {
             b = [0.0, 0.0, 0.0, 0.0];
         }
-        let nx = (((b[2] - b[0]) / cell).floor() as usize + 1).max(1);
-        let ny = (((b[3] - b[1]) / cell).floor() as usize + 1).max(1);
+        let span = |lo: f64, hi: f64, cell: f64| ((hi - lo) / cell).floor() as usize + 1;
+        let fits = |cell: f64| {
+            let (nx, ny) = (span(b[0], b[2], cell), span(b[1], b[3], cell));
+            let mut entries = 0usize;
+            for x in boxes {
+                let cx = span(b[0], x[2], cell) - ((x[0] - b[0]) / cell).floor() as usize;
+                let cy = span(b[1], x[3], cell) - ((x[1] - b[1]) / cell).floor() as usize;
+                entries = entries.saturating_add(cx.saturating_mul(cy));
+            }
+            nx.saturating_mul(ny) <= MAX_GRID_CELLS && entries <= MAX_GRID_ENTRIES
+        };
+        // One cell over the whole extent always fits (one entry per item, and item counts are bounded upstream).
+        while !fits(cell) && span(b[0], b[2], cell).max(span(b[1], b[3], cell)) > 1 {
+            cell *= 2.0;
+        }
+        let nx = span(b[0], b[2], cell).max(1);
+        let ny = span(b[1], b[3], cell).max(1);
         let mut g = Grid {
             x0: b[0],
             y0: b[1],

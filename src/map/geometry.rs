@@ -18,8 +18,9 @@ pub fn dist2(a: P2, b: P2) -> f64 {
     (dx * dx + dy * dy).sqrt()
 }
 
+/// `(a - o) x (b - o)`: positive when `b` lies left of the directed line `o -> a`.
 #[inline]
-fn cross(o: P2, a: P2, b: P2) -> f64 {
+pub(crate) fn cross(o: P2, a: P2, b: P2) -> f64 {
     (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
 }
 
@@ -29,7 +30,8 @@ pub fn point_is_left_of(a: P2, b: P2, p: P2) -> bool {
     cross(a, b, p) > 0.0
 }
 
-fn on_segment(p: P2, q: P2, r: P2) -> bool {
+/// `q` inside the bounding box of segment `p`-`r` (with `cross == 0`: on the closed segment).
+pub(crate) fn on_segment(p: P2, q: P2, r: P2) -> bool {
     p[0].min(r[0]) <= q[0]
         && q[0] <= p[0].max(r[0])
         && p[1].min(r[1]) <= q[1]
@@ -210,7 +212,8 @@ pub fn centerline(left: &[(i64, P3)], right: &[(i64, P3)]) -> Vec<P3> {
         let pts = if is_left { &l2 } else { &r2 };
         let last = [cl[cl.len() - 1][0], cl[cl.len() - 1][1]];
         let d_last = dist2(other, last);
-        let mut order: Vec<usize> = (0..pts.len()).collect();
+        // Points before `cur` are never candidates: leaving them out of the sort keeps the order of the rest.
+        let mut order: Vec<usize> = (cur.min(pts.len())..pts.len()).collect();
         order.sort_by(|&a, &b| {
             dist2(pts[a], other)
                 .total_cmp(&dist2(pts[b], other))
@@ -218,9 +221,6 @@ pub fn centerline(left: &[(i64, P3)], right: &[(i64, P3)]) -> Vec<P3> {
         });
         let mut best: Option<(usize, f64)> = None;
         for c in order {
-            if c < cur {
-                continue;
-            }
             if let Some((_, bd)) = best {
                 if dist2(other, pts[c]) / 2.0 - d_last > bd {
                     break;
@@ -312,62 +312,6 @@ pub fn bboxes_overlap(a: &[f64; 4], b: &[f64; 4]) -> bool {
     a[0] <= b[2] && b[0] <= a[2] && a[1] <= b[3] && b[1] <= a[3]
 }
 
-/// Point strictly inside a polygon (ray casting; points on the boundary are not inside).
-pub fn strictly_inside(poly: &[P2], p: P2) -> bool {
-    let n = poly.len();
-    for i in 0..n {
-        let (a, b) = (poly[i], poly[(i + 1) % n]);
-        if cross(a, b, p) == 0.0 && on_segment(a, p, b) {
-            return false;
-        }
-    }
-    let mut inside = false;
-    let mut j = n - 1;
-    for i in 0..n {
-        let (pi, pj) = (poly[i], poly[j]);
-        if (pi[1] > p[1]) != (pj[1] > p[1])
-            && p[0] < (pj[0] - pi[0]) * (p[1] - pi[1]) / (pj[1] - pi[1]) + pi[0]
-        {
-            inside = !inside;
-        }
-        j = i;
-    }
-    inside
-}
-
-/// Whether the interiors of two simple polygons intersect (touching along edges or at points does not count):
-/// a proper edge crossing, or a vertex, an edge midpoint or the centroid of one strictly inside the other.
-pub fn interiors_intersect(a: &[P2], b: &[P2]) -> bool {
-    if a.len() < 3 || b.len() < 3 || !bboxes_overlap(&bbox(a), &bbox(b)) {
-        return false;
-    }
-    let edges = |p: &[P2]| -> Vec<(P2, P2)> {
-        (0..p.len()).map(|i| (p[i], p[(i + 1) % p.len()])).collect()
-    };
-    let (ea, eb) = (edges(a), edges(b));
-    if ea
-        .iter()
-        .any(|s| eb.iter().any(|t| segments_cross_properly(*s, *t)))
-    {
-        return true;
-    }
-    let probes = |p: &[P2], e: &[(P2, P2)]| -> Vec<P2> {
-        let mut v: Vec<P2> = p.to_vec();
-        v.extend(
-            e.iter()
-                .map(|(s, t)| [(s[0] + t[0]) * 0.5, (s[1] + t[1]) * 0.5]),
-        );
-        let n = p.len() as f64;
-        v.push([
-            p.iter().map(|q| q[0]).sum::<f64>() / n,
-            p.iter().map(|q| q[1]).sum::<f64>() / n,
-        ]);
-        v
-    };
-    probes(a, &ea).into_iter().any(|q| strictly_inside(b, q))
-        || probes(b, &eb).into_iter().any(|q| strictly_inside(a, q))
-}
-
 /// Projection of `p` onto a polyline: (arc length, signed lateral offset (left positive), distance, segment
 /// index). The nearest point over all segments; ties go to the earlier segment.
 pub fn project(line: &[P2], s: &[f64], p: P2) -> (f64, f64, f64, usize) {
@@ -447,16 +391,5 @@ mod tests {
             .map(|i| [i as f64, if i % 2 == 0 { 0.0 } else { 1.0 }])
             .collect();
         assert!(approximated_length2d(&long) < length2d(&long));
-    }
-
-    #[test]
-    fn interiors() {
-        let sq = |x: f64| vec![[x, 0.0], [x + 2.0, 0.0], [x + 2.0, 2.0], [x, 2.0]];
-        assert!(interiors_intersect(&sq(0.0), &sq(1.0)));
-        assert!(!interiors_intersect(&sq(0.0), &sq(2.0))); // touching edge
-        assert!(!interiors_intersect(&sq(0.0), &sq(3.0)));
-        assert!(interiors_intersect(&sq(0.0), &sq(0.0)));
-        let small = vec![[0.5, 0.5], [1.5, 0.5], [1.5, 1.5], [0.5, 1.5]];
-        assert!(interiors_intersect(&sq(0.0), &small));
     }
 }

@@ -110,6 +110,10 @@ pub struct LaneletMap {
 /// Largest distance of a point from the origin accepted (a UTM zone is about 670 km wide).
 pub const MAX_EXTENT_M: f64 = 500_000.0;
 
+/// Most points of one lanelet bound. The real maps at hand have at most 40; a 20,000-point bound took 53 s to
+/// compile (the centre line's candidate search is quadratic).
+pub const MAX_BOUND_POINTS: usize = 4096;
+
 fn lerr(id: i64, problem: impl Into<String>) -> MapError {
     MapError::Element {
         kind: "relation",
@@ -305,7 +309,19 @@ impl LaneletMap {
                     };
                     let (left, right) = (bound("left")?, bound("right")?);
                     for (ls, role) in [(left, "left"), (right, "right")] {
-                        if map.linestrings[ls as usize].points.len() < 2 {
+                        let n = map.linestrings[ls as usize].points.len();
+                        if n > MAX_BOUND_POINTS {
+                            return Err(lerr(
+                                r.id,
+                                format!(
+                                    "lanelet {role} bound (way {}) has {n} points, more than the limit of \
+                                     {MAX_BOUND_POINTS} (Lanelet2's centre-line construction grows with the \
+                                     square of it)",
+                                    map.linestrings[ls as usize].id
+                                ),
+                            ));
+                        }
+                        if n < 2 {
                             return Err(lerr(
                                 r.id,
                                 format!(

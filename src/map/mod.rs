@@ -7,6 +7,7 @@ pub mod dump;
 pub mod geometry;
 pub mod lanelet;
 pub mod osm;
+pub mod overlap;
 pub mod pack;
 pub mod projection;
 pub mod raster;
@@ -28,7 +29,7 @@ pub fn compile_osm(
 ) -> Result<CompiledMap, MapError> {
     let doc = osm::OsmDoc::parse(bytes)?;
     let map = lanelet::LaneletMap::from_osm(&doc, origin)?;
-    let graph = routing::RoutingGraph::build(&map);
+    let graph = routing::RoutingGraph::build(&map)?;
     let mut c = CompiledMap::compile(&map, &graph, opts);
     if let Some(a) = &opts.anchors {
         c.anchors = anchor_table::AnchorTable::build(&c, a, opts.threads);
@@ -53,7 +54,11 @@ pub fn compile_osm_file(
             limit: osm::MAX_OSM_BYTES,
         });
     }
-    compile_osm(&std::fs::read(path).map_err(io)?, origin, opts)
+    compile_osm(
+        &crate::tensorfile::read_capped(path, osm::MAX_OSM_BYTES as u64).map_err(io)?,
+        origin,
+        opts,
+    )
 }
 
 /// A map for a model: a pack (`.tgm`) as it is, or an OSM file (`.osm`, by extension) compiled in memory with the

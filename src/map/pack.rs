@@ -292,10 +292,12 @@ pub fn open(path: &Path) -> Result<CompiledMap, MapError> {
         });
     }
     // Read, not mapped: the arrays are copied out after validation anyway, and a read needs no `unsafe`.
-    from_bytes(&std::fs::read(path).map_err(|source| MapError::Io {
-        path: path.display().to_string(),
-        source,
-    })?)
+    from_bytes(
+        &crate::tensorfile::read_capped(path, MAX_PACK_BYTES).map_err(|source| MapError::Io {
+            path: path.display().to_string(),
+            source,
+        })?,
+    )
 }
 
 /// Validates pack bytes into a compiled map.

@@ -10,8 +10,9 @@
 
 use std::collections::BTreeMap;
 
-use super::geometry::{approximated_length2d, bbox, bboxes_overlap, interiors_intersect, P2};
+use super::geometry::{approximated_length2d, bbox, bboxes_overlap, P2};
 use super::lanelet::LaneletMap;
+use super::overlap::interiors_intersect_as_boost;
 use super::rules::{bounds, can_change_lane, can_pass, left_of, LaneletRef, Participant};
 
 /// Relation of a routing-graph edge.
@@ -85,8 +86,14 @@ pub struct RoutingGraph {
     pub length: Vec<f64>,
 }
 
+/// Most conflicting (overlapping) lanelets one routing vertex may have. Real intersections stay far below it;
+/// 3,000 stacked lanelets made 9 million conflicting edges (a 219 MB pack, 913 MB of memory).
+pub const MAX_CONFLICTS_PER_LANELET: usize = 512;
+
 impl RoutingGraph {
-    pub fn build(map: &LaneletMap) -> RoutingGraph {
+    /// Lanelet2's vehicle routing graph of `map`; refused when a lanelet has more than
+    /// [`MAX_CONFLICTS_PER_LANELET`] conflicting lanelets.
+    pub fn build(map: &LaneletMap) -> Result<RoutingGraph, super::MapError> {
         let ids: Vec<i64> = map.lanelets.iter().map(|l| l.id).collect();
         let order = libstdcxx_order(&ids);
         let veh = Participant::Vehicle;
@@ -228,6 +235,23 @@ impl RoutingGraph {
                     continue;
                 }
                 if overlaps2d(map, r, cr, &polygons[v as usize], &polygons[c as usize]) {
+                    for (x, y) in [(v, cr), (c, r)] {
+                        let n = out[x as usize]
+                            .iter()
+                            .filter(|e| e.relation == Relation::Conflicting)
+                            .count();
+                        if n >= MAX_CONFLICTS_PER_LANELET {
+                            let ll = vertices[x as usize];
+                            return Err(super::MapError::Unsupported {
+                                what: format!(
+                                    "lanelet {} overlaps more than {MAX_CONFLICTS_PER_LANELET} other lanelets \
+                                     (the conflicting-relation limit; lanelet {} is one of them)",
+                                    map.lanelets[ll.index as usize].id,
+                                    map.lanelets[y.index as usize].id
+                                ),
+                            });
+                        }
+                    }
                     out[v as usize].push(Edge {
                         to: c,
                         cost: 1.0,
@@ -250,12 +274,12 @@ impl RoutingGraph {
                 });
             }
         }
-        RoutingGraph {
+        Ok(RoutingGraph {
             vertices,
             index,
             out,
             length,
-        }
+        })
     }
 
     /// The graph stored in a compiled map (edges and costs as built).
@@ -384,7 +408,7 @@ impl RoutingGraph {
 }
 
 /// Lanelet2's `overlaps2d`: neighbours (shared bounds, successors either way) never overlap; otherwise the
-/// polygons' interiors must intersect.
+/// polygons' interiors must intersect as boost.geometry decides it, also for self-intersecting bounds.
 fn overlaps2d(map: &LaneletMap, a: LaneletRef, b: LaneletRef, pa: &[P2], pb: &[P2]) -> bool {
     let (al, ar) = bounds(map, a);
     let (bl, br) = bounds(map, b);
@@ -404,7 +428,7 @@ fn overlaps2d(map: &LaneletMap, a: LaneletRef, b: LaneletRef, pa: &[P2], pb: &[P
     {
         return false;
     }
-    interiors_intersect(pa, pb)
+    interiors_intersect_as_boost(pa, pb)
 }
 
 /// boost's `d_ary_heap_indirect` with arity 4, ordered by `cost` with strict comparisons.
