@@ -678,7 +678,18 @@ impl Predictor {
             input.rb.z_map = &l.z[0][..g.rb.num_nodes() * l.latent];
             input.nrb.z_map = &l.z[1][..g.nrb.num_nodes() * l.latent];
         }
-        self.engine.forward(&input)?;
+        if let Err(e) = self.engine.forward(&input) {
+            return Err(match e {
+                ForwardError::NonFiniteOutput { ty, agent } => {
+                    let nodes = if ty == NodeType::Rb { &g.rb } else { &g.nrb };
+                    match nodes.track_id.get(agent) {
+                        Some(&track_id) => PredictorError::NonFinite { track_id },
+                        None => PredictorError::Forward(e),
+                    }
+                }
+                e => PredictorError::Forward(e),
+            });
+        }
         let t4 = Instant::now();
         self.times.forward = (t4 - t3).as_secs_f64();
         self.fill_forecasts()?;
@@ -781,12 +792,9 @@ impl Predictor {
                         heading,
                     },
                 });
+                // Finite: the engine refuses a non-finite output (predict maps it to NonFinite).
                 let prob = &p.prob[i * k..(i + 1) * k];
                 let traj = &p.traj[i * k * steps * 2..(i + 1) * k * steps * 2];
-                if prob.iter().chain(traj).any(|v| !v.is_finite()) {
-                    f.clear();
-                    return Err(PredictorError::NonFinite { track_id: id });
-                }
                 self.order.clear();
                 self.order.extend(0..k);
                 self.order

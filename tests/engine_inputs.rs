@@ -24,6 +24,35 @@ fn load(name: &str, graph: usize) -> (ConfigFile, Graph, Weights) {
     (cfg, g, w)
 }
 
+/// Regression (hostile files): a weight file with finite but huge weights (3e38; the format only refuses NaN and
+/// infinity) made `forward` return 720 of 936 outputs non-finite with success, and `predict --json` write bare
+/// NaN. A non-finite output is now a typed error.
+#[test]
+fn huge_finite_weights_give_a_non_finite_output_error_not_a_forecast() {
+    use trajgraph_core::format::{crc64::crc64, CONFIG_RECORD_LEN, ENTRY_LEN, PREAMBLE_LEN};
+    let (cfg, g, _) = load("golden_hg", 1);
+    let mut b = std::fs::read(root().join("weights/golden/golden_hg.tgw")).unwrap();
+    let u64_at = |b: &[u8], o: usize| u64::from_le_bytes(b[o..o + 8].try_into().unwrap());
+    // Elements 0 and 1 of tensor 3 (an embedding bias) set to +-3e38, the file resealed.
+    let entry = PREAMBLE_LEN + CONFIG_RECORD_LEN + 3 * ENTRY_LEN;
+    let start = (u64_at(&b, 24) + u64_at(&b, entry + 24)) as usize;
+    b[start..start + 4].copy_from_slice(&3e38f32.to_le_bytes());
+    b[start + 4..start + 8].copy_from_slice(&(-3e38f32).to_le_bytes());
+    let n = b.len();
+    let crc = crc64(&b[..n - 8]);
+    b[n - 8..].copy_from_slice(&crc.to_le_bytes());
+    let w = Weights::from_bytes(&b).expect("finite weights pass the format's checks");
+    let mut engine = Engine::new(w, capacity_for(&g, &cfg.config)).unwrap();
+    match engine.forward(&graph_input(&g, &cfg.config)) {
+        Err(e @ ForwardError::NonFiniteOutput { agent, .. }) => {
+            assert!(agent < g.rb.num_agents().max(g.nrb.num_agents()), "{e}");
+            assert!(e.to_string().contains("are not finite"), "{e}");
+        }
+        Err(other) => panic!("wrong error: {other}"),
+        Ok(_) => panic!("non-finite outputs returned as a prediction"),
+    }
+}
+
 /// Regression: with no rb agent (capacity 0) the decoder sliced the empty anchor buffer at mode k's offset.
 #[test]
 fn scenes_without_agents_of_a_type_or_without_anything() {

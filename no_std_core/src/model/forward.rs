@@ -89,6 +89,9 @@ pub enum ForwardError {
     },
     /// The arenas or output buffers are smaller than the plan.
     Arena,
+    /// An output of agent `agent` (its index among the agents of type `ty`) is NaN or infinite: finite but huge
+    /// weights overflowed. Never returned as a forecast.
+    NonFiniteOutput { ty: NodeType, agent: usize },
 }
 
 impl fmt::Display for ForwardError {
@@ -139,6 +142,11 @@ impl fmt::Display for ForwardError {
                 write!(f, " is not finite")
             }
             ForwardError::Arena => write!(f, "arena or output buffers smaller than the plan"),
+            ForwardError::NonFiniteOutput { ty, agent } => write!(
+                f,
+                "the outputs of {} agent {agent} are not finite (weights too large for f32 arithmetic?)",
+                ty.name()
+            ),
         }
     }
 }
@@ -604,6 +612,24 @@ pub fn forward<G: Gemm, P: Probe>(
 
     decode(m, g, &na, &mut b, gemm, out);
     probe.mark(Mark::Decoder);
+    // A non-finite output is an error, never a forecast: finite but huge weights (3e38, which the weight format
+    // accepts as finite) overflowed to 720 of 936 outputs non-finite in a forward pass that reported success.
+    let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
+    for (t, &n) in na.iter().enumerate() {
+        let traj = out.traj[t][..n * k * f * 2].chunks_exact(k * f * 2);
+        let scores = out.score[t][..n * k]
+            .chunks_exact(k)
+            .zip(out.prob[t][..n * k].chunks_exact(k));
+        if let Some(agent) = traj
+            .zip(scores)
+            .position(|(x, (s, p))| x.iter().chain(s).chain(p).any(|v| !v.is_finite()))
+        {
+            return Err(ForwardError::NonFiniteOutput {
+                ty: NodeType::AGENTS[t],
+                agent,
+            });
+        }
+    }
     Ok(OutputCounts { agents: na })
 }
 
