@@ -20,6 +20,9 @@ pub const SCHEMA: &str = "trajgraph.model-config";
 /// The configuration layout version this build reads.
 pub const SCHEMA_VERSION: i64 = 1;
 
+/// Largest configuration file read (the shipped ones are under 4 KB).
+pub const MAX_CONFIG_BYTES: u64 = 1 << 20;
+
 /// Why a configuration could not be loaded.
 #[derive(Debug)]
 pub enum ConfigFileError {
@@ -126,9 +129,16 @@ pub struct ConfigFile {
 
 impl ConfigFile {
     pub fn load(path: &Path) -> Result<ConfigFile, ConfigFileError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigFileError::Io {
+        let io = |source| ConfigFileError::Io {
             path: path.display().to_string(),
             source,
+        };
+        let bytes = crate::tensorfile::read_capped(path, MAX_CONFIG_BYTES).map_err(io)?;
+        let text = String::from_utf8(bytes).map_err(|e| {
+            io(std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("not UTF-8 (byte {})", e.utf8_error().valid_up_to()),
+            ))
         })?;
         Self::parse(&text)
     }

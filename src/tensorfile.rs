@@ -217,6 +217,30 @@ fn json_string(s: &str) -> String {
     out
 }
 
+/// Reads a whole file of at most `limit` bytes. The limit holds before anything is allocated (the file's length)
+/// and while reading (a file that grows, or a device such as /dev/zero, whose length reads as 0). Too large is an
+/// `InvalidData` error that states both sizes.
+pub fn read_capped(path: &Path, limit: u64) -> std::io::Result<Vec<u8>> {
+    use std::io::Read as _;
+    let f = std::fs::File::open(path)?;
+    let len = f.metadata()?.len();
+    let too_large = |n: u64, more: &str| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("{n} bytes{more} exceed the limit of {limit} bytes"),
+        )
+    };
+    if len > limit {
+        return Err(too_large(len, ""));
+    }
+    let mut buf = Vec::with_capacity(len as usize);
+    f.take(limit.saturating_add(1)).read_to_end(&mut buf)?;
+    if buf.len() as u64 > limit {
+        return Err(too_large(buf.len() as u64, " or more"));
+    }
+    Ok(buf)
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same directory and a rename, so that an interrupted
 /// write never leaves a truncated file at `path` (the previous file, if any, stays intact).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

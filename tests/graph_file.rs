@@ -225,3 +225,17 @@ fn write_is_atomic_and_reads_back() {
         Err(GraphFileError::Io { .. })
     ));
 }
+
+/// RELIABILITY.md item 11: a write that fails part-way leaves the previous file as it was. The temporary file's
+/// name is occupied by a directory, so the write fails after the previous output exists.
+#[test]
+fn a_failed_write_leaves_the_previous_file_intact() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-atomic-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("out.bin");
+    trajgraph::tensorfile::write_atomic(&path, b"previous").unwrap();
+    std::fs::create_dir(dir.join(format!(".out.bin.tmp-{}", std::process::id()))).unwrap();
+    assert!(trajgraph::tensorfile::write_atomic(&path, b"new and longer contents").is_err());
+    assert_eq!(std::fs::read(&path).unwrap(), b"previous");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -15,6 +15,9 @@ pub const GRAPH_FORMAT: &str = "trajgraph.graph";
 /// Graph format version this build reads and writes.
 pub const GRAPH_VERSION: &str = "1";
 
+/// Largest graph file read (a capacity-sized scene, 128 agents and 6,000 segments, is about 30 MB).
+pub const MAX_GRAPH_BYTES: u64 = 1 << 30;
+
 /// Why a graph file was rejected. Every variant names the tensor at fault.
 #[derive(Debug)]
 pub enum GraphFileError {
@@ -249,9 +252,11 @@ impl Graph {
 
     /// Reads and validates a graph file.
     pub fn read(path: &Path, cfg: &ModelConfig) -> Result<Graph, GraphFileError> {
-        let bytes = std::fs::read(path).map_err(|source| GraphFileError::Io {
-            path: path.display().to_string(),
-            source,
+        let bytes = crate::tensorfile::read_capped(path, MAX_GRAPH_BYTES).map_err(|source| {
+            GraphFileError::Io {
+                path: path.display().to_string(),
+                source,
+            }
         })?;
         Self::from_bytes(&bytes, cfg)
     }

@@ -98,8 +98,17 @@ impl Tracks {
                 limit: MAX_TRACK_BYTES,
             });
         }
-        let text = std::fs::read_to_string(path).map_err(io)?;
-        Tracks::parse(&text)
+        let bytes = crate::tensorfile::read_capped(path, MAX_TRACK_BYTES).map_err(io)?;
+        // A UTF-8 byte order mark (spreadsheet exports) is not part of the header.
+        let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&bytes);
+        let text = std::str::from_utf8(bytes).map_err(|e| TrackError::Parse {
+            line: 1 + bytes[..e.valid_up_to()]
+                .iter()
+                .filter(|&&b| b == b'\n')
+                .count(),
+            problem: "not UTF-8".into(),
+        })?;
+        Tracks::parse(text)
     }
 
     /// Reads the comma-separated track files of one recording (`vehicles.csv,pedestrians.csv`; a single path

@@ -64,6 +64,7 @@ pub fn cmd_build(
     out: &Path,
     shard: (usize, usize),
     every_ms: i64,
+    max_agents: usize,
     quiet: bool,
 ) -> Result<()> {
     let t0 = Instant::now();
@@ -99,7 +100,7 @@ pub fn cmd_build(
     let mut manifest = String::from("[\n");
     let mut agents = [0usize; 2];
     let mut done = 0;
-    let build_s = build_samples(map, &cfg, &tracks, &mine, |j, t, mut g| {
+    let build_s = build_samples(map, &cfg, &tracks, &mine, max_agents, |j, t, mut g| {
         done += 1;
         g.metadata.insert("sample".into(), j.to_string());
         g.metadata.insert("timestamp_ms".into(), t.to_string());
@@ -124,7 +125,7 @@ pub fn cmd_build(
     if !quiet {
         eprintln!();
     }
-    println!(
+    outln!(
         "{}: shard {}/{}: {} of {} samples ({} rb and {} nrb agents), graph build {:.1} ms per sample, {:.1} s in all",
         out.display(),
         shard.0,
@@ -147,13 +148,14 @@ pub fn build_samples(
     cfg: &ConfigFile,
     tracks: &Tracks,
     wanted: &[(usize, i64)],
+    max_agents: usize,
     mut each: impl FnMut(usize, i64, Graph) -> Result<()>,
 ) -> Result<f64> {
     let ts = tracks.timestamps();
     let (Some(&from), Some(&(_, to))) = (ts.first(), wanted.last()) else {
         return Ok(0.0);
     };
-    let mut b = builder_for_tracks(map, cfg, tracks, (from, to))?;
+    let mut b = builder_for_tracks(map, cfg, tracks, (from, to), max_agents)?;
     let index = TrackIndex::new(tracks);
     let mut states: Vec<AgentState> = Vec::new();
     let mut next = 0;

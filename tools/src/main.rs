@@ -15,6 +15,23 @@ use trajgraph::weights::Weights;
 use trajgraph_core::format::Dtype;
 use trajgraph_tools::{convert, inspect};
 
+/// `print!` that returns an error instead of panicking when stdout is closed (`trajgraph inspect x | head -1`
+/// panicked with "failed printing to stdout"); `main` ends quietly on a broken pipe, as `cat` does.
+macro_rules! out {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        write!(std::io::stdout().lock(), $($t)*)?
+    }};
+}
+
+/// `println!` as [`out!`].
+macro_rules! outln {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        writeln!(std::io::stdout().lock(), $($t)*)?
+    }};
+}
+
 mod dataset;
 mod mapcmd;
 mod predict;
@@ -83,9 +100,9 @@ enum Command {
         weights: PathBuf,
         #[arg(long)]
         graph: PathBuf,
-        /// Timed runs after the warm-up.
-        #[arg(long, default_value = "20")]
-        runs: usize,
+        /// Timed runs after the warm-up (at least 1).
+        #[arg(long, default_value = "20", value_parser = clap::value_parser!(u64).range(1..))]
+        runs: u64,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
@@ -212,10 +229,8 @@ enum Command {
         /// per stage (the first, cold frame apart).
         #[arg(long)]
         stream: bool,
-        /// Most agents per type (road-bound, non-road-bound) in one prediction; more are left out, the farthest
-        /// from the centre of all agents first.
-        #[arg(long, default_value = "64")]
-        max_agents: usize,
+        #[command(flatten)]
+        capacity: Capacity,
         /// Write the forecasts (with --at) or the latency statistics (with --stream) as JSON to this file.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -250,6 +265,8 @@ enum Command {
         /// Per-agent metrics and mode orders (JSON), for comparison with the reference's evaluation.
         #[arg(long)]
         details: Option<PathBuf>,
+        #[command(flatten)]
+        capacity: Capacity,
     },
     /// Training and evaluation samples.
     Dataset {
@@ -322,17 +339,18 @@ enum MapCommand {
 /// The frame `predict --demo` predicts from, ms.
 const DEMO_AT_MS: i64 = 12000;
 
-/// Where the shipped demo files are: ./weights if it has them, else the workspace's weights/ (cargo run).
+/// Where the shipped demo files are: ./weights, and nowhere else (a path baked in at compile time would make a
+/// binary copied elsewhere read files its user never named).
 fn demo_dir() -> Result<PathBuf> {
     let here = PathBuf::from("weights");
     if here.join("demo.tgw").is_file() {
         return Ok(here);
     }
-    let ws = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights");
-    if ws.join("demo.tgw").is_file() {
-        return Ok(ws);
-    }
-    bail!("weights/demo.tgw not found (run from the repository root)")
+    bail!(
+        "weights/demo.tgw not found in {} (run from the repository root, or name the files: predict --map M \
+         --weights W --tracks T --at MS)",
+        std::env::current_dir().map(|d| d.display().to_string()).unwrap_or_else(|_| ".".into())
+    )
 }
 
 #[derive(Subcommand)]
@@ -362,7 +380,18 @@ enum DatasetCommand {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        #[command(flatten)]
+        capacity: Capacity,
     },
+}
+
+/// The graph builder's capacity, the same for every command that builds graphs from tracks.
+#[derive(clap::Args, Clone, Copy)]
+struct Capacity {
+    /// Most agents per type (road-bound, non-road-bound) in one graph; more are left out, the farthest from the
+    /// centre of all agents first (the predictor's policy). Memory grows about with its square.
+    #[arg(long, default_value = "64")]
+    max_agents: usize,
 }
 
 #[derive(Subcommand)]
@@ -391,6 +420,8 @@ enum GraphCommand {
         at: i64,
         #[arg(short, long)]
         output: PathBuf,
+        #[command(flatten)]
+        capacity: Capacity,
     },
     /// Draw a graph over its map (PNG): map nodes, edges by relation, agent nodes, anchors.
     Render {
@@ -427,8 +458,8 @@ fn load_config(path: &Path) -> Result<ConfigFile> {
 
 fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg) -> Result<()> {
     let cfg = load_config(config)?;
-    let bytes =
-        std::fs::read(checkpoint).with_context(|| format!("reading {}", checkpoint.display()))?;
+    let bytes = trajgraph::tensorfile::read_capped(checkpoint, convert::MAX_CHECKPOINT_BYTES)
+        .with_context(|| format!("reading {}", checkpoint.display()))?;
     let dtype = match dtype {
         DtypeArg::F32 => Dtype::F32,
         DtypeArg::F16 => Dtype::F16,
@@ -461,7 +492,7 @@ fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg)
     let w = Weights::from_bytes(&out)
         .context("the converted file does not validate (a converter bug)")?;
     write_atomic(output, &out).with_context(|| format!("writing {}", output.display()))?;
-    println!(
+    outln!(
         "{}: {} tensors, {} bytes, {}, checksum {:016x}",
         output.display(),
         w.len(),
@@ -517,7 +548,7 @@ fn cmd_forward(
     file.write(output)
         .with_context(|| format!("writing {}", output.display()))?;
     let p = engine.prediction();
-    println!(
+    outln!(
         "{}: {} rb and {} nrb agents, {} modes",
         output.display(),
         p.rb.agents,
@@ -553,7 +584,7 @@ fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKi
         0
     };
     let edges: usize = g.edges.iter().map(|e| e.len()).sum();
-    print!(
+    out!(
         "{}",
         inspect::bench_report(
             &per_stage,
@@ -587,10 +618,32 @@ fn parse_origin(s: &str) -> Result<(f64, f64)> {
         .trim()
         .parse()
         .with_context(|| format!("origin longitude {lon:?}"))?;
+    if !lat.is_finite() || !lon.is_finite() {
+        bail!("{s:?}: expected two finite numbers");
+    }
     Ok((lat, lon))
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        // The reader went away (`| head`): nothing left to tell anyone.
+        Err(e) if broken_pipe(&e) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("Error: {e:?}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+fn run() -> Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
         Command::Convert {
@@ -612,19 +665,22 @@ fn main() -> Result<()> {
             runs,
             json,
             kernels: k,
-        } => cmd_bench(&weights, &graph, runs, json, kernels(&k)?)?,
+        } => cmd_bench(&weights, &graph, runs as usize, json, kernels(&k)?)?,
         Command::BenchKernels { config, json } => {
             let cfg = match config {
                 Some(p) => load_config(&p)?.config,
                 None => trajgraph_core::config::ModelConfig::paper(),
             };
-            print!("{}", inspect::kernel_report(&cfg, json));
+            out!("{}", inspect::kernel_report(&cfg, json));
         }
         Command::Inspect { file } => {
-            let bytes =
-                std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let bytes = trajgraph::tensorfile::read_capped(
+                &file,
+                trajgraph::weights::MAX_WEIGHT_FILE_BYTES,
+            )
+            .with_context(|| format!("reading {}", file.display()))?;
             let (report, valid) = inspect::weights_report(&bytes);
-            print!("{report}");
+            out!("{report}");
             if !valid {
                 bail!("{} does not validate", file.display());
             }
@@ -641,12 +697,12 @@ fn main() -> Result<()> {
                 .extension()
                 .is_some_and(|e| e.eq_ignore_ascii_case("tgw"));
             let bytes = is_tgw.then(|| std::fs::metadata(&weights).map(|m| m.len()).unwrap_or(0));
-            print!(
+            out!(
                 "{}",
                 inspect::plan_summary(&cfg, bytes, agents, segments, fanout, anchor_segments)
             )
         }
-        Command::Config { config } => print!("{}", inspect::config_summary(&load_config(&config)?)),
+        Command::Config { config } => out!("{}", inspect::config_summary(&load_config(&config)?)),
         Command::Map { cmd } => match cmd {
             MapCommand::Compile {
                 osm,
@@ -664,7 +720,7 @@ fn main() -> Result<()> {
                 match output {
                     Some(o) => write_atomic(&o, text.as_bytes())
                         .with_context(|| format!("writing {}", o.display()))?,
-                    None => print!("{text}"),
+                    None => out!("{text}"),
                 }
             }
             MapCommand::Render {
@@ -688,7 +744,7 @@ fn main() -> Result<()> {
                     .unwrap_or(DEFAULT_ORIGIN);
                 write_atomic(&output, synth_osm(k, seed, origin).as_bytes())
                     .with_context(|| format!("writing {}", output.display()))?;
-                println!(
+                outln!(
                     "{}: {} map, seed {seed}, origin {},{}",
                     output.display(),
                     k.name(),
@@ -745,7 +801,7 @@ fn main() -> Result<()> {
             let t = trajgraph::scene::simulate::simulate(&m, &mg, &spec);
             write_atomic(&output, t.to_csv().as_bytes())
                 .with_context(|| format!("writing {}", output.display()))?;
-            println!(
+            outln!(
                 "{}: {} rows, {} frames",
                 output.display(),
                 t.rows.len(),
@@ -760,7 +816,7 @@ fn main() -> Result<()> {
             tracks,
             at,
             stream,
-            max_agents,
+            capacity,
             json,
             png,
             svg,
@@ -804,7 +860,7 @@ fn main() -> Result<()> {
             let m = mapcmd::load_for_model(&map, origin, &anchors)?;
             predict::cmd_predict(predict::PredictArgs {
                 map_load_s: t.elapsed().as_secs_f64(),
-                max_agents,
+                max_agents: capacity.max_agents,
                 map: m,
                 weights: &weights,
                 tracks: &tracks,
@@ -824,6 +880,7 @@ fn main() -> Result<()> {
             every_ms,
             json,
             details,
+            capacity,
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let out = match (samples.is_empty(), tracks.is_empty()) {
@@ -859,6 +916,7 @@ fn main() -> Result<()> {
                             map: &m,
                             tracks: &tracks,
                             every_ms,
+                            max_agents: capacity.max_agents,
                             masks,
                         },
                         weights: &weights,
@@ -868,7 +926,7 @@ fn main() -> Result<()> {
                 }
                 (true, true) => bail!("eval needs --samples DIR or --map and --tracks"),
             };
-            print!("{out}");
+            out!("{out}");
         }
         Command::Dataset {
             cmd:
@@ -881,6 +939,7 @@ fn main() -> Result<()> {
                     shard,
                     every_ms,
                     quiet,
+                    capacity,
                 },
         } => {
             let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
@@ -897,6 +956,7 @@ fn main() -> Result<()> {
                 &output,
                 dataset::parse_shard(&shard)?,
                 every_ms,
+                capacity.max_agents,
                 quiet,
             )?;
         }
@@ -908,8 +968,9 @@ fn main() -> Result<()> {
                     tracks,
                     at,
                     output,
+                    capacity,
                 },
-        } => scenecmd::cmd_build(&map, &config, &tracks, at, &output)?,
+        } => scenecmd::cmd_build(&map, &config, &tracks, at, capacity.max_agents, &output)?,
         Command::Graph {
             cmd:
                 GraphCommand::Render {
@@ -943,14 +1004,25 @@ fn main() -> Result<()> {
                 Ok(v)
             };
             let sz = nums(&size, 2, "--size")?;
+            if sz.iter().any(|&x| x <= 0.0) {
+                bail!("--size {size:?}: length and width must be positive");
+            }
             let mut list: Vec<[f64; 5]> = Vec::new();
             if let Some(p) = pose {
                 let v = nums(&p, 3, "--pose")?;
+                let far = trajgraph::map::lanelet::MAX_EXTENT_M;
+                if v[0].abs() > far || v[1].abs() > far {
+                    bail!(
+                        "--pose {p:?}: more than {far} m from the map's origin (poses are map-frame metres; \
+                         `trajgraph map inspect` shows the map's extent)"
+                    );
+                }
                 list.push([v[0], v[1], v[2], sz[0], sz[1]]);
             }
             if let Some(f) = poses {
-                let text = std::fs::read_to_string(&f)
+                let bytes = trajgraph::tensorfile::read_capped(&f, 64 << 20)
                     .with_context(|| format!("reading {}", f.display()))?;
+                let text = String::from_utf8_lossy(&bytes);
                 let v: Vec<Vec<f64>> = serde_json::from_str(&text).with_context(|| {
                     format!(
                         "{}: expected [[x, y, yaw, length, width], ...]",
@@ -960,6 +1032,12 @@ fn main() -> Result<()> {
                 for (i, p) in v.iter().enumerate() {
                     if p.len() != 5 || p.iter().any(|x| !x.is_finite()) {
                         bail!("{}: pose {i} is not 5 finite numbers", f.display());
+                    }
+                    if p[3] <= 0.0 || p[4] <= 0.0 {
+                        bail!(
+                            "{}: pose {i} has a length or width that is not positive",
+                            f.display()
+                        );
                     }
                     list.push([p[0], p[1], p[2], p[3], p[4]]);
                 }
@@ -972,7 +1050,7 @@ fn main() -> Result<()> {
             match output {
                 Some(o) => write_atomic(&o, text.as_bytes())
                     .with_context(|| format!("writing {}", o.display()))?,
-                None => print!("{text}"),
+                None => out!("{text}"),
             }
         }
         Command::Graph {
@@ -996,7 +1074,7 @@ fn main() -> Result<()> {
             );
             g.write(&output, &cfg.config)
                 .with_context(|| format!("writing {}", output.display()))?;
-            print!("{}", inspect::graph_summary(&cfg, &g));
+            out!("{}", inspect::graph_summary(&cfg, &g));
         }
         Command::Graph {
             cmd: GraphCommand::Inspect { graph, config },
@@ -1004,7 +1082,7 @@ fn main() -> Result<()> {
             let cfg = load_config(&config)?;
             let g = Graph::read(&graph, &cfg.config)
                 .with_context(|| format!("reading {}", graph.display()))?;
-            print!("{}", inspect::graph_summary(&cfg, &g));
+            out!("{}", inspect::graph_summary(&cfg, &g));
         }
     }
     Ok(())

@@ -43,7 +43,7 @@ pub fn compile(
     })?;
     pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
-    println!(
+    outln!(
         "{}: {} lanelets, {} routing vertices, {} edges, {} segments, {} raster primitives, {} anchors; {} bytes in {:.0} ms",
         out.display(),
         c.num_lanelets(),
@@ -68,7 +68,7 @@ pub fn load_any(path: &Path, origin: Option<(f64, f64)>) -> Result<CompiledMap> 
         return compile_osm_file(path, Some(origin), &CompileOptions::default())
             .with_context(|| format!("compiling {}", path.display()));
     }
-    load(path)
+    pack::open(path).with_context(|| format!("opening {}", path.display()))
 }
 
 /// A map for the predictor: a pack as it is, or an OSM file compiled in memory with its anchor table (seconds on a
@@ -83,8 +83,9 @@ pub fn load_for_model(
         .with_context(|| format!("opening {}", path.display()))
 }
 
+/// [`load_any`] with the default origin (for commands without `--origin`).
 pub fn load(path: &Path) -> Result<CompiledMap> {
-    pack::open(path).with_context(|| format!("opening {}", path.display()))
+    load_any(path, None)
 }
 
 pub fn inspect(path: &Path, json: bool) -> Result<String> {

@@ -246,9 +246,9 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             write_atomic(path, format!("{v:#}\n").as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
         }
-        print!("{}", st.text(header));
+        out!("{}", st.text(header));
         if let Some(path) = &a.json {
-            println!("wrote {}", path.display());
+            outln!("wrote {}", path.display());
         }
         return Ok(());
     }
@@ -275,7 +275,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let times = *p.times();
     let fc = forecasts(&p);
     let g = p.builder().graph();
-    println!(
+    outln!(
         "{} at {at} ms, model {name}: {} rb and {} nrb agents, {} map nodes; graph {:.1} ms, patches {:.1} ms, \
          map encoder {:.1} ms, network {:.1} ms ({setup})",
         a.tracks.display(),
@@ -288,7 +288,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         times.forward * 1e3,
     );
     if p.forecasts().dropped() > 0 {
-        println!(
+        outln!(
             "  {} agents left out (capacity {} per type; --max-agents)",
             p.forecasts().dropped(),
             a.max_agents
@@ -298,7 +298,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         let (p, path, _) = &af.modes[0];
         let end = path.last().map_or([0.0, 0.0], |q| [q.x, q.y]);
         let now = af.history.last().copied().unwrap_or([0.0, 0.0]);
-        println!(
+        outln!(
             "  {:>4} {:<3} at ({:7.1}, {:7.1}): top mode p = {:.2}, in 6 s at ({:7.1}, {:7.1}), {:5.1} m away; {} anchors",
             af.id,
             if af.rb { "rb" } else { "nrb" },
@@ -312,24 +312,24 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         );
     }
     if fc.len() > 8 {
-        println!("  ... and {} more agents", fc.len() - 8);
+        outln!("  ... and {} more agents", fc.len() - 8);
     }
     let box_ = scene_box(&fc);
     let map = p.builder().map();
     if let Some(path) = &a.json {
         write_atomic(path, format!("{:#}\n", forecast_json(&fc, at)).as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display());
     }
     if let Some(path) = &a.png {
         write_atomic(path, &forecast_png(map, &fc, box_, 1400))
             .with_context(|| format!("writing {}", path.display()))?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display());
     }
     if let Some(path) = &a.svg {
         write_atomic(path, forecast_svg(map, &fc, box_).as_bytes())
             .with_context(|| format!("writing {}", path.display()))?;
-        println!("wrote {}", path.display());
+        outln!("wrote {}", path.display());
     }
     Ok(())
 }
@@ -508,6 +508,8 @@ pub enum EvalInput<'a> {
         map: &'a CompiledMap,
         tracks: &'a [PathBuf],
         every_ms: i64,
+        /// Capacity per agent type of the graph builder.
+        max_agents: usize,
         masks: Vec<DrivableMask>,
     },
     /// Sample directories of `trajgraph dataset build` (built for one configuration), each with its drivable mask.
@@ -555,6 +557,7 @@ fn samples_from_tracks(
     cfg: &trajgraph::config::ConfigFile,
     tracks_path: &Path,
     every_ms: i64,
+    max_agents: usize,
 ) -> Result<Vec<Graph>> {
     let tracks = Tracks::read_list(&tracks_path.to_string_lossy())
         .with_context(|| format!("reading {}", tracks_path.display()))?;
@@ -567,7 +570,7 @@ fn samples_from_tracks(
     }
     let wanted: Vec<(usize, i64)> = times.into_iter().enumerate().collect();
     let mut out = Vec::new();
-    crate::dataset::build_samples(map.clone(), cfg, &tracks, &wanted, |_, _, g| {
+    crate::dataset::build_samples(map.clone(), cfg, &tracks, &wanted, max_agents, |_, _, g| {
         out.push(g);
         Ok(())
     })
@@ -642,11 +645,12 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 map,
                 tracks,
                 every_ms,
+                max_agents,
                 ..
             } => {
                 for (ti, t) in tracks.iter().enumerate() {
                     graphs.extend(
-                        samples_from_tracks(map, &cfg, t, *every_ms)?
+                        samples_from_tracks(map, &cfg, t, *every_ms, *max_agents)?
                             .into_iter()
                             .map(|g| (g, ti)),
                     );
@@ -858,7 +862,8 @@ fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
 
 /// The drivable mask of a sample directory (`drivable.safetensors` of `dataset build`).
 pub fn read_mask(path: &Path) -> Result<DrivableMask> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = trajgraph::tensorfile::read_capped(path, trajgraph::graph::file::MAX_GRAPH_BYTES)
+        .with_context(|| format!("reading {}", path.display()))?;
     let f = trajgraph::tensorfile::TensorFile::parse(&bytes)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let meta = f.metadata();

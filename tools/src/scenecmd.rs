@@ -19,12 +19,13 @@ use trajgraph_core::schema::{NodeType, RelKind};
 use trajgraph_tools::render::{draw_map, Canvas, Rgb, View};
 
 /// Builds the graph of `tracks` at `at_ms` (every earlier frame goes through the history first) and attaches the
-/// ground truth of the following frames when the file has them.
+/// ground truth of the following frames when the file has them. At most `max_agents` agents per type.
 pub fn build_graph(
     map: CompiledMap,
     cfg: &ConfigFile,
     tracks: &Tracks,
     at_ms: i64,
+    max_agents: usize,
 ) -> Result<(GraphBuilder, Graph)> {
     let ts = tracks.timestamps();
     if ts.binary_search(&at_ms).is_err() {
@@ -34,7 +35,7 @@ pub fn build_graph(
     let span =
         i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
     let window = (at_ms - span, at_ms);
-    let mut b = builder_for_tracks(map, cfg, tracks, window)?;
+    let mut b = builder_for_tracks(map, cfg, tracks, window, max_agents)?;
     let mut states: Vec<AgentState> = Vec::new();
     for &t in ts.iter().filter(|&&t| t <= at_ms && t >= at_ms - span) {
         tracks.states_at(t, &mut states);
@@ -50,14 +51,20 @@ pub fn build_graph(
 }
 
 /// A graph builder sized for the rows of `tracks` in the time window `[from, to]` ms: capacity for the most agents
-/// in one frame; the map pack's anchor table when it has one for the configuration's settings, else anchors only
+/// in one frame, at most `max_agents` per type (the capacity comes from the caller, never from the file alone: a
+/// 250 KB file with 5,000 agents in one frame asked for 326 GB; over it, the builder keeps the agents nearest to
+/// the centre of all and reports the others dropped); the map pack's anchor table when it has one for the configuration's settings, else anchors only
 /// for the lanelets near the tracks (an OSM file compiled in memory has no table).
 pub fn builder_for_tracks(
     mut map: CompiledMap,
     cfg: &ConfigFile,
     tracks: &Tracks,
     (from, to): (i64, i64),
+    max_agents: usize,
 ) -> Result<GraphBuilder> {
+    if max_agents == 0 {
+        bail!("the capacity (--max-agents) must be at least 1");
+    }
     let mut per_frame = std::collections::BTreeMap::<i64, usize>::new();
     for r in tracks
         .rows
@@ -68,7 +75,12 @@ pub fn builder_for_tracks(
     }
     let bb = tracks.bbox(from, to).unwrap_or([0.0; 4]);
     let near_box = [bb[0] - 5.0, bb[1] - 5.0, bb[2] + 5.0, bb[3] + 5.0];
-    let agents = per_frame.values().copied().max().unwrap_or(0).max(1);
+    let agents = per_frame
+        .values()
+        .copied()
+        .max()
+        .unwrap_or(0)
+        .clamp(1, max_agents);
     let opts = BuilderOptions {
         agents: [agents, agents],
         history: trajgraph::scene::history::HistoryOptions {
@@ -141,18 +153,19 @@ pub fn cmd_build(
     config: &Path,
     tracks: &Path,
     at_ms: i64,
+    max_agents: usize,
     output: &Path,
 ) -> Result<()> {
     let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
     let m = crate::mapcmd::load(map)?;
     let tr = Tracks::read_list(&tracks.to_string_lossy())
         .with_context(|| format!("reading {}", tracks.display()))?;
-    let (b, g) = build_graph(m, &cfg, &tr, at_ms)?;
+    let (b, g) = build_graph(m, &cfg, &tr, at_ms, max_agents)?;
     g.write(output, &cfg.config)
         .with_context(|| format!("writing {}", output.display()))?;
     let edges: usize = g.edges.iter().map(|e| e.len()).sum();
     let t = b.timings();
-    println!(
+    outln!(
         "{}: {} rb and {} nrb agents ({} and {} nodes), {} map nodes, {} edges; origin ({:.2}, {:.2}); build {:.2} ms (history {:.2}, map {:.2}, agent-map {:.2}, social {:.2}, anchors {:.2}, patches {:.2})",
         output.display(),
         g.rb.num_agents(),
@@ -172,7 +185,7 @@ pub fn cmd_build(
         t.patches * 1e3
     );
     if b.report().dropped_agents > 0 {
-        println!(
+        outln!(
             "{} agents were left out (capacity)",
             b.report().dropped_agents
         );
@@ -386,6 +399,15 @@ pub fn cmd_anchors(
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let mut matches = Vec::new();
         let mut per = Vec::new();
+        if state.agent_matches.is_empty() && !json {
+            // Said, not left blank: a pose far off the map (a wrong frame or --origin) printed nothing.
+            let b = trajgraph_tools::render::map_bbox(&m);
+            let _ = writeln!(
+                out,
+                "pose ({:.2}, {:.2}, {:.3}): on no lanelet (the map spans x {:.1}..{:.1} m, y {:.1}..{:.1} m)",
+                pose[0], pose[1], pose[2], b[0], b[2], b[1], b[3]
+            );
+        }
         for &(l, inv, p) in &state.agent_matches {
             let id = m.lanelet_id[l as usize];
             matches.push(format!(
