@@ -329,7 +329,22 @@ pub mod suite {
     /// Runs `g` against [`gemm_ref`] over odd sizes, strides and both modes; returns the largest relative error.
     /// `exact` demands bit-identical results.
     pub fn check<G: Gemm>(g: &mut G, exact: bool, buf: &mut [f32]) -> f32 {
-        const SIZES: [usize; 8] = [0, 1, 7, 17, 33, 129, 16, 48];
+        // Under Miri (hundreds of times slower) the sizes that still reach every tile body and tail.
+        const SIZES: &[usize] = if cfg!(miri) {
+            &[0, 1, 7, 17]
+        } else {
+            &[0, 1, 7, 17, 33, 129, 16, 48]
+        };
+        const NS: &[usize] = if cfg!(miri) {
+            &[1, 7, 16, 17, 33]
+        } else {
+            &[1, 7, 16, 17, 24, 32, 33, 128, 129]
+        };
+        const KS: &[usize] = if cfg!(miri) {
+            &[0, 1, 3, 7]
+        } else {
+            &[0, 1, 3, 7, 128, 129]
+        };
         let mut worst = 0.0f32;
         let mut seed = 0x1234_5678u64;
         let mut next = move || {
@@ -338,9 +353,9 @@ pub mod suite {
             seed ^= seed << 17;
             ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
         };
-        for &m in &SIZES {
-            for &n in &[1usize, 7, 16, 17, 24, 32, 33, 128, 129] {
-                for &k in &[0usize, 1, 3, 7, 128, 129] {
+        for &m in SIZES {
+            for &n in NS {
+                for &k in KS {
                     for &accumulate in &[false, true] {
                         let (lda, ldb, ldc) = (k + 3, n + 5, n + 1);
                         let (la, lb, lc) = (m * lda, k.max(1) * ldb, m * ldc);
@@ -416,6 +431,9 @@ pub mod suite {
             (129, 40, 4, 40),
             (13, 16, 16, 10),
         ] {
+            if cfg!(miri) && m > 17 {
+                continue;
+            }
             for r in 0..m * taps {
                 offsets[r] = if next() % 5 == 0 {
                     PAD

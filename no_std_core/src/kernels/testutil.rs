@@ -12,7 +12,12 @@ pub enum Tol {
 }
 
 /// Sizes every kernel is tested over.
-pub const ODD_SIZES: [usize; 5] = [0, 1, 7, 17, 129];
+/// Under Miri (hundreds of times slower) the sizes stay below one 129-row block: every tail is still reached.
+pub const ODD_SIZES: [usize; 5] = if cfg!(miri) {
+    [0, 1, 2, 7, 17]
+} else {
+    [0, 1, 7, 17, 129]
+};
 
 /// xorshift64* generator; fixed seeds make every test reproducible.
 pub struct Rng(u64);

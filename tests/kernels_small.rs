@@ -1,0 +1,75 @@
+//! Every CPU kernel this machine supports against the reference product on small odd shapes: dense and indirect
+//! (im2col-free convolution) products, with and without accumulation, strided rows, every tile tail. Small enough
+//! for Miri (tools/miri.sh runs it with AVX2 and FMA enabled, so the AVX2 tile bodies, their packing and their
+//! raw-pointer loads and stores are interpreted); the full-size suite is `cpu::tests` in the library.
+
+use trajgraph::cpu::{CpuGemm, GemmKind};
+use trajgraph_core::kernels::gemm::{gemm_ref, Gemm, PAD};
+
+struct Lcg(u64);
+
+impl Lcg {
+    fn next(&mut self) -> f32 {
+        self.0 = self
+            .0
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+    }
+}
+
+fn close(x: f32, y: f32, k: usize) -> bool {
+    (x - y).abs() <= 1e-5 * (1.0 + y.abs()) * (1.0 + k as f32).sqrt()
+}
+
+#[test]
+fn every_kernel_matches_the_reference_on_small_odd_shapes() {
+    let mut r = Lcg(7);
+    for kind in GemmKind::all_supported() {
+        let mut g = CpuGemm::new(kind, 64);
+        for &(m, n, k) in &[(1, 1, 1), (3, 17, 5), (9, 33, 7), (17, 16, 3), (2, 8, 0)] {
+            for accumulate in [false, true] {
+                let (lda, ldb, ldc) = (k + 2, n + 3, n + 1);
+                let a: Vec<f32> = (0..m * lda).map(|_| r.next()).collect();
+                let b: Vec<f32> = (0..k.max(1) * ldb).map(|_| r.next()).collect();
+                let c0: Vec<f32> = (0..m * ldc).map(|_| r.next()).collect();
+                let (mut c1, mut c2) = (c0.clone(), c0.clone());
+                g.gemm(m, n, k, &a, lda, &b, ldb, &mut c1, ldc, accumulate);
+                gemm_ref(m, n, k, &a, lda, &b, ldb, &mut c2, ldc, accumulate);
+                for i in 0..m {
+                    for j in 0..ldc {
+                        let (x, y) = (c1[i * ldc + j], c2[i * ldc + j]);
+                        if j >= n {
+                            assert_eq!(x.to_bits(), y.to_bits(), "{} wrote past the row", kind.name());
+                        } else {
+                            assert!(close(x, y, k), "{} m {m} n {n} k {k}: {x} vs {y}", kind.name());
+                        }
+                    }
+                }
+            }
+        }
+        // Indirect: 5 rows of 3 taps over 4 channels, some taps padding, against materialised rows.
+        let (m, n, taps, ch) = (5usize, 19usize, 3usize, 4usize);
+        let input: Vec<f32> = (0..40).map(|_| r.next()).collect();
+        let offsets: Vec<u32> = (0..m * taps)
+            .map(|i| if i % 4 == 3 { PAD } else { (i * 5 % 36) as u32 })
+            .collect();
+        let k = taps * ch;
+        let b: Vec<f32> = (0..k * n).map(|_| r.next()).collect();
+        let mut rows = vec![0.0f32; m * k];
+        for i in 0..m {
+            for t in 0..taps {
+                let o = offsets[i * taps + t];
+                if o != PAD {
+                    rows[i * k + t * ch..][..ch].copy_from_slice(&input[o as usize..][..ch]);
+                }
+            }
+        }
+        let (mut c1, mut c2) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
+        g.gemm_indirect(m, n, taps, ch, &input, &offsets, m, 0, &b, n, &mut c1, n);
+        gemm_ref(m, n, k, &rows, k, &b, n, &mut c2, n, false);
+        for (x, y) in c1.iter().zip(&c2) {
+            assert!(close(*x, *y, k), "{} indirect: {x} vs {y}", kind.name());
+        }
+    }
+}

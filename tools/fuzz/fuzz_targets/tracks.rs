@@ -1,0 +1,9 @@
+//! The track-file (INTERACTION CSV) parser on arbitrary text.
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| {
+    if let Ok(text) = std::str::from_utf8(data) {
+        if let Ok(t) = trajgraph::scene::tracks::Tracks::parse(text) {
+            let _ = t.timestamps();
+        }
+    }
+});
