@@ -40,9 +40,18 @@ fn every_kernel_matches_the_reference_on_small_odd_shapes() {
                     for j in 0..ldc {
                         let (x, y) = (c1[i * ldc + j], c2[i * ldc + j]);
                         if j >= n {
-                            assert_eq!(x.to_bits(), y.to_bits(), "{} wrote past the row", kind.name());
+                            assert_eq!(
+                                x.to_bits(),
+                                y.to_bits(),
+                                "{} wrote past the row",
+                                kind.name()
+                            );
                         } else {
-                            assert!(close(x, y, k), "{} m {m} n {n} k {k}: {x} vs {y}", kind.name());
+                            assert!(
+                                close(x, y, k),
+                                "{} m {m} n {n} k {k}: {x} vs {y}",
+                                kind.name()
+                            );
                         }
                     }
                 }

@@ -7,7 +7,14 @@ use std::sync::{Mutex, OnceLock};
 use trajgraph::predictor::{Predictor, PredictorOptions};
 use trajgraph::scene::{AgentState, Frame};
 
-const CLASSES: [&str; 6] = ["car", "truck", "pedestrian", "bicycle", "pedestrian/bicycle", "unknown"];
+const CLASSES: [&str; 6] = [
+    "car",
+    "truck",
+    "pedestrian",
+    "bicycle",
+    "pedestrian/bicycle",
+    "unknown",
+];
 
 fn predictor() -> &'static Mutex<Predictor> {
     static P: OnceLock<Mutex<Predictor>> = OnceLock::new();
@@ -16,7 +23,8 @@ fn predictor() -> &'static Mutex<Predictor> {
         let weights = trajgraph::weights::Weights::open(&root.join("weights/demo.tgw")).unwrap();
         let anchors = weights.config().graph.anchors;
         let map =
-            trajgraph::map::open_for_model(&root.join("weights/demo-map.osm"), None, &anchors).unwrap();
+            trajgraph::map::open_for_model(&root.join("weights/demo-map.osm"), None, &anchors)
+                .unwrap();
         let opts = PredictorOptions {
             max_agents: [8, 8],
             ..PredictorOptions::default()
@@ -53,7 +61,9 @@ libfuzzer_sys::fuzz_target!(|data: &[u8]| {
     while let Some([n, dt]) = b.take::<2>() {
         agents.clear();
         for _ in 0..n % 24 {
-            let Some([id, class]) = b.take::<2>() else { break };
+            let Some([id, class]) = b.take::<2>() else {
+                break;
+            };
             let v: Option<Vec<f64>> = (0..7).map(|_| b.f64()).collect();
             let Some(v) = v else { break };
             agents.push(AgentState {
@@ -80,7 +90,10 @@ libfuzzer_sys::fuzz_target!(|data: &[u8]| {
                 for a in f.iter() {
                     for m in a.modes() {
                         assert!(m.probability.is_finite());
-                        assert!(m.path.iter().all(|q| q.x.is_finite() && q.y.is_finite() && q.heading.is_finite()));
+                        assert!(m
+                            .path
+                            .iter()
+                            .all(|q| q.x.is_finite() && q.y.is_finite() && q.heading.is_finite()));
                     }
                 }
             }
