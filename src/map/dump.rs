@@ -1,8 +1,6 @@
 //! The map as JSON, in the layout of the lanelet2 reference dump (`python -m trajgraph_ref l2dump`), so that the
 //! two can be compared element by element.
 
-use std::fmt::Write;
-
 use super::compiled::{pass_bit, CompiledMap};
 use super::geometry::{centerline, P3};
 use super::lanelet::LaneletMap;
@@ -42,98 +40,55 @@ fn signed(c: &CompiledMap, r: LaneletRef) -> i64 {
     }
 }
 
-fn json_f(v: f64) -> String {
-    // Shortest round-trip representation, as Python's json writes floats.
-    let s = format!("{v:?}");
-    if s.contains('e') || s.contains('.') || s.contains("inf") || s.contains("NaN") {
-        s
-    } else {
-        format!("{s}.0")
-    }
-}
-
-/// The JSON dump of a compiled map (see the module docs; the schema is in docs/maps.md).
+/// The JSON dump of a compiled map (see the module docs; the schema is in docs/maps.md). Written with serde_json,
+/// so every value is valid JSON whatever the map holds (a non-finite number would be `null`).
 pub fn dump_json(c: &CompiledMap) -> String {
+    use serde_json::{json, Map, Value};
     let graph = RoutingGraph::from_compiled(c);
-    let mut s = String::new();
-    let origin = match c.origin {
-        Some((lat, lon)) => format!("[{}, {}]", json_f(lat), json_f(lon)),
-        None => "null".to_string(),
-    };
-    let _ = write!(s, "{{\"origin\": {origin}, \"points\": {{");
-    for (i, (id, p)) in c.point_id.iter().zip(&c.point_xy).enumerate() {
-        let _ = write!(
-            s,
-            "{}\"{}\": [{}, {}]",
-            if i > 0 { ", " } else { "" },
-            id,
-            json_f(p[0]),
-            json_f(p[1])
-        );
-    }
-    s.push_str("}, \"lanelets\": [");
+    let origin = c.origin.map_or(Value::Null, |(lat, lon)| json!([lat, lon]));
+    let points: Map<String, Value> = c
+        .point_id
+        .iter()
+        .zip(&c.point_xy)
+        .map(|(id, p)| (id.to_string(), json!([p[0], p[1]])))
+        .collect();
     let parts = [
         Participant::Vehicle,
         Participant::Pedestrian,
         Participant::Bicycle,
     ];
+    let ids = |vs: Vec<u32>| -> Vec<i64> {
+        let mut x: Vec<i64> = vs
+            .iter()
+            .map(|&u| signed(c, graph.vertices[u as usize]))
+            .collect();
+        x.sort_unstable();
+        x
+    };
+    let mut lanelets = Vec::with_capacity(c.num_lanelets());
     for i in 0..c.num_lanelets() {
-        let cl2 = c.center(i);
-        let pass = |inverted: bool| -> String {
-            let items: Vec<String> = parts
+        let pass = |inverted: bool| -> Map<String, Value> {
+            parts
                 .iter()
                 .map(|&p| {
-                    format!(
-                        "\"{}\": {}",
-                        p.name(),
-                        c.lanelet_pass[i] & pass_bit(p, inverted) != 0
-                    )
+                    let ok = c.lanelet_pass[i] & pass_bit(p, inverted) != 0;
+                    (p.name().to_string(), Value::Bool(ok))
                 })
-                .collect();
-            format!("{{{}}}", items.join(", "))
+                .collect()
         };
-        let _ = write!(
-            s,
-            "{}{{\"id\": {}, \"left\": {}, \"right\": {}, \"centerline\": [{}], \"length\": {}, \"passable\": {}, \"passable_inverted\": {}, \"routing\": {{",
-            if i > 0 { ", " } else { "" },
-            c.lanelet_id[i],
-            c.lanelet_left_ls[i],
-            c.lanelet_right_ls[i],
-            cl2.iter().map(|p| format!("[{}, {}]", json_f(p[0]), json_f(p[1]))).collect::<Vec<_>>().join(", "),
-            json_f(c.lanelet_length[i]),
-            pass(false),
-            pass(true)
-        );
-        let mut first = true;
+        let mut routing = Map::new();
         for inverted in [false, true] {
             let r = LaneletRef {
                 index: i as u32,
                 inverted,
             };
             let Some(v) = graph.vertex(r) else { continue };
-            let ids = |vs: Vec<u32>| -> String {
-                let mut x: Vec<i64> = vs
-                    .iter()
-                    .map(|&u| signed(c, graph.vertices[u as usize]))
-                    .collect();
-                x.sort_unstable();
-                format!(
-                    "[{}]",
-                    x.iter()
-                        .map(|v| v.to_string())
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )
+            let one = |rel: Relation| -> Value {
+                graph.related(v, rel).next().map_or(Value::Null, |u| {
+                    json!(signed(c, graph.vertices[u as usize]))
+                })
             };
-            let one = |rel: Relation| -> String {
-                graph
-                    .related(v, rel)
-                    .next()
-                    .map_or("null".to_string(), |u| {
-                        signed(c, graph.vertices[u as usize]).to_string()
-                    })
-            };
-            let paths = |lc: bool| -> String {
+            let paths = |lc: bool| -> Vec<Vec<i64>> {
                 let mut ps: Vec<Vec<i64>> = graph
                     .possible_paths(v, PATH_LENGTH_M, lc)
                     .iter()
@@ -144,39 +99,34 @@ pub fn dump_json(c: &CompiledMap) -> String {
                     })
                     .collect();
                 ps.sort();
-                format!(
-                    "[{}]",
-                    ps.iter()
-                        .map(|p| format!(
-                            "[{}]",
-                            p.iter()
-                                .map(|x| x.to_string())
-                                .collect::<Vec<_>>()
-                                .join(", ")
-                        ))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                )
+                ps
             };
-            let _ = write!(
-                s,
-                "{}\"{}\": {{\"following\": {}, \"previous\": {}, \"left\": {}, \"right\": {}, \"adjacent_left\": {}, \"adjacent_right\": {}, \"conflicting\": {}, \"paths\": {}, \"paths_no_lane_change\": {}}}",
-                if first { "" } else { ", " },
-                signed(c, r),
-                ids(graph.related(v, Relation::Successor).collect()),
-                ids(graph.previous(v)),
-                one(Relation::Left),
-                one(Relation::Right),
-                one(Relation::AdjacentLeft),
-                one(Relation::AdjacentRight),
-                ids(graph.related(v, Relation::Conflicting).collect()),
-                paths(true),
-                paths(false)
+            routing.insert(
+                signed(c, r).to_string(),
+                json!({
+                    "following": ids(graph.related(v, Relation::Successor).collect()),
+                    "previous": ids(graph.previous(v)),
+                    "left": one(Relation::Left),
+                    "right": one(Relation::Right),
+                    "adjacent_left": one(Relation::AdjacentLeft),
+                    "adjacent_right": one(Relation::AdjacentRight),
+                    "conflicting": ids(graph.related(v, Relation::Conflicting).collect()),
+                    "paths": paths(true),
+                    "paths_no_lane_change": paths(false),
+                }),
             );
-            first = false;
         }
-        s.push_str("}}");
+        let centerline: Vec<[f64; 2]> = c.center(i).iter().map(|p| [p[0], p[1]]).collect();
+        lanelets.push(json!({
+            "id": c.lanelet_id[i],
+            "left": c.lanelet_left_ls[i],
+            "right": c.lanelet_right_ls[i],
+            "centerline": centerline,
+            "length": c.lanelet_length[i],
+            "passable": pass(false),
+            "passable_inverted": pass(true),
+            "routing": routing,
+        }));
     }
-    s.push_str("]}");
-    s
+    json!({"origin": origin, "points": points, "lanelets": lanelets}).to_string()
 }

@@ -8,6 +8,7 @@
 //! One recording may come as several files (INTERACTION's `vehicle_tracks_NNN.csv` and `pedestrian_tracks_NNN.csv`):
 //! [`Tracks::read_list`] takes them comma-separated and merges them into one scene ([`Tracks::merge`]).
 
+use std::borrow::Cow;
 use std::fmt;
 use std::path::Path;
 
@@ -184,13 +185,10 @@ impl Tracks {
         let (_, header) = lines
             .next()
             .ok_or_else(|| perr(1, "empty file (a header line is required)".into()))?;
-        let names: Vec<&str> = header
-            .split(',')
-            .map(|h| h.trim().trim_matches('"'))
-            .collect();
+        let names = split_fields(header).map_err(|e| perr(1, e.into()))?;
         let mut col = [None; COLUMNS.len()];
         for (i, n) in names.iter().enumerate() {
-            if let Some(k) = COLUMNS.iter().position(|c| c == n) {
+            if let Some(k) = COLUMNS.iter().position(|c| *c == n.as_ref()) {
                 if col[k].is_some() {
                     return Err(perr(1, format!("column {n:?} appears twice")));
                 }
@@ -210,20 +208,21 @@ impl Tracks {
         }
         let mut t = Tracks::default();
         // Class name -> index into `t.classes`: a file may name many classes (hostile input: 100k of them).
-        let mut class_index = std::collections::HashMap::<&str, usize>::new();
+        let mut class_index = std::collections::HashMap::<String, usize>::new();
         for (ln, line) in lines {
             let line_no = ln + 1;
-            let fields: Vec<&str> = line
-                .split(',')
-                .map(|f| f.trim().trim_matches('"'))
-                .collect();
+            let fields = split_fields(line).map_err(|e| perr(line_no, e.into()))?;
             if fields.len() != names.len() {
                 return Err(perr(
                     line_no,
                     format!("{} fields, the header has {}", fields.len(), names.len()),
                 ));
             }
-            let get = |k: usize| col[k].map(|i| fields[i]).filter(|f| !f.is_empty());
+            let get = |k: usize| {
+                col[k]
+                    .map(|i| fields[i].as_ref())
+                    .filter(|f: &&str| !f.is_empty())
+            };
             let num = |k: usize| -> Result<Option<f64>, TrackError> {
                 match get(k) {
                     None => Ok(None),
@@ -261,10 +260,14 @@ impl Tracks {
                     perr(line_no, "timestamp_ms is not a non-negative integer".into())
                 })?;
             let class_name = get(3).ok_or_else(|| perr(line_no, "agent_type is empty".into()))?;
-            let class = *class_index.entry(class_name).or_insert_with(|| {
-                t.classes.push(class_name.to_string());
-                t.classes.len() - 1
-            });
+            let class = match class_index.get(class_name) {
+                Some(&c) => c,
+                None => {
+                    t.classes.push(class_name.to_string());
+                    class_index.insert(class_name.to_string(), t.classes.len() - 1);
+                    t.classes.len() - 1
+                }
+            };
             let (x, y) = (need(4)?, need(5)?);
             let (vx, vy) = (num(6)?.unwrap_or(0.0), num(7)?.unwrap_or(0.0));
             let yaw = num(8)?.unwrap_or(if vx.hypot(vy) > 0.0 {
@@ -417,6 +420,52 @@ pub fn frame<'a>(timestamp_ms: i64, states: &'a [AgentState<'a>]) -> Frame<'a> {
     }
 }
 
+/// One CSV record's fields, trimmed. A field in double quotes may hold commas, and `""` inside it is one quote
+/// (RFC 4180); a record is one line (track files have no line breaks inside fields). Written here rather than
+/// taken from the csv crate: this is all the track format needs, and the runtime crate's dependencies stay the
+/// customer's crates.
+fn split_fields(line: &str) -> Result<Vec<Cow<'_, str>>, &'static str> {
+    let mut out = Vec::new();
+    let mut rest = line;
+    loop {
+        let t = rest.trim_start();
+        let Some(mut q) = t.strip_prefix('"') else {
+            match t.find(',') {
+                Some(i) => {
+                    out.push(Cow::Borrowed(t[..i].trim()));
+                    rest = &t[i + 1..];
+                    continue;
+                }
+                None => {
+                    out.push(Cow::Borrowed(t.trim()));
+                    return Ok(out);
+                }
+            }
+        };
+        let mut value = String::new();
+        loop {
+            let i = q.find('"').ok_or("a quoted field has no closing quote")?;
+            value.push_str(&q[..i]);
+            q = &q[i + 1..];
+            match q.strip_prefix('"') {
+                Some(r) => {
+                    value.push('"');
+                    q = r;
+                }
+                None => break,
+            }
+        }
+        out.push(Cow::Owned(value.trim().to_string()));
+        let after = q.trim_start();
+        if after.is_empty() {
+            return Ok(out);
+        }
+        rest = after
+            .strip_prefix(',')
+            .ok_or("text after a quoted field's closing quote")?;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -474,6 +523,37 @@ mod tests {
         std::fs::write(&b, PEDESTRIANS).unwrap();
         assert_eq!(Tracks::read_list(&list).unwrap().rows.len(), 4);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn quoted_fields_may_hold_commas_and_quotes() {
+        let t = Tracks::parse(
+            "\"track_id\",timestamp_ms,agent_type,x,y\n\
+             \"7\", 100 ,\"car, \"\"compact\"\"\",1.5,\"2\"\n\
+             P3,100,\"pedestrian/bicycle\",0,0\n",
+        )
+        .unwrap();
+        assert_eq!(t.rows.len(), 2);
+        assert_eq!(t.classes, ["car, \"compact\"", "pedestrian/bicycle"]);
+        let car = t.rows.iter().find(|r| r.id == 7).unwrap();
+        assert_eq!((car.x, car.y, car.timestamp_ms), (1.5, 2.0, 100));
+        assert_eq!(
+            split_fields("a,,b,").unwrap(),
+            ["a", "", "b", ""].map(Cow::Borrowed).to_vec()
+        );
+    }
+
+    #[test]
+    fn a_broken_quote_names_its_line() {
+        let e =
+            Tracks::parse("track_id,timestamp_ms,agent_type,x,y\n1,100,\"car,1,2\n").unwrap_err();
+        assert!(
+            e.to_string().contains("line 2") && e.to_string().contains("closing quote"),
+            "{e}"
+        );
+        let e = Tracks::parse("track_id,timestamp_ms,agent_type,x,y\n1,100,\"car\"x,1,2\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("after a quoted field"), "{e}");
     }
 
     #[test]

@@ -8,8 +8,6 @@
 //! `timestamp_ms`, `tracks`, `map`), `shard-I-of-N.json` (the shard's sample list), and with shard 0 the
 //! drivable mask of the samples' area (`drivable.safetensors`, for the reference's off-road rate).
 
-use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
@@ -58,6 +56,7 @@ pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
 #[allow(clippy::too_many_arguments)]
 pub fn cmd_build(
     map: CompiledMap,
+    map_path: &Path,
     map_name: &str,
     config: &Path,
     tracks_path: &Path,
@@ -68,9 +67,10 @@ pub fn cmd_build(
     quiet: bool,
 ) -> Result<()> {
     let t0 = Instant::now();
-    let cfg = load_config_or_weights(config)?;
+    let cfg = crate::inputs::load_config(config)?;
     let tracks = Tracks::read_list(&tracks_path.to_string_lossy())
         .with_context(|| format!("reading {}", tracks_path.display()))?;
+    crate::mapcmd::check_tracks_on_map(&map, map_path, &tracks, tracks_path)?;
     if every_ms <= 0 {
         bail!("--every-ms must be positive");
     }
@@ -97,11 +97,11 @@ pub fn cmd_build(
         .file_name()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let mut manifest = String::from("[\n");
+    let mut manifest = Vec::with_capacity(mine.len());
     let mut agents = [0usize; 2];
-    let mut done = 0;
+    let setup_s = t0.elapsed().as_secs_f64();
+    let bar = crate::progress::bar(mine.len() as u64, "samples", quiet);
     let build_s = build_samples(map, &cfg, &tracks, &mine, max_agents, |j, t, mut g| {
-        done += 1;
         g.metadata.insert("sample".into(), j.to_string());
         g.metadata.insert("timestamp_ms".into(), t.to_string());
         g.metadata.insert("tracks".into(), tracks_name.clone());
@@ -111,22 +111,24 @@ pub fn cmd_build(
             .with_context(|| format!("writing {}", out.join(&name).display()))?;
         agents[0] += g.rb.num_agents();
         agents[1] += g.nrb.num_agents();
-        let _ = writeln!(manifest, "  {{\"file\": \"{name}\", \"sample\": {j}, \"timestamp_ms\": {t}, \"rb\": {}, \"nrb\": {}}}{}", g.rb.num_agents(), g.nrb.num_agents(), if done < mine.len() { "," } else { "" });
-        if !quiet {
-            progress(done, mine.len(), t0);
-        }
+        manifest.push(serde_json::json!({
+            "file": name,
+            "sample": j,
+            "timestamp_ms": t,
+            "rb": g.rb.num_agents(),
+            "nrb": g.nrb.num_agents(),
+        }));
+        bar.inc(1);
         Ok(())
     })
     .with_context(|| format!("{}", tracks_path.display()))?;
-    manifest.push_str("]\n");
+    bar.finish_and_clear();
     let mpath = out.join(format!("shard-{}-of-{}.json", shard.0, shard.1));
-    write_atomic(&mpath, manifest.as_bytes())
+    let text = format!("{:#}\n", serde_json::Value::Array(manifest));
+    write_atomic(&mpath, text.as_bytes())
         .with_context(|| format!("writing {}", mpath.display()))?;
-    if !quiet {
-        eprintln!();
-    }
     outln!(
-        "{}: shard {}/{}: {} of {} samples ({} rb and {} nrb agents), graph build {:.1} ms per sample, {:.1} s in all",
+        "{}: shard {}/{}: {} of {} samples ({} rb and {} nrb agents), set-up {:.1} s, graph build {:.1} ms per sample, {:.1} s in all; manifest {}",
         out.display(),
         shard.0,
         shard.1,
@@ -134,8 +136,10 @@ pub fn cmd_build(
         times.len(),
         agents[0],
         agents[1],
+        setup_s,
         build_s * 1e3 / mine.len().max(1) as f64,
-        t0.elapsed().as_secs_f64()
+        t0.elapsed().as_secs_f64(),
+        mpath.display()
     );
     Ok(())
 }
@@ -182,35 +186,6 @@ pub fn build_samples(
 }
 
 /// A model configuration from a JSON file, or the one a weight file (.tgw) carries.
-pub fn load_config_or_weights(path: &Path) -> Result<ConfigFile> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("tgw"))
-    {
-        let w = trajgraph::weights::Weights::open(path)
-            .with_context(|| format!("loading {}", path.display()))?;
-        return Ok(w.config_file().clone());
-    }
-    ConfigFile::load(path).with_context(|| format!("loading {}", path.display()))
-}
-
-fn progress(done: usize, total: usize, t0: Instant) {
-    let w = 30;
-    let filled = done * w / total.max(1);
-    let el = t0.elapsed().as_secs_f64();
-    let eta = if done > 0 {
-        el / done as f64 * (total - done) as f64
-    } else {
-        0.0
-    };
-    eprint!(
-        "\r[{}{}] {done}/{total} samples, {el:.0} s, eta {eta:.0} s ",
-        "#".repeat(filled),
-        ".".repeat(w - filled)
-    );
-    let _ = std::io::stderr().flush();
-}
-
 /// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
 pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::eval::DrivableMask> {
     let bb = tracks.bbox(i64::MIN, i64::MAX).context("no rows")?;

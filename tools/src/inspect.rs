@@ -107,6 +107,175 @@ pub fn graph_summary(cfg: &ConfigFile, g: &Graph) -> String {
     s
 }
 
+/// The variant's name as the paper writes it: HG, then +SSG, +AP (anchor paths), +MA (map autoencoder).
+pub fn variant_name(c: &trajgraph_core::config::ModelConfig) -> String {
+    let mut v = String::from("HG");
+    if c.social == Social::Ssg {
+        v.push_str("+SSG");
+    }
+    if c.anchors {
+        v.push_str("+AP");
+    }
+    if c.map_ae {
+        v.push_str("+MA");
+    }
+    v
+}
+
+/// `trajgraph inspect`: a weight file (a one-screen summary, then the full report of [`weights_report`]) or a
+/// checkpoint (its tensors, listed without converting); as text or JSON (docs/cli-json.md). The flag says whether
+/// the file validates (a weight file) or could be read (a checkpoint).
+pub fn inspect_report(bytes: &[u8], json: bool) -> (String, bool) {
+    use trajgraph::weights::Weights;
+    if !bytes.starts_with(&trajgraph_core::format::MAGIC) {
+        return checkpoint_report(bytes, json);
+    }
+    let w = match Weights::from_bytes(bytes) {
+        Ok(w) => w,
+        Err(e) if json => {
+            let v = serde_json::json!({"kind": "weights", "bytes": bytes.len(), "valid": false,
+                                       "error": e.to_string()});
+            return (format!("{v:#}\n"), false);
+        }
+        Err(_) => return weights_report(bytes),
+    };
+    let c = w.config();
+    let params: usize = (0..w.len()).map(|i| w.tensor_at(i).data.len()).sum();
+    let mut dtypes = std::collections::BTreeMap::<&str, usize>::new();
+    for i in 0..w.len() {
+        *dtypes.entry(w.stored_dtype(i).name()).or_default() += 1;
+    }
+    if json {
+        let tensors: Vec<serde_json::Value> = (0..w.len())
+            .map(|i| {
+                let t = w.tensor_at(i);
+                let d = w.stored_dtype(i);
+                serde_json::json!({"name": t.name, "dtype": d.name(), "shape": t.shape.dims(),
+                                   "bytes": t.data.len() * d.size()})
+            })
+            .collect();
+        let v = serde_json::json!({
+            "kind": "weights",
+            "valid": true,
+            "model": w.config_file().name,
+            "variant": variant_name(c),
+            "hidden": c.hidden,
+            "num_modes": c.num_modes,
+            "history_steps": c.history_steps,
+            "future_steps": c.future_steps,
+            "step_s": c.step_s,
+            "tensors": w.len(),
+            "parameters": params,
+            "bytes": bytes.len(),
+            "dtypes": dtypes,
+            "fingerprint": format!("{:016x}", w.preamble().fingerprint),
+            "checksum": format!("{:016x}", w.checksum()),
+            "tensor_table": tensors,
+        });
+        return (format!("{v:#}\n"), true);
+    }
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "weights: model {:?}, {} (hidden {}, {} modes, {} s history / {} s future)",
+        w.config_file().name,
+        variant_name(c),
+        c.hidden,
+        c.num_modes,
+        f64::from(c.history_steps - 1) * f64::from(c.step_s),
+        f64::from(c.future_steps) * f64::from(c.step_s)
+    );
+    let _ = writeln!(
+        s,
+        "{} tensors, {:.2} M parameters ({}), {:.1} MB; fingerprint {:016x}, checksum {:016x}; valid: yes",
+        w.len(),
+        params as f64 * 1e-6,
+        dtypes
+            .iter()
+            .map(|(d, n)| format!("{n} {d}"))
+            .collect::<Vec<_>>()
+            .join(", "),
+        bytes.len() as f64 / 1e6,
+        w.preamble().fingerprint,
+        w.checksum()
+    );
+    s.push_str("\n");
+    let (detail, valid) = weights_report(bytes);
+    s.push_str(&detail);
+    (s, valid)
+}
+
+/// A checkpoint's tensors (name, stored dtype, shape), read by the converter's reader, not converted.
+fn checkpoint_report(bytes: &[u8], json: bool) -> (String, bool) {
+    use crate::convert::{read_checkpoint, Limits};
+    let kind = if bytes.starts_with(b"PK\x03\x04") {
+        "PyTorch zip"
+    } else {
+        "safetensors"
+    };
+    let ck = match read_checkpoint(bytes, &Limits::default()) {
+        Ok(ck) => ck,
+        Err(e) => {
+            let s = if json {
+                let v = serde_json::json!({"kind": "checkpoint", "bytes": bytes.len(), "valid": false,
+                                           "error": e.to_string()});
+                format!("{v:#}\n")
+            } else {
+                format!(
+                    "{} bytes: not a weight file, and not a readable checkpoint: {e}\n",
+                    bytes.len()
+                )
+            };
+            return (s, false);
+        }
+    };
+    let params: u64 = ck
+        .tensors
+        .values()
+        .map(|t| t.shape.iter().product::<u64>())
+        .sum();
+    if json {
+        let tensors: Vec<serde_json::Value> = ck
+            .tensors
+            .iter()
+            .map(|(n, t)| serde_json::json!({"name": n, "dtype": t.stored, "shape": t.shape}))
+            .collect();
+        let v = serde_json::json!({
+            "kind": "checkpoint",
+            "format": kind,
+            "valid": true,
+            "tensors": ck.tensors.len(),
+            "parameters": params,
+            "bytes": bytes.len(),
+            "metadata": ck.metadata,
+            "tensor_table": tensors,
+        });
+        return (format!("{v:#}\n"), true);
+    }
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "checkpoint ({kind}): {} tensors, {:.2} M elements, {:.1} MB; not converted (`trajgraph convert` with its \
+         configuration makes a weight file)",
+        ck.tensors.len(),
+        params as f64 * 1e-6,
+        bytes.len() as f64 / 1e6
+    );
+    for k in ck.metadata.keys() {
+        let _ = writeln!(s, "metadata: {k}");
+    }
+    let _ = writeln!(s, "{:<64} {:>5} {:>18}", "tensor", "dtype", "shape");
+    for (n, t) in &ck.tensors {
+        let _ = writeln!(
+            s,
+            "{n:<64} {:>5} {:>18}",
+            t.stored,
+            format!("{:?}", t.shape)
+        );
+    }
+    (s, true)
+}
+
 /// A report on a weight file: preamble, configuration, tensor table, and the validation verdict.
 pub fn weights_report(bytes: &[u8]) -> (String, bool) {
     use trajgraph::weights::Weights;
@@ -210,15 +379,20 @@ pub fn bench_report(
     stats.push(("total", Stats::of(total)));
     let mut s = String::new();
     if json {
-        let stages: Vec<String> = stats
+        let stages: serde_json::Map<String, serde_json::Value> = stats
             .iter()
-            .map(|(n, st)| format!("\"{n}\": {{\"median_ms\": {:.6}, \"p99_ms\": {:.6}, \"max_ms\": {:.6}, \"min_ms\": {:.6}}}", ms(st.median), ms(st.p99), ms(st.max), ms(st.min)))
+            .map(|(n, st)| {
+                let v = serde_json::json!({"median_ms": ms(st.median), "p99_ms": ms(st.p99),
+                                           "max_ms": ms(st.max), "min_ms": ms(st.min)});
+                (n.to_string(), v)
+            })
             .collect();
-        let _ = writeln!(
-            s,
-            "{{\"engine\": \"{}\", \"detail\": \"{}\", \"graph\": {:?}, \"runs\": {}, \"threads\": 1, \"agents\": {}, \"nodes\": {}, \"edges\": {}, \"patches\": {}, \"stages\": {{{}}}}}",
-            info.engine, info.detail, info.graph, info.runs, info.agents, info.nodes, info.edges, info.patches, stages.join(", ")
-        );
+        let v = serde_json::json!({
+            "engine": info.engine, "detail": info.detail, "graph": info.graph, "runs": info.runs,
+            "threads": 1, "agents": info.agents, "nodes": info.nodes, "edges": info.edges,
+            "patches": info.patches, "stages": stages,
+        });
+        let _ = writeln!(s, "{v}");
     } else {
         let _ = writeln!(
             s,
@@ -295,16 +469,14 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
     }
     let mut s = String::new();
     if json {
-        let items: Vec<String> = rows
+        let items: Vec<serde_json::Value> = rows
             .iter()
-            .map(|(l, m, k, n, kind, g)| format!("{{\"shape\": {l:?}, \"m\": {m}, \"k\": {k}, \"n\": {n}, \"kernel\": \"{kind}\", \"gflops\": {g:.2}}}"))
+            .map(|(l, m, k, n, kind, g)| {
+                serde_json::json!({"shape": l, "m": m, "k": k, "n": n, "kernel": kind, "gflops": g})
+            })
             .collect();
-        let _ = writeln!(
-            s,
-            "{{\"fma_peak_gflops\": {}, \"results\": [{}]}}",
-            peak.map_or("null".into(), |p| format!("{p:.2}")),
-            items.join(", ")
-        );
+        let v = serde_json::json!({"fma_peak_gflops": peak, "results": items});
+        let _ = writeln!(s, "{v}");
     } else {
         match peak {
             Some(p) => {

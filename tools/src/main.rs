@@ -1,6 +1,6 @@
 //! `trajgraph`: the command line of the trajgraph engine.
 
-use std::io::{IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -33,9 +33,13 @@ macro_rules! outln {
 }
 
 mod dataset;
+mod inputs;
 mod mapcmd;
 mod predict;
+mod progress;
 mod scenecmd;
+
+use inputs::{CONFIG_HELP, MAP_HELP, ORIGIN_HELP};
 
 #[derive(Parser)]
 #[command(
@@ -61,7 +65,7 @@ enum Command {
     Convert {
         /// The checkpoint: a state dict saved by torch.save (zip format) or safetensors.
         checkpoint: PathBuf,
-        /// The model configuration the checkpoint was trained with.
+        /// The model configuration the checkpoint was trained with (JSON, or a .tgw whose configuration to use).
         #[arg(long)]
         config: PathBuf,
         /// Output weight file.
@@ -70,11 +74,17 @@ enum Command {
         /// Storage dtype of the weights (the engine computes in f32).
         #[arg(long, value_enum, default_value = "f32")]
         dtype: DtypeArg,
+        #[command(flatten)]
+        keys: KeyArgs,
     },
-    /// Print a weight file's configuration, tensor table, sizes and checksum, and whether it validates.
+    /// Summarise a weight file (model, variant, sizes, fingerprint, whether it validates; then its configuration and
+    /// tensor table), or list a checkpoint's tensors (.pt or .safetensors) without converting it.
     Inspect {
-        /// A .tgw weight file.
+        /// A weight file (.tgw) or a checkpoint (.pt, .safetensors).
         file: PathBuf,
+        /// Print JSON instead (schema in docs/cli-json.md).
+        #[arg(long)]
+        json: bool,
     },
     /// Run the engine on one graph file and write the predictions (the reference's output layout).
     Forward {
@@ -96,14 +106,16 @@ enum Command {
     },
     /// Time the engine on one graph file: warm-up, then median, p99 and max per stage and end to end.
     Bench {
+        /// The engine weight file (.tgw).
         #[arg(long)]
         weights: PathBuf,
+        /// A graph file (safetensors) built for the weights' configuration (`graph build` or `graph synth`).
         #[arg(long)]
         graph: PathBuf,
         /// Timed runs after the warm-up (at least 1).
         #[arg(long, default_value = "20", value_parser = clap::value_parser!(u64).range(1..))]
         runs: u64,
-        /// Print JSON instead of a table.
+        /// Print JSON instead of a table (schema in docs/cli-json.md).
         #[arg(long)]
         json: bool,
         /// Matrix-product kernel (default: the fastest this CPU supports).
@@ -112,9 +124,10 @@ enum Command {
     },
     /// Measure the matrix-product kernels on the model's shapes against this core's FMA peak.
     BenchKernels {
-        /// Model configuration whose shapes to measure (default: the paper-sized one).
+        /// Model configuration whose shapes to measure, JSON or .tgw (default: the paper-sized one).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
     },
@@ -139,7 +152,7 @@ enum Command {
     },
     /// Validate a model configuration and print what it implies.
     Config {
-        /// The JSON model configuration.
+        /// The model configuration: JSON, or a weight file (.tgw) whose stored configuration to check.
         config: PathBuf,
     },
     /// Lanelet2 maps.
@@ -149,8 +162,10 @@ enum Command {
     },
     /// Anchor paths of a pose (matched to lanelets as lanelet2anchors does) or of a start lanelet.
     Anchors {
-        #[arg(long)]
+        #[arg(long, help = MAP_HELP)]
         map: PathBuf,
+        #[arg(long, help = ORIGIN_HELP)]
+        origin: Option<String>,
         /// X,Y,YAW in the map frame.
         #[arg(long)]
         pose: Option<String>,
@@ -166,35 +181,40 @@ enum Command {
         /// Path length in metres (default: the configuration's, 100 m for the paper).
         #[arg(long)]
         length: Option<f64>,
-        /// Take the anchor parameters from this model configuration (default: the paper's).
+        /// Take the anchor parameters from this model configuration, JSON or .tgw (default: the paper's).
         #[arg(long)]
         config: Option<PathBuf>,
+        /// Print JSON instead of text (schema in docs/cli-json.md).
         #[arg(long)]
         json: bool,
+        /// Write to this file instead of standard output.
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
     /// Simulate traffic on a map (IDM car following along routes, lane changes, turns; pedestrians and cyclists
     /// on their lanelets); writes an INTERACTION-layout track file.
     Simulate {
-        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
-        #[arg(long)]
+        #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        /// Origin LAT,LON for an .osm map (default: 49,8.4, the Lanelet2 example map's and `map synth`'s).
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
         origin: Option<String>,
         /// Vehicles kept in the area.
         #[arg(long, default_value = "20")]
         vehicles: usize,
+        /// Pedestrians kept in the area.
         #[arg(long, default_value = "8")]
         pedestrians: usize,
+        /// Cyclists kept in the area.
         #[arg(long, default_value = "2")]
         cyclists: usize,
+        /// Random seed (the same seed and map give the same traffic).
         #[arg(long, default_value = "1")]
         seed: u64,
-        /// Centre of the area the agents start in, X,Y (map frame; default: the map's centre).
+        /// Centre of the area the agents start in, X,Y in the map frame (default: the point of a vehicle lane
+        /// nearest the map's centre).
         #[arg(long)]
         center: Option<String>,
+        /// Radius of that area, metres.
         #[arg(long, default_value = "60")]
         radius: f64,
         /// Seconds of traffic.
@@ -203,6 +223,7 @@ enum Command {
         /// Frames per second.
         #[arg(long, default_value = "10")]
         rate: f64,
+        /// Output track file (CSV, INTERACTION layout).
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -212,17 +233,18 @@ enum Command {
         /// The bundled demo: weights/demo.tgw on weights/demo-map.osm with weights/demo-tracks.csv.
         #[arg(long)]
         demo: bool,
-        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
-        #[arg(long, required_unless_present = "demo")]
+        #[arg(long, required_unless_present = "demo", help = MAP_HELP)]
         map: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
         origin: Option<String>,
+        /// The engine weight file (.tgw, from `trajgraph convert`).
         #[arg(long, required_unless_present = "demo")]
         weights: Option<PathBuf>,
         /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long, required_unless_present = "demo")]
         tracks: Option<PathBuf>,
-        /// The frame to predict from, ms.
+        /// The frame to predict from: its timestamp in milliseconds, as in the track file's timestamp_ms column
+        /// (the library's Predictor takes microseconds).
         #[arg(long)]
         at: Option<i64>,
         /// Every frame of the track file in order through the predictor, printing min/p50/p99/p99.9/max latency
@@ -231,21 +253,28 @@ enum Command {
         stream: bool,
         #[command(flatten)]
         capacity: Capacity,
-        /// Write the forecasts (with --at) or the latency statistics (with --stream) as JSON to this file.
+        /// Write the forecasts (with --at) or the latency statistics (with --stream) as JSON to this file
+        /// (schemas in docs/cli-json.md).
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Draw the map, histories, forecasts and anchors to this PNG file.
         #[arg(long)]
         png: Option<PathBuf>,
+        /// The same picture as SVG.
         #[arg(long)]
         svg: Option<PathBuf>,
+        /// No progress bar (with --stream).
+        #[arg(long)]
+        quiet: bool,
     },
     /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
     /// baseline, on samples built from a track file or written by `dataset build`.
     Eval {
-        /// A map pack or OSM file (with --tracks; also gives the drivable mask).
+        /// The map, with --tracks (it also gives the drivable mask): a Lanelet2 OSM file (projected with
+        /// --origin) or a map pack (.tgm).
         #[arg(long)]
         map: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
         origin: Option<String>,
         /// Track files (repeatable; the samples of all of them are pooled); one recording's files comma-separated.
         #[arg(long, requires = "map")]
@@ -260,6 +289,7 @@ enum Command {
         /// Time between samples with --tracks, ms.
         #[arg(long, default_value = "500")]
         every_ms: i64,
+        /// Print JSON instead of a table (schema in docs/cli-json.md).
         #[arg(long)]
         json: bool,
         /// Per-agent metrics and mode orders (JSON), for comparison with the reference's evaluation.
@@ -267,6 +297,9 @@ enum Command {
         details: Option<PathBuf>,
         #[command(flatten)]
         capacity: Capacity,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Training and evaluation samples.
     Dataset {
@@ -301,20 +334,27 @@ enum MapCommand {
     /// Print a map pack's counts and extents; with --json every lanelet with its centre line, length and routing
     /// relations (docs/maps.md has the schema).
     Inspect {
-        /// The map pack.
+        /// The map: a map pack (.tgm) or a Lanelet2 OSM file (projected with --origin).
         pack: PathBuf,
+        #[arg(long, help = ORIGIN_HELP)]
+        origin: Option<String>,
+        /// Every lanelet as JSON instead of the summary.
         #[arg(long)]
         json: bool,
         /// Write to this file instead of standard output.
         #[arg(short, long)]
         output: Option<PathBuf>,
     },
-    /// Draw a map pack as PNG or SVG (by the output's extension).
+    /// Draw a map as PNG or SVG (by the output's extension).
     Render {
+        /// The map: a map pack (.tgm) or a Lanelet2 OSM file (projected with --origin).
         pack: PathBuf,
+        #[arg(long, help = ORIGIN_HELP)]
+        origin: Option<String>,
+        /// The picture to write (.png or .svg).
         #[arg(short, long)]
         output: PathBuf,
-        /// Draw the ten raster layers as an image grid instead of the map (PNG only).
+        /// Draw the ten raster layers as a labelled image grid instead of the map (PNG only).
         #[arg(long)]
         layers: bool,
         /// Width of the picture in pixels (PNG).
@@ -326,11 +366,13 @@ enum MapCommand {
         /// intersection, t-junction, roundabout or highway-merge.
         #[arg(long)]
         kind: String,
+        /// Random seed (lane counts, angles, radii).
         #[arg(long, default_value = "1")]
         seed: u64,
         /// Origin the map is placed at, LAT,LON (default 49,8.4).
         #[arg(long)]
         origin: Option<String>,
+        /// Output OSM file.
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -357,16 +399,14 @@ fn demo_dir() -> Result<PathBuf> {
 enum DatasetCommand {
     /// Samples (2 s history, 6 s future, every 0.5 s) of a track file as graph files with ground truth.
     Build {
-        /// A map pack (.tgm) or a Lanelet2 OSM file (.osm, projected with --origin).
-        #[arg(long)]
+        #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
         origin: Option<String>,
         /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long)]
         tracks: PathBuf,
-        /// The model configuration (JSON), or a weight file (.tgw) whose configuration to use.
-        #[arg(long)]
+        #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,
         /// Output directory.
         #[arg(short, long)]
@@ -394,13 +434,25 @@ struct Capacity {
     max_agents: usize,
 }
 
+/// How a checkpoint's tensor names become the reference's (docs/weight-format.md, "Bringing a checkpoint").
+#[derive(clap::Args, Clone)]
+struct KeyArgs {
+    /// Remove this prefix from every tensor name that has it, before renaming (repeatable; e.g. `module.` from
+    /// DataParallel, `model.` from Lightning).
+    #[arg(long)]
+    strip_prefix: Vec<String>,
+    /// A JSON object {"checkpoint name": "reference name", ...} applied after --strip-prefix.
+    #[arg(long)]
+    rename: Option<PathBuf>,
+}
+
 #[derive(Subcommand)]
 enum GraphCommand {
     /// Validate a graph file against a configuration and print node and edge counts.
     Inspect {
         /// The graph file (safetensors).
         graph: PathBuf,
-        /// The model configuration the graph was built for.
+        /// The model configuration the graph was built for (JSON, or a .tgw whose configuration to use).
         #[arg(long)]
         config: PathBuf,
     },
@@ -408,16 +460,19 @@ enum GraphCommand {
     /// of the history window goes through the history buffer first. Future frames, when present, become the
     /// ground truth (t.gt_xy).
     Build {
-        #[arg(long)]
+        #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
+        origin: Option<String>,
+        #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,
         /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long)]
         tracks: PathBuf,
-        /// The frame's timestamp (ms), which must be in the track file.
+        /// The frame's timestamp in milliseconds (the track file's timestamp_ms), which must be in the file.
         #[arg(long)]
         at: i64,
+        /// Output graph file (safetensors, the interchange layout of docs/graph-format.md).
         #[arg(short, long)]
         output: PathBuf,
         #[command(flatten)]
@@ -425,39 +480,68 @@ enum GraphCommand {
     },
     /// Draw a graph over its map (PNG): map nodes, edges by relation, agent nodes, anchors.
     Render {
-        #[arg(long)]
+        #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long)]
+        #[arg(long, help = ORIGIN_HELP)]
+        origin: Option<String>,
+        #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,
+        /// The graph file (safetensors) to draw.
         #[arg(long)]
         graph: PathBuf,
+        /// The picture to write (PNG).
         #[arg(short, long)]
         output: PathBuf,
+        /// Width of the picture in pixels.
         #[arg(long, default_value = "1400")]
         width: usize,
     },
     /// Write a synthetic graph (lanes, agents, every relation by the config's rules; no map needed) for
     /// benchmarks: the small/typical/capacity scenes are 8/300, 32/1500 and 128/6000 agents/segments.
     Synth {
-        #[arg(long)]
+        #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,
+        /// Agents (road-bound and non-road-bound together).
         #[arg(long)]
         agents: usize,
+        /// Map segments.
         #[arg(long)]
         segments: usize,
+        /// Random seed.
         #[arg(long, default_value = "1")]
         seed: u64,
+        /// Output graph file (safetensors).
         #[arg(short, long)]
         output: PathBuf,
     },
 }
 
 fn load_config(path: &Path) -> Result<ConfigFile> {
-    ConfigFile::load(path).with_context(|| format!("loading {}", path.display()))
+    inputs::load_config(path)
 }
 
-fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg) -> Result<()> {
+fn cmd_convert(
+    checkpoint: &Path,
+    config: &Path,
+    output: &Path,
+    dtype: DtypeArg,
+    keys: &KeyArgs,
+) -> Result<()> {
     let cfg = load_config(config)?;
+    let mut key_map = convert::KeyMap {
+        strip_prefixes: keys.strip_prefix.clone(),
+        ..convert::KeyMap::default()
+    };
+    if let Some(r) = &keys.rename {
+        let bytes = trajgraph::tensorfile::read_capped(r, 16 << 20)
+            .with_context(|| format!("reading {}", r.display()))?;
+        key_map.renames = serde_json::from_slice(&bytes).with_context(|| {
+            format!(
+                "{}: expected a JSON object {{\"checkpoint name\": \"reference name\", ...}}",
+                r.display()
+            )
+        })?;
+    }
     let bytes = trajgraph::tensorfile::read_capped(checkpoint, convert::MAX_CHECKPOINT_BYTES)
         .with_context(|| format!("reading {}", checkpoint.display()))?;
     let dtype = match dtype {
@@ -465,29 +549,22 @@ fn cmd_convert(checkpoint: &Path, config: &Path, output: &Path, dtype: DtypeArg)
         DtypeArg::F16 => Dtype::F16,
         DtypeArg::Bf16 => Dtype::Bf16,
     };
-    // A progress bar for checkpoints large enough to take a noticeable time, on a terminal only.
-    let show = std::io::stderr().is_terminal() && bytes.len() > 8 << 20;
-    let mut last = usize::MAX;
-    let mut progress = |done: usize, total: usize| {
-        let pct = done * 100 / total.max(1);
-        if show && pct != last {
-            last = pct;
-            let bar = "#".repeat(pct / 4);
-            eprint!("\rconverting [{bar:<25}] {pct:3}% ({done}/{total} tensors)");
-            let _ = std::io::stderr().flush();
-        }
+    // A progress bar for checkpoints large enough to take a noticeable time (on a terminal only).
+    let bar = progress::bar(0, "converting tensors", bytes.len() <= 8 << 20);
+    let mut tick = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
     };
     let out = convert::convert(
         &bytes,
         &cfg,
         dtype,
         &convert::Limits::default(),
-        &mut progress,
+        &key_map,
+        &mut tick,
     )
     .with_context(|| format!("converting {}", checkpoint.display()))?;
-    if show {
-        eprintln!();
-    }
+    bar.finish_and_clear();
     // Validate what we are about to write, exactly as the engine will read it.
     let w = Weights::from_bytes(&out)
         .context("the converted file does not validate (a converter bug)")?;
@@ -519,7 +596,7 @@ fn kernels(arg: &Option<String>) -> Result<GemmKind> {
 }
 
 fn load_engine(weights: &Path, graph: &Path, kind: GemmKind) -> Result<(Engine, Graph)> {
-    let w = Weights::open(weights).with_context(|| format!("loading {}", weights.display()))?;
+    let w = inputs::open_weights(weights)?;
     let cfg = *w.config();
     let g = Graph::read(graph, &cfg).with_context(|| format!("reading {}", graph.display()))?;
     let engine = Engine::with_kernels(w, capacity_for(&g, &cfg), kind)?;
@@ -651,7 +728,8 @@ fn run() -> Result<()> {
             config,
             output,
             dtype,
-        } => cmd_convert(&checkpoint, &config, &output, dtype)?,
+            keys,
+        } => cmd_convert(&checkpoint, &config, &output, dtype, &keys)?,
         Command::Forward {
             weights,
             graph,
@@ -673,13 +751,14 @@ fn run() -> Result<()> {
             };
             out!("{}", inspect::kernel_report(&cfg, json));
         }
-        Command::Inspect { file } => {
-            let bytes = trajgraph::tensorfile::read_capped(
-                &file,
-                trajgraph::weights::MAX_WEIGHT_FILE_BYTES,
-            )
-            .with_context(|| format!("reading {}", file.display()))?;
-            let (report, valid) = inspect::weights_report(&bytes);
+        Command::Inspect { file, json } => {
+            let limit = match inputs::sniff(&file)? {
+                inputs::FileKind::Weights => trajgraph::weights::MAX_WEIGHT_FILE_BYTES,
+                _ => convert::MAX_CHECKPOINT_BYTES,
+            };
+            let bytes = trajgraph::tensorfile::read_capped(&file, limit)
+                .with_context(|| format!("reading {}", file.display()))?;
+            let (report, valid) = inspect::inspect_report(&bytes, json);
             out!("{report}");
             if !valid {
                 bail!("{} does not validate", file.display());
@@ -692,7 +771,7 @@ fn run() -> Result<()> {
             fanout,
             anchor_segments,
         } => {
-            let cfg = dataset::load_config_or_weights(&weights)?;
+            let cfg = load_config(&weights)?;
             let is_tgw = weights
                 .extension()
                 .is_some_and(|e| e.eq_ignore_ascii_case("tgw"));
@@ -715,8 +794,14 @@ fn run() -> Result<()> {
                 origin.as_deref().map(parse_origin).transpose()?,
                 config.as_deref(),
             )?,
-            MapCommand::Inspect { pack, json, output } => {
-                let text = mapcmd::inspect(&pack, json)?;
+            MapCommand::Inspect {
+                pack,
+                origin,
+                json,
+                output,
+            } => {
+                let origin = origin.as_deref().map(parse_origin).transpose()?;
+                let text = mapcmd::inspect(&pack, origin, json)?;
                 match output {
                     Some(o) => write_atomic(&o, text.as_bytes())
                         .with_context(|| format!("writing {}", o.display()))?,
@@ -725,10 +810,14 @@ fn run() -> Result<()> {
             }
             MapCommand::Render {
                 pack,
+                origin,
                 output,
                 layers,
                 width,
-            } => mapcmd::render(&pack, &output, layers, width)?,
+            } => {
+                let origin = origin.as_deref().map(parse_origin).transpose()?;
+                mapcmd::render(&pack, origin, &output, layers, width)?
+            }
             MapCommand::Synth {
                 kind,
                 seed,
@@ -766,16 +855,15 @@ fn run() -> Result<()> {
             rate,
             output,
         } => {
-            let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
             let center = match center {
                 Some(c) => {
                     let (x, y) = parse_origin(&c).context("--center X,Y")?;
                     [x, y]
                 }
-                None => {
-                    let b = trajgraph_tools::render::map_bbox(&m);
-                    [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0]
-                }
+                None => mapcmd::traffic_centre(&m).with_context(|| {
+                    format!("{}: no lanelet vehicles may drive on", map.display())
+                })?,
             };
             if !(duration > 0.0
                 && duration <= 3600.0
@@ -801,12 +889,46 @@ fn run() -> Result<()> {
             let t = trajgraph::scene::simulate::simulate(&m, &mg, &spec);
             write_atomic(&output, t.to_csv().as_bytes())
                 .with_context(|| format!("writing {}", output.display()))?;
+            let per_class = |name: &str| {
+                let mut ids: Vec<i64> = t
+                    .rows
+                    .iter()
+                    .filter(|r| t.classes[r.class] == name)
+                    .map(|r| r.id)
+                    .collect();
+                ids.sort_unstable();
+                ids.dedup();
+                ids.len()
+            };
+            let counts = [
+                ("vehicles", "car", vehicles),
+                ("pedestrians", "pedestrian", pedestrians),
+                ("cyclists", "bicycle", cyclists),
+            ]
+            .map(|(what, class, asked)| (what, per_class(class), asked));
             outln!(
-                "{}: {} rows, {} frames",
+                "{}: {} rows, {} frames; {} around ({:.1}, {:.1}) within {radius} m",
                 output.display(),
                 t.rows.len(),
-                t.timestamps().len()
+                t.timestamps().len(),
+                counts
+                    .iter()
+                    .map(|(what, n, _)| format!("{n} {what}"))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                center[0],
+                center[1]
             );
+            for (what, n, asked) in counts {
+                if n == 0 && asked > 0 {
+                    eprintln!(
+                        "warning: no {what} could be placed within {radius} m of ({:.1}, {:.1}): the map has no \
+                         lanelet for them there; try another --center (`trajgraph map inspect` shows the extent) \
+                         or a larger --radius",
+                        center[0], center[1]
+                    );
+                }
+            }
         }
         Command::Predict {
             demo,
@@ -820,6 +942,7 @@ fn run() -> Result<()> {
             json,
             png,
             svg,
+            quiet,
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {
@@ -852,14 +975,12 @@ fn run() -> Result<()> {
                     svg,
                 )
             };
-            let anchors = dataset::load_config_or_weights(&weights)?
-                .config
-                .graph
-                .anchors;
+            let anchors = inputs::open_weights(&weights)?.config().graph.anchors;
             let t = std::time::Instant::now();
             let m = mapcmd::load_for_model(&map, origin, &anchors)?;
             predict::cmd_predict(predict::PredictArgs {
                 map_load_s: t.elapsed().as_secs_f64(),
+                map_path: &map,
                 max_agents: capacity.max_agents,
                 map: m,
                 weights: &weights,
@@ -869,6 +990,7 @@ fn run() -> Result<()> {
                 png,
                 svg,
                 stream,
+                quiet,
             })?;
         }
         Command::Eval {
@@ -881,6 +1003,7 @@ fn run() -> Result<()> {
             json,
             details,
             capacity,
+            quiet,
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let out = match (samples.is_empty(), tracks.is_empty()) {
@@ -897,15 +1020,17 @@ fn run() -> Result<()> {
                         weights: &weights,
                         json,
                         details,
+                        quiet,
                     })?
                 }
                 (true, false) => {
                     let mpath = map.as_ref().context("--map is needed with --tracks")?;
-                    let m = mapcmd::load_any(mpath, origin)?;
+                    let m = inputs::load_map(mpath, origin)?;
                     let mut masks = Vec::new();
                     for t in &tracks {
                         let tr = trajgraph::scene::tracks::Tracks::read_list(&t.to_string_lossy())
                             .with_context(|| format!("reading {}", t.display()))?;
+                        mapcmd::check_tracks_on_map(&m, mpath, &tr, t)?;
                         masks.push(
                             dataset::drivable_mask(&m, &tr)
                                 .with_context(|| format!("{}", t.display()))?,
@@ -922,6 +1047,7 @@ fn run() -> Result<()> {
                         weights: &weights,
                         json,
                         details,
+                        quiet,
                     })?
                 }
                 (true, true) => bail!("eval needs --samples DIR or --map and --tracks"),
@@ -942,7 +1068,7 @@ fn run() -> Result<()> {
                     capacity,
                 },
         } => {
-            let m = mapcmd::load_any(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
             let name = map
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
@@ -950,6 +1076,7 @@ fn run() -> Result<()> {
             let quiet = quiet || !std::io::stderr().is_terminal();
             dataset::cmd_build(
                 m,
+                &map,
                 &name,
                 &config,
                 &tracks,
@@ -964,25 +1091,34 @@ fn run() -> Result<()> {
             cmd:
                 GraphCommand::Build {
                     map,
+                    origin,
                     config,
                     tracks,
                     at,
                     output,
                     capacity,
                 },
-        } => scenecmd::cmd_build(&map, &config, &tracks, at, capacity.max_agents, &output)?,
+        } => {
+            let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            scenecmd::cmd_build(m, &map, &config, &tracks, at, capacity.max_agents, &output)?
+        }
         Command::Graph {
             cmd:
                 GraphCommand::Render {
                     map,
+                    origin,
                     config,
                     graph,
                     output,
                     width,
                 },
-        } => scenecmd::cmd_render(&map, &config, &graph, &output, width)?,
+        } => {
+            let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            scenecmd::cmd_render(m, &config, &graph, &output, width)?
+        }
         Command::Anchors {
             map,
+            origin,
             pose,
             size,
             poses,
@@ -1045,8 +1181,8 @@ fn run() -> Result<()> {
             if list.is_empty() == lanelet.is_none() {
                 bail!("give either --pose/--poses or --lanelet");
             }
-            let text =
-                scenecmd::cmd_anchors(&map, &list, lanelet, config.as_deref(), length, json)?;
+            let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
+            let text = scenecmd::cmd_anchors(m, &list, lanelet, config.as_deref(), length, json)?;
             match output {
                 Some(o) => write_atomic(&o, text.as_bytes())
                     .with_context(|| format!("writing {}", o.display()))?,

@@ -22,12 +22,7 @@ pub fn compile(
 ) -> Result<()> {
     let t = Instant::now();
     let anchors = match config {
-        Some(p) => {
-            crate::dataset::load_config_or_weights(p)?
-                .config
-                .graph
-                .anchors
-        }
+        Some(p) => crate::inputs::load_config(p)?.config.graph.anchors,
         None => trajgraph_core::config::ModelConfig::paper().graph.anchors,
     };
     let opts = CompileOptions {
@@ -39,7 +34,11 @@ pub fn compile(
             "compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)",
             osm.display()
         ),
-        Some(_) => format!("compiling {}", osm.display()),
+        Some((lat, lon)) => format!(
+            "compiling {} projected around the origin {lat},{lon} (it must be near the map: INTERACTION maps \
+             use 0,0, the Lanelet2 example map 49,8.4)",
+            osm.display()
+        ),
     })?;
     pack::write(&c, out).with_context(|| format!("writing {}", out.display()))?;
     let size = std::fs::metadata(out).map(|m| m.len()).unwrap_or(0);
@@ -58,38 +57,103 @@ pub fn compile(
     Ok(())
 }
 
-/// A map pack, or an OSM file compiled in memory (`origin` defaults to the example map's and `map synth`'s).
-pub fn load_any(path: &Path, origin: Option<(f64, f64)>) -> Result<CompiledMap> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
-    {
-        let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
-        return compile_osm_file(path, Some(origin), &CompileOptions::default())
-            .with_context(|| format!("compiling {}", path.display()));
-    }
-    pack::open(path).with_context(|| format!("opening {}", path.display()))
-}
-
-/// A map for the predictor: a pack as it is, or an OSM file compiled in memory with its anchor table (seconds on a
-/// large map; `map compile` it once to start in milliseconds).
+/// A map for the predictor ([`crate::inputs::load_map_for_model`]; `origin` defaults to the example map's).
 pub fn load_for_model(
     path: &Path,
     origin: Option<(f64, f64)>,
     anchors: &trajgraph_core::config::AnchorConfig,
 ) -> Result<CompiledMap> {
-    let origin = origin.or(Some(trajgraph::map::synth::DEFAULT_ORIGIN));
-    trajgraph::map::open_for_model(path, origin, anchors)
-        .with_context(|| format!("opening {}", path.display()))
+    crate::inputs::load_map_for_model(path, origin, anchors)
 }
 
-/// [`load_any`] with the default origin (for commands without `--origin`).
-pub fn load(path: &Path) -> Result<CompiledMap> {
-    load_any(path, None)
+/// Where `simulate` starts its traffic by default: the point of a vehicle lanelet's centre line nearest the map's
+/// bounding-box centre (the centre itself is often an empty field between roads, where nothing can be placed).
+pub fn traffic_centre(m: &CompiledMap) -> Option<[f64; 2]> {
+    use trajgraph::map::compiled::pass_bit;
+    use trajgraph::map::rules::Participant;
+    let b = map_bbox(m);
+    let mid = [(b[0] + b[2]) / 2.0, (b[1] + b[3]) / 2.0];
+    let d2 = |p: &[f64; 2]| (p[0] - mid[0]).powi(2) + (p[1] - mid[1]).powi(2);
+    (0..m.num_lanelets())
+        .filter(|&i| {
+            m.lanelet_pass[i]
+                & (pass_bit(Participant::Vehicle, false) | pass_bit(Participant::Vehicle, true))
+                != 0
+        })
+        .flat_map(|i| m.center(i).iter().copied())
+        .min_by(|p, q| d2(p).total_cmp(&d2(q)))
 }
 
-pub fn inspect(path: &Path, json: bool) -> Result<String> {
-    let c = load(path)?;
+/// Refuses tracks that lie wholly outside the map (a wrong `--origin`, or another location's map), and warns
+/// when some tracks never come near it: either way the graphs would have no map nodes and no anchors.
+pub fn check_tracks_on_map(
+    m: &CompiledMap,
+    map_path: &Path,
+    tracks: &trajgraph::scene::tracks::Tracks,
+    tracks_path: &Path,
+) -> Result<()> {
+    const MARGIN_M: f64 = 50.0;
+    let b = map_bbox(m);
+    let near = |x: f64, y: f64| {
+        x >= b[0] - MARGIN_M
+            && x <= b[2] + MARGIN_M
+            && y >= b[1] - MARGIN_M
+            && y <= b[3] + MARGIN_M
+            && m.nearest_segment([x, y])
+                .is_some_and(|(_, d)| d <= MARGIN_M)
+    };
+    // Each track's rows; up to 8 of them, evenly spaced, are looked up (a recording has 10^5 rows).
+    let mut rows = std::collections::BTreeMap::<i64, Vec<usize>>::new();
+    for (i, r) in tracks.rows.iter().enumerate() {
+        rows.entry(r.id).or_default().push(i);
+    }
+    let ids: std::collections::BTreeMap<i64, bool> = rows
+        .iter()
+        .map(|(&id, idx)| {
+            let step = idx.len().div_ceil(8).max(1);
+            let on = idx
+                .iter()
+                .step_by(step)
+                .chain(idx.last())
+                .any(|&i| near(tracks.rows[i].x, tracks.rows[i].y));
+            (id, on)
+        })
+        .collect();
+    let off = ids.values().filter(|&&on| !on).count();
+    if ids.is_empty() || off == 0 {
+        return Ok(());
+    }
+    let tb = tracks.bbox(i64::MIN, i64::MAX).unwrap_or([0.0; 4]);
+    let extent = format!(
+        "the tracks span x {:.0}..{:.0}, y {:.0}..{:.0} m; the map {} spans x {:.0}..{:.0}, y {:.0}..{:.0} m",
+        tb[0],
+        tb[2],
+        tb[1],
+        tb[3],
+        map_path.display(),
+        b[0],
+        b[2],
+        b[1],
+        b[3]
+    );
+    if off == ids.len() {
+        bail!(
+            "{}: no track comes within {MARGIN_M} m of the map ({extent}). Is it the recording's map, and is \
+             --origin right? (INTERACTION maps: --origin 0,0)",
+            tracks_path.display()
+        );
+    }
+    eprintln!(
+        "warning: {}: {off} of {} tracks never come within {MARGIN_M} m of the map; they get no map context \
+         ({extent})",
+        tracks_path.display(),
+        ids.len()
+    );
+    Ok(())
+}
+
+pub fn inspect(path: &Path, origin: Option<(f64, f64)>, json: bool) -> Result<String> {
+    let c = crate::inputs::load_map(path, origin)?;
     if json {
         return Ok(trajgraph::map::dump::dump_json(&c));
     }
@@ -164,8 +228,14 @@ pub fn inspect(path: &Path, json: bool) -> Result<String> {
     Ok(s)
 }
 
-pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()> {
-    let c = load(path)?;
+pub fn render(
+    path: &Path,
+    origin: Option<(f64, f64)>,
+    out: &Path,
+    layers: bool,
+    width: usize,
+) -> Result<()> {
+    let c = crate::inputs::load_map(path, origin)?;
     let b = map_bbox(&c);
     let ext = out.extension().and_then(|e| e.to_str()).unwrap_or("");
     let bytes = match ext {
@@ -181,9 +251,11 @@ pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()>
                     ((b[2] - b[0]) / res) as usize + 1,
                     ((b[3] - b[1]) / res) as usize + 1,
                 );
-                let mut cv = Canvas::new(tw * 5 + 4 * 4, th * 2 + 4, [255, 255, 255]);
+                let label_h = 12;
+                let mut cv = Canvas::new(tw * 5 + 4 * 4, (th + label_h) * 2 + 4, [255, 255, 255]);
                 for (k, layer) in LAYERS.iter().enumerate() {
-                    let (ox, oy) = ((k % 5) * (tw + 4), (k / 5) * (th + 4));
+                    let (ox, oy) = ((k % 5) * (tw + 4), (k / 5) * (th + label_h + 4) + label_h);
+                    cv.text(ox, oy - label_h, layer.name(), 1, [20, 20, 20]);
                     for y in 0..th {
                         for x in 0..tw {
                             let wx = b[0] + (x as f64 + 0.5) * res;
@@ -202,12 +274,28 @@ pub fn render(path: &Path, out: &Path, layers: bool, width: usize) -> Result<()>
             } else {
                 let mut cv = Canvas::new(view.w, view.h, [245, 245, 240]);
                 draw_map(&mut cv, &c, &view);
+                cv.legend(&trajgraph_tools::render::map_legend(), 2);
                 cv.png()
             }
         }
         other => bail!("unknown picture format {other:?}: use .png or .svg"),
     };
     write_atomic(out, &bytes).with_context(|| format!("writing {}", out.display()))?;
+    outln!(
+        "{}: {} ({} lanelets, x {:.0}..{:.0}, y {:.0}..{:.0} m), {} bytes",
+        out.display(),
+        if layers {
+            "the ten raster layers"
+        } else {
+            "the map"
+        },
+        c.num_lanelets(),
+        b[0],
+        b[2],
+        b[1],
+        b[3],
+        bytes.len()
+    );
     Ok(())
 }
 

@@ -17,7 +17,6 @@ use trajgraph::scene::AgentState;
 use trajgraph::scene::SceneError;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::Stats;
-use trajgraph::weights::Weights;
 use trajgraph_core::model::Capacity;
 use trajgraph_core::schema::NodeType;
 use trajgraph_tools::render::{draw_map, map_svg, Canvas, Rgb, View};
@@ -101,6 +100,10 @@ pub struct PredictArgs<'a> {
     pub max_agents: usize,
     /// Seconds it took to open (or compile) the map.
     pub map_load_s: f64,
+    /// The map's file, for messages.
+    pub map_path: &'a Path,
+    /// No progress bar.
+    pub quiet: bool,
 }
 
 /// Latency of each stage over a stream, the first (cold) frame apart.
@@ -191,8 +194,7 @@ fn frame_of<'a>(
 
 pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let t_w = Instant::now();
-    let weights =
-        Weights::open(a.weights).with_context(|| format!("loading {}", a.weights.display()))?;
+    let weights = crate::inputs::open_weights(a.weights)?;
     let weights_s = t_w.elapsed().as_secs_f64();
     let name = weights.config_file().name.clone();
     let model = *weights.config();
@@ -202,6 +204,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     if ts.is_empty() {
         bail!("{}: no rows", a.tracks.display());
     }
+    crate::mapcmd::check_tracks_on_map(&a.map, a.map_path, &tracks, a.tracks)?;
     let opts = PredictorOptions {
         max_agents: [a.max_agents, a.max_agents],
         ..PredictorOptions::default()
@@ -217,7 +220,9 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     );
     if a.stream {
         let mut st = StreamStats::default();
+        let bar = crate::progress::bar(ts.len() as u64, "frames", a.quiet);
         for &t in &ts {
+            bar.inc(1);
             let mut states = Vec::new();
             p.push(&frame_of(&tracks, t, &mut states))
                 .with_context(|| format!("frame at {t} ms"))?;
@@ -227,6 +232,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
                 Err(e) => return Err(e).with_context(|| format!("predicting at {t} ms")),
             }
         }
+        bar.finish_and_clear();
         if st.total.is_empty() {
             bail!(
                 "{}: no frame had a modelled agent (classes the model knows: see `trajgraph inspect`)",
@@ -623,6 +629,8 @@ pub struct EvalArgs<'a> {
     pub weights: &'a [PathBuf],
     pub json: bool,
     pub details: Option<PathBuf>,
+    /// No progress bars.
+    pub quiet: bool,
 }
 
 pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
@@ -633,8 +641,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
     let mut rows: Vec<Row> = Vec::new();
     let mut n_samples = 0;
     for (wi, wpath) in a.weights.iter().enumerate() {
-        let weights =
-            Weights::open(wpath).with_context(|| format!("loading {}", wpath.display()))?;
+        let weights = crate::inputs::open_weights(wpath)?;
         let cfg = weights.config_file().clone();
         let model = cfg.config;
         let (k, f) = (model.num_modes as usize, model.future_steps as usize);
@@ -648,18 +655,24 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 max_agents,
                 ..
             } => {
+                let bar = crate::progress::bar(tracks.len() as u64, "building samples", a.quiet);
                 for (ti, t) in tracks.iter().enumerate() {
+                    bar.inc(1);
                     graphs.extend(
                         samples_from_tracks(map, &cfg, t, *every_ms, *max_agents)?
                             .into_iter()
                             .map(|g| (g, ti)),
                     );
                 }
+                bar.finish_and_clear();
             }
             EvalInput::Samples { dirs, .. } => {
+                let bar = crate::progress::bar(dirs.len() as u64, "reading samples", a.quiet);
                 for (di, d) in dirs.iter().enumerate() {
+                    bar.inc(1);
                     graphs.extend(samples_from_dir(d, &model)?.into_iter().map(|g| (g, di)));
                 }
+                bar.finish_and_clear();
             }
         }
         let masks: Vec<&DrivableMask> = match &a.input {
@@ -683,7 +696,9 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 .unwrap_or_default()
         ));
         let mut order = Vec::new();
+        let bar = crate::progress::bar(graphs.len() as u64, &names[wi + 1], a.quiet);
         for (si, (g, gi)) in graphs.iter().enumerate() {
+            bar.inc(1);
             let mask = masks.get(*gi).copied();
             let tg = targets(g, f);
             if tg.is_empty() {
@@ -742,32 +757,26 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 }
             }
         }
+        bar.finish_and_clear();
     }
     if let Some(p) = &a.details {
-        let mut s = String::from("[\n");
-        for (i, r) in rows.iter().enumerate() {
-            let v = |x: &[f64]| {
-                x.iter()
-                    .map(|v| format!("{v:.6}"))
-                    .collect::<Vec<_>>()
-                    .join(",")
-            };
-            let _ = writeln!(
-                s,
-                "  {{\"model\":{},\"sample\":{},\"type\":\"{}\",\"id\":{},\"order\":[{}],\"ade\":[{}],\"fde\":[{}],\"miss\":[{}],\"orr\":{}}}{}",
-                r.model,
-                r.sample,
-                if r.rb { "rb" } else { "nrb" },
-                r.id,
-                r.order.iter().map(|o| o.to_string()).collect::<Vec<_>>().join(","),
-                v(&r.m.ade),
-                v(&r.m.fde),
-                v(&r.m.miss),
-                r.m.orr.map_or("null".to_string(), |o| format!("{o:.6}")),
-                if i + 1 < rows.len() { "," } else { "" }
-            );
-        }
-        s.push_str("]\n");
+        let items: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|r| {
+                serde_json::json!({
+                    "model": r.model,
+                    "sample": r.sample,
+                    "type": if r.rb { "rb" } else { "nrb" },
+                    "id": r.id,
+                    "order": r.order,
+                    "ade": r.m.ade,
+                    "fde": r.m.fde,
+                    "miss": r.m.miss,
+                    "orr": r.m.orr,
+                })
+            })
+            .collect();
+        let s = format!("{}\n", serde_json::Value::Array(items));
         write_atomic(p, s.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
     }
     // Summaries: per model, all agents and split rb / nrb.
@@ -823,40 +832,31 @@ fn eval_text(table: &[(String, &str, Summary)], n_samples: usize) -> String {
 }
 
 fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
-    let num = |v: f64| {
-        if v.is_finite() {
-            format!("{v:.6}")
-        } else {
-            "null".to_string()
-        }
+    // Non-finite metrics (no agent in a split) become null.
+    let num = |v: f64| v.is_finite().then_some(v);
+    let ks = |v: &[f64]| -> serde_json::Map<String, serde_json::Value> {
+        KS.iter()
+            .zip(v)
+            .map(|(k, x)| (k.to_string(), serde_json::json!(num(*x))))
+            .collect()
     };
-    let ks = |v: &[f64]| {
-        format!(
-            "{{{}}}",
-            KS.iter()
-                .zip(v)
-                .map(|(k, x)| format!("\"{k}\":{}", num(*x)))
-                .collect::<Vec<_>>()
-                .join(",")
-        )
-    };
-    let rows: Vec<String> = table
+    let rows: Vec<serde_json::Value> = table
         .iter()
         .map(|(name, split, m)| {
-            format!(
-                "{{\"model\":{:?},\"split\":\"{split}\",\"agents\":{},\"minADE\":{},\"minFDE\":{},\"MR\":{},\"ORR\":{}}}",
-                name,
-                m.samples,
-                ks(&m.ade),
-                ks(&m.fde),
-                ks(&m.miss),
-                m.orr.map_or("null".to_string(), num)
-            )
+            serde_json::json!({
+                "model": name,
+                "split": split,
+                "agents": m.samples,
+                "minADE": ks(&m.ade),
+                "minFDE": ks(&m.fde),
+                "MR": ks(&m.miss),
+                "ORR": m.orr.and_then(num),
+            })
         })
         .collect();
     format!(
-        "{{\"samples\":{n_samples},\"rows\":[\n  {}\n]}}\n",
-        rows.join(",\n  ")
+        "{:#}\n",
+        serde_json::json!({"samples": n_samples, "rows": rows})
     )
 }
 

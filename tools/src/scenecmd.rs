@@ -29,8 +29,12 @@ pub fn build_graph(
 ) -> Result<(GraphBuilder, Graph)> {
     let ts = tracks.timestamps();
     if ts.binary_search(&at_ms).is_err() {
-        let near = ts.iter().min_by_key(|&&t| (t - at_ms).abs()).copied();
-        bail!("no frame at {at_ms} ms in the tracks (nearest: {near:?} ms)");
+        match ts.iter().min_by_key(|&&t| (t - at_ms).abs()) {
+            Some(near) => {
+                bail!("no frame at {at_ms} ms in the tracks (the nearest is at {near} ms)")
+            }
+            None => bail!("no frame at {at_ms} ms: the tracks have no rows"),
+        }
     }
     let span =
         i64::from(cfg.config.history_steps) * (f64::from(cfg.config.step_s) * 1000.0) as i64 + 1000;
@@ -149,17 +153,18 @@ pub fn attach_ground_truth(
 }
 
 pub fn cmd_build(
-    map: &Path,
+    m: CompiledMap,
+    map_path: &Path,
     config: &Path,
     tracks: &Path,
     at_ms: i64,
     max_agents: usize,
     output: &Path,
 ) -> Result<()> {
-    let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
-    let m = crate::mapcmd::load(map)?;
+    let cfg = crate::inputs::load_config(config)?;
     let tr = Tracks::read_list(&tracks.to_string_lossy())
         .with_context(|| format!("reading {}", tracks.display()))?;
+    crate::mapcmd::check_tracks_on_map(&m, map_path, &tr, tracks)?;
     let (b, g) = build_graph(m, &cfg, &tr, at_ms, max_agents)?;
     g.write(output, &cfg.config)
         .with_context(|| format!("writing {}", output.display()))?;
@@ -211,14 +216,13 @@ fn relation_color(k: RelKind) -> Option<(Rgb, f64)> {
 /// current step, temporal, merge; the dilated and traffic-info edges are left out to keep it readable), agent nodes (rb blue, nrb
 /// orange, the current step larger), anchors (one colour per k).
 pub fn cmd_render(
-    map: &Path,
+    m: CompiledMap,
     config: &Path,
     graph: &Path,
     output: &Path,
     width: usize,
 ) -> Result<()> {
-    let cfg = ConfigFile::load(config).with_context(|| format!("loading {}", config.display()))?;
-    let m = crate::mapcmd::load(map)?;
+    let cfg = crate::inputs::load_config(config)?;
     let g =
         Graph::read(graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
     let o = g.origin.unwrap_or([0.0, 0.0]);
@@ -288,19 +292,42 @@ pub fn cmd_render(
             cv.dot(px([x[0], x[1]]), r, c);
         }
     }
-    write_atomic(output, &cv.png()).with_context(|| format!("writing {}", output.display()))?;
+    let mut legend: Vec<(Rgb, &str)> = vec![
+        ([30, 70, 200], "road-bound agent (large: now)"),
+        ([240, 130, 20], "pedestrian, cyclist"),
+        ([110, 110, 110], "map segment"),
+    ];
+    for (kind, label) in [
+        (RelKind::Suc, "temporal edge"),
+        (RelKind::Social { ssg: true }, "social edge (now)"),
+        (RelKind::MapSuc(1), "map successor"),
+        (RelKind::Left, "map left / right"),
+        (RelKind::DrivesOn, "drives on"),
+        (RelKind::Merge, "merge"),
+    ] {
+        if let Some((c, _)) = relation_color(kind) {
+            legend.push((c, label));
+        }
+    }
+    if g.anchors.is_some() {
+        legend.push(([230, 25, 75], "anchor paths (one colour per mode)"));
+    }
+    cv.legend(&legend, 2);
+    let png = cv.png();
+    write_atomic(output, &png).with_context(|| format!("writing {}", output.display()))?;
+    outln!(
+        "{}: graph over its map, {} x {} px, {} bytes",
+        output.display(),
+        cv.w,
+        cv.h,
+        png.len()
+    );
     Ok(())
 }
 
 fn anchor_config(config: Option<&Path>, length: Option<f64>) -> Result<AnchorConfig> {
     let mut a = match config {
-        Some(p) => {
-            ConfigFile::load(p)
-                .with_context(|| format!("loading {}", p.display()))?
-                .config
-                .graph
-                .anchors
-        }
+        Some(p) => crate::inputs::load_config(p)?.config.graph.anchors,
         None => ModelConfig::paper().graph.anchors,
     };
     if let Some(l) = length {
@@ -312,46 +339,23 @@ fn anchor_config(config: Option<&Path>, length: Option<f64>) -> Result<AnchorCon
     Ok(a)
 }
 
-fn json_line(line: &[[f64; 2]]) -> String {
-    format!(
-        "[{}]",
-        line.iter()
-            .map(|p| format!("[{:?},{:?}]", p[0], p[1]))
-            .collect::<Vec<_>>()
-            .join(",")
-    )
-}
-
 /// The anchors of a start lanelet as JSON: `[{"lanelets": [...], "polyline": [[x, y], ...]}, ...]`.
-fn anchors_json(m: &CompiledMap, cfg: &AnchorConfig, v: u32) -> String {
-    let a = anchors_for_vertex(m, cfg, v);
-    let items: Vec<String> = a
+fn anchors_json(m: &CompiledMap, cfg: &AnchorConfig, v: u32) -> serde_json::Value {
+    anchors_for_vertex(m, cfg, v)
         .iter()
-        .map(|x| {
-            format!(
-                "{{\"lanelets\":[{}],\"polyline\":{}}}",
-                x.lanelet_ids
-                    .iter()
-                    .map(|i| i.to_string())
-                    .collect::<Vec<_>>()
-                    .join(","),
-                json_line(&x.line)
-            )
-        })
-        .collect();
-    format!("[{}]", items.join(","))
+        .map(|x| serde_json::json!({"lanelets": x.lanelet_ids, "polyline": x.line}))
+        .collect()
 }
 
 /// `trajgraph anchors`: one pose (`x, y, yaw, length, width`), many poses from a JSON file, or one lanelet.
 pub fn cmd_anchors(
-    map: &Path,
+    m: CompiledMap,
     poses: &[[f64; 5]],
     lanelet: Option<i64>,
     config: Option<&Path>,
     length: Option<f64>,
     json: bool,
 ) -> Result<String> {
-    let m = crate::mapcmd::load(map)?;
     let mg = MapGraph::new(&m, 1);
     let acfg = anchor_config(config, length)?;
     let mut out = String::new();
@@ -365,10 +369,8 @@ pub fn cmd_anchors(
             bail!("lanelet {id} is not passable for vehicles in its direction");
         }
         if json {
-            return Ok(format!(
-                "{{\"lanelet\":{id},\"anchors\":{}}}\n",
-                anchors_json(&m, &acfg, v)
-            ));
+            let v = serde_json::json!({"lanelet": id, "anchors": anchors_json(&m, &acfg, v)});
+            return Ok(format!("{v}\n"));
         }
         for (i, a) in anchors_for_vertex(&m, &acfg, v).iter().enumerate() {
             let _ = writeln!(
@@ -398,7 +400,7 @@ pub fn cmd_anchors(
             .select(&m, &mg, [pose[0], pose[1], pose[2]], pose[3], pose[4])
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let mut matches = Vec::new();
-        let mut per = Vec::new();
+        let mut per = serde_json::Map::new();
         if state.agent_matches.is_empty() && !json {
             // Said, not left blank: a pose far off the map (a wrong frame or --origin) printed nothing.
             let b = trajgraph_tools::render::map_bbox(&m);
@@ -410,12 +412,10 @@ pub fn cmd_anchors(
         }
         for &(l, inv, p) in &state.agent_matches {
             let id = m.lanelet_id[l as usize];
-            matches.push(format!(
-                "{{\"lanelet\":{id},\"inverted\":{inv},\"probability\":{p:?}}}"
-            ));
+            matches.push(serde_json::json!({"lanelet": id, "inverted": inv, "probability": p}));
             let v = mg.vertex[l as usize];
             if v != NONE {
-                per.push(format!("\"{id}\":{}", anchors_json(&m, &acfg, v)));
+                per.insert(id.to_string(), anchors_json(&m, &acfg, v));
             }
             if !json {
                 let _ = writeln!(
@@ -441,19 +441,10 @@ pub fn cmd_anchors(
                 }
             }
         }
-        items.push(format!(
-            "{{\"pose\":[{:?},{:?},{:?},{:?},{:?}],\"matches\":[{}],\"anchors\":{{{}}}}}",
-            pose[0],
-            pose[1],
-            pose[2],
-            pose[3],
-            pose[4],
-            matches.join(","),
-            per.join(",")
-        ));
+        items.push(serde_json::json!({"pose": pose, "matches": matches, "anchors": per}));
     }
     if json {
-        return Ok(format!("[{}]\n", items.join(",\n")));
+        return Ok(format!("{}\n", serde_json::Value::Array(items)));
     }
     Ok(out)
 }

@@ -29,7 +29,14 @@ fn golden(file: &str) -> Vec<u8> {
 }
 
 fn run(ckpt: &[u8], cfg: &ConfigFile, dtype: Dtype) -> Result<Vec<u8>, ConvertError> {
-    convert(ckpt, cfg, dtype, &Limits::default(), &mut |_, _| {})
+    convert(
+        ckpt,
+        cfg,
+        dtype,
+        &Limits::default(),
+        &Default::default(),
+        &mut |_, _| {},
+    )
 }
 
 #[test]

@@ -41,7 +41,14 @@ fn hostile_checkpoints_are_rejected_without_executing_anything() {
         let bytes = std::fs::read(dir.join(file)).unwrap();
         let base = counting::start_peak();
         let t = Instant::now();
-        let result = convert(&bytes, &cfg, Dtype::F32, &Limits::default(), &mut |_, _| {});
+        let result = convert(
+            &bytes,
+            &cfg,
+            Dtype::F32,
+            &Limits::default(),
+            &Default::default(),
+            &mut |_, _| {},
+        );
         let elapsed = t.elapsed();
         let grown = counting::peak_since(base);
         let err = match result {

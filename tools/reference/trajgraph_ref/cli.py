@@ -9,7 +9,7 @@ from typing import Dict
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, save_pt, save_safetensors
+from .checkpoint import CheckpointError, load_checkpoint, save_pt, save_safetensors
 from .config import ConfigError, load_config
 from .graphio import GraphError, load_graph, save_graph, validate_graph
 from .losses import SCORE_LOSSES, compute_losses
@@ -210,15 +210,19 @@ def main(argv=None) -> int:
 
     s = sub.add_parser("parity", help="compare the engine with the reference on fresh random graphs")
     s.add_argument("--engine", required=True, help="path to the trajgraph binary")
-    s.add_argument("--config", action="append", required=True, help="config file (repeatable)")
+    s.add_argument("--config", action="append", required=True, help="config file (repeatable; once with --checkpoint)")
+    s.add_argument("--checkpoint", help="compare this trained checkpoint (.pt or .safetensors, of the one --config) "
+                   "instead of random weights")
     s.add_argument("--graphs", type=int, default=50)
-    s.add_argument("--seed", type=int, required=True)
+    s.add_argument("--seed", type=int, default=1, help="random weights and graphs (default 1)")
     s.add_argument("--max-agents", type=int, default=128)
     s.add_argument("--max-segments", type=int, default=6000)
     s.add_argument("--graph", action="append", help="use these graph files (built by the engine) instead of random "
-                   "ones; each config takes the files whose name contains the config's name")
+                   "ones; each config takes the files whose name contains the config's name (all of them with "
+                   "--checkpoint)")
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.parity", fromlist=["main"]).main(a)))
+    parity = s
 
     s = sub.add_parser("compare", help="engine vs reference on the benchmark scenes; writes the performance table")
     s.add_argument("--engine", required=True)
@@ -266,9 +270,11 @@ def main(argv=None) -> int:
     s.set_defaults(fn=cmd_golden)
 
     a = p.parse_args(argv)
+    if a.cmd == "parity" and a.checkpoint and len(a.config) != 1:
+        parity.error(f"--checkpoint needs exactly one --config (the checkpoint's), got {len(a.config)}")
     try:
         a.fn(a)
-    except (ConfigError, GraphError) as e:
+    except (CheckpointError, ConfigError, GraphError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -1,10 +1,13 @@
 """Live parity: fresh random graphs, sizes from empty to the capacity limit, through the reference (in process)
 and the engine (`trajgraph convert` + `trajgraph forward`), compared with the project's tolerance
-|engine - reference| <= 1e-4 * (1 + |reference|) on every trajectory coordinate, score and probability."""
+|engine - reference| <= 1e-4 * (1 + |reference|) on every trajectory coordinate, score and probability.
+
+The weights are random (per config and --seed) or, with --checkpoint, a trained checkpoint of the one --config."""
 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import time
 
@@ -12,11 +15,11 @@ import numpy as np
 import torch
 from safetensors.numpy import load_file
 
-from .checkpoint import save_pt
+from .checkpoint import model_from_state_dict, read_state_dict, save_pt
 from .cli import run_forward
-from .config import load_config
+from .config import ModelConfig, load_config
 from .graphio import load_graph, save_graph
-from .model import init_model
+from .model import TrajGraphModel, init_model
 from .random_graph import random_graph
 
 TOL = 1e-4
@@ -37,6 +40,23 @@ def scaled_error(got: np.ndarray, want: np.ndarray) -> float:
     return float(np.max(np.abs(got.astype(np.float64) - want) / (1.0 + np.abs(want))))
 
 
+def weights(a, cfg: ModelConfig, seed: int) -> tuple[TrajGraphModel, str]:
+    """The reference model and the checkpoint file the engine converts: random weights under `seed`, or
+    --checkpoint."""
+    if a.checkpoint is None:
+        model = init_model(cfg, seed)
+        pt = os.path.join(a.workdir, f"{cfg.name}.pt")
+        save_pt(model, pt)
+        return model, pt
+    # Both sides read one snapshot: a running trainer replaces its output after every epoch.
+    ext = ".safetensors" if a.checkpoint.endswith(".safetensors") else ".pt"
+    snap = os.path.join(a.workdir, f"{cfg.name}.checkpoint{ext}")
+    shutil.copyfile(a.checkpoint, snap)
+    sd, _ = read_state_dict(snap)
+    # The engine's converter reads nested checkpoints too ({"state_dict": ...}, {"model": ...}).
+    return model_from_state_dict(cfg, sd, a.checkpoint), snap
+
+
 def main(a) -> int:
     torch.set_num_threads(1)
     os.makedirs(a.workdir, exist_ok=True)
@@ -44,14 +64,17 @@ def main(a) -> int:
     for ci, path in enumerate(a.config):
         cfg = load_config(path)
         seed = a.seed * 1000 + ci
-        model = init_model(cfg, seed)
-        pt = os.path.join(a.workdir, f"{cfg.name}.pt")
+        label = f"{cfg.name} ({a.checkpoint})" if a.checkpoint else cfg.name
+        model, pt = weights(a, cfg, seed)
         tgw = os.path.join(a.workdir, f"{cfg.name}.tgw")
-        save_pt(model, pt)
-        subprocess.run([a.engine, "convert", pt, "--config", path, "-o", tgw], check=True, capture_output=True)
+        conv = subprocess.run([a.engine, "convert", pt, "--config", path, "-o", tgw], capture_output=True, text=True)
+        if conv.returncode != 0:
+            print(f"{label}: engine convert failed: {conv.stderr.strip()}")
+            failures += 1
+            continue
         worst = 0.0
         t_ref = t_eng = 0.0
-        given = [p for p in (a.graph or []) if cfg.name in os.path.basename(p)]
+        given = [p for p in (a.graph or []) if a.checkpoint or cfg.name in os.path.basename(p)]
         plan = [(None, None, p) for p in given] if a.graph else [(n, m, None) for n, m in sizes(a.graphs, a.max_agents, a.max_segments)]
         for gi, (agents, segments, path_in) in enumerate(plan):
             if path_in is not None:
@@ -84,12 +107,12 @@ def main(a) -> int:
                 failures += 1
                 print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): scaled error {e:.2e} > {TOL}")
         if a.graph:
-            print(f"{cfg.name}: {len(plan)} built graphs, worst scaled error {worst:.2e} (tolerance {TOL}); "
+            print(f"{label}: {len(plan)} built graphs, worst scaled error {worst:.2e} (tolerance {TOL}); "
                   f"reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
             if not plan:
                 print(f"{cfg.name}: no graph files given for this configuration")
                 failures += 1
             continue
-        print(f"{cfg.name}: {a.graphs} graphs up to {a.max_agents} agents / {a.max_segments} segments, "
+        print(f"{label}: {a.graphs} graphs up to {a.max_agents} agents / {a.max_segments} segments, "
               f"worst scaled error {worst:.2e} (tolerance {TOL}); reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
     return 1 if failures else 0

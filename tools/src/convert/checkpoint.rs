@@ -281,7 +281,28 @@ fn materialise(
     })
 }
 
-/// Reads a `torch.save` zip archive holding a state dict.
+/// Keys under which training code commonly nests the state dict beside its own entries
+/// (`torch.save({"state_dict": model.state_dict(), "epoch": 3, ...})`), tried in this order.
+pub const NESTED_STATE_DICT_KEYS: [&str; 3] = ["state_dict", "model", "model_state_dict"];
+
+type DictNode = std::rc::Rc<pickle::Node<std::cell::RefCell<Vec<(Value, Value)>>>>;
+
+/// The state dict inside a wrapping checkpoint: when some top-level value is not a tensor, the dict under the
+/// first of [`NESTED_STATE_DICT_KEYS`] the checkpoint has (one level only). `None`: use the top level.
+fn nested_state_dict(items: &[(Value, Value)]) -> Option<DictNode> {
+    if items.iter().all(|(_, v)| matches!(v, Value::Tensor(_))) {
+        return None;
+    }
+    NESTED_STATE_DICT_KEYS.iter().find_map(|want| {
+        items.iter().find_map(|(k, v)| match (k, v) {
+            (Value::Str(k), Value::Dict(d)) if &**k == *want => Some(d.clone()),
+            _ => None,
+        })
+    })
+}
+
+/// Reads a `torch.save` zip archive holding a state dict, either at the top or nested under one of
+/// [`NESTED_STATE_DICT_KEYS`].
 pub fn read_pt(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, CheckpointError> {
     let zip = ZipArchive::parse(bytes, limits.zip)?;
     let pkls: Vec<&str> = zip
@@ -319,11 +340,13 @@ pub fn read_pt(bytes: &[u8], limits: &Limits) -> Result<Checkpoint, CheckpointEr
     }
     let pickle_bytes = zip.read(pkl)?;
     let top = pickle::load(&pickle_bytes, limits.pickle)?;
-    let Value::Dict(items) = top else {
+    let Value::Dict(top) = top else {
         return Err(CheckpointError::NotAStateDict(
             "the pickle's result is not a dict".into(),
         ));
     };
+    let nested = nested_state_dict(&top.borrow());
+    let items = nested.unwrap_or(top);
     let items = items.borrow();
     if items.len() > limits.max_tensors {
         return Err(CheckpointError::TooLarge {

@@ -57,6 +57,8 @@ pub struct MappingError {
     pub unexpected: Vec<String>,
     pub misshaped: Vec<(String, Vec<u64>, Vec<u64>)>,
     pub wrong_dtype: Vec<(String, &'static str)>,
+    /// What would fix it, when the names tell: e.g. every unexpected name is an expected one under a prefix.
+    pub hint: Option<String>,
 }
 
 impl fmt::Display for MappingError {
@@ -94,8 +96,25 @@ impl fmt::Display for MappingError {
             self.unexpected.len(),
             self.misshaped.len(),
             self.wrong_dtype.len()
-        )
+        )?;
+        if let Some(h) = &self.hint {
+            write!(f, "\nhint: {h}")?;
+        }
+        Ok(())
     }
+}
+
+/// A prefix that, stripped from every unexpected name, gives expected names only: the usual wrapper prefixes
+/// (`module.`, `model.`, `net.`) of other training code.
+fn prefix_hint(unexpected: &[String], expected: &BTreeMap<String, Vec<u64>>) -> Option<String> {
+    let first = unexpected.first()?;
+    let cut = first.find('.')? + 1;
+    let prefix = &first[..cut];
+    let all = unexpected.iter().all(|u| {
+        u.strip_prefix(prefix)
+            .is_some_and(|rest| expected.contains_key(rest))
+    });
+    all.then(|| format!("every unexpected name is an expected one under {prefix:?}: convert with --strip-prefix {prefix}"))
 }
 
 impl std::error::Error for MappingError {}
@@ -288,6 +307,7 @@ pub fn build_engine_tensors(
         .filter(|k| !known.contains(k))
         .cloned()
         .collect();
+    err.hint = prefix_hint(&err.unexpected, &expected);
     if err != MappingError::default() {
         return Err(err);
     }
