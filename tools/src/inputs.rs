@@ -190,8 +190,9 @@ mod tests {
         assert_eq!(sniff_bytes(b"PK\x03\x04rest"), FileKind::Zip);
         assert_eq!(sniff_bytes(b"\xef\xbb\xbf  <?xml version"), FileKind::Osm);
         assert_eq!(sniff_bytes(b"\n{\"name\": 1}"), FileKind::Json);
-        let mut st = 30u64.to_le_bytes().to_vec();
-        st.extend_from_slice(b"{\"__metadata__\":{\"format\":\"trajgraph.map\"}}");
+        let header = b"{\"__metadata__\":{\"format\":\"trajgraph.map\"}}";
+        let mut st = (header.len() as u64).to_le_bytes().to_vec();
+        st.extend_from_slice(header);
         assert_eq!(sniff_bytes(&st), FileKind::MapPack);
         let mut g = 16u64.to_le_bytes().to_vec();
         g.extend_from_slice(b"{\"a\":{\"dtype\":1}}");

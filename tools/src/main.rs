@@ -164,10 +164,10 @@ enum Command {
     Anchors {
         #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// X,Y,YAW in the map frame.
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         pose: Option<String>,
         /// Vehicle size LENGTH,WIDTH for the matching hull.
         #[arg(long, default_value = "4.5,1.9")]
@@ -196,7 +196,7 @@ enum Command {
     Simulate {
         #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Vehicles kept in the area.
         #[arg(long, default_value = "20")]
@@ -212,7 +212,7 @@ enum Command {
         seed: u64,
         /// Centre of the area the agents start in, X,Y in the map frame (default: the point of a vehicle lane
         /// nearest the map's centre).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         center: Option<String>,
         /// Radius of that area, metres.
         #[arg(long, default_value = "60")]
@@ -235,7 +235,7 @@ enum Command {
         demo: bool,
         #[arg(long, required_unless_present = "demo", help = MAP_HELP)]
         map: Option<PathBuf>,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// The engine weight file (.tgw, from `trajgraph convert`).
         #[arg(long, required_unless_present = "demo")]
@@ -274,7 +274,7 @@ enum Command {
         /// --origin) or a map pack (.tgm).
         #[arg(long)]
         map: Option<PathBuf>,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Track files (repeatable; the samples of all of them are pooled); one recording's files comma-separated.
         #[arg(long, requires = "map")]
@@ -324,7 +324,7 @@ enum MapCommand {
         #[arg(short, long)]
         output: PathBuf,
         /// Origin of the local frame (UTM projection), LAT,LON; without it the nodes' local_x/local_y tags are used.
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Model configuration (.json) or weights (.tgw) whose anchor settings the stored anchor table uses
         /// (default: the paper configuration's).
@@ -336,7 +336,7 @@ enum MapCommand {
     Inspect {
         /// The map: a map pack (.tgm) or a Lanelet2 OSM file (projected with --origin).
         pack: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Every lanelet as JSON instead of the summary.
         #[arg(long)]
@@ -349,7 +349,7 @@ enum MapCommand {
     Render {
         /// The map: a map pack (.tgm) or a Lanelet2 OSM file (projected with --origin).
         pack: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// The picture to write (.png or .svg).
         #[arg(short, long)]
@@ -370,7 +370,7 @@ enum MapCommand {
         #[arg(long, default_value = "1")]
         seed: u64,
         /// Origin the map is placed at, LAT,LON (default 49,8.4).
-        #[arg(long)]
+        #[arg(long, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Output OSM file.
         #[arg(short, long)]
@@ -401,7 +401,7 @@ enum DatasetCommand {
     Build {
         #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
         #[arg(long)]
@@ -462,7 +462,7 @@ enum GraphCommand {
     Build {
         #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,
@@ -482,7 +482,7 @@ enum GraphCommand {
     Render {
         #[arg(long, help = MAP_HELP)]
         map: PathBuf,
-        #[arg(long, help = ORIGIN_HELP)]
+        #[arg(long, help = ORIGIN_HELP, allow_hyphen_values = true)]
         origin: Option<String>,
         #[arg(long, help = CONFIG_HELP)]
         config: PathBuf,

@@ -244,3 +244,274 @@ fn a_crowded_track_file_is_capped_not_sized_for() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("at least 1"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Every command and every flag says what it is for (issue 16 item 3): a flag line of `--help` without text
+/// after it fails, and so does a command this list does not know (add it here with its help).
+#[test]
+fn every_flag_has_help_text() {
+    const COMMANDS: [&str; 22] = [
+        "convert",
+        "inspect",
+        "forward",
+        "bench",
+        "bench-kernels",
+        "plan",
+        "config",
+        "map compile",
+        "map inspect",
+        "map render",
+        "map synth",
+        "anchors",
+        "simulate",
+        "predict",
+        "eval",
+        "dataset build",
+        "graph inspect",
+        "graph build",
+        "graph render",
+        "graph synth",
+        "map",
+        "graph",
+    ];
+    let top = String::from_utf8(trajgraph(&["--help"]).stdout).unwrap();
+    let listed: Vec<&str> = top
+        .lines()
+        .skip_while(|l| !l.starts_with("Commands:"))
+        .skip(1)
+        .take_while(|l| l.starts_with("  "))
+        .filter_map(|l| l.split_whitespace().next())
+        .filter(|c| *c != "help")
+        .collect();
+    for c in &listed {
+        assert!(
+            COMMANDS.contains(c) || *c == "dataset",
+            "command {c} is not checked here"
+        );
+    }
+    let mut missing = Vec::new();
+    for cmd in COMMANDS {
+        let mut args: Vec<&str> = cmd.split(' ').collect();
+        args.push("--help");
+        let out = trajgraph(&args);
+        assert!(out.status.success(), "{cmd} --help");
+        let text = String::from_utf8(out.stdout).unwrap();
+        let lines: Vec<&str> = text.lines().collect();
+        let indent = |l: &str| l.len() - l.trim_start().len();
+        for (i, line) in lines.iter().enumerate() {
+            let t = line.trim_start();
+            let is_item = line.starts_with("  ") && (t.starts_with('-') || t.starts_with('<'));
+            // The help is on the same line, or (clap's long layout) on the next, indented further.
+            let next_line_help = lines
+                .get(i + 1)
+                .is_some_and(|n| indent(n) > indent(line) && !n.trim().is_empty());
+            if is_item && !t.contains("  ") && !next_line_help && !t.starts_with("-h, --help") {
+                missing.push(format!("{cmd}: {t}"));
+            }
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "flags without help:\n{}",
+        missing.join("\n")
+    );
+}
+
+/// Every map argument takes a Lanelet2 OSM file or a map pack, every configuration argument JSON or a weight
+/// file; a file of another kind is named, not fed to the wrong parser (issue 16 item 2).
+#[test]
+fn inputs_are_told_apart_by_content_and_wrong_kinds_are_named() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-kinds-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let g = dir.join("g.safetensors").display().to_string();
+    // OSM map and weight file as configuration, where only packs and JSON worked before.
+    for cmd in [
+        vec!["map", "inspect", "weights/demo-map.osm"],
+        vec!["config", "weights/demo.tgw"],
+        vec![
+            "anchors",
+            "--map",
+            "weights/demo-map.osm",
+            "--pose",
+            "-3,-40,1.57",
+        ],
+        vec![
+            "graph",
+            "build",
+            "--map",
+            "weights/demo-map.osm",
+            "--config",
+            "weights/demo.tgw",
+            "--tracks",
+            "weights/demo-tracks.csv",
+            "--at",
+            "12000",
+            "-o",
+            &g,
+        ],
+    ] {
+        let out = trajgraph(&cmd);
+        assert!(
+            out.status.success(),
+            "{cmd:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    refused(
+        &["map", "inspect", "weights/demo.tgw"],
+        "expected a map, a Lanelet2 OSM file or a map pack (.tgm, from `trajgraph map compile`); this is an engine weight file (.tgw)",
+    );
+    refused(
+        &["config", "weights/demo-tracks.csv"],
+        "this is a file of unknown kind, beginning \"track_id,frame_i\"",
+    );
+    refused(
+        &[
+            "bench",
+            "--weights",
+            "tools/reference/configs/demo.json",
+            "--graph",
+            &g,
+        ],
+        "expected an engine weight file (.tgw, from `trajgraph convert`); this is a JSON file",
+    );
+    refused(
+        &["graph", "inspect", &g, "--config", "weights/demo-map.osm"],
+        "this is a Lanelet2 OSM file (XML)",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Tracks that miss the map are refused with a hint, and tracks that partly miss it warn (issue 16 item 1); a
+/// wrong origin names the origin it used.
+#[test]
+fn tracks_off_the_map_and_wrong_origins_are_said() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-offmap-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let write = |name: &str, rows: &[(i64, f64, f64)]| {
+        let mut csv = String::from("track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy\n");
+        for t in 0..5 {
+            for &(id, x, y) in rows {
+                csv.push_str(&format!(
+                    "{id},{t},{},car,{},{y},1,0\n",
+                    t * 500,
+                    x + t as f64 * 0.5
+                ));
+            }
+        }
+        std::fs::write(dir.join(name), csv).unwrap();
+        dir.join(name).display().to_string()
+    };
+    let far = write("far.csv", &[(1, 5000.0, 5000.0), (2, 5010.0, 5000.0)]);
+    let some = write("some.csv", &[(1, -3.0, -40.0), (2, 5010.0, 5000.0)]);
+    let predict = |tracks: &str| {
+        trajgraph(&[
+            "predict",
+            "--map",
+            "weights/demo-map.osm",
+            "--weights",
+            "weights/demo.tgw",
+            "--tracks",
+            tracks,
+            "--at",
+            "2000",
+        ])
+    };
+    let out = predict(&far);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("no track comes within 50 m of the map") && err.contains("--origin"),
+        "{err}"
+    );
+    let out = predict(&some);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("warning:") && err.contains("1 of 2 tracks never come within 50 m"),
+        "{err}"
+    );
+    refused(
+        &[
+            "map",
+            "inspect",
+            "weights/demo-map.osm",
+            "--origin",
+            "10,10",
+        ],
+        "projected around the origin 10,10 (set it with --origin LAT,LON",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `simulate` starts its traffic on a vehicle lane by default, and says so when a class ends up empty.
+#[test]
+fn simulate_places_traffic_or_warns() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-sim-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out_csv = dir.join("t.csv").display().to_string();
+    let sim = |extra: &[&str]| {
+        let mut a = vec![
+            "simulate",
+            "--map",
+            "weights/demo-map.osm",
+            "--duration",
+            "2",
+            "-o",
+            &out_csv,
+        ];
+        a.extend_from_slice(extra);
+        trajgraph(&a)
+    };
+    let out = sim(&[]);
+    let (text, err) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{err}");
+    assert!(!err.contains("warning"), "{err}");
+    assert!(!text.contains(" 0 vehicles"), "{text}");
+    let out = sim(&["--center", "2000,2000", "--radius", "10"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("warning: no vehicles could be placed within 10 m of (2000.0, 2000.0)"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Pictures say where they went, and JSON outputs parse (issue 16 items 5 and 8).
+#[test]
+fn pictures_and_json_outputs() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-pics-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let png = dir.join("m.png").display().to_string();
+    for extra in [&[][..], &["--layers"][..]] {
+        let mut a = vec!["map", "render", "weights/demo-map.osm", "-o", &png];
+        a.extend_from_slice(extra);
+        let out = trajgraph(&a);
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success());
+        assert!(text.starts_with(&format!("{png}: ")), "{text}");
+        assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
+    }
+    for args in [
+        vec!["inspect", "--json", "weights/demo.tgw"],
+        vec!["inspect", "--json", "weights/demo.pt"],
+        vec![
+            "anchors",
+            "--map",
+            "weights/demo-map.osm",
+            "--pose",
+            "-3,-40,1.57",
+            "--json",
+        ],
+        vec!["map", "inspect", "weights/demo-map.osm", "--json"],
+    ] {
+        let out = trajgraph(&args);
+        assert!(out.status.success(), "{args:?}");
+        let v: Result<serde_json::Value, _> = serde_json::from_slice(&out.stdout);
+        assert!(v.is_ok(), "{args:?}: {:?}", v.err());
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

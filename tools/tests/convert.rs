@@ -385,3 +385,86 @@ fn command_line_convert_and_inspect() {
     assert_eq!(names.len(), 2, "{names:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A checkpoint as other training code saves it: the state dict nested under "state_dict" beside an epoch and an
+/// optimizer state, every name under DataParallel's "module." (tools/tests/data/golden_hg.nested.pt, made from
+/// weights/golden/golden_hg.pt with torch.save).
+#[test]
+fn nested_and_prefixed_checkpoints_convert_with_a_key_map() {
+    use trajgraph_tools::convert::KeyMap;
+    let ck = std::fs::read(root().join("tools/tests/data/golden_hg.nested.pt")).unwrap();
+    let cfg = config("golden_hg");
+    let with = |keys: &KeyMap| {
+        convert(
+            &ck,
+            &cfg,
+            Dtype::F32,
+            &Limits::default(),
+            keys,
+            &mut |_, _| {},
+        )
+    };
+    // Without the prefix stripped every name is unexpected, and the error says what to do.
+    let e = with(&KeyMap::default()).unwrap_err().to_string();
+    assert!(
+        e.contains("unexpected module.") && e.contains("--strip-prefix module."),
+        "{e}"
+    );
+    let strip = KeyMap {
+        strip_prefixes: vec!["model.".into(), "module.".into()],
+        ..KeyMap::default()
+    };
+    assert!(
+        with(&strip).unwrap() == golden("golden_hg.tgw"),
+        "the nested checkpoint converts to another weight file than golden_hg.pt"
+    );
+    // A rename whose source is missing is a typo, not silently nothing.
+    let mut typo = strip.clone();
+    typo.renames.insert("no.such.tensor".into(), "x".into());
+    let e = with(&typo).unwrap_err().to_string();
+    assert!(e.contains("\"no.such.tensor\""), "{e}");
+    // Two names onto one are refused, naming both.
+    let mut clash = strip.clone();
+    clash.renames.insert(
+        "time_table".into(),
+        "agent_stage.0.conv.convs.<nrb___pre___nrb>.lin_msg.bias".into(),
+    );
+    let e = with(&clash).unwrap_err().to_string();
+    assert!(e.contains("both become"), "{e}");
+}
+
+/// `trajgraph convert --strip-prefix --rename` on the command line, and `inspect` of a checkpoint.
+#[test]
+fn convert_and_inspect_take_foreign_checkpoints_on_the_command_line() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-keys-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let nested = root().join("tools/tests/data/golden_hg.nested.pt");
+    let out = dir.join("w.tgw");
+    let s = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .arg("convert")
+        .arg(&nested)
+        .arg("--config")
+        .arg(root().join("tools/reference/configs/golden_hg.json"))
+        .args(["--strip-prefix", "module.", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(s.status.success(), "{}", String::from_utf8_lossy(&s.stderr));
+    assert!(std::fs::read(&out).unwrap() == golden("golden_hg.tgw"));
+    let s = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .args(["inspect", "--json"])
+        .arg(&nested)
+        .output()
+        .unwrap();
+    assert!(s.status.success(), "{}", String::from_utf8_lossy(&s.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&s.stdout).unwrap();
+    assert_eq!(v["kind"], "checkpoint");
+    let names: Vec<&str> = v["tensor_table"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["name"].as_str().unwrap())
+        .collect();
+    assert!(names.iter().all(|n| n.starts_with("module.")), "{names:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
