@@ -803,8 +803,11 @@ fn run() -> Result<()> {
                 let origin = origin.as_deref().map(parse_origin).transpose()?;
                 let text = mapcmd::inspect(&pack, origin, json)?;
                 match output {
-                    Some(o) => write_atomic(&o, text.as_bytes())
-                        .with_context(|| format!("writing {}", o.display()))?,
+                    Some(o) => {
+                        write_atomic(&o, text.as_bytes())
+                            .with_context(|| format!("writing {}", o.display()))?;
+                        outln!("wrote {} ({} bytes)", o.display(), text.len());
+                    }
                     None => out!("{text}"),
                 }
             }
@@ -1184,8 +1187,11 @@ fn run() -> Result<()> {
             let m = inputs::load_map(&map, origin.as_deref().map(parse_origin).transpose()?)?;
             let text = scenecmd::cmd_anchors(m, &list, lanelet, config.as_deref(), length, json)?;
             match output {
-                Some(o) => write_atomic(&o, text.as_bytes())
-                    .with_context(|| format!("writing {}", o.display()))?,
+                Some(o) => {
+                    write_atomic(&o, text.as_bytes())
+                        .with_context(|| format!("writing {}", o.display()))?;
+                    outln!("wrote {} ({} bytes)", o.display(), text.len());
+                }
                 None => out!("{text}"),
             }
         }
@@ -1210,6 +1216,7 @@ fn run() -> Result<()> {
             );
             g.write(&output, &cfg.config)
                 .with_context(|| format!("writing {}", output.display()))?;
+            outln!("{}:", output.display());
             out!("{}", inspect::graph_summary(&cfg, &g));
         }
         Command::Graph {

@@ -778,6 +778,8 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
             .collect();
         let s = format!("{}\n", serde_json::Value::Array(items));
         write_atomic(p, s.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+        // On standard error: standard output may be the --json metrics.
+        eprintln!("wrote {} ({} agent rows)", p.display(), rows.len());
     }
     // Summaries: per model, all agents and split rb / nrb.
     let mut table = Vec::new();
