@@ -127,7 +127,13 @@ fn load_map_with(
     match sniff(path)? {
         FileKind::Osm => {
             let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
-            compile_osm_file(path, Some(origin), opts).with_context(|| {
+            let spin = crate::progress::spinner(format!(
+                "compiling {} (`trajgraph map compile` it once to start in milliseconds)",
+                path.display()
+            ));
+            let map = compile_osm_file(path, Some(origin), opts);
+            spin.finish_and_clear();
+            map.with_context(|| {
                 format!(
                     "compiling {} projected around the origin {},{} (set it with --origin LAT,LON; it must be \
                      near the map: INTERACTION maps use 0,0, the Lanelet2 example map 49,8.4)",

@@ -29,7 +29,13 @@ pub fn compile(
         anchors: Some(anchors),
         ..CompileOptions::default()
     };
-    let c = compile_osm_file(osm, origin, &opts).with_context(|| match origin {
+    let spin = crate::progress::spinner(format!(
+        "compiling {} (lanelets, routing, segments, raster primitives, anchor table)",
+        osm.display()
+    ));
+    let c = compile_osm_file(osm, origin, &opts);
+    spin.finish_and_clear();
+    let c = c.with_context(|| match origin {
         None => format!(
             "compiling {} (without --origin LAT,LON the nodes need local_x/local_y tags)",
             osm.display()

@@ -22,3 +22,18 @@ pub fn bar(total: u64, what: &str, quiet: bool) -> ProgressBar {
     pb.set_message(what.to_string());
     pb
 }
+
+/// A spinner with elapsed time for one step of unknown length (compiling an OSM map in memory), on a terminal
+/// only; `finish_and_clear` it when the step is done.
+pub fn spinner(what: String) -> ProgressBar {
+    if !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new_spinner();
+    if let Ok(style) = ProgressStyle::with_template("{spinner} {msg} ({elapsed})") {
+        pb.set_style(style);
+    }
+    pb.set_message(what);
+    pb.enable_steady_tick(std::time::Duration::from_millis(120));
+    pb
+}
