@@ -22,8 +22,14 @@ fn data(n: usize, seed: u32) -> Vec<f32> {
 fn bench_gemm(c: &mut Criterion) {
     let mut group = c.benchmark_group("gemm");
     group.measurement_time(Duration::from_secs(4));
-    // Node projections of the typical scene (1,500 map nodes x H x H), and map-encoder layer 3.
-    for &(m, k, n) in &[(1500usize, 128usize, 128usize), (256, 1024, 128)] {
+    // Node projection and eGCN product of the typical scene (1,500 map nodes, H = 128), map-encoder layers 3 and
+    // 4, with faer's matmul (sequential, the same row-major operands) beside ours.
+    for &(m, k, n) in &[
+        (1500usize, 128usize, 128usize),
+        (1500, 256, 128),
+        (256, 1024, 128),
+        (64, 2048, 128),
+    ] {
         let (a, b) = (data(m * k, 1), data(k * n, 2));
         let mut out = vec![0.0f32; m * n];
         group.throughput(Throughput::Elements((2 * m * k * n) as u64));
@@ -35,6 +41,26 @@ fn bench_gemm(c: &mut Criterion) {
                 |bch, _| bch.iter(|| g.gemm(m, n, k, &a, k, &b, n, &mut out, n, false)),
             );
         }
+        let (fa, fb) = (
+            faer::MatRef::from_row_major_slice(&a, m, k),
+            faer::MatRef::from_row_major_slice(&b, k, n),
+        );
+        group.bench_with_input(
+            BenchmarkId::new("faer", format!("{m}x{k}x{n}")),
+            &(),
+            |bch, _| {
+                bch.iter(|| {
+                    faer::linalg::matmul::matmul(
+                        faer::MatMut::from_row_major_slice_mut(&mut out, m, n),
+                        faer::Accum::Replace,
+                        fa,
+                        fb,
+                        1.0f32,
+                        faer::Par::Seq,
+                    )
+                })
+            },
+        );
     }
     group.finish();
 }

@@ -437,72 +437,120 @@ pub fn bench_report(
     s
 }
 
-/// GFLOP/s of every supported matrix-product kernel on the model's shapes (best of 5 timed batches), and the
-/// measured FMA peak.
+/// `trajgraph bench-kernels`: on each of the model's matrix-product shapes, our kernel (the fastest this CPU
+/// supports), faer's `matmul` (sequential, the same row-major operands) and this core's FMA peak, measured in the
+/// same run. Each figure is the best of 7 timed rounds of about 0.2 GFLOP each, ours and faer alternating, after
+/// one warm-up call of each, so that both see the same machine state.
 pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> String {
     use trajgraph::cpu::{fma_peak_gflops, model_shapes, CpuGemm, GemmKind};
     use trajgraph_core::kernels::gemm::Gemm;
-    let peak = fma_peak_gflops(GemmKind::detect());
+    let kind = GemmKind::detect();
+    let peak = fma_peak_gflops(kind);
+    let h = cfg.hidden as usize;
+    let mut shapes = model_shapes(cfg, 1500);
+    shapes.insert(
+        1,
+        (1500, 2 * h, h, "eGCN message+root, 1500 rows".to_string()),
+    );
+    shapes.push((23, 2 * h, h, "decoder head, 23 rows".to_string()));
     let mut rows = Vec::new();
-    for (m, k, n, label) in model_shapes(cfg, 1500) {
+    for (m, k, n, label) in shapes {
         let a: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.05).collect();
         let b: Vec<f32> = (0..k * n).map(|i| ((i % 7) as f32 - 3.0) * 0.05).collect();
         let mut c = vec![0.0f32; m * n];
-        for kind in GemmKind::all_supported() {
-            if kind == GemmKind::Reference && m * k * n > 50_000_000 {
-                continue;
+        let flop = 2.0 * (m * k * n) as f64;
+        let reps = ((2e8 / flop) as usize).max(1);
+        let mut g = CpuGemm::new(kind, k);
+        let mut ours = || g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
+        let (fa, fb) = (
+            faer::MatRef::from_row_major_slice(&a, m, k),
+            faer::MatRef::from_row_major_slice(&b, k, n),
+        );
+        let mut fc = vec![0.0f32; m * n];
+        let mut theirs = || {
+            faer::linalg::matmul::matmul(
+                faer::MatMut::from_row_major_slice_mut(&mut fc, m, n),
+                faer::Accum::Replace,
+                fa,
+                fb,
+                1.0f32,
+                faer::Par::Seq,
+            )
+        };
+        ours();
+        theirs();
+        let (mut best_ours, mut best_faer) = (f64::MAX, f64::MAX);
+        for _ in 0..7 {
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                ours();
             }
-            let mut g = CpuGemm::new(kind, k);
-            let flop = 2.0 * (m * k * n) as f64;
-            let reps = ((2e8 / flop) as usize).max(1);
-            g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
-            let mut best = f64::MAX;
-            for _ in 0..5 {
-                let t = std::time::Instant::now();
-                for _ in 0..reps {
-                    g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
-                }
-                best = best.min(t.elapsed().as_secs_f64() / reps as f64);
+            best_ours = best_ours.min(t.elapsed().as_secs_f64() / reps as f64);
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                theirs();
             }
-            rows.push((label.clone(), m, k, n, kind.name(), flop / best / 1e9));
+            best_faer = best_faer.min(t.elapsed().as_secs_f64() / reps as f64);
         }
+        rows.push((
+            label,
+            m,
+            k,
+            n,
+            flop / best_ours / 1e9,
+            flop / best_faer / 1e9,
+        ));
     }
     let mut s = String::new();
     if json {
         let items: Vec<serde_json::Value> = rows
             .iter()
-            .map(|(l, m, k, n, kind, g)| {
-                serde_json::json!({"shape": l, "m": m, "k": k, "n": n, "kernel": kind, "gflops": g})
+            .map(|(l, m, k, n, ours, faer)| {
+                serde_json::json!({"name": l, "m": m, "k": k, "n": n, "ours_gflops": ours,
+                                   "faer_gflops": faer})
             })
             .collect();
-        let v = serde_json::json!({"fma_peak_gflops": peak, "results": items});
+        let v = serde_json::json!({"peak_gflops": peak, "kernel": kind.name(), "shapes": items});
         let _ = writeln!(s, "{v}");
-    } else {
-        match peak {
-            Some(p) => {
-                let _ = writeln!(
-                    s,
-                    "measured FMA peak: {p:.1} GFLOP/s (= 64 FLOP/cycle at {:.2} GHz for AVX-512)",
-                    p / 64.0
-                );
-            }
-            None => {
-                let _ = writeln!(s, "no SIMD FMA on this CPU: no peak measured");
-            }
-        }
-        let _ = writeln!(
-            s,
-            "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8} {:>7}",
-            "shape", "m", "k", "n", "kernel", "GFLOP/s", "% peak"
-        );
-        for (l, m, k, n, kind, g) in &rows {
-            let pct = peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
+        return s;
+    }
+    match peak {
+        Some(p) => {
             let _ = writeln!(
                 s,
-                "{:<28} {:>5} {:>5} {:>4} {:>10} {:>8.1} {:>7}",
-                l, m, k, n, kind, g, pct
+                "measured FMA peak of one core: {p:.1} GFLOP/s; our kernel: {}; faer {} (Par::Seq)",
+                kind.name(),
+                "0.24"
             );
         }
+        None => {
+            let _ = writeln!(
+                s,
+                "no SIMD FMA on this CPU: no peak measured; our kernel: {}",
+                kind.name()
+            );
+        }
+    }
+    let _ = writeln!(
+        s,
+        "{:<32} {:>5} {:>5} {:>4} | {:>9} {:>6} | {:>9} {:>6} | {:>9}",
+        "shape", "m", "k", "n", "ours GF/s", "% peak", "faer GF/s", "% peak", "ours/faer"
+    );
+    for (l, m, k, n, ours, faer) in &rows {
+        let pct = |g: f64| peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
+        let _ = writeln!(
+            s,
+            "{:<32} {:>5} {:>5} {:>4} | {:>9.1} {:>6} | {:>9.1} {:>6} | {:>8.2}x",
+            l,
+            m,
+            k,
+            n,
+            ours,
+            pct(*ours),
+            faer,
+            pct(*faer),
+            ours / faer
+        );
     }
     s
 }
