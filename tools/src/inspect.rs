@@ -382,8 +382,10 @@ pub fn bench_report(
         let stages: serde_json::Map<String, serde_json::Value> = stats
             .iter()
             .map(|(n, st)| {
-                let v = serde_json::json!({"median_ms": ms(st.median), "p99_ms": ms(st.p99),
-                                           "max_ms": ms(st.max), "min_ms": ms(st.min)});
+                // Milliseconds to the nanosecond, not to f64's last digit.
+                let r = |v: f64| (v * 1e9).round() / 1e6;
+                let v = serde_json::json!({"median_ms": r(st.median), "p99_ms": r(st.p99),
+                                           "max_ms": r(st.max), "min_ms": r(st.min)});
                 (n.to_string(), v)
             })
             .collect();

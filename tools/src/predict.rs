@@ -430,6 +430,15 @@ pub fn forecast_png(map: &CompiledMap, fc: &[AgentForecast], b: [f64; 4], width:
         }
         cv.dot(view.px(*a.history.last().unwrap_or(&[0.0, 0.0])), 4.0, c);
     }
+    cv.legend(
+        &[
+            (RB_COLOR, "road-bound agent, 2 s history"),
+            (NRB_COLOR, "pedestrian / cyclist, 2 s history"),
+            (PRED_COLOR, "forecast modes, darker = likelier"),
+            (ANCHOR_COLOR, "anchor paths"),
+        ],
+        2,
+    );
     cv.png()
 }
 
