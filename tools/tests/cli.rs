@@ -13,8 +13,7 @@ fn root() -> PathBuf {
 /// Determinism across process restarts (RELIABILITY.md item 8).
 #[test]
 fn process_restarts_give_identical_output_files() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-det-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("det");
     let run = |out: &str| {
         let s = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
             .args(["forward", "--weights"])
@@ -57,6 +56,13 @@ fn plan_prints_the_footprint_of_a_capacity() {
             .any(|l| l.trim_start().starts_with("total") && l.contains(&format!(" {total} bytes"))),
         "{text}"
     );
+}
+
+/// A fresh directory for one test's files (removed by the test at its end).
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("trajgraph-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
 }
 
 fn trajgraph(args: &[&str]) -> std::process::Output {
@@ -169,8 +175,7 @@ fn a_closed_stdout_is_not_a_panic() {
 /// 4 x its track capacity) are refused with the capacity named.
 #[test]
 fn a_crowded_track_file_is_capped_not_sized_for() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-crowd-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("crowd");
     let crowd = |n: usize, name: &str| {
         let mut csv = String::from(
             "track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,width\n",
@@ -320,8 +325,7 @@ fn every_flag_has_help_text() {
 /// file; a file of another kind is named, not fed to the wrong parser (issue 16 item 2).
 #[test]
 fn inputs_are_told_apart_by_content_and_wrong_kinds_are_named() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-kinds-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("kinds");
     let g = dir.join("g.safetensors").display().to_string();
     // OSM map and weight file as configuration, where only packs and JSON worked before.
     for cmd in [
@@ -385,8 +389,7 @@ fn inputs_are_told_apart_by_content_and_wrong_kinds_are_named() {
 /// wrong origin names the origin it used.
 #[test]
 fn tracks_off_the_map_and_wrong_origins_are_said() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-offmap-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("offmap");
     let write = |name: &str, rows: &[(i64, f64, f64)]| {
         let mut csv = String::from("track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy\n");
         for t in 0..5 {
@@ -446,8 +449,7 @@ fn tracks_off_the_map_and_wrong_origins_are_said() {
 /// `simulate` starts its traffic on a vehicle lane by default, and says so when a class ends up empty.
 #[test]
 fn simulate_places_traffic_or_warns() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-sim-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("sim");
     let out_csv = dir.join("t.csv").display().to_string();
     let sim = |extra: &[&str]| {
         let mut a = vec![
@@ -483,8 +485,7 @@ fn simulate_places_traffic_or_warns() {
 /// Pictures say where they went, and JSON outputs parse (issue 16 items 5 and 8).
 #[test]
 fn pictures_and_json_outputs() {
-    let dir = std::env::temp_dir().join(format!("trajgraph-pics-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = scratch("pics");
     let png = dir.join("m.png").display().to_string();
     for extra in [&[][..], &["--layers"][..]] {
         let mut a = vec!["map", "render", "weights/demo-map.osm", "-o", &png];
