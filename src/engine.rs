@@ -5,6 +5,7 @@
 //! capacity or with inconsistent indices.
 
 use std::fmt;
+use std::sync::Arc;
 
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::model::{
@@ -54,7 +55,8 @@ pub struct Prediction<'a> {
 
 /// A ready-to-run engine.
 pub struct Engine {
-    weights: Weights,
+    /// Shared with the map-latent helper's engine of a two-thread predictor ([`Engine::encoder_twin`]).
+    weights: Arc<Weights>,
     ranges: Vec<(usize, usize)>,
     binding: Binding,
     derived: Vec<f32>,
@@ -78,6 +80,21 @@ impl Engine {
         cap: Capacity,
         kind: GemmKind,
     ) -> Result<Engine, EngineError> {
+        Self::shared(Arc::new(weights), cap, kind)
+    }
+
+    /// A second engine over the same weights (not copied) with the smallest capacity: enough for
+    /// [`Engine::encode_patches`], whose buffers do not depend on the capacity. A two-thread predictor's helper
+    /// encodes its share of the patches with it; its latents are the bits this engine computes.
+    pub fn encoder_twin(&self) -> Result<Engine, EngineError> {
+        Self::shared(
+            Arc::clone(&self.weights),
+            Capacity::uniform([1, 1], 1, 1),
+            self.gemm.kind(),
+        )
+    }
+
+    fn shared(weights: Arc<Weights>, cap: Capacity, kind: GemmKind) -> Result<Engine, EngineError> {
         let cfg = *weights.config();
         let (flat, ranges) = weights.flat();
         let binding =

@@ -17,7 +17,8 @@
 //! assert_eq!(g.edges.len(), cfg.config.num_relations());
 //! println!("{} rb agents, {} map segments", g.rb.num_agents(), g.m.len());
 //! ```
-// Unsafe code is confined to the memory map of `weights` and the SIMD kernels of `cpu` (see their SAFETY notes).
+// Unsafe code is confined to the memory map of `weights`, the SIMD kernels of `cpu` and the buffers the
+// two-thread predictor lends its helper (`latent_helper`); see their SAFETY notes.
 #![deny(unsafe_code)]
 
 #[cfg(feature = "capi")]
@@ -29,6 +30,8 @@ pub mod cpu;
 pub mod engine;
 pub mod eval;
 pub mod graph;
+#[allow(unsafe_code)]
+mod latent_helper;
 pub mod map;
 pub mod predictor;
 mod rng;

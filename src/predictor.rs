@@ -25,8 +25,18 @@
 //! never a forecast.
 //!
 //! Threads and memory: a `Predictor` is `Send` (move it to the thread that runs it) but not shared: `push` and
-//! `predict` take `&mut self`. It runs on the calling thread only. Nothing is allocated after [`Predictor::new`]
-//! (tests/predictor.rs counts allocations); [`Predictor::memory`] gives the sizes of its buffers.
+//! `predict` take `&mut self`. With [`PredictorOptions::threads`] 1 (the default) it runs on the calling thread
+//! only. With 2, [`Predictor::new`] starts one helper thread that lives as long as the predictor; in every
+//! `predict` of a model with the map autoencoder, the helper renders and encodes the second half of the frame's
+//! map-latent misses (in miss order) while the calling thread does the first half, and the calling thread waits
+//! for it before the network runs. Work is split over patches only: each latent is computed whole by one thread
+//! with the same kernels, so the forecasts are bit-identical to one thread's (tests/predictor.rs). The helper is
+//! not pinned (pin the process or give the calling thread a real-time priority as the vehicle's scheduling
+//! requires); if its core is busy, `predict` waits for it, so a second thread is worth it only with a core to
+//! spare. Models without the map autoencoder run on the calling thread whatever the option. Nothing is allocated
+//! after [`Predictor::new`], on either thread (tests/predictor.rs counts the calling thread's allocations; the
+//! helper's loop holds no allocating call); [`Predictor::memory`] gives the sizes of its buffers, the helper's
+//! engine included.
 
 use std::fmt;
 use std::path::Path;
@@ -37,6 +47,7 @@ use trajgraph_core::model::ForwardError;
 use trajgraph_core::schema::NodeType;
 
 use crate::engine::{graph_input, Engine, EngineError};
+use crate::latent_helper::{Helper, Pending};
 use crate::map::anchor_table::{settings_of, AnchorSettings};
 use crate::map::compiled::CompiledMap;
 use crate::map::osm::MapError;
@@ -58,6 +69,8 @@ pub struct PredictorOptions {
     /// Entries of the map-latent cache (MA variant); 0 turns reuse off (every patch rendered and encoded every
     /// frame). Raised to at least twice the agent nodes of one frame when not 0.
     pub latent_cache: usize,
+    /// 1, or 2 for a helper thread that shares the map-latent work (module docs: who owns it, what it does).
+    pub threads: usize,
 }
 
 impl Default for PredictorOptions {
@@ -67,6 +80,7 @@ impl Default for PredictorOptions {
             max_tracks: 512,
             max_map_nodes: 4096,
             latent_cache: 8 * 128 * 5,
+            threads: 1,
         }
     }
 }
@@ -96,6 +110,8 @@ pub enum PredictorError {
     Forward(ForwardError),
     /// The network gave a non-finite value for this track: no forecast is returned for the frame.
     NonFinite { track_id: i64 },
+    /// The map-latent helper thread of a two-thread predictor could not be started, or panicked (a bug).
+    Helper(&'static str),
 }
 
 impl fmt::Display for PredictorError {
@@ -126,6 +142,7 @@ impl fmt::Display for PredictorError {
                 "the network gave a non-finite output for track {track_id} (weights or input out of range); \
                  no forecast for this frame"
             ),
+            PredictorError::Helper(what) => write!(f, "map-latent helper thread: {what}"),
         }
     }
 }
@@ -369,7 +386,8 @@ pub struct MemoryReport {
     pub engine: usize,
     /// The weight file (mapped or read).
     pub weights: usize,
-    /// The map-latent cache and the per-frame patch and latent buffers.
+    /// The map-latent cache, the per-frame patch and latent buffers, and the helper thread's engine (`threads:
+    /// 2`).
     pub latents: usize,
     /// The map's anchor table.
     pub anchor_table: usize,
@@ -511,10 +529,14 @@ struct Latents {
     z: [Vec<f32>; 2],
     /// Misses of this frame: (type, node, pose key), their patches and latents.
     misses: Vec<(usize, usize, [u64; 3])>,
+    /// The misses' world poses `(x, y, heading)`, in miss order.
+    poses: Vec<[f64; 3]>,
     patches: Vec<u8>,
     miss_z: Vec<f32>,
     scratch: PatchScratch,
     stats: CacheStats,
+    /// The second thread of `threads: 2`.
+    helper: Option<Helper>,
 }
 
 /// The streaming predictor (see the module docs).
@@ -545,6 +567,9 @@ impl Predictor {
             return Err(PredictorError::Options(
                 "max_agents, max_tracks and max_map_nodes must be positive",
             ));
+        }
+        if !(1..=2).contains(&opts.threads) {
+            return Err(PredictorError::Options("threads must be 1 or 2"));
         }
         if cfg.anchors && !map.anchors.matches(&cfg.graph.anchors) {
             return Err(PredictorError::AnchorTable {
@@ -596,12 +621,21 @@ impl Predictor {
                 latent,
                 z: nodes.map(|n| vec![0.0; n * latent]),
                 misses: Vec::with_capacity(all),
+                poses: Vec::with_capacity(all),
                 patches: vec![0; all * patch_bytes],
                 miss_z: vec![0.0; all * latent],
                 scratch: PatchScratch::with_capacity(4096),
                 stats: CacheStats::default(),
+                helper: None,
             }
         });
+        let mut latents = latents;
+        if let Some(l) = &mut latents {
+            if opts.threads == 2 {
+                let twin = engine.encoder_twin().map_err(PredictorError::Engine)?;
+                l.helper = Some(Helper::start(twin, l.spec, l.patch_bytes, l.latent)?);
+            }
+        }
         let agents = opts.max_agents[0] + opts.max_agents[1];
         let k = cfg.num_modes as usize;
         let forecasts = Forecasts::with_capacity(
@@ -697,7 +731,8 @@ impl Predictor {
         Ok(&self.forecasts)
     }
 
-    /// The latents of every agent node: cached ones copied, the others rendered and encoded in one batch.
+    /// The latents of every agent node: cached ones copied, the others rendered and encoded (with `threads: 2`
+    /// the second half of the misses on the helper thread).
     fn map_latents(&mut self) -> Result<(), PredictorError> {
         let Some(l) = &mut self.latents else {
             self.times.patches = 0.0;
@@ -707,6 +742,7 @@ impl Predictor {
         let t0 = Instant::now();
         let nodes = self.builder.nodes();
         l.misses.clear();
+        l.poses.clear();
         l.stats = CacheStats {
             nodes: nodes.len(),
             hits: 0,
@@ -715,7 +751,6 @@ impl Predictor {
             c.begin_frame(nodes.len());
         }
         let lat = l.latent;
-        let prims = self.builder.map().primitives();
         for n in nodes {
             let (t, i) = (n.ty.index(), n.index as usize);
             let key = [
@@ -728,23 +763,43 @@ impl Predictor {
                 l.stats.hits += 1;
                 continue;
             }
-            let m = l.misses.len();
             l.misses.push((t, i, key));
+            l.poses.push([n.state.x, n.state.y, n.heading]);
+        }
+        let (m, pb) = (l.misses.len(), l.patch_bytes);
+        // The calling thread's share: all of it on one thread, the first half (rounded up) with the helper.
+        let mine = match &l.helper {
+            Some(_) if m >= 2 => m - m / 2,
+            _ => m,
+        };
+        let (patches_mine, patches_theirs) = l.patches[..m * pb].split_at_mut(mine * pb);
+        let (z_mine, z_theirs) = l.miss_z[..m * lat].split_at_mut(mine * lat);
+        let map = self.builder.map();
+        let pending = match &l.helper {
+            Some(h) if mine < m => Some(h.post(map, &l.poses[mine..], patches_theirs, z_theirs)),
+            _ => None,
+        };
+        let prims = map.primitives();
+        for (k, p) in l.poses[..mine].iter().enumerate() {
             render_patch(
                 &prims,
                 &l.spec,
-                [n.state.x, n.state.y],
-                n.heading,
-                &mut l.patches[m * l.patch_bytes..(m + 1) * l.patch_bytes],
+                [p[0], p[1]],
+                p[2],
+                &mut patches_mine[k * pb..(k + 1) * pb],
                 &mut l.scratch,
             );
         }
         let t1 = Instant::now();
-        let m = l.misses.len();
-        if m > 0 {
-            self.engine
-                .encode_patches(&l.patches[..m * l.patch_bytes], &mut l.miss_z[..m * lat])?;
-        }
+        let own = if mine > 0 {
+            self.engine.encode_patches(patches_mine, z_mine)
+        } else {
+            Ok(())
+        };
+        // The helper is waited for before anything else: its buffers are ours again only then.
+        let helped = pending.map_or(Ok(()), Pending::finish);
+        own?;
+        helped?;
         for (j, &(t, i, key)) in l.misses.iter().enumerate() {
             let z = &l.miss_z[j * lat..(j + 1) * lat];
             l.z[t][i * lat..(i + 1) * lat].copy_from_slice(z);
@@ -868,6 +923,7 @@ impl Predictor {
                 l.cache.as_ref().map_or(0, LatentCache::bytes)
                     + 4 * (l.z[0].len() + l.z[1].len() + l.miss_z.len())
                     + l.patches.len()
+                    + l.helper.as_ref().map_or(0, |h| h.engine_bytes)
             }),
             anchor_table: self.builder.anchor_table().heap_bytes(),
             forecasts: f.agents.capacity() * std::mem::size_of::<AgentInfo>()

@@ -79,6 +79,13 @@ fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
     let cfg = ConfigFile::load(&root().join("tools/reference/configs/golden_full.json")).unwrap();
     let opts = options();
     let mut p = Predictor::new(m.clone(), golden("golden_full"), opts).unwrap();
+    // Two threads: the helper encodes half of each frame's new patches; the bits must not change.
+    let mut p2 = Predictor::new(
+        m.clone(),
+        golden("golden_full"),
+        PredictorOptions { threads: 2, ..opts },
+    )
+    .unwrap();
     // From scratch: its own builder (every patch rendered into the graph) and its own engine.
     let mut b = GraphBuilder::new(
         m,
@@ -103,6 +110,13 @@ fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
         let before = counting::thread_allocations();
         p.push(&f).unwrap();
         let got = p.predict().map(|_| ());
+        p2.push(&f).unwrap();
+        let got2 = p2.predict().map(|_| ());
+        assert_eq!(
+            got.is_ok(),
+            got2.is_ok(),
+            "frame at {t} ms: 1 thread {got:?}, 2 threads {got2:?}"
+        );
         if frames >= 30 {
             allocs += counting::thread_allocations() - before;
         }
@@ -116,6 +130,11 @@ fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
                     bits(&p.engine().prediction()),
                     reference,
                     "frame at {t} ms differs from the from-scratch computation"
+                );
+                assert_eq!(
+                    bits(&p2.engine().prediction()),
+                    reference,
+                    "frame at {t} ms: two threads differ from the from-scratch computation"
                 );
                 compared += 1;
                 nodes += p.cache_stats().nodes;
@@ -292,6 +311,19 @@ fn bad_frames_and_set_ups_get_typed_errors() {
     .err()
     .unwrap();
     assert!(matches!(e, PredictorError::Options(_)), "{e}");
+    for threads in [0, 3] {
+        let e = Predictor::new(
+            m.clone(),
+            golden("golden_full"),
+            PredictorOptions {
+                threads,
+                ..options()
+            },
+        )
+        .err()
+        .unwrap();
+        assert!(e.to_string().contains("threads must be 1 or 2"), "{e}");
+    }
     let e = Predictor::open(Path::new("/nonexistent.tgm"), Path::new("x.tgw"), options())
         .err()
         .unwrap();

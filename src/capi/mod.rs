@@ -847,6 +847,8 @@ fn make(
         max_tracks: o.max_tracks as usize,
         max_map_nodes: o.max_map_nodes as usize,
         latent_cache: o.latent_cache as usize,
+        // The C ABI runs on the calling thread (a `threads` field would change TgOptions' layout).
+        threads: 1,
     };
     let inner = Predictor::new(map, weights, opts)?;
     // The table iterates its names in ascending order, which is the order of its class indices.

@@ -266,6 +266,10 @@ enum Command {
         /// No progress bar (with --stream).
         #[arg(long)]
         quiet: bool,
+        /// 2: a helper thread renders and encodes half of each frame's new map patches (models with the map
+        /// autoencoder; bit-identical forecasts). 1: the calling thread only.
+        #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
+        threads: u64,
     },
     /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
     /// baseline, on samples built from a track file or written by `dataset build`.
@@ -946,6 +950,7 @@ fn run() -> Result<()> {
             png,
             svg,
             quiet,
+            threads,
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {
@@ -994,6 +999,7 @@ fn run() -> Result<()> {
                 svg,
                 stream,
                 quiet,
+                threads: threads as usize,
             })?;
         }
         Command::Eval {

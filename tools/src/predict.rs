@@ -104,6 +104,8 @@ pub struct PredictArgs<'a> {
     pub map_path: &'a Path,
     /// No progress bar.
     pub quiet: bool,
+    /// The predictor's threads (1 or 2).
+    pub threads: usize,
 }
 
 /// Latency of each stage over a stream, the first (cold) frame apart.
@@ -207,6 +209,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     crate::mapcmd::check_tracks_on_map(&a.map, a.map_path, &tracks, a.tracks)?;
     let opts = PredictorOptions {
         max_agents: [a.max_agents, a.max_agents],
+        threads: a.threads,
         ..PredictorOptions::default()
     };
     let t_new = Instant::now();
@@ -240,15 +243,16 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             );
         }
         let header = format!(
-            "{}: {} frames streamed ({} ms to {} ms, {} without agents), model {name}, 1 thread; {setup}; per frame:\n",
+            "{}: {} frames streamed ({} ms to {} ms, {} without agents), model {name}, {} thread(s); {setup}; per frame:\n",
             a.tracks.display(),
             st.total.len() + 1,
             ts[0],
             ts[ts.len() - 1],
             st.skipped,
+            a.threads,
         );
         if let Some(path) = &a.json {
-            let v = st.json(1, a.map_load_s + weights_s + new_s);
+            let v = st.json(a.threads, a.map_load_s + weights_s + new_s);
             write_atomic(path, format!("{v:#}\n").as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
         }
