@@ -233,6 +233,25 @@ def main(argv=None) -> int:
     s.add_argument("--markdown", help="write the report here")
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.compare", fromlist=["main"]).main(a)))
 
+    s = sub.add_parser("streamcompare", help="engine streaming latency (predict --stream) vs the reference's "
+                       "from-scratch forward pass on the same frames' graphs, one thread each",
+                       description="Stream a time window of a recording through the engine's predictor and time "
+                       "PyTorch's forward pass on every N-th frame's graph (built by `trajgraph graph build`, "
+                       "untimed); the module docstring of trajgraph_ref/streamcompare.py has the details.")
+    s.add_argument("--engine", required=True, help="path to the trajgraph binary")
+    s.add_argument("--map", required=True, help="map pack (.tgm) or Lanelet2 OSM file")
+    s.add_argument("--origin", help="LAT,LON for an OSM map (passed to the engine; default: the engine's)")
+    s.add_argument("--tracks", required=True, help="track file(s) of one recording, comma-separated")
+    s.add_argument("--config", help="model configuration (default configs/paper.json: HG+SSG+AP+MA, paper-sized)")
+    s.add_argument("--checkpoint", help="weights (.pt or .safetensors) of --config (default: random init, seed 1)")
+    s.add_argument("--from-ms", type=int, help="first timestamp of the window (default: the recording's first)")
+    s.add_argument("--to-ms", type=int, help="last timestamp of the window (default: the recording's last)")
+    s.add_argument("--every", type=int, default=10, help="PyTorch times every N-th frame once the history is "
+                   "full (default 10)")
+    s.add_argument("--json", help="write the numbers here")
+    s.add_argument("--workdir", required=True)
+    s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.streamcompare", fromlist=["main"]).main(a)))
+
     s = sub.add_parser("l2dump", help="dump a Lanelet2 map as the lanelet2 package sees it (for parity tests)")
     s.add_argument("osm")
     s.add_argument("--origin", required=True, help="LAT,LON")

@@ -1,0 +1,34 @@
+"""`streamcompare`: the engine's streaming latency beside the reference's from-scratch forward, on the demo."""
+
+import json
+import os
+import subprocess
+import sys
+
+from conftest import CONFIG_DIR, ENGINE, ROOT, WEIGHTS, needs_engine
+
+
+@needs_engine
+def test_streamcompare_on_the_demo_window(tmp_path):
+    out = tmp_path / "sc.json"
+    env = dict(os.environ, PYTHONPATH=ROOT, PYTHONWARNINGS="ignore")
+    r = subprocess.run([sys.executable, "-m", "trajgraph_ref", "streamcompare", "--engine", ENGINE,
+                        "--map", os.path.join(WEIGHTS, "demo-map.osm"),
+                        "--checkpoint", os.path.join(WEIGHTS, "demo.pt"),
+                        "--config", os.path.join(CONFIG_DIR, "demo.json"),
+                        "--tracks", os.path.join(WEIGHTS, "demo-tracks.csv"),
+                        "--from-ms", "2000", "--to-ms", "6000", "--every", "10",
+                        "--workdir", str(tmp_path / "work"), "--json", str(out)],
+                       env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "PyTorch / engine" in r.stdout and "target (issue 10)" in r.stdout, r.stdout
+    res = json.loads(out.read_text())
+    e, p = res["engine"], res["pytorch"]
+    # 2000..6000 ms at 10 Hz: 41 frames streamed; PyTorch from 4000 ms (the 2 s history full), every 10th.
+    assert e["frames_streamed"] == 41 and e["warm_frames"] == 40
+    assert p["frames"] == 3 and [f["t_ms"] for f in p["per_frame"]] == [4000, 5000, 6000]
+    for k in ("p50_ms", "p99_ms", "max_ms"):
+        assert e["total"][k] > 0 and p["total"][k] > 0
+    assert e["stages"]["graph"]["p50_ms"] > 0 and e["stages"]["forward"]["p50_ms"] > 0
+    assert res["ratio"]["p50"] > 0 and res["ratio"]["p99"] > 0
+    assert all(f["agents"] > 0 and f["ms"] > 0 for f in p["per_frame"])
