@@ -668,6 +668,8 @@ impl Failure {
                 },
                 PredictorError::Forward(_) => TgStatus::Capacity,
                 PredictorError::NonFinite { .. } => TgStatus::NonFinite,
+                // Only a two-thread predictor has a helper; the C ABI makes one-thread predictors.
+                PredictorError::Helper(_) => TgStatus::Panic,
             },
         }
     }
