@@ -181,8 +181,15 @@ fn must_fail(
     err
 }
 
+/// The peak counter is process-wide: tests of this file that allocate run one at a time, so that one test's
+/// allocations never count in another's peak (the far-apart lanelets test once pushed the corpus over its bound).
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn malformed_maps_fail_with_errors_naming_the_element() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     // The base map itself is valid.
     let ok = compile_osm(BASE.as_bytes(), ORIGIN, &CompileOptions::default())
         .expect("the base map compiles");
@@ -257,6 +264,9 @@ fn malformed_maps_fail_with_errors_naming_the_element() {
 /// grids now coarsen past a cell budget; queries answer as before.
 #[test]
 fn lanelets_far_apart_make_a_small_pack_and_queries_still_answer() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     use trajgraph::map::compiled::{MAX_GRID_CELLS, MAX_GRID_ENTRIES};
     // Lanelet 21 moved 0.3 degrees north and east (about 33 km and 22 km).
     let far = BASE

@@ -241,8 +241,10 @@ enum Command {
         #[arg(long, required_unless_present = "demo")]
         weights: Option<PathBuf>,
         /// Track file(s) of one recording, comma-separated (vehicle_tracks_000.csv,pedestrian_tracks_000.csv).
+        /// With --stream, repeat --tracks to stream several recordings of the map one after the other (the
+        /// predictor is reset between them, as for a new drive; the statistics pool every frame).
         #[arg(long, required_unless_present = "demo")]
-        tracks: Option<PathBuf>,
+        tracks: Vec<PathBuf>,
         /// The frame to predict from: its timestamp in milliseconds, as in the track file's timestamp_ms column
         /// (the library's Predictor takes microseconds).
         #[arg(long)]
@@ -965,7 +967,11 @@ fn run() -> Result<()> {
                 (
                     map.unwrap_or(dir.join("demo-map.osm")),
                     weights.unwrap_or(dir.join("demo.tgw")),
-                    tracks.unwrap_or(dir.join("demo-tracks.csv")),
+                    if tracks.is_empty() {
+                        vec![dir.join("demo-tracks.csv")]
+                    } else {
+                        tracks
+                    },
                     at,
                     png,
                     svg,
@@ -977,12 +983,15 @@ fn run() -> Result<()> {
                 (
                     need(map, "map")?,
                     need(weights, "weights")?,
-                    need(tracks, "tracks")?,
+                    tracks,
                     at,
                     png,
                     svg,
                 )
             };
+            if tracks.len() > 1 && !stream {
+                bail!("several --tracks are for --stream; --at predicts from one recording");
+            }
             let anchors = inputs::open_weights(&weights)?.config().graph.anchors;
             let t = std::time::Instant::now();
             let m = mapcmd::load_for_model(&map, origin, &anchors)?;
@@ -992,7 +1001,8 @@ fn run() -> Result<()> {
                 max_agents: capacity.max_agents,
                 map: m,
                 weights: &weights,
-                tracks: &tracks,
+                tracks: &tracks[0],
+                more_tracks: &tracks[1..],
                 at_ms: at,
                 json,
                 png,

@@ -91,6 +91,8 @@ pub struct PredictArgs<'a> {
     pub map: CompiledMap,
     pub weights: &'a Path,
     pub tracks: &'a Path,
+    /// Further recordings to stream after `tracks` (with `stream`), the predictor reset before each.
+    pub more_tracks: &'a [PathBuf],
     pub at_ms: Option<i64>,
     pub json: Option<PathBuf>,
     pub png: Option<PathBuf>,
@@ -223,16 +225,33 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     );
     if a.stream {
         let mut st = StreamStats::default();
-        let bar = crate::progress::bar(ts.len() as u64, "frames", a.quiet);
-        for &t in &ts {
-            bar.inc(1);
-            let mut states = Vec::new();
-            p.push(&frame_of(&tracks, t, &mut states))
-                .with_context(|| format!("frame at {t} ms"))?;
-            match p.predict() {
-                Ok(_) => st.add(&p),
-                Err(PredictorError::Scene(SceneError::NoAgents { .. })) => st.skipped += 1,
-                Err(e) => return Err(e).with_context(|| format!("predicting at {t} ms")),
+        let mut recordings = vec![(a.tracks.to_path_buf(), tracks)];
+        for path in a.more_tracks {
+            let t = Tracks::read_list(&path.to_string_lossy())
+                .with_context(|| format!("reading {}", path.display()))?;
+            crate::mapcmd::check_tracks_on_map(p.builder().map(), a.map_path, &t, path)?;
+            recordings.push((path.clone(), t));
+        }
+        let frames: usize = recordings.iter().map(|(_, t)| t.timestamps().len()).sum();
+        let bar = crate::progress::bar(frames as u64, "frames", a.quiet);
+        for (r, (path, tracks)) in recordings.iter().enumerate() {
+            if r > 0 {
+                // Another recording: a new drive for the predictor (its time starts again).
+                p.reset();
+            }
+            for t in tracks.timestamps() {
+                bar.inc(1);
+                let mut states = Vec::new();
+                p.push(&frame_of(tracks, t, &mut states))
+                    .with_context(|| format!("{}: frame at {t} ms", path.display()))?;
+                match p.predict() {
+                    Ok(_) => st.add(&p),
+                    Err(PredictorError::Scene(SceneError::NoAgents { .. })) => st.skipped += 1,
+                    Err(e) => {
+                        return Err(e)
+                            .with_context(|| format!("{}: predicting at {t} ms", path.display()))
+                    }
+                }
             }
         }
         bar.finish_and_clear();
@@ -242,12 +261,14 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
                 a.tracks.display()
             );
         }
+        let what = match recordings.len() {
+            1 => format!("{} ms to {} ms", ts[0], ts[ts.len() - 1]),
+            n => format!("{n} recordings, the predictor reset between them"),
+        };
         let header = format!(
-            "{}: {} frames streamed ({} ms to {} ms, {} without agents), model {name}, {} thread(s); {setup}; per frame:\n",
+            "{}: {} frames streamed ({what}, {} without agents), model {name}, {} thread(s); {setup}; per frame:\n",
             a.tracks.display(),
-            st.total.len() + 1,
-            ts[0],
-            ts[ts.len() - 1],
+            st.total.len() + st.skipped + 1,
             st.skipped,
             a.threads,
         );

@@ -446,6 +446,47 @@ fn tracks_off_the_map_and_wrong_origins_are_said() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// `predict --stream` takes several recordings (the predictor reset between them); `--at` takes one.
+#[test]
+fn streams_of_several_recordings() {
+    let out = trajgraph(&[
+        "predict",
+        "--map",
+        "weights/demo-map.osm",
+        "--weights",
+        "weights/demo.tgw",
+        "--tracks",
+        "weights/demo-tracks.csv",
+        "--tracks",
+        "weights/demo-tracks.csv",
+        "--stream",
+        "--quiet",
+    ]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("402 frames streamed (2 recordings"), "{text}");
+    refused(
+        &[
+            "predict",
+            "--map",
+            "weights/demo-map.osm",
+            "--weights",
+            "weights/demo.tgw",
+            "--tracks",
+            "weights/demo-tracks.csv",
+            "--tracks",
+            "weights/demo-tracks.csv",
+            "--at",
+            "12000",
+        ],
+        "several --tracks are for --stream",
+    );
+}
+
 /// `simulate` starts its traffic on a vehicle lane by default, and says so when a class ends up empty.
 #[test]
 fn simulate_places_traffic_or_warns() {
