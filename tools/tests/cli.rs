@@ -449,19 +449,19 @@ fn tracks_off_the_map_and_wrong_origins_are_said() {
 /// `predict --stream` takes several recordings (the predictor reset between them); `--at` takes one.
 #[test]
 fn streams_of_several_recordings() {
-    let out = trajgraph(&[
-        "predict",
-        "--map",
-        "weights/demo-map.osm",
-        "--weights",
-        "weights/demo.tgw",
-        "--tracks",
-        "weights/demo-tracks.csv",
-        "--tracks",
-        "weights/demo-tracks.csv",
-        "--stream",
-        "--quiet",
-    ]);
+    let two = |last: &[&'static str]| -> Vec<&'static str> {
+        let mut a = vec![
+            "predict",
+            "--map",
+            "weights/demo-map.osm",
+            "--weights",
+            "weights/demo.tgw",
+        ];
+        a.extend(["--tracks", "weights/demo-tracks.csv"].repeat(2));
+        a.extend_from_slice(last);
+        a
+    };
+    let out = trajgraph(&two(&["--stream", "--quiet"]));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success(),
@@ -470,19 +470,7 @@ fn streams_of_several_recordings() {
     );
     assert!(text.contains("402 frames streamed (2 recordings"), "{text}");
     refused(
-        &[
-            "predict",
-            "--map",
-            "weights/demo-map.osm",
-            "--weights",
-            "weights/demo.tgw",
-            "--tracks",
-            "weights/demo-tracks.csv",
-            "--tracks",
-            "weights/demo-tracks.csv",
-            "--at",
-            "12000",
-        ],
+        &two(&["--at", "12000"]),
         "several --tracks are for --stream",
     );
 }
