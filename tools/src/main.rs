@@ -1,6 +1,5 @@
 //! `trajgraph`: the command line of the trajgraph engine.
 
-use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -994,7 +993,7 @@ fn run() -> Result<()> {
             }
             let anchors = inputs::open_weights(&weights)?.config().graph.anchors;
             let t = std::time::Instant::now();
-            let m = mapcmd::load_for_model(&map, origin, &anchors)?;
+            let m = inputs::load_map_for_model(&map, origin, &anchors)?;
             predict::cmd_predict(predict::PredictArgs {
                 map_load_s: t.elapsed().as_secs_f64(),
                 map_path: &map,
@@ -1092,7 +1091,6 @@ fn run() -> Result<()> {
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            let quiet = quiet || !std::io::stderr().is_terminal();
             dataset::cmd_build(
                 m,
                 &map,

@@ -63,15 +63,6 @@ pub fn compile(
     Ok(())
 }
 
-/// A map for the predictor ([`crate::inputs::load_map_for_model`]; `origin` defaults to the example map's).
-pub fn load_for_model(
-    path: &Path,
-    origin: Option<(f64, f64)>,
-    anchors: &trajgraph_core::config::AnchorConfig,
-) -> Result<CompiledMap> {
-    crate::inputs::load_map_for_model(path, origin, anchors)
-}
-
 /// Where `simulate` starts its traffic by default: the point of a vehicle lanelet's centre line nearest the map's
 /// bounding-box centre (the centre itself is often an empty field between roads, where nothing can be placed).
 pub fn traffic_centre(m: &CompiledMap) -> Option<[f64; 2]> {
