@@ -216,9 +216,33 @@ pub(crate) fn pack_panel(
     j: usize,
     w: usize,
 ) {
+    // Full panels of the kernels' widths copy fixed-size rows, which compile to a few vector moves; a
+    // variable-length row is a `memcpy` call per row, which perf showed as 6% of a frame (the hetero layers'
+    // products are many and small).
+    if w == nr {
+        match nr {
+            8 => return pack_full::<8>(pack, k, b, ldb, j),
+            16 => return pack_full::<16>(pack, k, b, ldb, j),
+            32 => return pack_full::<32>(pack, k, b, ldb, j),
+            _ => {}
+        }
+    }
     for (p, dst) in pack.chunks_exact_mut(nr).take(k).enumerate() {
         dst[..w].copy_from_slice(&b[p * ldb + j..p * ldb + j + w]);
         dst[w..].iter_mut().for_each(|v| *v = 0.0);
+    }
+}
+
+/// [`pack_panel`] of a full panel of `NR` columns.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[inline]
+fn pack_full<const NR: usize>(pack: &mut [f32], k: usize, b: &[f32], ldb: usize, j: usize) {
+    for (p, dst) in pack.chunks_exact_mut(NR).take(k).enumerate() {
+        let src: &[f32; NR] = b[p * ldb + j..p * ldb + j + NR]
+            .try_into()
+            .expect("a row of NR floats");
+        let dst: &mut [f32; NR] = dst.try_into().expect("a chunk of NR floats");
+        *dst = *src;
     }
 }
 
@@ -249,6 +273,7 @@ mod tests {
             let exact = matches!(kind, GemmKind::Reference | GemmKind::Portable);
             let worst = suite::check(&mut g, exact, &mut buf);
             suite::check_indirect(&mut g, exact);
+            suite::check_row_independence(&mut g, &mut buf);
             println!("{}: worst scaled error {worst:.2e}", kind.name());
         }
     }

@@ -64,6 +64,17 @@ impl Isa {
             Isa::Avx2 => 16,
         }
     }
+
+    /// Whether an `m x k . k x n` product reads `B` in place rather than pack it. AVX2 (measured with
+    /// `trajgraph bench-kernels` on a Zen-class EPYC): up to 4 rows always (one pass over `B` in wide column
+    /// chunks); up to 16 rows while `B` fits in half the L2, since the direct tiles pass over it once per 6 rows
+    /// (with a 1 MB `B`, k = 2048, 16 direct rows ran at 37 GFLOP/s against about 50 packed).
+    fn direct(self, m: usize, k: usize, n: usize) -> bool {
+        match self {
+            Isa::Avx512 => m <= SMALL_M,
+            Isa::Avx2 => m <= 4 || (m <= AVX2_DIRECT_M && k * n * 4 <= AVX2_DIRECT_B_BYTES),
+        }
+    }
 }
 
 /// A SIMD matrix product with its packing scratch.
@@ -113,9 +124,9 @@ impl Gemm for X86Gemm {
         if k * nr > self.pack.len() {
             return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
         }
-        if m <= SMALL_M {
-            // A few rows (decoder heads of a small scene, the last map-encoder layer): packing B would cost more
-            // than the product, so stream B's rows directly.
+        if self.isa.direct(m, k, n) {
+            // A few rows (decoder heads of a small scene, the last map-encoder layers): packing B would cost more
+            // than the product, so stream B's rows in place. Same reduction order as the packed tiles.
             // SAFETY: as below; `b` holds k rows of n floats at stride ldb.
             unsafe {
                 match self.isa {
@@ -131,7 +142,18 @@ impl Gemm for X86Gemm {
                         ldc,
                         accumulate,
                     ),
-                    Isa::Avx2 => return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
+                    Isa::Avx2 => avx2_direct(
+                        m,
+                        n,
+                        k,
+                        a.as_ptr(),
+                        lda,
+                        b.as_ptr(),
+                        ldb,
+                        c.as_mut_ptr(),
+                        ldc,
+                        accumulate,
+                    ),
                 }
             }
             return;
@@ -199,8 +221,15 @@ impl Gemm for X86Gemm {
     }
 }
 
-/// Products with at most this many rows skip packing.
+/// Products with at most this many rows skip packing (AVX-512).
 const SMALL_M: usize = 4;
+
+/// Products with at most this many rows skip packing (AVX2). At most the packing buffer's `NR` (16) rows, so
+/// that the indirect form can gather its rows into it.
+const AVX2_DIRECT_M: usize = 16;
+
+/// The largest `B` (bytes) AVX2 products of 5 to 16 rows read in place.
+const AVX2_DIRECT_B_BYTES: usize = 256 * 1024;
 
 /// # Safety
 /// AVX-512F available; `a` valid for `m` rows of `k` floats at stride `lda`, `b` for `k` rows of `n` at stride
@@ -246,6 +275,151 @@ unsafe fn avx512_small(
     }
 }
 
+/// # Safety
+/// AVX2 and FMA available; as [`avx512_small`].
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx2_direct(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    ldb: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+) {
+    let args = Direct {
+        n,
+        k,
+        a,
+        lda,
+        b,
+        ldb,
+        c,
+        ldc,
+        accumulate,
+    };
+    // Tiles of 6 rows x 16 columns as the packed kernel; a remainder of r rows widens its column chunk so that
+    // about 12 independent accumulator chains hide the FMA latency.
+    // SAFETY: forwarded from the caller's contract.
+    unsafe {
+        let mut i = 0;
+        while i + 6 <= m {
+            avx2_direct_rows::<6, 2>(i, &args);
+            i += 6;
+        }
+        match m - i {
+            0 => {}
+            1 => avx2_direct_rows::<1, 8>(i, &args),
+            2 => avx2_direct_rows::<2, 6>(i, &args),
+            3 => avx2_direct_rows::<3, 4>(i, &args),
+            4 => avx2_direct_rows::<4, 3>(i, &args),
+            5 => avx2_direct_rows::<5, 2>(i, &args),
+            _ => unreachable!("remainder below the tile height"),
+        }
+    }
+}
+
+/// The operands of a direct (unpacked) product.
+struct Direct {
+    n: usize,
+    k: usize,
+    a: *const f32,
+    lda: usize,
+    b: *const f32,
+    ldb: usize,
+    c: *mut f32,
+    ldc: usize,
+    accumulate: bool,
+}
+
+/// # Safety
+/// As [`avx2_direct`], for rows `i..i + MR`; all `n` columns in chunks of `8 * NV`, the last one masked.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn avx2_direct_rows<const MR: usize, const NV: usize>(i: usize, d: &Direct) {
+    let mut j = 0;
+    while j < d.n {
+        let w = (8 * NV).min(d.n - j);
+        // SAFETY: forwarded; masked lanes are neither read nor written.
+        unsafe {
+            if w == 8 * NV {
+                avx2_direct_chunk::<MR, NV, false>(i, j, w, d)
+            } else {
+                avx2_direct_chunk::<MR, NV, true>(i, j, w, d)
+            }
+        }
+        j += 8 * NV;
+    }
+}
+
+/// # Safety
+/// As [`avx2_direct_rows`], for columns `j..j + w` (`w <= 8 * NV`; `w == 8 * NV` unless `MASKED`).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn avx2_direct_chunk<const MR: usize, const NV: usize, const MASKED: bool>(
+    i: usize,
+    j: usize,
+    w: usize,
+    d: &Direct,
+) {
+    // Lane l of vector v is live when 8 v + l < w.
+    let mut masks = [_mm256_setzero_si256(); NV];
+    for (v, mk) in masks.iter_mut().enumerate() {
+        let live = (w as i32 - 8 * v as i32).clamp(0, 8);
+        *mk = _mm256_cmpgt_epi32(
+            _mm256_set1_epi32(live),
+            _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
+        );
+    }
+    // SAFETY (whole body): rows i..i+MR of A and C and rows 0..k of B are in bounds by the contract; columns
+    // past w are masked.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); NV]; MR];
+        for p in 0..d.k {
+            let brow = d.b.add(p * d.ldb + j);
+            let mut bv = [_mm256_setzero_ps(); NV];
+            for (v, x) in bv.iter_mut().enumerate() {
+                *x = if MASKED {
+                    _mm256_maskload_ps(brow.add(8 * v), masks[v])
+                } else {
+                    _mm256_loadu_ps(brow.add(8 * v))
+                };
+            }
+            for (r, row) in acc.iter_mut().enumerate() {
+                let av = _mm256_set1_ps(*d.a.add((i + r) * d.lda + p));
+                for (x, bx) in row.iter_mut().zip(&bv) {
+                    *x = _mm256_fmadd_ps(av, *bx, *x);
+                }
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            let crow = d.c.add((i + r) * d.ldc + j);
+            for (v, &x) in row.iter().enumerate() {
+                let dst = crow.add(8 * v);
+                if MASKED {
+                    let x = if d.accumulate {
+                        _mm256_add_ps(_mm256_maskload_ps(dst, masks[v]), x)
+                    } else {
+                        x
+                    };
+                    _mm256_maskstore_ps(dst, masks[v], x);
+                } else {
+                    let x = if d.accumulate {
+                        _mm256_add_ps(_mm256_loadu_ps(dst), x)
+                    } else {
+                        x
+                    };
+                    _mm256_storeu_ps(dst, x);
+                }
+            }
+        }
+    }
+}
+
 impl X86Gemm {
     fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
         super::pack_panel(&mut self.pack, self.isa.nr(), k, b, ldb, j, w);
@@ -281,8 +455,8 @@ impl X86Gemm {
                 m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
             );
         }
-        if m <= SMALL_M && self.isa == Isa::Avx512 {
-            // Few rows (the last map-encoder layer): gather them (m * k <= k * nr floats fit the packing buffer)
+        if self.isa.direct(m, k, n) {
+            // Few rows (the last map-encoder layers): gather them (m * k <= k * nr floats fit the packing buffer)
             // and stream B directly, as the dense small-row path does.
             for r in 0..m {
                 let base = (r / img_rows) * img_stride;
@@ -299,7 +473,11 @@ impl X86Gemm {
             // SAFETY: the instruction set was checked in `new`; the gathered rows hold m * k floats; B and C
             // bounds were checked by check_indirect.
             unsafe {
-                avx512_small(
+                let f = match self.isa {
+                    Isa::Avx512 => avx512_small,
+                    Isa::Avx2 => avx2_direct,
+                };
+                f(
                     m,
                     n,
                     k,
@@ -705,7 +883,12 @@ unsafe fn avx2_tile<const MR: usize>(
     }
 }
 
-/// Measured f32 FMA throughput of one core, in GFLOP/s: 24 independent chains of `isa`-wide FMAs, no memory
+/// Independent FMA chains of the AVX2 peak loop: enough to cover the FMA latency on two pipes (4-5 cycles x 2),
+/// few enough to stay in the 16 ymm registers with the two operands (24, as the AVX-512 loop uses with its 32
+/// registers, spilled to the stack and measured about half the real peak).
+const AVX2_PEAK_CHAINS: usize = 12;
+
+/// Measured f32 FMA throughput of one core, in GFLOP/s: independent chains of `isa`-wide FMAs, no memory
 /// traffic (the ceiling the matrix product is compared against; on AVX-512 it is 64 FLOP per cycle).
 pub fn fma_peak_gflops(isa: Isa) -> Option<f64> {
     if !isa.supported() {
@@ -723,8 +906,11 @@ pub fn fma_peak_gflops(isa: Isa) -> Option<f64> {
             }
         };
         std::hint::black_box(v);
-        let lanes = if isa == Isa::Avx512 { 16.0 } else { 8.0 };
-        best = best.max(iters as f64 * 24.0 * lanes * 2.0 / t.elapsed().as_secs_f64() / 1e9);
+        let (lanes, chains) = match isa {
+            Isa::Avx512 => (16.0, 24.0),
+            Isa::Avx2 => (8.0, AVX2_PEAK_CHAINS as f64),
+        };
+        best = best.max(iters as f64 * chains * lanes * 2.0 / t.elapsed().as_secs_f64() / 1e9);
     }
     Some(best)
 }
@@ -756,7 +942,7 @@ unsafe fn fma_loop_512(iters: usize) -> f32 {
 /// AVX2 and FMA available.
 #[target_feature(enable = "avx2,fma")]
 unsafe fn fma_loop_256(iters: usize) -> f32 {
-    let mut acc = [_mm256_set1_ps(std::hint::black_box(0.0)); 24];
+    let mut acc = [_mm256_set1_ps(std::hint::black_box(0.0)); AVX2_PEAK_CHAINS];
     let (a, b) = (
         _mm256_set1_ps(std::hint::black_box(0.999_999)),
         _mm256_set1_ps(std::hint::black_box(1e-7)),

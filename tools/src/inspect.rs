@@ -445,6 +445,7 @@ pub fn bench_report(
 /// one warm-up call of each, so that both see the same machine state.
 pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> String {
     use trajgraph::cpu::{fma_peak_gflops, model_shapes, CpuGemm, GemmKind};
+    use trajgraph_core::kernels::conv::{tap_offsets, tap_offsets_len, ConvGeom};
     use trajgraph_core::kernels::gemm::Gemm;
     let kind = GemmKind::detect();
     let peak = fma_peak_gflops(kind);
@@ -455,53 +456,43 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
         (1500, 2 * h, h, "eGCN message+root, 1500 rows".to_string()),
     );
     shapes.push((23, 2 * h, h, "decoder head, 23 rows".to_string()));
+    let fill = |len: usize, period: usize| -> Vec<f32> {
+        (0..len)
+            .map(|i| ((i % period) as f32 - (period / 2) as f32) * 0.05)
+            .collect()
+    };
     let mut rows = Vec::new();
     for (m, k, n, label) in shapes {
-        let a: Vec<f32> = (0..m * k).map(|i| ((i % 13) as f32 - 6.0) * 0.05).collect();
-        let b: Vec<f32> = (0..k * n).map(|i| ((i % 7) as f32 - 3.0) * 0.05).collect();
+        let (a, b) = (fill(m * k, 13), fill(k * n, 7));
         let mut c = vec![0.0f32; m * n];
-        let flop = 2.0 * (m * k * n) as f64;
-        let reps = ((2e8 / flop) as usize).max(1);
         let mut g = CpuGemm::new(kind, k);
-        let mut ours = || g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
-        let (fa, fb) = (
-            faer::MatRef::from_row_major_slice(&a, m, k),
-            faer::MatRef::from_row_major_slice(&b, k, n),
-        );
-        let mut fc = vec![0.0f32; m * n];
-        let mut theirs = || {
-            faer::linalg::matmul::matmul(
-                faer::MatMut::from_row_major_slice_mut(&mut fc, m, n),
-                faer::Accum::Replace,
-                fa,
-                fb,
-                1.0f32,
-                faer::Par::Seq,
-            )
-        };
-        ours();
-        theirs();
-        let (mut best_ours, mut best_faer) = (f64::MAX, f64::MAX);
-        for _ in 0..7 {
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                ours();
-            }
-            best_ours = best_ours.min(t.elapsed().as_secs_f64() / reps as f64);
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                theirs();
-            }
-            best_faer = best_faer.min(t.elapsed().as_secs_f64() / reps as f64);
+        let ours = || g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
+        let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);
+        rows.push((label, m, k, n, o, f));
+    }
+    // The map encoder as the engine runs it: the indirect (im2col-free) product over a batch of patches, read
+    // through the layer's tap offsets; faer runs the same product on the materialised im2col matrix.
+    if cfg.map_ae {
+        let batch = trajgraph_core::model::plan::PATCH_BATCH;
+        for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
+            let geom = ConvGeom::from(l);
+            let (taps, ch) = (geom.k * geom.k, geom.in_ch);
+            let (img_rows, in_len) = (geom.out_px * geom.out_px, geom.in_px * geom.in_px * ch);
+            let (m, k, n) = (batch * img_rows, taps * ch, geom.out_ch);
+            let mut offsets = vec![0u32; tap_offsets_len(geom.out_px, geom.k)];
+            tap_offsets(&mut offsets, &geom);
+            let (input, b, a) = (fill(batch * in_len, 13), fill(k * n, 7), fill(m * k, 13));
+            let mut c = vec![0.0f32; m * n];
+            let mut g = CpuGemm::new(kind, k);
+            let ours = || {
+                g.gemm_indirect(
+                    m, n, taps, ch, &input, &offsets, img_rows, in_len, &b, n, &mut c, n,
+                )
+            };
+            let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);
+            let label = format!("map encoder layer {} indirect x{batch}", i + 1);
+            rows.push((label, m, k, n, o, f));
         }
-        rows.push((
-            label,
-            m,
-            k,
-            n,
-            flop / best_ours / 1e9,
-            flop / best_faer / 1e9,
-        ));
     }
     let mut s = String::new();
     if json {
@@ -533,28 +524,105 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
             );
         }
     }
+    if !cfg!(feature = "faer") {
+        let _ = writeln!(
+            s,
+            "faer is not compiled in (feature `faer` of trajgraph-tools is off): its column reads \"-\""
+        );
+    }
     let _ = writeln!(
         s,
-        "{:<32} {:>5} {:>5} {:>4} | {:>9} {:>6} | {:>9} {:>6} | {:>9}",
+        "{:<36} {:>5} {:>5} {:>4} | {:>9} {:>6} | {:>9} {:>6} | {:>9}",
         "shape", "m", "k", "n", "ours GF/s", "% peak", "faer GF/s", "% peak", "ours/faer"
     );
     for (l, m, k, n, ours, faer) in &rows {
         let pct = |g: f64| peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
+        let (fg, fp, ratio) = match faer {
+            Some(f) => (format!("{f:.1}"), pct(*f), format!("{:.2}x", ours / f)),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
         let _ = writeln!(
             s,
-            "{:<32} {:>5} {:>5} {:>4} | {:>9.1} {:>6} | {:>9.1} {:>6} | {:>8.2}x",
+            "{:<36} {:>5} {:>5} {:>4} | {:>9.1} {:>6} | {:>9} {:>6} | {:>9}",
             l,
             m,
             k,
             n,
             ours,
             pct(*ours),
-            faer,
-            pct(*faer),
-            ours / faer
+            fg,
+            fp,
+            ratio
         );
     }
     s
+}
+
+/// GFLOP/s of `ours` and of `theirs` (when given) on a product of `macs` multiply-adds: one warm-up call each,
+/// then the best of 7 rounds of about 0.2 GFLOP, the two alternating so that both see the same machine state.
+fn time_pair(
+    mut ours: impl FnMut(),
+    mut theirs: Option<impl FnMut()>,
+    macs: usize,
+) -> (f64, Option<f64>) {
+    let flop = 2.0 * macs as f64;
+    let reps = ((2e8 / flop) as usize).max(1);
+    ours();
+    if let Some(f) = theirs.as_mut() {
+        f();
+    }
+    let (mut best_ours, mut best_faer) = (f64::MAX, f64::MAX);
+    for _ in 0..7 {
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            ours();
+        }
+        best_ours = best_ours.min(t.elapsed().as_secs_f64() / reps as f64);
+        if let Some(f) = theirs.as_mut() {
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                f();
+            }
+            best_faer = best_faer.min(t.elapsed().as_secs_f64() / reps as f64);
+        }
+    }
+    let gflops = |secs: f64| flop / secs / 1e9;
+    (
+        gflops(best_ours),
+        theirs.is_some().then(|| gflops(best_faer)),
+    )
+}
+
+/// faer's sequential `matmul` of the same row-major operands, as a closure to time; `None` when the tools are
+/// built without the `faer` feature (the fuzz build leaves it out).
+#[cfg(feature = "faer")]
+fn faer_matmul<'a>(
+    a: &'a [f32],
+    b: &'a [f32],
+    m: usize,
+    k: usize,
+    n: usize,
+) -> Option<impl FnMut() + 'a> {
+    let (fa, fb) = (
+        faer::MatRef::from_row_major_slice(a, m, k),
+        faer::MatRef::from_row_major_slice(b, k, n),
+    );
+    let mut fc = vec![0.0f32; m * n];
+    Some(move || {
+        faer::linalg::matmul::matmul(
+            faer::MatMut::from_row_major_slice_mut(&mut fc, m, n),
+            faer::Accum::Replace,
+            fa,
+            fb,
+            1.0f32,
+            faer::Par::Seq,
+        )
+    })
+}
+
+#[cfg(not(feature = "faer"))]
+fn faer_matmul(_: &[f32], _: &[f32], _: usize, _: usize, _: usize) -> Option<fn()> {
+    None
 }
 
 /// `trajgraph plan`: the footprint of one forward pass at a capacity, part by part.

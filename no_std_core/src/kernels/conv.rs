@@ -73,6 +73,20 @@ pub struct ConvGeom {
     pub pad: usize,
 }
 
+impl From<&crate::config::ConvLayer> for ConvGeom {
+    fn from(l: &crate::config::ConvLayer) -> ConvGeom {
+        ConvGeom {
+            in_px: l.in_px as usize,
+            in_ch: l.in_ch as usize,
+            out_px: l.out_px as usize,
+            out_ch: l.out_ch as usize,
+            k: l.kernel as usize,
+            stride: l.stride as usize,
+            pad: l.padding as usize,
+        }
+    }
+}
+
 /// `u32`s of the tap offsets of one layer ([`tap_offsets`]).
 pub fn tap_offsets_len(out_px: usize, k: usize) -> usize {
     out_px * out_px * k * k

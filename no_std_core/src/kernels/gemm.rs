@@ -527,6 +527,117 @@ pub mod suite {
         }
     }
 
+    /// A row's result must not depend on the rows computed with it: every output element is one reduction in a
+    /// fixed order whatever `m` (the engine's frame-to-frame reuse and its patch batches rely on it). Compares,
+    /// bit for bit, a product of `m` rows with the same rows computed alone and in windows, for every `m` up to 30
+    /// (past every small-row threshold and tile height), both modes, dense and indirect.
+    pub fn check_row_independence<G: Gemm>(g: &mut G, buf: &mut [f32]) {
+        let mut seed = 0x0bad_cafeu64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        };
+        let ms: &[usize] = if cfg!(miri) {
+            &[1, 5, 13]
+        } else {
+            &[1, 2, 3, 4, 5, 6, 7, 8, 11, 12, 13, 16, 23, 24, 25, 30]
+        };
+        let (max_m, max_k, max_n) = (30, 300, 130);
+        let (a, rest) = buf.split_at_mut(max_m * max_k);
+        let (b, rest) = rest.split_at_mut(max_k * max_n);
+        let (c_all, rest) = rest.split_at_mut(max_m * max_n);
+        let c_part = &mut rest[..max_m * max_n];
+        a.iter_mut().chain(b.iter_mut()).for_each(|x| *x = next());
+        for &(n, k) in &[(7usize, 5usize), (33, 300), (128, 256), (130, 64)] {
+            if cfg!(miri) && k > 64 {
+                continue;
+            }
+            for &m in ms {
+                for &accumulate in &[false, true] {
+                    c_all[..m * n].iter_mut().for_each(|x| *x = next());
+                    c_part[..m * n].copy_from_slice(&c_all[..m * n]);
+                    g.gemm(m, n, k, a, k, b, n, c_all, n, accumulate);
+                    for w in [1usize, 4, 7] {
+                        let mut i = 0;
+                        while i < m {
+                            let h = w.min(m - i);
+                            g.gemm(
+                                h,
+                                n,
+                                k,
+                                &a[i * k..],
+                                k,
+                                b,
+                                n,
+                                &mut c_part[i * n..],
+                                n,
+                                accumulate,
+                            );
+                            i += h;
+                        }
+                        for (q, (x, y)) in c_all[..m * n].iter().zip(&c_part[..m * n]).enumerate() {
+                            assert_eq!(
+                                x.to_bits(),
+                                y.to_bits(),
+                                "row {} of {m} (n {n} k {k} acc {accumulate}) differs when computed {w} rows at a time",
+                                q / n
+                            );
+                        }
+                        // Undo the windows' accumulation for the next window size.
+                        if accumulate {
+                            break;
+                        }
+                    }
+                }
+            }
+        }
+        // Indirect: a batch of images against each image alone (the map encoder's batches of patches).
+        let (taps, ch, img_rows, n) = (16usize, 10usize, 5usize, 33usize);
+        let img_len = 60usize;
+        let mut offsets = [0u32; 5 * 16];
+        for (q, o) in offsets.iter_mut().enumerate() {
+            *o = if q % 7 == 3 {
+                PAD
+            } else {
+                ((q * 13) % (img_len - ch)) as u32
+            };
+        }
+        let (input, rest) = buf.split_at_mut(8 * img_len);
+        let (b, rest) = rest.split_at_mut(taps * ch * n);
+        let (c_all, rest) = rest.split_at_mut(8 * img_rows * n);
+        let c_one = &mut rest[..img_rows * n];
+        input
+            .iter_mut()
+            .chain(b.iter_mut())
+            .for_each(|x| *x = next());
+        for nb in 1..=8usize {
+            let m = nb * img_rows;
+            g.gemm_indirect(
+                m, n, taps, ch, input, &offsets, img_rows, img_len, b, n, c_all, n,
+            );
+            for p in 0..nb {
+                let img = &input[p * img_len..(p + 1) * img_len];
+                g.gemm_indirect(
+                    img_rows, n, taps, ch, img, &offsets, img_rows, 0, b, n, c_one, n,
+                );
+                for (q, (x, y)) in c_all[p * img_rows * n..(p + 1) * img_rows * n]
+                    .iter()
+                    .zip(c_one.iter())
+                    .enumerate()
+                {
+                    assert_eq!(
+                        x.to_bits(),
+                        y.to_bits(),
+                        "indirect: image {p} of a batch of {nb}, row {}, differs from the image alone",
+                        q / n
+                    );
+                }
+            }
+        }
+    }
+
     /// Elements of scratch [`check`] needs.
     pub const BUFFER: usize = 129 * 132 + 129 * 134 + 2 * 129 * 130;
 }

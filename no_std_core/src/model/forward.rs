@@ -811,15 +811,7 @@ fn gat_relation<G: Gemm>(
 }
 
 fn conv_geom(l: &crate::config::ConvLayer) -> ConvGeom {
-    ConvGeom {
-        in_px: l.in_px as usize,
-        in_ch: l.in_ch as usize,
-        out_px: l.out_px as usize,
-        out_ch: l.out_ch as usize,
-        k: l.kernel as usize,
-        stride: l.stride as usize,
-        pad: l.padding as usize,
-    }
+    ConvGeom::from(l)
 }
 
 #[allow(clippy::too_many_arguments)]
