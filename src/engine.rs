@@ -13,6 +13,7 @@ use trajgraph_core::model::{
     Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
+use crate::cpu::split::{RowSplit, SplitGemm};
 use crate::cpu::{CpuGemm, GemmKind};
 use crate::graph::Graph;
 use crate::weights::Weights;
@@ -66,6 +67,9 @@ pub struct Engine {
     out: [[Vec<f32>; 3]; 2],
     counts: OutputCounts,
     gemm: CpuGemm,
+    /// The helper thread of [`Engine::split_rows`]: the forward pass's large products are cut between it and
+    /// the calling thread.
+    split: Option<RowSplit>,
 }
 
 impl Engine {
@@ -123,7 +127,25 @@ impl Engine {
             out,
             counts: OutputCounts::default(),
             gemm,
+            split: None,
         })
+    }
+
+    /// Starts a helper thread that computes the second part of every large matrix product of
+    /// [`Engine::forward`] (rows cut in two; src/cpu/split.rs). The outputs stay bit-identical to one thread's:
+    /// each row of a product is one fixed-order reduction whatever rows are computed with it. Idempotent.
+    /// [`Engine::encode_patches`] stays on the calling thread.
+    pub fn split_rows(&mut self) -> std::io::Result<()> {
+        if self.split.is_none() {
+            let max_k = crate::cpu::max_inner_dim(self.weights.config());
+            self.split = Some(RowSplit::start(self.gemm.kind(), max_k)?);
+        }
+        Ok(())
+    }
+
+    /// Matrix products cut between two threads so far (0 without [`Engine::split_rows`]).
+    pub fn split_products(&self) -> u64 {
+        self.split.as_ref().map_or(0, RowSplit::products)
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -142,9 +164,12 @@ impl Engine {
         self.gemm.kind()
     }
 
-    /// Bytes of working memory (arenas, outputs, derived tensors), allocated once at init.
+    /// Bytes of working memory (arenas, outputs, derived tensors, the kernels' packing scratch, the row-split
+    /// helper's), allocated once at init.
     pub fn arena_bytes(&self) -> usize {
         4 * (self.arena.len() + self.iarena.len() + self.derived.len())
+            + self.gemm.scratch_bytes()
+            + self.split.as_ref().map_or(0, |s| s.scratch_bytes)
             + self
                 .out
                 .iter()
@@ -181,7 +206,10 @@ impl Engine {
             g,
             &mut self.arena,
             &mut self.iarena,
-            &mut self.gemm,
+            &mut SplitGemm {
+                gemm: &mut self.gemm,
+                split: self.split.as_ref(),
+            },
             &mut bufs,
             probe,
         )?;

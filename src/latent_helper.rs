@@ -127,7 +127,7 @@ impl Helper {
                     theirs.wake.notify_all();
                 }
             })
-            .map_err(|_| PredictorError::Helper("could not start the thread"))?;
+            .map_err(|_| PredictorError::Helper("could not start the map-latent thread"))?;
         Ok(Helper {
             shared,
             thread: Some(thread),
@@ -188,7 +188,9 @@ impl Pending<'_> {
         self.waited = true;
         match j.result.replace(Ok(())) {
             Some(r) => r.map_err(PredictorError::Forward),
-            None => Err(PredictorError::Helper("panicked (a bug)")),
+            None => Err(PredictorError::Helper(
+                "the map-latent thread panicked (a bug)",
+            )),
         }
     }
 

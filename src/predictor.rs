@@ -26,17 +26,24 @@
 //!
 //! Threads and memory: a `Predictor` is `Send` (move it to the thread that runs it) but not shared: `push` and
 //! `predict` take `&mut self`. With [`PredictorOptions::threads`] 1 (the default) it runs on the calling thread
-//! only. With 2, [`Predictor::new`] starts one helper thread that lives as long as the predictor; in every
-//! `predict` of a model with the map autoencoder, the helper renders and encodes the second half of the frame's
-//! map-latent misses (in miss order) while the calling thread does the first half, and the calling thread waits
-//! for it before the network runs. Work is split over patches only: each latent is computed whole by one thread
-//! with the same kernels, so the forecasts are bit-identical to one thread's (tests/predictor.rs). The helper is
-//! not pinned (pin the process or give the calling thread a real-time priority as the vehicle's scheduling
-//! requires); if its core is busy, `predict` waits for it, so a second thread is worth it only with a core to
-//! spare. Models without the map autoencoder run on the calling thread whatever the option. Nothing is allocated
-//! after [`Predictor::new`], on either thread (tests/predictor.rs counts the calling thread's allocations; the
-//! helper's loop holds no allocating call); [`Predictor::memory`] gives the sizes of its buffers, the helper's
-//! engine included.
+//! only. With 2, [`Predictor::new`] starts helper threads that live as long as the predictor, and each works only
+//! while the calling thread waits for it or works beside it:
+//! - in every `predict` of a model with the map autoencoder, one helper renders and encodes the second half of
+//!   the frame's map-latent misses (in miss order) while the calling thread does the first half, and the calling
+//!   thread waits for it before the network runs (work split over patches: each latent is computed whole by one
+//!   thread);
+//! - in the network itself, every matrix product of at least 2 M multiply-adds is cut by rows: the calling thread
+//!   computes the first part, a second helper the rest (src/cpu/split.rs; work split over output rows). If that
+//!   helper has not taken its part by the time the calling thread is done with its own, the calling thread
+//!   computes it too, so a busy second core costs at most the wake-up, never a wait for a thread that has not
+//!   started.
+//!
+//! Every output row is computed by one thread with the same kernels and the same reduction order, so the
+//! forecasts are bit-identical to one thread's (tests/predictor.rs). The helpers are not pinned (pin the process
+//! or give the calling thread a real-time priority as the vehicle's scheduling requires); a second thread is
+//! worth it only with a core to spare. Nothing is allocated after [`Predictor::new`], on any thread
+//! (tests/predictor.rs counts the calling thread's allocations; the helpers' loops hold no allocating call);
+//! [`Predictor::memory`] gives the sizes of its buffers, the helpers' included.
 
 use std::fmt;
 use std::path::Path;
@@ -69,7 +76,8 @@ pub struct PredictorOptions {
     /// Entries of the map-latent cache (MA variant); 0 turns reuse off (every patch rendered and encoded every
     /// frame). Raised to at least twice the agent nodes of one frame when not 0.
     pub latent_cache: usize,
-    /// 1, or 2 for a helper thread that shares the map-latent work (module docs: who owns it, what it does).
+    /// 1, or 2 for helper threads that share the map-latent work and the network's large matrix products (module
+    /// docs: who owns them, what they do).
     pub threads: usize,
 }
 
@@ -110,7 +118,7 @@ pub enum PredictorError {
     Forward(ForwardError),
     /// The network gave a non-finite value for this track: no forecast is returned for the frame.
     NonFinite { track_id: i64 },
-    /// The map-latent helper thread of a two-thread predictor could not be started, or panicked (a bug).
+    /// A helper thread of a two-thread predictor could not be started, or the map-latent one panicked (a bug).
     Helper(&'static str),
 }
 
@@ -142,7 +150,7 @@ impl fmt::Display for PredictorError {
                 "the network gave a non-finite output for track {track_id} (weights or input out of range); \
                  no forecast for this frame"
             ),
-            PredictorError::Helper(what) => write!(f, "map-latent helper thread: {what}"),
+            PredictorError::Helper(what) => write!(f, "helper thread: {what}"),
         }
     }
 }
@@ -602,7 +610,13 @@ impl Predictor {
             .map(|a| a.lanelet_ids.len())
             .max()
             .unwrap_or(0);
-        let engine = Engine::new(weights, builder.capacity()).map_err(PredictorError::Engine)?;
+        let mut engine =
+            Engine::new(weights, builder.capacity()).map_err(PredictorError::Engine)?;
+        if opts.threads == 2 {
+            engine
+                .split_rows()
+                .map_err(|_| PredictorError::Helper("could not start the row-split thread"))?;
+        }
         let nodes = [0, 1].map(|t| opts.max_agents[t] * steps);
         let latents = cfg.map_ae.then(|| {
             let me = &cfg.map_encoder;

@@ -66,6 +66,67 @@ fn bits(p: &Prediction<'_>) -> Vec<u32> {
         .collect()
 }
 
+/// The network's large products cut by rows between two threads (`threads: 2`) give the one-thread bits, with the
+/// shipped INTERACTION model (hidden 128: the golden models' products are below the split threshold), and the
+/// calling thread allocates nothing.
+#[test]
+fn row_split_products_are_bit_identical_to_one_thread() {
+    let weights = || Weights::open(&root().join("weights/interaction.tgw")).unwrap();
+    let anchors = weights().config().graph.anchors;
+    let location = "DR_USA_Roundabout_SR";
+    let m = compile_osm_file(
+        &interaction().join(format!("maps/{location}.osm")),
+        Some((0.0, 0.0)),
+        &CompileOptions {
+            anchors: Some(anchors),
+            ..CompileOptions::default()
+        },
+    )
+    .unwrap();
+    let dir = interaction().join(format!("recorded_trackfiles/{location}"));
+    let tracks = Tracks::read_list(&format!(
+        "{},{}",
+        dir.join("vehicle_tracks_000.csv").display(),
+        dir.join("pedestrian_tracks_000.csv").display()
+    ))
+    .unwrap();
+    let opts = options();
+    let mut one = Predictor::new(m.clone(), weights(), opts).unwrap();
+    let mut two = Predictor::new(m, weights(), PredictorOptions { threads: 2, ..opts }).unwrap();
+    let mut states: Vec<AgentState> = Vec::with_capacity(1024);
+    let (mut compared, mut allocs) = (0, 0);
+    for (i, &t) in tracks.timestamps().iter().take(300).enumerate() {
+        tracks.states_at(t, &mut states);
+        let f = frame(t, &states);
+        one.push(&f).unwrap();
+        let a = one.predict().map(|_| ());
+        let before = counting::thread_allocations();
+        two.push(&f).unwrap();
+        let b = two.predict().map(|_| ());
+        if i >= 30 {
+            allocs += counting::thread_allocations() - before;
+        }
+        assert_eq!(a.is_ok(), b.is_ok(), "frame at {t} ms: {a:?} vs {b:?}");
+        if a.is_ok() {
+            assert_eq!(
+                bits(&one.engine().prediction()),
+                bits(&two.engine().prediction()),
+                "frame at {t} ms: two threads differ from one"
+            );
+            compared += 1;
+        }
+    }
+    let split = two.engine().split_products();
+    println!("{compared} frames compared; {split} products split");
+    assert!(compared >= 250, "only {compared} frames with agents");
+    assert!(split > 0, "no product was split: the test checks nothing");
+    assert_eq!(one.engine().split_products(), 0);
+    assert_eq!(
+        allocs, 0,
+        "the two-thread predictor allocated after warm-up"
+    );
+}
+
 #[test]
 fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
     let dir = interaction().join("recorded_trackfiles/DR_USA_Intersection_EP0");

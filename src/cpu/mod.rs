@@ -8,6 +8,7 @@
 pub mod fpmode;
 #[cfg(target_arch = "aarch64")]
 pub mod neon;
+pub mod split;
 #[cfg(target_arch = "x86_64")]
 pub mod x86;
 
@@ -135,6 +136,17 @@ impl CpuGemm {
 
     pub fn kind(&self) -> GemmKind {
         self.kind
+    }
+
+    /// Bytes of its packing scratch (allocated in [`CpuGemm::new`]).
+    pub fn scratch_bytes(&self) -> usize {
+        match &self.imp {
+            Imp::Reference | Imp::Portable => 0,
+            #[cfg(target_arch = "x86_64")]
+            Imp::X86(g) => g.scratch_bytes(),
+            #[cfg(target_arch = "aarch64")]
+            Imp::Neon(g) => g.scratch_bytes(),
+        }
     }
 }
 

@@ -40,6 +40,11 @@ pub struct NeonGemm {
 }
 
 impl NeonGemm {
+    /// Bytes of its packing scratch.
+    pub fn scratch_bytes(&self) -> usize {
+        4 * (self.pack.len() + self.zeros.len())
+    }
+
     /// `None` without NEON. `max_k` bounds the inner dimension of the products to come.
     pub fn new(max_k: usize) -> Option<NeonGemm> {
         supported().then(|| NeonGemm {

@@ -99,6 +99,11 @@ impl X86Gemm {
     pub fn isa(&self) -> Isa {
         self.isa
     }
+
+    /// Bytes of its packing scratch.
+    pub fn scratch_bytes(&self) -> usize {
+        4 * (self.pack.len() + self.zeros.len())
+    }
 }
 
 impl Gemm for X86Gemm {

@@ -267,8 +267,8 @@ enum Command {
         /// No progress bar (with --stream).
         #[arg(long)]
         quiet: bool,
-        /// 2: a helper thread renders and encodes half of each frame's new map patches (models with the map
-        /// autoencoder; bit-identical forecasts). 1: the calling thread only.
+        /// 2: helper threads take half of each frame's new map patches (models with the map autoencoder) and
+        /// part of the network's large matrix products (bit-identical forecasts). 1: the calling thread only.
         #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
         threads: u64,
     },

@@ -1,0 +1,468 @@
+//! Row splitting of large matrix products over two threads (`PredictorOptions::threads` 2, `Engine::split_rows`).
+//!
+//! A product's rows are independent: every output element is one reduction in a fixed order over its own row of
+//! `A`, whatever rows are computed with it (the kernel suite's `check_row_independence` holds every kernel to it).
+//! So a product of `m` rows can be cut at a row `h`: the calling thread computes rows `0..h`, a helper thread
+//! rows `h..m`, and `C` holds the same bits as one thread's product.
+//!
+//! Hand-off: a mutex and two condition variables made at start-up (no allocation per product). The caller posts
+//! the job, computes its own rows, then either finds the job still untaken and computes the rest itself, or
+//! waits for the helper that took it. A helper that is slow to wake (the other core busy) therefore costs at
+//! most the caller's own half, never a missed product. The operands are lent by raw pointer for the duration
+//! of one job, which is why this module may use `unsafe`.
+
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
+
+use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, Gemm};
+
+use super::{CpuGemm, GemmKind};
+
+/// Products with fewer multiply-adds stay on one thread: waking the helper (tens of microseconds) would cost
+/// more than half of the product saves.
+pub const SPLIT_MIN_MACS: usize = 2 << 20;
+
+/// Split points are multiples of this many rows (every kernel's tile height divides it), so both halves run full
+/// tiles.
+const ROW_QUANTUM: usize = 24;
+
+/// One lent product: the helper's rows only.
+#[derive(Clone, Copy)]
+enum Op {
+    None,
+    Dense {
+        m: usize,
+        n: usize,
+        k: usize,
+        a: *const f32,
+        a_len: usize,
+        lda: usize,
+        b: *const f32,
+        b_len: usize,
+        ldb: usize,
+        c: *mut f32,
+        c_len: usize,
+        ldc: usize,
+        accumulate: bool,
+    },
+    Indirect {
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: *const f32,
+        input_len: usize,
+        offsets: *const u32,
+        offsets_len: usize,
+        img_rows: usize,
+        img_stride: usize,
+        b: *const f32,
+        b_len: usize,
+        ldb: usize,
+        c: *mut f32,
+        c_len: usize,
+        ldc: usize,
+    },
+}
+
+struct Job {
+    posted: u64,
+    taken: u64,
+    done: u64,
+    /// The helper panicked on the last job it took (a bug): the caller computes those rows itself.
+    failed: bool,
+    quit: bool,
+    op: Op,
+}
+
+// SAFETY: the pointers of `op` are dereferenced only by the helper, between taking the job and marking it done,
+// while the posting thread waits and leaves those rows alone (see `RowSplit::run`).
+unsafe impl Send for Job {}
+
+struct Shared {
+    job: Mutex<Job>,
+    wake: Condvar,
+    finished: Condvar,
+}
+
+fn lock(m: &Mutex<Job>) -> MutexGuard<'_, Job> {
+    // A helper panic is caught before it can leave the counters inconsistent.
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+/// The helper thread that computes the second part of split products, with a kernel (and packing scratch) of its
+/// own. Stopped and joined on drop.
+pub struct RowSplit {
+    shared: Arc<Shared>,
+    thread: Option<std::thread::JoinHandle<()>>,
+    /// The helper kernel's packing scratch.
+    pub scratch_bytes: usize,
+}
+
+impl std::fmt::Debug for RowSplit {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RowSplit")
+    }
+}
+
+impl RowSplit {
+    /// Starts the helper with a kernel of `kind` reserved for inner dimensions up to `max_k`.
+    pub fn start(kind: GemmKind, max_k: usize) -> std::io::Result<RowSplit> {
+        let shared = Arc::new(Shared {
+            job: Mutex::new(Job {
+                posted: 0,
+                taken: 0,
+                done: 0,
+                failed: false,
+                quit: false,
+                op: Op::None,
+            }),
+            wake: Condvar::new(),
+            finished: Condvar::new(),
+        });
+        let theirs = Arc::clone(&shared);
+        let mut gemm = CpuGemm::new(kind, max_k);
+        let scratch_bytes = gemm.scratch_bytes();
+        let thread = std::thread::Builder::new()
+            .name("trajgraph-rows".into())
+            .spawn(move || loop {
+                let (op, seq) = {
+                    let mut j = lock(&theirs.job);
+                    while j.taken == j.posted && !j.quit {
+                        j = theirs.wake.wait(j).unwrap_or_else(PoisonError::into_inner);
+                    }
+                    if j.quit {
+                        return;
+                    }
+                    j.taken = j.posted;
+                    (j.op, j.posted)
+                };
+                let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                    // SAFETY: valid until this job is marked done (`Job`); the rows are the helper's alone.
+                    unsafe { run(&mut gemm, op) }
+                }))
+                .is_ok();
+                let mut j = lock(&theirs.job);
+                j.done = seq;
+                j.failed = !ok;
+                drop(j);
+                theirs.finished.notify_one();
+            })?;
+        Ok(RowSplit {
+            shared,
+            thread: Some(thread),
+            scratch_bytes,
+        })
+    }
+
+    /// Products split so far (whichever thread computed their second part).
+    pub fn products(&self) -> u64 {
+        lock(&self.shared.job).posted
+    }
+
+    /// Lends `op` to the helper, runs `mine` on this thread, then makes sure `op` is done: by the helper if it
+    /// took it, else here, with `gemm`.
+    fn split(&self, gemm: &mut CpuGemm, op: Op, mine: impl FnOnce(&mut CpuGemm)) {
+        let seq = {
+            let mut j = lock(&self.shared.job);
+            j.posted += 1;
+            j.op = op;
+            j.posted
+        };
+        self.shared.wake.notify_one();
+        mine(gemm);
+        let mut j = lock(&self.shared.job);
+        if j.taken < seq {
+            // Not taken: withdraw it and compute it here.
+            j.taken = seq;
+            j.done = seq;
+            drop(j);
+            // SAFETY: the operands are the caller's and valid; the helper will not see this job.
+            unsafe { run(gemm, op) };
+            return;
+        }
+        while j.done < seq {
+            j = self
+                .shared
+                .finished
+                .wait(j)
+                .unwrap_or_else(PoisonError::into_inner);
+        }
+        let failed = std::mem::replace(&mut j.failed, false);
+        drop(j);
+        if failed {
+            // SAFETY: as above; the helper has let go of the job.
+            unsafe { run(gemm, op) };
+        }
+    }
+}
+
+impl Drop for RowSplit {
+    fn drop(&mut self) {
+        lock(&self.shared.job).quit = true;
+        self.shared.wake.notify_all();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// # Safety
+/// Every pointer of `op` is valid for its length, and no other thread touches the rows of `C` it names.
+unsafe fn run(g: &mut CpuGemm, op: Op) {
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        match op {
+            Op::None => {}
+            Op::Dense {
+                m,
+                n,
+                k,
+                a,
+                a_len,
+                lda,
+                b,
+                b_len,
+                ldb,
+                c,
+                c_len,
+                ldc,
+                accumulate,
+            } => g.gemm(
+                m,
+                n,
+                k,
+                std::slice::from_raw_parts(a, a_len),
+                lda,
+                std::slice::from_raw_parts(b, b_len),
+                ldb,
+                std::slice::from_raw_parts_mut(c, c_len),
+                ldc,
+                accumulate,
+            ),
+            Op::Indirect {
+                m,
+                n,
+                taps,
+                ch,
+                input,
+                input_len,
+                offsets,
+                offsets_len,
+                img_rows,
+                img_stride,
+                b,
+                b_len,
+                ldb,
+                c,
+                c_len,
+                ldc,
+            } => g.gemm_indirect(
+                m,
+                n,
+                taps,
+                ch,
+                std::slice::from_raw_parts(input, input_len),
+                std::slice::from_raw_parts(offsets, offsets_len),
+                img_rows,
+                img_stride,
+                std::slice::from_raw_parts(b, b_len),
+                ldb,
+                std::slice::from_raw_parts_mut(c, c_len),
+                ldc,
+            ),
+        }
+    }
+}
+
+/// A [`Gemm`] that splits large products between the calling thread (`gemm`) and `split`'s helper; small ones,
+/// and every product when `split` is `None`, run on `gemm` alone.
+pub struct SplitGemm<'a> {
+    pub gemm: &'a mut CpuGemm,
+    pub split: Option<&'a RowSplit>,
+}
+
+impl SplitGemm<'_> {
+    /// The row to cut `m` rows at, if the product is worth splitting.
+    fn cut(&self, m: usize, macs: usize) -> Option<usize> {
+        self.split?;
+        if macs < SPLIT_MIN_MACS || m < 2 * ROW_QUANTUM {
+            return None;
+        }
+        Some((m / 2).div_ceil(ROW_QUANTUM) * ROW_QUANTUM)
+    }
+}
+
+impl Gemm for SplitGemm<'_> {
+    fn gemm(
+        &mut self,
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &[f32],
+        lda: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+        accumulate: bool,
+    ) {
+        let (Some(h), Some(split)) = (self.cut(m, m * n * k), self.split) else {
+            return self.gemm.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+        };
+        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
+        let (c0, c1) = c.split_at_mut(h * ldc);
+        let a1 = &a[h * lda..];
+        let op = Op::Dense {
+            m: m - h,
+            n,
+            k,
+            a: a1.as_ptr(),
+            a_len: a1.len(),
+            lda,
+            b: b.as_ptr(),
+            b_len: b.len(),
+            ldb,
+            c: c1.as_mut_ptr(),
+            c_len: c1.len(),
+            ldc,
+            accumulate,
+        };
+        split.split(self.gemm, op, |g| {
+            g.gemm(h, n, k, a, lda, b, ldb, c0, ldc, accumulate)
+        });
+    }
+
+    fn prefers_indirect(&self) -> bool {
+        self.gemm.prefers_indirect()
+    }
+
+    fn gemm_indirect(
+        &mut self,
+        m: usize,
+        n: usize,
+        taps: usize,
+        ch: usize,
+        input: &[f32],
+        offsets: &[u32],
+        img_rows: usize,
+        img_stride: usize,
+        b: &[f32],
+        ldb: usize,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
+        // Cut between images (the map encoder's batches of patches), so that each part is a whole batch.
+        let images = m.checked_div(img_rows).unwrap_or(0);
+        let cut = (images >= 2 && images * img_rows == m && img_stride > 0)
+            .then(|| self.split.map(|s| (s, images.div_ceil(2) * img_rows)))
+            .flatten()
+            .filter(|_| m * n * taps * ch >= SPLIT_MIN_MACS);
+        let Some((split, h)) = cut else {
+            return self.gemm.gemm_indirect(
+                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+            );
+        };
+        check_indirect(
+            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
+        );
+        let (c0, c1) = c.split_at_mut(h * ldc);
+        let input1 = &input[(h / img_rows) * img_stride..];
+        let op = Op::Indirect {
+            m: m - h,
+            n,
+            taps,
+            ch,
+            input: input1.as_ptr(),
+            input_len: input1.len(),
+            offsets: offsets.as_ptr(),
+            offsets_len: offsets.len(),
+            img_rows,
+            img_stride,
+            b: b.as_ptr(),
+            b_len: b.len(),
+            ldb,
+            c: c1.as_mut_ptr(),
+            c_len: c1.len(),
+            ldc,
+        };
+        split.split(self.gemm, op, |g| {
+            g.gemm_indirect(
+                h, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c0, ldc,
+            )
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use trajgraph_core::kernels::gemm::suite;
+
+    #[test]
+    fn split_products_are_bit_identical_to_one_thread() {
+        let kind = GemmKind::detect();
+        let split = RowSplit::start(kind, 512).expect("helper thread");
+        let mut one = CpuGemm::new(kind, 512);
+        let mut two_inner = CpuGemm::new(kind, 512);
+        let mut seed = 0x2545_f491u64;
+        let mut next = move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        };
+        for &(m, n, k) in &[
+            (1500usize, 128usize, 128usize),
+            (97, 130, 256),
+            (60, 70, 512),
+        ] {
+            let a: Vec<f32> = (0..m * k).map(|_| next()).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| next()).collect();
+            for accumulate in [false, true] {
+                let c0: Vec<f32> = (0..m * n).map(|_| next()).collect();
+                let (mut c1, mut c2) = (c0.clone(), c0.clone());
+                one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, accumulate);
+                let mut two = SplitGemm {
+                    gemm: &mut two_inner,
+                    split: Some(&split),
+                };
+                two.gemm(m, n, k, &a, k, &b, n, &mut c2, n, accumulate);
+                assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+        }
+        // Indirect, a batch of 8 images of 64 rows (the map encoder's layer shapes, reduced).
+        let (taps, ch, img_rows, n, img_len) = (16usize, 32usize, 64usize, 128usize, 4096usize);
+        let input: Vec<f32> = (0..8 * img_len).map(|_| next()).collect();
+        let offsets: Vec<u32> = (0..img_rows * taps)
+            .map(|q| {
+                if q % 11 == 5 {
+                    trajgraph_core::kernels::gemm::PAD
+                } else {
+                    ((q * 37) % (img_len - ch)) as u32
+                }
+            })
+            .collect();
+        let b: Vec<f32> = (0..taps * ch * n).map(|_| next()).collect();
+        let m = 8 * img_rows;
+        let (mut c1, mut c2) = (vec![0.0f32; m * n], vec![1.0f32; m * n]);
+        one.gemm_indirect(
+            m, n, taps, ch, &input, &offsets, img_rows, img_len, &b, n, &mut c1, n,
+        );
+        SplitGemm {
+            gemm: &mut two_inner,
+            split: Some(&split),
+        }
+        .gemm_indirect(
+            m, n, taps, ch, &input, &offsets, img_rows, img_len, &b, n, &mut c2, n,
+        );
+        assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // The wrapper passes the kernel suite as well.
+        let mut buf = vec![0.0f32; suite::BUFFER];
+        let mut two = SplitGemm {
+            gemm: &mut two_inner,
+            split: Some(&split),
+        };
+        suite::check(&mut two, false, &mut buf);
+        suite::check_row_independence(&mut two, &mut buf);
+    }
+}
