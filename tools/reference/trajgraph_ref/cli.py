@@ -252,6 +252,13 @@ def main(argv=None) -> int:
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.streamcompare", fromlist=["main"]).main(a)))
 
+    s = sub.add_parser("graphstats", help="SSG density against fully connected social edges and distinct anchors "
+                       "per road-bound agent, per location, from `dataset build` samples")
+    s.add_argument("--config", required=True, help="the samples' model configuration (.json)")
+    s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable)")
+    s.add_argument("--json", action="store_true", help="print JSON instead of a Markdown table")
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.graphstats", fromlist=["main"]).main(a))
+
     s = sub.add_parser("l2dump", help="dump a Lanelet2 map as the lanelet2 package sees it (for parity tests)")
     s.add_argument("osm")
     s.add_argument("--origin", required=True, help="LAT,LON")
