@@ -3,4 +3,5 @@
 
 pub mod convert;
 pub mod inspect;
+pub mod output;
 pub mod render;

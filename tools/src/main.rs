@@ -6,12 +6,13 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use trajgraph::config::ConfigFile;
 use trajgraph::cpu::GemmKind;
-use trajgraph::engine::{capacity_for, graph_input, output_file, Engine, Intermediates};
+use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::Graph;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::{StageTimer, STAGES};
 use trajgraph::weights::Weights;
 use trajgraph_core::format::Dtype;
+use trajgraph_tools::output::{output_file, Intermediates};
 use trajgraph_tools::{convert, inspect};
 
 /// `print!` that returns an error instead of panicking when stdout is closed (`trajgraph inspect x | head -1`
