@@ -32,7 +32,7 @@
 //!   the frame's map-latent misses (in miss order) while the calling thread does the first half, and the calling
 //!   thread waits for it before the network runs (work split over patches: each latent is computed whole by one
 //!   thread);
-//! - in the network itself, every matrix product of at least 2 M multiply-adds is cut by rows: the calling thread
+//! - in the network itself, every matrix product of at least 1 M multiply-adds is cut by rows: the calling thread
 //!   computes the first part, a second helper the rest (src/cpu/split.rs; work split over output rows). If that
 //!   helper has not taken its part by the time the calling thread is done with its own, the calling thread
 //!   computes it too, so a busy second core costs at most the wake-up, never a wait for a thread that has not

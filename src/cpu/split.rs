@@ -19,7 +19,7 @@ use super::{CpuGemm, GemmKind};
 
 /// Products with fewer multiply-adds stay on one thread: waking the helper (tens of microseconds) would cost
 /// more than half of the product saves.
-pub const SPLIT_MIN_MACS: usize = 2 << 20;
+pub const SPLIT_MIN_MACS: usize = 1 << 20;
 
 /// Split points are multiples of this many rows (every kernel's tile height divides it), so both halves run full
 /// tiles.
