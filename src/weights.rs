@@ -133,7 +133,13 @@ impl Weights {
             });
         }
         let len = len as usize;
-        let mut buf = MmapMut::map_anon(len.max(1)).map_err(io_err(path))?;
+        // Pre-faulted (MAP_POPULATE): the kernel maps the pages in one go instead of one fault per page during
+        // the read.
+        let mut buf = MmapOptions::new()
+            .len(len.max(1))
+            .populate()
+            .map_anon()
+            .map_err(io_err(path))?;
         f.read_exact(&mut buf[..len]).map_err(io_err(path))?;
         let mut extra = [0u8; 1];
         if f.read(&mut extra).map_err(io_err(path))? != 0 {
