@@ -25,6 +25,42 @@ pub const SPLIT_MIN_MACS: usize = 1 << 20;
 /// tiles.
 const ROW_QUANTUM: usize = 24;
 
+/// `B` and the helper's rows of `C`, lent for one job.
+#[derive(Clone, Copy)]
+struct Lent {
+    b: *const f32,
+    b_len: usize,
+    ldb: usize,
+    c: *mut f32,
+    c_len: usize,
+    ldc: usize,
+}
+
+impl Lent {
+    fn new(b: &[f32], ldb: usize, c: &mut [f32], ldc: usize) -> Lent {
+        Lent {
+            b: b.as_ptr(),
+            b_len: b.len(),
+            ldb,
+            c: c.as_mut_ptr(),
+            c_len: c.len(),
+            ldc,
+        }
+    }
+
+    /// # Safety
+    /// The slices it was made from are alive and nobody else touches the `C` rows.
+    unsafe fn parts<'a>(self) -> (&'a [f32], &'a mut [f32]) {
+        // SAFETY: forwarded from the caller.
+        unsafe {
+            (
+                std::slice::from_raw_parts(self.b, self.b_len),
+                std::slice::from_raw_parts_mut(self.c, self.c_len),
+            )
+        }
+    }
+}
+
 /// One lent product: the helper's rows only.
 #[derive(Clone, Copy)]
 enum Op {
@@ -36,12 +72,7 @@ enum Op {
         a: *const f32,
         a_len: usize,
         lda: usize,
-        b: *const f32,
-        b_len: usize,
-        ldb: usize,
-        c: *mut f32,
-        c_len: usize,
-        ldc: usize,
+        out: Lent,
         accumulate: bool,
     },
     Indirect {
@@ -55,12 +86,7 @@ enum Op {
         offsets_len: usize,
         img_rows: usize,
         img_stride: usize,
-        b: *const f32,
-        b_len: usize,
-        ldb: usize,
-        c: *mut f32,
-        c_len: usize,
-        ldc: usize,
+        out: Lent,
     },
 }
 
@@ -220,25 +246,13 @@ unsafe fn run(g: &mut CpuGemm, op: Op) {
                 a,
                 a_len,
                 lda,
-                b,
-                b_len,
-                ldb,
-                c,
-                c_len,
-                ldc,
+                out,
                 accumulate,
-            } => g.gemm(
-                m,
-                n,
-                k,
-                std::slice::from_raw_parts(a, a_len),
-                lda,
-                std::slice::from_raw_parts(b, b_len),
-                ldb,
-                std::slice::from_raw_parts_mut(c, c_len),
-                ldc,
-                accumulate,
-            ),
+            } => {
+                let (b, c) = out.parts();
+                let a = std::slice::from_raw_parts(a, a_len);
+                g.gemm(m, n, k, a, lda, b, out.ldb, c, out.ldc, accumulate)
+            }
             Op::Indirect {
                 m,
                 n,
@@ -250,26 +264,15 @@ unsafe fn run(g: &mut CpuGemm, op: Op) {
                 offsets_len,
                 img_rows,
                 img_stride,
-                b,
-                b_len,
-                ldb,
-                c,
-                c_len,
-                ldc,
-            } => g.gemm_indirect(
-                m,
-                n,
-                taps,
-                ch,
-                std::slice::from_raw_parts(input, input_len),
-                std::slice::from_raw_parts(offsets, offsets_len),
-                img_rows,
-                img_stride,
-                std::slice::from_raw_parts(b, b_len),
-                ldb,
-                std::slice::from_raw_parts_mut(c, c_len),
-                ldc,
-            ),
+                out,
+            } => {
+                let (b, c) = out.parts();
+                let input = std::slice::from_raw_parts(input, input_len);
+                let offsets = std::slice::from_raw_parts(offsets, offsets_len);
+                g.gemm_indirect(
+                    m, n, taps, ch, input, offsets, img_rows, img_stride, b, out.ldb, c, out.ldc,
+                )
+            }
         }
     }
 }
@@ -319,12 +322,7 @@ impl Gemm for SplitGemm<'_> {
             a: a1.as_ptr(),
             a_len: a1.len(),
             lda,
-            b: b.as_ptr(),
-            b_len: b.len(),
-            ldb,
-            c: c1.as_mut_ptr(),
-            c_len: c1.len(),
-            ldc,
+            out: Lent::new(b, ldb, c1, ldc),
             accumulate,
         };
         split.split(self.gemm, op, |g| {
@@ -378,12 +376,7 @@ impl Gemm for SplitGemm<'_> {
             offsets_len: offsets.len(),
             img_rows,
             img_stride,
-            b: b.as_ptr(),
-            b_len: b.len(),
-            ldb,
-            c: c1.as_mut_ptr(),
-            c_len: c1.len(),
-            ldc,
+            out: Lent::new(b, ldb, c1, ldc),
         };
         split.split(self.gemm, op, |g| {
             g.gemm_indirect(
