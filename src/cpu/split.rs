@@ -150,28 +150,12 @@ impl RowSplit {
         let scratch_bytes = gemm.scratch_bytes();
         let thread = std::thread::Builder::new()
             .name("trajgraph-rows".into())
-            .spawn(move || loop {
-                let (op, seq) = {
-                    let mut j = lock(&theirs.job);
-                    while j.taken == j.posted && !j.quit {
-                        j = theirs.wake.wait(j).unwrap_or_else(PoisonError::into_inner);
-                    }
-                    if j.quit {
-                        return;
-                    }
-                    j.taken = j.posted;
-                    (j.op, j.posted)
-                };
-                let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                    // SAFETY: valid until this job is marked done (`Job`); the rows are the helper's alone.
-                    unsafe { run(&mut gemm, op) }
-                }))
-                .is_ok();
-                let mut j = lock(&theirs.job);
-                j.done = seq;
-                j.failed = !ok;
-                drop(j);
-                theirs.finished.notify_one();
+            .spawn(move || {
+                // The products this thread takes are parts of `Engine::forward`, which flushes subnormals on the
+                // calling thread (src/cpu/fpmode.rs): this thread computes in the same mode for its whole life,
+                // or its rows would round differently from the caller's.
+                let _fp = super::fpmode::FlushSubnormals::new();
+                helper_loop(&theirs, &mut gemm)
             })?;
         Ok(RowSplit {
             shared,
@@ -219,6 +203,33 @@ impl RowSplit {
             // SAFETY: as above; the helper has let go of the job.
             unsafe { run(gemm, op) };
         }
+    }
+}
+
+/// The helper's loop: wait for a job, take it, compute it, mark it done; until `quit`.
+fn helper_loop(theirs: &Shared, gemm: &mut CpuGemm) {
+    loop {
+        let (op, seq) = {
+            let mut j = lock(&theirs.job);
+            while j.taken == j.posted && !j.quit {
+                j = theirs.wake.wait(j).unwrap_or_else(PoisonError::into_inner);
+            }
+            if j.quit {
+                return;
+            }
+            j.taken = j.posted;
+            (j.op, j.posted)
+        };
+        let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            // SAFETY: valid until this job is marked done (`Job`); the rows are the helper's alone.
+            unsafe { run(gemm, op) }
+        }))
+        .is_ok();
+        let mut j = lock(&theirs.job);
+        j.done = seq;
+        j.failed = !ok;
+        drop(j);
+        theirs.finished.notify_one();
     }
 }
 
@@ -449,6 +460,22 @@ mod tests {
             m, n, taps, ch, &input, &offsets, img_rows, img_len, &b, n, &mut c2, n,
         );
         assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        // Subnormal inputs: the forward pass flushes them (src/cpu/fpmode.rs), and the helper's rows must be
+        // computed in the same mode as the caller's (1e-39 is subnormal: with DAZ each product is 0).
+        {
+            let _fp = crate::cpu::fpmode::FlushSubnormals::new();
+            let (m, n, k) = (96usize, 128usize, 128usize);
+            let a = vec![1e-39f32; m * k];
+            let b = vec![1.0f32; k * n];
+            let (mut c1, mut c2) = (vec![1.0f32; m * n], vec![1.0f32; m * n]);
+            one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, false);
+            SplitGemm {
+                gemm: &mut two_inner,
+                split: Some(&split),
+            }
+            .gemm(m, n, k, &a, k, &b, n, &mut c2, n, false);
+            assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
         // The wrapper passes the kernel suite as well.
         let mut buf = vec![0.0f32; suite::BUFFER];
         let mut two = SplitGemm {
