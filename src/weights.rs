@@ -109,6 +109,16 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> WeightsError + '_ {
 
 const PAGE: usize = 4096;
 
+/// A page-aligned anonymous map of `len` bytes (at least one), pre-faulted (MAP_POPULATE): the kernel maps the
+/// pages in one go instead of one fault per page while it is filled.
+fn anon_map(len: usize, path: &Path) -> Result<MmapMut, WeightsError> {
+    MmapOptions::new()
+        .len(len.max(1))
+        .populate()
+        .map_anon()
+        .map_err(io_err(path))
+}
+
 fn prefault(bytes: &[u8]) {
     let mut sum = 0u8;
     for i in (0..bytes.len()).step_by(PAGE) {
@@ -133,13 +143,7 @@ impl Weights {
             });
         }
         let len = len as usize;
-        // Pre-faulted (MAP_POPULATE): the kernel maps the pages in one go instead of one fault per page during
-        // the read.
-        let mut buf = MmapOptions::new()
-            .len(len.max(1))
-            .populate()
-            .map_anon()
-            .map_err(io_err(path))?;
+        let mut buf = anon_map(len, path)?;
         f.read_exact(&mut buf[..len]).map_err(io_err(path))?;
         let mut extra = [0u8; 1];
         if f.read(&mut extra).map_err(io_err(path))? != 0 {
@@ -171,7 +175,7 @@ impl Weights {
     /// Validates a weight file held in memory (copied into an aligned map).
     pub fn from_bytes(bytes: &[u8]) -> Result<Weights, WeightsError> {
         let path = Path::new("<memory>");
-        let mut buf = MmapMut::map_anon(bytes.len().max(1)).map_err(io_err(path))?;
+        let mut buf = anon_map(bytes.len(), path)?;
         buf[..bytes.len()].copy_from_slice(bytes);
         Self::from_map(buf.make_read_only().map_err(io_err(path))?, bytes.len())
     }
@@ -209,7 +213,7 @@ impl Weights {
             None
         } else {
             let path = Path::new("<f32 expansion>");
-            let mut buf = MmapMut::map_anon((total * 4).max(1)).map_err(io_err(path))?;
+            let mut buf = anon_map(total * 4, path)?;
             let out: &mut [f32] = bytemuck::cast_slice_mut(&mut buf[..total * 4]);
             for (i, e) in entries.iter().enumerate() {
                 wf.tensor(i).to_f32(&mut out[e.start..e.start + e.len]);

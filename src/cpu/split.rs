@@ -408,13 +408,7 @@ mod tests {
         let split = RowSplit::start(kind, 512).expect("helper thread");
         let mut one = CpuGemm::new(kind, 512);
         let mut two_inner = CpuGemm::new(kind, 512);
-        let mut seed = 0x2545_f491u64;
-        let mut next = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
-        };
+        let mut next = suite::uniform(0x2545_f491);
         for &(m, n, k) in &[
             (1500usize, 128usize, 128usize),
             (97, 130, 256),

@@ -326,6 +326,17 @@ impl Gemm for Reference {
 pub mod suite {
     use super::{gemm_ref, Gemm, PAD};
 
+    /// A fixed xorshift sequence of floats in [-1, 1) from `seed`, for the suite's operands (and callers' own
+    /// kernel tests): the same inputs on every run and target.
+    pub fn uniform(mut seed: u64) -> impl FnMut() -> f32 {
+        move || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+        }
+    }
+
     /// Runs `g` against [`gemm_ref`] over odd sizes, strides and both modes; returns the largest relative error.
     /// `exact` demands bit-identical results.
     pub fn check<G: Gemm>(g: &mut G, exact: bool, buf: &mut [f32]) -> f32 {
@@ -346,13 +357,7 @@ pub mod suite {
             &[0, 1, 3, 7, 128, 129]
         };
         let mut worst = 0.0f32;
-        let mut seed = 0x1234_5678u64;
-        let mut next = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
-        };
+        let mut next = uniform(0x1234_5678);
         for &m in SIZES {
             for &n in NS {
                 for &k in KS {
@@ -532,13 +537,7 @@ pub mod suite {
     /// bit for bit, a product of `m` rows with the same rows computed alone and in windows, for every `m` up to 30
     /// (past every small-row threshold and tile height), both modes, dense and indirect.
     pub fn check_row_independence<G: Gemm>(g: &mut G, buf: &mut [f32]) {
-        let mut seed = 0x0bad_cafeu64;
-        let mut next = move || {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            ((seed >> 40) as f32 / (1u64 << 23) as f32) - 1.0
-        };
+        let mut next = uniform(0x0bad_cafe);
         let ms: &[usize] = if cfg!(miri) {
             &[1, 5, 13]
         } else {
@@ -585,7 +584,7 @@ pub mod suite {
                                 q / n
                             );
                         }
-                        // Undo the windows' accumulation for the next window size.
+                        // Accumulating, the windows have already added into c_part: one window size only.
                         if accumulate {
                             break;
                         }
