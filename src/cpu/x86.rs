@@ -380,6 +380,9 @@ unsafe fn avx2_direct_chunk<const MR: usize, const NV: usize, const MASKED: bool
             _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7),
         );
     }
+    // Vectors at or past `live` columns hold no live lane: they are neither loaded nor stored, and no pointer is
+    // formed to them (an offset past the end of an operand is undefined behaviour even when fully masked).
+    let live = if MASKED { w.div_ceil(8) } else { NV };
     // SAFETY (whole body): rows i..i+MR of A and C and rows 0..k of B are in bounds by the contract; columns
     // past w are masked.
     unsafe {
@@ -387,7 +390,7 @@ unsafe fn avx2_direct_chunk<const MR: usize, const NV: usize, const MASKED: bool
         for p in 0..d.k {
             let brow = d.b.add(p * d.ldb + j);
             let mut bv = [_mm256_setzero_ps(); NV];
-            for (v, x) in bv.iter_mut().enumerate() {
+            for (v, x) in bv.iter_mut().enumerate().take(live) {
                 *x = if MASKED {
                     _mm256_maskload_ps(brow.add(8 * v), masks[v])
                 } else {
@@ -403,7 +406,7 @@ unsafe fn avx2_direct_chunk<const MR: usize, const NV: usize, const MASKED: bool
         }
         for (r, row) in acc.iter().enumerate() {
             let crow = d.c.add((i + r) * d.ldc + j);
-            for (v, &x) in row.iter().enumerate() {
+            for (v, &x) in row.iter().enumerate().take(live) {
                 let dst = crow.add(8 * v);
                 if MASKED {
                     let x = if d.accumulate {
@@ -630,7 +633,9 @@ unsafe fn avx512_indirect_tile<const MR: usize>(
         for r in 0..MR {
             let crow = c.add((i + r) * ldc);
             _mm512_mask_storeu_ps(crow, m0, acc0[r]);
-            _mm512_mask_storeu_ps(crow.add(16), m1, acc1[r]);
+            // wrapping_add: with w <= 16 the second half is fully masked and may lie past the end of C, where
+            // an in-bounds `add` would be undefined behaviour (the masked store touches nothing).
+            _mm512_mask_storeu_ps(crow.wrapping_add(16), m1, acc1[r]);
         }
     }
 }
@@ -790,12 +795,13 @@ unsafe fn avx512_tile<const MR: usize>(
         for r in 0..MR {
             let crow = c.add((i + r) * ldc);
             let (mut v0, mut v1) = (acc0[r], acc1[r]);
+            // wrapping_add: as in avx512_indirect_tile, the fully masked second half may lie past C's end.
             if accumulate {
                 v0 = _mm512_add_ps(_mm512_maskz_loadu_ps(m0, crow), v0);
-                v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, crow.add(16)), v1);
+                v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, crow.wrapping_add(16)), v1);
             }
             _mm512_mask_storeu_ps(crow, m0, v0);
-            _mm512_mask_storeu_ps(crow.add(16), m1, v1);
+            _mm512_mask_storeu_ps(crow.wrapping_add(16), m1, v1);
         }
     }
 }
