@@ -1,16 +1,19 @@
 """`parity --checkpoint`: a trained checkpoint through the reference and the engine, and the loader's checks."""
 
+import copy
 import os
 import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
 from conftest import CONFIG_DIR, ENGINE, ROOT, WEIGHTS, config, needs_engine
 from trajgraph_ref.checkpoint import CheckpointError, load_checkpoint, read_state_dict, save_pt
 from trajgraph_ref.model import init_model
+from trajgraph_ref.parity import as_accurate_as_reference, forward_f64
 from trajgraph_ref.random_graph import random_graph
 
 DEMO_PT = os.path.join(WEIGHTS, "demo.pt")
@@ -85,3 +88,37 @@ def test_a_checkpoint_of_another_shape_names_the_tensor(tmp_path):
     torch.save(sd, path)
     with pytest.raises(CheckpointError, match=rf"does not fit configuration 'golden_full': {re.escape(k)} has shape"):
         load_checkpoint(cfg, path)
+
+
+@needs_engine
+def test_parity_against_float64_reports_both_sides(tmp_path):
+    r = run_cli("parity", "--engine", ENGINE, "--checkpoint", DEMO_PT, "--config", DEMO_JSON, *SMALL, "--f64",
+                "--workdir", str(tmp_path / "work"))
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = re.search(r"^demo \(.*\): against the float64 reference, worst scaled error of the engine (\S+), of the f32 "
+                  r"reference (\S+): as accurate", r.stdout, re.M)
+    assert m, r.stdout
+    # Each f32 side is close to the float64 result, and not trivially equal to it.
+    assert 0 < float(m.group(1)) <= 1e-4 and 0 < float(m.group(2)) <= 1e-4
+
+
+def test_the_float64_reference_is_the_f32_model_widened():
+    """float64 outputs agree with f32 to f32 rounding, and really are computed in float64."""
+    cfg = config("golden_full")
+    model = init_model(cfg, 5)
+    g = random_graph(cfg, 6, agents=8, segments=60)
+    with torch.no_grad():
+        f32 = {k: v.numpy() for k, v in model(g).items()}
+    f64 = forward_f64(copy.deepcopy(model).double(), g)
+    assert torch.get_default_dtype() == torch.float32
+    for k in f32:
+        assert f64[k].dtype == np.float64, k
+        assert np.allclose(f64[k], f32[k], rtol=1e-4, atol=1e-4), k
+        assert f64[k].size == 0 or not np.array_equal(f64[k].astype(np.float32), f32[k]), k
+
+
+def test_the_float64_verdict():
+    assert as_accurate_as_reference(5e-5, 1e-6)       # under TOL always passes
+    assert as_accurate_as_reference(1.3e-4, 1.0e-4)   # trained weights: both sides stray alike
+    assert not as_accurate_as_reference(3e-4, 1.0e-4)
+    assert not as_accurate_as_reference(1e-2, 1e-5)   # a real error

@@ -220,6 +220,8 @@ def main(argv=None) -> int:
     s.add_argument("--graph", action="append", help="use these graph files (built by the engine) instead of random "
                    "ones; each config takes the files whose name contains the config's name (all of them with "
                    "--checkpoint)")
+    s.add_argument("--f64", action="store_true", help="also run the reference in float64 and print each side's "
+                   "error against it (which f32 computation strays when the two differ)")
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.parity", fromlist=["main"]).main(a)))
     parity = s

@@ -116,10 +116,12 @@ class MapEncoder(nn.Module):
     def encode_packed(self, packed: np.ndarray) -> Tensor:
         """Latents [N, latent] of bit-packed patches [N, C, P, P/8], without gradient, in chunks of PATCH_CHUNK."""
         n = packed.shape[0]
-        out = torch.zeros(n, self.latent_dim)
+        # The parameters' dtype: float32, or float64 for parity's exact yardstick (0/1 pixels widen exactly).
+        dtype = next(self.parameters()).dtype
+        out = torch.zeros(n, self.latent_dim, dtype=dtype)
         with torch.no_grad():
             for s in range(0, n, PATCH_CHUNK):
-                x = torch.from_numpy(unpack_patches(packed[s:s + PATCH_CHUNK]))
+                x = torch.from_numpy(unpack_patches(packed[s:s + PATCH_CHUNK])).to(dtype)
                 out[s:s + PATCH_CHUNK] = self(x)
         return out
 

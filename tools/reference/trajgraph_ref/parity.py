@@ -6,6 +6,7 @@ The weights are random (per config and --seed) or, with --checkpoint, a trained 
 
 from __future__ import annotations
 
+import copy
 import os
 import shutil
 import subprocess
@@ -23,6 +24,17 @@ from .model import TrajGraphModel, init_model
 from .random_graph import random_graph
 
 TOL = 1e-4
+# With --f64 the verdict is against the float64 reference: the engine's worst error against it may be at most
+# F64_FACTOR times the f32 reference's own worst error against it (or TOL, whichever is larger). Trained weights
+# amplify f32 rounding: the two f32 computations then differ by more than TOL on some graphs while each is as
+# close to the exact result as the other (docs/interaction.md, "Engine against the reference").
+F64_FACTOR = 2.0
+
+
+def as_accurate_as_reference(engine_vs_f64: float, reference_vs_f64: float) -> bool:
+    """The --f64 verdict: the engine strays from the float64 result no more than F64_FACTOR times as far as the
+    f32 reference does (and never fails below TOL)."""
+    return engine_vs_f64 <= max(TOL, F64_FACTOR * reference_vs_f64)
 
 
 def sizes(n: int, max_agents: int, max_segments: int):
@@ -38,6 +50,23 @@ def scaled_error(got: np.ndarray, want: np.ndarray) -> float:
     if want.size == 0:
         return 0.0
     return float(np.max(np.abs(got.astype(np.float64) - want) / (1.0 + np.abs(want))))
+
+
+def forward_f64(model64: TrajGraphModel, g) -> dict:
+    """The reference in float64 (weights widened exactly from f32, graph floats widened): a yardstick closer to
+    the exact result than either f32 side, to tell which of the two f32 computations strays when they differ."""
+    g64 = {}
+    for k, v in g.items():
+        arr = np.asarray(v)
+        g64[k] = arr.astype(np.float64) if arr.dtype == np.float32 else v
+    prev = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        with torch.no_grad():
+            out = model64(g64, None)
+    finally:
+        torch.set_default_dtype(prev)
+    return {k: v.numpy() for k, v in out.items()}
 
 
 def weights(a, cfg: ModelConfig, seed: int) -> tuple[TrajGraphModel, str]:
@@ -74,6 +103,8 @@ def main(a) -> int:
             continue
         worst = 0.0
         t_ref = t_eng = 0.0
+        model64 = copy.deepcopy(model).double() if a.f64 else None
+        worst64 = {"engine": 0.0, "reference": 0.0}
         given = [p for p in (a.graph or []) if a.checkpoint or cfg.name in os.path.basename(p)]
         plan = [(None, None, p) for p in given] if a.graph else [(n, m, None) for n, m in sizes(a.graphs, a.max_agents, a.max_segments)]
         for gi, (agents, segments, path_in) in enumerate(plan):
@@ -103,9 +134,25 @@ def main(a) -> int:
             out = load_file(op)
             e = max(scaled_error(out[k], ref[k]) for k in ref)
             worst = max(worst, e)
+            if model64 is not None:
+                exact = forward_f64(model64, g)
+                e_eng = max(scaled_error(out[k], exact[k]) for k in exact)
+                e_ref = max(scaled_error(ref[k], exact[k]) for k in exact)
+                worst64["engine"] = max(worst64["engine"], e_eng)
+                worst64["reference"] = max(worst64["reference"], e_ref)
+                print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): engine vs reference {e:.2e}; "
+                      f"against float64: engine {e_eng:.2e}, reference {e_ref:.2e}")
             if e > TOL:
-                failures += 1
-                print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): scaled error {e:.2e} > {TOL}")
+                # With --f64 the run's verdict is the float64 comparison below; this is reported, not counted.
+                failures += model64 is None
+                print(f"{cfg.name} graph {gi} ({agents} agents, {segments} segments): scaled error {e:.2e} > {TOL}"
+                      + (" (judged against float64)" if model64 is not None else ""))
+        if model64 is not None:
+            ok = as_accurate_as_reference(worst64["engine"], worst64["reference"])
+            failures += not ok
+            print(f"{label}: against the float64 reference, worst scaled error of the engine "
+                  f"{worst64['engine']:.2e}, of the f32 reference {worst64['reference']:.2e}: "
+                  f"{'as accurate' if ok else 'LESS ACCURATE'} (allowed max({TOL}, {F64_FACTOR} x reference))")
         if a.graph:
             print(f"{label}: {len(plan)} built graphs, worst scaled error {worst:.2e} (tolerance {TOL}); "
                   f"reference {t_ref:.1f} s, engine {t_eng:.1f} s wall")
