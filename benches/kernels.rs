@@ -5,7 +5,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use trajgraph::cpu::{CpuGemm, GemmKind};
 use trajgraph_core::kernels::conv::{conv2d, im2col_len, tap_offsets, tap_offsets_len, ConvGeom};
-use trajgraph_core::kernels::gatv2::gatv2_aggregate;
+use trajgraph_core::kernels::gatv2::{gatv2_aggregate, GatOperands};
 use trajgraph_core::kernels::gemm::Gemm;
 use trajgraph_core::kernels::layernorm::layer_norm;
 
@@ -118,15 +118,18 @@ fn bench_gat_and_norm(c: &mut Criterion) {
         b.iter(|| {
             gatv2_aggregate(
                 &mut out,
-                &xl,
-                &xr,
-                &ee,
-                &rowptr,
-                &col,
-                &active,
-                &att,
-                heads,
-                0.2,
+                0,
+                &GatOperands {
+                    xl: &xl,
+                    xr: &xr,
+                    ee: &ee,
+                    rowptr: &rowptr,
+                    col: &col,
+                    active: &active,
+                    att: &att,
+                    heads,
+                    slope: 0.2,
+                },
                 &mut scratch,
             )
         })

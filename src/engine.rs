@@ -132,20 +132,28 @@ impl Engine {
     }
 
     /// Starts a helper thread that computes the second part of every large matrix product of
-    /// [`Engine::forward`] (rows cut in two; src/cpu/split.rs). The outputs stay bit-identical to one thread's:
+    /// [`Engine::forward`] (rows cut in two; src/cpu/split.rs) and of every large GATv2 aggregation (destinations
+    /// cut in two). The outputs stay bit-identical to one thread's:
     /// each row of a product is one fixed-order reduction whatever rows are computed with it. Idempotent.
     /// [`Engine::encode_patches`] stays on the calling thread.
     pub fn split_rows(&mut self) -> std::io::Result<()> {
         if self.split.is_none() {
             let max_k = crate::cpu::max_inner_dim(self.weights.config());
-            self.split = Some(RowSplit::start(self.gemm.kind(), max_k)?);
+            let gat_scratch = self.plan.scores.len();
+            self.split = Some(RowSplit::start(self.gemm.kind(), max_k, gat_scratch)?);
         }
         Ok(())
     }
 
-    /// Matrix products cut between two threads so far (0 without [`Engine::split_rows`]).
+    /// Matrix products and GATv2 aggregations cut between two threads so far (0 without
+    /// [`Engine::split_rows`]).
     pub fn split_products(&self) -> u64 {
         self.split.as_ref().map_or(0, RowSplit::products)
+    }
+
+    /// Of [`Engine::split_products`], the GATv2 aggregations.
+    pub fn split_aggregations(&self) -> u64 {
+        self.split.as_ref().map_or(0, RowSplit::aggregations)
     }
 
     pub fn config(&self) -> &ModelConfig {

@@ -66,9 +66,9 @@ fn bits(p: &Prediction<'_>) -> Vec<u32> {
         .collect()
 }
 
-/// The network's large products cut by rows between two threads (`threads: 2`) give the one-thread bits, with the
-/// shipped INTERACTION model (hidden 128: the golden models' products are below the split threshold), and the
-/// calling thread allocates nothing.
+/// The network's large products cut by rows, and its large GATv2 aggregations by destinations, between two threads
+/// (`threads: 2`) give the one-thread bits, with the shipped INTERACTION model (hidden 128: the golden models'
+/// products are below the split threshold), and the calling thread allocates nothing.
 #[test]
 fn row_split_products_are_bit_identical_to_one_thread() {
     let weights = || Weights::open(&root().join("weights/interaction.tgw")).unwrap();
@@ -117,9 +117,19 @@ fn row_split_products_are_bit_identical_to_one_thread() {
         }
     }
     let split = two.engine().split_products();
-    println!("{compared} frames compared; {split} products split");
+    let gat = two.engine().split_aggregations();
+    println!(
+        "{compared} frames compared; {split} products split, {gat} of them GATv2 aggregations"
+    );
     assert!(compared >= 250, "only {compared} frames with agents");
-    assert!(split > 0, "no product was split: the test checks nothing");
+    assert!(
+        split > gat,
+        "no matrix product was split: the test checks nothing"
+    );
+    assert!(
+        gat > 0,
+        "no GATv2 aggregation was split: the test checks nothing"
+    );
     assert_eq!(one.engine().split_products(), 0);
     assert_eq!(
         allocs, 0,

@@ -13,6 +13,7 @@
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
+use trajgraph_core::kernels::gatv2::{gatv2_aggregate, GatOperands};
 use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, Gemm};
 
 use super::{CpuGemm, GemmKind};
@@ -20,6 +21,10 @@ use super::{CpuGemm, GemmKind};
 /// Products with fewer multiply-adds stay on one thread: waking the helper (tens of microseconds) would cost
 /// more than half of the product saves.
 pub const SPLIT_MIN_MACS: usize = 1 << 20;
+
+/// GATv2 aggregations over fewer edges times channels stay on one thread (2,048 edges at H = 128: about
+/// 0.8 M floating-point operations, a few hundred microseconds).
+pub const GAT_SPLIT_MIN: usize = 1 << 16;
 
 /// Split points are multiples of this many rows (every kernel's tile height divides it), so both halves run full
 /// tiles.
@@ -88,10 +93,20 @@ enum Op {
         img_stride: usize,
         out: Lent,
     },
+    /// A GATv2 aggregation's later destinations: their operands (on the posting thread's stack) and their rows
+    /// of the output, which start at destination `first_row`.
+    Gat {
+        ops: *const GatOperands<'static>,
+        out: *mut f32,
+        out_len: usize,
+        first_row: usize,
+    },
 }
 
 struct Job {
     posted: u64,
+    /// Of `posted`, the GATv2 aggregations.
+    gat_posted: u64,
     taken: u64,
     done: u64,
     /// The helper panicked on the last job it took (a bug): the caller computes those rows itself.
@@ -120,8 +135,10 @@ fn lock(m: &Mutex<Job>) -> MutexGuard<'_, Job> {
 pub struct RowSplit {
     shared: Arc<Shared>,
     thread: Option<std::thread::JoinHandle<()>>,
-    /// The helper kernel's packing scratch.
+    /// The helper kernel's packing scratch and its GATv2 score scratch.
     pub scratch_bytes: usize,
+    /// Floats of the helper's GATv2 score scratch: aggregations whose caller's scratch is longer stay whole.
+    gat_scratch: usize,
 }
 
 impl std::fmt::Debug for RowSplit {
@@ -131,11 +148,13 @@ impl std::fmt::Debug for RowSplit {
 }
 
 impl RowSplit {
-    /// Starts the helper with a kernel of `kind` reserved for inner dimensions up to `max_k`.
-    pub fn start(kind: GemmKind, max_k: usize) -> std::io::Result<RowSplit> {
+    /// Starts the helper with a kernel of `kind` reserved for inner dimensions up to `max_k` and a GATv2 score
+    /// scratch of `gat_scratch` floats (the forward plan's).
+    pub fn start(kind: GemmKind, max_k: usize, gat_scratch: usize) -> std::io::Result<RowSplit> {
         let shared = Arc::new(Shared {
             job: Mutex::new(Job {
                 posted: 0,
+                gat_posted: 0,
                 taken: 0,
                 done: 0,
                 failed: false,
@@ -147,7 +166,8 @@ impl RowSplit {
         });
         let theirs = Arc::clone(&shared);
         let mut gemm = CpuGemm::new(kind, max_k);
-        let scratch_bytes = gemm.scratch_bytes();
+        let mut scores = vec![0.0f32; gat_scratch];
+        let scratch_bytes = gemm.scratch_bytes() + 4 * gat_scratch;
         let thread = std::thread::Builder::new()
             .name("trajgraph-rows".into())
             .spawn(move || {
@@ -155,31 +175,44 @@ impl RowSplit {
                 // calling thread (src/cpu/fpmode.rs): this thread computes in the same mode for its whole life,
                 // or its rows would round differently from the caller's.
                 let _fp = super::fpmode::FlushSubnormals::new();
-                helper_loop(&theirs, &mut gemm)
+                helper_loop(&theirs, &mut gemm, &mut scores)
             })?;
         Ok(RowSplit {
             shared,
             thread: Some(thread),
             scratch_bytes,
+            gat_scratch,
         })
     }
 
-    /// Products split so far (whichever thread computed their second part).
+    /// Products and GATv2 aggregations split so far (whichever thread computed their second part).
     pub fn products(&self) -> u64 {
         lock(&self.shared.job).posted
     }
 
+    /// Of [`RowSplit::products`], the GATv2 aggregations.
+    pub fn aggregations(&self) -> u64 {
+        lock(&self.shared.job).gat_posted
+    }
+
     /// Lends `op` to the helper, runs `mine` on this thread, then makes sure `op` is done: by the helper if it
-    /// took it, else here, with `gemm`.
-    fn split(&self, gemm: &mut CpuGemm, op: Op, mine: impl FnOnce(&mut CpuGemm)) {
+    /// took it, else here, with `gemm` and `scratch` (a GATv2 job's score scratch; empty for products).
+    fn split(
+        &self,
+        gemm: &mut CpuGemm,
+        scratch: &mut [f32],
+        op: Op,
+        mine: impl FnOnce(&mut CpuGemm, &mut [f32]),
+    ) {
         let seq = {
             let mut j = lock(&self.shared.job);
             j.posted += 1;
+            j.gat_posted += u64::from(matches!(op, Op::Gat { .. }));
             j.op = op;
             j.posted
         };
         self.shared.wake.notify_one();
-        mine(gemm);
+        mine(gemm, scratch);
         let mut j = lock(&self.shared.job);
         if j.taken < seq {
             // Not taken: withdraw it and compute it here.
@@ -187,7 +220,7 @@ impl RowSplit {
             j.done = seq;
             drop(j);
             // SAFETY: the operands are the caller's and valid; the helper will not see this job.
-            unsafe { run(gemm, op) };
+            unsafe { run(gemm, scratch, op) };
             return;
         }
         while j.done < seq {
@@ -201,13 +234,13 @@ impl RowSplit {
         drop(j);
         if failed {
             // SAFETY: as above; the helper has let go of the job.
-            unsafe { run(gemm, op) };
+            unsafe { run(gemm, scratch, op) };
         }
     }
 }
 
 /// The helper's loop: wait for a job, take it, compute it, mark it done; until `quit`.
-fn helper_loop(theirs: &Shared, gemm: &mut CpuGemm) {
+fn helper_loop(theirs: &Shared, gemm: &mut CpuGemm, scores: &mut [f32]) {
     loop {
         let (op, seq) = {
             let mut j = lock(&theirs.job);
@@ -222,7 +255,7 @@ fn helper_loop(theirs: &Shared, gemm: &mut CpuGemm) {
         };
         let ok = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             // SAFETY: valid until this job is marked done (`Job`); the rows are the helper's alone.
-            unsafe { run(gemm, op) }
+            unsafe { run(gemm, scores, op) }
         }))
         .is_ok();
         let mut j = lock(&theirs.job);
@@ -245,7 +278,7 @@ impl Drop for RowSplit {
 
 /// # Safety
 /// Every pointer of `op` is valid for its length, and no other thread touches the rows of `C` it names.
-unsafe fn run(g: &mut CpuGemm, op: Op) {
+unsafe fn run(g: &mut CpuGemm, scratch: &mut [f32], op: Op) {
     // SAFETY: forwarded from the caller.
     unsafe {
         match op {
@@ -283,6 +316,15 @@ unsafe fn run(g: &mut CpuGemm, op: Op) {
                 g.gemm_indirect(
                     m, n, taps, ch, input, offsets, img_rows, img_stride, b, out.ldb, c, out.ldc,
                 )
+            }
+            Op::Gat {
+                ops,
+                out,
+                out_len,
+                first_row,
+            } => {
+                let out = std::slice::from_raw_parts_mut(out, out_len);
+                gatv2_aggregate(out, first_row, &*ops, scratch)
             }
         }
     }
@@ -336,7 +378,7 @@ impl Gemm for SplitGemm<'_> {
             out: Lent::new(b, ldb, c1, ldc),
             accumulate,
         };
-        split.split(self.gemm, op, |g| {
+        split.split(self.gemm, &mut [], op, |g, _| {
             g.gemm(h, n, k, a, lda, b, ldb, c0, ldc, accumulate)
         });
     }
@@ -389,10 +431,42 @@ impl Gemm for SplitGemm<'_> {
             img_stride,
             out: Lent::new(b, ldb, c1, ldc),
         };
-        split.split(self.gemm, op, |g| {
+        split.split(self.gemm, &mut [], op, |g, _| {
             g.gemm_indirect(
                 h, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c0, ldc,
             )
+        });
+    }
+
+    fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
+        // Cut between destinations, edges balanced: the first part's rows all lie before `active[p]` (the list
+        // ascends), the second's from it, so each thread has its own rows of `out`.
+        // A malformed call (`out` too short) stays whole, to fail on this thread with the kernel's message.
+        let h = ops.att.len();
+        let rows = ops.active.last().map_or(0, |&r| r as usize + 1);
+        let cut = self
+            .split
+            .filter(|s| {
+                ops.edges() * h >= GAT_SPLIT_MIN
+                    && scratch.len() <= s.gat_scratch
+                    && rows * h <= out.len()
+            })
+            .map(|s| (s, ops.balanced_cut()))
+            .filter(|&(_, p)| p > 0 && p < ops.active.len());
+        let Some((split, p)) = cut else {
+            return self.gemm.gat_aggregate(out, ops, scratch);
+        };
+        let row = ops.active[p] as usize;
+        let (out0, out1) = out.split_at_mut(row * h);
+        let (mine, theirs) = (ops.part(0, p), ops.part(p, ops.active.len()));
+        let op = Op::Gat {
+            ops: &theirs as *const GatOperands<'_> as *const GatOperands<'static>,
+            out: out1.as_mut_ptr(),
+            out_len: out1.len(),
+            first_row: row,
+        };
+        split.split(self.gemm, scratch, op, |_, s| {
+            gatv2_aggregate(out0, 0, &mine, s)
         });
     }
 }
@@ -405,7 +479,7 @@ mod tests {
     #[test]
     fn split_products_are_bit_identical_to_one_thread() {
         let kind = GemmKind::detect();
-        let split = RowSplit::start(kind, 512).expect("helper thread");
+        let split = RowSplit::start(kind, 512, 0).expect("helper thread");
         let mut one = CpuGemm::new(kind, 512);
         let mut two_inner = CpuGemm::new(kind, 512);
         let mut next = suite::uniform(0x2545_f491);
@@ -478,5 +552,80 @@ mod tests {
         };
         suite::check(&mut two, false, &mut buf);
         suite::check_row_independence(&mut two, &mut buf);
+    }
+
+    #[test]
+    fn split_gat_aggregations_are_bit_identical_to_one_thread() {
+        let kind = GemmKind::detect();
+        let (h, heads, n_src) = (128usize, 4usize, 300usize);
+        let mut next = suite::uniform(0x9e37_79b9);
+        // 400 destinations, every third without edges, degrees 1..=40: about 5,000 edges.
+        let n_dst = 400usize;
+        let mut rowptr = vec![0u32];
+        for i in 0..n_dst {
+            let deg = if i % 3 == 2 { 0 } else { 1 + (i * 7) % 40 };
+            rowptr.push(rowptr[i] + deg as u32);
+        }
+        let ne = rowptr[n_dst] as usize;
+        let col: Vec<u32> = (0..ne).map(|e| ((e * 7919) % n_src) as u32).collect();
+        let active: Vec<u32> = (0..n_dst as u32)
+            .filter(|&i| rowptr[i as usize + 1] > rowptr[i as usize])
+            .collect();
+        let xl: Vec<f32> = (0..n_src * h).map(|_| next()).collect();
+        let xr: Vec<f32> = (0..active.len() * h).map(|_| next()).collect();
+        let ee: Vec<f32> = (0..ne * h).map(|_| next()).collect();
+        let att: Vec<f32> = (0..h).map(|_| next()).collect();
+        let ops = GatOperands {
+            xl: &xl,
+            xr: &xr,
+            ee: &ee,
+            rowptr: &rowptr,
+            col: &col,
+            active: &active,
+            att: &att,
+            heads,
+            slope: 0.2,
+        };
+        assert!(ops.edges() * h >= GAT_SPLIT_MIN, "the test must split");
+        let scratch_len = 40 * heads;
+        let split = RowSplit::start(kind, 512, scratch_len).expect("helper thread");
+        let mut one = CpuGemm::new(kind, 512);
+        let mut two_inner = CpuGemm::new(kind, 512);
+        let out0: Vec<f32> = (0..n_dst * h).map(|_| next()).collect();
+        let (mut o1, mut o2) = (out0.clone(), out0.clone());
+        let mut scratch = vec![0.0f32; scratch_len];
+        one.gat_aggregate(&mut o1, &ops, &mut scratch);
+        for _ in 0..3 {
+            o2.copy_from_slice(&out0);
+            let before = split.products();
+            SplitGemm {
+                gemm: &mut two_inner,
+                split: Some(&split),
+            }
+            .gat_aggregate(&mut o2, &ops, &mut scratch);
+            assert_eq!(split.products(), before + 1, "the aggregation was split");
+            assert_eq!(split.aggregations(), split.products());
+            assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+        // The cut balances edges (within twice the largest degree) and the parts cover every destination once.
+        let p = ops.balanced_cut();
+        let (a, b) = (ops.part(0, p), ops.part(p, active.len()));
+        assert_eq!(a.edges() + b.edges(), ne);
+        assert!(
+            a.edges().abs_diff(b.edges()) <= 2 * 40,
+            "{} vs {}",
+            a.edges(),
+            b.edges()
+        );
+        // A helper scratch shorter than the caller's keeps the aggregation whole (same bits).
+        let small = RowSplit::start(kind, 512, scratch_len - 1).expect("helper thread");
+        o2.copy_from_slice(&out0);
+        SplitGemm {
+            gemm: &mut two_inner,
+            split: Some(&small),
+        }
+        .gat_aggregate(&mut o2, &ops, &mut scratch);
+        assert_eq!(small.products(), 0);
+        assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 }

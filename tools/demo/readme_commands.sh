@@ -42,6 +42,7 @@ run config tools/reference/configs/paper.json
 run forward --weights weights/demo.tgw --graph "$W/G.safetensors" -o "$W/out.safetensors"
 exists "$W/out.safetensors"
 run bench --weights weights/demo.tgw --graph "$W/G.safetensors" --runs 5 --json
+run bench --weights weights/demo.tgw --graph "$W/S.safetensors" --runs 3 --threads 2
 run bench-kernels --config weights/demo.tgw
 run plan --weights weights/interaction.tgw --agents 64 --segments 1500
 run map inspect "$W/demo.tgm" --json -o "$W/map.json"

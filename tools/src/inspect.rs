@@ -355,6 +355,7 @@ pub struct BenchInfo {
     pub detail: String,
     pub graph: String,
     pub runs: usize,
+    pub threads: usize,
     pub agents: usize,
     pub nodes: usize,
     pub edges: usize,
@@ -391,16 +392,17 @@ pub fn bench_report(
             .collect();
         let v = serde_json::json!({
             "engine": info.engine, "detail": info.detail, "graph": info.graph, "runs": info.runs,
-            "threads": 1, "agents": info.agents, "nodes": info.nodes, "edges": info.edges,
+            "threads": info.threads, "agents": info.agents, "nodes": info.nodes, "edges": info.edges,
             "patches": info.patches, "stages": stages,
         });
         let _ = writeln!(s, "{v}");
     } else {
         let _ = writeln!(
             s,
-            "{} ({}) on {}: {} agents, {} nodes, {} edges, {} patches; {} runs",
+            "{} ({}, {} thread(s)) on {}: {} agents, {} nodes, {} edges, {} patches; {} runs",
             info.engine,
             info.detail,
+            info.threads,
             info.graph,
             info.agents,
             info.nodes,

@@ -121,6 +121,10 @@ enum Command {
         /// Matrix-product kernel (default: the fastest this CPU supports).
         #[arg(long)]
         kernels: Option<String>,
+        /// 2: a helper thread computes the second part of each large product and GATv2 aggregation
+        /// (`Engine::split_rows`, bit-identical to 1).
+        #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
+        threads: u64,
     },
     /// Measure the matrix-product kernels on the model's shapes against this core's FMA peak.
     BenchKernels {
@@ -641,8 +645,20 @@ fn cmd_forward(
     Ok(())
 }
 
-fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKind) -> Result<()> {
+fn cmd_bench(
+    weights: &Path,
+    graph: &Path,
+    runs: usize,
+    json: bool,
+    kind: GemmKind,
+    threads: u64,
+) -> Result<()> {
     let (mut engine, g) = load_engine(weights, graph, kind)?;
+    if threads == 2 {
+        engine
+            .split_rows()
+            .context("starting the row-split helper thread")?;
+    }
     let cfg = *engine.config();
     let input = graph_input(&g, &cfg);
     let warmup = 3.min(runs.max(1));
@@ -678,6 +694,7 @@ fn cmd_bench(weights: &Path, graph: &Path, runs: usize, json: bool, kind: GemmKi
                 detail: engine.kernels().name().to_string(),
                 graph: graph.display().to_string(),
                 runs,
+                threads: threads as usize,
                 agents: g.rb.num_agents() + g.nrb.num_agents(),
                 nodes: g.rb.num_nodes() + g.nrb.num_nodes() + g.m.len(),
                 edges,
@@ -749,7 +766,8 @@ fn run() -> Result<()> {
             runs,
             json,
             kernels: k,
-        } => cmd_bench(&weights, &graph, runs as usize, json, kernels(&k)?)?,
+            threads,
+        } => cmd_bench(&weights, &graph, runs as usize, json, kernels(&k)?, threads)?,
         Command::BenchKernels { config, json } => {
             let cfg = match config {
                 Some(p) => load_config(&p)?.config,

@@ -46,27 +46,81 @@ fn head_score(att: &[f32], xl: &[f32], xr: &[f32], ee: &[f32], slope: f32) -> f3
     ((acc[0] + acc[4]) + (acc[2] + acc[6])) + ((acc[1] + acc[5]) + (acc[3] + acc[7]))
 }
 
-/// Adds `sum_j a_ji xl_j` to `out` rows `active[p]`, using `xr[p]` as their target projections.
+/// The read-only operands of one GATv2 aggregation ([`gatv2_aggregate`]).
 ///
-/// `xl`: `n_src x h` rows addressed by `col`; `ee`: one row per CSR edge; `att`: `h = heads * c` floats.
+/// `xl`: `n_src x h` rows addressed by `col`; `ee`: one row per CSR edge; `xr`: one row per entry of `active`
+/// (the target projections of those destinations); `att`: `h = heads * c` floats. `active` lists destination
+/// rows with edges in ascending order.
+#[derive(Clone, Copy, Debug)]
+pub struct GatOperands<'a> {
+    pub xl: &'a [f32],
+    pub xr: &'a [f32],
+    pub ee: &'a [f32],
+    pub rowptr: &'a [u32],
+    pub col: &'a [u32],
+    pub active: &'a [u32],
+    pub att: &'a [f32],
+    pub heads: usize,
+    pub slope: f32,
+}
+
+impl<'a> GatOperands<'a> {
+    /// The same aggregation restricted to destinations `active[from..to]` (their own `xr` rows). Each
+    /// destination is computed alone, so the parts of a split aggregation hold the bits of the whole one.
+    pub fn part(&self, from: usize, to: usize) -> GatOperands<'a> {
+        let h = self.att.len();
+        GatOperands {
+            xr: &self.xr[from * h..to * h],
+            active: &self.active[from..to],
+            ..*self
+        }
+    }
+
+    /// CSR edges into the destinations of `active`.
+    pub fn edges(&self) -> usize {
+        match (self.active.first(), self.active.last()) {
+            (Some(&a), Some(&b)) => {
+                (self.rowptr[b as usize + 1] - self.rowptr[a as usize]) as usize
+            }
+            _ => 0,
+        }
+    }
+
+    /// The position in `active` that splits its edges most evenly in two.
+    pub fn balanced_cut(&self) -> usize {
+        let Some(&first) = self.active.first() else {
+            return 0;
+        };
+        let base = self.rowptr[first as usize];
+        let half = self.edges() as u32 / 2;
+        self.active
+            .partition_point(|&r| self.rowptr[r as usize] - base < half)
+    }
+}
+
+/// Adds `sum_j a_ji xl_j` to the rows `active[p]` of `out`, whose first row is destination `first_row` (0 for
+/// the whole output; a split aggregation hands each thread its own rows).
 ///
 /// # Panics
 /// On inconsistent shapes or short scratch.
 #[track_caller]
-#[allow(clippy::too_many_arguments)]
 pub fn gatv2_aggregate(
     out: &mut [f32],
-    xl: &[f32],
-    xr: &[f32],
-    ee: &[f32],
-    rowptr: &[u32],
-    col: &[u32],
-    active: &[u32],
-    att: &[f32],
-    heads: usize,
-    slope: f32,
+    first_row: usize,
+    ops: &GatOperands<'_>,
     scratch: &mut [f32],
 ) {
+    let GatOperands {
+        xl,
+        xr,
+        ee,
+        rowptr,
+        col,
+        active,
+        att,
+        heads,
+        slope,
+    } = *ops;
     let h = att.len();
     assert!(
         heads > 0 && heads <= MAX_HEADS && h % heads == 0,
@@ -116,7 +170,7 @@ pub fn gatv2_aggregate(
             }
         }
         // Sweep 3: attention weights, as PyG forms them, times the messages.
-        let o = &mut out[i * h..(i + 1) * h];
+        let o = &mut out[(i - first_row) * h..(i - first_row + 1) * h];
         for (k, e) in (a..b).enumerate() {
             let j = col[e] as usize;
             let xlj = &xl[j * h..(j + 1) * h];
@@ -189,9 +243,18 @@ pub fn gatv2<G: Gemm>(
     add_bias(xr, n_dst, h, h, w.br);
     g.gemm(ne, h, h, e, h, w.we, h, ee, h, false);
     out[..n_dst * h].iter_mut().for_each(|v| *v = 0.0);
-    gatv2_aggregate(
-        out, xl, xr, ee, rowptr, col, active, w.att, heads, slope, rest,
-    );
+    let ops = GatOperands {
+        xl,
+        xr,
+        ee,
+        rowptr,
+        col,
+        active,
+        att: w.att,
+        heads,
+        slope,
+    };
+    g.gat_aggregate(out, &ops, rest);
     add_bias(out, n_dst, h, h, w.bias);
 }
 

@@ -10,7 +10,10 @@
 //!
 //! Scratch: none for [`Portable`].
 
-/// A matrix-product implementation chosen once at init.
+use super::gatv2::{gatv2_aggregate, GatOperands};
+
+/// A matrix-product implementation chosen once at init (with the GATv2 aggregation, the other kernel a
+/// multi-threaded implementation splits).
 pub trait Gemm {
     /// See the module docs.
     ///
@@ -31,6 +34,11 @@ pub trait Gemm {
         accumulate: bool,
     );
 
+    /// Whether [`Gemm::gemm_indirect`] is faster than materialising im2col and calling [`Gemm::gemm`].
+    fn prefers_indirect(&self) -> bool {
+        false
+    }
+
     /// `C = A . B` where `A` is given indirectly (a convolution without materialising im2col), for a batch of
     /// images: row `r` belongs to image `r / img_rows` and is the concatenation over taps `t` of
     /// `input[(r / img_rows) * img_stride + offsets[(r % img_rows) * taps + t]..][..ch]`, or `ch` zeros where the
@@ -40,11 +48,6 @@ pub trait Gemm {
     ///
     /// # Panics
     /// On inconsistent shapes or an offset whose `ch` floats fall outside `input`.
-    /// Whether [`Gemm::gemm_indirect`] is faster than materialising im2col and calling [`Gemm::gemm`].
-    fn prefers_indirect(&self) -> bool {
-        false
-    }
-
     #[allow(clippy::too_many_arguments)]
     fn gemm_indirect(
         &mut self,
@@ -64,6 +67,14 @@ pub trait Gemm {
         gemm_indirect_ref(
             m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
         );
+    }
+
+    /// GATv2's scores, per-destination softmax and weighted sum ([`gatv2_aggregate`]) into `out` (`n_dst x h`).
+    /// The default runs it on this thread; the runtime's two-thread wrapper splits large ones over destinations,
+    /// which gives the same bits (each destination is computed alone). `scratch`: [`super::gatv2::gatv2_scratch`]
+    /// floats for the largest in-degree.
+    fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
+        gatv2_aggregate(out, 0, ops, scratch)
     }
 }
 

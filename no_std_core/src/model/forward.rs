@@ -17,7 +17,7 @@ use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
 use crate::kernels::csr::build_csr;
 use crate::kernels::egcn::{add_bias_where_edges, mean_gather, mean_rows};
-use crate::kernels::gatv2::gatv2_aggregate;
+use crate::kernels::gatv2::GatOperands;
 use crate::kernels::gemm::Gemm;
 use crate::kernels::layernorm::residual_relu_norm;
 use crate::kernels::softmax::softmax_rows;
@@ -792,19 +792,18 @@ fn gat_relation<G: Gemm>(
     gemm.gemm(ne, h, h, a.hid, h, m.d(a.fold, h * h), h, b.ee, h, false);
     add_bias(b.ee, ne, h, h, m.d(a.fold + h * h, h));
     let acc = &mut b.acc[a.d][..a.n_dst * h];
-    gatv2_aggregate(
-        acc,
-        b.xl,
-        b.xr,
-        b.ee,
-        a.rowptr,
-        a.ccol,
-        a.active,
-        m.t(a.wt + 5),
-        a.heads,
-        a.slope,
-        b.scores,
-    );
+    let ops = GatOperands {
+        xl: b.xl,
+        xr: b.xr,
+        ee: b.ee,
+        rowptr: a.rowptr,
+        col: a.ccol,
+        active: a.active,
+        att: m.t(a.wt + 5),
+        heads: a.heads,
+        slope: a.slope,
+    };
+    gemm.gat_aggregate(acc, &ops, b.scores);
     if bias_all {
         add_bias(acc, a.n_dst, h, h, m.t(a.wt + 6));
     }
