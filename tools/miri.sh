@@ -5,8 +5,11 @@
 #   AVX2+FMA enabled for the interpreter, the AVX2 tile bodies, their packing and their raw-pointer loads and
 #   stores (Miri has no AVX-512, so that kernel is covered by the native suites only; the full-size suite,
 #   cpu::tests, ran more than 8 minutes under Miri without finishing and is not run here);
+# - the two-thread split (tests/split_small.rs: the operands lent by raw pointer to the helper thread, checked
+#   for data races and aliasing; Miri lowers the split thresholds so that the jobs are small);
 # - the pickle reader (the converter's parser of hostile input).
-# Not under Miri: Weights::map and the anonymous mappings (mmap), the MXCSR/FPCR guard (inline assembly), and the
+# Not under Miri: Weights::map and the anonymous mappings (mmap), the MXCSR/FPCR guard (inline assembly; a no-op
+# under Miri), the map-latent helper (src/latent_helper.rs: it needs a whole predictor), and the
 # C ABI's integration tests (file I/O and whole predictor runs; the C side runs under ASan and UBSan in CI).
 #   tools/miri.sh          the unsafe code only: the CPU kernels (what CI runs, a few minutes)
 #   tools/miri.sh --all    also the safe core kernels and the pickle reader (about 10 minutes more)
@@ -14,7 +17,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MIRIFLAGS="${MIRIFLAGS:-}"
-RUSTFLAGS="-Ctarget-feature=+avx2,+fma" cargo +nightly miri test -p trajgraph --test kernels_small
+RUSTFLAGS="-Ctarget-feature=+avx2,+fma" cargo +nightly miri test -p trajgraph --test kernels_small --test split_small
 if [ "${1:-}" = "--all" ]; then
     # GATv2's edge-case test takes more than 10 minutes under the interpreter; it is safe code (the core forbids
     # unsafe), run natively and under the fuzzers' sanitizers.

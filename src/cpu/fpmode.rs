@@ -11,10 +11,13 @@
 //! outputs stay bit-identical from run to run (the mode is the same every call). Rust and LLVM assume the default
 //! floating-point environment when folding constants at compile time; no constant the engine folds is subnormal,
 //! so compile-time and run-time arithmetic agree.
+//!
+//! Under Miri (which cannot run inline assembly and does not model MXCSR or FPCR) the guard does nothing, so that
+//! the row-split helper, which holds one for its whole life, can be interpreted (tests/split_small.rs).
 
 /// The caller's floating-point mode, restored on drop (see the module docs).
 pub struct FlushSubnormals {
-    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    #[cfg(all(any(target_arch = "x86_64", target_arch = "aarch64"), not(miri)))]
     saved: u64,
 }
 
@@ -23,7 +26,7 @@ impl FlushSubnormals {
     #[allow(unsafe_code)]
     #[allow(clippy::new_without_default)]
     pub fn new() -> FlushSubnormals {
-        #[cfg(target_arch = "x86_64")]
+        #[cfg(all(target_arch = "x86_64", not(miri)))]
         {
             let mut csr: u32 = 0;
             // SAFETY: stmxcsr stores the 32-bit MXCSR register into the local; ldmxcsr loads a value that differs
@@ -37,7 +40,7 @@ impl FlushSubnormals {
                 saved: u64::from(csr),
             }
         }
-        #[cfg(target_arch = "aarch64")]
+        #[cfg(all(target_arch = "aarch64", not(miri)))]
         {
             let fpcr: u64;
             // SAFETY: reads FPCR and writes it back with the FZ bit (24) set; FPCR is per thread and FZ is
@@ -48,7 +51,7 @@ impl FlushSubnormals {
             }
             FlushSubnormals { saved: fpcr }
         }
-        #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+        #[cfg(any(not(any(target_arch = "x86_64", target_arch = "aarch64")), miri))]
         {
             FlushSubnormals {}
         }
@@ -58,7 +61,7 @@ impl FlushSubnormals {
 impl Drop for FlushSubnormals {
     #[allow(unsafe_code)]
     fn drop(&mut self) {
-        #[cfg(target_arch = "x86_64")]
+        #[cfg(all(target_arch = "x86_64", not(miri)))]
         {
             let csr = self.saved as u32;
             // SAFETY: restores the MXCSR value read in `new`.
@@ -66,7 +69,7 @@ impl Drop for FlushSubnormals {
                 core::arch::asm!("ldmxcsr [{}]", in(reg) &csr, options(nostack, preserves_flags, readonly))
             };
         }
-        #[cfg(target_arch = "aarch64")]
+        #[cfg(all(target_arch = "aarch64", not(miri)))]
         {
             // SAFETY: restores the FPCR value read in `new`.
             unsafe {
@@ -88,7 +91,10 @@ mod tests {
         {
             let _g = FlushSubnormals::new();
             let r = std::hint::black_box(tiny) * std::hint::black_box(scale);
-            if cfg!(any(target_arch = "x86_64", target_arch = "aarch64")) {
+            if cfg!(all(
+                any(target_arch = "x86_64", target_arch = "aarch64"),
+                not(miri)
+            )) {
                 assert_eq!(r, 0.0);
             }
         }

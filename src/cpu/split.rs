@@ -19,12 +19,13 @@ use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, Gemm};
 use super::{CpuGemm, GemmKind};
 
 /// Products with fewer multiply-adds stay on one thread: waking the helper (tens of microseconds) would cost
-/// more than half of the product saves.
-pub const SPLIT_MIN_MACS: usize = 1 << 20;
+/// more than half of the product saves. (Under Miri, 4,096, so that tests/split_small.rs interprets split jobs
+/// in seconds; the splitting logic is the same.)
+pub const SPLIT_MIN_MACS: usize = if cfg!(miri) { 1 << 12 } else { 1 << 20 };
 
-/// GATv2 aggregations over fewer edges times channels stay on one thread (2,048 edges at H = 128: about
-/// 0.8 M floating-point operations, a few hundred microseconds).
-pub const GAT_SPLIT_MIN: usize = 1 << 16;
+/// GATv2 aggregations with fewer edges times channels stay on one thread (512 edges at H = 128, about 0.2 M
+/// floating-point operations; under Miri 1,024).
+pub const GAT_SPLIT_MIN: usize = if cfg!(miri) { 1 << 10 } else { 1 << 16 };
 
 /// Split points are multiples of this many rows (every kernel's tile height divides it), so both halves run full
 /// tiles.
