@@ -5,11 +5,14 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from conftest import CONFIG_DIR, ENGINE, ROOT, WEIGHTS, needs_engine
 
 
 @needs_engine
-def test_streamcompare_on_the_demo_window(tmp_path):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_streamcompare_on_the_demo_window(tmp_path, threads):
     out = tmp_path / "sc.json"
     env = dict(os.environ, PYTHONPATH=ROOT, PYTHONWARNINGS="ignore")
     r = subprocess.run([sys.executable, "-m", "trajgraph_ref", "streamcompare", "--engine", ENGINE,
@@ -17,7 +20,7 @@ def test_streamcompare_on_the_demo_window(tmp_path):
                         "--checkpoint", os.path.join(WEIGHTS, "demo.pt"),
                         "--config", os.path.join(CONFIG_DIR, "demo.json"),
                         "--tracks", os.path.join(WEIGHTS, "demo-tracks.csv"),
-                        "--from-ms", "2000", "--to-ms", "6000", "--every", "10",
+                        "--from-ms", "2000", "--to-ms", "6000", "--every", "10", "--threads", str(threads),
                         "--workdir", str(tmp_path / "work"), "--json", str(out)],
                        env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -26,6 +29,8 @@ def test_streamcompare_on_the_demo_window(tmp_path):
     e, p = res["engine"], res["pytorch"]
     # 2000..6000 ms at 10 Hz: 41 frames streamed; PyTorch from 4000 ms (the 2 s history full), every 10th.
     assert e["frames_streamed"] == 41 and e["warm_frames"] == 40
+    # The engine ran on the threads asked for, and is judged against that thread count's target (5x, 10x).
+    assert e["threads"] == threads and res["target"]["p99_ratio"] == {1: 5.0, 2: 10.0}[threads]
     assert p["frames"] == 3 and [f["t_ms"] for f in p["per_frame"]] == [4000, 5000, 6000]
     for k in ("p50_ms", "p99_ms", "max_ms"):
         assert e["total"][k] > 0 and p["total"][k] > 0

@@ -236,7 +236,7 @@ def main(argv=None) -> int:
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.compare", fromlist=["main"]).main(a)))
 
     s = sub.add_parser("streamcompare", help="engine streaming latency (predict --stream) vs the reference's "
-                       "from-scratch forward pass on the same frames' graphs, one thread each",
+                       "from-scratch forward pass on the same frames' graphs (PyTorch on one thread; the engine on --threads)",
                        description="Stream a time window of a recording through the engine's predictor and time "
                        "PyTorch's forward pass on every N-th frame's graph (built by `trajgraph graph build`, "
                        "untimed); the module docstring of trajgraph_ref/streamcompare.py has the details.")
@@ -250,6 +250,8 @@ def main(argv=None) -> int:
     s.add_argument("--to-ms", type=int, help="last timestamp of the window (default: the recording's last)")
     s.add_argument("--every", type=int, default=10, help="PyTorch times every N-th frame once the history is "
                    "full (default 10)")
+    s.add_argument("--threads", type=int, choices=(1, 2), default=1,
+                   help="engine threads (predict --threads; PyTorch keeps one)")
     s.add_argument("--json", help="write the numbers here")
     s.add_argument("--workdir", required=True)
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.streamcompare", fromlist=["main"]).main(a)))

@@ -38,8 +38,9 @@ from .model import init_model
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEFAULT_CONFIG = os.path.join(HERE, "configs", "paper.json")
 ENGINE_STAGES = ["push", "graph", "patches", "encode", "forward", "output"]
-# The issue's target: streaming p99 at least this many times faster than PyTorch from scratch on one core.
-TARGET_P99 = 5.0
+# Issue 10's targets: the streaming p99 at least 5x faster than PyTorch from scratch with the engine on one core,
+# 10x with it on two (PyTorch on one thread either way).
+TARGET_P99 = {1: 5.0, 2: 10.0}
 
 
 def trim_tracks(paths, lo, hi, outdir):
@@ -131,7 +132,8 @@ def main(a) -> int:
     print(f"streamcompare: engine streams {len(stamps)} frames ({stamps[0]}..{stamps[-1]} ms)", file=sys.stderr)
     t0 = time.perf_counter()
     r = subprocess.run([a.engine, "predict", "--map", a.map, *origin, "--weights", tgw, "--tracks", tracks_arg,
-                        "--stream", "--quiet", "--json", stats_path], capture_output=True, text=True)
+                        "--stream", "--quiet", "--threads", str(a.threads), "--json", stats_path],
+                       capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"trajgraph predict --stream failed ({r.returncode}):\n{r.stderr}")
     engine_wall = time.perf_counter() - t0
@@ -200,7 +202,7 @@ def main(a) -> int:
                     "history_ms": hist_ms, "frames": len(totals), "graph_build_failed": skipped,
                     "stages": {s: stats_ms(v) for s, v in stages.items()}, "total": pyt, "per_frame": per_frame},
         "ratio": {"p50": ratio_p50, "p99": ratio_p99},
-        "target": {"p99_ratio": TARGET_P99, "met": bool(ratio_p99 >= TARGET_P99)},
+        "target": {"p99_ratio": TARGET_P99[a.threads], "met": bool(ratio_p99 >= TARGET_P99[a.threads])},
     }
     text = render(res)
     print(text)
@@ -225,7 +227,7 @@ def render(r) -> str:
         f"engine {r['engine_binary']['path']} ({r['engine_binary']['version']}, file of "
         f"{r['engine_binary']['mtime']}): {e['frames_streamed']} frames streamed (the first, cold one apart: {e['warm_frames']} timed; cold "
         f"{e['cold_ms']:.1f} ms, set-up {e['setup_ms']:.1f} ms, {e['skipped_frames']} without agents), "
-        f"{e['threads']} thread, map latents reused for {100 * e['latent_reuse']:.0f}% of agent nodes",
+        f"{e['threads']} thread(s), map latents reused for {100 * e['latent_reuse']:.0f}% of agent nodes",
         f"PyTorch: {p['frames']} frames (every {p['every']}th after the {p['history_ms']} ms history is full), "
         f"median {mid('agents')} agents, {mid('nodes')} nodes, {mid('patches')} patches; {p['detail']}",
         "",
@@ -246,7 +248,7 @@ def render(r) -> str:
     lines += [
         "",
         f"target (issue 10): streaming p99 at least {r['target']['p99_ratio']:.0f}x faster than PyTorch from scratch "
-        f"on one core; reached {r['ratio']['p99']:.2f}x at p99: {'met' if r['target']['met'] else 'NOT met'}.",
+        f"with the engine on {'one core' if e['threads'] == 1 else 'two cores'}; reached {r['ratio']['p99']:.2f}x at p99: {'met' if r['target']['met'] else 'NOT met'}.",
         "notes: the engine's numbers include its own graph build (push, graph, patches); PyTorch gets each graph",
         "prebuilt by `trajgraph graph build` for free (not timed), which favours PyTorch. The engine's statistics",
         "cover every frame of the window, its first frames with a partly filled history included; PyTorch's cover",
