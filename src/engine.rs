@@ -145,6 +145,17 @@ impl Engine {
         Ok(())
     }
 
+    /// Stops and joins the helper of [`Engine::split_rows`] (if any): every product runs on the calling thread
+    /// again, with the same results.
+    pub fn stop_split_rows(&mut self) {
+        self.split = None;
+    }
+
+    /// Whether [`Engine::split_rows`]' helper runs.
+    pub fn split_rows_running(&self) -> bool {
+        self.split.is_some()
+    }
+
     /// Matrix products and GATv2 aggregations cut between two threads so far (0 without
     /// [`Engine::split_rows`]).
     pub fn split_products(&self) -> u64 {

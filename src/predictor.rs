@@ -610,13 +610,7 @@ impl Predictor {
             .map(|a| a.lanelet_ids.len())
             .max()
             .unwrap_or(0);
-        let mut engine =
-            Engine::new(weights, builder.capacity()).map_err(PredictorError::Engine)?;
-        if opts.threads == 2 {
-            engine
-                .split_rows()
-                .map_err(|_| PredictorError::Helper("could not start the row-split thread"))?;
-        }
+        let engine = Engine::new(weights, builder.capacity()).map_err(PredictorError::Engine)?;
         let nodes = [0, 1].map(|t| opts.max_agents[t] * steps);
         let latents = cfg.map_ae.then(|| {
             let me = &cfg.map_encoder;
@@ -643,13 +637,6 @@ impl Predictor {
                 helper: None,
             }
         });
-        let mut latents = latents;
-        if let Some(l) = &mut latents {
-            if opts.threads == 2 {
-                let twin = engine.encoder_twin().map_err(PredictorError::Engine)?;
-                l.helper = Some(Helper::start(twin, l.spec, l.patch_bytes, l.latent)?);
-            }
-        }
         let agents = opts.max_agents[0] + opts.max_agents[1];
         let k = cfg.num_modes as usize;
         let forecasts = Forecasts::with_capacity(
@@ -658,7 +645,7 @@ impl Predictor {
             agents,
             opts.max_agents[0] * k * max_lanelets,
         );
-        Ok(Predictor {
+        let mut p = Predictor {
             builder,
             engine,
             latents,
@@ -667,7 +654,46 @@ impl Predictor {
             heading_now: vec![0.0; agents],
             times: StageTimes::default(),
             pushed: false,
-        })
+        };
+        p.set_threads(opts.threads)?;
+        Ok(p)
+    }
+
+    /// Changes the thread count after [`Predictor::new`]: 2 starts the helper threads of
+    /// [`PredictorOptions::threads`] (allocating their buffers), 1 stops and joins them. Forecasts are the same
+    /// bits either way. Meant for set-up (the C ABI's `tg_predictor_set_threads`), not for the frame loop:
+    /// starting threads allocates.
+    pub fn set_threads(&mut self, threads: usize) -> Result<(), PredictorError> {
+        match threads {
+            1 => {
+                self.engine.stop_split_rows();
+                if let Some(l) = &mut self.latents {
+                    l.helper = None;
+                }
+            }
+            2 => {
+                self.engine
+                    .split_rows()
+                    .map_err(|_| PredictorError::Helper("could not start the row-split thread"))?;
+                if let Some(l) = &mut self.latents {
+                    if l.helper.is_none() {
+                        let twin = self.engine.encoder_twin().map_err(PredictorError::Engine)?;
+                        l.helper = Some(Helper::start(twin, l.spec, l.patch_bytes, l.latent)?);
+                    }
+                }
+            }
+            _ => return Err(PredictorError::Options("threads must be 1 or 2")),
+        }
+        Ok(())
+    }
+
+    /// 1, or 2 while the helper threads run.
+    pub fn threads(&self) -> usize {
+        if self.engine.split_rows_running() {
+            2
+        } else {
+            1
+        }
     }
 
     /// [`Predictor::new`] from files: a map pack (`.tgm`, validated completely) and a weight file (`.tgw`, read

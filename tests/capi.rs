@@ -225,6 +225,7 @@ fn rust_bits(p: &Predictor, bits: &mut Vec<u64>) {
     }
 }
 
+/// With `tg_predictor_set_threads(p, 2)` on the ABI side and one thread on the Rust side.
 #[test]
 fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allocate() {
     let o = demo_options();
@@ -249,6 +250,18 @@ fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allo
     let mut info = TgInfo::default();
     // SAFETY: live handle, writable info.
     assert_eq!(unsafe { tg_predictor_info(p, &mut info) }, TgStatus::Ok);
+    // Two threads through the ABI (the Rust predictor below keeps one): the same bits, and the helpers'
+    // buffers show in the memory figure.
+    let one_thread_bytes = info.memory_bytes;
+    // SAFETY: live handle.
+    assert_eq!(unsafe { tg_predictor_set_threads(p, 2) }, TgStatus::Ok);
+    // SAFETY: as above.
+    assert_eq!(unsafe { tg_predictor_info(p, &mut info) }, TgStatus::Ok);
+    assert!(
+        info.memory_bytes > one_thread_bytes,
+        "{} vs {one_thread_bytes}",
+        info.memory_bytes
+    );
     assert_eq!((info.num_modes, info.steps), (10, 12));
     assert!(info.memory_bytes > 0);
     let mut path = vec![TgPose::default(); info.steps as usize];
@@ -442,6 +455,14 @@ fn bad_arguments_and_bad_frames_get_their_status_and_a_message() {
         );
         assert_eq!(
             tg_predictor_set_focus(p, 1, f64::INFINITY, 0.0),
+            TgStatus::InvalidArgument
+        );
+        for bad in [0, 3] {
+            assert_eq!(tg_predictor_set_threads(p, bad), TgStatus::InvalidArgument);
+            assert!(last_error().contains("must be 1 or 2"), "{}", last_error());
+        }
+        assert_eq!(
+            tg_predictor_set_threads(null_mut(), 2),
             TgStatus::InvalidArgument
         );
         assert_eq!(tg_predictor_reset(p), TgStatus::Ok);

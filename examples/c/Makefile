@@ -2,7 +2,7 @@
 #   cargo build --release --features capi && make -C examples/c run
 # CC, CFLAGS and LDFLAGS are overridable (CI adds -fsanitize=address,undefined to both); LIBDIR picks another
 # build of the library (e.g. ../../target/aarch64-unknown-linux-gnu/release); RUNNER runs the program (e.g.
-# "qemu-aarch64 -L /usr/aarch64-linux-gnu") and ARGS are its arguments (MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES).
+# "qemu-aarch64 -L /usr/aarch64-linux-gnu") and ARGS are its arguments (MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES THREADS).
 ROOT    := ../..
 LIBDIR  ?= $(ROOT)/target/release
 CC      ?= cc

@@ -63,6 +63,7 @@ int main(int argc, char **argv) {
   const char *tracks_path = argc > 3 ? argv[3] : "../../weights/demo-tracks.csv";
   long long print_at_ms = argc > 4 ? atoll(argv[4]) : 12000;
   size_t max_frames = argc > 5 ? (size_t)atoll(argv[5]) : (size_t)-1;
+  uint32_t threads = argc > 6 ? (uint32_t)atoi(argv[6]) : 2;
 
   if (tg_abi_version() != TG_ABI_VERSION) {
     fprintf(stderr, "header ABI %d, library ABI %u\n", TG_ABI_VERSION, tg_abi_version());
@@ -79,12 +80,15 @@ int main(int argc, char **argv) {
   TgPredictor *p = NULL;
   double t0 = now_ms();
   if (!check(tg_predictor_open(map, weights, &opts, &p), "tg_predictor_open")) return 1;
+  /* A helper thread for half of each frame's large products and map patches (same forecasts, bit for bit). */
+  if (!check(tg_predictor_set_threads(p, threads), "tg_predictor_set_threads")) return 1;
   double setup_ms = now_ms() - t0;
   TgInfo info;
   if (!check(tg_predictor_info(p, &info), "tg_predictor_info")) return 1;
-  printf("trajgraph %s (C ABI %u): %u modes x %u steps of %.1f s, capacity %u + %u agents, %.1f MB, set-up %.0f ms\n",
+  printf("trajgraph %s (C ABI %u): %u modes x %u steps of %.1f s, capacity %u + %u agents, %.1f MB, %u thread(s), "
+         "set-up %.0f ms\n",
          tg_version(), tg_abi_version(), info.num_modes, info.steps, info.step_s, info.max_rb_agents,
-         info.max_nrb_agents, info.memory_bytes / 1e6, setup_ms);
+         info.max_nrb_agents, info.memory_bytes / 1e6, threads, setup_ms);
 
   TgAgentState *frame = (TgAgentState *)malloc((info.max_tracks + 1) * sizeof *frame);
   double *lat = (double *)malloc((tracks.len + 1) * sizeof *lat);

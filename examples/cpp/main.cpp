@@ -22,6 +22,7 @@ int main(int argc, char** argv) {
     opts.origin_lat = 49.0;
     opts.origin_lon = 8.4;
     trajgraph::Predictor p(map, weights, opts);
+    p.set_threads(2);  // a helper thread; the same forecasts, bit for bit
     TgInfo info = p.info();
     std::vector<TgAgentState> frame;
     frame.reserve(info.max_tracks);

@@ -377,6 +377,24 @@ pub unsafe extern "C" fn tg_predictor_set_focus(
     })
 }
 
+/// 1 or 2 threads (default 1): with 2 the predictor starts helper threads that take half of each frame's map
+/// patches and of its large matrix products and GATv2 aggregations; forecasts are the same bits either way
+/// (`PredictorOptions::threads`, docs/predictor.md). 1 stops them. Call at set-up, not in the frame loop: starting
+/// threads allocates. `TG_STATUS_INVALID_ARGUMENT` for another count.
+///
+/// # Safety
+/// `p` is a live handle.
+#[no_mangle]
+pub unsafe extern "C" fn tg_predictor_set_threads(p: *mut TgPredictor, threads: u32) -> TgStatus {
+    with_handle(p, |h| {
+        if !(1..=2).contains(&threads) {
+            return Err(Failure::Arg(format!("threads {threads}: must be 1 or 2")));
+        }
+        h.inner.set_threads(threads as usize)?;
+        Ok(())
+    })
+}
+
 /// Forgets every track (a new drive); the map tables and the latent cache stay.
 ///
 /// # Safety
@@ -849,7 +867,8 @@ fn make(
         max_tracks: o.max_tracks as usize,
         max_map_nodes: o.max_map_nodes as usize,
         latent_cache: o.latent_cache as usize,
-        // The C ABI runs on the calling thread (a `threads` field would change TgOptions' layout).
+        // One thread at first; `tg_predictor_set_threads` starts the helpers (a `threads` field would change
+        // TgOptions' layout).
         threads: 1,
     };
     let inner = Predictor::new(map, weights, opts)?;

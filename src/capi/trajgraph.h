@@ -216,6 +216,16 @@ enum TgStatus tg_predictor_info(const struct TgPredictor *p, struct TgInfo *info
 // `p` is a live handle.
 enum TgStatus tg_predictor_set_focus(struct TgPredictor *p, uint32_t use_focus, double x, double y);
 
+// 1 or 2 threads (default 1): with 2 the predictor starts helper threads that take half of each frame's map
+// patches and of its large matrix products and GATv2 aggregations; forecasts are the same bits either way
+// (`PredictorOptions::threads`, docs/predictor.md). 1 stops them. Call at set-up, not in the frame loop: starting
+// threads allocates. `TG_STATUS_INVALID_ARGUMENT` for another count.
+//
+// # Safety
+// `p` is a live handle.
+enum TgStatus tg_predictor_set_threads(struct TgPredictor *p,
+                                       uint32_t threads);
+
 // Forgets every track (a new drive); the map tables and the latent cache stay.
 //
 // # Safety

@@ -81,6 +81,7 @@ class Predictor {
   void set_focus(double x, double y) { check(tg_predictor_set_focus(p_, 1, x, y), "tg_predictor_set_focus"); }
   void clear_focus() { check(tg_predictor_set_focus(p_, 0, 0.0, 0.0), "tg_predictor_set_focus"); }
   void reset() { check(tg_predictor_reset(p_), "tg_predictor_reset"); }
+  void set_threads(uint32_t threads) { check(tg_predictor_set_threads(p_, threads), "tg_predictor_set_threads"); }
 
   TgPushReport push(int64_t timestamp_us, const TgAgentState* agents, size_t n) {
     TgPushReport r;
