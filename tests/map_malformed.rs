@@ -267,7 +267,7 @@ fn lanelets_far_apart_make_a_small_pack_and_queries_still_answer() {
     let _serial = SERIAL
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    use trajgraph::map::compiled::{MAX_GRID_CELLS, MAX_GRID_ENTRIES};
+    use trajgraph::map::grid::{MAX_GRID_CELLS, MAX_GRID_ENTRIES};
     // Lanelet 21 moved 0.3 degrees north and east (about 33 km and 22 km).
     let far = BASE
         .replace(r#"<node id="3" lat="49.0002" lon="8.4000"/>"#, r#"<node id="3" lat="49.3002" lon="8.7000"/>"#)

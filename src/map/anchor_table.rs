@@ -17,8 +17,9 @@
 
 use trajgraph_core::config::AnchorConfig;
 
-use super::compiled::{relation_from_code, CompiledMap};
+use super::compiled::CompiledMap;
 use super::geometry::{project, P2};
+use super::routing::relation_from_code;
 use super::routing::Relation;
 
 /// One anchor of the table.

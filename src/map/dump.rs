@@ -2,34 +2,11 @@
 //! two can be compared element by element.
 
 use super::compiled::{pass_bit, CompiledMap};
-use super::geometry::{centerline, P3};
-use super::lanelet::LaneletMap;
 use super::routing::{Relation, RoutingGraph};
 use super::rules::{LaneletRef, Participant};
 
 /// Distance along the routes of `possiblePaths` in the dump (metres).
 pub const PATH_LENGTH_M: f64 = 100.0;
-
-/// The centre line of a lanelet in its own direction (custom centre line if the map has one).
-pub fn lanelet_centerline(map: &LaneletMap, index: u32) -> Vec<P3> {
-    let l = &map.lanelets[index as usize];
-    if let Some(ls) = l.centerline_ls {
-        return map.linestrings[ls as usize]
-            .points
-            .iter()
-            .map(|&p| {
-                let q = &map.points[p as usize];
-                [q.x, q.y, q.z]
-            })
-            .collect();
-    }
-    let pts = |b| {
-        map.bound_points(b)
-            .map(|p| (p.id, [p.x, p.y, p.z]))
-            .collect::<Vec<_>>()
-    };
-    centerline(&pts(l.left), &pts(l.right))
-}
 
 fn signed(c: &CompiledMap, r: LaneletRef) -> i64 {
     let id = c.lanelet_id[r.index as usize];
@@ -44,7 +21,7 @@ fn signed(c: &CompiledMap, r: LaneletRef) -> i64 {
 /// so every value is valid JSON whatever the map holds (a non-finite number would be `null`).
 pub fn dump_json(c: &CompiledMap) -> String {
     use serde_json::{json, Map, Value};
-    let graph = RoutingGraph::from_compiled(c);
+    let graph = RoutingGraph::from_stored(&c.vertex, &c.edge_ptr, &c.edge, &c.edge_cost);
     let origin = c.origin.map_or(Value::Null, |(lat, lon)| json!([lat, lon]));
     let points: Map<String, Value> = c
         .point_id

@@ -6,8 +6,6 @@
 //! same distance on a bound of more than 16 points, Lanelet2's R-tree returns them in an order that depends on
 //! its packing; this code takes the lowest index, as Lanelet2 does for up to 16 points.
 
-use super::lanelet::{Bound, LaneletMap, Point};
-
 pub type P2 = [f64; 2];
 pub type P3 = [f64; 3];
 
@@ -67,10 +65,6 @@ pub fn segments_cross_properly(s: (P2, P2), t: (P2, P2)) -> bool {
         && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
 }
 
-fn xyz(p: &Point) -> P3 {
-    [p.x, p.y, p.z]
-}
-
 /// Result of projecting a point onto a 3D line string: distance, the segment, the projected point.
 struct Projection {
     dist: f64,
@@ -118,7 +112,7 @@ fn left3(a: P3, b: P3, p: P3) -> bool {
 }
 
 /// Lanelet2's `signedDistance(lineString3d, point3d)`: positive left of the line string.
-fn signed_distance3(ls: &[P3], p: P3) -> f64 {
+pub(crate) fn signed_distance3(ls: &[P3], p: P3) -> f64 {
     let pr = project3(ls, p);
     let (s1, s2) = pr.seg;
     let mut is_left = left3(s1, s2, p);
@@ -137,39 +131,6 @@ fn signed_distance3(ls: &[P3], p: P3) -> f64 {
     } else {
         -pr.dist
     }
-}
-
-/// Orients a lanelet's bounds as Lanelet2's `geometry::align` does (the right bound must lie right of the left
-/// bound and vice versa; a bound that does not is inverted).
-pub fn align(map: &LaneletMap, left: Bound, right: Bound) -> (Bound, Bound) {
-    let pts3 = |b: Bound| -> Vec<P3> { map.bound_points(b).map(xyz).collect() };
-    let (mut l, mut r) = (left, right);
-    let (lp, rp) = (pts3(l), pts3(r));
-    if (lp.len() <= 1 && rp.len() <= 1) || lp.is_empty() || rp.is_empty() {
-        return (l, r);
-    }
-    let mid = |v: &[P3]| -> P3 {
-        if v.len() > 2 {
-            v[v.len() / 2]
-        } else {
-            let (a, b) = (v[0], v[v.len() - 1]);
-            [
-                (a[0] + b[0]) * 0.5,
-                (a[1] + b[1]) * 0.5,
-                (a[2] + b[2]) * 0.5,
-            ]
-        }
-    };
-    let right_of_left = signed_distance3(&lp, mid(&rp)) < 0.0;
-    if !right_of_left && lp.len() > 1 {
-        l = l.invert();
-    }
-    let lp = pts3(l);
-    let left_of_right = signed_distance3(&rp, mid(&lp)) > 0.0;
-    if !left_of_right && rp.len() > 1 {
-        r = r.invert();
-    }
-    (l, r)
 }
 
 /// Lanelet2's centre line of bounds `left`, `right` (3D points with their ids), see the module docs.

@@ -8,6 +8,7 @@
 
 use std::collections::BTreeMap;
 
+use super::geometry::{centerline, signed_distance3, P3};
 use super::osm::{tag, MapError, MemberKind, OsmDoc, Tags};
 use super::projection::UtmProjector;
 
@@ -331,7 +332,7 @@ impl LaneletMap {
                             ));
                         }
                     }
-                    let (left, right) = super::geometry::align(
+                    let (left, right) = align(
                         &map,
                         Bound {
                             ls: left,
@@ -457,4 +458,58 @@ fn assemble_ring(
         return Err(lerr(area, "area ring has fewer than 3 points"));
     }
     Ok(ring)
+}
+
+/// Orients a lanelet's bounds as Lanelet2's `geometry::align` does (the right bound must lie right of the left
+/// bound and vice versa; a bound that does not is inverted).
+fn align(map: &LaneletMap, left: Bound, right: Bound) -> (Bound, Bound) {
+    let pts3 = |b: Bound| -> Vec<P3> { map.bound_points(b).map(|p| [p.x, p.y, p.z]).collect() };
+    let (mut l, mut r) = (left, right);
+    let (lp, rp) = (pts3(l), pts3(r));
+    if (lp.len() <= 1 && rp.len() <= 1) || lp.is_empty() || rp.is_empty() {
+        return (l, r);
+    }
+    let mid = |v: &[P3]| -> P3 {
+        if v.len() > 2 {
+            v[v.len() / 2]
+        } else {
+            let (a, b) = (v[0], v[v.len() - 1]);
+            [
+                (a[0] + b[0]) * 0.5,
+                (a[1] + b[1]) * 0.5,
+                (a[2] + b[2]) * 0.5,
+            ]
+        }
+    };
+    let right_of_left = signed_distance3(&lp, mid(&rp)) < 0.0;
+    if !right_of_left && lp.len() > 1 {
+        l = l.invert();
+    }
+    let lp = pts3(l);
+    let left_of_right = signed_distance3(&rp, mid(&lp)) > 0.0;
+    if !left_of_right && rp.len() > 1 {
+        r = r.invert();
+    }
+    (l, r)
+}
+
+/// The centre line of a lanelet in its own direction (custom centre line if the map has one).
+pub fn lanelet_centerline(map: &LaneletMap, index: u32) -> Vec<P3> {
+    let l = &map.lanelets[index as usize];
+    if let Some(ls) = l.centerline_ls {
+        return map.linestrings[ls as usize]
+            .points
+            .iter()
+            .map(|&p| {
+                let q = &map.points[p as usize];
+                [q.x, q.y, q.z]
+            })
+            .collect();
+    }
+    let pts = |b| {
+        map.bound_points(b)
+            .map(|p| (p.id, [p.x, p.y, p.z]))
+            .collect::<Vec<_>>()
+    };
+    centerline(&pts(l.left), &pts(l.right))
 }

@@ -5,6 +5,7 @@ pub mod anchor_table;
 pub mod compiled;
 pub mod dump;
 pub mod geometry;
+pub mod grid;
 pub mod lanelet;
 pub mod osm;
 pub mod overlap;

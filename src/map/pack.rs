@@ -17,10 +17,10 @@ use std::path::Path;
 use trajgraph_core::format::crc64::Crc64;
 
 use super::anchor_table::{Anchor, AnchorSettings, AnchorTable};
-use super::compiled::{
-    relation_from_code, CompiledMap, Grid, AREA_KINDS, LINE_KINDS, SUBTYPE_OTHER,
-};
+use super::compiled::{CompiledMap, AREA_KINDS, LINE_KINDS, SUBTYPE_OTHER};
+use super::grid::Grid;
 use super::osm::MapError;
+use super::routing::relation_from_code;
 use crate::tensorfile::{write_atomic, ElemType, TensorFile, TensorFileWriter};
 
 pub const PACK_FORMAT: &str = "trajgraph.map";

@@ -1,7 +1,7 @@
 //! The ten binary raster layers of MODEL.md D15, sampled as heading-up patches around an agent.
 //!
 //! Two ways to make a patch, both from the pack's vector primitives (polygons, and polylines widened to
-//! [`super::compiled::LINE_WIDTH_M`]):
+//! [`LINE_WIDTH_M`]):
 //! - [`render_patch`]: rasterise on demand, straight into the rotated patch grid (primitives found through the
 //!   pack's grid, polygons filled by scanline at pixel centres, even-odd rule);
 //! - [`GlobalRaster`]: rasterise the whole map once into sparse bit-packed tiles, then sample the patch from them
@@ -16,8 +16,12 @@
 
 use std::collections::HashMap;
 
-use super::compiled::Grid;
 use super::geometry::P2;
+use super::grid::Grid;
+
+/// Width of line primitives in the rasters (metres): about one patch pixel (50 m / 128 px), so that lines stay
+/// visible after the heading-up resampling.
+pub const LINE_WIDTH_M: f64 = 0.4;
 
 /// The primitives of a map, borrowed (from a compiled map or a pack).
 #[derive(Clone, Copy, Debug)]
@@ -177,7 +181,7 @@ pub fn render_patch(
     let scale = spec.px as f64 / spec.size_m;
     let half_px = spec.px as f64 / 2.0;
     // The patch's world bounding box (its circumscribed square).
-    let r = spec.size_m * std::f64::consts::FRAC_1_SQRT_2 + super::compiled::LINE_WIDTH_M;
+    let r = spec.size_m * std::f64::consts::FRAC_1_SQRT_2 + LINE_WIDTH_M;
     let g = prims.grid;
     let (cx0, cy0) = g.cell_of(center[0] - r, center[1] - r);
     let (cx1, cy1) = g.cell_of(center[0] + r, center[1] + r);

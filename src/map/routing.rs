@@ -282,10 +282,15 @@ impl RoutingGraph {
         })
     }
 
-    /// The graph stored in a compiled map (edges and costs as built).
-    pub fn from_compiled(c: &super::compiled::CompiledMap) -> RoutingGraph {
-        let vertices: Vec<LaneletRef> = c
-            .vertex
+    /// The graph as a compiled map stores it (`CompiledMap::{vertex, edge_ptr, edge, edge_cost}`: vertices as
+    /// (lanelet index, inverted), CSR edges as (target, relation code), costs as built).
+    pub fn from_stored(
+        vertex: &[[i64; 2]],
+        edge_ptr: &[i64],
+        edge: &[[i64; 2]],
+        edge_cost: &[f64],
+    ) -> RoutingGraph {
+        let vertices: Vec<LaneletRef> = vertex
             .iter()
             .map(|v| LaneletRef {
                 index: v[0] as u32,
@@ -299,12 +304,11 @@ impl RoutingGraph {
             .collect();
         let out = (0..vertices.len())
             .map(|v| {
-                (c.edge_ptr[v] as usize..c.edge_ptr[v + 1] as usize)
+                (edge_ptr[v] as usize..edge_ptr[v + 1] as usize)
                     .map(|e| Edge {
-                        to: c.edge[e][0] as u32,
-                        cost: c.edge_cost[e],
-                        relation: super::compiled::relation_from_code(c.edge[e][1])
-                            .unwrap_or(Relation::Conflicting),
+                        to: edge[e][0] as u32,
+                        cost: edge_cost[e],
+                        relation: relation_from_code(edge[e][1]).unwrap_or(Relation::Conflicting),
                     })
                     .collect()
             })
@@ -512,6 +516,30 @@ impl Heap4 {
         self.data[i] = v;
         self.pos[v as usize] = i;
     }
+}
+
+/// Relation codes stored in the pack.
+pub fn relation_code(r: Relation) -> i64 {
+    match r {
+        Relation::Successor => 0,
+        Relation::Left => 1,
+        Relation::Right => 2,
+        Relation::AdjacentLeft => 3,
+        Relation::AdjacentRight => 4,
+        Relation::Conflicting => 5,
+    }
+}
+
+pub fn relation_from_code(c: i64) -> Option<Relation> {
+    Some(match c {
+        0 => Relation::Successor,
+        1 => Relation::Left,
+        2 => Relation::Right,
+        3 => Relation::AdjacentLeft,
+        4 => Relation::AdjacentRight,
+        5 => Relation::Conflicting,
+        _ => return None,
+    })
 }
 
 #[cfg(test)]

@@ -10,9 +10,9 @@
 
 use trajgraph_core::config::{AnchorConfig, ModelConfig};
 
-use super::builder::{geom, NodeRef};
 use super::mapgraph::{project, MapGraph, NONE};
 use super::matching::{anchor_probabilities, Match, MatchParams, Matcher};
+use super::node::{geom, NodeRef};
 use super::{push_bounded, SceneError};
 use crate::graph::{Anchors as GraphAnchors, EdgeList};
 use crate::map::compiled::CompiledMap;

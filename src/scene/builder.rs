@@ -13,8 +13,9 @@ use trajgraph_core::model::Capacity;
 use trajgraph_core::schema::{NodeType, RelKind};
 
 use super::anchors::{AnchorTable, Anchors as AnchorState};
-use super::history::{FrameReport, History, HistoryOptions, NodeState, Sampled, SampledAgent};
+use super::history::{FrameReport, History, HistoryOptions, Sampled, SampledAgent};
 use super::mapgraph::{MapGraph, NONE};
+use super::node::{geom, NodeRef};
 use super::ssg::Ssg;
 use super::{push_bounded, Frame, SceneError};
 use crate::config::ConfigFile;
@@ -96,37 +97,6 @@ pub struct BuildReport {
     pub dropped_agents: usize,
     pub agents: [usize; 2],
     pub map_nodes: usize,
-}
-
-/// Default geometric edge feature `[|d|, dx, dy]`, `d = p_src - p_dst` (scene frame).
-#[inline]
-pub(crate) fn geom(
-    e: &mut EdgeList,
-    src: u32,
-    dst: u32,
-    ps: [f64; 2],
-    pd: [f64; 2],
-    what: &'static str,
-) -> Result<(), SceneError> {
-    let (dx, dy) = (ps[0] - pd[0], ps[1] - pd[1]);
-    push_bounded(&mut e.src, src, what)?;
-    e.dst.push(dst);
-    e.attr
-        .extend_from_slice(&[dx.hypot(dy) as f32, dx as f32, dy as f32]);
-    Ok(())
-}
-
-/// An agent node of the graph: its type, index among the nodes of that type, agent index and state.
-#[derive(Clone, Copy, Debug)]
-pub struct NodeRef {
-    pub ty: NodeType,
-    pub index: u32,
-    pub agent: u32,
-    pub state: NodeState,
-    /// Heading used for drives-on and patches: the velocity's if faster than the configured speed, else yaw.
-    pub heading: f64,
-    pub length: f64,
-    pub width: f64,
 }
 
 /// Builds graphs from frames and a map (see the module docs).

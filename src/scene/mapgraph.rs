@@ -3,8 +3,9 @@
 //! boundaries, branches fanning out), the left/right neighbour segments, centre-line arc lengths for
 //! projections, and per-vertex routing adjacency.
 
-use crate::map::compiled::{relation_from_code, CompiledMap};
+use crate::map::compiled::CompiledMap;
 pub use crate::map::geometry::{point_at, project};
+use crate::map::routing::relation_from_code;
 use crate::map::routing::Relation;
 
 /// Compressed rows: the items of row `i` are `items[ptr[i]..ptr[i + 1]]`.

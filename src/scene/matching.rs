@@ -16,8 +16,9 @@
 //! normalisation), so values agree with the `lanelet2` package to the last bits on the example map.
 
 use super::mapgraph::MapGraph;
-use crate::map::compiled::{CompiledMap, Grid};
+use crate::map::compiled::CompiledMap;
 use crate::map::geometry::P2;
+use crate::map::grid::Grid;
 use trajgraph_core::config::AnchorConfig;
 
 /// Parameters of the probabilistic matching.

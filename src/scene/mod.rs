@@ -12,6 +12,7 @@ pub mod builder;
 pub mod history;
 pub mod mapgraph;
 pub mod matching;
+pub mod node;
 pub mod simulate;
 pub mod ssg;
 pub mod tracks;

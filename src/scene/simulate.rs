@@ -20,8 +20,9 @@
 
 use super::mapgraph::{point_at, MapGraph, NONE};
 use super::tracks::{TrackRow, Tracks};
-use crate::map::compiled::{pass_bit, relation_from_code, CompiledMap};
+use crate::map::compiled::{pass_bit, CompiledMap};
 use crate::map::geometry::P2;
+use crate::map::routing::relation_from_code;
 use crate::map::routing::Relation;
 use crate::map::rules::Participant;
 use crate::rng::Rng;

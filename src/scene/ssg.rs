@@ -29,13 +29,14 @@ use std::collections::BinaryHeap;
 
 use trajgraph_core::config::ModelConfig;
 
-use super::builder::NodeRef;
 use super::mapgraph::{point_at, project, MapGraph, NONE};
 use super::matching::{Match, MatchParams, Matcher};
+use super::node::NodeRef;
 use super::{push_bounded, SceneError};
 use crate::graph::EdgeList;
-use crate::map::compiled::{relation_from_code, CompiledMap};
+use crate::map::compiled::CompiledMap;
 use crate::map::geometry::P2;
+use crate::map::routing::relation_from_code;
 use crate::map::routing::Relation;
 
 /// Relation type of an SSG edge (the one-hot order of the edge feature).
