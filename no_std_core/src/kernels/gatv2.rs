@@ -110,17 +110,9 @@ pub fn gatv2_aggregate(
     ops: &GatOperands<'_>,
     scratch: &mut [f32],
 ) {
-    let GatOperands {
-        xl,
-        xr,
-        ee,
-        rowptr,
-        col,
-        active,
-        att,
-        heads,
-        slope,
-    } = *ops;
+    let (xl, xr, ee, att) = (ops.xl, ops.xr, ops.ee, ops.att);
+    let (rowptr, col, active) = (ops.rowptr, ops.col, ops.active);
+    let (heads, slope) = (ops.heads, ops.slope);
     let h = att.len();
     assert!(
         heads > 0 && heads <= MAX_HEADS && h % heads == 0,
