@@ -1,6 +1,7 @@
 //! Lanelet2 HD maps: OSM ingestion, projection, lanelets and their geometry, the routing graph, map segments,
 //! raster layers, and the compiled, memory-mappable map pack.
 
+pub mod anchor_paths;
 pub mod anchor_table;
 pub mod compiled;
 pub mod dump;

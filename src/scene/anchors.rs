@@ -17,10 +17,11 @@ use super::{push_bounded, SceneError};
 use crate::graph::{Anchors as GraphAnchors, EdgeList};
 use crate::map::compiled::CompiledMap;
 
-pub use crate::map::anchor_table::{
+pub use crate::map::anchor_paths::{
     anchors_for_vertex, buffer_iou, combined, diversity_order, diversity_order_with, enumerate,
-    simplify, Anchor, AnchorTable,
+    simplify,
 };
+pub use crate::map::anchor_table::{Anchor, AnchorTable};
 
 /// Per-frame anchor state: matches, selections and polylines of the rb agents.
 pub struct Anchors {
