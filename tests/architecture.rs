@@ -1,0 +1,104 @@
+//! Import direction inside the runtime's module directories (docs/architecture.md): no module of `src/map` or
+//! `src/scene` refers to a sibling that refers back to it, and `src/map` refers to nothing of `scene`, `graph`,
+//! the engine or the predictor. Read from the source text (`super::NAME` and `crate::DIR::NAME` outside
+//! comments), so a new circle fails here rather than in review.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+fn src() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("src")
+}
+
+/// The code of a file without its `//` comments (doc comments included).
+fn code(path: &Path) -> String {
+    std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+        .lines()
+        .map(|l| l.find("//").map_or(l, |i| &l[..i]))
+        .collect::<Vec<_>>()
+        .join("\n")
+}
+
+/// Identifiers that follow `prefix` in `text`.
+fn names_after<'a>(text: &'a str, prefix: &str) -> BTreeSet<&'a str> {
+    let mut out = BTreeSet::new();
+    let mut rest = text;
+    while let Some(i) = rest.find(prefix) {
+        let after = &rest[i + prefix.len()..];
+        let end = after
+            .find(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .unwrap_or(after.len());
+        out.insert(&after[..end]);
+        rest = &after[end..];
+    }
+    out
+}
+
+/// For every module file of `dir` (not mod.rs): the sibling modules it refers to.
+fn sibling_refs(dir: &str) -> BTreeMap<String, BTreeSet<String>> {
+    let d = src().join(dir);
+    let modules: BTreeSet<String> = std::fs::read_dir(&d)
+        .unwrap()
+        .filter_map(|e| {
+            let p = e.unwrap().path();
+            let stem = p.file_stem()?.to_str()?.to_string();
+            (p.extension()? == "rs" && stem != "mod").then_some(stem)
+        })
+        .collect();
+    modules
+        .iter()
+        .map(|m| {
+            let text = code(&d.join(format!("{m}.rs")));
+            let refs = names_after(&text, "super::")
+                .into_iter()
+                .chain(names_after(&text, &format!("crate::{dir}::")))
+                .filter(|n| modules.contains(*n) && *n != m.as_str())
+                .map(str::to_string)
+                .collect();
+            (m.clone(), refs)
+        })
+        .collect()
+}
+
+#[test]
+fn no_module_of_map_or_scene_imports_one_that_imports_it_back() {
+    let mut circles = Vec::new();
+    for dir in ["map", "scene"] {
+        let refs = sibling_refs(dir);
+        assert!(refs.len() > 5, "{dir}: found only {} modules", refs.len());
+        for (a, to) in &refs {
+            for b in to {
+                if a < b && refs[b].contains(a) {
+                    circles.push(format!("{dir}/{a}.rs <-> {dir}/{b}.rs"));
+                }
+            }
+        }
+    }
+    assert!(circles.is_empty(), "import circles: {circles:?}");
+}
+
+#[test]
+fn the_map_modules_do_not_reach_up() {
+    let d = src().join("map");
+    for e in std::fs::read_dir(&d).unwrap() {
+        let p = e.unwrap().path();
+        let text = code(&p);
+        for up in [
+            "crate::scene",
+            "crate::graph",
+            "crate::engine",
+            "crate::predictor",
+        ] {
+            assert!(!text.contains(up), "{} refers to {up}", p.display());
+        }
+    }
+}
+
+#[test]
+fn the_scanner_sees_references() {
+    // Guards the test itself: a known reference is found, and a commented one is not.
+    assert!(sibling_refs("scene")["builder"].contains("node"));
+    assert!(names_after(&code(&src().join("map/raster.rs")), "super::").contains("grid"));
+    assert!(!names_after("let x = 1; ", "super::").contains("grid"));
+}
