@@ -167,6 +167,12 @@ impl Engine {
         self.split.as_ref().map_or(0, RowSplit::aggregations)
     }
 
+    /// Of [`Engine::split_products`], those the calling thread computed whole because the helper had not
+    /// started its part in time.
+    pub fn split_taken_back(&self) -> u64 {
+        self.split.as_ref().map_or(0, RowSplit::taken_back)
+    }
+
     pub fn config(&self) -> &ModelConfig {
         self.weights.config()
     }

@@ -108,6 +108,8 @@ struct Job {
     posted: u64,
     /// Of `posted`, the GATv2 aggregations.
     gat_posted: u64,
+    /// Of `posted`, the jobs the posting thread took back and computed itself (the helper had not started them).
+    taken_back: u64,
     taken: u64,
     done: u64,
     /// The helper panicked on the last job it took (a bug): the caller computes those rows itself.
@@ -156,6 +158,7 @@ impl RowSplit {
             job: Mutex::new(Job {
                 posted: 0,
                 gat_posted: 0,
+                taken_back: 0,
                 taken: 0,
                 done: 0,
                 failed: false,
@@ -196,6 +199,12 @@ impl RowSplit {
         lock(&self.shared.job).gat_posted
     }
 
+    /// Of [`RowSplit::products`], those whose second part the calling thread computed itself because the helper
+    /// had not started it (a busy or slow-waking second core).
+    pub fn taken_back(&self) -> u64 {
+        lock(&self.shared.job).taken_back
+    }
+
     /// Lends `op` to the helper, runs `mine` on this thread, then makes sure `op` is done: by the helper if it
     /// took it, else here, with `gemm` and `scratch` (a GATv2 job's score scratch; empty for products).
     fn split(
@@ -219,6 +228,7 @@ impl RowSplit {
             // Not taken: withdraw it and compute it here.
             j.taken = seq;
             j.done = seq;
+            j.taken_back += 1;
             drop(j);
             // SAFETY: the operands are the caller's and valid; the helper will not see this job.
             unsafe { run(gemm, scratch, op) };

@@ -677,6 +677,15 @@ fn cmd_bench(
         }
         total.push(t);
     }
+    if threads == 2 {
+        eprintln!(
+            "two threads: {} jobs split ({} of them GATv2 aggregations); the calling thread took back {} that \
+             the helper had not started",
+            engine.split_products(),
+            engine.split_aggregations(),
+            engine.split_taken_back()
+        );
+    }
     let patches = if cfg.map_ae {
         g.rb.num_nodes() + g.nrb.num_nodes()
     } else {
