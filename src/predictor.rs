@@ -26,14 +26,15 @@
 //!
 //! Threads and memory: a `Predictor` is `Send` (move it to the thread that runs it) but not shared: `push` and
 //! `predict` take `&mut self`. With [`PredictorOptions::threads`] 1 (the default) it runs on the calling thread
-//! only. With 2, [`Predictor::new`] starts helper threads that live as long as the predictor, and each works only
-//! while the calling thread waits for it or works beside it:
+//! only. With 2, [`Predictor::new`] (or [`Predictor::set_threads`] later) starts helper threads that live as long
+//! as the predictor, and each works only while the calling thread waits for it or works beside it:
 //! - in every `predict` of a model with the map autoencoder, one helper renders and encodes the second half of
 //!   the frame's map-latent misses (in miss order) while the calling thread does the first half, and the calling
 //!   thread waits for it before the network runs (work split over patches: each latent is computed whole by one
 //!   thread);
-//! - in the network itself, every matrix product of at least 1 M multiply-adds is cut by rows: the calling thread
-//!   computes the first part, a second helper the rest (src/cpu/split.rs; work split over output rows). If that
+//! - in the network itself, every matrix product of at least 1 M multiply-adds is cut by rows, and every GATv2
+//!   aggregation over enough edges by destinations: the calling thread computes the first part, a second helper
+//!   the rest (src/cpu/split.rs; work split over output rows). If that
 //!   helper has not taken its part by the time the calling thread is done with its own, the calling thread
 //!   computes it too, so a busy second core costs at most the wake-up, never a wait for a thread that has not
 //!   started.
