@@ -93,6 +93,17 @@ fn row_split_products_are_bit_identical_to_one_thread() {
     let opts = options();
     let mut one = Predictor::new(m.clone(), weights(), opts).unwrap();
     let mut two = Predictor::new(m, weights(), PredictorOptions { threads: 2, ..opts }).unwrap();
+    assert_eq!((one.threads(), two.threads()), (1, 2));
+    // set_threads stops and restarts the helpers; a count other than 1 or 2 is refused and changes nothing.
+    two.set_threads(1).unwrap();
+    assert_eq!(two.threads(), 1);
+    assert!(matches!(
+        two.set_threads(3),
+        Err(PredictorError::Options(_))
+    ));
+    assert_eq!(two.threads(), 1);
+    two.set_threads(2).unwrap();
+    assert_eq!(two.threads(), 2);
     let mut states: Vec<AgentState> = Vec::with_capacity(1024);
     let (mut compared, mut allocs) = (0, 0);
     for (i, &t) in tracks.timestamps().iter().take(300).enumerate() {
