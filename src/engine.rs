@@ -13,7 +13,7 @@ use trajgraph_core::model::{
     Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
-use crate::cpu::split::{RowSplit, SplitGemm};
+use crate::cpu::split::{RowSplit, SplitGemm, SplitStats};
 use crate::cpu::{CpuGemm, GemmKind};
 use crate::graph::Graph;
 use crate::weights::Weights;
@@ -156,21 +156,11 @@ impl Engine {
         self.split.is_some()
     }
 
-    /// Matrix products and GATv2 aggregations cut between two threads so far (0 without
-    /// [`Engine::split_rows`]).
-    pub fn split_products(&self) -> u64 {
-        self.split.as_ref().map_or(0, RowSplit::products)
-    }
-
-    /// Of [`Engine::split_products`], the GATv2 aggregations.
-    pub fn split_aggregations(&self) -> u64 {
-        self.split.as_ref().map_or(0, RowSplit::aggregations)
-    }
-
-    /// Of [`Engine::split_products`], those the calling thread computed whole because the helper had not
-    /// started its part in time.
-    pub fn split_taken_back(&self) -> u64 {
-        self.split.as_ref().map_or(0, RowSplit::taken_back)
+    /// What [`Engine::split_rows`]' helper has split so far (all zero without it).
+    pub fn split_stats(&self) -> SplitStats {
+        self.split
+            .as_ref()
+            .map_or(SplitStats::default(), RowSplit::stats)
     }
 
     pub fn config(&self) -> &ModelConfig {

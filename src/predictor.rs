@@ -560,6 +560,8 @@ pub struct Predictor {
     pushed: bool,
 }
 
+const THREADS_1_OR_2: &str = "threads must be 1 or 2";
+
 impl Predictor {
     /// A predictor for `map` (a compiled pack with the anchor table for the model's settings) and `weights`.
     pub fn new(
@@ -577,8 +579,9 @@ impl Predictor {
                 "max_agents, max_tracks and max_map_nodes must be positive",
             ));
         }
+        // Checked here too so that a bad count fails before anything is allocated.
         if !(1..=2).contains(&opts.threads) {
-            return Err(PredictorError::Options("threads must be 1 or 2"));
+            return Err(PredictorError::Options(THREADS_1_OR_2));
         }
         if cfg.anchors && !map.anchors.matches(&cfg.graph.anchors) {
             return Err(PredictorError::AnchorTable {
@@ -683,7 +686,7 @@ impl Predictor {
                     }
                 }
             }
-            _ => return Err(PredictorError::Options("threads must be 1 or 2")),
+            _ => return Err(PredictorError::Options(THREADS_1_OR_2)),
         }
         Ok(())
     }

@@ -127,8 +127,8 @@ fn row_split_products_are_bit_identical_to_one_thread() {
             compared += 1;
         }
     }
-    let split = two.engine().split_products();
-    let gat = two.engine().split_aggregations();
+    let split = two.engine().split_stats().jobs;
+    let gat = two.engine().split_stats().aggregations;
     println!(
         "{compared} frames compared; {split} products split, {gat} of them GATv2 aggregations"
     );
@@ -141,7 +141,7 @@ fn row_split_products_are_bit_identical_to_one_thread() {
         gat > 0,
         "no GATv2 aggregation was split: the test checks nothing"
     );
-    assert_eq!(one.engine().split_products(), 0);
+    assert_eq!(one.engine().split_stats().jobs, 0);
     assert_eq!(
         allocs, 0,
         "the two-thread predictor allocated after warm-up"

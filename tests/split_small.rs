@@ -42,13 +42,17 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
         let c0 = values(m * n, 3);
         let (mut c1, mut c2) = (c0.clone(), c0.clone());
         one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, accumulate);
-        let before = split.products();
+        let before = split.stats().jobs;
         SplitGemm {
             gemm: &mut inner,
             split: Some(&split),
         }
         .gemm(m, n, k, &a, k, &b, n, &mut c2, n, accumulate);
-        assert_eq!(split.products(), before + 1, "the dense product was split");
+        assert_eq!(
+            split.stats().jobs,
+            before + 1,
+            "the dense product was split"
+        );
         assert!(same(&c1, &c2), "dense, accumulate {accumulate}");
     }
 
@@ -73,7 +77,7 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
     one.gemm_indirect(
         m, n, taps, ch, &input, &offsets, img_rows, img, &b, n, &mut c1, n,
     );
-    let before = split.products();
+    let before = split.stats().jobs;
     SplitGemm {
         gemm: &mut inner,
         split: Some(&split),
@@ -82,7 +86,7 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
         m, n, taps, ch, &input, &offsets, img_rows, img, &b, n, &mut c2, n,
     );
     assert_eq!(
-        split.products(),
+        split.stats().jobs,
         before + 1,
         "the indirect product was split"
     );
@@ -130,6 +134,6 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
         split: Some(&split),
     }
     .gat_aggregate(&mut o2, &ops, &mut scratch);
-    assert_eq!(split.aggregations(), 1, "the aggregation was split");
+    assert_eq!(split.stats().aggregations, 1, "the aggregation was split");
     assert!(same(&o1, &o2), "gatv2");
 }

@@ -133,6 +133,18 @@ fn lock(m: &Mutex<Job>) -> MutexGuard<'_, Job> {
     m.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
+/// Counts of a [`RowSplit`]'s jobs since it started.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SplitStats {
+    /// Products and GATv2 aggregations split (whichever thread computed their second part).
+    pub jobs: u64,
+    /// Of `jobs`, the GATv2 aggregations.
+    pub aggregations: u64,
+    /// Of `jobs`, those whose second part the calling thread computed itself because the helper had not started
+    /// it (a busy or slow-waking second core).
+    pub taken_back: u64,
+}
+
 /// The helper thread that computes the second part of split products, with a kernel (and packing scratch) of its
 /// own. Stopped and joined on drop.
 pub struct RowSplit {
@@ -189,20 +201,14 @@ impl RowSplit {
         })
     }
 
-    /// Products and GATv2 aggregations split so far (whichever thread computed their second part).
-    pub fn products(&self) -> u64 {
-        lock(&self.shared.job).posted
-    }
-
-    /// Of [`RowSplit::products`], the GATv2 aggregations.
-    pub fn aggregations(&self) -> u64 {
-        lock(&self.shared.job).gat_posted
-    }
-
-    /// Of [`RowSplit::products`], those whose second part the calling thread computed itself because the helper
-    /// had not started it (a busy or slow-waking second core).
-    pub fn taken_back(&self) -> u64 {
-        lock(&self.shared.job).taken_back
+    /// What has been split so far (see [`SplitStats`]).
+    pub fn stats(&self) -> SplitStats {
+        let j = lock(&self.shared.job);
+        SplitStats {
+            jobs: j.posted,
+            aggregations: j.gat_posted,
+            taken_back: j.taken_back,
+        }
     }
 
     /// Lends `op` to the helper, runs `mine` on this thread, then makes sure `op` is done: by the helper if it
@@ -608,14 +614,14 @@ mod tests {
         one.gat_aggregate(&mut o1, &ops, &mut scratch);
         for _ in 0..3 {
             o2.copy_from_slice(&out0);
-            let before = split.products();
+            let before = split.stats().jobs;
             SplitGemm {
                 gemm: &mut two_inner,
                 split: Some(&split),
             }
             .gat_aggregate(&mut o2, &ops, &mut scratch);
-            assert_eq!(split.products(), before + 1, "the aggregation was split");
-            assert_eq!(split.aggregations(), split.products());
+            assert_eq!(split.stats().jobs, before + 1, "the aggregation was split");
+            assert_eq!(split.stats().aggregations, split.stats().jobs);
             assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
         }
         // The cut balances edges (within twice the largest degree) and the parts cover every destination once.
@@ -636,7 +642,7 @@ mod tests {
             split: Some(&small),
         }
         .gat_aggregate(&mut o2, &ops, &mut scratch);
-        assert_eq!(small.products(), 0);
+        assert_eq!(small.stats().jobs, 0);
         assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
     }
 }

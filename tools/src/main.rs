@@ -678,12 +678,11 @@ fn cmd_bench(
         total.push(t);
     }
     if threads == 2 {
+        let st = engine.split_stats();
         eprintln!(
             "two threads: {} jobs split ({} of them GATv2 aggregations); the calling thread took back {} that \
              the helper had not started",
-            engine.split_products(),
-            engine.split_aggregations(),
-            engine.split_taken_back()
+            st.jobs, st.aggregations, st.taken_back
         );
     }
     let patches = if cfg.map_ae {
