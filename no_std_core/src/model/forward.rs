@@ -1,6 +1,7 @@
 //! The forward pass (MODEL.md section 4) for every variant, over one planned arena. Allocation-free.
 //!
-//! Order: input checks -> CSR of every relation (destination-sorted, compact source and active destination lists
+//! [`forward`] checks the inputs, carves the arena and runs the configuration's [`Schedule`] on the CPU executor
+//! (`CpuSteps`, one method or function per [`Step`]). Order (the schedule's): input checks -> CSR of every relation (destination-sorted, compact source and active destination lists
 //! for GATv2) -> edge MLP hidden layers (once; edge embeddings never change) -> node embedding + time encoding ->
 //! Agent, Map, Fusion stages -> map encoder + map-context MLP (MA) -> Merge -> anchor GATv2s (AP) -> decoder heads.
 //!
@@ -12,6 +13,7 @@
 use core::fmt;
 
 use super::plan::{Plan, Region, PATCH_BATCH};
+use super::schedule::{run_schedule, Schedule, Step, Steps};
 use super::{rel_len, stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
@@ -361,7 +363,6 @@ pub fn forward<G: Gemm, P: Probe>(
         }
     }
     let n = check_input(m, plan, g)?;
-    let h = cfg.hidden as usize;
     let nrel = cfg.num_relations();
     let hid_span = plan.hid[0].start..plan.hid[nrel - 1].end;
     let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] =
@@ -393,7 +394,7 @@ pub fn forward<G: Gemm, P: Probe>(
                 &plan.head_out,
             ],
         );
-    let mut b = Bufs {
+    let b = Bufs {
         h: [h0, h1, h2],
         acc: [a0, a1, a2],
         t1,
@@ -411,14 +412,155 @@ pub fn forward<G: Gemm, P: Probe>(
         head_out: ho,
     };
 
-    // CSR per relation, compact source and active destination lists for GATv2.
-    let mut runs = [RelRun::default(); crate::schema::MAX_RELATIONS];
-    for i in 0..nrel {
+    let mut cpu = CpuSteps {
+        m,
+        plan,
+        g,
+        n,
+        runs: [RelRun::default(); crate::schema::MAX_RELATIONS],
+        hid,
+        hid_base: hid_span.start,
+        iarena,
+        b,
+        gemm,
+        out,
+    };
+    let schedule = Schedule::new(cfg);
+    let Ok(()) = run_schedule(&schedule, &mut cpu, probe);
+    let out = cpu.out;
+    let na = [g.rb.cur.len(), g.nrb.cur.len()];
+    // A non-finite output is an error, never a forecast: finite but huge weights (3e38, which the weight format
+    // accepts as finite) overflowed to 720 of 936 outputs non-finite in a forward pass that reported success.
+    let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
+    for (t, &n) in na.iter().enumerate() {
+        let traj = out.traj[t][..n * k * f * 2].chunks_exact(k * f * 2);
+        let scores = out.score[t][..n * k]
+            .chunks_exact(k)
+            .zip(out.prob[t][..n * k].chunks_exact(k));
+        if let Some(agent) = traj
+            .zip(scores)
+            .position(|(x, (s, p))| x.iter().chain(s).chain(p).any(|v| !v.is_finite()))
+        {
+            return Err(ForwardError::NonFiniteOutput {
+                ty: NodeType::AGENTS[t],
+                agent,
+            });
+        }
+    }
+    Ok(OutputCounts { agents: na })
+}
+
+/// The CPU executor of a [`Schedule`]: the arena carved into its buffers, the graph and the kernels.
+struct CpuSteps<'a, 'g, 'o, G: Gemm> {
+    m: &'a Model<'a>,
+    plan: &'a Plan,
+    g: &'a GraphInput<'g>,
+    n: [usize; 3],
+    runs: [RelRun; crate::schema::MAX_RELATIONS],
+    /// The edge MLP hidden layers of every relation (written by the `Edges` steps, read after them).
+    hid: &'a mut [f32],
+    hid_base: usize,
+    iarena: &'a mut [u32],
+    b: Bufs<'a>,
+    gemm: &'a mut G,
+    out: &'a mut OutputBuffers<'o>,
+}
+
+impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
+    type Error = core::convert::Infallible;
+
+    fn run<P: Probe>(&mut self, step: Step, probe: &mut P) -> Result<(), Self::Error> {
+        match step {
+            Step::Edges { relation } => self.edges(relation as usize),
+            Step::Embed { ty } => self.embed(ty, probe),
+            Step::Hetero { stage, layer } => {
+                let l = layer as usize;
+                let hid = Hidden {
+                    data: &*self.hid,
+                    base: self.hid_base,
+                };
+                hetero_layer(
+                    self.m,
+                    self.plan,
+                    stage,
+                    l,
+                    &self.n,
+                    &self.runs,
+                    self.iarena,
+                    &hid,
+                    &mut self.b,
+                    self.gemm,
+                );
+                let h = self.m.cfg.hidden as usize;
+                for t in self.m.cfg.stage_dst_types(stage) {
+                    record(
+                        probe,
+                        format_args!("{}.{l}.{}", stage.name(), t.name()),
+                        self.n[t.index()],
+                        h,
+                        self.b.h[t.index()],
+                    );
+                }
+            }
+            Step::MapContext => {
+                fill_taps(&self.m.cfg, self.plan, self.iarena);
+                map_context(
+                    self.m,
+                    self.plan,
+                    self.g,
+                    &self.n,
+                    self.iarena,
+                    &mut self.b,
+                    self.gemm,
+                    probe,
+                );
+            }
+            Step::Gather => self.gather(probe),
+            Step::Anchors => {
+                let hid = Hidden {
+                    data: &*self.hid,
+                    base: self.hid_base,
+                };
+                anchors(
+                    self.m,
+                    self.plan,
+                    self.g,
+                    &self.n,
+                    &self.runs,
+                    self.iarena,
+                    &hid,
+                    &mut self.b,
+                    self.gemm,
+                );
+                let h = self.m.cfg.hidden as usize;
+                record(
+                    probe,
+                    format_args!("z_anchor.rb"),
+                    self.g.rb.cur.len() * self.m.cfg.num_modes as usize,
+                    h,
+                    self.b.z_anchor,
+                );
+            }
+            Step::Decode => {
+                let na = [self.g.rb.cur.len(), self.g.nrb.cur.len()];
+                decode(self.m, self.g, &na, &mut self.b, self.gemm, self.out);
+            }
+        }
+        Ok(())
+    }
+}
+
+impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
+    /// CSR of relation `i`, its compact source and active destination lists (GATv2), its edge MLP hidden layer.
+    fn edges(&mut self, i: usize) {
+        let (m, plan, g, n) = (self.m, self.plan, self.g, self.n);
+        let cfg = &m.cfg;
+        let h = cfg.hidden as usize;
         let r = cfg.relation(i);
         let e = &g.edges[i];
         let (ns, nd, ne) = (n[r.src.index()], n[r.dst.index()], e.src.len());
         let [rowptr, perm, col, ccol, slist, active, smap, scratch] = carve(
-            iarena,
+            &mut *self.iarena,
             [
                 &plan.rowptr[i],
                 &plan.perm[i],
@@ -467,15 +609,15 @@ pub fn forward<G: Gemm, P: Probe>(
                 }
             }
         }
-        runs[i] = run;
+        self.runs[i] = run;
         // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
         let d = r.edge_dim();
         let (w1, b1) = (
             m.t(m.idx.edge_embed + 4 * i),
             m.t(m.idx.edge_embed + 4 * i + 1),
         );
-        let base = plan.hid[i].start - hid_span.start;
-        let out_rows = &mut hid[base..base + ne * h];
+        let base = plan.hid[i].start - self.hid_base;
+        let out_rows = &mut self.hid[base..base + ne * h];
         for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
             let a = &e.attr[perm[k] as usize * d..(perm[k] as usize + 1) * d];
             // Per element: sum over c in order, then the bias (as a Linear does); written column-wise so that it
@@ -492,28 +634,28 @@ pub fn forward<G: Gemm, P: Probe>(
             }
         }
     }
-    probe.mark(Mark::Graph);
-    // From here on the edge hidden layers are only read.
-    let hid = Hidden {
-        data: &*hid,
-        base: hid_span.start,
-    };
 
-    // Node embedding: relu(x . W1 + b1) . W2 + b2, plus the time encoding for agents.
-    for t in NodeType::ALL {
+    /// Node embedding of `t`: relu(x . W1 + b1) . W2 + b2, plus the time encoding for agents.
+    fn embed<P: Probe>(&mut self, t: NodeType, probe: &mut P) {
+        let (m, g) = (self.m, self.g);
+        let cfg = &m.cfg;
+        let h = cfg.hidden as usize;
+        let b = &mut self.b;
         let ti = t.index();
         let x = match t {
             NodeType::Rb => g.rb.x,
             NodeType::Nrb => g.nrb.x,
             NodeType::M => g.m,
         };
-        let rows = n[ti];
+        let rows = self.n[ti];
         let hidden = &mut b.t1[..rows * h];
-        gemm.gemm(rows, h, 4, x, 4, m.t(4 * ti), h, hidden, h, false);
+        self.gemm
+            .gemm(rows, h, 4, x, 4, m.t(4 * ti), h, hidden, h, false);
         add_bias(hidden, rows, h, h, m.t(4 * ti + 1));
         crate::kernels::act::relu(hidden);
         let dst = &mut b.h[ti][..rows * h];
-        gemm.gemm(rows, h, h, hidden, h, m.t(4 * ti + 2), h, dst, h, false);
+        self.gemm
+            .gemm(rows, h, h, hidden, h, m.t(4 * ti + 2), h, dst, h, false);
         add_bias(dst, rows, h, h, m.t(4 * ti + 3));
         if t != NodeType::M {
             let te = m.d(m.der.te[ti], cfg.history_steps as usize * h);
@@ -529,108 +671,26 @@ pub fn forward<G: Gemm, P: Probe>(
         }
         record(probe, format_args!("embed.{}", t.name()), rows, h, dst);
     }
-    probe.mark(Mark::Embedding);
 
-    for (stage, mark) in [
-        (Stage::Agent, Mark::Agent),
-        (Stage::Map, Mark::Map),
-        (Stage::Fusion, Mark::Fusion),
-    ] {
-        for l in 0..cfg.stage_layers(stage) {
-            hetero_layer(m, plan, stage, l, &n, &runs, iarena, &hid, &mut b, gemm);
-            for t in cfg.stage_dst_types(stage) {
-                record(
-                    probe,
-                    format_args!("{}.{l}.{}", stage.name(), t.name()),
-                    n[t.index()],
-                    h,
-                    b.h[t.index()],
-                );
+    /// The agents' current rows of `h` into `z_agent`.
+    fn gather<P: Probe>(&mut self, probe: &mut P) {
+        let h = self.m.cfg.hidden as usize;
+        let b = &mut self.b;
+        for t in 0..2 {
+            let cur = self.g.agents(t).cur;
+            for (a, &c) in cur.iter().enumerate() {
+                b.z_agent[t][a * h..(a + 1) * h]
+                    .copy_from_slice(&b.h[t][c as usize * h..(c as usize + 1) * h]);
             }
-        }
-        probe.mark(mark);
-    }
-
-    if cfg.map_ae {
-        fill_taps(cfg, plan, iarena);
-        map_context(m, plan, g, &n, iarena, &mut b, gemm, probe);
-        probe.mark(Mark::MapEncoder);
-    }
-
-    for l in 0..cfg.stage_layers(Stage::Merge) {
-        hetero_layer(
-            m,
-            plan,
-            Stage::Merge,
-            l,
-            &n,
-            &runs,
-            iarena,
-            &hid,
-            &mut b,
-            gemm,
-        );
-        for t in NodeType::AGENTS {
             record(
                 probe,
-                format_args!("merge.{l}.{}", t.name()),
-                n[t.index()],
+                format_args!("z_agent.{}", NodeType::AGENTS[t].name()),
+                cur.len(),
                 h,
-                b.h[t.index()],
+                b.z_agent[t],
             );
         }
     }
-    probe.mark(Mark::Merge);
-
-    let na = [g.rb.cur.len(), g.nrb.cur.len()];
-    for t in 0..2 {
-        let cur = g.agents(t).cur;
-        for (a, &c) in cur.iter().enumerate() {
-            b.z_agent[t][a * h..(a + 1) * h]
-                .copy_from_slice(&b.h[t][c as usize * h..(c as usize + 1) * h]);
-        }
-        record(
-            probe,
-            format_args!("z_agent.{}", NodeType::AGENTS[t].name()),
-            na[t],
-            h,
-            b.z_agent[t],
-        );
-    }
-
-    if cfg.anchors {
-        anchors(m, plan, g, &n, &runs, iarena, &hid, &mut b, gemm);
-        record(
-            probe,
-            format_args!("z_anchor.rb"),
-            na[0] * cfg.num_modes as usize,
-            h,
-            b.z_anchor,
-        );
-        probe.mark(Mark::Anchors);
-    }
-
-    decode(m, g, &na, &mut b, gemm, out);
-    probe.mark(Mark::Decoder);
-    // A non-finite output is an error, never a forecast: finite but huge weights (3e38, which the weight format
-    // accepts as finite) overflowed to 720 of 936 outputs non-finite in a forward pass that reported success.
-    let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
-    for (t, &n) in na.iter().enumerate() {
-        let traj = out.traj[t][..n * k * f * 2].chunks_exact(k * f * 2);
-        let scores = out.score[t][..n * k]
-            .chunks_exact(k)
-            .zip(out.prob[t][..n * k].chunks_exact(k));
-        if let Some(agent) = traj
-            .zip(scores)
-            .position(|(x, (s, p))| x.iter().chain(s).chain(p).any(|v| !v.is_finite()))
-        {
-            return Err(ForwardError::NonFiniteOutput {
-                ty: NodeType::AGENTS[t],
-                agent,
-            });
-        }
-    }
-    Ok(OutputCounts { agents: na })
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -18,6 +18,7 @@ pub mod footprint;
 pub mod forward;
 pub mod input;
 pub mod plan;
+pub mod schedule;
 
 use core::fmt;
 
