@@ -13,6 +13,7 @@ use trajgraph_core::model::{
     Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
+use crate::backend::{Backend, BackendError, Wgpu};
 use crate::cpu::split::{RowSplit, SplitGemm, SplitStats};
 use crate::cpu::{CpuGemm, GemmKind};
 use crate::graph::Graph;
@@ -23,12 +24,15 @@ use crate::weights::Weights;
 pub enum EngineError {
     /// The weights do not bind to the model (a converter/engine version mismatch).
     Model(ModelError),
+    /// The requested backend cannot run here.
+    Backend(BackendError),
 }
 
 impl fmt::Display for EngineError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             EngineError::Model(e) => write!(f, "binding weights: {e}"),
+            EngineError::Backend(e) => write!(f, "backend: {e}"),
         }
     }
 }
@@ -76,6 +80,22 @@ impl Engine {
     /// Builds an engine for graphs up to `cap`, with the fastest kernels of this CPU.
     pub fn new(weights: Weights, cap: Capacity) -> Result<Engine, EngineError> {
         Self::with_kernels(weights, cap, GemmKind::detect())
+    }
+
+    /// Builds an engine on a chosen backend ([`Backend::Cpu`]: as [`Engine::new`]; a backend this build lacks is
+    /// a [`EngineError::Backend`] error).
+    pub fn with_backend(
+        weights: Weights,
+        cap: Capacity,
+        backend: Backend,
+    ) -> Result<Engine, EngineError> {
+        match backend {
+            Backend::Cpu => Self::new(weights, cap),
+            Backend::Wgpu => match Wgpu::new(weights.config()) {
+                Err(e) => Err(EngineError::Backend(e)),
+                Ok(never) => match never {},
+            },
+        }
     }
 
     /// Builds an engine with a chosen matrix-product kernel (tests and benchmarks compare them).

@@ -56,6 +56,7 @@
 // two-thread predictor lends its helper (`latent_helper`); see their SAFETY notes.
 #![deny(unsafe_code)]
 
+pub mod backend;
 #[cfg(feature = "capi")]
 #[allow(unsafe_code)]
 pub mod capi;

@@ -54,6 +54,7 @@ use trajgraph_core::config::ModelConfig;
 use trajgraph_core::model::ForwardError;
 use trajgraph_core::schema::NodeType;
 
+use crate::backend::Backend;
 use crate::engine::{graph_input, Engine, EngineError};
 use crate::latent_helper::{Helper, Pending};
 use crate::map::anchor_table::{settings_of, AnchorSettings};
@@ -80,6 +81,9 @@ pub struct PredictorOptions {
     /// 1, or 2 for helper threads that share the map-latent work and the network's large matrix products (module
     /// docs: who owns them, what they do).
     pub threads: usize,
+    /// The executor of the network ([`Backend::Cpu`]; a backend this build lacks makes [`Predictor::new`] fail
+    /// with [`PredictorError::Engine`]).
+    pub backend: Backend,
 }
 
 impl Default for PredictorOptions {
@@ -90,6 +94,7 @@ impl Default for PredictorOptions {
             max_map_nodes: 4096,
             latent_cache: 8 * 128 * 5,
             threads: 1,
+            backend: Backend::Cpu,
         }
     }
 }
@@ -614,7 +619,8 @@ impl Predictor {
             .map(|a| a.lanelet_ids.len())
             .max()
             .unwrap_or(0);
-        let engine = Engine::new(weights, builder.capacity()).map_err(PredictorError::Engine)?;
+        let engine = Engine::with_backend(weights, builder.capacity(), opts.backend)
+            .map_err(PredictorError::Engine)?;
         let nodes = [0, 1].map(|t| opts.max_agents[t] * steps);
         let latents = cfg.map_ae.then(|| {
             let me = &cfg.map_encoder;

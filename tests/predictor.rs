@@ -11,8 +11,9 @@ static A: counting::Counting = counting::Counting;
 
 use std::path::{Path, PathBuf};
 
+use trajgraph::backend::{Backend, BackendError};
 use trajgraph::config::ConfigFile;
-use trajgraph::engine::{graph_input, Engine, Prediction};
+use trajgraph::engine::{graph_input, Engine, EngineError, Prediction};
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::predictor::{Predictor, PredictorError, PredictorOptions};
@@ -406,6 +407,35 @@ fn bad_frames_and_set_ups_get_typed_errors() {
         .unwrap();
         assert!(e.to_string().contains("threads must be 1 or 2"), "{e}");
     }
+    // A backend this build does not have is a typed error that names it, not a panic or a silent CPU run.
+    let e = Predictor::new(
+        m.clone(),
+        golden("golden_full"),
+        PredictorOptions {
+            backend: Backend::Wgpu,
+            ..options()
+        },
+    )
+    .err()
+    .unwrap();
+    assert!(
+        matches!(
+            e,
+            PredictorError::Engine(EngineError::Backend(BackendError::NotBuilt {
+                backend: Backend::Wgpu,
+                ..
+            }))
+        ),
+        "{e}"
+    );
+    assert!(
+        e.to_string()
+            .contains("the wgpu backend is not in this build"),
+        "{e}"
+    );
+    assert_eq!(Backend::parse("wgpu"), Some(Backend::Wgpu));
+    assert_eq!(Backend::parse("cpu"), Some(Backend::Cpu));
+    assert_eq!(Backend::parse("gpu"), None);
     let e = Predictor::open(Path::new("/nonexistent.tgm"), Path::new("x.tgw"), options())
         .err()
         .unwrap();

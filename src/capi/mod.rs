@@ -870,6 +870,7 @@ fn make(
         // One thread at first; `tg_predictor_set_threads` starts the helpers (a `threads` field would change
         // TgOptions' layout).
         threads: 1,
+        backend: crate::backend::Backend::Cpu,
     };
     let inner = Predictor::new(map, weights, opts)?;
     // The table iterates its names in ascending order, which is the order of its class indices.
