@@ -8,11 +8,11 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
-use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec, SCENES};
 use trajgraph::weights::Weights;
+use trajgraph_tools::synthetic::{synthetic_graph, SceneSpec, SCENES};
 
 fn weights(cfg: &ConfigFile) -> Weights {
-    trajgraph::graph::synthetic::synthetic_weights(cfg)
+    trajgraph_tools::synthetic::synthetic_weights(cfg)
 }
 
 fn bench_forward(c: &mut Criterion) {

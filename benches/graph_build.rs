@@ -11,8 +11,8 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::config::ConfigFile;
 use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::scene::builder::{BuildTimings, BuilderOptions, GraphBuilder};
-use trajgraph::scene::simulate::{simulate, TrafficSpec};
-use trajgraph::scene::tracks::frame;
+use trajgraph_tools::simulate::{simulate, TrafficSpec};
+use trajgraph_tools::tracks::frame;
 
 fn bench(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));

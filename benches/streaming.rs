@@ -11,12 +11,12 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::config::ConfigFile;
-use trajgraph::graph::synthetic::synthetic_weights;
 use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::predictor::{Predictor, PredictorOptions};
 use trajgraph::scene::mapgraph::MapGraph;
-use trajgraph::scene::simulate::{simulate, TrafficSpec};
-use trajgraph::scene::tracks::frame;
+use trajgraph_tools::simulate::{simulate, TrafficSpec};
+use trajgraph_tools::synthetic::synthetic_weights;
+use trajgraph_tools::tracks::frame;
 
 fn bench(c: &mut Criterion) {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));

@@ -64,13 +64,11 @@ pub mod config;
 #[allow(unsafe_code)]
 pub mod cpu;
 pub mod engine;
-pub mod eval;
 pub mod graph;
 #[allow(unsafe_code)]
 mod latent_helper;
 pub mod map;
 pub mod predictor;
-mod rng;
 pub mod scene;
 pub mod tensorfile;
 pub mod timing;

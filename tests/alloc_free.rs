@@ -9,11 +9,11 @@ use std::path::PathBuf;
 
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
-use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec};
 use trajgraph::graph::Graph;
 use trajgraph::weights::{encode_weight_file, EngineTensor, Weights};
 use trajgraph_core::format::Dtype;
 use trajgraph_core::manifest;
+use trajgraph_tools::synthetic::{synthetic_graph, SceneSpec};
 
 #[path = "support/counting.rs"]
 mod counting;

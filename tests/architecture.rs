@@ -102,3 +102,49 @@ fn the_scanner_sees_references() {
     assert!(names_after(&code(&src().join("map/raster.rs")), "super::").contains("grid"));
     assert!(!names_after("let x = 1; ", "super::").contains("grid"));
 }
+
+/// The runtime crate holds what a vehicle links: the development code (procedural maps, map dumps, the traffic
+/// simulator, track files, random graphs and weights, metrics) lives in the tools crate, and the runtime's
+/// `[dependencies]` do not reach back into it (only its tests and benches do, as a dev-dependency).
+#[test]
+fn development_code_stays_out_of_the_runtime() {
+    let mut found = Vec::new();
+    let mut dirs = vec![src()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            let dev = [
+                "synth",
+                "dump",
+                "simulate",
+                "tracks",
+                "synthetic",
+                "eval",
+                "rng",
+            ];
+            if dev.contains(&stem) {
+                found.push(p.display().to_string());
+            }
+            if p.extension().is_some_and(|x| x == "rs") && code(&p).contains("trajgraph_tools") {
+                found.push(format!("{} uses trajgraph_tools", p.display()));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "development code in the runtime: {found:?}"
+    );
+    let manifest =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml")).unwrap();
+    let deps = manifest
+        .split("\n[dependencies]\n")
+        .nth(1)
+        .and_then(|s| s.split("\n[").next())
+        .expect("a [dependencies] table");
+    assert!(!deps.contains("trajgraph-tools"), "{deps}");
+}

@@ -19,9 +19,9 @@ use std::ptr::{null, null_mut};
 use trajgraph::capi::*;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::predictor::{Predictor, PredictorOptions};
-use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::weights::Weights;
+use trajgraph_tools::tracks::{frame, Tracks};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

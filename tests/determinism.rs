@@ -8,9 +8,9 @@ mod emulated;
 
 use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
-use trajgraph::graph::synthetic::{synthetic_graph, SceneSpec};
 use trajgraph::graph::Graph;
 use trajgraph::weights::Weights;
+use trajgraph_tools::synthetic::{synthetic_graph, SceneSpec};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

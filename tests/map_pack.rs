@@ -5,10 +5,10 @@
 use std::path::PathBuf;
 
 use trajgraph::map::compiled::CompiledMap;
-use trajgraph::map::dump::dump_json;
 use trajgraph::map::raster::{render_patch, GlobalRaster, PatchScratch, PatchSpec};
-use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 use trajgraph::map::{compile_osm, compile_osm_file, pack, CompileOptions};
+use trajgraph_tools::map_dump::dump_json;
+use trajgraph_tools::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 
 fn example() -> CompiledMap {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -19,11 +19,11 @@ use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::predictor::{Predictor, PredictorError, PredictorOptions};
 use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
 use trajgraph::scene::history::HistoryOptions;
-use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::{AgentState, Frame, SceneError};
 use trajgraph::weights::Weights;
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::schema::NodeType;
+use trajgraph_tools::tracks::{frame, Tracks};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

@@ -17,10 +17,10 @@ use trajgraph::config::ConfigFile;
 use trajgraph::engine::{graph_input, Engine};
 use trajgraph::map::{compile_osm_file, CompileOptions};
 use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
-use trajgraph::scene::simulate::{simulate, TrafficSpec};
-use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::weights::Weights;
+use trajgraph_tools::simulate::{simulate, TrafficSpec};
+use trajgraph_tools::tracks::{frame, Tracks};
 
 #[test]
 fn building_graphs_does_not_allocate_after_warm_up() {

@@ -10,16 +10,16 @@ use trajgraph::engine::{graph_input, Engine};
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::routing::{relation_from_code, Relation};
-use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 use trajgraph::map::{compile_osm, compile_osm_file, CompileOptions};
 use trajgraph::scene::anchors::AnchorTable;
 use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
 use trajgraph::scene::mapgraph::{point_at, MapGraph};
-use trajgraph::scene::simulate::{simulate, TrafficSpec};
-use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::{AgentState, Frame, SceneError};
 use trajgraph::weights::Weights;
 use trajgraph_core::schema::{NodeType, RelKind};
+use trajgraph_tools::simulate::{simulate, TrafficSpec};
+use trajgraph_tools::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+use trajgraph_tools::tracks::{frame, Tracks};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))

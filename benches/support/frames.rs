@@ -1,8 +1,8 @@
 //! Every frame of a track file as (timestamp ms, agent states), prepared before timing (the caller's data, not
 //! the measured work). Included with `#[path]` by the benches that stream simulated traffic.
 
-use trajgraph::scene::tracks::Tracks;
 use trajgraph::scene::AgentState;
+use trajgraph_tools::tracks::Tracks;
 
 pub fn frames(tracks: &Tracks) -> Vec<(i64, Vec<AgentState<'_>>)> {
     tracks

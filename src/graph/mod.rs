@@ -1,6 +1,5 @@
 //! Scene graphs: the interchange file format (and, later, the graph builder).
 
 pub mod file;
-pub mod synthetic;
 
 pub use file::{AgentNodes, Anchors, EdgeList, Graph, GraphFileError};

@@ -4,7 +4,6 @@
 pub mod anchor_paths;
 pub mod anchor_table;
 pub mod compiled;
-pub mod dump;
 pub mod geometry;
 pub mod grid;
 pub mod lanelet;
@@ -15,7 +14,6 @@ pub mod projection;
 pub mod raster;
 pub mod routing;
 pub mod rules;
-pub mod synth;
 pub mod xml;
 
 pub use osm::MapError;

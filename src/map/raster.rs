@@ -59,13 +59,7 @@ pub struct PatchSpec {
 /// Fills pixel centres of a polygon (vertices in pixel coordinates: x = column, y = row) into one bit plane.
 /// Sets the bits of the pixels of `plane` (`cols` x `rows`, rows of `cols / 8` bytes, most significant bit first)
 /// whose centres lie inside `poly` (pixel coordinates, even-odd rule).
-pub(crate) fn fill_polygon(
-    plane: &mut [u8],
-    cols: usize,
-    rows: usize,
-    poly: &[P2],
-    xs: &mut Vec<f64>,
-) {
+pub fn fill_polygon(plane: &mut [u8], cols: usize, rows: usize, poly: &[P2], xs: &mut Vec<f64>) {
     let n = poly.len();
     if n < 3 {
         return;
@@ -106,7 +100,7 @@ pub(crate) fn fill_polygon(
 }
 
 /// A segment widened to a rectangle of `half` half-width (pixel coordinates).
-pub(crate) fn segment_quad(a: P2, b: P2, half: f64) -> [P2; 4] {
+pub fn segment_quad(a: P2, b: P2, half: f64) -> [P2; 4] {
     let (dx, dy) = (b[0] - a[0], b[1] - a[1]);
     let l = (dx * dx + dy * dy).sqrt();
     let (nx, ny) = if l > 0.0 {

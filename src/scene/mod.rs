@@ -2,7 +2,6 @@
 //!
 //! - [`Frame`] / [`AgentState`]: what the vehicle software hands in every frame (map frame, SI units);
 //! - [`history::History`]: per-track observations, resampled to the model's 0.5 s grid;
-//! - [`tracks`]: INTERACTION-style track CSV files, for tools and tests;
 //! - [`builder::GraphBuilder`]: the graph of one frame (agent and map nodes, every relation, anchors, patches),
 //!   into buffers allocated once for a [`trajgraph_core::model::Capacity`];
 //! - [`mapgraph::MapGraph`], [`matching`], [`ssg`], [`anchors`]: the parts of the builder.
@@ -13,9 +12,7 @@ pub mod history;
 pub mod mapgraph;
 pub mod matching;
 pub mod node;
-pub mod simulate;
 pub mod ssg;
-pub mod tracks;
 
 use std::fmt;
 

@@ -15,9 +15,9 @@ use anyhow::{bail, Context, Result};
 use trajgraph::config::ConfigFile;
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
-use trajgraph::scene::tracks::{frame, TrackIndex, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::tensorfile::write_atomic;
+use trajgraph_tools::tracks::{frame, TrackIndex, Tracks};
 
 use crate::scenecmd::{attach_ground_truth, builder_for_tracks};
 
@@ -187,9 +187,12 @@ pub fn build_samples(
 
 /// A model configuration from a JSON file, or the one a weight file (.tgw) carries.
 /// The drivable mask of the area of `tracks` (bounding box + 60 m), see [`write_drivable`].
-pub fn drivable_mask(map: &CompiledMap, tracks: &Tracks) -> Result<trajgraph::eval::DrivableMask> {
+pub fn drivable_mask(
+    map: &CompiledMap,
+    tracks: &Tracks,
+) -> Result<trajgraph_tools::eval::DrivableMask> {
     let bb = tracks.bbox(i64::MIN, i64::MAX).context("no rows")?;
-    trajgraph::eval::DrivableMask::build(
+    trajgraph_tools::eval::DrivableMask::build(
         map,
         [bb[0] - 60.0, bb[1] - 60.0, bb[2] + 60.0, bb[3] + 60.0],
     )

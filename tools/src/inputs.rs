@@ -126,7 +126,7 @@ fn load_map_with(
 ) -> Result<CompiledMap> {
     match sniff(path)? {
         FileKind::Osm => {
-            let origin = origin.unwrap_or(trajgraph::map::synth::DEFAULT_ORIGIN);
+            let origin = origin.unwrap_or(trajgraph_tools::synth::DEFAULT_ORIGIN);
             let spin = crate::progress::spinner(format!(
                 "compiling {} (`trajgraph map compile` it once to start in milliseconds)",
                 path.display()

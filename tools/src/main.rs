@@ -859,7 +859,7 @@ fn run() -> Result<()> {
                 origin,
                 output,
             } => {
-                use trajgraph::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+                use trajgraph_tools::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
                 let k = SynthKind::parse(&kind).with_context(|| format!("unknown map kind {kind:?} (intersection, t-junction, roundabout, highway-merge)"))?;
                 let origin = origin
                     .as_deref()
@@ -911,7 +911,7 @@ fn run() -> Result<()> {
                 );
             }
             let mg = trajgraph::scene::mapgraph::MapGraph::new(&m, 1);
-            let spec = trajgraph::scene::simulate::TrafficSpec {
+            let spec = trajgraph_tools::simulate::TrafficSpec {
                 vehicles,
                 pedestrians,
                 cyclists,
@@ -921,7 +921,7 @@ fn run() -> Result<()> {
                 center,
                 radius_m: radius,
             };
-            let t = trajgraph::scene::simulate::simulate(&m, &mg, &spec);
+            let t = trajgraph_tools::simulate::simulate(&m, &mg, &spec);
             write_atomic(&output, t.to_csv().as_bytes())
                 .with_context(|| format!("writing {}", output.display()))?;
             let per_class = |name: &str| {
@@ -1073,7 +1073,7 @@ fn run() -> Result<()> {
                     let m = inputs::load_map(mpath, origin)?;
                     let mut masks = Vec::new();
                     for t in &tracks {
-                        let tr = trajgraph::scene::tracks::Tracks::read_list(&t.to_string_lossy())
+                        let tr = trajgraph_tools::tracks::Tracks::read_list(&t.to_string_lossy())
                             .with_context(|| format!("reading {}", t.display()))?;
                         mapcmd::check_tracks_on_map(&m, mpath, &tr, t)?;
                         masks.push(
@@ -1247,9 +1247,9 @@ fn run() -> Result<()> {
                 },
         } => {
             let cfg = load_config(&config)?;
-            let g = trajgraph::graph::synthetic::synthetic_graph(
+            let g = trajgraph_tools::synthetic::synthetic_graph(
                 &cfg.config,
-                trajgraph::graph::synthetic::SceneSpec {
+                trajgraph_tools::synthetic::SceneSpec {
                     agents,
                     segments,
                     seed,

@@ -86,7 +86,7 @@ pub fn traffic_centre(m: &CompiledMap) -> Option<[f64; 2]> {
 pub fn check_tracks_on_map(
     m: &CompiledMap,
     map_path: &Path,
-    tracks: &trajgraph::scene::tracks::Tracks,
+    tracks: &trajgraph_tools::tracks::Tracks,
     tracks_path: &Path,
 ) -> Result<()> {
     const MARGIN_M: f64 = 50.0;
@@ -152,7 +152,7 @@ pub fn check_tracks_on_map(
 pub fn inspect(path: &Path, origin: Option<(f64, f64)>, json: bool) -> Result<String> {
     let c = crate::inputs::load_map(path, origin)?;
     if json {
-        return Ok(trajgraph::map::dump::dump_json(&c));
+        return Ok(trajgraph_tools::map_dump::dump_json(&c));
     }
     let b = map_bbox(&c);
     let mut s = String::new();

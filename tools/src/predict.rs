@@ -7,19 +7,19 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use trajgraph::engine::{capacity_for, graph_input, Engine};
-use trajgraph::eval::{mode_order, sample_metrics, DrivableMask, SampleMetrics, Summary};
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::geometry::P2;
 use trajgraph::predictor::{Pose, Predictor, PredictorError, PredictorOptions, StageTimes};
-use trajgraph::scene::tracks::{frame, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::scene::SceneError;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::Stats;
 use trajgraph_core::model::Capacity;
 use trajgraph_core::schema::NodeType;
+use trajgraph_tools::eval::{mode_order, sample_metrics, DrivableMask, SampleMetrics, Summary};
 use trajgraph_tools::render::{draw_map, map_svg, Canvas, Rgb, View};
+use trajgraph_tools::tracks::{frame, Tracks};
 
 /// One agent's prediction in the map frame, for pictures and JSON.
 pub struct AgentForecast {

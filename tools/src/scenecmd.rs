@@ -11,12 +11,12 @@ use trajgraph::map::compiled::CompiledMap;
 use trajgraph::scene::anchors::{anchors_for_vertex, Anchors};
 use trajgraph::scene::builder::{BuilderOptions, GraphBuilder};
 use trajgraph::scene::mapgraph::{MapGraph, NONE};
-use trajgraph::scene::tracks::{frame, TrackIndex, Tracks};
 use trajgraph::scene::AgentState;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph_core::config::{AnchorConfig, ModelConfig};
 use trajgraph_core::schema::{NodeType, RelKind};
 use trajgraph_tools::render::{draw_map, Canvas, Rgb, View};
+use trajgraph_tools::tracks::{frame, TrackIndex, Tracks};
 
 /// Builds the graph of `tracks` at `at_ms` (every earlier frame goes through the history first) and attaches the
 /// ground truth of the following frames when the file has them. At most `max_agents` agents per type.

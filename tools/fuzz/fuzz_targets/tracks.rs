@@ -2,7 +2,7 @@
 #![no_main]
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
     if let Ok(text) = std::str::from_utf8(data) {
-        if let Ok(t) = trajgraph::scene::tracks::Tracks::parse(text) {
+        if let Ok(t) = trajgraph_tools::tracks::Tracks::parse(text) {
             let _ = t.timestamps();
         }
     }

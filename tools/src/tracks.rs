@@ -12,7 +12,7 @@ use std::borrow::Cow;
 use std::fmt;
 use std::path::Path;
 
-use super::{AgentState, Frame};
+use trajgraph::scene::{AgentState, Frame};
 
 /// Largest track file accepted.
 pub const MAX_TRACK_BYTES: u64 = 1 << 30;
@@ -99,7 +99,7 @@ impl Tracks {
                 limit: MAX_TRACK_BYTES,
             });
         }
-        let bytes = crate::tensorfile::read_capped(path, MAX_TRACK_BYTES).map_err(io)?;
+        let bytes = trajgraph::tensorfile::read_capped(path, MAX_TRACK_BYTES).map_err(io)?;
         // A UTF-8 byte order mark (spreadsheet exports) is not part of the header.
         let bytes = bytes.strip_prefix(b"\xEF\xBB\xBF").unwrap_or(&bytes);
         let text = std::str::from_utf8(bytes).map_err(|e| TrackError::Parse {
@@ -276,8 +276,8 @@ impl Tracks {
                 0.0
             });
             let (length, width) = (
-                num(9)?.unwrap_or(super::DEFAULT_LENGTH_M),
-                num(10)?.unwrap_or(super::DEFAULT_WIDTH_M),
+                num(9)?.unwrap_or(trajgraph::scene::DEFAULT_LENGTH_M),
+                num(10)?.unwrap_or(trajgraph::scene::DEFAULT_WIDTH_M),
             );
             t.rows.push(TrackRow {
                 id,
@@ -306,7 +306,7 @@ impl Tracks {
             .filter(|r| r.timestamp_ms >= from_ms && r.timestamp_ms <= to_ms)
             .map(|r| [r.x, r.y])
             .collect();
-        (!pts.is_empty()).then(|| crate::map::geometry::bbox(&pts))
+        (!pts.is_empty()).then(|| trajgraph::map::geometry::bbox(&pts))
     }
 
     /// The distinct timestamps, ascending.

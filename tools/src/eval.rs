@@ -14,8 +14,8 @@
 //!   edge can be judged differently). The reference evaluation uses scipy; the two are compared in CI.
 //! - Every metric is averaged over samples (agents with a complete ground-truth horizon).
 
-use crate::map::compiled::CompiledMap;
-use crate::map::geometry::P2;
+use trajgraph::map::compiled::CompiledMap;
+use trajgraph::map::geometry::P2;
 
 /// The drivable layer of a map area at 10 px/m on the devkit's pixel grid (see the module docs).
 #[derive(Clone, Debug)]
@@ -78,15 +78,15 @@ impl DrivableMask {
                 })
                 .collect();
             if prims.polygon[i] == 1 {
-                crate::map::raster::fill_polygon(&mut bits, cols, rows, &pts, &mut xs);
+                trajgraph::map::raster::fill_polygon(&mut bits, cols, rows, &pts, &mut xs);
             } else {
                 let half = (prims.width[i] * 0.5 * MASK_PX_PER_M).max(0.5);
                 for w in pts.windows(2) {
-                    crate::map::raster::fill_polygon(
+                    trajgraph::map::raster::fill_polygon(
                         &mut bits,
                         cols,
                         rows,
-                        &crate::map::raster::segment_quad(w[0], w[1], half),
+                        &trajgraph::map::raster::segment_quad(w[0], w[1], half),
                         &mut xs,
                     );
                 }
@@ -362,10 +362,10 @@ mod tests {
 
     #[test]
     fn drivable_mask_follows_the_lanes_round_trips_and_refuses_huge_areas() {
-        use crate::map::compiled::CompileOptions;
-        use crate::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+        use crate::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+        use trajgraph::map::compiled::CompileOptions;
         let osm = synth_osm(SynthKind::Intersection, 2, DEFAULT_ORIGIN);
-        let map = crate::map::compile_osm(
+        let map = trajgraph::map::compile_osm(
             osm.as_bytes(),
             Some(DEFAULT_ORIGIN),
             &CompileOptions::default(),
@@ -377,7 +377,10 @@ mod tests {
         let mut on = 0;
         for l in 0..map.num_lanelets() {
             if map.lanelet_pass[l]
-                & crate::map::compiled::pass_bit(crate::map::rules::Participant::Vehicle, false)
+                & trajgraph::map::compiled::pass_bit(
+                    trajgraph::map::rules::Participant::Vehicle,
+                    false,
+                )
                 != 0
             {
                 for p in map

@@ -20,9 +20,9 @@
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 use std::fmt::Write as _;
 
-use super::geometry::P2;
-use super::projection::UtmProjector;
 use crate::rng::Rng;
+use trajgraph::map::geometry::P2;
+use trajgraph::map::projection::UtmProjector;
 
 /// The origin used when none is given (Karlsruhe, like Lanelet2's example map).
 pub const DEFAULT_ORIGIN: (f64, f64) = (49.0, 8.4);
@@ -888,7 +888,7 @@ pub fn synth_osm(kind: SynthKind, seed: u64, origin: (f64, f64)) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::map::{compile_osm, CompileOptions};
+    use trajgraph::map::{compile_osm, CompileOptions};
 
     #[test]
     fn every_kind_compiles_with_the_structure_it_promises() {

@@ -1,9 +1,9 @@
 //! The map as JSON, in the layout of the lanelet2 reference dump (`python -m trajgraph_ref l2dump`), so that the
 //! two can be compared element by element.
 
-use super::compiled::{pass_bit, CompiledMap};
-use super::routing::{Relation, RoutingGraph};
-use super::rules::{LaneletRef, Participant};
+use trajgraph::map::compiled::{pass_bit, CompiledMap};
+use trajgraph::map::routing::{Relation, RoutingGraph};
+use trajgraph::map::rules::{LaneletRef, Participant};
 
 /// Distance along the routes of `possiblePaths` in the dump (metres).
 pub const PATH_LENGTH_M: f64 = 100.0;

@@ -18,14 +18,14 @@
 //! Tracks are sampled at the frame rate and returned as [`Tracks`] (the INTERACTION layout), so that they can be
 //! written and read back like recorded data.
 
-use super::mapgraph::{point_at, MapGraph, NONE};
-use super::tracks::{TrackRow, Tracks};
-use crate::map::compiled::{pass_bit, CompiledMap};
-use crate::map::geometry::P2;
-use crate::map::routing::relation_from_code;
-use crate::map::routing::Relation;
-use crate::map::rules::Participant;
 use crate::rng::Rng;
+use crate::tracks::{TrackRow, Tracks};
+use trajgraph::map::compiled::{pass_bit, CompiledMap};
+use trajgraph::map::geometry::P2;
+use trajgraph::map::routing::relation_from_code;
+use trajgraph::map::routing::Relation;
+use trajgraph::map::rules::Participant;
+use trajgraph::scene::mapgraph::{point_at, MapGraph, NONE};
 
 /// What to simulate.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -560,13 +560,13 @@ fn step_walker(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::map::compiled::CompileOptions;
-    use crate::map::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+    use crate::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
+    use trajgraph::map::compiled::CompileOptions;
 
     #[test]
     fn traffic_is_deterministic_follows_lanes_and_keeps_gaps() {
         let osm = synth_osm(SynthKind::Intersection, 3, DEFAULT_ORIGIN);
-        let map = crate::map::compile_osm(
+        let map = trajgraph::map::compile_osm(
             osm.as_bytes(),
             Some(DEFAULT_ORIGIN),
             &CompileOptions::default(),

@@ -10,7 +10,7 @@ use crate::rng::Rng;
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::schema::{NodeType, RelKind};
 
-use super::file::{Anchors, EdgeList, Graph};
+use trajgraph::graph::file::{Anchors, EdgeList, Graph};
 
 /// Size of a synthetic scene.
 #[derive(Clone, Copy, Debug)]
@@ -432,8 +432,8 @@ mod tests {
 /// Deterministic weights of the right shapes for `cfg`, scaled like a trained network's (uniform in
 /// `±1/sqrt(fan_in)`), so activations stay normal: for benchmarks of paper-sized models, which time the
 /// arithmetic and ignore the values.
-pub fn synthetic_weights(cfg: &crate::config::ConfigFile) -> crate::weights::Weights {
-    use crate::weights::{encode_weight_file, EngineTensor, Weights};
+pub fn synthetic_weights(cfg: &trajgraph::config::ConfigFile) -> trajgraph::weights::Weights {
+    use trajgraph::weights::{encode_weight_file, EngineTensor, Weights};
     let mut tensors = Vec::new();
     let mut state = 0x1234_5678_9abc_def0u64;
     trajgraph_core::manifest::visit::<()>(&cfg.config, &mut |s| {
