@@ -95,27 +95,218 @@ fn spec(name: NameBuf, dims: &[u32]) -> TensorSpec {
 
 type Visitor<'v, E> = dyn FnMut(&TensorSpec) -> Result<(), E> + 'v;
 
-fn linear<E>(f: &mut Visitor<'_, E>, p: NameBuf, din: u32, dout: u32, bias: bool) -> Result<(), E> {
-    f(&spec(crate::name!("{p}.wt"), &[din, dout]))?;
-    if bias {
-        f(&spec(crate::name!("{p}.b"), &[dout]))?;
+/// The manifest being walked: hands every tensor to the visitor and counts them, so that each group's handle
+/// records the index its first tensor gets.
+struct Walk<'v, 'f, E> {
+    f: &'f mut Visitor<'v, E>,
+    next: u32,
+}
+
+impl<E> Walk<'_, '_, E> {
+    fn tensor(&mut self, name: NameBuf, dims: &[u32]) -> Result<u32, E> {
+        (self.f)(&spec(name, dims))?;
+        self.next += 1;
+        Ok(self.next - 1)
     }
-    Ok(())
+
+    fn linear(&mut self, p: NameBuf, din: u32, dout: u32) -> Result<Linear, E> {
+        let w = self.tensor(crate::name!("{p}.wt"), &[din, dout])?;
+        self.tensor(crate::name!("{p}.b"), &[dout])?;
+        Ok(Linear(w))
+    }
+
+    fn mlp(&mut self, p: NameBuf, din: u32, dhid: u32, dout: u32) -> Result<Mlp, E> {
+        let l0 = self.linear(crate::name!("{p}.0"), din, dhid)?;
+        self.linear(crate::name!("{p}.2"), dhid, dout)?;
+        Ok(Mlp(l0.0))
+    }
+
+    fn egcn(&mut self, p: NameBuf, h: u32) -> Result<Egcn, E> {
+        let first = self.tensor(crate::name!("{p}.lin_msg_h.wt"), &[h, h])?;
+        self.tensor(crate::name!("{p}.lin_msg_e.wt"), &[h, h])?;
+        self.tensor(crate::name!("{p}.lin_msg.b"), &[h])?;
+        self.tensor(crate::name!("{p}.lin_root.wt"), &[h, h])?;
+        Ok(Egcn(first))
+    }
+
+    fn gat(&mut self, p: NameBuf, h: u32) -> Result<Gat, E> {
+        let first = self.linear(crate::name!("{p}.lin_l"), h, h)?;
+        self.linear(crate::name!("{p}.lin_r"), h, h)?;
+        self.tensor(crate::name!("{p}.lin_edge.wt"), &[h, h])?;
+        self.tensor(crate::name!("{p}.att"), &[h])?;
+        self.tensor(crate::name!("{p}.bias"), &[h])?;
+        Ok(Gat(first.0))
+    }
 }
 
-fn mlp<E>(f: &mut Visitor<'_, E>, p: NameBuf, din: u32, dhid: u32, dout: u32) -> Result<(), E> {
-    linear(f, crate::name!("{p}.0"), din, dhid, true)?;
-    linear(f, crate::name!("{p}.2"), dhid, dout, true)
+// Typed handles: the index of a group's first tensor, with accessors for its members. Each group's members are
+// emitted by the `Walk` method of the same name, in the order the accessors count them; the tests check every
+// accessor against the tensor's name.
+
+/// A Linear: `.wt` `[in, out]` and its bias `.b`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Linear(u32);
+
+impl Linear {
+    pub fn w(self) -> usize {
+        self.0 as usize
+    }
+    pub fn b(self) -> usize {
+        self.0 as usize + 1
+    }
 }
 
-fn gat<E>(f: &mut Visitor<'_, E>, p: NameBuf, h: u32) -> Result<(), E> {
-    f(&spec(crate::name!("{p}.lin_l.wt"), &[h, h]))?;
-    f(&spec(crate::name!("{p}.lin_l.b"), &[h]))?;
-    f(&spec(crate::name!("{p}.lin_r.wt"), &[h, h]))?;
-    f(&spec(crate::name!("{p}.lin_r.b"), &[h]))?;
-    f(&spec(crate::name!("{p}.lin_edge.wt"), &[h, h]))?;
-    f(&spec(crate::name!("{p}.att"), &[h]))?;
-    f(&spec(crate::name!("{p}.bias"), &[h]))
+/// A two-layer MLP `Linear -> ReLU -> Linear` (PyTorch's `.0` and `.2`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Mlp(u32);
+
+impl Mlp {
+    pub fn l0(self) -> Linear {
+        Linear(self.0)
+    }
+    pub fn l2(self) -> Linear {
+        Linear(self.0 + 2)
+    }
+}
+
+/// An eGCN relation of one layer: the message Linear split into its `h` and `e` columns, its bias, the root
+/// weight (no bias).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Egcn(u32);
+
+impl Egcn {
+    /// Tensors of the group.
+    pub const LEN: u32 = 4;
+    pub fn msg_h(self) -> usize {
+        self.0 as usize
+    }
+    pub fn msg_e(self) -> usize {
+        self.0 as usize + 1
+    }
+    pub fn msg_b(self) -> usize {
+        self.0 as usize + 2
+    }
+    pub fn root(self) -> usize {
+        self.0 as usize + 3
+    }
+}
+
+/// A GATv2 weight set: `lin_l`, `lin_r` (with biases), `lin_edge` (no bias), `att`, the output `bias`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Gat(u32);
+
+impl Gat {
+    /// Tensors of the group.
+    pub const LEN: u32 = 7;
+    pub fn lin_l(self) -> Linear {
+        Linear(self.0)
+    }
+    pub fn lin_r(self) -> Linear {
+        Linear(self.0 + 2)
+    }
+    pub fn lin_edge(self) -> usize {
+        self.0 as usize + 4
+    }
+    pub fn att(self) -> usize {
+        self.0 as usize + 5
+    }
+    pub fn bias(self) -> usize {
+        self.0 as usize + 6
+    }
+}
+
+/// One relation's weights in a heterogeneous layer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RelWeights {
+    Egcn(Egcn),
+    Gat(Gat),
+}
+
+/// A LayerNorm's `weight` (gamma) and `bias` (beta).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Norm(u32);
+
+impl Norm {
+    pub fn gamma(self) -> usize {
+        self.0 as usize
+    }
+    pub fn beta(self) -> usize {
+        self.0 as usize + 1
+    }
+}
+
+/// Layer `l` of a stage: its relations' weight sets in the stage's relation order, then one LayerNorm per
+/// destination type.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Layer(u32);
+
+impl Layer {
+    /// The weights of every relation of `stage` in this layer, with the relation's canonical index.
+    pub fn relations(
+        self,
+        cfg: &ModelConfig,
+        stage: Stage,
+    ) -> impl Iterator<Item = (usize, RelWeights)> + '_ {
+        let mut next = self.0;
+        cfg.stage_relations(stage).map(move |i| {
+            let w = match cfg.relation(i).op() {
+                Op::Egcn => RelWeights::Egcn(Egcn(next)),
+                Op::Gatv2 => RelWeights::Gat(Gat(next)),
+            };
+            next += match w {
+                RelWeights::Egcn(_) => Egcn::LEN,
+                RelWeights::Gat(_) => Gat::LEN,
+            };
+            (i, w)
+        })
+    }
+
+    /// The LayerNorm of the stage's `pos`-th destination type.
+    pub fn norm(self, cfg: &ModelConfig, stage: Stage, pos: usize) -> Norm {
+        let rels: u32 = self
+            .relations(cfg, stage)
+            .map(|(_, w)| match w {
+                RelWeights::Egcn(_) => Egcn::LEN,
+                RelWeights::Gat(_) => Gat::LEN,
+            })
+            .sum();
+        Norm(self.0 + rels + 2 * pos as u32)
+    }
+}
+
+/// A decoder head of one mode: trajectory MLP, score MLP.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Head {
+    pub traj: Mlp,
+    pub score: Mlp,
+}
+
+/// Most modes a configuration may have (`$.num_modes`).
+pub const MAX_MODES: usize = 64;
+
+/// Where every tensor group of a configuration is, by typed handle (tensor indices in manifest order). Made by
+/// [`layout`] from the same walk that [`visit`] is, so it cannot disagree with the manifest.
+#[derive(Clone, Copy, Debug)]
+pub struct Layout {
+    /// Per node type (rb, nrb, m).
+    pub node_embed: [Mlp; 3],
+    /// Per relation, canonical order.
+    pub edge_embed: [Mlp; crate::schema::MAX_RELATIONS],
+    /// Per agent type (rb, nrb).
+    pub time_enc: [Linear; 2],
+    pub time_table: usize,
+    /// Per stage (`Stage::ALL` order) and layer.
+    pub layer: [[Layer; crate::model::MAX_LAYERS]; 4],
+    /// MA: per agent type.
+    pub map_ctx: [Mlp; 2],
+    /// MA: per encoder layer (BatchNorm folded in).
+    pub map_enc: [Linear; crate::config::MAX_CONV_LAYERS],
+    /// AP: per mode.
+    pub anchor: [Gat; MAX_MODES],
+    /// Per agent type and mode.
+    pub heads: [[Head; MAX_MODES]; 2],
+    /// Tensors in all.
+    pub count: usize,
 }
 
 /// Calls `f` for every engine tensor of `cfg`, in file order. Stops at the first error `f` returns.
@@ -123,20 +314,46 @@ pub fn visit<E>(
     cfg: &ModelConfig,
     f: &mut impl FnMut(&TensorSpec) -> Result<(), E>,
 ) -> Result<(), E> {
+    walk(cfg, f).map(|_| ())
+}
+
+/// The typed handles of `cfg`'s tensor groups.
+pub fn layout(cfg: &ModelConfig) -> Layout {
+    match walk::<core::convert::Infallible>(cfg, &mut |_| Ok(())) {
+        Ok(l) => l,
+        Err(never) => match never {},
+    }
+}
+
+fn walk<E>(
+    cfg: &ModelConfig,
+    f: &mut impl FnMut(&TensorSpec) -> Result<(), E>,
+) -> Result<Layout, E> {
     let f: &mut Visitor<'_, E> = f;
+    let mut w = Walk { f, next: 0 };
+    let mut out = Layout {
+        node_embed: [Mlp::default(); 3],
+        edge_embed: [Mlp::default(); crate::schema::MAX_RELATIONS],
+        time_enc: [Linear::default(); 2],
+        time_table: 0,
+        layer: [[Layer::default(); crate::model::MAX_LAYERS]; 4],
+        map_ctx: [Mlp::default(); 2],
+        map_enc: [Linear::default(); crate::config::MAX_CONV_LAYERS],
+        anchor: [Gat::default(); MAX_MODES],
+        heads: [[Head::default(); MAX_MODES]; 2],
+        count: 0,
+    };
     let h = cfg.hidden;
     for t in NodeType::ALL {
-        mlp(
-            f,
+        out.node_embed[t.index()] = w.mlp(
             crate::name!("node_embed.{}", t.name()),
             NODE_FEATURE_DIM as u32,
             h,
             h,
         )?;
     }
-    for r in cfg.relations() {
-        mlp(
-            f,
+    for (i, r) in cfg.relations().enumerate() {
+        out.edge_embed[i] = w.mlp(
             crate::name!("edge_embed.{}", r.key()),
             r.edge_dim() as u32,
             h,
@@ -144,52 +361,53 @@ pub fn visit<E>(
         )?;
     }
     for t in NodeType::AGENTS {
-        linear(f, crate::name!("time_enc.{}", t.name()), h, h, true)?;
+        out.time_enc[t.index()] = w.linear(crate::name!("time_enc.{}", t.name()), h, h)?;
     }
-    f(&spec(crate::name!("time_table"), &[cfg.history_steps, h]))?;
-    for stage in Stage::ALL {
+    out.time_table = w.tensor(crate::name!("time_table"), &[cfg.history_steps, h])? as usize;
+    for (si, stage) in Stage::ALL.into_iter().enumerate() {
         for l in 0..cfg.stage_layers(stage) {
+            out.layer[si][l] = Layer(w.next);
             for i in cfg.stage_relations(stage) {
                 let r = cfg.relation(i);
                 let p = crate::name!("{}.{l}.{}", stage.name(), r.key());
                 match r.op() {
                     Op::Egcn => {
-                        f(&spec(crate::name!("{p}.lin_msg_h.wt"), &[h, h]))?;
-                        f(&spec(crate::name!("{p}.lin_msg_e.wt"), &[h, h]))?;
-                        f(&spec(crate::name!("{p}.lin_msg.b"), &[h]))?;
-                        f(&spec(crate::name!("{p}.lin_root.wt"), &[h, h]))?;
+                        w.egcn(p, h)?;
                     }
-                    Op::Gatv2 => gat(f, p, h)?,
+                    Op::Gatv2 => {
+                        w.gat(p, h)?;
+                    }
                 }
             }
             for t in cfg.stage_dst_types(stage) {
-                f(&spec(
+                w.tensor(
                     crate::name!("{}.{l}.norm.{}.weight", stage.name(), t.name()),
                     &[h],
-                ))?;
-                f(&spec(
+                )?;
+                w.tensor(
                     crate::name!("{}.{l}.norm.{}.bias", stage.name(), t.name()),
                     &[h],
-                ))?;
+                )?;
             }
         }
     }
     if cfg.map_ae {
         let latent = cfg.latent_dim() as u32;
         for t in NodeType::AGENTS {
-            mlp(f, crate::name!("map_ctx.{}", t.name()), h + latent, h, h)?;
+            out.map_ctx[t.index()] =
+                w.mlp(crate::name!("map_ctx.{}", t.name()), h + latent, h, h)?;
         }
         for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            f(&spec(
-                crate::name!("map_encoder.{i}.wt"),
-                &[l.kernel * l.kernel * l.in_ch, l.out_ch],
-            ))?;
-            f(&spec(crate::name!("map_encoder.{i}.b"), &[l.out_ch]))?;
+            out.map_enc[i] = w.linear(
+                crate::name!("map_encoder.{i}"),
+                l.kernel * l.kernel * l.in_ch,
+                l.out_ch,
+            )?;
         }
     }
     if cfg.anchors {
-        for k in 0..cfg.num_modes {
-            gat(f, crate::name!("anchor.{k}"), h)?;
+        for k in 0..cfg.num_modes as usize {
+            out.anchor[k] = w.gat(crate::name!("anchor.{k}"), h)?;
         }
     }
     let fut2 = 2 * cfg.future_steps;
@@ -199,12 +417,14 @@ pub fn visit<E>(
         } else {
             h
         };
-        for k in 0..cfg.num_modes {
-            mlp(f, crate::name!("heads.{}.{k}.traj", t.name()), din, h, fut2)?;
-            mlp(f, crate::name!("heads.{}.{k}.score", t.name()), din, h, 1)?;
+        for k in 0..cfg.num_modes as usize {
+            let traj = w.mlp(crate::name!("heads.{}.{k}.traj", t.name()), din, h, fut2)?;
+            let score = w.mlp(crate::name!("heads.{}.{k}.score", t.name()), din, h, 1)?;
+            out.heads[t.index()][k] = Head { traj, score };
         }
     }
-    Ok(())
+    out.count = w.next as usize;
+    Ok(out)
 }
 
 /// Number of engine tensors of `cfg`.
@@ -284,6 +504,104 @@ mod tests {
         // The paper-sized model has about 8.2 million parameters (the reference's state dict without BN stats).
         let p = num_parameters(&cfg);
         assert!((8_000_000..8_500_000).contains(&p), "{p}");
+    }
+
+    /// Every accessor of every handle points at the tensor its name says, for the paper model, a model with
+    /// HG only (no map encoder, no anchors) and a model with fully connected social edges.
+    #[test]
+    fn every_handle_names_its_tensor() {
+        let mut hg = ModelConfig::paper();
+        hg.map_ae = false;
+        hg.anchors = false;
+        let mut full = ModelConfig::paper();
+        full.social = Social::Full;
+        for cfg in [ModelConfig::paper(), hg, full] {
+            let n = names(&cfg);
+            let lay = layout(&cfg);
+            assert_eq!(lay.count, n.len());
+            let is = |i: usize, suffix: &str| {
+                assert!(
+                    n[i].ends_with(suffix),
+                    "tensor {i} is {}, expected *{suffix}",
+                    n[i]
+                );
+            };
+            let lin = |l: Linear, p: &str| {
+                is(l.w(), &std::format!("{p}.wt"));
+                is(l.b(), &std::format!("{p}.b"));
+            };
+            let mlp = |m: Mlp, p: &str| {
+                lin(m.l0(), &std::format!("{p}.0"));
+                lin(m.l2(), &std::format!("{p}.2"));
+            };
+            let gat = |g: Gat, p: &str| {
+                lin(g.lin_l(), &std::format!("{p}.lin_l"));
+                lin(g.lin_r(), &std::format!("{p}.lin_r"));
+                is(g.lin_edge(), &std::format!("{p}.lin_edge.wt"));
+                is(g.att(), &std::format!("{p}.att"));
+                is(g.bias(), &std::format!("{p}.bias"));
+            };
+            for t in NodeType::ALL {
+                mlp(
+                    lay.node_embed[t.index()],
+                    &std::format!("node_embed.{}", t.name()),
+                );
+            }
+            for (i, r) in cfg.relations().enumerate() {
+                mlp(lay.edge_embed[i], &std::format!("edge_embed.{}", r.key()));
+            }
+            for t in NodeType::AGENTS {
+                lin(
+                    lay.time_enc[t.index()],
+                    &std::format!("time_enc.{}", t.name()),
+                );
+            }
+            is(lay.time_table, "time_table");
+            for (si, stage) in Stage::ALL.into_iter().enumerate() {
+                for l in 0..cfg.stage_layers(stage) {
+                    let layer = lay.layer[si][l];
+                    for (i, w) in layer.relations(&cfg, stage) {
+                        let p = std::format!("{}.{l}.{}", stage.name(), cfg.relation(i).key());
+                        match w {
+                            RelWeights::Egcn(e) => {
+                                is(e.msg_h(), &std::format!("{p}.lin_msg_h.wt"));
+                                is(e.msg_e(), &std::format!("{p}.lin_msg_e.wt"));
+                                is(e.msg_b(), &std::format!("{p}.lin_msg.b"));
+                                is(e.root(), &std::format!("{p}.lin_root.wt"));
+                            }
+                            RelWeights::Gat(g) => gat(g, &p),
+                        }
+                    }
+                    for (pos, t) in cfg.stage_dst_types(stage).iter().enumerate() {
+                        let norm = layer.norm(&cfg, stage, pos);
+                        let p = std::format!("{}.{l}.norm.{}", stage.name(), t.name());
+                        is(norm.gamma(), &std::format!("{p}.weight"));
+                        is(norm.beta(), &std::format!("{p}.bias"));
+                    }
+                }
+            }
+            if cfg.map_ae {
+                for t in NodeType::AGENTS {
+                    mlp(
+                        lay.map_ctx[t.index()],
+                        &std::format!("map_ctx.{}", t.name()),
+                    );
+                }
+                for i in 0..cfg.map_encoder.n_layers as usize {
+                    lin(lay.map_enc[i], &std::format!("map_encoder.{i}"));
+                }
+            }
+            for k in 0..cfg.num_modes as usize {
+                if cfg.anchors {
+                    gat(lay.anchor[k], &std::format!("anchor.{k}"));
+                }
+                for t in NodeType::AGENTS {
+                    let hd = lay.heads[t.index()][k];
+                    mlp(hd.traj, &std::format!("heads.{}.{k}.traj", t.name()));
+                    mlp(hd.score, &std::format!("heads.{}.{k}.score", t.name()));
+                }
+            }
+        }
     }
 
     #[test]

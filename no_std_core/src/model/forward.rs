@@ -14,7 +14,7 @@ use core::fmt;
 
 use super::plan::{Plan, Region, PATCH_BATCH};
 use super::schedule::{run_schedule, Schedule, Step, Steps};
-use super::{rel_len, stage_index, Model};
+use super::{stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
 use crate::kernels::csr::build_csr;
@@ -23,6 +23,7 @@ use crate::kernels::gatv2::GatOperands;
 use crate::kernels::gemm::Gemm;
 use crate::kernels::layernorm::residual_relu_norm;
 use crate::kernels::softmax::softmax_rows;
+use crate::manifest::{Gat, RelWeights};
 use crate::model::input::{GraphInput, OutputBuffers, OutputCounts};
 use crate::schema::{NodeType, Op, Stage};
 
@@ -612,10 +613,8 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
         self.runs[i] = run;
         // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
         let d = r.edge_dim();
-        let (w1, b1) = (
-            m.t(m.idx.edge_embed + 4 * i),
-            m.t(m.idx.edge_embed + 4 * i + 1),
-        );
+        let l0 = m.lay.edge_embed[i].l0();
+        let (w1, b1) = (m.t(l0.w()), m.t(l0.b()));
         let base = plan.hid[i].start - self.hid_base;
         let out_rows = &mut self.hid[base..base + ne * h];
         for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
@@ -648,15 +647,16 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
             NodeType::M => g.m,
         };
         let rows = self.n[ti];
+        let emb = m.lay.node_embed[ti];
         let hidden = &mut b.t1[..rows * h];
         self.gemm
-            .gemm(rows, h, 4, x, 4, m.t(4 * ti), h, hidden, h, false);
-        add_bias(hidden, rows, h, h, m.t(4 * ti + 1));
+            .gemm(rows, h, 4, x, 4, m.t(emb.l0().w()), h, hidden, h, false);
+        add_bias(hidden, rows, h, h, m.t(emb.l0().b()));
         crate::kernels::act::relu(hidden);
         let dst = &mut b.h[ti][..rows * h];
         self.gemm
-            .gemm(rows, h, h, hidden, h, m.t(4 * ti + 2), h, dst, h, false);
-        add_bias(dst, rows, h, h, m.t(4 * ti + 3));
+            .gemm(rows, h, h, hidden, h, m.t(emb.l2().w()), h, dst, h, false);
+        add_bias(dst, rows, h, h, m.t(emb.l2().b()));
         if t != NodeType::M {
             let te = m.d(m.der.te[ti], cfg.history_steps as usize * h);
             let tau = g.agents(ti).tau;
@@ -722,16 +722,16 @@ fn hetero_layer<G: Gemm>(
             gemm.gemm(n[ti], h, h, b.h[ti], h, m.d(root, h * h), h, acc, h, false);
         }
     }
-    let mut off = m.idx.layer[si][l];
-    for (pos, ri) in cfg.stage_relations(stage).enumerate() {
+    let layer = m.lay.layer[si][l];
+    for (pos, (ri, w)) in layer.relations(cfg, stage).enumerate() {
         let r = cfg.relation(ri);
         let (s, d) = (r.src.index(), r.dst.index());
         let run = runs[ri];
         let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[d] + 1];
         let fold = m.der.fold[si][l] + pos * hh;
         let hid = hid.rows(plan, ri, run.edges * h);
-        match r.op() {
-            Op::Egcn => {
+        match w {
+            RelWeights::Egcn(_) => {
                 // One product: [mean_j h_j | mean_j hidden_ji] . [W_h ; D], then c where there are edges.
                 let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
                 let pair = &mut b.t1[..n[d] * 2 * h];
@@ -753,7 +753,7 @@ fn hetero_layer<G: Gemm>(
                 );
                 add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
             }
-            Op::Gatv2 => {
+            RelWeights::Gat(w) => {
                 let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
                 let slist = &iarena[plan.src_list[ri].start..plan.src_list[ri].start + run.compact];
                 let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
@@ -769,7 +769,7 @@ fn hetero_layer<G: Gemm>(
                         slist,
                         active,
                         hid,
-                        wt: off,
+                        w,
                         fold,
                         heads,
                         slope,
@@ -779,11 +779,11 @@ fn hetero_layer<G: Gemm>(
                 );
             }
         }
-        off += rel_len(r.op());
     }
     for (p, &t) in cfg.stage_dst_types(stage).iter().enumerate() {
         let ti = t.index();
-        let (gamma, beta) = (m.t(off + 2 * p), m.t(off + 2 * p + 1));
+        let norm = layer.norm(cfg, stage, p);
+        let (gamma, beta) = (m.t(norm.gamma()), m.t(norm.beta()));
         residual_relu_norm(
             &mut b.h[ti][..n[ti] * h],
             &b.acc[ti][..n[ti] * h],
@@ -818,8 +818,8 @@ struct GatArgs<'a> {
     slist: &'a [u32],
     active: &'a [u32],
     hid: &'a [f32],
-    /// Index of the relation's first tensor (`lin_l.wt`).
-    wt: usize,
+    /// The relation's weights.
+    w: Gat,
     /// Offset of its folded edge projection in the derived buffer.
     fold: usize,
     heads: usize,
@@ -840,14 +840,14 @@ fn gat_relation<G: Gemm>(
     for (p, &s) in a.slist.iter().enumerate() {
         b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.s][s as usize * h..(s as usize + 1) * h]);
     }
-    gemm.gemm(nc, h, h, b.t1, h, m.t(a.wt), h, b.xl, h, false);
-    add_bias(b.xl, nc, h, h, m.t(a.wt + 1));
+    gemm.gemm(nc, h, h, b.t1, h, m.t(a.w.lin_l().w()), h, b.xl, h, false);
+    add_bias(b.xl, nc, h, h, m.t(a.w.lin_l().b()));
     // Destinations with edges, projected with lin_r.
     for (p, &d) in a.active.iter().enumerate() {
         b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.d][d as usize * h..(d as usize + 1) * h]);
     }
-    gemm.gemm(na, h, h, b.t1, h, m.t(a.wt + 2), h, b.xr, h, false);
-    add_bias(b.xr, na, h, h, m.t(a.wt + 3));
+    gemm.gemm(na, h, h, b.t1, h, m.t(a.w.lin_r().w()), h, b.xr, h, false);
+    add_bias(b.xr, na, h, h, m.t(a.w.lin_r().b()));
     // Edge projections from the edge MLP's hidden layer (its last layer folded in).
     gemm.gemm(ne, h, h, a.hid, h, m.d(a.fold, h * h), h, b.ee, h, false);
     add_bias(b.ee, ne, h, h, m.d(a.fold + h * h, h));
@@ -859,13 +859,13 @@ fn gat_relation<G: Gemm>(
         rowptr: a.rowptr,
         col: a.ccol,
         active: a.active,
-        att: m.t(a.wt + 5),
+        att: m.t(a.w.att()),
         heads: a.heads,
         slope: a.slope,
     };
     gemm.gat_aggregate(acc, &ops, b.scores);
     if bias_all {
-        add_bias(acc, a.n_dst, h, h, m.t(a.wt + 6));
+        add_bias(acc, a.n_dst, h, h, m.t(a.w.bias()));
     }
 }
 
@@ -917,8 +917,9 @@ fn map_context<G: Gemm, P: Probe>(
             b.z[t],
         );
         // h <- relu([h ; z] . W1 + b1) . W2 + b2, with W1 split into its h rows and z rows.
-        let base = m.idx.map_ctx + 4 * t;
-        let (w1, b1, w2, b2) = (m.t(base), m.t(base + 1), m.t(base + 2), m.t(base + 3));
+        let ctx = m.lay.map_ctx[t];
+        let (w1, b1) = (m.t(ctx.l0().w()), m.t(ctx.l0().b()));
+        let (w2, b2) = (m.t(ctx.l2().w()), m.t(ctx.l2().b()));
         let rows = n[t];
         let hidden = &mut b.t1[..rows * h];
         gemm.gemm(rows, h, h, b.h[t], h, &w1[..h * h], h, hidden, h, false);
@@ -988,7 +989,7 @@ fn anchors<G: Gemm>(
         let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
         let slist = &iarena[plan.src_list[ri].start..plan.src_list[ri].start + run.compact];
         let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
-        let wt = m.idx.anchor + 7 * k;
+        let w = m.lay.anchor[k];
         let fold = m.der.anchor_fold + k * (h * h + h);
         let hid = hid.rows(plan, ri, run.edges * h);
         let args = GatArgs {
@@ -1000,14 +1001,14 @@ fn anchors<G: Gemm>(
             slist,
             active,
             hid,
-            wt,
+            w,
             fold,
             heads: cfg.gat_heads as usize,
             slope: cfg.gat_negative_slope,
         };
         gat_relation(gemm, b, args, m, false);
         let acc = &b.acc[rb];
-        let bias = m.t(wt + 6);
+        let bias = m.t(w.bias());
         for (a, &c) in cur.iter().enumerate() {
             let z = &mut b.z_anchor[(a * k_modes + k) * h..(a * k_modes + k + 1) * h];
             if g.anchor_mask[a * k_modes + k] == 0 {
@@ -1045,14 +1046,10 @@ fn decode<G: Gemm>(
         let x = g.agents(t).x;
         let cur = g.agents(t).cur;
         for k in 0..k_modes {
-            let base = m.idx.heads + (t * k_modes + k) * 8;
-            for (which, width) in [(0usize, 2 * f), (4, 1)] {
-                let (w0, b0, w2, b2) = (
-                    m.t(base + which),
-                    m.t(base + which + 1),
-                    m.t(base + which + 2),
-                    m.t(base + which + 3),
-                );
+            let head = m.lay.heads[t][k];
+            for (mlp, width, traj) in [(head.traj, 2 * f, true), (head.score, 1, false)] {
+                let (w0, b0) = (m.t(mlp.l0().w()), m.t(mlp.l0().b()));
+                let (w2, b2) = (m.t(mlp.l2().w()), m.t(mlp.l2().b()));
                 let hidden = &mut b.head_hid[..rows * h];
                 gemm.gemm(
                     rows,
@@ -1086,7 +1083,7 @@ fn decode<G: Gemm>(
                 let o = &mut b.head_out[..rows * width];
                 gemm.gemm(rows, width, h, hidden, h, w2, width, o, width, false);
                 add_bias(o, rows, width, width, b2);
-                if which == 0 {
+                if traj {
                     for a in 0..rows {
                         let (px, py) = (x[cur[a] as usize * 4], x[cur[a] as usize * 4 + 1]);
                         let dst = &mut out.traj[t]
@@ -1167,7 +1164,8 @@ fn encode_into<G: Gemm>(
             let in_len = geom.in_px * geom.in_px * geom.in_ch;
             let rows = geom.out_px * geom.out_px;
             let out_len = rows * geom.out_ch;
-            let (wt, bias) = (m.t(m.idx.map_enc + 2 * i), m.t(m.idx.map_enc + 2 * i + 1));
+            let lin = m.lay.map_enc[i];
+            let (wt, bias) = (m.t(lin.w()), m.t(lin.b()));
             let offsets = &iarena[plan.taps[i].clone()];
             let (src, dst): (&[f32], &mut [f32]) = match (i, cur) {
                 (0, _) => (&patch[..nb * in_len], &mut a0[..nb * out_len]),

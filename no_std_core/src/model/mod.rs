@@ -25,7 +25,7 @@ use core::fmt;
 use crate::config::ModelConfig;
 use crate::kernels::act::add_bias;
 use crate::kernels::gemm::Gemm;
-use crate::manifest;
+use crate::manifest::{self, Layout, RelWeights};
 use crate::name::NameBuf;
 use crate::schema::{NodeType, Op, Stage};
 
@@ -36,14 +36,6 @@ pub use plan::{Capacity, Plan};
 
 /// Most layers per stage (the configuration's limit).
 pub const MAX_LAYERS: usize = 16;
-
-/// Tensors per eGCN relation and per GATv2 relation in a layer.
-pub const fn rel_len(op: Op) -> usize {
-    match op {
-        Op::Egcn => 4,
-        Op::Gatv2 => 7,
-    }
-}
 
 /// Why weights could not be bound.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -93,19 +85,6 @@ impl fmt::Display for ModelError {
 
 impl core::error::Error for ModelError {}
 
-/// Base indices of the tensor groups in manifest order.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct Index {
-    pub edge_embed: usize,
-    pub time_enc: usize,
-    pub time_table: usize,
-    pub layer: [[usize; MAX_LAYERS]; 4],
-    pub map_ctx: usize,
-    pub map_enc: usize,
-    pub anchor: usize,
-    pub heads: usize,
-}
-
 /// Offsets of the derived tensors.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Derived {
@@ -133,14 +112,9 @@ fn stage_index(s: Stage) -> usize {
     }
 }
 
-fn layout(cfg: &ModelConfig) -> (Index, Derived) {
+/// Offsets of the derived tensors of `cfg` (the derived buffer is the engine's own, not part of the manifest).
+fn derived_layout(cfg: &ModelConfig) -> Derived {
     let h = cfg.hidden as usize;
-    let nrel = cfg.num_relations();
-    let edge_embed = 3 * 4;
-    let time_enc = edge_embed + 4 * nrel;
-    let time_table = time_enc + 4;
-    let mut next = time_table + 1;
-    let mut layer = [[0usize; MAX_LAYERS]; 4];
     let mut d = Derived {
         te: [0, cfg.history_steps as usize * h],
         root: [[[usize::MAX; 3]; MAX_LAYERS]; 4],
@@ -153,12 +127,6 @@ fn layout(cfg: &ModelConfig) -> (Index, Derived) {
         let si = stage_index(stage);
         let rels = cfg.stage_relations(stage);
         for l in 0..cfg.stage_layers(stage) {
-            layer[si][l] = next;
-            next += rels
-                .clone()
-                .map(|i| rel_len(cfg.relation(i).op()))
-                .sum::<usize>();
-            next += 2 * cfg.stage_dst_types(stage).len();
             for t in NodeType::ALL {
                 if rels
                     .clone()
@@ -172,43 +140,17 @@ fn layout(cfg: &ModelConfig) -> (Index, Derived) {
             dn += rels.len() * fold_len(h);
         }
     }
-    let map_ctx = next;
-    let map_enc = map_ctx + if cfg.map_ae { 8 } else { 0 };
-    let anchor = map_enc
-        + if cfg.map_ae {
-            2 * cfg.map_encoder.n_layers as usize
-        } else {
-            0
-        };
-    let heads = anchor
-        + if cfg.anchors {
-            7 * cfg.num_modes as usize
-        } else {
-            0
-        };
     d.anchor_fold = dn;
     dn += cfg.anchor_relations().len() * (h * h + h);
     d.len = dn;
-    (
-        Index {
-            edge_embed,
-            time_enc,
-            time_table,
-            layer,
-            map_ctx,
-            map_enc,
-            anchor,
-            heads,
-        },
-        d,
-    )
+    d
 }
 
 /// Where everything of a bound model lives: tensor groups in manifest order and the derived tensors. Plain data
 /// (no borrows), so an owner can keep it next to the weights and rebuild a [`Model`] view for free.
 #[derive(Clone, Copy, Debug)]
 pub struct Binding {
-    pub(crate) idx: Index,
+    pub(crate) lay: Layout,
     pub(crate) der: Derived,
 }
 
@@ -219,14 +161,14 @@ pub struct Model<'w> {
     flat: &'w [f32],
     ranges: &'w [(usize, usize)],
     derived: &'w [f32],
-    pub(crate) idx: Index,
+    pub(crate) lay: Layout,
     pub(crate) der: Derived,
 }
 
 impl<'w> Model<'w> {
     /// Floats of the derived buffer [`Model::fill_derived`] writes.
     pub fn derived_len(cfg: &ModelConfig) -> usize {
-        layout(cfg).1.len
+        derived_layout(cfg).len
     }
 
     /// Checks that tensor `i` is `flat[ranges[i].0 ..][.. ranges[i].1]` and named as the manifest of `cfg` says,
@@ -267,61 +209,10 @@ impl<'w> Model<'w> {
             i += 1;
             Ok(())
         })?;
-        let (idx, der) = layout(cfg);
-        // The arithmetic layout must agree with the manifest: check the first tensor of every group by name.
-        let check = |index: usize, expected: NameBuf| {
-            if name_of(index) == expected.as_str() {
-                Ok(())
-            } else {
-                Err(ModelError::TensorName { index, expected })
-            }
-        };
-        check(
-            idx.edge_embed,
-            crate::name!("edge_embed.{}.0.wt", cfg.relation(0).key()),
-        )?;
-        check(idx.time_enc, crate::name!("time_enc.rb.wt"))?;
-        check(idx.time_table, crate::name!("time_table"))?;
-        for stage in Stage::ALL {
-            let si = stage_index(stage);
-            for l in 0..cfg.stage_layers(stage) {
-                let mut off = idx.layer[si][l];
-                for ri in cfg.stage_relations(stage) {
-                    let r = cfg.relation(ri);
-                    let first = if r.op() == Op::Egcn {
-                        "lin_msg_h.wt"
-                    } else {
-                        "lin_l.wt"
-                    };
-                    check(
-                        off,
-                        crate::name!("{}.{l}.{}.{first}", stage.name(), r.key()),
-                    )?;
-                    off += rel_len(r.op());
-                }
-                check(
-                    off,
-                    crate::name!(
-                        "{}.{l}.norm.{}.weight",
-                        stage.name(),
-                        cfg.stage_dst_types(stage)[0].name()
-                    ),
-                )?;
-            }
-        }
-        if cfg.map_ae {
-            check(idx.map_ctx, crate::name!("map_ctx.rb.0.wt"))?;
-            check(idx.map_enc, crate::name!("map_encoder.0.wt"))?;
-        }
-        if cfg.anchors {
-            check(idx.anchor, crate::name!("anchor.0.lin_l.wt"))?;
-        }
-        check(idx.heads, crate::name!("heads.rb.0.traj.0.wt"))?;
-        check(
-            ranges.len() - 1,
-            crate::name!("heads.nrb.{}.score.2.b", cfg.num_modes - 1),
-        )?;
-        Ok(Binding { idx, der })
+        // The handles come from the same walk as the names just checked.
+        let lay = manifest::layout(cfg);
+        let der = derived_layout(cfg);
+        Ok(Binding { lay, der })
     }
 
     /// Computes the derived tensors (see the module docs) into `derived`.
@@ -340,7 +231,7 @@ impl<'w> Model<'w> {
             });
         }
         let t = |i: usize| &flat[ranges[i].0..ranges[i].0 + ranges[i].1];
-        fill_derived(cfg, &t, &b.idx, &b.der, derived, gemm);
+        fill_derived(cfg, &t, &b.lay, &b.der, derived, gemm);
         Ok(())
     }
 
@@ -358,7 +249,7 @@ impl<'w> Model<'w> {
             flat,
             ranges,
             derived,
-            idx: b.idx,
+            lay: b.lay,
             der: b.der,
         }
     }
@@ -376,24 +267,25 @@ impl<'w> Model<'w> {
 fn fill_derived<'t, G: Gemm>(
     cfg: &ModelConfig,
     t: &dyn Fn(usize) -> &'t [f32],
-    idx: &Index,
+    lay: &Layout,
     der: &Derived,
     out: &mut [f32],
     g: &mut G,
 ) {
     let h = cfg.hidden as usize;
     let th = cfg.history_steps as usize;
-    let tt = t(idx.time_table);
+    let tt = t(lay.time_table);
     for a in 0..2 {
         let dst = &mut out[der.te[a]..der.te[a] + th * h];
-        g.gemm(th, h, h, tt, h, t(idx.time_enc + 2 * a), h, dst, h, false);
-        add_bias(dst, th, h, h, t(idx.time_enc + 2 * a + 1));
+        let enc = lay.time_enc[a];
+        g.gemm(th, h, h, tt, h, t(enc.w()), h, dst, h, false);
+        add_bias(dst, th, h, h, t(enc.b()));
     }
-    // W2 and b2 of relation `r`'s edge-embedding MLP.
-    let edge2 = |r: usize| (t(idx.edge_embed + 4 * r + 2), t(idx.edge_embed + 4 * r + 3));
-    // Writes D = W2 . w into out[..H*H] and c = b2 . w (+ bias) into out[H*H..H*H + H].
+    // Writes D = W2 . w into out[..H*H] and c = b2 . w (+ bias) into out[H*H..H*H + H], where W2, b2 are the last
+    // layer of relation `r`'s edge-embedding MLP.
     let mut fold = |out: &mut [f32], r: usize, w: &[f32], bias: Option<&[f32]>| {
-        let (w2, b2) = edge2(r);
+        let l2 = lay.edge_embed[r].l2();
+        let (w2, b2) = (t(l2.w()), t(l2.b()));
         let (dm, dc) = out.split_at_mut(h * h);
         g.gemm(h, h, h, w2, h, w, h, dm, h, false);
         g.gemm(1, h, h, b2, h, w, h, &mut dc[..h], h, false);
@@ -406,19 +298,18 @@ fn fill_derived<'t, G: Gemm>(
     for stage in Stage::ALL {
         let si = stage_index(stage);
         for l in 0..cfg.stage_layers(stage) {
-            let mut off = idx.layer[si][l];
-            for (pos, ri) in cfg.stage_relations(stage).enumerate() {
+            for (pos, (ri, w)) in lay.layer[si][l].relations(cfg, stage).enumerate() {
                 let r = cfg.relation(ri);
                 let at = der.fold[si][l] + pos * fold_len(h);
-                match r.op() {
-                    Op::Egcn => {
+                match w {
+                    RelWeights::Egcn(e) => {
                         // [W_h ; D] then c.
-                        out[at..at + h * h].copy_from_slice(t(off));
+                        out[at..at + h * h].copy_from_slice(t(e.msg_h()));
                         fold(
                             &mut out[at + h * h..at + 2 * h * h + h],
                             ri,
-                            t(off + 1),
-                            Some(t(off + 2)),
+                            t(e.msg_e()),
+                            Some(t(e.msg_b())),
                         );
                         let root = der.root[si][l][r.dst.index()];
                         let first = cfg.stage_relations(stage).find(|&j| {
@@ -426,16 +317,17 @@ fn fill_derived<'t, G: Gemm>(
                         }) == Some(ri);
                         let dst = &mut out[root..root + h * h];
                         if first {
-                            dst.copy_from_slice(t(off + 3));
+                            dst.copy_from_slice(t(e.root()));
                         } else {
-                            for (d, &v) in dst.iter_mut().zip(t(off + 3)) {
+                            for (d, &v) in dst.iter_mut().zip(t(e.root())) {
                                 *d += v;
                             }
                         }
                     }
-                    Op::Gatv2 => fold(&mut out[at..at + h * h + h], ri, t(off + 4), None),
+                    RelWeights::Gat(gw) => {
+                        fold(&mut out[at..at + h * h + h], ri, t(gw.lin_edge()), None)
+                    }
                 }
-                off += rel_len(r.op());
             }
         }
     }
@@ -444,7 +336,7 @@ fn fill_derived<'t, G: Gemm>(
         fold(
             &mut out[at..at + h * h + h],
             ri,
-            t(idx.anchor + 7 * k + 4),
+            t(lay.anchor[k].lin_edge()),
             None,
         );
     }
