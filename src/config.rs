@@ -1,17 +1,17 @@
 //! Loading the JSON model configuration (documented in `docs/model-config.md`).
 //!
 //! The rules match the PyTorch reference's parser exactly: every field required, unknown fields rejected, types
-//! checked, then [`ModelConfig::validate`] for ranges. Errors name the JSON path.
+//! checked, then [`ModelConfig::validate`] for ranges. Errors name the JSON path. Which keys exist, where each
+//! goes and with which type come from the core's one field list (`trajgraph_core::config::fields::FIELDS`).
 
 use std::collections::BTreeMap;
 use std::fmt;
 use std::path::Path;
 
 use serde_json::{Map, Value};
+use trajgraph_core::config::fields::{Slot, FIELDS};
 use trajgraph_core::config::{
-    conv_out_px, AnchorConfig, ConfigError, ConvLayer, DrivesOnConfig, GraphConfig, LossConfig,
-    MapEncoderConfig, ModelConfig, Social, SsgConfig, StageLayers, TrafficInfoConfig,
-    MAX_CONV_LAYERS,
+    conv_out_px, ConfigError, ConvLayer, MapEncoderConfig, ModelConfig, Social, MAX_CONV_LAYERS,
 };
 use trajgraph_core::schema::NodeType;
 
@@ -264,10 +264,6 @@ impl<'a> Obj<'a> {
         })
     }
 
-    fn obj(&self, k: &str, keys: &[&str]) -> Result<Obj<'a>, ConfigFileError> {
-        Obj::new(&self.map[k], &self.p(k), keys)
-    }
-
     fn list(&self, k: &str) -> Result<&'a Vec<Value>, ConfigFileError> {
         self.map[k].as_array().ok_or_else(|| {
             field_err(
@@ -278,32 +274,61 @@ impl<'a> Obj<'a> {
     }
 }
 
+/// JSON keys that are not fields of the model ([`FIELDS`]): (object, key).
+const JSON_ONLY: [(&str, &str); 5] = [
+    ("$", "schema"),
+    ("$", "schema_version"),
+    ("$", "name"),
+    ("$", "train"),
+    ("$.graph", "classes"),
+];
+const CLASS_KEYS: [&str; 2] = ["rb", "nrb"];
+const TRAIN_KEYS: [&str; 6] = [
+    "epochs",
+    "lr",
+    "lr_gamma",
+    "lr_step_epochs",
+    "batch",
+    "weight_decay",
+];
+
+/// The keys object `obj` must have: the next path segment of every field under it (in [`FIELDS`] order), then
+/// its JSON-only keys.
+fn keys_of(obj: &str) -> Vec<&'static str> {
+    let mut keys = Vec::new();
+    for f in &FIELDS {
+        let under = f.path.strip_prefix(obj).and_then(|r| r.strip_prefix('.'));
+        if let Some(k) = under.and_then(|r| r.split('.').next()) {
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
+    }
+    keys.extend(JSON_ONLY.iter().filter(|(o, _)| *o == obj).map(|(_, k)| *k));
+    keys
+}
+
+/// Every object the fields live in, parents first (`$`, `$.variant`, ..., `$.graph.anchors`, `$.loss`).
+fn objects() -> Vec<&'static str> {
+    let mut out: Vec<&'static str> = Vec::new();
+    for f in FIELDS.iter().filter(|f| !f.path.is_empty()) {
+        for (i, _) in f.path.match_indices('.') {
+            let o = &f.path[..i];
+            if !out.contains(&o) {
+                out.push(o);
+            }
+        }
+    }
+    out
+}
+
+/// The value at a dotted path from `$` (objects checked beforehand, so every step exists).
+fn lookup<'a>(root: &'a Value, path: &str) -> &'a Value {
+    path.split('.').skip(1).fold(root, |v, k| &v[k])
+}
+
 fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
-    let top = Obj::new(
-        v,
-        "$",
-        &[
-            "schema",
-            "schema_version",
-            "name",
-            "hidden",
-            "num_modes",
-            "history_steps",
-            "future_steps",
-            "step_s",
-            "variant",
-            "layers",
-            "gat_heads",
-            "gat_negative_slope",
-            "layer_norm_eps",
-            "time_table_len",
-            "map_dilations",
-            "map_encoder",
-            "graph",
-            "loss",
-            "train",
-        ],
-    )?;
+    let top = Obj::new(v, "$", &keys_of("$"))?;
     let schema = top.string("schema")?;
     if schema != SCHEMA {
         return Err(field_err(
@@ -318,43 +343,82 @@ fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
             format!("this build reads version {SCHEMA_VERSION}, got {version}"),
         ));
     }
-    let variant = top.obj("variant", &["social", "anchors", "map_ae"])?;
-    let social = match variant.string("social")? {
-        "ssg" => Social::Ssg,
-        "full" => Social::Full,
-        other => {
-            return Err(field_err(
-                "$.variant.social",
-                format!("expected \"ssg\" or \"full\", got {other:?}"),
-            ))
+    // Every object holds exactly its keys before any value is read.
+    for o in objects().into_iter().skip(1) {
+        Obj::new(lookup(v, o), o, &keys_of(o))?;
+    }
+    let classes = parse_classes(&Obj::new(
+        lookup(v, "$.graph.classes"),
+        "$.graph.classes",
+        &CLASS_KEYS,
+    )?)?;
+    let train = Obj::new(&v["train"], "$.train", &TRAIN_KEYS)?;
+
+    // Every field is overwritten from the JSON below; the paper's values only give the struct its shape.
+    let mut config = ModelConfig::paper();
+    for f in FIELDS.iter().filter(|f| !f.path.is_empty()) {
+        let (parent, key) = f.path.rsplit_once('.').expect("paths start with $.");
+        let o = Obj::new(lookup(v, parent), parent, &keys_of(parent))?;
+        match (f.slot)(&mut config) {
+            Slot::U32(x) => *x = o.uint(key)?,
+            Slot::F32(x) => *x = o.f32(key)?,
+            Slot::F64(x) => *x = o.num(key)?,
+            Slot::Bool(x) => *x = o.boolean(key)?,
+            Slot::Social(x) => {
+                *x = match o.string(key)? {
+                    "ssg" => Social::Ssg,
+                    "full" => Social::Full,
+                    other => {
+                        return Err(field_err(
+                            f.path,
+                            format!("expected \"ssg\" or \"full\", got {other:?}"),
+                        ))
+                    }
+                }
+            }
+            Slot::ConvLayers(m) => parse_conv_layers(&o, key, m)?,
+            Slot::RecordPad => {}
         }
+    }
+    config.validate().map_err(ConfigFileError::Invalid)?;
+    let train = TrainConfig {
+        epochs: train.int("epochs")?,
+        lr: train.num("lr")?,
+        lr_gamma: train.num("lr_gamma")?,
+        lr_step_epochs: train.int("lr_step_epochs")?,
+        batch: train.int("batch")?,
+        weight_decay: train.num("weight_decay")?,
     };
-    let layers = top.obj("layers", &["agent", "map", "fusion", "merge"])?;
-    let ma = top.obj(
-        "map_encoder",
-        &[
-            "channels",
-            "patch_px",
-            "patch_m",
-            "leaky_slope",
-            "bn_eps",
-            "dropout",
-            "layers",
-        ],
-    )?;
-    let conv_list = ma.list("layers")?;
-    if conv_list.is_empty() || conv_list.len() > MAX_CONV_LAYERS {
+    Ok(ConfigFile {
+        name: top.string("name")?.to_string(),
+        config,
+        classes,
+        train,
+        json: text.to_string(),
+    })
+}
+
+/// The encoder's layer list `o[key]`: `{out, kernel, stride, padding}` per layer; channels and pixel counts follow
+/// from `m.channels`, `m.patch_px` and the previous layer.
+fn parse_conv_layers(
+    o: &Obj<'_>,
+    key: &str,
+    m: &mut MapEncoderConfig,
+) -> Result<(), ConfigFileError> {
+    let path = o.p(key);
+    let list = o.list(key)?;
+    if list.is_empty() || list.len() > MAX_CONV_LAYERS {
         return Err(field_err(
-            "$.map_encoder.layers",
+            &path,
             format!("expected 1 to {MAX_CONV_LAYERS} layers"),
         ));
     }
     let mut conv = [ConvLayer::default(); MAX_CONV_LAYERS];
-    let (mut in_ch, mut in_px) = (ma.uint("channels")?, ma.uint("patch_px")?);
-    for (i, l) in conv_list.iter().enumerate() {
+    let (mut in_ch, mut in_px) = (m.channels, m.patch_px);
+    for (i, l) in list.iter().enumerate() {
         let o = Obj::new(
             l,
-            &format!("$.map_encoder.layers[{i}]"),
+            &format!("{path}[{i}]"),
             &["out", "kernel", "stride", "padding"],
         )?;
         let (out_ch, kernel, stride, padding) = (
@@ -384,162 +448,9 @@ fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
         in_ch = out_ch;
         in_px = out_px;
     }
-
-    let g = top.obj(
-        "graph",
-        &[
-            "segment_max_m",
-            "crop_m",
-            "heading_min_speed_mps",
-            "drives_on",
-            "gives_traffic_info",
-            "ssg",
-            "anchors",
-            "classes",
-        ],
-    )?;
-    let dro = g.obj(
-        "drives_on",
-        &["radius_m", "max_edges", "max_heading_diff_deg"],
-    )?;
-    let gti = g.obj("gives_traffic_info", &["radius_m", "max_edges"])?;
-    let ssg = g.obj(
-        "ssg",
-        &[
-            "match_kappa",
-            "match_pos_var_m2",
-            "match_max_dist_m",
-            "match_eps",
-            "max_path_m",
-        ],
-    )?;
-    let anc = g.obj(
-        "anchors",
-        &[
-            "length_m",
-            "match_pos_var_m2",
-            "match_yaw_std_deg",
-            "match_max_dist_m",
-            "match_closeness_min",
-            "match_prob_min",
-            "edge_back_m",
-            "edge_fwd_m",
-            "lane_change_gap_m",
-            "blend_samples",
-            "simplify_tol_m",
-        ],
-    )?;
-    let classes = parse_classes(&g.obj("classes", &["rb", "nrb"])?)?;
-    let loss = top.obj(
-        "loss",
-        &[
-            "smooth_l1_beta",
-            "score_margin",
-            "w_score",
-            "w_yaw",
-            "yaw_min_step_m",
-        ],
-    )?;
-    let train = top.obj(
-        "train",
-        &[
-            "epochs",
-            "lr",
-            "lr_gamma",
-            "lr_step_epochs",
-            "batch",
-            "weight_decay",
-        ],
-    )?;
-
-    let config = ModelConfig {
-        hidden: top.uint("hidden")?,
-        num_modes: top.uint("num_modes")?,
-        history_steps: top.uint("history_steps")?,
-        future_steps: top.uint("future_steps")?,
-        step_s: top.f32("step_s")?,
-        social,
-        anchors: variant.boolean("anchors")?,
-        map_ae: variant.boolean("map_ae")?,
-        layers: StageLayers {
-            agent: layers.uint("agent")?,
-            map: layers.uint("map")?,
-            fusion: layers.uint("fusion")?,
-            merge: layers.uint("merge")?,
-        },
-        gat_heads: top.uint("gat_heads")?,
-        gat_negative_slope: top.f32("gat_negative_slope")?,
-        layer_norm_eps: top.f32("layer_norm_eps")?,
-        time_table_len: top.uint("time_table_len")?,
-        map_dilations: top.uint("map_dilations")?,
-        map_encoder: MapEncoderConfig {
-            channels: ma.uint("channels")?,
-            patch_px: ma.uint("patch_px")?,
-            patch_m: ma.f32("patch_m")?,
-            leaky_slope: ma.f32("leaky_slope")?,
-            bn_eps: ma.f32("bn_eps")?,
-            dropout: ma.f32("dropout")?,
-            n_layers: conv_list.len() as u32,
-            layers: conv,
-        },
-        graph: GraphConfig {
-            segment_max_m: g.num("segment_max_m")?,
-            crop_m: g.num("crop_m")?,
-            heading_min_speed_mps: g.num("heading_min_speed_mps")?,
-            drives_on: DrivesOnConfig {
-                radius_m: dro.num("radius_m")?,
-                max_edges: dro.uint("max_edges")?,
-                max_heading_diff_deg: dro.num("max_heading_diff_deg")?,
-            },
-            traffic_info: TrafficInfoConfig {
-                radius_m: gti.num("radius_m")?,
-                max_edges: gti.uint("max_edges")?,
-            },
-            ssg: SsgConfig {
-                match_kappa: ssg.num("match_kappa")?,
-                match_pos_var_m2: ssg.num("match_pos_var_m2")?,
-                match_max_dist_m: ssg.num("match_max_dist_m")?,
-                match_eps: ssg.num("match_eps")?,
-                max_path_m: ssg.num("max_path_m")?,
-            },
-            anchors: AnchorConfig {
-                length_m: anc.num("length_m")?,
-                match_pos_var_m2: anc.num("match_pos_var_m2")?,
-                match_yaw_std_deg: anc.num("match_yaw_std_deg")?,
-                match_max_dist_m: anc.num("match_max_dist_m")?,
-                match_closeness_min: anc.num("match_closeness_min")?,
-                match_prob_min: anc.num("match_prob_min")?,
-                edge_back_m: anc.num("edge_back_m")?,
-                edge_fwd_m: anc.num("edge_fwd_m")?,
-                lane_change_gap_m: anc.num("lane_change_gap_m")?,
-                blend_samples: anc.uint("blend_samples")?,
-                simplify_tol_m: anc.num("simplify_tol_m")?,
-            },
-        },
-        loss: LossConfig {
-            smooth_l1_beta: loss.f32("smooth_l1_beta")?,
-            score_margin: loss.f32("score_margin")?,
-            w_score: loss.f32("w_score")?,
-            w_yaw: loss.f32("w_yaw")?,
-            yaw_min_step_m: loss.f32("yaw_min_step_m")?,
-        },
-    };
-    config.validate().map_err(ConfigFileError::Invalid)?;
-    let train = TrainConfig {
-        epochs: train.int("epochs")?,
-        lr: train.num("lr")?,
-        lr_gamma: train.num("lr_gamma")?,
-        lr_step_epochs: train.int("lr_step_epochs")?,
-        batch: train.int("batch")?,
-        weight_decay: train.num("weight_decay")?,
-    };
-    Ok(ConfigFile {
-        name: top.string("name")?.to_string(),
-        config,
-        classes,
-        train,
-        json: text.to_string(),
-    })
+    m.n_layers = list.len() as u32;
+    m.layers = conv;
+    Ok(())
 }
 
 fn parse_classes(o: &Obj<'_>) -> Result<ClassTable, ConfigFileError> {

@@ -7,6 +7,39 @@ use trajgraph::graph::Graph;
 use trajgraph_core::config::Social;
 use trajgraph_core::schema::{NodeType, Op, Stage};
 
+/// The configuration's field description ([`trajgraph_core::config::fields::FIELDS`]) as JSON, with every range
+/// evaluated for `cfg` (`time_table_len`'s lower bound is its `history_steps`):
+/// `{"fields": [{"path", "type", "min", "max", "finite"}]}`, `type` one of u32, f32, f64, bool, social,
+/// conv_layers; `min`/`max` null where the field has no range; `finite` whether a non-finite value is refused.
+pub fn config_fields_json(cfg: &trajgraph_core::config::ModelConfig) -> String {
+    use trajgraph_core::config::fields::{Rule, Slot, FIELDS};
+    let mut c = *cfg;
+    let fields: Vec<serde_json::Value> = FIELDS
+        .iter()
+        .filter(|f| !f.path.is_empty())
+        .map(|f| {
+            let ty = match (f.slot)(&mut c) {
+                Slot::U32(_) => "u32",
+                Slot::F32(_) => "f32",
+                Slot::F64(_) => "f64",
+                Slot::Bool(_) => "bool",
+                Slot::Social(_) => "social",
+                Slot::ConvLayers(_) => "conv_layers",
+                Slot::RecordPad => "pad",
+            };
+            let (min, max, finite) = match f.rule {
+                Rule::Range { min, max } => (Some(min), Some(max), true),
+                Rule::AtLeastHistorySteps { max } => (Some(f64::from(cfg.history_steps)), Some(max), true),
+                Rule::Finite => (None, None, true),
+                Rule::Any => (None, None, false),
+            };
+            serde_json::json!({"path": f.path, "type": ty, "min": min, "max": max, "finite": finite})
+        })
+        .collect();
+    serde_json::to_string_pretty(&serde_json::json!({ "fields": fields }))
+        .expect("JSON of numbers and strings")
+}
+
 pub fn config_summary(cfg: &ConfigFile) -> String {
     let c = &cfg.config;
     let mut s = String::new();

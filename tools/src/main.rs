@@ -158,6 +158,11 @@ enum Command {
     Config {
         /// The model configuration: JSON, or a weight file (.tgw) whose stored configuration to check.
         config: PathBuf,
+        /// Print the configuration's field description instead (JSON: every field's path, type and range, the
+        /// ranges evaluated for this configuration), the list the JSON loader, the weight-file record and the
+        /// validation share.
+        #[arg(long)]
+        fields: bool,
     },
     /// Lanelet2 maps.
     Map {
@@ -813,7 +818,14 @@ fn run() -> Result<()> {
                 inspect::plan_summary(&cfg, bytes, agents, segments, fanout, anchor_segments)
             )
         }
-        Command::Config { config } => out!("{}", inspect::config_summary(&load_config(&config)?)),
+        Command::Config { config, fields } => {
+            let c = load_config(&config)?;
+            if fields {
+                outln!("{}", inspect::config_fields_json(&c.config));
+            } else {
+                out!("{}", inspect::config_summary(&c));
+            }
+        }
         Command::Map { cmd } => match cmd {
             MapCommand::Compile {
                 osm,

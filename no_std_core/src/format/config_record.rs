@@ -1,8 +1,10 @@
 //! The parsed configuration as a fixed-length little-endian record inside the weight file.
 //!
-//! Encoding and decoding walk the same field list ([`walk`]), so the two cannot drift apart. Booleans and enums
+//! Encoding and decoding walk the configuration's one field list ([`FIELDS`], through [`walk`]), so they cannot
+//! drift apart from each other or from the JSON loader and the validation. Booleans and enums
 //! are one byte each and must be 0 or 1 on decode; the decoded configuration is then validated like any other.
 
+use crate::config::fields::{Slot, FIELDS};
 use crate::config::{ConvLayer, ModelConfig, Social, MAX_CONV_LAYERS};
 
 /// Bytes of the record (checked by a test against the field walk).
@@ -22,96 +24,42 @@ fn flag(io: &mut impl FieldIo, v: &mut bool, bad: &mut bool) {
     *v = b == 1;
 }
 
-/// Visits every field in record order. `bad` is set when a flag byte is neither 0 nor 1.
+/// Visits every field in record order ([`FIELDS`]). `bad` is set when a flag or pad byte is not 0 or 1 (pad: 0).
 fn walk(io: &mut impl FieldIo, c: &mut ModelConfig, bad: &mut bool) {
-    io.u32(&mut c.hidden);
-    io.u32(&mut c.num_modes);
-    io.u32(&mut c.history_steps);
-    io.u32(&mut c.future_steps);
-    io.f32(&mut c.step_s);
-    let mut ssg = c.social == Social::Ssg;
-    flag(io, &mut ssg, bad);
-    c.social = if ssg { Social::Ssg } else { Social::Full };
-    flag(io, &mut c.anchors, bad);
-    flag(io, &mut c.map_ae, bad);
-    let mut pad = 0u8;
-    io.u8(&mut pad);
-    *bad |= pad != 0;
-    io.u32(&mut c.layers.agent);
-    io.u32(&mut c.layers.map);
-    io.u32(&mut c.layers.fusion);
-    io.u32(&mut c.layers.merge);
-    io.u32(&mut c.gat_heads);
-    io.f32(&mut c.gat_negative_slope);
-    io.f32(&mut c.layer_norm_eps);
-    io.u32(&mut c.time_table_len);
-    io.u32(&mut c.map_dilations);
-    let m = &mut c.map_encoder;
-    io.u32(&mut m.channels);
-    io.u32(&mut m.patch_px);
-    io.f32(&mut m.patch_m);
-    io.f32(&mut m.leaky_slope);
-    io.f32(&mut m.bn_eps);
-    io.f32(&mut m.dropout);
-    io.u32(&mut m.n_layers);
-    for l in m.layers.iter_mut() {
-        let ConvLayer {
-            in_ch,
-            out_ch,
-            kernel,
-            stride,
-            padding,
-            in_px,
-            out_px,
-        } = l;
-        for v in [in_ch, out_ch, kernel, stride, padding, in_px, out_px] {
-            io.u32(v);
+    for f in &FIELDS {
+        match (f.slot)(c) {
+            Slot::U32(v) => io.u32(v),
+            Slot::F32(v) => io.f32(v),
+            Slot::F64(v) => io.f64(v),
+            Slot::Bool(v) => flag(io, v, bad),
+            Slot::Social(v) => {
+                let mut ssg = *v == Social::Ssg;
+                flag(io, &mut ssg, bad);
+                *v = if ssg { Social::Ssg } else { Social::Full };
+            }
+            Slot::RecordPad => {
+                let mut pad = 0u8;
+                io.u8(&mut pad);
+                *bad |= pad != 0;
+            }
+            Slot::ConvLayers(m) => {
+                io.u32(&mut m.n_layers);
+                for l in m.layers.iter_mut() {
+                    let ConvLayer {
+                        in_ch,
+                        out_ch,
+                        kernel,
+                        stride,
+                        padding,
+                        in_px,
+                        out_px,
+                    } = l;
+                    for v in [in_ch, out_ch, kernel, stride, padding, in_px, out_px] {
+                        io.u32(v);
+                    }
+                }
+            }
         }
-    }
-    let g = &mut c.graph;
-    io.f64(&mut g.segment_max_m);
-    io.f64(&mut g.crop_m);
-    io.f64(&mut g.heading_min_speed_mps);
-    io.f64(&mut g.drives_on.radius_m);
-    io.u32(&mut g.drives_on.max_edges);
-    io.f64(&mut g.drives_on.max_heading_diff_deg);
-    io.f64(&mut g.traffic_info.radius_m);
-    io.u32(&mut g.traffic_info.max_edges);
-    let s = &mut g.ssg;
-    for v in [
-        &mut s.match_kappa,
-        &mut s.match_pos_var_m2,
-        &mut s.match_max_dist_m,
-        &mut s.match_eps,
-        &mut s.max_path_m,
-    ] {
-        io.f64(v);
-    }
-    let a = &mut g.anchors;
-    for v in [
-        &mut a.length_m,
-        &mut a.match_pos_var_m2,
-        &mut a.match_yaw_std_deg,
-        &mut a.match_max_dist_m,
-        &mut a.match_closeness_min,
-        &mut a.match_prob_min,
-        &mut a.edge_back_m,
-        &mut a.edge_fwd_m,
-        &mut a.lane_change_gap_m,
-    ] {
-        io.f64(v);
-    }
-    io.u32(&mut a.blend_samples);
-    io.f64(&mut a.simplify_tol_m);
-    let l = &mut c.loss;
-    for v in [
-        &mut l.smooth_l1_beta,
-        &mut l.score_margin,
-        &mut l.w_score,
-        &mut l.w_yaw,
-        &mut l.yaw_min_step_m,
-    ] {
-        io.f32(v);
     }
 }
 

@@ -1,10 +1,11 @@
 import copy
+import subprocess
 import json
 import os
 
 import pytest
 
-from conftest import CONFIG_DIR, GOLDEN, config
+from conftest import CONFIG_DIR, ENGINE, GOLDEN, config, needs_engine
 from trajgraph_ref.config import ConfigError, parse_config
 
 
@@ -65,3 +66,49 @@ def test_variant_switches_change_the_relation_schema():
     assert {r.name for r in hg.social_relations()} == {"social"}
     assert {r.edge_dim for r in hg.social_relations()} == {3}
     assert len(full.anchor_relations()) == 10 and hg.anchor_relations() == []
+
+
+@needs_engine
+def test_the_parser_reads_exactly_the_engines_field_list(monkeypatch):
+    """The configuration's fields are described once, in the engine's core (`config::fields::FIELDS`, printed by
+    `trajgraph config --fields`); this parser is written separately, so check it against that list: the same leaf
+    paths with the same JSON types, the same ranges (evaluated for paper.json) and finiteness for every number."""
+    import trajgraph_ref.config as cfgmod
+
+    types, ranges = {}, {}
+    expect, rng = cfgmod._expect, cfgmod._range
+
+    def recording_expect(obj, path, keys):
+        for k, ty in keys.items():
+            types[f"{path}.{k}"] = ty
+        return expect(obj, path, keys)
+
+    def recording_range(path, v, lo, hi):
+        ranges[path] = (lo, hi)
+        return rng(path, v, lo, hi)
+
+    monkeypatch.setattr(cfgmod, "_expect", recording_expect)
+    monkeypatch.setattr(cfgmod, "_range", recording_range)
+    cfgmod.parse_config(raw())
+    out = subprocess.run([ENGINE, "config", os.path.join(CONFIG_DIR, "paper.json"), "--fields"],
+                         capture_output=True, text=True, check=True).stdout
+    engine = json.loads(out)["fields"]
+    assert len(engine) > 40, out[:400]
+
+    # Not model fields: the file's identity, the class table and the training settings, read by both sides apart;
+    # the encoder's per-layer objects are the engine's `conv_layers` field (its rules are written out in validate).
+    def json_only(p):
+        return (p in ("$.schema", "$.schema_version", "$.name") or p.startswith(("$.train", "$.graph.classes"))
+                or p.startswith("$.map_encoder.layers["))
+
+    leaves = {p: ty for p, ty in types.items() if ty is not dict and not json_only(p)}
+    json_type = {"u32": int, "f32": float, "f64": float, "bool": bool, "social": str, "conv_layers": list}
+    assert {f["path"]: json_type[f["type"]] for f in engine} == leaves
+    for f in engine:
+        if f["min"] is None:
+            assert f["path"] not in ranges, f
+        else:
+            assert ranges[f["path"]] == (f["min"], f["max"]), f
+        # The reference refuses a non-finite value of every number (in _expect).
+        assert f["finite"] == (json_type[f["type"]] in (int, float)), f
+    assert {p for p in ranges if not json_only(p)} == {f["path"] for f in engine if f["min"] is not None}

@@ -9,6 +9,11 @@ use core::fmt;
 
 /// Most map-encoder convolution layers a configuration may list.
 pub const MAX_CONV_LAYERS: usize = 16;
+
+pub mod fields;
+
+use fields::{Rule, Slot};
+
 /// Raw features per node: x, y and a velocity or a direction (MODEL.md section 2).
 pub const NODE_FEATURE_DIM: usize = 4;
 /// Default geometric edge feature `[|d|, dx, dy]`.
@@ -293,8 +298,26 @@ impl ModelConfig {
     }
 
     /// Checks every rule of the reference's parser. Call it on any configuration that came from outside.
+    ///
+    /// First each field's own rule ([`fields::FIELDS`], in that order), then the rules that relate fields.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        range_u("$.hidden", self.hidden, 1, 4096)?;
+        let mut c = *self;
+        for f in &fields::FIELDS {
+            let v = match (f.slot)(&mut c) {
+                Slot::U32(v) => f64::from(*v),
+                Slot::F32(v) => f64::from(*v),
+                Slot::F64(v) => *v,
+                Slot::Bool(_) | Slot::Social(_) | Slot::ConvLayers(_) | Slot::RecordPad => continue,
+            };
+            match f.rule {
+                Rule::Range { min, max } => range_f(f.path, v, min, max)?,
+                Rule::AtLeastHistorySteps { max } => {
+                    range_f(f.path, v, f64::from(self.history_steps), max)?
+                }
+                Rule::Finite => range_f(f.path, v, f64::NEG_INFINITY, f64::INFINITY)?,
+                Rule::Any => {}
+            }
+        }
         if self.hidden % 2 != 0 {
             return Err(ConfigError {
                 field: "$.hidden",
@@ -303,11 +326,6 @@ impl ModelConfig {
                 },
             });
         }
-        range_u("$.num_modes", self.num_modes, 1, 64)?;
-        range_u("$.history_steps", self.history_steps, 1, 64)?;
-        range_u("$.future_steps", self.future_steps, 1, 256)?;
-        range_f("$.step_s", f64::from(self.step_s), 1e-3, 10.0)?;
-        range_u("$.gat_heads", self.gat_heads, 1, 64)?;
         if self.hidden % self.gat_heads != 0 {
             return Err(ConfigError {
                 field: "$.gat_heads",
@@ -317,58 +335,11 @@ impl ModelConfig {
                 },
             });
         }
-        range_f(
-            "$.gat_negative_slope",
-            f64::from(self.gat_negative_slope),
-            0.0,
-            1.0,
-        )?;
-        range_f(
-            "$.layer_norm_eps",
-            f64::from(self.layer_norm_eps),
-            1e-12,
-            1e-1,
-        )?;
-        range_u(
-            "$.time_table_len",
-            self.time_table_len,
-            self.history_steps,
-            100_000,
-        )?;
-        range_u("$.map_dilations", self.map_dilations, 1, 32)?;
-        range_u("$.layers.agent", self.layers.agent, 0, 16)?;
-        range_u("$.layers.map", self.layers.map, 0, 16)?;
-        range_u("$.layers.fusion", self.layers.fusion, 0, 16)?;
-        range_u("$.layers.merge", self.layers.merge, 0, 16)?;
-        self.validate_map_encoder()?;
-        self.validate_graph()?;
-        let l = &self.loss;
-        range_f(
-            "$.loss.smooth_l1_beta",
-            f64::from(l.smooth_l1_beta),
-            1e-6,
-            100.0,
-        )?;
-        for (field, v) in [
-            ("$.loss.score_margin", l.score_margin),
-            ("$.loss.w_score", l.w_score),
-            ("$.loss.w_yaw", l.w_yaw),
-            ("$.loss.yaw_min_step_m", l.yaw_min_step_m),
-        ] {
-            if !v.is_finite() {
-                return Err(ConfigError {
-                    field,
-                    problem: ConfigProblem::NotFinite,
-                });
-            }
-        }
-        Ok(())
+        self.validate_map_encoder()
     }
 
     fn validate_map_encoder(&self) -> Result<(), ConfigError> {
         let m = &self.map_encoder;
-        range_u("$.map_encoder.channels", m.channels, 1, 64)?;
-        range_u("$.map_encoder.patch_px", m.patch_px, 8, 1024)?;
         if m.patch_px % 8 != 0 {
             return Err(ConfigError {
                 field: "$.map_encoder.patch_px",
@@ -377,15 +348,6 @@ impl ModelConfig {
                 },
             });
         }
-        range_f("$.map_encoder.patch_m", f64::from(m.patch_m), 1.0, 1000.0)?;
-        range_f(
-            "$.map_encoder.leaky_slope",
-            f64::from(m.leaky_slope),
-            0.0,
-            1.0,
-        )?;
-        range_f("$.map_encoder.bn_eps", f64::from(m.bn_eps), 1e-12, 1e-1)?;
-        range_f("$.map_encoder.dropout", f64::from(m.dropout), 0.0, 0.99)?;
         range_u(
             "$.map_encoder.layers",
             m.n_layers,
@@ -423,83 +385,6 @@ impl ModelConfig {
                 field: "$.map_encoder.layers",
                 problem: ConfigProblem::LatentTooLarge { latent },
             });
-        }
-        Ok(())
-    }
-
-    fn validate_graph(&self) -> Result<(), ConfigError> {
-        let g = &self.graph;
-        range_f("$.graph.segment_max_m", g.segment_max_m, 0.05, 100.0)?;
-        range_f("$.graph.crop_m", g.crop_m, 1.0, 10_000.0)?;
-        range_f(
-            "$.graph.drives_on.radius_m",
-            g.drives_on.radius_m,
-            0.0,
-            1000.0,
-        )?;
-        range_u("$.graph.drives_on.max_edges", g.drives_on.max_edges, 0, 64)?;
-        range_f(
-            "$.graph.gives_traffic_info.radius_m",
-            g.traffic_info.radius_m,
-            0.0,
-            1000.0,
-        )?;
-        range_u(
-            "$.graph.gives_traffic_info.max_edges",
-            g.traffic_info.max_edges,
-            0,
-            1024,
-        )?;
-        range_u(
-            "$.graph.anchors.blend_samples",
-            g.anchors.blend_samples,
-            2,
-            100_000,
-        )?;
-        let finite: [(&'static str, f64); 17] = [
-            ("$.graph.heading_min_speed_mps", g.heading_min_speed_mps),
-            (
-                "$.graph.drives_on.max_heading_diff_deg",
-                g.drives_on.max_heading_diff_deg,
-            ),
-            ("$.graph.ssg.match_kappa", g.ssg.match_kappa),
-            ("$.graph.ssg.match_pos_var_m2", g.ssg.match_pos_var_m2),
-            ("$.graph.ssg.match_max_dist_m", g.ssg.match_max_dist_m),
-            ("$.graph.ssg.match_eps", g.ssg.match_eps),
-            ("$.graph.ssg.max_path_m", g.ssg.max_path_m),
-            ("$.graph.anchors.length_m", g.anchors.length_m),
-            (
-                "$.graph.anchors.match_pos_var_m2",
-                g.anchors.match_pos_var_m2,
-            ),
-            (
-                "$.graph.anchors.match_yaw_std_deg",
-                g.anchors.match_yaw_std_deg,
-            ),
-            (
-                "$.graph.anchors.match_max_dist_m",
-                g.anchors.match_max_dist_m,
-            ),
-            (
-                "$.graph.anchors.match_closeness_min",
-                g.anchors.match_closeness_min,
-            ),
-            ("$.graph.anchors.match_prob_min", g.anchors.match_prob_min),
-            ("$.graph.anchors.edge_back_m", g.anchors.edge_back_m),
-            ("$.graph.anchors.edge_fwd_m", g.anchors.edge_fwd_m),
-            (
-                "$.graph.anchors.lane_change_gap_m",
-                g.anchors.lane_change_gap_m,
-            ),
-            ("$.graph.anchors.simplify_tol_m", g.anchors.simplify_tol_m),
-        ];
-        for (field, v) in finite {
-            if !v.is_finite() {
-                return Err(ConfigError {
-                    field,
-                    problem: ConfigProblem::NotFinite,
-                });
-            }
         }
         Ok(())
     }
