@@ -1,6 +1,7 @@
 //! Kernels on the model's real shapes, the reference implementation beside the optimised ones.
 
 use std::time::Duration;
+use trajgraph_core::kernels::gemm::{Mat, MatMut};
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use trajgraph::cpu::{CpuGemm, GemmKind};
@@ -38,7 +39,16 @@ fn bench_gemm(c: &mut Criterion) {
             group.bench_with_input(
                 BenchmarkId::new(kind.name(), format!("{m}x{k}x{n}")),
                 &(),
-                |bch, _| bch.iter(|| g.gemm(m, n, k, &a, k, &b, n, &mut out, n, false)),
+                |bch, _| {
+                    bch.iter(|| {
+                        g.matmul(
+                            MatMut::dense(&mut out, m, n),
+                            Mat::dense(&a, m, k).into(),
+                            Mat::dense(&b, k, n),
+                            false,
+                        )
+                    })
+                },
             );
         }
         let (fa, fb) = (

@@ -5,6 +5,7 @@
 
 use trajgraph::cpu::{CpuGemm, GemmKind};
 use trajgraph_core::kernels::gemm::{gemm_ref, Gemm, PAD};
+use trajgraph_core::kernels::gemm::{Im2col, Mat, MatMut};
 
 struct Lcg(u64);
 
@@ -34,8 +35,18 @@ fn every_kernel_matches_the_reference_on_small_odd_shapes() {
                 let b: Vec<f32> = (0..k.max(1) * ldb).map(|_| r.next()).collect();
                 let c0: Vec<f32> = (0..m * ldc).map(|_| r.next()).collect();
                 let (mut c1, mut c2) = (c0.clone(), c0.clone());
-                g.gemm(m, n, k, &a, lda, &b, ldb, &mut c1, ldc, accumulate);
-                gemm_ref(m, n, k, &a, lda, &b, ldb, &mut c2, ldc, accumulate);
+                g.matmul(
+                    MatMut::new(&mut c1, m, n, ldc),
+                    Mat::new(&a, m, k, lda).into(),
+                    Mat::new(&b, k, n, ldb),
+                    accumulate,
+                );
+                gemm_ref(
+                    MatMut::new(&mut c2, m, n, ldc),
+                    Mat::new(&a, m, k, lda),
+                    Mat::new(&b, k, n, ldb),
+                    accumulate,
+                );
                 for i in 0..m {
                     for j in 0..ldc {
                         let (x, y) = (c1[i * ldc + j], c2[i * ldc + j]);
@@ -75,8 +86,18 @@ fn every_kernel_matches_the_reference_on_small_odd_shapes() {
             }
         }
         let (mut c1, mut c2) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
-        g.gemm_indirect(m, n, taps, ch, &input, &offsets, m, 0, &b, n, &mut c1, n);
-        gemm_ref(m, n, k, &rows, k, &b, n, &mut c2, n, false);
+        g.matmul(
+            MatMut::dense(&mut c1, m, n),
+            Im2col::new(&input, &offsets, m, taps, ch, m, 0).into(),
+            Mat::dense(&b, taps * ch, n),
+            false,
+        );
+        gemm_ref(
+            MatMut::dense(&mut c2, m, n),
+            Mat::dense(&rows, m, k),
+            Mat::dense(&b, k, n),
+            false,
+        );
         for (x, y) in c1.iter().zip(&c2) {
             assert!(close(*x, *y, k), "{} indirect: {x} vs {y}", kind.name());
         }

@@ -8,6 +8,7 @@ use trajgraph::cpu::split::{RowSplit, SplitGemm, GAT_SPLIT_MIN, SPLIT_MIN_MACS};
 use trajgraph::cpu::{CpuGemm, GemmKind};
 use trajgraph_core::kernels::gatv2::GatOperands;
 use trajgraph_core::kernels::gemm::Gemm;
+use trajgraph_core::kernels::gemm::{Im2col, Mat, MatMut};
 
 fn values(n: usize, seed: u64) -> Vec<f32> {
     let mut s = seed;
@@ -41,13 +42,23 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
     for accumulate in [false, true] {
         let c0 = values(m * n, 3);
         let (mut c1, mut c2) = (c0.clone(), c0.clone());
-        one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, accumulate);
+        one.matmul(
+            MatMut::dense(&mut c1, m, n),
+            Mat::dense(&a, m, k).into(),
+            Mat::dense(&b, k, n),
+            accumulate,
+        );
         let before = split.stats().jobs;
         SplitGemm {
             gemm: &mut inner,
             split: Some(&split),
         }
-        .gemm(m, n, k, &a, k, &b, n, &mut c2, n, accumulate);
+        .matmul(
+            MatMut::dense(&mut c2, m, n),
+            Mat::dense(&a, m, k).into(),
+            Mat::dense(&b, k, n),
+            accumulate,
+        );
         assert_eq!(
             split.stats().jobs,
             before + 1,
@@ -74,16 +85,22 @@ fn the_smallest_split_jobs_give_one_threads_bits() {
     let input = values(2 * img, 4);
     let b = values(taps * ch * n, 5);
     let (mut c1, mut c2) = (vec![0.0f32; m * n], vec![1.0f32; m * n]);
-    one.gemm_indirect(
-        m, n, taps, ch, &input, &offsets, img_rows, img, &b, n, &mut c1, n,
+    one.matmul(
+        MatMut::dense(&mut c1, m, n),
+        Im2col::new(&input, &offsets, m, taps, ch, img_rows, img).into(),
+        Mat::dense(&b, taps * ch, n),
+        false,
     );
     let before = split.stats().jobs;
     SplitGemm {
         gemm: &mut inner,
         split: Some(&split),
     }
-    .gemm_indirect(
-        m, n, taps, ch, &input, &offsets, img_rows, img, &b, n, &mut c2, n,
+    .matmul(
+        MatMut::dense(&mut c2, m, n),
+        Im2col::new(&input, &offsets, m, taps, ch, img_rows, img).into(),
+        Mat::dense(&b, taps * ch, n),
+        false,
     );
     assert_eq!(
         split.stats().jobs,

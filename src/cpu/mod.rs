@@ -1,6 +1,9 @@
 //! CPU kernel selection. The choice is made once, at engine init, from the CPU's features (or forced for tests
 //! and benchmarks), so a given engine always runs the same code: results are bit-identical across runs.
 //!
+//! The ISA registry: each architecture module plugs its kernels into one table of [`IsaKernels`] (`x86::KERNELS`,
+//! `neon::KERNELS`, and the portable ones here), fastest first. Detection, construction, scratch reporting and
+//! the FMA peak all read the table, so a new instruction set is a [`GemmKind`] name and one entry in its module.
 //! Default per CPU (measured by `benches/kernels.rs`, table in docs/performance.md): AVX-512F where available,
 //! else AVX2 + FMA; NEON on aarch64; else the portable kernel. Every implementation passes the same test suite
 //! (`trajgraph_core::kernels::gemm::suite`) against the reference triple loop.
@@ -12,9 +15,12 @@ pub mod split;
 #[cfg(target_arch = "x86_64")]
 pub mod x86;
 
-use trajgraph_core::kernels::gemm::{Gemm, Portable, Reference};
+use std::fmt;
 
-/// The matrix-product implementations this build offers.
+use trajgraph_core::kernels::gatv2::GatOperands;
+use trajgraph_core::kernels::gemm::{Gemm, Lhs, Mat, MatMut, Portable, Reference};
+
+/// The matrix-product implementations this build knows by name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GemmKind {
     /// The plain triple loop (tests only: slow).
@@ -29,32 +35,74 @@ pub enum GemmKind {
     Neon,
 }
 
+/// A matrix-product implementation as the registry holds it: the products, and what its scratch costs.
+pub(crate) trait CpuKernels: Gemm + Send + fmt::Debug {
+    /// Bytes of packing scratch allocated at construction.
+    fn scratch_bytes(&self) -> usize {
+        0
+    }
+}
+
+impl CpuKernels for Portable {}
+impl CpuKernels for Reference {}
+
+/// One instruction set's kernels in the registry.
+pub(crate) struct IsaKernels {
+    pub kind: GemmKind,
+    /// Whether [`GemmKind::detect`] may choose it (the reference is for tests only).
+    pub auto: bool,
+    /// Whether this CPU runs it (asked at init).
+    pub supported: fn() -> bool,
+    /// The kernels, with packing scratch for inner dimensions up to `max_k`; `None` without CPU support.
+    pub build: fn(max_k: usize) -> Option<Box<dyn CpuKernels>>,
+    /// The measured FMA peak of one core, GFLOP/s (SIMD kernels only).
+    pub peak: Option<fn() -> Option<f64>>,
+}
+
+const PORTABLE_KERNELS: [IsaKernels; 2] = [
+    IsaKernels {
+        kind: GemmKind::Portable,
+        auto: true,
+        supported: || true,
+        build: |_| Some(Box::new(Portable)),
+        peak: None,
+    },
+    IsaKernels {
+        kind: GemmKind::Reference,
+        auto: false,
+        supported: || true,
+        build: |_| Some(Box::new(Reference)),
+        peak: None,
+    },
+];
+
+#[cfg(target_arch = "aarch64")]
+use neon::KERNELS as ARCH_KERNELS;
+#[cfg(target_arch = "x86_64")]
+use x86::KERNELS as ARCH_KERNELS;
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+const ARCH_KERNELS: [IsaKernels; 0] = [];
+
+/// Every instruction set this build has kernels for, fastest first.
+fn registry() -> impl Iterator<Item = &'static IsaKernels> {
+    ARCH_KERNELS.iter().chain(PORTABLE_KERNELS.iter())
+}
+
+fn entry(kind: GemmKind) -> Option<&'static IsaKernels> {
+    registry().find(|e| e.kind == kind)
+}
+
 impl GemmKind {
     /// The fastest kind this CPU supports.
     pub fn detect() -> GemmKind {
-        for kind in [GemmKind::Avx512, GemmKind::Avx2, GemmKind::Neon] {
-            if kind.supported() {
-                return kind;
-            }
-        }
-        GemmKind::Portable
+        registry()
+            .find(|e| e.auto && (e.supported)())
+            .map_or(GemmKind::Portable, |e| e.kind)
     }
 
     /// Whether this CPU and build can run `self`.
     pub fn supported(self) -> bool {
-        match self {
-            GemmKind::Reference | GemmKind::Portable => true,
-            #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx2 => x86::Isa::Avx2.supported(),
-            #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx512 => x86::Isa::Avx512.supported(),
-            #[cfg(target_arch = "aarch64")]
-            GemmKind::Neon => neon::supported(),
-            #[cfg(not(target_arch = "x86_64"))]
-            GemmKind::Avx2 | GemmKind::Avx512 => false,
-            #[cfg(not(target_arch = "aarch64"))]
-            GemmKind::Neon => false,
-        }
+        entry(self).is_some_and(|e| (e.supported)())
     }
 
     /// Every kind this CPU supports.
@@ -88,21 +136,19 @@ impl GemmKind {
     }
 }
 
-#[derive(Debug)]
-enum Imp {
-    Reference,
-    Portable,
-    #[cfg(target_arch = "x86_64")]
-    X86(x86::X86Gemm),
-    #[cfg(target_arch = "aarch64")]
-    Neon(neon::NeonGemm),
-}
-
 /// A matrix-product implementation chosen at init.
-#[derive(Debug)]
 pub struct CpuGemm {
     kind: GemmKind,
-    imp: Imp,
+    imp: Box<dyn CpuKernels>,
+}
+
+impl fmt::Debug for CpuGemm {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("CpuGemm")
+            .field("kind", &self.kind)
+            .field("imp", &self.imp)
+            .finish()
+    }
 }
 
 impl CpuGemm {
@@ -114,24 +160,13 @@ impl CpuGemm {
         } else {
             GemmKind::detect()
         };
-        let imp = match kind {
-            GemmKind::Reference => Imp::Reference,
-            GemmKind::Portable => Imp::Portable,
-            #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx2 => {
-                x86::X86Gemm::new(x86::Isa::Avx2, max_k).map_or(Imp::Portable, Imp::X86)
-            }
-            #[cfg(target_arch = "x86_64")]
-            GemmKind::Avx512 => {
-                x86::X86Gemm::new(x86::Isa::Avx512, max_k).map_or(Imp::Portable, Imp::X86)
-            }
-            #[cfg(target_arch = "aarch64")]
-            GemmKind::Neon => neon::NeonGemm::new(max_k).map_or(Imp::Portable, Imp::Neon),
-            #[allow(unreachable_patterns)]
-            _ => Imp::Portable,
-        };
-        let _ = max_k;
-        CpuGemm { kind, imp }
+        match entry(kind).and_then(|e| (e.build)(max_k)) {
+            Some(imp) => CpuGemm { kind, imp },
+            None => CpuGemm {
+                kind: GemmKind::Portable,
+                imp: Box::new(Portable),
+            },
+        }
     }
 
     pub fn kind(&self) -> GemmKind {
@@ -140,79 +175,23 @@ impl CpuGemm {
 
     /// Bytes of its packing scratch (allocated in [`CpuGemm::new`]).
     pub fn scratch_bytes(&self) -> usize {
-        match &self.imp {
-            Imp::Reference | Imp::Portable => 0,
-            #[cfg(target_arch = "x86_64")]
-            Imp::X86(g) => g.scratch_bytes(),
-            #[cfg(target_arch = "aarch64")]
-            Imp::Neon(g) => g.scratch_bytes(),
-        }
+        self.imp.scratch_bytes()
     }
 }
 
 impl Gemm for CpuGemm {
     #[inline]
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        match &mut self.imp {
-            Imp::Reference => Reference.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
-            Imp::Portable => Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
-            #[cfg(target_arch = "x86_64")]
-            Imp::X86(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
-            #[cfg(target_arch = "aarch64")]
-            Imp::Neon(g) => g.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate),
-        }
+    #[track_caller]
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        self.imp.matmul(c, a, b, accumulate)
     }
 
     fn prefers_indirect(&self) -> bool {
-        match &self.imp {
-            #[cfg(target_arch = "x86_64")]
-            Imp::X86(_) => true,
-            #[cfg(target_arch = "aarch64")]
-            Imp::Neon(_) => true,
-            _ => false,
-        }
+        self.imp.prefers_indirect()
     }
 
-    fn gemm_indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        match &mut self.imp {
-            #[cfg(target_arch = "x86_64")]
-            Imp::X86(g) => g.gemm_indirect(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            ),
-            #[cfg(target_arch = "aarch64")]
-            Imp::Neon(g) => g.gemm_indirect(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            ),
-            _ => trajgraph_core::kernels::gemm::gemm_indirect_ref(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            ),
-        }
+    fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
+        self.imp.gat_aggregate(out, ops, scratch)
     }
 }
 
@@ -300,13 +279,10 @@ mod tests {
 
 /// Measured FMA peak of one core for `kind` in GFLOP/s (`None` for the portable kernels or unsupported ones).
 pub fn fma_peak_gflops(kind: GemmKind) -> Option<f64> {
-    match kind {
-        #[cfg(target_arch = "x86_64")]
-        GemmKind::Avx512 => x86::fma_peak_gflops(x86::Isa::Avx512),
-        #[cfg(target_arch = "x86_64")]
-        GemmKind::Avx2 => x86::fma_peak_gflops(x86::Isa::Avx2),
-        _ => None,
-    }
+    entry(kind)
+        .filter(|e| (e.supported)())
+        .and_then(|e| e.peak)
+        .and_then(|peak| peak())
 }
 
 /// The matrix products of one forward pass of `cfg`, as (m per row count unit, k, n, label): the dense shapes

@@ -20,8 +20,19 @@
 use core::arch::aarch64::*;
 
 use trajgraph_core::kernels::gemm::{
-    check_indirect, check_shapes, gemm_indirect_ref, Gemm, Portable, PAD,
+    check_product, gemm_indirect_ref, Gemm, Lhs, Mat, MatMut, Portable, PAD,
 };
+
+use super::{CpuKernels, GemmKind, IsaKernels};
+
+/// The NEON kernels in the ISA registry (`super::registry`).
+pub(crate) const KERNELS: [IsaKernels; 1] = [IsaKernels {
+    kind: GemmKind::Neon,
+    auto: true,
+    supported,
+    build: |max_k| NeonGemm::new(max_k).map(|g| Box::new(g) as Box<dyn CpuKernels>),
+    peak: None,
+}];
 
 const MR: usize = 8;
 const NR: usize = 8;
@@ -157,81 +168,58 @@ impl Rows for Indirect {
     }
 }
 
+impl CpuKernels for NeonGemm {
+    fn scratch_bytes(&self) -> usize {
+        NeonGemm::scratch_bytes(self)
+    }
+}
+
 impl Gemm for NeonGemm {
     #[track_caller]
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        check_product(&c, &a, &b, accumulate);
+        let (m, n) = (c.rows, c.cols);
         if m == 0 || n == 0 {
             return;
         }
-        if k * NR > self.pack.len() {
-            return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+        match a {
+            Lhs::Strided(av) => {
+                let k = av.cols;
+                if k * NR > self.pack.len() {
+                    return Portable::strided(c, av, b, accumulate);
+                }
+                let rows = Dense {
+                    a: av.data.as_ptr(),
+                    lda: av.ld,
+                    k,
+                };
+                // SAFETY: the views and check_product guarantee rows 0..m of A (k floats at stride lda) and the
+                // rows and columns of C are in bounds.
+                unsafe { self.panels(m, n, k, &rows, b.data, b.ld, c.data, c.ld, accumulate) };
+            }
+            Lhs::Im2col(av) => {
+                let k = av.cols();
+                if k * NR > self.pack.len() || av.ch > self.zeros.len() {
+                    return gemm_indirect_ref(c, av, b);
+                }
+                let rows = Indirect {
+                    input: av.input.as_ptr(),
+                    offsets: av.offsets.as_ptr(),
+                    zeros: self.zeros.as_ptr(),
+                    taps: av.taps,
+                    ch: av.ch,
+                    img_rows: av.img_rows,
+                    img_stride: av.img_stride,
+                };
+                // SAFETY: Im2col::new guarantees every non-PAD offset has `ch` floats inside `input`, the C view
+                // bounds its rows and columns; `zeros` holds at least `ch`.
+                unsafe { self.panels(m, n, k, &rows, b.data, b.ld, c.data, c.ld, false) };
+            }
         }
-        let rows = Dense {
-            a: a.as_ptr(),
-            lda,
-            k,
-        };
-        // SAFETY: check_shapes guarantees rows 0..m of A (k floats at stride lda) and the rows and columns of C are
-        // in bounds.
-        unsafe { self.panels(m, n, k, &rows, b, ldb, c, ldc, accumulate) };
     }
 
     fn prefers_indirect(&self) -> bool {
         true
-    }
-
-    fn gemm_indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        check_indirect(
-            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-        );
-        let k = taps * ch;
-        if m == 0 || n == 0 {
-            return;
-        }
-        if k * NR > self.pack.len() || ch > self.zeros.len() {
-            return gemm_indirect_ref(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            );
-        }
-        let rows = Indirect {
-            input: input.as_ptr(),
-            offsets: offsets.as_ptr(),
-            zeros: self.zeros.as_ptr(),
-            taps,
-            ch,
-            img_rows,
-            img_stride,
-        };
-        // SAFETY: check_indirect guarantees every non-PAD offset has `ch` floats inside `input` and the rows and
-        // columns of C are in bounds; `zeros` holds at least `ch`.
-        unsafe { self.panels(m, n, k, &rows, b, ldb, c, ldc, false) };
     }
 }
 

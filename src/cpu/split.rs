@@ -14,7 +14,7 @@
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
 use trajgraph_core::kernels::gatv2::{gatv2_aggregate, GatOperands};
-use trajgraph_core::kernels::gemm::{check_indirect, check_shapes, Gemm};
+use trajgraph_core::kernels::gemm::{check_product, Gemm, Im2col, Lhs, Mat, MatMut};
 
 use super::{CpuGemm, GemmKind};
 
@@ -312,7 +312,12 @@ unsafe fn run(g: &mut CpuGemm, scratch: &mut [f32], op: Op) {
             } => {
                 let (b, c) = out.parts();
                 let a = std::slice::from_raw_parts(a, a_len);
-                g.gemm(m, n, k, a, lda, b, out.ldb, c, out.ldc, accumulate)
+                g.matmul(
+                    MatMut::new(c, m, n, out.ldc),
+                    Mat::new(a, m, k, lda).into(),
+                    Mat::new(b, k, n, out.ldb),
+                    accumulate,
+                )
             }
             Op::Indirect {
                 m,
@@ -330,8 +335,11 @@ unsafe fn run(g: &mut CpuGemm, scratch: &mut [f32], op: Op) {
                 let (b, c) = out.parts();
                 let input = std::slice::from_raw_parts(input, input_len);
                 let offsets = std::slice::from_raw_parts(offsets, offsets_len);
-                g.gemm_indirect(
-                    m, n, taps, ch, input, offsets, img_rows, img_stride, b, out.ldb, c, out.ldc,
+                g.matmul(
+                    MatMut::new(c, m, n, out.ldc),
+                    Im2col::new(input, offsets, m, taps, ch, img_rows, img_stride).into(),
+                    Mat::new(b, taps * ch, n, out.ldb),
+                    false,
                 )
             }
             Op::Gat {
@@ -363,96 +371,77 @@ impl SplitGemm<'_> {
         }
         Some((m / 2).div_ceil(ROW_QUANTUM) * ROW_QUANTUM)
     }
-}
 
-impl Gemm for SplitGemm<'_> {
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
+    fn strided(&mut self, c: MatMut<'_>, a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+        let (m, n, k) = (c.rows, c.cols, a.cols);
         let (Some(h), Some(split)) = (self.cut(m, m * n * k), self.split) else {
-            return self.gemm.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+            return self.gemm.matmul(c, a.into(), b, accumulate);
         };
-        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
-        let (c0, c1) = c.split_at_mut(h * ldc);
-        let a1 = &a[h * lda..];
+        let ldc = c.ld;
+        let (c0, c1) = c.split_rows(h);
+        let a1 = a.rows_from(h);
         let op = Op::Dense {
             m: m - h,
             n,
             k,
-            a: a1.as_ptr(),
-            a_len: a1.len(),
-            lda,
-            out: Lent::new(b, ldb, c1, ldc),
+            a: a1.data.as_ptr(),
+            a_len: a1.data.len(),
+            lda: a.ld,
+            out: Lent::new(b.data, b.ld, c1.data, ldc),
             accumulate,
         };
+        let a0 = Mat { rows: h, ..a };
         split.split(self.gemm, &mut [], op, |g, _| {
-            g.gemm(h, n, k, a, lda, b, ldb, c0, ldc, accumulate)
+            g.matmul(c0, a0.into(), b, accumulate)
         });
+    }
+
+    fn indirect(&mut self, c: MatMut<'_>, a: Im2col<'_>, b: Mat<'_>) {
+        let (m, n) = (c.rows, c.cols);
+        // Cut between images (the map encoder's batches of patches), so that each part is a whole batch.
+        let images = m.checked_div(a.img_rows).unwrap_or(0);
+        let cut = (images >= 2 && images * a.img_rows == m && a.img_stride > 0)
+            .then(|| self.split.map(|s| (s, images.div_ceil(2) * a.img_rows)))
+            .flatten()
+            .filter(|_| m * n * a.cols() >= SPLIT_MIN_MACS);
+        let Some((split, h)) = cut else {
+            return self.gemm.matmul(c, a.into(), b, false);
+        };
+        let ldc = c.ld;
+        let (c0, c1) = c.split_rows(h);
+        let a1 = a.images_from(h);
+        let op = Op::Indirect {
+            m: m - h,
+            n,
+            taps: a.taps,
+            ch: a.ch,
+            input: a1.input.as_ptr(),
+            input_len: a1.input.len(),
+            offsets: a.offsets.as_ptr(),
+            offsets_len: a.offsets.len(),
+            img_rows: a.img_rows,
+            img_stride: a.img_stride,
+            out: Lent::new(b.data, b.ld, c1.data, ldc),
+        };
+        let a0 = Im2col { rows: h, ..a };
+        split.split(self.gemm, &mut [], op, |g, _| {
+            g.matmul(c0, a0.into(), b, false)
+        });
+    }
+}
+
+impl Gemm for SplitGemm<'_> {
+    #[track_caller]
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        check_product(&c, &a, &b, accumulate);
+        match a {
+            Lhs::Strided(a) => self.strided(c, a, b, accumulate),
+            Lhs::Im2col(a) => self.indirect(c, a, b),
+        }
     }
 
     fn prefers_indirect(&self) -> bool {
         self.gemm.prefers_indirect()
-    }
-
-    fn gemm_indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        // Cut between images (the map encoder's batches of patches), so that each part is a whole batch.
-        let images = m.checked_div(img_rows).unwrap_or(0);
-        let cut = (images >= 2 && images * img_rows == m && img_stride > 0)
-            .then(|| self.split.map(|s| (s, images.div_ceil(2) * img_rows)))
-            .flatten()
-            .filter(|_| m * n * taps * ch >= SPLIT_MIN_MACS);
-        let Some((split, h)) = cut else {
-            return self.gemm.gemm_indirect(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            );
-        };
-        check_indirect(
-            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-        );
-        let (c0, c1) = c.split_at_mut(h * ldc);
-        let input1 = &input[(h / img_rows) * img_stride..];
-        let op = Op::Indirect {
-            m: m - h,
-            n,
-            taps,
-            ch,
-            input: input1.as_ptr(),
-            input_len: input1.len(),
-            offsets: offsets.as_ptr(),
-            offsets_len: offsets.len(),
-            img_rows,
-            img_stride,
-            out: Lent::new(b, ldb, c1, ldc),
-        };
-        split.split(self.gemm, &mut [], op, |g, _| {
-            g.gemm_indirect(
-                h, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c0, ldc,
-            )
-        });
     }
 
     fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
@@ -510,12 +499,22 @@ mod tests {
             for accumulate in [false, true] {
                 let c0: Vec<f32> = (0..m * n).map(|_| next()).collect();
                 let (mut c1, mut c2) = (c0.clone(), c0.clone());
-                one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, accumulate);
+                one.matmul(
+                    MatMut::dense(&mut c1, m, n),
+                    Mat::dense(&a, m, k).into(),
+                    Mat::dense(&b, k, n),
+                    accumulate,
+                );
                 let mut two = SplitGemm {
                     gemm: &mut two_inner,
                     split: Some(&split),
                 };
-                two.gemm(m, n, k, &a, k, &b, n, &mut c2, n, accumulate);
+                two.matmul(
+                    MatMut::dense(&mut c2, m, n),
+                    Mat::dense(&a, m, k).into(),
+                    Mat::dense(&b, k, n),
+                    accumulate,
+                );
                 assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
             }
         }
@@ -534,15 +533,21 @@ mod tests {
         let b: Vec<f32> = (0..taps * ch * n).map(|_| next()).collect();
         let m = 8 * img_rows;
         let (mut c1, mut c2) = (vec![0.0f32; m * n], vec![1.0f32; m * n]);
-        one.gemm_indirect(
-            m, n, taps, ch, &input, &offsets, img_rows, img_len, &b, n, &mut c1, n,
+        one.matmul(
+            MatMut::dense(&mut c1, m, n),
+            Im2col::new(&input, &offsets, m, taps, ch, img_rows, img_len).into(),
+            Mat::dense(&b, taps * ch, n),
+            false,
         );
         SplitGemm {
             gemm: &mut two_inner,
             split: Some(&split),
         }
-        .gemm_indirect(
-            m, n, taps, ch, &input, &offsets, img_rows, img_len, &b, n, &mut c2, n,
+        .matmul(
+            MatMut::dense(&mut c2, m, n),
+            Im2col::new(&input, &offsets, m, taps, ch, img_rows, img_len).into(),
+            Mat::dense(&b, taps * ch, n),
+            false,
         );
         assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
         // Subnormal inputs: the forward pass flushes them (src/cpu/fpmode.rs), and the helper's rows must be
@@ -553,12 +558,22 @@ mod tests {
             let a = vec![1e-39f32; m * k];
             let b = vec![1.0f32; k * n];
             let (mut c1, mut c2) = (vec![1.0f32; m * n], vec![1.0f32; m * n]);
-            one.gemm(m, n, k, &a, k, &b, n, &mut c1, n, false);
+            one.matmul(
+                MatMut::dense(&mut c1, m, n),
+                Mat::dense(&a, m, k).into(),
+                Mat::dense(&b, k, n),
+                false,
+            );
             SplitGemm {
                 gemm: &mut two_inner,
                 split: Some(&split),
             }
-            .gemm(m, n, k, &a, k, &b, n, &mut c2, n, false);
+            .matmul(
+                MatMut::dense(&mut c2, m, n),
+                Mat::dense(&a, m, k).into(),
+                Mat::dense(&b, k, n),
+                false,
+            );
             assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
         }
         // The wrapper passes the kernel suite as well.

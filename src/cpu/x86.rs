@@ -14,8 +14,10 @@
 use core::arch::x86_64::*;
 
 use trajgraph_core::kernels::gemm::{
-    check_indirect, check_shapes, gemm_indirect_ref, Gemm, Portable, PAD,
+    check_product, gemm_indirect_ref, Gemm, Im2col, Lhs, Mat, MatMut, Portable, PAD,
 };
+
+use super::{CpuKernels, GemmKind, IsaKernels};
 
 /// Runs `$kernel::<MR>` over full row blocks, then the remainder with its exact height.
 macro_rules! dispatch_rows {
@@ -77,6 +79,24 @@ impl Isa {
     }
 }
 
+/// The x86 kernels in the ISA registry (`super::registry`), fastest first.
+pub(crate) const KERNELS: [IsaKernels; 2] = [
+    IsaKernels {
+        kind: GemmKind::Avx512,
+        auto: true,
+        supported: || Isa::Avx512.supported(),
+        build: |max_k| X86Gemm::new(Isa::Avx512, max_k).map(|g| Box::new(g) as Box<dyn CpuKernels>),
+        peak: Some(|| fma_peak_gflops(Isa::Avx512)),
+    },
+    IsaKernels {
+        kind: GemmKind::Avx2,
+        auto: true,
+        supported: || Isa::Avx2.supported(),
+        build: |max_k| X86Gemm::new(Isa::Avx2, max_k).map(|g| Box::new(g) as Box<dyn CpuKernels>),
+        peak: Some(|| fma_peak_gflops(Isa::Avx2)),
+    },
+];
+
 /// A SIMD matrix product with its packing scratch.
 #[derive(Debug)]
 pub struct X86Gemm {
@@ -106,29 +126,40 @@ impl X86Gemm {
     }
 }
 
+impl CpuKernels for X86Gemm {
+    fn scratch_bytes(&self) -> usize {
+        X86Gemm::scratch_bytes(self)
+    }
+}
+
 impl Gemm for X86Gemm {
     #[track_caller]
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        check_product(&c, &a, &b, accumulate);
+        match a {
+            Lhs::Strided(a) => self.strided(c, a, b, accumulate),
+            Lhs::Im2col(a) => self.indirect(c, a, b),
+        }
+    }
+
+    fn prefers_indirect(&self) -> bool {
+        true
+    }
+}
+
+impl X86Gemm {
+    /// The strided product (shapes checked by the caller).
+    fn strided(&mut self, cv: MatMut<'_>, av: Mat<'_>, bv: Mat<'_>, accumulate: bool) {
+        let (m, n, k) = (cv.rows, cv.cols, av.cols);
         if m == 0 || n == 0 {
             return;
         }
         let nr = self.isa.nr();
         if k * nr > self.pack.len() {
-            return Portable.gemm(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+            return Portable::strided(cv, av, bv, accumulate);
         }
+        let (a, lda, b, ldb, ldc) = (av.data, av.ld, bv.data, bv.ld, cv.ld);
+        let c = cv.data;
         if self.isa.direct(m, k, n) {
             // A few rows (decoder heads of a small scene, the last map-encoder layers): packing B would cost more
             // than the product, so stream B's rows in place. Same reduction order as the packed tiles.
@@ -168,9 +199,9 @@ impl Gemm for X86Gemm {
             let w = nr.min(n - j);
             // Pack B[.., j..j+w] as k rows of nr floats, zero-padded.
             self.pack_panel(k, b, ldb, j, w);
-            // SAFETY: the CPU supports the instruction set (checked in `new`); check_shapes guarantees that rows
-            // i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in bounds, and
-            // `pack` holds k * nr floats.
+            // SAFETY: the CPU supports the instruction set (checked in `new`); the views and check_product guarantee
+            // that rows i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in
+            // bounds, and `pack` holds k * nr floats.
             unsafe {
                 match self.isa {
                     Isa::Avx512 => avx512_panel(
@@ -199,30 +230,6 @@ impl Gemm for X86Gemm {
             }
             j += nr;
         }
-    }
-
-    fn prefers_indirect(&self) -> bool {
-        true
-    }
-
-    fn gemm_indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        self.indirect(
-            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-        );
     }
 }
 
@@ -433,36 +440,28 @@ impl X86Gemm {
         super::pack_panel(&mut self.pack, self.isa.nr(), k, b, ldb, j, w);
     }
 
-    #[track_caller]
-    #[allow(clippy::too_many_arguments)]
-    fn indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        check_indirect(
-            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-        );
+    /// The im2col product (shapes checked by the caller).
+    fn indirect(&mut self, cv: MatMut<'_>, av: Im2col<'_>, bv: Mat<'_>) {
+        let (m, n) = (cv.rows, cv.cols);
+        let Im2col {
+            input,
+            offsets,
+            taps,
+            ch,
+            img_rows,
+            img_stride,
+            ..
+        } = av;
+        let (b, ldb, ldc) = (bv.data, bv.ld, cv.ld);
         let k = taps * ch;
         let nr = self.isa.nr();
         if m == 0 || n == 0 {
             return;
         }
         if k * nr > self.pack.len() || ch > self.zeros.len() {
-            return gemm_indirect_ref(
-                m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-            );
+            return gemm_indirect_ref(cv, av, bv);
         }
+        let c = cv.data;
         if self.isa.direct(m, k, n) {
             // Few rows (the last map-encoder layers): gather them (m * k <= k * nr floats fit the packing buffer)
             // and stream B directly, as the dense small-row path does.
@@ -478,8 +477,8 @@ impl X86Gemm {
                     }
                 }
             }
-            // SAFETY: the instruction set was checked in `new`; the gathered rows hold m * k floats; B and C
-            // bounds were checked by check_indirect.
+            // SAFETY: the instruction set was checked in `new`; the gathered rows hold m * k floats; the views
+            // bound B and C.
             unsafe {
                 let f = match self.isa {
                     Isa::Avx512 => avx512_small,
@@ -504,8 +503,8 @@ impl X86Gemm {
         while j < n {
             let w = nr.min(n - j);
             self.pack_panel(k, b, ldb, j, w);
-            // SAFETY: the instruction set was checked in `new`; check_indirect guarantees every non-PAD offset
-            // has `ch` floats inside `input`, `zeros` holds at least `ch`, and C rows/columns are in bounds.
+            // SAFETY: the instruction set was checked in `new`; Im2col::new guarantees every non-PAD offset has
+            // `ch` floats inside `input`, `zeros` holds at least `ch`, and the C view bounds its rows/columns.
             unsafe {
                 let ind = Indirect {
                     input: input.as_ptr(),

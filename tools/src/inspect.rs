@@ -1,6 +1,7 @@
 //! Human-readable summaries of configurations and graphs.
 
 use std::fmt::Write;
+use trajgraph_core::kernels::gemm::{Im2col, Mat, MatMut};
 
 use trajgraph::config::ConfigFile;
 use trajgraph::graph::Graph;
@@ -501,7 +502,14 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
         let (a, b) = (fill(m * k, 13), fill(k * n, 7));
         let mut c = vec![0.0f32; m * n];
         let mut g = CpuGemm::new(kind, k);
-        let ours = || g.gemm(m, n, k, &a, k, &b, n, &mut c, n, false);
+        let ours = || {
+            g.matmul(
+                MatMut::dense(&mut c, m, n),
+                Mat::dense(&a, m, k).into(),
+                Mat::dense(&b, k, n),
+                false,
+            )
+        };
         let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);
         rows.push((label, m, k, n, o, f));
     }
@@ -520,8 +528,11 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
             let mut c = vec![0.0f32; m * n];
             let mut g = CpuGemm::new(kind, k);
             let ours = || {
-                g.gemm_indirect(
-                    m, n, taps, ch, &input, &offsets, img_rows, in_len, &b, n, &mut c, n,
+                g.matmul(
+                    MatMut::dense(&mut c, m, n),
+                    Im2col::new(&input, &offsets, m, taps, ch, img_rows, in_len).into(),
+                    Mat::dense(&b, taps * ch, n),
+                    false,
                 )
             };
             let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);

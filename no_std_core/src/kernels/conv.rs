@@ -8,6 +8,7 @@
 //! Scratch of [`conv2d`]: [`im2col_len`] floats.
 
 use super::gemm::{Gemm, PAD};
+use super::gemm::{Im2col, Mat, MatMut};
 use super::linear::{linear, Act};
 
 /// Floats of the im2col matrix of one image.
@@ -93,7 +94,7 @@ pub fn tap_offsets_len(out_px: usize, k: usize) -> usize {
 }
 
 /// For every output pixel and tap `(ky, kx)`, the offset of the input pixel's channel vector in an HWC image, or
-/// [`PAD`] outside the image: the indirection that lets [`Gemm::gemm_indirect`] skip im2col. It depends only on
+/// [`PAD`] outside the image: the indirection that lets an [`super::gemm::Im2col`] operand skip im2col. It depends only on
 /// the layer geometry, so it is built once per forward pass and reused for every patch.
 pub fn tap_offsets(offsets: &mut [u32], geom: &ConvGeom) {
     let ConvGeom {
@@ -154,19 +155,11 @@ pub fn conv2d<G: Gemm>(
     let kk = k * k * in_ch;
     if g.prefers_indirect() {
         let y = &mut out[..rows * out_ch];
-        g.gemm_indirect(
-            rows,
-            out_ch,
-            k * k,
-            in_ch,
-            input,
-            offsets,
-            rows,
-            0,
-            wt,
-            out_ch,
-            y,
-            out_ch,
+        g.matmul(
+            MatMut::dense(y, rows, out_ch),
+            Im2col::new(input, offsets, rows, k * k, in_ch, rows, 0).into(),
+            Mat::dense(wt, (k * k) * in_ch, out_ch),
+            false,
         );
         super::act::add_bias(y, rows, out_ch, out_ch, b);
         super::linear::apply(Act::LeakyRelu(slope), y, rows, out_ch, out_ch);
@@ -328,19 +321,20 @@ mod tests {
             );
             // The indirect product (the reference implementation) agrees with im2col.
             let mut out2 = vec![0.0; out.len()];
-            crate::kernels::gemm::Reference.gemm_indirect(
-                out_px * out_px,
-                out_ch,
-                k * k,
-                in_ch,
-                &hwc,
-                &offsets,
-                out_px * out_px,
-                0,
-                &wt,
-                out_ch,
-                &mut out2,
-                out_ch,
+            crate::kernels::gemm::Reference.matmul(
+                MatMut::dense(&mut out2, out_px * out_px, out_ch),
+                Im2col::new(
+                    &hwc,
+                    &offsets,
+                    out_px * out_px,
+                    k * k,
+                    in_ch,
+                    out_px * out_px,
+                    0,
+                )
+                .into(),
+                Mat::dense(&wt, (k * k) * in_ch, out_ch),
+                false,
             );
             crate::kernels::act::add_bias(&mut out2, out_px * out_px, out_ch, out_ch, &b);
             crate::kernels::act::leaky_relu(&mut out2, 0.2);

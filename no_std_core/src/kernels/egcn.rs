@@ -12,6 +12,7 @@
 //! Scratch of [`egcn`]: [`egcn_scratch`] floats.
 
 use super::gemm::Gemm;
+use super::gemm::{Mat, MatMut};
 
 /// `out[i] = mean over CSR row i of x[col[e]]` (rows of width `w`, output row stride `ld >= w`); rows without
 /// edges are zero.
@@ -127,9 +128,24 @@ pub fn egcn<G: Gemm>(
     let (mh, me) = scratch.split_at_mut(n * h);
     mean_gather(mh, h, h_src, rowptr, col, h);
     mean_rows(&mut me[..n * h], h, e, rowptr, h);
-    g.gemm(n, h, h, h_dst, h, w.wroot, h, out, h, false);
-    g.gemm(n, h, h, mh, h, w.wh, h, out, h, true);
-    g.gemm(n, h, h, &me[..n * h], h, w.we, h, out, h, true);
+    g.matmul(
+        MatMut::dense(out, n, h),
+        Mat::dense(h_dst, n, h).into(),
+        Mat::dense(w.wroot, h, h),
+        false,
+    );
+    g.matmul(
+        MatMut::dense(out, n, h),
+        Mat::dense(mh, n, h).into(),
+        Mat::dense(w.wh, h, h),
+        true,
+    );
+    g.matmul(
+        MatMut::dense(out, n, h),
+        Mat::dense(&me[..n * h], n, h).into(),
+        Mat::dense(w.we, h, h),
+        true,
+    );
     add_bias_where_edges(out, rowptr, w.b);
 }
 

@@ -19,6 +19,7 @@
 
 use super::act::{add_bias, exp, leaky};
 use super::gemm::Gemm;
+use super::gemm::{Mat, MatMut};
 
 /// PyG's softmax denominator guard.
 pub const SOFTMAX_EPS: f32 = 1e-16;
@@ -229,11 +230,26 @@ pub fn gatv2<G: Gemm>(
     let (xl, rest) = scratch.split_at_mut(n_src * h);
     let (xr, rest) = rest.split_at_mut(n_dst * h);
     let (ee, rest) = rest.split_at_mut(ne * h);
-    g.gemm(n_src, h, h, h_src, h, w.wl, h, xl, h, false);
+    g.matmul(
+        MatMut::dense(xl, n_src, h),
+        Mat::dense(h_src, n_src, h).into(),
+        Mat::dense(w.wl, h, h),
+        false,
+    );
     add_bias(xl, n_src, h, h, w.bl);
-    g.gemm(n_dst, h, h, h_dst, h, w.wr, h, xr, h, false);
+    g.matmul(
+        MatMut::dense(xr, n_dst, h),
+        Mat::dense(h_dst, n_dst, h).into(),
+        Mat::dense(w.wr, h, h),
+        false,
+    );
     add_bias(xr, n_dst, h, h, w.br);
-    g.gemm(ne, h, h, e, h, w.we, h, ee, h, false);
+    g.matmul(
+        MatMut::dense(ee, ne, h),
+        Mat::dense(e, ne, h).into(),
+        Mat::dense(w.we, h, h),
+        false,
+    );
     out[..n_dst * h].iter_mut().for_each(|v| *v = 0.0);
     let ops = GatOperands {
         xl,

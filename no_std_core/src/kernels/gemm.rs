@@ -1,7 +1,10 @@
 //! Dense matrix product, the engine's workhorse.
 //!
-//! `C[m x n] = A[m x k] . B[k x n]`, or `C += A . B` with `accumulate`. Row-major with row strides `lda`, `ldb`,
-//! `ldc` (in elements). In the engine `B` is always a weight stored `[in, out]` and `A` a block of activations.
+//! `C = A . B`, or `C += A . B` with `accumulate`, over views: [`Mat`] / [`MatMut`] (data, rows, cols and the row
+//! stride `ld`, in elements; row-major) and the left operand [`Lhs`], a strided matrix or the rows of an implicit
+//! im2col matrix ([`Im2col`]: a convolution without materialising it). Destination first:
+//! `g.matmul(c, a, b, accumulate)`. In the engine `B` is always a weight stored `[in, out]` and `A` a block of
+//! activations. A view checks its own bounds when it is made; [`check_product`] checks that the three agree.
 //!
 //! Determinism: every element is accumulated over `k` in ascending order, starting from zero, and only then added
 //! to `C` when accumulating. The blocking never changes that order, so [`Portable`] is bit-identical to
@@ -12,61 +15,273 @@
 
 use super::gatv2::{gatv2_aggregate, GatOperands};
 
+/// Elements a view of `rows x cols` at stride `ld` spans.
+const fn span(rows: usize, cols: usize, ld: usize) -> usize {
+    if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * ld + cols
+    }
+}
+
+#[track_caller]
+fn check_view(what: &str, len: usize, rows: usize, cols: usize, ld: usize) {
+    assert!(
+        ld >= cols,
+        "{what}: stride {ld} below the row length {cols}"
+    );
+    assert!(
+        len >= span(rows, cols, ld),
+        "{what} has {len} elements, needs {} ({rows} x {cols} at stride {ld})",
+        span(rows, cols, ld)
+    );
+}
+
+/// A row-major matrix: `rows x cols`, row `i` at `data[i * ld..][..cols]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Mat<'a> {
+    pub data: &'a [f32],
+    pub rows: usize,
+    pub cols: usize,
+    pub ld: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// # Panics
+    /// If `ld < cols` or `data` is shorter than the view.
+    #[track_caller]
+    pub fn new(data: &'a [f32], rows: usize, cols: usize, ld: usize) -> Mat<'a> {
+        check_view("matrix", data.len(), rows, cols, ld);
+        Mat {
+            data,
+            rows,
+            cols,
+            ld,
+        }
+    }
+
+    /// A matrix whose rows follow each other (`ld == cols`).
+    #[track_caller]
+    pub fn dense(data: &'a [f32], rows: usize, cols: usize) -> Mat<'a> {
+        Mat::new(data, rows, cols, cols)
+    }
+
+    /// Rows `from..` (at most `rows`).
+    pub fn rows_from(self, from: usize) -> Mat<'a> {
+        let from = from.min(self.rows);
+        Mat {
+            data: &self.data[(from * self.ld).min(self.data.len())..],
+            rows: self.rows - from,
+            ..self
+        }
+    }
+}
+
+/// A mutable row-major matrix (the destination of a product).
+#[derive(Debug)]
+pub struct MatMut<'a> {
+    pub data: &'a mut [f32],
+    pub rows: usize,
+    pub cols: usize,
+    pub ld: usize,
+}
+
+impl<'a> MatMut<'a> {
+    /// # Panics
+    /// If `ld < cols` or `data` is shorter than the view.
+    #[track_caller]
+    pub fn new(data: &'a mut [f32], rows: usize, cols: usize, ld: usize) -> MatMut<'a> {
+        check_view("destination", data.len(), rows, cols, ld);
+        MatMut {
+            data,
+            rows,
+            cols,
+            ld,
+        }
+    }
+
+    /// A destination whose rows follow each other (`ld == cols`).
+    #[track_caller]
+    pub fn dense(data: &'a mut [f32], rows: usize, cols: usize) -> MatMut<'a> {
+        MatMut::new(data, rows, cols, cols)
+    }
+
+    /// The first `at` rows and the rest (`at <= rows`).
+    pub fn split_rows(self, at: usize) -> (MatMut<'a>, MatMut<'a>) {
+        let at = at.min(self.rows);
+        let (top, bottom) = self.data.split_at_mut((at * self.ld).min(self.data.len()));
+        (
+            MatMut {
+                data: top,
+                rows: at,
+                cols: self.cols,
+                ld: self.ld,
+            },
+            MatMut {
+                data: bottom,
+                rows: self.rows - at,
+                cols: self.cols,
+                ld: self.ld,
+            },
+        )
+    }
+
+    /// The same view, borrowed again.
+    pub fn rb(&mut self) -> MatMut<'_> {
+        MatMut {
+            data: self.data,
+            rows: self.rows,
+            cols: self.cols,
+            ld: self.ld,
+        }
+    }
+}
+
+/// Offset marking a zero (padding) tap of an [`Im2col`] operand.
+pub const PAD: u32 = u32::MAX;
+
+/// The rows of an implicit im2col matrix, for a batch of images: row `r` belongs to image `r / img_rows` and is
+/// the concatenation over taps `t` of `input[(r / img_rows) * img_stride + offsets[(r % img_rows) * taps + t]..]
+/// [..ch]`, or `ch` zeros where the offset is [`PAD`]. It has `taps * ch` columns.
+#[derive(Clone, Copy, Debug)]
+pub struct Im2col<'a> {
+    pub input: &'a [f32],
+    pub offsets: &'a [u32],
+    pub rows: usize,
+    pub taps: usize,
+    pub ch: usize,
+    pub img_rows: usize,
+    pub img_stride: usize,
+}
+
+impl<'a> Im2col<'a> {
+    /// # Panics
+    /// If `offsets` does not cover `img_rows` rows of `taps`, or an offset's `ch` floats fall outside `input` for
+    /// the last image.
+    #[track_caller]
+    pub fn new(
+        input: &'a [f32],
+        offsets: &'a [u32],
+        rows: usize,
+        taps: usize,
+        ch: usize,
+        img_rows: usize,
+        img_stride: usize,
+    ) -> Im2col<'a> {
+        if rows > 0 {
+            assert!(
+                img_rows > 0 && offsets.len() >= img_rows.min(rows) * taps,
+                "im2col: {} offsets for {img_rows} rows of {taps} taps",
+                offsets.len()
+            );
+            let last_base = (rows.div_ceil(img_rows) - 1) * img_stride;
+            for &o in &offsets[..img_rows.min(rows) * taps] {
+                assert!(
+                    o == PAD || last_base + o as usize + ch <= input.len(),
+                    "im2col: offset {o} beyond the input"
+                );
+            }
+        }
+        Im2col {
+            input,
+            offsets,
+            rows,
+            taps,
+            ch,
+            img_rows,
+            img_stride,
+        }
+    }
+
+    /// Columns of the implicit matrix.
+    pub fn cols(&self) -> usize {
+        self.taps * self.ch
+    }
+
+    /// The images `from..` (`from` a multiple of `img_rows`, at most `rows`).
+    pub fn images_from(self, from: usize) -> Im2col<'a> {
+        let from = from.min(self.rows);
+        debug_assert!(self.img_rows == 0 || from % self.img_rows == 0);
+        let skip = from.checked_div(self.img_rows).unwrap_or(0) * self.img_stride;
+        Im2col {
+            input: &self.input[skip.min(self.input.len())..],
+            rows: self.rows - from,
+            ..self
+        }
+    }
+}
+
+/// The left operand of a product: a strided matrix, or the rows of an implicit im2col matrix.
+#[derive(Clone, Copy, Debug)]
+pub enum Lhs<'a> {
+    Strided(Mat<'a>),
+    Im2col(Im2col<'a>),
+}
+
+impl Lhs<'_> {
+    pub fn rows(&self) -> usize {
+        match self {
+            Lhs::Strided(a) => a.rows,
+            Lhs::Im2col(a) => a.rows,
+        }
+    }
+
+    /// The inner dimension `k`.
+    pub fn cols(&self) -> usize {
+        match self {
+            Lhs::Strided(a) => a.cols,
+            Lhs::Im2col(a) => a.cols(),
+        }
+    }
+}
+
+impl<'a> From<Mat<'a>> for Lhs<'a> {
+    fn from(a: Mat<'a>) -> Lhs<'a> {
+        Lhs::Strided(a)
+    }
+}
+
+impl<'a> From<Im2col<'a>> for Lhs<'a> {
+    fn from(a: Im2col<'a>) -> Lhs<'a> {
+        Lhs::Im2col(a)
+    }
+}
+
+/// Checks that the operands of `c = a . b` agree (each view checked its own bounds when made). `accumulate` is for
+/// strided operands only: an im2col product overwrites `c` (the convolutions never accumulate).
+///
+/// # Panics
+/// On disagreeing shapes, or `accumulate` with an im2col operand.
+#[track_caller]
+pub fn check_product(c: &MatMut<'_>, a: &Lhs<'_>, b: &Mat<'_>, accumulate: bool) {
+    assert!(
+        a.rows() == c.rows && a.cols() == b.rows && b.cols == c.cols,
+        "matmul: {} x {} times {} x {} into {} x {}",
+        a.rows(),
+        a.cols(),
+        b.rows,
+        b.cols,
+        c.rows,
+        c.cols
+    );
+    assert!(
+        !(accumulate && matches!(a, Lhs::Im2col(_))),
+        "matmul: an im2col product cannot accumulate"
+    );
+}
+
 /// A matrix-product implementation chosen once at init (with the GATv2 aggregation, the other kernel a
 /// multi-threaded implementation splits).
 pub trait Gemm {
-    /// See the module docs.
+    /// `c = a . b`, or `c += a . b` with `accumulate` (module docs).
     ///
     /// # Panics
-    /// If a slice is too short for its shape and stride, or a stride is smaller than the row length.
-    #[allow(clippy::too_many_arguments)]
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    );
+    /// As [`check_product`].
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool);
 
-    /// Whether [`Gemm::gemm_indirect`] is faster than materialising im2col and calling [`Gemm::gemm`].
+    /// Whether an [`Im2col`] operand is faster than materialising the im2col matrix and multiplying that.
     fn prefers_indirect(&self) -> bool {
         false
-    }
-
-    /// `C = A . B` where `A` is given indirectly (a convolution without materialising im2col), for a batch of
-    /// images: row `r` belongs to image `r / img_rows` and is the concatenation over taps `t` of
-    /// `input[(r / img_rows) * img_stride + offsets[(r % img_rows) * taps + t]..][..ch]`, or `ch` zeros where the
-    /// offset is [`PAD`]. `k = taps * ch`; `B` is `[k x n]` (stride `ldb`). The default runs
-    /// [`gemm_indirect_ref`]; implementations override it with a fast path that must give the same results as
-    /// materialising the rows and calling [`Gemm::gemm`].
-    ///
-    /// # Panics
-    /// On inconsistent shapes or an offset whose `ch` floats fall outside `input`.
-    #[allow(clippy::too_many_arguments)]
-    fn gemm_indirect(
-        &mut self,
-        m: usize,
-        n: usize,
-        taps: usize,
-        ch: usize,
-        input: &[f32],
-        offsets: &[u32],
-        img_rows: usize,
-        img_stride: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-    ) {
-        gemm_indirect_ref(
-            m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-        );
     }
 
     /// GATv2's scores, per-destination softmax and weighted sum ([`gatv2_aggregate`]) into `out` (`n_dst x h`).
@@ -78,192 +293,77 @@ pub trait Gemm {
     }
 }
 
-/// Offset marking a zero (padding) tap in [`Gemm::gemm_indirect`].
-pub const PAD: u32 = u32::MAX;
-
-/// Checks the indirect product's contract.
-#[track_caller]
-#[allow(clippy::too_many_arguments)]
-pub fn check_indirect(
-    m: usize,
-    n: usize,
-    taps: usize,
-    ch: usize,
-    input: &[f32],
-    offsets: &[u32],
-    img_rows: usize,
-    img_stride: usize,
-    b: &[f32],
-    ldb: usize,
-    c: &[f32],
-    ldc: usize,
-) {
-    let k = taps * ch;
-    if m == 0 {
-        return;
-    }
-    assert!(
-        img_rows > 0 && offsets.len() >= img_rows.min(m) * taps,
-        "gemm_indirect: {} offsets for {img_rows} rows of {taps} taps",
-        offsets.len()
-    );
-    let images = m.div_ceil(img_rows);
-    assert!(ldb >= n && ldc >= n, "gemm_indirect: strides");
-    assert!(
-        k == 0 || n == 0 || b.len() >= (k - 1) * ldb + n,
-        "gemm_indirect: B too short"
-    );
-    assert!(
-        m == 0 || n == 0 || c.len() >= (m - 1) * ldc + n,
-        "gemm_indirect: C too short"
-    );
-    let last_base = (images - 1) * img_stride;
-    for &o in &offsets[..img_rows.min(m) * taps] {
-        assert!(
-            o == PAD || last_base + o as usize + ch <= input.len(),
-            "gemm_indirect: offset {o} beyond the input"
-        );
-    }
-}
-
-/// Reference of [`Gemm::gemm_indirect`]: sums over `p = t * ch + c` in ascending order, like [`gemm_ref`] on the
+/// Reference of an [`Im2col`] product: sums over `p = t * ch + c` in ascending order, like [`gemm_ref`] on the
 /// materialised rows.
 #[track_caller]
-#[allow(clippy::too_many_arguments)]
-pub fn gemm_indirect_ref(
-    m: usize,
-    n: usize,
-    taps: usize,
-    ch: usize,
-    input: &[f32],
-    offsets: &[u32],
-    img_rows: usize,
-    img_stride: usize,
-    b: &[f32],
-    ldb: usize,
-    c: &mut [f32],
-    ldc: usize,
-) {
-    check_indirect(
-        m, n, taps, ch, input, offsets, img_rows, img_stride, b, ldb, c, ldc,
-    );
-    for i in 0..m {
-        let base = (i / img_rows) * img_stride;
-        for j in 0..n {
+pub fn gemm_indirect_ref(c: MatMut<'_>, a: Im2col<'_>, b: Mat<'_>) {
+    check_product(&c, &Lhs::Im2col(a), &b, false);
+    let (taps, ch) = (a.taps, a.ch);
+    for i in 0..c.rows {
+        let base = (i / a.img_rows) * a.img_stride;
+        for j in 0..c.cols {
             let mut acc = 0.0f32;
             for t in 0..taps {
-                let o = offsets[(i % img_rows) * taps + t];
+                let o = a.offsets[(i % a.img_rows) * taps + t];
                 for ci in 0..ch {
-                    let a = if o == PAD {
+                    let x = if o == PAD {
                         0.0
                     } else {
-                        input[base + o as usize + ci]
+                        a.input[base + o as usize + ci]
                     };
-                    acc += a * b[(t * ch + ci) * ldb + j];
+                    acc += x * b.data[(t * ch + ci) * b.ld + j];
                 }
             }
-            c[i * ldc + j] = acc;
+            c.data[i * c.ld + j] = acc;
         }
     }
-}
-
-/// Checks the shape contract shared by every implementation.
-#[track_caller]
-#[allow(clippy::too_many_arguments)]
-pub fn check_shapes(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    lda: usize,
-    b: &[f32],
-    ldb: usize,
-    c: &[f32],
-    ldc: usize,
-) {
-    let need = |rows: usize, cols: usize, ld: usize| {
-        if rows == 0 || cols == 0 {
-            0
-        } else {
-            (rows - 1) * ld + cols
-        }
-    };
-    assert!(
-        lda >= k && ldb >= n && ldc >= n,
-        "gemm: strides ({lda}, {ldb}, {ldc}) below row lengths ({k}, {n}, {n})"
-    );
-    assert!(
-        a.len() >= need(m, k, lda),
-        "gemm: A has {} elements, needs {}",
-        a.len(),
-        need(m, k, lda)
-    );
-    assert!(
-        b.len() >= need(k, n, ldb),
-        "gemm: B has {} elements, needs {}",
-        b.len(),
-        need(k, n, ldb)
-    );
-    assert!(
-        c.len() >= need(m, n, ldc),
-        "gemm: C has {} elements, needs {}",
-        c.len(),
-        need(m, n, ldc)
-    );
 }
 
 /// The plain triple loop: the reference every implementation is tested against.
 #[track_caller]
-#[allow(clippy::too_many_arguments)]
-pub fn gemm_ref(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &[f32],
-    lda: usize,
-    b: &[f32],
-    ldb: usize,
-    c: &mut [f32],
-    ldc: usize,
-    accumulate: bool,
-) {
-    check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
-    for i in 0..m {
-        for j in 0..n {
+pub fn gemm_ref(c: MatMut<'_>, a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+    check_product(&c, &Lhs::Strided(a), &b, accumulate);
+    for i in 0..c.rows {
+        for j in 0..c.cols {
             let mut acc = 0.0f32;
-            for p in 0..k {
-                acc += a[i * lda + p] * b[p * ldb + j];
+            for p in 0..a.cols {
+                acc += a.data[i * a.ld + p] * b.data[p * b.ld + j];
             }
-            let dst = &mut c[i * ldc + j];
+            let dst = &mut c.data[i * c.ld + j];
             *dst = if accumulate { *dst + acc } else { acc };
         }
     }
 }
 
+/// [`gemm_ref`] or [`gemm_indirect_ref`], by operand.
+#[track_caller]
+pub fn matmul_ref(c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+    match a {
+        Lhs::Strided(a) => gemm_ref(c, a, b, accumulate),
+        Lhs::Im2col(a) => {
+            check_product(&c, &Lhs::Im2col(a), &b, accumulate);
+            gemm_indirect_ref(c, a, b)
+        }
+    }
+}
+
 /// Portable blocked implementation (no `unsafe`, no target features): 4 x 16 register tiles that the compiler
-/// vectorises for whatever the target offers. The ECU path, and the fallback everywhere.
+/// vectorises for whatever the target offers. The ECU path, and the fallback everywhere. Im2col operands run
+/// [`gemm_indirect_ref`].
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Portable;
 
 const MR: usize = 4;
 const NR: usize = 16;
 
-impl Gemm for Portable {
+impl Portable {
+    /// The blocked strided product.
     #[track_caller]
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        check_shapes(m, n, k, a, lda, b, ldb, c, ldc);
+    pub fn strided(c: MatMut<'_>, a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
+        check_product(&c, &Lhs::Strided(a), &b, accumulate);
+        let (m, n, k) = (c.rows, c.cols, a.cols);
+        let (a, lda, b, ldb, ldc) = (a.data, a.ld, b.data, b.ld, c.ld);
+        let c = c.data;
         let mut i = 0;
         while i < m {
             let mr = MR.min(m - i);
@@ -311,31 +411,30 @@ impl Gemm for Portable {
     }
 }
 
+impl Gemm for Portable {
+    #[track_caller]
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        match a {
+            Lhs::Strided(a) => Portable::strided(c, a, b, accumulate),
+            Lhs::Im2col(_) => matmul_ref(c, a, b, accumulate),
+        }
+    }
+}
+
 /// The reference as a [`Gemm`] (for tests and as a last-resort fallback).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Reference;
 
 impl Gemm for Reference {
-    fn gemm(
-        &mut self,
-        m: usize,
-        n: usize,
-        k: usize,
-        a: &[f32],
-        lda: usize,
-        b: &[f32],
-        ldb: usize,
-        c: &mut [f32],
-        ldc: usize,
-        accumulate: bool,
-    ) {
-        gemm_ref(m, n, k, a, lda, b, ldb, c, ldc, accumulate);
+    #[track_caller]
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        matmul_ref(c, a, b, accumulate)
     }
 }
 
 /// Test suite shared by every [`Gemm`] implementation (the std crate runs it on its SIMD kernels too).
 pub mod suite {
-    use super::{gemm_ref, Gemm, PAD};
+    use super::{gemm_ref, Gemm, Im2col, Mat, MatMut, PAD};
 
     /// A fixed xorshift sequence of floats in [-1, 1) from `seed`, for the suite's operands (and callers' own
     /// kernel tests): the same inputs on every run and target.
@@ -384,8 +483,18 @@ pub mod suite {
                         b.iter_mut().for_each(|x| *x = next());
                         c1.iter_mut().for_each(|x| *x = next());
                         c2.copy_from_slice(c1);
-                        g.gemm(m, n, k, a, lda, b, ldb, c1, ldc, accumulate);
-                        gemm_ref(m, n, k, a, lda, b, ldb, c2, ldc, accumulate);
+                        g.matmul(
+                            MatMut::new(c1, m, n, ldc),
+                            Mat::new(a, m, k, lda).into(),
+                            Mat::new(b, k, n, ldb),
+                            accumulate,
+                        );
+                        gemm_ref(
+                            MatMut::new(c2, m, n, ldc),
+                            Mat::new(a, m, k, lda),
+                            Mat::new(b, k, n, ldb),
+                            accumulate,
+                        );
                         for i in 0..m {
                             for j in 0..ldc {
                                 let (x, y) = (c1[i * ldc + j], c2[i * ldc + j]);
@@ -421,7 +530,7 @@ pub mod suite {
         worst
     }
 
-    /// Runs `g.gemm_indirect` against materialised rows through [`gemm_ref`], over odd shapes and padding.
+    /// Runs `g.matmul` on im2col operands against materialised rows through [`gemm_ref`], over odd shapes and padding.
     pub fn check_indirect<G: Gemm>(g: &mut G, exact: bool) {
         let mut seed = 0x5151_7777u64;
         let mut next = move || {
@@ -471,21 +580,18 @@ pub mod suite {
                 }
             }
             // As one image, and as images of `m / 2` rows stacked 10 floats apart.
-            g.gemm_indirect(
-                m,
-                n,
-                taps,
-                ch,
-                &input,
-                &offsets,
-                m.max(1),
-                0,
-                &b,
-                40,
-                &mut c1,
-                40,
+            g.matmul(
+                MatMut::new(&mut c1, m, n, 40),
+                Im2col::new(&input, &offsets, m, taps, ch, m.max(1), 0).into(),
+                Mat::new(&b, taps * ch, n, 40),
+                false,
             );
-            gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
+            gemm_ref(
+                MatMut::new(&mut c2, m, n, 40),
+                Mat::new(&rows, m, k, k.max(1)),
+                Mat::new(&b, k, n, 40),
+                false,
+            );
             for i in 0..m {
                 for j in 0..n {
                     let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
@@ -524,10 +630,18 @@ pub mod suite {
                         || (m.div_ceil(half) - 1) * 10 + offsets[q] as usize + ch <= 700
                 });
                 if fits {
-                    g.gemm_indirect(
-                        m, n, taps, ch, &input, &offsets, half, 10, &b, 40, &mut c1, 40,
+                    g.matmul(
+                        MatMut::new(&mut c1, m, n, 40),
+                        Im2col::new(&input, &offsets, m, taps, ch, half, 10).into(),
+                        Mat::new(&b, taps * ch, n, 40),
+                        false,
                     );
-                    gemm_ref(m, n, k, &rows, k.max(1), &b, 40, &mut c2, 40, false);
+                    gemm_ref(
+                        MatMut::new(&mut c2, m, n, 40),
+                        Mat::new(&rows, m, k, k.max(1)),
+                        Mat::new(&b, k, n, 40),
+                        false,
+                    );
                     for i in 0..m {
                         for j in 0..n {
                             let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
@@ -568,21 +682,20 @@ pub mod suite {
                 for &accumulate in &[false, true] {
                     c_all[..m * n].iter_mut().for_each(|x| *x = next());
                     c_part[..m * n].copy_from_slice(&c_all[..m * n]);
-                    g.gemm(m, n, k, a, k, b, n, c_all, n, accumulate);
+                    g.matmul(
+                        MatMut::dense(c_all, m, n),
+                        Mat::dense(a, m, k).into(),
+                        Mat::dense(b, k, n),
+                        accumulate,
+                    );
                     for w in [1usize, 4, 7] {
                         let mut i = 0;
                         while i < m {
                             let h = w.min(m - i);
-                            g.gemm(
-                                h,
-                                n,
-                                k,
-                                &a[i * k..],
-                                k,
-                                b,
-                                n,
-                                &mut c_part[i * n..],
-                                n,
+                            g.matmul(
+                                MatMut::dense(&mut c_part[i * n..], h, n),
+                                Mat::dense(&a[i * k..], h, k).into(),
+                                Mat::dense(b, k, n),
                                 accumulate,
                             );
                             i += h;
@@ -624,13 +737,19 @@ pub mod suite {
             .for_each(|x| *x = next());
         for nb in 1..=8usize {
             let m = nb * img_rows;
-            g.gemm_indirect(
-                m, n, taps, ch, input, &offsets, img_rows, img_len, b, n, c_all, n,
+            g.matmul(
+                MatMut::dense(c_all, m, n),
+                Im2col::new(input, &offsets, m, taps, ch, img_rows, img_len).into(),
+                Mat::dense(b, taps * ch, n),
+                false,
             );
             for p in 0..nb {
                 let img = &input[p * img_len..(p + 1) * img_len];
-                g.gemm_indirect(
-                    img_rows, n, taps, ch, img, &offsets, img_rows, 0, b, n, c_one, n,
+                g.matmul(
+                    MatMut::dense(c_one, img_rows, n),
+                    Im2col::new(img, &offsets, img_rows, taps, ch, img_rows, 0).into(),
+                    Mat::dense(b, taps * ch, n),
+                    false,
                 );
                 for (q, (x, y)) in c_all[p * img_rows * n..(p + 1) * img_rows * n]
                     .iter()
@@ -665,10 +784,15 @@ mod tests {
     }
 
     #[test]
-    #[should_panic(expected = "gemm: C has")]
+    #[should_panic(expected = "destination has 3 elements")]
     fn short_output_is_a_contract_violation() {
         let a = [1.0f32; 4];
         let mut c = [0.0f32; 3];
-        Portable.gemm(2, 2, 2, &a, 2, &a, 2, &mut c, 2, false);
+        Portable.matmul(
+            MatMut::dense(&mut c, 2, 2),
+            Mat::dense(&a, 2, 2).into(),
+            Mat::dense(&a, 2, 2),
+            false,
+        );
     }
 }

@@ -6,6 +6,7 @@
 
 use super::act::{add_bias, leaky_relu, relu};
 use super::gemm::Gemm;
+use super::gemm::{Mat, MatMut};
 
 /// Activation applied after the bias.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -35,7 +36,7 @@ pub fn apply(act: Act, y: &mut [f32], rows: usize, w: usize, ld: usize) {
 /// `y = act(x . wt + b)`.
 ///
 /// # Panics
-/// On a shape mismatch (see [`Gemm::gemm`]) or if `b.len() != dout`.
+/// On a shape mismatch (see [`Gemm::matmul`]) or if `b.len() != dout`.
 #[track_caller]
 #[allow(clippy::too_many_arguments)]
 pub fn linear<G: Gemm>(
@@ -56,7 +57,12 @@ pub fn linear<G: Gemm>(
         "linear: weight has {} elements, expected {din} x {dout}",
         wt.len()
     );
-    g.gemm(rows, dout, din, x, ldx, wt, dout, y, ldy, false);
+    g.matmul(
+        MatMut::new(y, rows, dout, ldy),
+        Mat::new(x, rows, din, ldx).into(),
+        Mat::dense(wt, din, dout),
+        false,
+    );
     if let Some(b) = b {
         add_bias(y, rows, dout, ldy, b);
     }

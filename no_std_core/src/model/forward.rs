@@ -10,6 +10,7 @@
 //! that appear in its edges and only the destinations that have edges, aggregates, and adds its bias to every row
 //! (a destination without edges gets the bias alone, as in PyG). Finally `h_T = LayerNorm(h_T + ReLU(acc_T))`.
 
+use crate::kernels::gemm::{Im2col, Mat, MatMut};
 use core::fmt;
 
 use super::plan::{Plan, Region, PATCH_BATCH};
@@ -649,13 +650,21 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
         let rows = self.n[ti];
         let emb = m.lay.node_embed[ti];
         let hidden = &mut b.t1[..rows * h];
-        self.gemm
-            .gemm(rows, h, 4, x, 4, m.t(emb.l0().w()), h, hidden, h, false);
+        self.gemm.matmul(
+            MatMut::dense(hidden, rows, h),
+            Mat::dense(x, rows, 4).into(),
+            Mat::dense(m.t(emb.l0().w()), 4, h),
+            false,
+        );
         add_bias(hidden, rows, h, h, m.t(emb.l0().b()));
         crate::kernels::act::relu(hidden);
         let dst = &mut b.h[ti][..rows * h];
-        self.gemm
-            .gemm(rows, h, h, hidden, h, m.t(emb.l2().w()), h, dst, h, false);
+        self.gemm.matmul(
+            MatMut::dense(dst, rows, h),
+            Mat::dense(hidden, rows, h).into(),
+            Mat::dense(m.t(emb.l2().w()), h, h),
+            false,
+        );
         add_bias(dst, rows, h, h, m.t(emb.l2().b()));
         if t != NodeType::M {
             let te = m.d(m.der.te[ti], cfg.history_steps as usize * h);
@@ -719,7 +728,12 @@ fn hetero_layer<G: Gemm>(
         if root == usize::MAX {
             acc.iter_mut().for_each(|v| *v = 0.0);
         } else {
-            gemm.gemm(n[ti], h, h, b.h[ti], h, m.d(root, h * h), h, acc, h, false);
+            gemm.matmul(
+                MatMut::dense(acc, n[ti], h),
+                Mat::dense(b.h[ti], n[ti], h).into(),
+                Mat::dense(m.d(root, h * h), h, h),
+                false,
+            );
         }
     }
     let layer = m.lay.layer[si][l];
@@ -739,16 +753,10 @@ fn hetero_layer<G: Gemm>(
                 if n[d] > 0 {
                     mean_rows(&mut pair[h..], 2 * h, hid, rowptr, h);
                 }
-                gemm.gemm(
-                    n[d],
-                    h,
-                    2 * h,
-                    pair,
-                    2 * h,
-                    m.d(fold, 2 * h * h),
-                    h,
-                    &mut b.acc[d][..n[d] * h],
-                    h,
+                gemm.matmul(
+                    MatMut::dense(&mut b.acc[d][..n[d] * h], n[d], h),
+                    Mat::dense(pair, n[d], 2 * h).into(),
+                    Mat::dense(m.d(fold, 2 * h * h), 2 * h, h),
                     true,
                 );
                 add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
@@ -840,16 +848,31 @@ fn gat_relation<G: Gemm>(
     for (p, &s) in a.slist.iter().enumerate() {
         b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.s][s as usize * h..(s as usize + 1) * h]);
     }
-    gemm.gemm(nc, h, h, b.t1, h, m.t(a.w.lin_l().w()), h, b.xl, h, false);
+    gemm.matmul(
+        MatMut::dense(b.xl, nc, h),
+        Mat::dense(b.t1, nc, h).into(),
+        Mat::dense(m.t(a.w.lin_l().w()), h, h),
+        false,
+    );
     add_bias(b.xl, nc, h, h, m.t(a.w.lin_l().b()));
     // Destinations with edges, projected with lin_r.
     for (p, &d) in a.active.iter().enumerate() {
         b.t1[p * h..(p + 1) * h].copy_from_slice(&b.h[a.d][d as usize * h..(d as usize + 1) * h]);
     }
-    gemm.gemm(na, h, h, b.t1, h, m.t(a.w.lin_r().w()), h, b.xr, h, false);
+    gemm.matmul(
+        MatMut::dense(b.xr, na, h),
+        Mat::dense(b.t1, na, h).into(),
+        Mat::dense(m.t(a.w.lin_r().w()), h, h),
+        false,
+    );
     add_bias(b.xr, na, h, h, m.t(a.w.lin_r().b()));
     // Edge projections from the edge MLP's hidden layer (its last layer folded in).
-    gemm.gemm(ne, h, h, a.hid, h, m.d(a.fold, h * h), h, b.ee, h, false);
+    gemm.matmul(
+        MatMut::dense(b.ee, ne, h),
+        Mat::dense(a.hid, ne, h).into(),
+        Mat::dense(m.d(a.fold, h * h), h, h),
+        false,
+    );
     add_bias(b.ee, ne, h, h, m.d(a.fold + h * h, h));
     let acc = &mut b.acc[a.d][..a.n_dst * h];
     let ops = GatOperands {
@@ -922,31 +945,24 @@ fn map_context<G: Gemm, P: Probe>(
         let (w2, b2) = (m.t(ctx.l2().w()), m.t(ctx.l2().b()));
         let rows = n[t];
         let hidden = &mut b.t1[..rows * h];
-        gemm.gemm(rows, h, h, b.h[t], h, &w1[..h * h], h, hidden, h, false);
-        gemm.gemm(
-            rows,
-            h,
-            latent,
-            b.z[t],
-            latent,
-            &w1[h * h..],
-            h,
-            hidden,
-            h,
+        gemm.matmul(
+            MatMut::dense(hidden, rows, h),
+            Mat::dense(b.h[t], rows, h).into(),
+            Mat::dense(&w1[..h * h], h, h),
+            false,
+        );
+        gemm.matmul(
+            MatMut::dense(hidden, rows, h),
+            Mat::dense(b.z[t], rows, latent).into(),
+            Mat::dense(&w1[h * h..], latent, h),
             true,
         );
         add_bias(hidden, rows, h, h, b1);
         crate::kernels::act::relu(hidden);
-        gemm.gemm(
-            rows,
-            h,
-            h,
-            hidden,
-            h,
-            w2,
-            h,
-            &mut b.h[t][..rows * h],
-            h,
+        gemm.matmul(
+            MatMut::dense(&mut b.h[t][..rows * h], rows, h),
+            Mat::dense(hidden, rows, h).into(),
+            Mat::dense(w2, h, h),
             false,
         );
         add_bias(&mut b.h[t][..rows * h], rows, h, h, b2);
@@ -1051,37 +1067,30 @@ fn decode<G: Gemm>(
                 let (w0, b0) = (m.t(mlp.l0().w()), m.t(mlp.l0().b()));
                 let (w2, b2) = (m.t(mlp.l2().w()), m.t(mlp.l2().b()));
                 let hidden = &mut b.head_hid[..rows * h];
-                gemm.gemm(
-                    rows,
-                    h,
-                    h,
-                    b.z_agent[t],
-                    h,
-                    &w0[..h * h],
-                    h,
-                    hidden,
-                    h,
+                gemm.matmul(
+                    MatMut::dense(hidden, rows, h),
+                    Mat::dense(b.z_agent[t], rows, h).into(),
+                    Mat::dense(&w0[..h * h], h, h),
                     false,
                 );
                 if with_anchor {
                     // z_anchor rows of mode k are strided by K rows.
-                    gemm.gemm(
-                        rows,
-                        h,
-                        h,
-                        &b.z_anchor[k * h..],
-                        k_modes * h,
-                        &w0[h * h..],
-                        h,
-                        hidden,
-                        h,
+                    gemm.matmul(
+                        MatMut::dense(hidden, rows, h),
+                        Mat::new(&b.z_anchor[k * h..], rows, h, k_modes * h).into(),
+                        Mat::dense(&w0[h * h..], h, h),
                         true,
                     );
                 }
                 add_bias(hidden, rows, h, h, b0);
                 crate::kernels::act::relu(hidden);
                 let o = &mut b.head_out[..rows * width];
-                gemm.gemm(rows, width, h, hidden, h, w2, width, o, width, false);
+                gemm.matmul(
+                    MatMut::dense(o, rows, width),
+                    Mat::dense(hidden, rows, h).into(),
+                    Mat::dense(w2, h, width),
+                    false,
+                );
                 add_bias(o, rows, width, width, b2);
                 if traj {
                     for a in 0..rows {
@@ -1173,19 +1182,20 @@ fn encode_into<G: Gemm>(
                 _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
             };
             if gemm.prefers_indirect() {
-                gemm.gemm_indirect(
-                    nb * rows,
-                    geom.out_ch,
-                    geom.k * geom.k,
-                    geom.in_ch,
-                    src,
-                    offsets,
-                    rows,
-                    in_len,
-                    wt,
-                    geom.out_ch,
-                    dst,
-                    geom.out_ch,
+                gemm.matmul(
+                    MatMut::dense(dst, nb * rows, geom.out_ch),
+                    Im2col::new(
+                        src,
+                        offsets,
+                        nb * rows,
+                        geom.k * geom.k,
+                        geom.in_ch,
+                        rows,
+                        in_len,
+                    )
+                    .into(),
+                    Mat::dense(wt, (geom.k * geom.k) * geom.in_ch, geom.out_ch),
+                    false,
                 );
                 add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
                 crate::kernels::act::leaky_relu(dst, me.leaky_slope);

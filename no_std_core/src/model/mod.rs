@@ -20,6 +20,7 @@ pub mod input;
 pub mod plan;
 pub mod schedule;
 
+use crate::kernels::gemm::{Mat, MatMut};
 use core::fmt;
 
 use crate::config::ModelConfig;
@@ -278,7 +279,12 @@ fn fill_derived<'t, G: Gemm>(
     for a in 0..2 {
         let dst = &mut out[der.te[a]..der.te[a] + th * h];
         let enc = lay.time_enc[a];
-        g.gemm(th, h, h, tt, h, t(enc.w()), h, dst, h, false);
+        g.matmul(
+            MatMut::dense(dst, th, h),
+            Mat::dense(tt, th, h).into(),
+            Mat::dense(t(enc.w()), h, h),
+            false,
+        );
         add_bias(dst, th, h, h, t(enc.b()));
     }
     // Writes D = W2 . w into out[..H*H] and c = b2 . w (+ bias) into out[H*H..H*H + H], where W2, b2 are the last
@@ -287,8 +293,18 @@ fn fill_derived<'t, G: Gemm>(
         let l2 = lay.edge_embed[r].l2();
         let (w2, b2) = (t(l2.w()), t(l2.b()));
         let (dm, dc) = out.split_at_mut(h * h);
-        g.gemm(h, h, h, w2, h, w, h, dm, h, false);
-        g.gemm(1, h, h, b2, h, w, h, &mut dc[..h], h, false);
+        g.matmul(
+            MatMut::dense(dm, h, h),
+            Mat::dense(w2, h, h).into(),
+            Mat::dense(w, h, h),
+            false,
+        );
+        g.matmul(
+            MatMut::dense(&mut dc[..h], 1, h),
+            Mat::dense(b2, 1, h).into(),
+            Mat::dense(w, h, h),
+            false,
+        );
         if let Some(b) = bias {
             for (c, &v) in dc[..h].iter_mut().zip(b) {
                 *c += v;
