@@ -19,32 +19,6 @@ use trajgraph_core::kernels::gemm::{
 
 use super::{CpuKernels, GemmKind, IsaKernels};
 
-/// Runs `$kernel::<MR>` over full row blocks, then the remainder with its exact height.
-macro_rules! dispatch_rows {
-    ($kernel:ident, $mr:expr, $m:expr, $($args:tt)*) => {{
-        let mut i = 0;
-        while i + $mr <= $m {
-            $kernel::<$mr>(i, $($args)*);
-            i += $mr;
-        }
-        match $m - i {
-            0 => {}
-            1 => $kernel::<1>(i, $($args)*),
-            2 => $kernel::<2>(i, $($args)*),
-            3 => $kernel::<3>(i, $($args)*),
-            4 => $kernel::<4>(i, $($args)*),
-            5 => $kernel::<5>(i, $($args)*),
-            6 => $kernel::<6>(i, $($args)*),
-            7 => $kernel::<7>(i, $($args)*),
-            8 => $kernel::<8>(i, $($args)*),
-            9 => $kernel::<9>(i, $($args)*),
-            10 => $kernel::<10>(i, $($args)*),
-            11 => $kernel::<11>(i, $($args)*),
-            _ => unreachable!("remainder below the tile height"),
-        }
-    }};
-}
-
 /// Which instruction set a [`X86Gemm`] uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Isa {
@@ -203,29 +177,15 @@ impl X86Gemm {
             // that rows i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in
             // bounds, and `pack` holds k * nr floats.
             unsafe {
+                let rows = Dense {
+                    a: a.as_ptr(),
+                    lda,
+                    k,
+                };
+                let (bp, cj) = (self.pack.as_ptr(), c.as_mut_ptr().add(j));
                 match self.isa {
-                    Isa::Avx512 => avx512_panel(
-                        m,
-                        k,
-                        a.as_ptr(),
-                        lda,
-                        self.pack.as_ptr(),
-                        c.as_mut_ptr().add(j),
-                        ldc,
-                        w,
-                        accumulate,
-                    ),
-                    Isa::Avx2 => avx2_panel(
-                        m,
-                        k,
-                        a.as_ptr(),
-                        lda,
-                        self.pack.as_ptr(),
-                        c.as_mut_ptr().add(j),
-                        ldc,
-                        w,
-                        accumulate,
-                    ),
+                    Isa::Avx512 => avx512_panel(m, &rows, bp, cj, ldc, w, accumulate),
+                    Isa::Avx2 => avx2_panel(m, &rows, bp, cj, ldc, w, accumulate),
                 }
             }
             j += nr;
@@ -515,23 +475,10 @@ impl X86Gemm {
                     img_rows,
                     img_stride,
                 };
+                let (bp, cj) = (self.pack.as_ptr(), c.as_mut_ptr().add(j));
                 match self.isa {
-                    Isa::Avx512 => avx512_indirect_panel(
-                        m,
-                        &ind,
-                        self.pack.as_ptr(),
-                        c.as_mut_ptr().add(j),
-                        ldc,
-                        w,
-                    ),
-                    Isa::Avx2 => avx2_indirect_panel(
-                        m,
-                        &ind,
-                        self.pack.as_ptr(),
-                        c.as_mut_ptr().add(j),
-                        ldc,
-                        w,
-                    ),
+                    Isa::Avx512 => avx512_panel(m, &ind, bp, cj, ldc, w, false),
+                    Isa::Avx2 => avx2_panel(m, &ind, bp, cj, ldc, w, false),
                 }
             }
             j += nr;
@@ -568,329 +515,299 @@ impl Indirect {
     }
 }
 
+/// One register width's operations: the tile body ([`tile`]) is written once for AVX2 and AVX-512, whose only
+/// difference there is the vector width (8 or 16 floats; the tile is `MR` rows by two vectors).
+trait Simd: Copy {
+    /// Floats per register.
+    const W: usize;
+    /// Rows per full tile (what the register file holds: 2 accumulators per row plus operands).
+    const MR: usize;
+    /// # Safety (every method)
+    /// The instruction set is available; pointers are valid for the lanes used.
+    unsafe fn zero() -> Self;
+    unsafe fn splat(x: f32) -> Self;
+    unsafe fn load(p: *const f32) -> Self;
+    /// `a * b + acc`, one rounding.
+    unsafe fn fma(a: Self, b: Self, acc: Self) -> Self;
+    /// Writes lanes `0..w` (`1 <= w <= W`) of `v` to `p`, each added to the float there (`p + v`) when
+    /// `accumulate`; touches nothing past lane `w`.
+    unsafe fn store(p: *mut f32, v: Self, w: usize, accumulate: bool);
+}
+
+#[derive(Clone, Copy)]
+struct V512(__m512);
+
+impl Simd for V512 {
+    const W: usize = 16;
+    const MR: usize = 12;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        // SAFETY: AVX-512F is available (trait contract).
+        V512(unsafe { _mm512_setzero_ps() })
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        // SAFETY: as above.
+        V512(unsafe { _mm512_set1_ps(x) })
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        // SAFETY: `p` holds 16 floats (trait contract).
+        V512(unsafe { _mm512_loadu_ps(p) })
+    }
+    #[inline(always)]
+    unsafe fn fma(a: Self, b: Self, acc: Self) -> Self {
+        // SAFETY: as above.
+        V512(unsafe { _mm512_fmadd_ps(a.0, b.0, acc.0) })
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: Self, w: usize, accumulate: bool) {
+        let mask: __mmask16 = if w >= 16 {
+            0xFFFF
+        } else {
+            ((1u32 << w) - 1) as u16
+        };
+        // SAFETY: masked loads and stores touch lanes 0..w only, which `p` holds (trait contract).
+        unsafe {
+            let mut x = v.0;
+            if accumulate {
+                x = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, p), x);
+            }
+            _mm512_mask_storeu_ps(p, mask, x);
+        }
+    }
+}
+
+#[derive(Clone, Copy)]
+struct V256(__m256);
+
+impl Simd for V256 {
+    const W: usize = 8;
+    const MR: usize = 6;
+    #[inline(always)]
+    unsafe fn zero() -> Self {
+        // SAFETY: AVX2 is available (trait contract).
+        V256(unsafe { _mm256_setzero_ps() })
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self {
+        // SAFETY: as above.
+        V256(unsafe { _mm256_set1_ps(x) })
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self {
+        // SAFETY: `p` holds 8 floats (trait contract).
+        V256(unsafe { _mm256_loadu_ps(p) })
+    }
+    #[inline(always)]
+    unsafe fn fma(a: Self, b: Self, acc: Self) -> Self {
+        // SAFETY: AVX2 and FMA are available (trait contract).
+        V256(unsafe { _mm256_fmadd_ps(a.0, b.0, acc.0) })
+    }
+    #[inline(always)]
+    unsafe fn store(p: *mut f32, v: Self, w: usize, accumulate: bool) {
+        // SAFETY: `p` holds lanes 0..w (trait contract); a partial vector goes through a stack copy so that
+        // nothing past lane w is touched.
+        unsafe {
+            if w == 8 {
+                let mut x = v.0;
+                if accumulate {
+                    x = _mm256_add_ps(_mm256_loadu_ps(p), x);
+                }
+                _mm256_storeu_ps(p, x);
+            } else {
+                let mut lanes = [0.0f32; 8];
+                _mm256_storeu_ps(lanes.as_mut_ptr(), v.0);
+                for (col, &x) in lanes.iter().enumerate().take(w) {
+                    let dst = p.add(col);
+                    *dst = if accumulate { *dst + x } else { x };
+                }
+            }
+        }
+    }
+}
+
+/// Where a tile's rows of `A` come from: `segments()` runs of `seg_len()` consecutive floats per row, read in
+/// order (one run of `k` for the dense product; one of `ch` per convolution tap for the indirect one), so both
+/// products share the tile body and its reduction order (ascending `k`).
+trait Rows {
+    fn segments(&self) -> usize;
+    fn seg_len(&self) -> usize;
+    /// # Safety
+    /// `row` and `seg` lie inside the product the rows were made for.
+    unsafe fn row(&self, row: usize, seg: usize) -> *const f32;
+}
+
+/// The rows of a strided `A`.
+struct Dense {
+    a: *const f32,
+    lda: usize,
+    k: usize,
+}
+
+impl Rows for Dense {
+    #[inline(always)]
+    fn segments(&self) -> usize {
+        1
+    }
+    #[inline(always)]
+    fn seg_len(&self) -> usize {
+        self.k
+    }
+    #[inline(always)]
+    unsafe fn row(&self, row: usize, _seg: usize) -> *const f32 {
+        // SAFETY: row < m of the product (caller).
+        unsafe { self.a.add(row * self.lda) }
+    }
+}
+
+impl Rows for Indirect {
+    #[inline(always)]
+    fn segments(&self) -> usize {
+        self.taps
+    }
+    #[inline(always)]
+    fn seg_len(&self) -> usize {
+        self.ch
+    }
+    #[inline(always)]
+    unsafe fn row(&self, row: usize, seg: usize) -> *const f32 {
+        // SAFETY: forwarded (row < m, seg < taps).
+        unsafe { self.tap(row, seg) }
+    }
+}
+
+/// The `MR` rows from `i` of one packed panel (`bp`: `k` rows of `2 * V::W` floats) into columns `0..w` of `c`.
+/// Every output element is one FMA chain over `k` in ascending order from zero, then added to `c` when
+/// accumulating.
+///
 /// # Safety
-/// AVX-512F available; the `Indirect` contract holds for rows `0..m`; `bp` holds `taps * ch * 32` floats; `c`
-/// rows `0..m` of `w <= 32` floats at stride `ldc`.
-#[target_feature(enable = "avx512f")]
-unsafe fn avx512_indirect_panel(
-    m: usize,
-    ind: &Indirect,
+/// `V`'s instruction set is available; rows `i..i + MR` of `rows` are valid; `c` holds those rows of `w` floats
+/// at stride `ldc`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile<V: Simd, R: Rows, const MR: usize>(
+    i: usize,
+    rows: &R,
     bp: *const f32,
     c: *mut f32,
     ldc: usize,
     w: usize,
+    accumulate: bool,
 ) {
-    let m0: __mmask16 = if w >= 16 {
-        0xFFFF
-    } else {
-        ((1u32 << w) - 1) as u16
-    };
-    let m1: __mmask16 = if w >= 32 {
-        0xFFFF
-    } else if w <= 16 {
-        0
-    } else {
-        ((1u32 << (w - 16)) - 1) as u16
-    };
-    // SAFETY: forwarded from the caller's contract.
-    unsafe { dispatch_rows!(avx512_indirect_tile, 12, m, ind, bp, c, ldc, m0, m1) }
-}
-
-/// # Safety
-/// As [`avx512_indirect_panel`], for the `MR` rows starting at `i`.
-#[target_feature(enable = "avx512f")]
-#[inline]
-unsafe fn avx512_indirect_tile<const MR: usize>(
-    i: usize,
-    ind: &Indirect,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    m0: __mmask16,
-    m1: __mmask16,
-) {
-    // SAFETY (whole body): every pointer comes from the contract.
+    let nr = 2 * V::W;
+    // SAFETY (whole body): every pointer stays inside the ranges of the contract.
     unsafe {
-        let mut acc0 = [_mm512_setzero_ps(); MR];
-        let mut acc1 = [_mm512_setzero_ps(); MR];
-        let mut rows = [core::ptr::null::<f32>(); MR];
-        for t in 0..ind.taps {
-            for (r, p) in rows.iter_mut().enumerate() {
-                *p = ind.tap(i + r, t);
+        let mut acc0 = [V::zero(); MR];
+        let mut acc1 = [V::zero(); MR];
+        let mut ptr = [core::ptr::null::<f32>(); MR];
+        let len = rows.seg_len();
+        for s in 0..rows.segments() {
+            for (r, p) in ptr.iter_mut().enumerate() {
+                *p = rows.row(i + r, s);
             }
-            let bt = bp.add(t * ind.ch * 32);
-            for ci in 0..ind.ch {
-                let b0 = _mm512_loadu_ps(bt.add(ci * 32));
-                let b1 = _mm512_loadu_ps(bt.add(ci * 32 + 16));
+            let bs = bp.add(s * len * nr);
+            for ci in 0..len {
+                let b0 = V::load(bs.add(ci * nr));
+                let b1 = V::load(bs.add(ci * nr + V::W));
                 for r in 0..MR {
-                    let av = _mm512_set1_ps(*rows[r].add(ci));
-                    acc0[r] = _mm512_fmadd_ps(av, b0, acc0[r]);
-                    acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
+                    let av = V::splat(*ptr[r].add(ci));
+                    acc0[r] = V::fma(av, b0, acc0[r]);
+                    acc1[r] = V::fma(av, b1, acc1[r]);
                 }
             }
         }
         for r in 0..MR {
             let crow = c.add((i + r) * ldc);
-            _mm512_mask_storeu_ps(crow, m0, acc0[r]);
-            // wrapping_add: with w <= 16 the second half is fully masked and may lie past the end of C, where
-            // an in-bounds `add` would be undefined behaviour (the masked store touches nothing).
-            _mm512_mask_storeu_ps(crow.wrapping_add(16), m1, acc1[r]);
+            V::store(crow, acc0[r], w.min(V::W), accumulate);
+            if w > V::W {
+                V::store(crow.add(V::W), acc1[r], w - V::W, accumulate);
+            }
         }
     }
 }
 
+/// Every row block of one packed panel: full `V::MR`-row tiles, then the remainder with its exact height.
+///
 /// # Safety
-/// AVX2 and FMA available; as [`avx512_indirect_panel`] with `bp` of `taps * ch * 16` floats and `w <= 16`.
-#[target_feature(enable = "avx2,fma")]
-unsafe fn avx2_indirect_panel(
+/// As [`tile`], for rows `0..m`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn panel<V: Simd, R: Rows>(
     m: usize,
-    ind: &Indirect,
+    rows: &R,
     bp: *const f32,
     c: *mut f32,
     ldc: usize,
     w: usize,
+    accumulate: bool,
 ) {
-    // SAFETY: forwarded from the caller's contract.
+    // SAFETY: forwarded; every tile's rows lie below m.
     unsafe {
         let mut i = 0;
-        while i + 6 <= m {
-            avx2_indirect_tile::<6>(i, ind, bp, c, ldc, w);
-            i += 6;
-        }
-        match m - i {
-            0 => {}
-            1 => avx2_indirect_tile::<1>(i, ind, bp, c, ldc, w),
-            2 => avx2_indirect_tile::<2>(i, ind, bp, c, ldc, w),
-            3 => avx2_indirect_tile::<3>(i, ind, bp, c, ldc, w),
-            4 => avx2_indirect_tile::<4>(i, ind, bp, c, ldc, w),
-            5 => avx2_indirect_tile::<5>(i, ind, bp, c, ldc, w),
-            _ => unreachable!("remainder below the tile height"),
-        }
-    }
-}
-
-/// # Safety
-/// As [`avx2_indirect_panel`], for the `MR` rows starting at `i`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-unsafe fn avx2_indirect_tile<const MR: usize>(
-    i: usize,
-    ind: &Indirect,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    w: usize,
-) {
-    // SAFETY (whole body): every pointer comes from the contract; partial panels go through a stack tile.
-    unsafe {
-        let mut acc0 = [_mm256_setzero_ps(); MR];
-        let mut acc1 = [_mm256_setzero_ps(); MR];
-        let mut rows = [core::ptr::null::<f32>(); MR];
-        for t in 0..ind.taps {
-            for (r, p) in rows.iter_mut().enumerate() {
-                *p = ind.tap(i + r, t);
-            }
-            let bt = bp.add(t * ind.ch * 16);
-            for ci in 0..ind.ch {
-                let b0 = _mm256_loadu_ps(bt.add(ci * 16));
-                let b1 = _mm256_loadu_ps(bt.add(ci * 16 + 8));
-                for r in 0..MR {
-                    let av = _mm256_set1_ps(*rows[r].add(ci));
-                    acc0[r] = _mm256_fmadd_ps(av, b0, acc0[r]);
-                    acc1[r] = _mm256_fmadd_ps(av, b1, acc1[r]);
-                }
-            }
-        }
-        for r in 0..MR {
-            let crow = c.add((i + r) * ldc);
-            let mut tile = [0.0f32; 16];
-            _mm256_storeu_ps(tile.as_mut_ptr(), acc0[r]);
-            _mm256_storeu_ps(tile.as_mut_ptr().add(8), acc1[r]);
-            for (col, &v) in tile.iter().enumerate().take(w) {
-                *crow.add(col) = v;
-            }
-        }
-    }
-}
-
-/// # Safety
-/// AVX-512F available; `a` valid for rows `0..m` of `k` floats at stride `lda`; `bp` for `k * 32` floats; `c` for
-/// rows `0..m` of `w <= 32` floats at stride `ldc`.
-#[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn avx512_panel(
-    m: usize,
-    k: usize,
-    a: *const f32,
-    lda: usize,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    w: usize,
-    accumulate: bool,
-) {
-    let m0: __mmask16 = if w >= 16 {
-        0xFFFF
-    } else {
-        ((1u32 << w) - 1) as u16
-    };
-    let m1: __mmask16 = if w >= 32 {
-        0xFFFF
-    } else if w <= 16 {
-        0
-    } else {
-        ((1u32 << (w - 16)) - 1) as u16
-    };
-    // SAFETY: forwarded from the caller's contract.
-    unsafe {
-        dispatch_rows!(
-            avx512_tile,
-            12,
-            m,
-            k,
-            a,
-            lda,
-            bp,
-            c,
-            ldc,
-            m0,
-            m1,
-            accumulate
-        )
-    }
-}
-
-/// # Safety
-/// As [`avx512_panel`], for the `MR` rows starting at `i`.
-#[target_feature(enable = "avx512f")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn avx512_tile<const MR: usize>(
-    i: usize,
-    k: usize,
-    a: *const f32,
-    lda: usize,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    m0: __mmask16,
-    m1: __mmask16,
-    accumulate: bool,
-) {
-    // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees.
-    unsafe {
-        let mut acc0 = [_mm512_setzero_ps(); MR];
-        let mut acc1 = [_mm512_setzero_ps(); MR];
-        let arow = a.add(i * lda);
-        for p in 0..k {
-            let b0 = _mm512_loadu_ps(bp.add(p * 32));
-            let b1 = _mm512_loadu_ps(bp.add(p * 32 + 16));
-            for r in 0..MR {
-                let av = _mm512_set1_ps(*arow.add(r * lda + p));
-                acc0[r] = _mm512_fmadd_ps(av, b0, acc0[r]);
-                acc1[r] = _mm512_fmadd_ps(av, b1, acc1[r]);
-            }
-        }
-        for r in 0..MR {
-            let crow = c.add((i + r) * ldc);
-            let (mut v0, mut v1) = (acc0[r], acc1[r]);
-            // wrapping_add: as in avx512_indirect_tile, the fully masked second half may lie past C's end.
-            if accumulate {
-                v0 = _mm512_add_ps(_mm512_maskz_loadu_ps(m0, crow), v0);
-                v1 = _mm512_add_ps(_mm512_maskz_loadu_ps(m1, crow.wrapping_add(16)), v1);
-            }
-            _mm512_mask_storeu_ps(crow, m0, v0);
-            _mm512_mask_storeu_ps(crow.wrapping_add(16), m1, v1);
-        }
-    }
-}
-
-/// # Safety
-/// AVX2 and FMA available; as [`avx512_panel`] with `bp` holding `k * 16` floats and `w <= 16`.
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn avx2_panel(
-    m: usize,
-    k: usize,
-    a: *const f32,
-    lda: usize,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    w: usize,
-    accumulate: bool,
-) {
-    let mut i = 0;
-    // SAFETY: forwarded from the caller's contract.
-    unsafe {
-        while i + 6 <= m {
-            avx2_tile::<6>(i, k, a, lda, bp, c, ldc, w, accumulate);
-            i += 6;
-        }
-        match m - i {
-            0 => {}
-            1 => avx2_tile::<1>(i, k, a, lda, bp, c, ldc, w, accumulate),
-            2 => avx2_tile::<2>(i, k, a, lda, bp, c, ldc, w, accumulate),
-            3 => avx2_tile::<3>(i, k, a, lda, bp, c, ldc, w, accumulate),
-            4 => avx2_tile::<4>(i, k, a, lda, bp, c, ldc, w, accumulate),
-            5 => avx2_tile::<5>(i, k, a, lda, bp, c, ldc, w, accumulate),
-            _ => unreachable!("remainder below the tile height"),
-        }
-    }
-}
-
-/// # Safety
-/// As [`avx2_panel`], for the `MR` rows starting at `i`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-#[allow(clippy::too_many_arguments)]
-unsafe fn avx2_tile<const MR: usize>(
-    i: usize,
-    k: usize,
-    a: *const f32,
-    lda: usize,
-    bp: *const f32,
-    c: *mut f32,
-    ldc: usize,
-    w: usize,
-    accumulate: bool,
-) {
-    // SAFETY (whole body): pointer offsets stay inside the ranges the caller guarantees; partial panels go
-    // through a stack tile so that nothing beyond column w is touched.
-    unsafe {
-        let mut acc0 = [_mm256_setzero_ps(); MR];
-        let mut acc1 = [_mm256_setzero_ps(); MR];
-        let arow = a.add(i * lda);
-        for p in 0..k {
-            let b0 = _mm256_loadu_ps(bp.add(p * 16));
-            let b1 = _mm256_loadu_ps(bp.add(p * 16 + 8));
-            for r in 0..MR {
-                let av = _mm256_set1_ps(*arow.add(r * lda + p));
-                acc0[r] = _mm256_fmadd_ps(av, b0, acc0[r]);
-                acc1[r] = _mm256_fmadd_ps(av, b1, acc1[r]);
-            }
-        }
-        for r in 0..MR {
-            let crow = c.add((i + r) * ldc);
-            if w == 16 {
-                let (mut v0, mut v1) = (acc0[r], acc1[r]);
-                if accumulate {
-                    v0 = _mm256_add_ps(_mm256_loadu_ps(crow), v0);
-                    v1 = _mm256_add_ps(_mm256_loadu_ps(crow.add(8)), v1);
-                }
-                _mm256_storeu_ps(crow, v0);
-                _mm256_storeu_ps(crow.add(8), v1);
+        while i + V::MR <= m {
+            if V::MR == 12 {
+                tile::<V, R, 12>(i, rows, bp, c, ldc, w, accumulate);
             } else {
-                let mut tile = [0.0f32; 16];
-                _mm256_storeu_ps(tile.as_mut_ptr(), acc0[r]);
-                _mm256_storeu_ps(tile.as_mut_ptr().add(8), acc1[r]);
-                for (col, &v) in tile.iter().enumerate().take(w) {
-                    let dst = crow.add(col);
-                    *dst = if accumulate { *dst + v } else { v };
-                }
+                tile::<V, R, 6>(i, rows, bp, c, ldc, w, accumulate);
             }
+            i += V::MR;
+        }
+        let t = (i, rows, bp, c, ldc, w, accumulate);
+        match m - i {
+            0 => {}
+            1 => tile::<V, R, 1>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            2 => tile::<V, R, 2>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            3 => tile::<V, R, 3>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            4 => tile::<V, R, 4>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            5 => tile::<V, R, 5>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            6 if V::MR > 6 => tile::<V, R, 6>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            7 if V::MR > 7 => tile::<V, R, 7>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            8 if V::MR > 8 => tile::<V, R, 8>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            9 if V::MR > 9 => tile::<V, R, 9>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            10 if V::MR > 10 => tile::<V, R, 10>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            11 if V::MR > 11 => tile::<V, R, 11>(t.0, t.1, t.2, t.3, t.4, t.5, t.6),
+            _ => unreachable!("remainder below the tile height"),
         }
     }
+}
+
+/// [`panel`] with AVX-512F code generation.
+///
+/// # Safety
+/// AVX-512F available; as [`tile`] for rows `0..m` with `2 * 16`-float panel rows and `w <= 32`.
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx512_panel<R: Rows>(
+    m: usize,
+    rows: &R,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded; the instruction set is this function's.
+    unsafe { panel::<V512, R>(m, rows, bp, c, ldc, w, accumulate) }
+}
+
+/// [`panel`] with AVX2 + FMA code generation.
+///
+/// # Safety
+/// AVX2 and FMA available; as [`tile`] for rows `0..m` with `2 * 8`-float panel rows and `w <= 16`.
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn avx2_panel<R: Rows>(
+    m: usize,
+    rows: &R,
+    bp: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    w: usize,
+    accumulate: bool,
+) {
+    // SAFETY: forwarded; the instruction set is this function's.
+    unsafe { panel::<V256, R>(m, rows, bp, c, ldc, w, accumulate) }
 }
 
 /// Independent FMA chains of the AVX2 peak loop: enough to cover the FMA latency on two pipes (4-5 cycles x 2),
