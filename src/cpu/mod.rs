@@ -11,6 +11,8 @@
 pub mod fpmode;
 #[cfg(target_arch = "aarch64")]
 pub mod neon;
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+mod rows;
 pub mod split;
 #[cfg(target_arch = "x86_64")]
 pub mod x86;

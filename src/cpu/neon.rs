@@ -20,9 +20,10 @@
 use core::arch::aarch64::*;
 
 use trajgraph_core::kernels::gemm::{
-    check_product, gemm_indirect_ref, Gemm, Lhs, Mat, MatMut, Portable, PAD,
+    check_product, gemm_indirect_ref, Gemm, Lhs, Mat, MatMut, Portable,
 };
 
+use super::rows::{Dense, Indirect, Rows};
 use super::{CpuKernels, GemmKind, IsaKernels};
 
 /// The NEON kernels in the ISA registry (`super::registry`).
@@ -104,67 +105,6 @@ impl NeonGemm {
 
     fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
         super::pack_panel(&mut self.pack, NR, k, b, ldb, j, w);
-    }
-}
-
-/// Where the rows of `A` come from: `segments()` pieces of `seg_len()` floats per row, in ascending `k` order.
-trait Rows {
-    fn segments(&self) -> usize;
-    fn seg_len(&self) -> usize;
-    /// # Safety
-    /// `row` is a row of the product, `seg < segments()`; the pointer is valid for `seg_len()` floats.
-    unsafe fn row(&self, row: usize, seg: usize) -> *const f32;
-}
-
-struct Dense {
-    a: *const f32,
-    lda: usize,
-    k: usize,
-}
-
-impl Rows for Dense {
-    fn segments(&self) -> usize {
-        1
-    }
-    fn seg_len(&self) -> usize {
-        self.k
-    }
-    #[inline(always)]
-    unsafe fn row(&self, row: usize, _seg: usize) -> *const f32 {
-        // SAFETY: forwarded from the caller (row inside A).
-        unsafe { self.a.add(row * self.lda) }
-    }
-}
-
-struct Indirect {
-    input: *const f32,
-    offsets: *const u32,
-    zeros: *const f32,
-    taps: usize,
-    ch: usize,
-    img_rows: usize,
-    img_stride: usize,
-}
-
-impl Rows for Indirect {
-    fn segments(&self) -> usize {
-        self.taps
-    }
-    fn seg_len(&self) -> usize {
-        self.ch
-    }
-    #[inline(always)]
-    unsafe fn row(&self, row: usize, t: usize) -> *const f32 {
-        // SAFETY: forwarded from the caller; PAD taps read the zero vector.
-        unsafe {
-            let o = *self.offsets.add((row % self.img_rows) * self.taps + t);
-            if o == PAD {
-                self.zeros
-            } else {
-                self.input
-                    .add((row / self.img_rows) * self.img_stride + o as usize)
-            }
-        }
     }
 }
 

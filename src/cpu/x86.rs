@@ -17,6 +17,7 @@ use trajgraph_core::kernels::gemm::{
     check_product, gemm_indirect_ref, Gemm, Im2col, Lhs, Mat, MatMut, Portable, PAD,
 };
 
+use super::rows::{Dense, Indirect, Rows};
 use super::{CpuKernels, GemmKind, IsaKernels};
 
 /// Which instruction set a [`X86Gemm`] uses.
@@ -486,35 +487,6 @@ impl X86Gemm {
     }
 }
 
-/// Where the rows of an indirect product come from.
-struct Indirect {
-    input: *const f32,
-    offsets: *const u32,
-    zeros: *const f32,
-    taps: usize,
-    ch: usize,
-    img_rows: usize,
-    img_stride: usize,
-}
-
-impl Indirect {
-    /// # Safety
-    /// `row < m` and `t < taps` of the product this was made for.
-    #[inline(always)]
-    unsafe fn tap(&self, row: usize, t: usize) -> *const f32 {
-        // SAFETY: forwarded from the caller; PAD taps read the zero vector.
-        unsafe {
-            let o = *self.offsets.add((row % self.img_rows) * self.taps + t);
-            if o == PAD {
-                self.zeros
-            } else {
-                self.input
-                    .add((row / self.img_rows) * self.img_stride + o as usize)
-            }
-        }
-    }
-}
-
 /// One register width's operations: the tile body ([`tile`]) is written once for AVX2 and AVX-512, whose only
 /// difference there is the vector width (8 or 16 floats; the tile is `MR` rows by two vectors).
 trait Simd: Copy {
@@ -624,56 +596,6 @@ impl Simd for V256 {
                 }
             }
         }
-    }
-}
-
-/// Where a tile's rows of `A` come from: `segments()` runs of `seg_len()` consecutive floats per row, read in
-/// order (one run of `k` for the dense product; one of `ch` per convolution tap for the indirect one), so both
-/// products share the tile body and its reduction order (ascending `k`).
-trait Rows {
-    fn segments(&self) -> usize;
-    fn seg_len(&self) -> usize;
-    /// # Safety
-    /// `row` and `seg` lie inside the product the rows were made for.
-    unsafe fn row(&self, row: usize, seg: usize) -> *const f32;
-}
-
-/// The rows of a strided `A`.
-struct Dense {
-    a: *const f32,
-    lda: usize,
-    k: usize,
-}
-
-impl Rows for Dense {
-    #[inline(always)]
-    fn segments(&self) -> usize {
-        1
-    }
-    #[inline(always)]
-    fn seg_len(&self) -> usize {
-        self.k
-    }
-    #[inline(always)]
-    unsafe fn row(&self, row: usize, _seg: usize) -> *const f32 {
-        // SAFETY: row < m of the product (caller).
-        unsafe { self.a.add(row * self.lda) }
-    }
-}
-
-impl Rows for Indirect {
-    #[inline(always)]
-    fn segments(&self) -> usize {
-        self.taps
-    }
-    #[inline(always)]
-    fn seg_len(&self) -> usize {
-        self.ch
-    }
-    #[inline(always)]
-    unsafe fn row(&self, row: usize, seg: usize) -> *const f32 {
-        // SAFETY: forwarded (row < m, seg < taps).
-        unsafe { self.tap(row, seg) }
     }
 }
 
