@@ -7,7 +7,9 @@
 //! (wgpu) implements the same steps over its own buffers.
 //!
 //! [`Step::regions`] says which arena regions of a [`Plan`] a step writes (its outputs and its scratch), so a
-//! backend that keeps data on a device knows what each step produces and what it may overwrite.
+//! backend that keeps data on a device knows what each step produces and what it may overwrite;
+//! [`Step::weights`] which weight groups (typed handles of `manifest::layout`) define it, so that it knows what
+//! to upload where. Every tensor of the manifest belongs to exactly one step (tested).
 //!
 //! The order (MODEL.md section 4): `Edges` for every relation (CSR and edge-MLP hidden layer) -> `Embed` per node
 //! type -> `Hetero` layers of the Agent, Map and Fusion stages -> `MapContext` (MA) -> `Hetero` layers of Merge ->
@@ -16,6 +18,7 @@
 use super::forward::{Mark, Probe};
 use super::plan::{Plan, Region};
 use crate::config::ModelConfig;
+use crate::manifest::{Gat, Head, Layer, Layout, Linear, Mlp};
 use crate::schema::{NodeType, Op, Stage, MAX_RELATIONS};
 
 /// One step of the forward pass.
@@ -294,6 +297,61 @@ impl Step {
     }
 }
 
+/// The weight groups that define a step, as typed handles into the manifest ([`crate::manifest::layout`]). Some
+/// are folded into derived tensors at init (`Model::fill_derived`): the time encoding into the embedding's tables,
+/// and each edge MLP's last layer into the products of the layers and anchors that read the relation.
+#[derive(Clone, Copy, Debug)]
+pub enum StepWeights<'l> {
+    /// The relation's edge MLP.
+    Edges(Mlp),
+    /// The node embedding; for agent types also the time encoding Linear and the index of `time_table`.
+    Embed {
+        mlp: Mlp,
+        time: Option<(Linear, usize)>,
+    },
+    /// The layer's relations and LayerNorms.
+    Hetero(Layer),
+    /// The map-context MLPs (rb, nrb) and the encoder's layers.
+    MapContext {
+        ctx: &'l [Mlp],
+        encoder: &'l [Linear],
+    },
+    /// None.
+    Gather,
+    /// One GATv2 per mode.
+    Anchors(&'l [Gat]),
+    /// The heads per mode of rb and of nrb agents.
+    Decode { rb: &'l [Head], nrb: &'l [Head] },
+}
+
+impl Step {
+    /// The weight groups of `lay` (the layout of `cfg`) that define this step.
+    pub fn weights<'l>(&self, cfg: &ModelConfig, lay: &'l Layout) -> StepWeights<'l> {
+        let modes = cfg.num_modes as usize;
+        match *self {
+            Step::Edges { relation } => StepWeights::Edges(lay.edge_embed[relation as usize]),
+            Step::Embed { ty } => StepWeights::Embed {
+                mlp: lay.node_embed[ty.index()],
+                time: (ty != NodeType::M).then(|| (lay.time_enc[ty.index()], lay.time_table)),
+            },
+            Step::Hetero { stage, layer } => {
+                let si = Stage::ALL.iter().position(|&s| s == stage).unwrap_or(0);
+                StepWeights::Hetero(lay.layer[si][layer as usize])
+            }
+            Step::MapContext => StepWeights::MapContext {
+                ctx: &lay.map_ctx,
+                encoder: &lay.map_enc[..cfg.map_encoder.n_layers as usize],
+            },
+            Step::Gather => StepWeights::Gather,
+            Step::Anchors => StepWeights::Anchors(&lay.anchor[..modes]),
+            Step::Decode => StepWeights::Decode {
+                rb: &lay.heads[0][..modes],
+                nrb: &lay.heads[1][..modes],
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -337,6 +395,87 @@ mod tests {
         let pos = |want: Item| s.items().iter().position(|&i| i == want);
         assert!(pos(Item::Mark(Mark::Fusion)) < pos(Item::Run(Step::MapContext)));
         assert!(pos(Item::Run(Step::MapContext)) < pos(Item::Mark(Mark::Merge)));
+    }
+
+    /// Every tensor of the manifest belongs to exactly one step's weights (nothing unused, nothing twice), for the
+    /// paper model and its HG-only variant.
+    #[test]
+    fn every_tensor_belongs_to_exactly_one_step() {
+        use crate::manifest::{layout, RelWeights};
+        let mut hg = ModelConfig::paper();
+        hg.map_ae = false;
+        hg.anchors = false;
+        for cfg in [ModelConfig::paper(), hg] {
+            let lay = layout(&cfg);
+            let mut seen = [0u8; 4096];
+            assert!(lay.count <= seen.len());
+            let mut mark = |i: usize| seen[i] += 1;
+            fn lin(l: Linear, mark: &mut dyn FnMut(usize)) {
+                mark(l.w());
+                mark(l.b());
+            }
+            fn mlp(m: Mlp, mark: &mut dyn FnMut(usize)) {
+                lin(m.l0(), mark);
+                lin(m.l2(), mark);
+            }
+            fn gat(g: Gat, mark: &mut dyn FnMut(usize)) {
+                lin(g.lin_l(), mark);
+                lin(g.lin_r(), mark);
+                mark(g.lin_edge());
+                mark(g.att());
+                mark(g.bias());
+            }
+            for step in Schedule::new(&cfg).steps() {
+                match step.weights(&cfg, &lay) {
+                    StepWeights::Edges(m) => mlp(m, &mut mark),
+                    StepWeights::Embed { mlp: m, time } => {
+                        mlp(m, &mut mark);
+                        if let Some((t, table)) = time {
+                            lin(t, &mut mark);
+                            // The table is shared by both agent types' time encodings: listed by each.
+                            if step == (Step::Embed { ty: NodeType::Rb }) {
+                                mark(table);
+                            }
+                        }
+                    }
+                    StepWeights::Hetero(layer) => {
+                        let Step::Hetero { stage, .. } = step else {
+                            unreachable!()
+                        };
+                        for (_, w) in layer.relations(&cfg, stage) {
+                            match w {
+                                RelWeights::Egcn(e) => {
+                                    for i in [e.msg_h(), e.msg_e(), e.msg_b(), e.root()] {
+                                        mark(i);
+                                    }
+                                }
+                                RelWeights::Gat(g) => gat(g, &mut mark),
+                            }
+                        }
+                        for pos in 0..cfg.stage_dst_types(stage).len() {
+                            let n = layer.norm(&cfg, stage, pos);
+                            mark(n.gamma());
+                            mark(n.beta());
+                        }
+                    }
+                    StepWeights::MapContext { ctx, encoder } => {
+                        ctx.iter().for_each(|&m| mlp(m, &mut mark));
+                        encoder.iter().for_each(|&l| lin(l, &mut mark));
+                    }
+                    StepWeights::Gather => {}
+                    StepWeights::Anchors(g) => g.iter().for_each(|&g| gat(g, &mut mark)),
+                    StepWeights::Decode { rb, nrb } => {
+                        for h in rb.iter().chain(nrb) {
+                            mlp(h.traj, &mut mark);
+                            mlp(h.score, &mut mark);
+                        }
+                    }
+                }
+            }
+            for (i, &n) in seen[..lay.count].iter().enumerate() {
+                assert_eq!(n, 1, "tensor {i} belongs to {n} steps");
+            }
+        }
     }
 
     #[test]
