@@ -477,22 +477,7 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
             Step::Embed { ty } => self.embed(ty, probe),
             Step::Hetero { stage, layer } => {
                 let l = layer as usize;
-                let hid = Hidden {
-                    data: &*self.hid,
-                    base: self.hid_base,
-                };
-                hetero_layer(
-                    self.m,
-                    self.plan,
-                    stage,
-                    l,
-                    &self.n,
-                    &self.runs,
-                    self.iarena,
-                    &hid,
-                    &mut self.b,
-                    self.gemm,
-                );
+                hetero_layer(self, stage, l);
                 let h = self.m.cfg.hidden as usize;
                 for t in self.m.cfg.stage_dst_types(stage) {
                     record(
@@ -519,21 +504,7 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
             }
             Step::Gather => self.gather(probe),
             Step::Anchors => {
-                let hid = Hidden {
-                    data: &*self.hid,
-                    base: self.hid_base,
-                };
-                anchors(
-                    self.m,
-                    self.plan,
-                    self.g,
-                    &self.n,
-                    &self.runs,
-                    self.iarena,
-                    &hid,
-                    &mut self.b,
-                    self.gemm,
-                );
+                anchors(self);
                 let h = self.m.cfg.hidden as usize;
                 record(
                     probe,
@@ -702,19 +673,13 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn hetero_layer<G: Gemm>(
-    m: &Model<'_>,
-    plan: &Plan,
-    stage: Stage,
-    l: usize,
-    n: &[usize; 3],
-    runs: &[RelRun],
-    iarena: &[u32],
-    hid: &Hidden<'_>,
-    b: &mut Bufs<'_>,
-    gemm: &mut G,
-) {
+fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize) {
+    let (m, plan, n, runs) = (x.m, x.plan, &x.n, &x.runs);
+    let (iarena, b, gemm) = (&*x.iarena, &mut x.b, &mut *x.gemm);
+    let hid = &Hidden {
+        data: &*x.hid,
+        base: x.hid_base,
+    };
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let heads = cfg.gat_heads as usize;
@@ -976,18 +941,13 @@ fn map_context<G: Gemm, P: Probe>(
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn anchors<G: Gemm>(
-    m: &Model<'_>,
-    plan: &Plan,
-    g: &GraphInput<'_>,
-    n: &[usize; 3],
-    runs: &[RelRun],
-    iarena: &[u32],
-    hid: &Hidden<'_>,
-    b: &mut Bufs<'_>,
-    gemm: &mut G,
-) {
+fn anchors<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>) {
+    let (m, plan, g, n, runs) = (x.m, x.plan, x.g, &x.n, &x.runs);
+    let (iarena, b, gemm) = (&*x.iarena, &mut x.b, &mut *x.gemm);
+    let hid = &Hidden {
+        data: &*x.hid,
+        base: x.hid_base,
+    };
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let k_modes = cfg.num_modes as usize;
