@@ -274,14 +274,11 @@ impl<'a> Obj<'a> {
     }
 }
 
-/// JSON keys that are not fields of the model ([`FIELDS`]): (object, key).
-const JSON_ONLY: [(&str, &str); 5] = [
-    ("$", "schema"),
-    ("$", "schema_version"),
-    ("$", "name"),
-    ("$", "train"),
-    ("$.graph", "classes"),
-];
+/// JSON keys that are not fields of the model ([`FIELDS`]): (object, key), listed before and after the fields'
+/// keys, so that "missing field(s)" lists keys in the order the reference's parser does.
+const JSON_ONLY_FIRST: [(&str, &str); 3] =
+    [("$", "schema"), ("$", "schema_version"), ("$", "name")];
+const JSON_ONLY_LAST: [(&str, &str); 2] = [("$", "train"), ("$.graph", "classes")];
 const CLASS_KEYS: [&str; 2] = ["rb", "nrb"];
 const TRAIN_KEYS: [&str; 6] = [
     "epochs",
@@ -292,10 +289,16 @@ const TRAIN_KEYS: [&str; 6] = [
     "weight_decay",
 ];
 
-/// The keys object `obj` must have: the next path segment of every field under it (in [`FIELDS`] order), then
+/// The keys object `obj` must have: the next path segment of every field under it (in [`FIELDS`] order), between
 /// its JSON-only keys.
 fn keys_of(obj: &str) -> Vec<&'static str> {
-    let mut keys = Vec::new();
+    let only = |list: &[(&str, &'static str)]| -> Vec<&'static str> {
+        list.iter()
+            .filter(|(o, _)| *o == obj)
+            .map(|(_, k)| *k)
+            .collect()
+    };
+    let mut keys = only(&JSON_ONLY_FIRST);
     for f in &FIELDS {
         let under = f.path.strip_prefix(obj).and_then(|r| r.strip_prefix('.'));
         if let Some(k) = under.and_then(|r| r.split('.').next()) {
@@ -304,7 +307,7 @@ fn keys_of(obj: &str) -> Vec<&'static str> {
             }
         }
     }
-    keys.extend(JSON_ONLY.iter().filter(|(o, _)| *o == obj).map(|(_, k)| *k));
+    keys.extend(only(&JSON_ONLY_LAST));
     keys
 }
 

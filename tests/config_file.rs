@@ -92,6 +92,34 @@ fn bad_configs_name_the_field() {
     );
 }
 
+/// With several faults the first one reported is the one the reference's parser reports: keys in its order, and
+/// each rule that relates fields checked right after the field it belongs to.
+#[test]
+fn several_faults_report_the_references_first_one() {
+    expect_error(
+        |c| {
+            let o = c.as_object_mut().unwrap();
+            o.remove("schema");
+            o.remove("hidden");
+        },
+        "$: missing field(s) schema, hidden",
+    );
+    expect_error(
+        |c| {
+            c["hidden"] = 130.into();
+            c["loss"]["smooth_l1_beta"] = 0.0.into();
+        },
+        "$.gat_heads: hidden 130 is not divisible",
+    );
+    expect_error(
+        |c| {
+            c["map_encoder"]["patch_px"] = 100.into();
+            c["graph"]["crop_m"] = 0.0.into();
+        },
+        "$.map_encoder.patch_px: 100 is not a multiple of 8",
+    );
+}
+
 #[test]
 fn broken_json_reports_the_position() {
     match ConfigFile::parse("{\n  \"hidden\": ,\n}") {

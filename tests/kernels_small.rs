@@ -103,3 +103,33 @@ fn every_kernel_matches_the_reference_on_small_odd_shapes() {
         }
     }
 }
+
+/// An empty inner dimension (`k = 0`) with an empty `A`: `C = 0`, or `C` unchanged when accumulating, and no
+/// kernel forms a row pointer into `A` (Miri checks the pointer arithmetic). 17 rows take the packed path on AVX2.
+#[test]
+fn an_empty_inner_dimension_gives_zeros_without_reading_a() {
+    for kind in GemmKind::all_supported() {
+        let mut g = CpuGemm::new(kind, 64);
+        for accumulate in [false, true] {
+            let (m, n, ldc) = (17, 20, 21);
+            let mut c = vec![0.5f32; m * ldc];
+            g.matmul(
+                MatMut::new(&mut c, m, n, ldc),
+                Mat::new(&[], m, 0, 5).into(),
+                Mat::new(&[], 0, n, n),
+                accumulate,
+            );
+            for i in 0..m {
+                for j in 0..ldc {
+                    let want = if j < n && !accumulate { 0.0 } else { 0.5 };
+                    assert_eq!(
+                        c[i * ldc + j],
+                        want,
+                        "{} acc {accumulate} at ({i}, {j})",
+                        kind.name()
+                    );
+                }
+            }
+        }
+    }
+}

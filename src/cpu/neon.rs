@@ -118,42 +118,57 @@ impl Gemm for NeonGemm {
     #[track_caller]
     fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
         check_product(&c, &a, &b, accumulate);
-        let (m, n) = (c.rows, c.cols);
+        let (m, n) = (c.rows(), c.cols());
         if m == 0 || n == 0 {
             return;
         }
         match a {
             Lhs::Strided(av) => {
-                let k = av.cols;
-                if k * NR > self.pack.len() {
+                let k = av.cols();
+                // k = 0 on the portable kernel: no row pointers into an empty A.
+                if k == 0 || k * NR > self.pack.len() {
                     return Portable::strided(c, av, b, accumulate);
                 }
                 let rows = Dense {
-                    a: av.data.as_ptr(),
-                    lda: av.ld,
+                    a: av.data().as_ptr(),
+                    lda: av.ld(),
                     k,
                 };
                 // SAFETY: the views and check_product guarantee rows 0..m of A (k floats at stride lda) and the
                 // rows and columns of C are in bounds.
-                unsafe { self.panels(m, n, k, &rows, b.data, b.ld, c.data, c.ld, accumulate) };
+                let ldc = c.ld();
+                unsafe {
+                    self.panels(
+                        m,
+                        n,
+                        k,
+                        &rows,
+                        b.data(),
+                        b.ld(),
+                        c.into_data(),
+                        ldc,
+                        accumulate,
+                    )
+                };
             }
             Lhs::Im2col(av) => {
                 let k = av.cols();
-                if k * NR > self.pack.len() || av.ch > self.zeros.len() {
+                if k == 0 || k * NR > self.pack.len() || av.ch() > self.zeros.len() {
                     return gemm_indirect_ref(c, av, b);
                 }
                 let rows = Indirect {
-                    input: av.input.as_ptr(),
-                    offsets: av.offsets.as_ptr(),
+                    input: av.input().as_ptr(),
+                    offsets: av.offsets().as_ptr(),
                     zeros: self.zeros.as_ptr(),
-                    taps: av.taps,
-                    ch: av.ch,
-                    img_rows: av.img_rows,
-                    img_stride: av.img_stride,
+                    taps: av.taps(),
+                    ch: av.ch(),
+                    img_rows: av.img_rows(),
+                    img_stride: av.img_stride(),
                 };
                 // SAFETY: Im2col::new guarantees every non-PAD offset has `ch` floats inside `input`, the C view
                 // bounds its rows and columns; `zeros` holds at least `ch`.
-                unsafe { self.panels(m, n, k, &rows, b.data, b.ld, c.data, c.ld, false) };
+                let ldc = c.ld();
+                unsafe { self.panels(m, n, k, &rows, b.data(), b.ld(), c.into_data(), ldc, false) };
             }
         }
     }

@@ -373,57 +373,58 @@ impl SplitGemm<'_> {
     }
 
     fn strided(&mut self, c: MatMut<'_>, a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
-        let (m, n, k) = (c.rows, c.cols, a.cols);
+        let (m, n, k) = (c.rows(), c.cols(), a.cols());
         let (Some(h), Some(split)) = (self.cut(m, m * n * k), self.split) else {
             return self.gemm.matmul(c, a.into(), b, accumulate);
         };
-        let ldc = c.ld;
+        let ldc = c.ld();
         let (c0, c1) = c.split_rows(h);
         let a1 = a.rows_from(h);
         let op = Op::Dense {
             m: m - h,
             n,
             k,
-            a: a1.data.as_ptr(),
-            a_len: a1.data.len(),
-            lda: a.ld,
-            out: Lent::new(b.data, b.ld, c1.data, ldc),
+            a: a1.data().as_ptr(),
+            a_len: a1.data().len(),
+            lda: a.ld(),
+            out: Lent::new(b.data(), b.ld(), c1.into_data(), ldc),
             accumulate,
         };
-        let a0 = Mat { rows: h, ..a };
+        let a0 = a.first_rows(h);
         split.split(self.gemm, &mut [], op, |g, _| {
             g.matmul(c0, a0.into(), b, accumulate)
         });
     }
 
     fn indirect(&mut self, c: MatMut<'_>, a: Im2col<'_>, b: Mat<'_>) {
-        let (m, n) = (c.rows, c.cols);
+        let (m, n) = (c.rows(), c.cols());
         // Cut between images (the map encoder's batches of patches), so that each part is a whole batch.
-        let images = m.checked_div(a.img_rows).unwrap_or(0);
-        let cut = (images >= 2 && images * a.img_rows == m && a.img_stride > 0)
-            .then(|| self.split.map(|s| (s, images.div_ceil(2) * a.img_rows)))
+        let (img_rows, img_stride) = (a.img_rows(), a.img_stride());
+        let images = m.checked_div(img_rows).unwrap_or(0);
+        let cut = (images >= 2 && images * img_rows == m && img_stride > 0)
+            .then(|| self.split.map(|s| (s, images.div_ceil(2) * img_rows)))
             .flatten()
             .filter(|_| m * n * a.cols() >= SPLIT_MIN_MACS);
         let Some((split, h)) = cut else {
             return self.gemm.matmul(c, a.into(), b, false);
         };
-        let ldc = c.ld;
+        let ldc = c.ld();
         let (c0, c1) = c.split_rows(h);
         let a1 = a.images_from(h);
         let op = Op::Indirect {
             m: m - h,
             n,
-            taps: a.taps,
-            ch: a.ch,
-            input: a1.input.as_ptr(),
-            input_len: a1.input.len(),
-            offsets: a.offsets.as_ptr(),
-            offsets_len: a.offsets.len(),
-            img_rows: a.img_rows,
-            img_stride: a.img_stride,
-            out: Lent::new(b.data, b.ld, c1.data, ldc),
+            taps: a.taps(),
+            ch: a.ch(),
+            input: a1.input().as_ptr(),
+            input_len: a1.input().len(),
+            offsets: a.offsets().as_ptr(),
+            offsets_len: a.offsets().len(),
+            img_rows,
+            img_stride,
+            out: Lent::new(b.data(), b.ld(), c1.into_data(), ldc),
         };
-        let a0 = Im2col { rows: h, ..a };
+        let a0 = a.first_rows(h);
         split.split(self.gemm, &mut [], op, |g, _| {
             g.matmul(c0, a0.into(), b, false)
         });

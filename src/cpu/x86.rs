@@ -125,16 +125,17 @@ impl Gemm for X86Gemm {
 impl X86Gemm {
     /// The strided product (shapes checked by the caller).
     fn strided(&mut self, cv: MatMut<'_>, av: Mat<'_>, bv: Mat<'_>, accumulate: bool) {
-        let (m, n, k) = (cv.rows, cv.cols, av.cols);
+        let (m, n, k) = (cv.rows(), cv.cols(), av.cols());
         if m == 0 || n == 0 {
             return;
         }
         let nr = self.isa.nr();
-        if k * nr > self.pack.len() {
+        // k = 0 (C = 0, or unchanged) on the portable kernel: no row pointers into an empty A.
+        if k == 0 || k * nr > self.pack.len() {
             return Portable::strided(cv, av, bv, accumulate);
         }
-        let (a, lda, b, ldb, ldc) = (av.data, av.ld, bv.data, bv.ld, cv.ld);
-        let c = cv.data;
+        let (a, lda, b, ldb, ldc) = (av.data(), av.ld(), bv.data(), bv.ld(), cv.ld());
+        let c = cv.into_data();
         if self.isa.direct(m, k, n) {
             // A few rows (decoder heads of a small scene, the last map-encoder layers): packing B would cost more
             // than the product, so stream B's rows in place. Same reduction order as the packed tiles.
@@ -403,26 +404,19 @@ impl X86Gemm {
 
     /// The im2col product (shapes checked by the caller).
     fn indirect(&mut self, cv: MatMut<'_>, av: Im2col<'_>, bv: Mat<'_>) {
-        let (m, n) = (cv.rows, cv.cols);
-        let Im2col {
-            input,
-            offsets,
-            taps,
-            ch,
-            img_rows,
-            img_stride,
-            ..
-        } = av;
-        let (b, ldb, ldc) = (bv.data, bv.ld, cv.ld);
+        let (m, n) = (cv.rows(), cv.cols());
+        let (input, offsets, taps, ch) = (av.input(), av.offsets(), av.taps(), av.ch());
+        let (img_rows, img_stride) = (av.img_rows(), av.img_stride());
+        let (b, ldb, ldc) = (bv.data(), bv.ld(), cv.ld());
         let k = taps * ch;
         let nr = self.isa.nr();
         if m == 0 || n == 0 {
             return;
         }
-        if k * nr > self.pack.len() || ch > self.zeros.len() {
+        if k == 0 || k * nr > self.pack.len() || ch > self.zeros.len() {
             return gemm_indirect_ref(cv, av, bv);
         }
-        let c = cv.data;
+        let c = cv.into_data();
         if self.isa.direct(m, k, n) {
             // Few rows (the last map-encoder layers): gather them (m * k <= k * nr floats fit the packing buffer)
             // and stream B directly, as the dense small-row path does.
@@ -604,8 +598,9 @@ impl Simd for V256 {
 /// accumulating.
 ///
 /// # Safety
-/// `V`'s instruction set is available; rows `i..i + MR` of `rows` are valid; `c` holds those rows of `w` floats
-/// at stride `ldc`.
+/// `V`'s instruction set is available; rows `i..i + MR` of `rows` are valid; `bp` holds `segments * seg_len`
+/// packed rows of `2 * V::W` floats; `1 <= w <= 2 * V::W`; `c` holds rows `i..i + MR` of `w` floats at stride
+/// `ldc`.
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile<V: Simd, R: Rows, const MR: usize>(
@@ -664,6 +659,8 @@ unsafe fn panel<V: Simd, R: Rows>(
     w: usize,
     accumulate: bool,
 ) {
+    // The full-tile step below instantiates these two heights only.
+    const { assert!(V::MR == 6 || V::MR == 12) };
     // SAFETY: forwarded; every tile's rows lie below m.
     unsafe {
         let mut i = 0;

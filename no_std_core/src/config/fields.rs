@@ -10,7 +10,7 @@
 //! JSON-only entries (`schema`, `schema_version`, `name`, `graph.classes`, `train`) are not part of the model and
 //! not listed; the std loader adds them.
 
-use super::{MapEncoderConfig, ModelConfig, Social};
+use super::{ConfigError, MapEncoderConfig, ModelConfig, Social};
 
 /// Where a field's value lives.
 pub enum Slot<'a> {
@@ -47,6 +47,9 @@ pub struct Field {
     pub rule: Rule,
     /// The field of a configuration.
     pub slot: for<'a> fn(&'a mut ModelConfig) -> Slot<'a>,
+    /// A rule that relates this field to others, checked right after its own [`Rule`] (so that a configuration
+    /// with several faults reports the same one first as before the list existed).
+    pub then: Option<fn(&ModelConfig) -> Result<(), ConfigError>>,
 }
 
 const fn range(min: f64, max: f64) -> Rule {
@@ -54,186 +57,79 @@ const fn range(min: f64, max: f64) -> Rule {
 }
 
 macro_rules! field {
-    ($path:literal, $rule:expr, $kind:ident, |$c:ident| $place:expr) => {
+    ($path:literal, $rule:expr, $kind:ident, $($place:ident).+) => {
+        field!($path, $rule, $kind, $($place).+; None)
+    };
+    ($path:literal, $rule:expr, $kind:ident, $($place:ident).+; $then:expr) => {
         Field {
             path: $path,
             rule: $rule,
-            slot: |$c: &mut ModelConfig| Slot::$kind(&mut $place),
+            slot: |c: &mut ModelConfig| Slot::$kind(&mut c.$($place).+),
+            then: $then,
         }
     };
 }
 
+const FINITE: Rule = Rule::Finite;
+const ANY: Rule = Rule::Any;
+
 /// Every field, in record order.
+#[rustfmt::skip]
 pub const FIELDS: [Field; 54] = [
-    field!("$.hidden", range(1.0, 4096.0), U32, |c| c.hidden),
-    field!("$.num_modes", range(1.0, 64.0), U32, |c| c.num_modes),
-    field!("$.history_steps", range(1.0, 64.0), U32, |c| c
-        .history_steps),
-    field!("$.future_steps", range(1.0, 256.0), U32, |c| c.future_steps),
-    field!("$.step_s", range(1e-3, 10.0), F32, |c| c.step_s),
-    field!("$.variant.social", Rule::Any, Social, |c| c.social),
-    field!("$.variant.anchors", Rule::Any, Bool, |c| c.anchors),
-    field!("$.variant.map_ae", Rule::Any, Bool, |c| c.map_ae),
-    Field {
-        path: "",
-        rule: Rule::Any,
-        slot: |_| Slot::RecordPad,
-    },
-    field!("$.layers.agent", range(0.0, 16.0), U32, |c| c.layers.agent),
-    field!("$.layers.map", range(0.0, 16.0), U32, |c| c.layers.map),
-    field!("$.layers.fusion", range(0.0, 16.0), U32, |c| c
-        .layers
-        .fusion),
-    field!("$.layers.merge", range(0.0, 16.0), U32, |c| c.layers.merge),
-    field!("$.gat_heads", range(1.0, 64.0), U32, |c| c.gat_heads),
-    field!("$.gat_negative_slope", range(0.0, 1.0), F32, |c| c
-        .gat_negative_slope),
-    field!("$.layer_norm_eps", range(1e-12, 1e-1), F32, |c| c
-        .layer_norm_eps),
-    field!(
-        "$.time_table_len",
-        Rule::AtLeastHistorySteps { max: 100_000.0 },
-        U32,
-        |c| c.time_table_len
-    ),
-    field!("$.map_dilations", range(1.0, 32.0), U32, |c| c
-        .map_dilations),
-    field!("$.map_encoder.channels", range(1.0, 64.0), U32, |c| c
-        .map_encoder
-        .channels),
-    field!("$.map_encoder.patch_px", range(8.0, 1024.0), U32, |c| c
-        .map_encoder
-        .patch_px),
-    field!("$.map_encoder.patch_m", range(1.0, 1000.0), F32, |c| c
-        .map_encoder
-        .patch_m),
-    field!("$.map_encoder.leaky_slope", range(0.0, 1.0), F32, |c| c
-        .map_encoder
-        .leaky_slope),
-    field!("$.map_encoder.bn_eps", range(1e-12, 1e-1), F32, |c| c
-        .map_encoder
-        .bn_eps),
-    field!("$.map_encoder.dropout", range(0.0, 0.99), F32, |c| c
-        .map_encoder
-        .dropout),
-    field!("$.map_encoder.layers", Rule::Any, ConvLayers, |c| c
-        .map_encoder),
-    field!("$.graph.segment_max_m", range(0.05, 100.0), F64, |c| c
-        .graph
-        .segment_max_m),
-    field!("$.graph.crop_m", range(1.0, 10_000.0), F64, |c| c
-        .graph
-        .crop_m),
-    field!("$.graph.heading_min_speed_mps", Rule::Finite, F64, |c| c
-        .graph
-        .heading_min_speed_mps),
-    field!("$.graph.drives_on.radius_m", range(0.0, 1000.0), F64, |c| c
-        .graph
-        .drives_on
-        .radius_m),
-    field!("$.graph.drives_on.max_edges", range(0.0, 64.0), U32, |c| c
-        .graph
-        .drives_on
-        .max_edges),
-    field!(
-        "$.graph.drives_on.max_heading_diff_deg",
-        Rule::Finite,
-        F64,
-        |c| c.graph.drives_on.max_heading_diff_deg
-    ),
-    field!(
-        "$.graph.gives_traffic_info.radius_m",
-        range(0.0, 1000.0),
-        F64,
-        |c| c.graph.traffic_info.radius_m
-    ),
-    field!(
-        "$.graph.gives_traffic_info.max_edges",
-        range(0.0, 1024.0),
-        U32,
-        |c| c.graph.traffic_info.max_edges
-    ),
-    field!("$.graph.ssg.match_kappa", Rule::Finite, F64, |c| c
-        .graph
-        .ssg
-        .match_kappa),
-    field!("$.graph.ssg.match_pos_var_m2", Rule::Finite, F64, |c| c
-        .graph
-        .ssg
-        .match_pos_var_m2),
-    field!("$.graph.ssg.match_max_dist_m", Rule::Finite, F64, |c| c
-        .graph
-        .ssg
-        .match_max_dist_m),
-    field!("$.graph.ssg.match_eps", Rule::Finite, F64, |c| c
-        .graph
-        .ssg
-        .match_eps),
-    field!("$.graph.ssg.max_path_m", Rule::Finite, F64, |c| c
-        .graph
-        .ssg
-        .max_path_m),
-    field!("$.graph.anchors.length_m", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .length_m),
-    field!("$.graph.anchors.match_pos_var_m2", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .match_pos_var_m2),
-    field!(
-        "$.graph.anchors.match_yaw_std_deg",
-        Rule::Finite,
-        F64,
-        |c| c.graph.anchors.match_yaw_std_deg
-    ),
-    field!("$.graph.anchors.match_max_dist_m", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .match_max_dist_m),
-    field!(
-        "$.graph.anchors.match_closeness_min",
-        Rule::Finite,
-        F64,
-        |c| c.graph.anchors.match_closeness_min
-    ),
-    field!("$.graph.anchors.match_prob_min", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .match_prob_min),
-    field!("$.graph.anchors.edge_back_m", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .edge_back_m),
-    field!("$.graph.anchors.edge_fwd_m", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .edge_fwd_m),
-    field!(
-        "$.graph.anchors.lane_change_gap_m",
-        Rule::Finite,
-        F64,
-        |c| c.graph.anchors.lane_change_gap_m
-    ),
-    field!(
-        "$.graph.anchors.blend_samples",
-        range(2.0, 100_000.0),
-        U32,
-        |c| c.graph.anchors.blend_samples
-    ),
-    field!("$.graph.anchors.simplify_tol_m", Rule::Finite, F64, |c| c
-        .graph
-        .anchors
-        .simplify_tol_m),
-    field!("$.loss.smooth_l1_beta", range(1e-6, 100.0), F32, |c| c
-        .loss
-        .smooth_l1_beta),
-    field!("$.loss.score_margin", Rule::Finite, F32, |c| c
-        .loss
-        .score_margin),
-    field!("$.loss.w_score", Rule::Finite, F32, |c| c.loss.w_score),
-    field!("$.loss.w_yaw", Rule::Finite, F32, |c| c.loss.w_yaw),
-    field!("$.loss.yaw_min_step_m", Rule::Finite, F32, |c| c
-        .loss
-        .yaw_min_step_m),
+    field!("$.hidden", range(1.0, 4096.0), U32, hidden; Some(ModelConfig::hidden_is_even)),
+    field!("$.num_modes", range(1.0, 64.0), U32, num_modes),
+    field!("$.history_steps", range(1.0, 64.0), U32, history_steps),
+    field!("$.future_steps", range(1.0, 256.0), U32, future_steps),
+    field!("$.step_s", range(1e-3, 10.0), F32, step_s),
+    field!("$.variant.social", ANY, Social, social),
+    field!("$.variant.anchors", ANY, Bool, anchors),
+    field!("$.variant.map_ae", ANY, Bool, map_ae),
+    Field { path: "", rule: ANY, slot: |_| Slot::RecordPad, then: None },
+    field!("$.layers.agent", range(0.0, 16.0), U32, layers.agent),
+    field!("$.layers.map", range(0.0, 16.0), U32, layers.map),
+    field!("$.layers.fusion", range(0.0, 16.0), U32, layers.fusion),
+    field!("$.layers.merge", range(0.0, 16.0), U32, layers.merge),
+    field!("$.gat_heads", range(1.0, 64.0), U32, gat_heads; Some(ModelConfig::heads_divide_hidden)),
+    field!("$.gat_negative_slope", range(0.0, 1.0), F32, gat_negative_slope),
+    field!("$.layer_norm_eps", range(1e-12, 1e-1), F32, layer_norm_eps),
+    field!("$.time_table_len", Rule::AtLeastHistorySteps { max: 100_000.0 }, U32, time_table_len),
+    field!("$.map_dilations", range(1.0, 32.0), U32, map_dilations),
+    field!("$.map_encoder.channels", range(1.0, 64.0), U32, map_encoder.channels),
+    field!("$.map_encoder.patch_px", range(8.0, 1024.0), U32, map_encoder.patch_px;
+        Some(ModelConfig::patch_is_byte_aligned)),
+    field!("$.map_encoder.patch_m", range(1.0, 1000.0), F32, map_encoder.patch_m),
+    field!("$.map_encoder.leaky_slope", range(0.0, 1.0), F32, map_encoder.leaky_slope),
+    field!("$.map_encoder.bn_eps", range(1e-12, 1e-1), F32, map_encoder.bn_eps),
+    field!("$.map_encoder.dropout", range(0.0, 0.99), F32, map_encoder.dropout),
+    field!("$.map_encoder.layers", ANY, ConvLayers, map_encoder;
+        Some(ModelConfig::encoder_layers_are_consistent)),
+    field!("$.graph.segment_max_m", range(0.05, 100.0), F64, graph.segment_max_m),
+    field!("$.graph.crop_m", range(1.0, 10_000.0), F64, graph.crop_m),
+    field!("$.graph.heading_min_speed_mps", FINITE, F64, graph.heading_min_speed_mps),
+    field!("$.graph.drives_on.radius_m", range(0.0, 1000.0), F64, graph.drives_on.radius_m),
+    field!("$.graph.drives_on.max_edges", range(0.0, 64.0), U32, graph.drives_on.max_edges),
+    field!("$.graph.drives_on.max_heading_diff_deg", FINITE, F64, graph.drives_on.max_heading_diff_deg),
+    field!("$.graph.gives_traffic_info.radius_m", range(0.0, 1000.0), F64, graph.traffic_info.radius_m),
+    field!("$.graph.gives_traffic_info.max_edges", range(0.0, 1024.0), U32, graph.traffic_info.max_edges),
+    field!("$.graph.ssg.match_kappa", FINITE, F64, graph.ssg.match_kappa),
+    field!("$.graph.ssg.match_pos_var_m2", FINITE, F64, graph.ssg.match_pos_var_m2),
+    field!("$.graph.ssg.match_max_dist_m", FINITE, F64, graph.ssg.match_max_dist_m),
+    field!("$.graph.ssg.match_eps", FINITE, F64, graph.ssg.match_eps),
+    field!("$.graph.ssg.max_path_m", FINITE, F64, graph.ssg.max_path_m),
+    field!("$.graph.anchors.length_m", FINITE, F64, graph.anchors.length_m),
+    field!("$.graph.anchors.match_pos_var_m2", FINITE, F64, graph.anchors.match_pos_var_m2),
+    field!("$.graph.anchors.match_yaw_std_deg", FINITE, F64, graph.anchors.match_yaw_std_deg),
+    field!("$.graph.anchors.match_max_dist_m", FINITE, F64, graph.anchors.match_max_dist_m),
+    field!("$.graph.anchors.match_closeness_min", FINITE, F64, graph.anchors.match_closeness_min),
+    field!("$.graph.anchors.match_prob_min", FINITE, F64, graph.anchors.match_prob_min),
+    field!("$.graph.anchors.edge_back_m", FINITE, F64, graph.anchors.edge_back_m),
+    field!("$.graph.anchors.edge_fwd_m", FINITE, F64, graph.anchors.edge_fwd_m),
+    field!("$.graph.anchors.lane_change_gap_m", FINITE, F64, graph.anchors.lane_change_gap_m),
+    field!("$.graph.anchors.blend_samples", range(2.0, 100_000.0), U32, graph.anchors.blend_samples),
+    field!("$.graph.anchors.simplify_tol_m", FINITE, F64, graph.anchors.simplify_tol_m),
+    field!("$.loss.smooth_l1_beta", range(1e-6, 100.0), F32, loss.smooth_l1_beta),
+    field!("$.loss.score_margin", FINITE, F32, loss.score_margin),
+    field!("$.loss.w_score", FINITE, F32, loss.w_score),
+    field!("$.loss.w_yaw", FINITE, F32, loss.w_yaw),
+    field!("$.loss.yaw_min_step_m", FINITE, F32, loss.yaw_min_step_m),
 ];

@@ -299,25 +299,35 @@ impl ModelConfig {
 
     /// Checks every rule of the reference's parser. Call it on any configuration that came from outside.
     ///
-    /// First each field's own rule ([`fields::FIELDS`], in that order), then the rules that relate fields.
+    /// Each field's own rule ([`fields::FIELDS`], in that order), each followed by the rules that relate it to the
+    /// fields before it.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let mut c = *self;
         for f in &fields::FIELDS {
             let v = match (f.slot)(&mut c) {
-                Slot::U32(v) => f64::from(*v),
-                Slot::F32(v) => f64::from(*v),
-                Slot::F64(v) => *v,
-                Slot::Bool(_) | Slot::Social(_) | Slot::ConvLayers(_) | Slot::RecordPad => continue,
+                Slot::U32(v) => Some(f64::from(*v)),
+                Slot::F32(v) => Some(f64::from(*v)),
+                Slot::F64(v) => Some(*v),
+                Slot::Bool(_) | Slot::Social(_) | Slot::ConvLayers(_) | Slot::RecordPad => None,
             };
-            match f.rule {
-                Rule::Range { min, max } => range_f(f.path, v, min, max)?,
-                Rule::AtLeastHistorySteps { max } => {
-                    range_f(f.path, v, f64::from(self.history_steps), max)?
+            if let Some(v) = v {
+                match f.rule {
+                    Rule::Range { min, max } => range_f(f.path, v, min, max)?,
+                    Rule::AtLeastHistorySteps { max } => {
+                        range_f(f.path, v, f64::from(self.history_steps), max)?
+                    }
+                    Rule::Finite => range_f(f.path, v, f64::NEG_INFINITY, f64::INFINITY)?,
+                    Rule::Any => {}
                 }
-                Rule::Finite => range_f(f.path, v, f64::NEG_INFINITY, f64::INFINITY)?,
-                Rule::Any => {}
+            }
+            if let Some(then) = f.then {
+                then(self)?;
             }
         }
+        Ok(())
+    }
+
+    fn hidden_is_even(&self) -> Result<(), ConfigError> {
         if self.hidden % 2 != 0 {
             return Err(ConfigError {
                 field: "$.hidden",
@@ -326,6 +336,10 @@ impl ModelConfig {
                 },
             });
         }
+        Ok(())
+    }
+
+    fn heads_divide_hidden(&self) -> Result<(), ConfigError> {
         if self.hidden % self.gat_heads != 0 {
             return Err(ConfigError {
                 field: "$.gat_heads",
@@ -335,10 +349,10 @@ impl ModelConfig {
                 },
             });
         }
-        self.validate_map_encoder()
+        Ok(())
     }
 
-    fn validate_map_encoder(&self) -> Result<(), ConfigError> {
+    fn patch_is_byte_aligned(&self) -> Result<(), ConfigError> {
         let m = &self.map_encoder;
         if m.patch_px % 8 != 0 {
             return Err(ConfigError {
@@ -348,6 +362,11 @@ impl ModelConfig {
                 },
             });
         }
+        Ok(())
+    }
+
+    fn encoder_layers_are_consistent(&self) -> Result<(), ConfigError> {
+        let m = &self.map_encoder;
         range_u(
             "$.map_encoder.layers",
             m.n_layers,

@@ -37,13 +37,14 @@ fn check_view(what: &str, len: usize, rows: usize, cols: usize, ld: usize) {
     );
 }
 
-/// A row-major matrix: `rows x cols`, row `i` at `data[i * ld..][..cols]`.
+/// A row-major matrix: `rows x cols`, row `i` at `data[i * ld..][..cols]`. The fields are private so that a view
+/// always satisfies the bounds [`Mat::new`] checked: the SIMD kernels read through raw pointers on its word.
 #[derive(Clone, Copy, Debug)]
 pub struct Mat<'a> {
-    pub data: &'a [f32],
-    pub rows: usize,
-    pub cols: usize,
-    pub ld: usize,
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    ld: usize,
 }
 
 impl<'a> Mat<'a> {
@@ -66,6 +67,27 @@ impl<'a> Mat<'a> {
         Mat::new(data, rows, cols, cols)
     }
 
+    pub fn data(&self) -> &'a [f32] {
+        self.data
+    }
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    pub fn ld(&self) -> usize {
+        self.ld
+    }
+
+    /// The first `rows` rows (at most all).
+    pub fn first_rows(self, rows: usize) -> Mat<'a> {
+        Mat {
+            rows: rows.min(self.rows),
+            ..self
+        }
+    }
+
     /// Rows `from..` (at most `rows`).
     pub fn rows_from(self, from: usize) -> Mat<'a> {
         let from = from.min(self.rows);
@@ -77,13 +99,13 @@ impl<'a> Mat<'a> {
     }
 }
 
-/// A mutable row-major matrix (the destination of a product).
+/// A mutable row-major matrix (the destination of a product); fields private as [`Mat`]'s.
 #[derive(Debug)]
 pub struct MatMut<'a> {
-    pub data: &'a mut [f32],
-    pub rows: usize,
-    pub cols: usize,
-    pub ld: usize,
+    data: &'a mut [f32],
+    rows: usize,
+    cols: usize,
+    ld: usize,
 }
 
 impl<'a> MatMut<'a> {
@@ -104,6 +126,21 @@ impl<'a> MatMut<'a> {
     #[track_caller]
     pub fn dense(data: &'a mut [f32], rows: usize, cols: usize) -> MatMut<'a> {
         MatMut::new(data, rows, cols, cols)
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+    pub fn ld(&self) -> usize {
+        self.ld
+    }
+
+    /// The underlying slice (at least the view's span long).
+    pub fn into_data(self) -> &'a mut [f32] {
+        self.data
     }
 
     /// The first `at` rows and the rest (`at <= rows`).
@@ -142,16 +179,16 @@ pub const PAD: u32 = u32::MAX;
 
 /// The rows of an implicit im2col matrix, for a batch of images: row `r` belongs to image `r / img_rows` and is
 /// the concatenation over taps `t` of `input[(r / img_rows) * img_stride + offsets[(r % img_rows) * taps + t]..]
-/// [..ch]`, or `ch` zeros where the offset is [`PAD`]. It has `taps * ch` columns.
+/// [..ch]`, or `ch` zeros where the offset is [`PAD`]. It has `taps * ch` columns. Fields private as [`Mat`]'s.
 #[derive(Clone, Copy, Debug)]
 pub struct Im2col<'a> {
-    pub input: &'a [f32],
-    pub offsets: &'a [u32],
-    pub rows: usize,
-    pub taps: usize,
-    pub ch: usize,
-    pub img_rows: usize,
-    pub img_stride: usize,
+    input: &'a [f32],
+    offsets: &'a [u32],
+    rows: usize,
+    taps: usize,
+    ch: usize,
+    img_rows: usize,
+    img_stride: usize,
 }
 
 impl<'a> Im2col<'a> {
@@ -169,15 +206,25 @@ impl<'a> Im2col<'a> {
         img_stride: usize,
     ) -> Im2col<'a> {
         if rows > 0 {
+            let taps_len = img_rows.min(rows).checked_mul(taps);
             assert!(
-                img_rows > 0 && offsets.len() >= img_rows.min(rows) * taps,
+                img_rows > 0 && taps_len.is_some_and(|t| offsets.len() >= t),
                 "im2col: {} offsets for {img_rows} rows of {taps} taps",
                 offsets.len()
             );
-            let last_base = (rows.div_ceil(img_rows) - 1) * img_stride;
+            assert!(
+                taps.checked_mul(ch).is_some(),
+                "im2col: {taps} taps of {ch} channels"
+            );
+            let last_base = (rows.div_ceil(img_rows) - 1)
+                .checked_mul(img_stride)
+                .expect("im2col: the last image's offset overflows");
             for &o in &offsets[..img_rows.min(rows) * taps] {
+                let end = last_base
+                    .checked_add(o as usize)
+                    .and_then(|e| e.checked_add(ch));
                 assert!(
-                    o == PAD || last_base + o as usize + ch <= input.len(),
+                    o == PAD || end.is_some_and(|e| e <= input.len()),
                     "im2col: offset {o} beyond the input"
                 );
             }
@@ -197,11 +244,48 @@ impl<'a> Im2col<'a> {
     pub fn cols(&self) -> usize {
         self.taps * self.ch
     }
+    pub fn input(&self) -> &'a [f32] {
+        self.input
+    }
+    pub fn offsets(&self) -> &'a [u32] {
+        self.offsets
+    }
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+    pub fn taps(&self) -> usize {
+        self.taps
+    }
+    pub fn ch(&self) -> usize {
+        self.ch
+    }
+    pub fn img_rows(&self) -> usize {
+        self.img_rows
+    }
+    pub fn img_stride(&self) -> usize {
+        self.img_stride
+    }
+
+    /// The first `rows` rows (at most all): fewer images, so every bound [`Im2col::new`] checked still holds.
+    pub fn first_rows(self, rows: usize) -> Im2col<'a> {
+        Im2col {
+            rows: rows.min(self.rows),
+            ..self
+        }
+    }
 
     /// The images `from..` (`from` a multiple of `img_rows`, at most `rows`).
+    ///
+    /// # Panics
+    /// If `from` is not a multiple of `img_rows`.
+    #[track_caller]
     pub fn images_from(self, from: usize) -> Im2col<'a> {
         let from = from.min(self.rows);
-        debug_assert!(self.img_rows == 0 || from % self.img_rows == 0);
+        assert!(
+            self.img_rows == 0 || from % self.img_rows == 0,
+            "im2col: {from} rows is not a whole number of {}-row images",
+            self.img_rows
+        );
         let skip = from.checked_div(self.img_rows).unwrap_or(0) * self.img_stride;
         Im2col {
             input: &self.input[skip.min(self.input.len())..],
@@ -459,7 +543,8 @@ pub mod suite {
         const NS: &[usize] = if cfg!(miri) {
             &[1, 7, 16, 17, 33]
         } else {
-            &[1, 7, 16, 17, 24, 32, 33, 128, 129]
+            // 12 and 29: packed panels of 9-15 columns (a full and a partial vector on AVX2).
+            &[1, 7, 12, 16, 17, 24, 29, 32, 33, 128, 129]
         };
         const KS: &[usize] = if cfg!(miri) {
             &[0, 1, 3, 7]
