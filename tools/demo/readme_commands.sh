@@ -39,6 +39,7 @@ cmp "$W/model.tgw" weights/demo.tgw
 run inspect "$W/model.tgw"
 run inspect weights/demo.pt --json
 run config tools/reference/configs/paper.json
+run config weights/demo.tgw --fields
 run forward --weights weights/demo.tgw --graph "$W/G.safetensors" -o "$W/out.safetensors"
 exists "$W/out.safetensors"
 run bench --weights weights/demo.tgw --graph "$W/G.safetensors" --runs 5 --json
