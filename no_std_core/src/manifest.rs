@@ -317,7 +317,7 @@ pub fn visit<E>(
     walk(cfg, f).map(|_| ())
 }
 
-/// The typed handles of `cfg`'s tensor groups.
+/// The typed handles of `cfg`'s tensor groups (`cfg` validated: its counts fit the handle arrays).
 pub fn layout(cfg: &ModelConfig) -> Layout {
     match walk::<core::convert::Infallible>(cfg, &mut |_| Ok(())) {
         Ok(l) => l,
@@ -352,13 +352,21 @@ fn walk<E>(
             h,
         )?;
     }
+    // Handles go into fixed arrays sized for validated configurations; for any other the walk still visits every
+    // tensor (format checks run on unvalidated records) and only the handles past the arrays are not kept.
+    fn keep<T>(slot: Option<&mut T>, v: T) {
+        if let Some(s) = slot {
+            *s = v;
+        }
+    }
     for (i, r) in cfg.relations().enumerate() {
-        out.edge_embed[i] = w.mlp(
+        let m = w.mlp(
             crate::name!("edge_embed.{}", r.key()),
             r.edge_dim() as u32,
             h,
             h,
         )?;
+        keep(out.edge_embed.get_mut(i), m);
     }
     for t in NodeType::AGENTS {
         out.time_enc[t.index()] = w.linear(crate::name!("time_enc.{}", t.name()), h, h)?;
@@ -366,7 +374,7 @@ fn walk<E>(
     out.time_table = w.tensor(crate::name!("time_table"), &[cfg.history_steps, h])? as usize;
     for (si, stage) in Stage::ALL.into_iter().enumerate() {
         for l in 0..cfg.stage_layers(stage) {
-            out.layer[si][l] = Layer(w.next);
+            keep(out.layer[si].get_mut(l), Layer(w.next));
             for i in cfg.stage_relations(stage) {
                 let r = cfg.relation(i);
                 let p = crate::name!("{}.{l}.{}", stage.name(), r.key());
@@ -398,16 +406,18 @@ fn walk<E>(
                 w.mlp(crate::name!("map_ctx.{}", t.name()), h + latent, h, h)?;
         }
         for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
-            out.map_enc[i] = w.linear(
+            let lin = w.linear(
                 crate::name!("map_encoder.{i}"),
                 l.kernel * l.kernel * l.in_ch,
                 l.out_ch,
             )?;
+            keep(out.map_enc.get_mut(i), lin);
         }
     }
     if cfg.anchors {
         for k in 0..cfg.num_modes as usize {
-            out.anchor[k] = w.gat(crate::name!("anchor.{k}"), h)?;
+            let g = w.gat(crate::name!("anchor.{k}"), h)?;
+            keep(out.anchor.get_mut(k), g);
         }
     }
     let fut2 = 2 * cfg.future_steps;
@@ -420,7 +430,7 @@ fn walk<E>(
         for k in 0..cfg.num_modes as usize {
             let traj = w.mlp(crate::name!("heads.{}.{k}.traj", t.name()), din, h, fut2)?;
             let score = w.mlp(crate::name!("heads.{}.{k}.score", t.name()), din, h, 1)?;
-            out.heads[t.index()][k] = Head { traj, score };
+            keep(out.heads[t.index()].get_mut(k), Head { traj, score });
         }
     }
     out.count = w.next as usize;
@@ -602,6 +612,18 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The format checks walk the manifest of a decoded record before validating it: counts past the handle
+    /// arrays must not panic.
+    #[test]
+    fn counts_beyond_a_valid_configuration_still_walk() {
+        let mut cfg = ModelConfig::paper();
+        cfg.num_modes = 100;
+        cfg.layers.merge = 20;
+        let n = num_tensors(&cfg);
+        assert!(n > num_tensors(&ModelConfig::paper()));
+        let _ = fingerprint(&cfg);
     }
 
     #[test]
