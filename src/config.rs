@@ -361,7 +361,13 @@ fn parse_value(v: &Value, text: &str) -> Result<ConfigFile, ConfigFileError> {
     let mut config = ModelConfig::paper();
     for f in FIELDS.iter().filter(|f| !f.path.is_empty()) {
         let (parent, key) = f.path.rsplit_once('.').expect("paths start with $.");
-        let o = Obj::new(lookup(v, parent), parent, &keys_of(parent))?;
+        // Its keys were checked above; this only reads.
+        let o = Obj {
+            path: parent.to_string(),
+            map: lookup(v, parent)
+                .as_object()
+                .ok_or_else(|| field_err(parent, "expected an object"))?,
+        };
         match (f.slot)(&mut config) {
             Slot::U32(x) => *x = o.uint(key)?,
             Slot::F32(x) => *x = o.f32(key)?,

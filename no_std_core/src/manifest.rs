@@ -325,7 +325,9 @@ pub fn layout(cfg: &ModelConfig) -> Layout {
     }
 }
 
-fn walk<E>(
+/// [`visit`] and [`layout`] in one walk: calls `f` for every tensor and returns the handles (for a binder that
+/// checks each tensor and then reads them by handle).
+pub fn walk<E>(
     cfg: &ModelConfig,
     f: &mut impl FnMut(&TensorSpec) -> Result<(), E>,
 ) -> Result<Layout, E> {

@@ -191,7 +191,8 @@ impl<'w> Model<'w> {
             });
         }
         let mut i = 0usize;
-        manifest::visit(cfg, &mut |spec| {
+        // One walk checks every tensor and hands out the handles the forward pass reads them by.
+        let lay = manifest::walk(cfg, &mut |spec| {
             let n = spec.shape.numel().unwrap_or(0) as usize;
             if name_of(i) != spec.name.as_str() {
                 return Err(ModelError::TensorName {
@@ -210,8 +211,6 @@ impl<'w> Model<'w> {
             i += 1;
             Ok(())
         })?;
-        // The handles come from the same walk as the names just checked.
-        let lay = manifest::layout(cfg);
         let der = derived_layout(cfg);
         Ok(Binding { lay, der })
     }
