@@ -5,7 +5,10 @@ use trajgraph_core::kernels::gemm::{Mat, MatMut};
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use trajgraph::cpu::{CpuGemm, GemmKind};
-use trajgraph_core::kernels::conv::{conv2d, im2col_len, tap_offsets, tap_offsets_len, ConvGeom};
+use trajgraph_core::kernels::conv::{
+    bit_conv_tables, bit_conv_tables_len, conv2d, im2col_len, tap_offsets, tap_offsets_len,
+    unpack_patch, ConvGeom,
+};
 use trajgraph_core::kernels::gatv2::{gatv2_aggregate, GatOperands};
 use trajgraph_core::kernels::gemm::Gemm;
 use trajgraph_core::kernels::layernorm::layer_norm;
@@ -23,13 +26,16 @@ fn data(n: usize, seed: u32) -> Vec<f32> {
 fn bench_gemm(c: &mut Criterion) {
     let mut group = c.benchmark_group("gemm");
     group.measurement_time(Duration::from_secs(4));
-    // Node projection and eGCN product of the typical scene (1,500 map nodes, H = 128), map-encoder layers 3 and
-    // 4, with faer's matmul (sequential, the same row-major operands) beside ours.
+    // Node projection and eGCN product of the typical scene (1,500 map nodes, H = 128), map-encoder layers 3 to
+    // 5, the decoder head of a small scene, with faer's matmul (sequential, the same row-major operands) beside
+    // ours, and ours as the engine runs its weights ("cached": B's panels packed once, CpuGemm::cache_weights).
     for &(m, k, n) in &[
         (1500usize, 128usize, 128usize),
         (1500, 256, 128),
         (256, 1024, 128),
         (64, 2048, 128),
+        (16, 2048, 128),
+        (23, 256, 128),
     ] {
         let (a, b) = (data(m * k, 1), data(k * n, 2));
         let mut out = vec![0.0f32; m * n];
@@ -51,6 +57,25 @@ fn bench_gemm(c: &mut Criterion) {
                 },
             );
         }
+        let mut g = CpuGemm::new(GemmKind::detect(), k);
+        g.cache_weights(&[&b]);
+        group.bench_with_input(
+            BenchmarkId::new(
+                format!("{}+cached", GemmKind::detect().name()),
+                format!("{m}x{k}x{n}"),
+            ),
+            &(),
+            |bch, _| {
+                bch.iter(|| {
+                    g.matmul(
+                        MatMut::dense(&mut out, m, n),
+                        Mat::dense(&a, m, k).into(),
+                        Mat::dense(&b, k, n),
+                        false,
+                    )
+                })
+            },
+        );
         let (fa, fb) = (
             faer::MatRef::from_row_major_slice(&a, m, k),
             faer::MatRef::from_row_major_slice(&b, k, n),
@@ -112,6 +137,58 @@ fn bench_conv(c: &mut Criterion) {
     group.finish();
 }
 
+fn bench_first_layer(c: &mut Criterion) {
+    // Map-encoder layer 1 of the paper config on one 128 px, 10-channel patch: the engine's two paths, the
+    // dense one (unpack, then the indirect product with the weights' panels cached) and bit_conv, which
+    // the engine takes for patches with at most a quarter of their bits set, at several densities.
+    let geom = ConvGeom {
+        in_px: 128,
+        in_ch: 10,
+        out_px: 64,
+        out_ch: 32,
+        k: 4,
+        stride: 2,
+        pad: 1,
+    };
+    let w = data(16 * 10 * 32, 4);
+    let bias = data(32, 5);
+    let mut offs = vec![0u32; tap_offsets_len(64, 4)];
+    tap_offsets(&mut offs, &geom);
+    let mut tables = vec![0.0f32; bit_conv_tables_len(&geom)];
+    bit_conv_tables(&mut tables, &geom, &w, &bias);
+    let mut out = vec![0.0f32; 64 * 64 * 32];
+    let mut img = vec![0.0f32; 128 * 128 * 10];
+    let mut cols = vec![0.0f32; im2col_len(64, 4, 10)];
+    let mut g = CpuGemm::new(GemmKind::detect(), 2048);
+    g.cache_weights(&[&w]);
+    let mut group = c.benchmark_group("first_layer");
+    group.measurement_time(Duration::from_secs(4));
+    for percent in [7u32, 25, 50] {
+        let bits: Vec<u8> = (0..10 * 128 * 16u32)
+            .map(|i| {
+                (0..8u32).fold(0u8, |byte, j| {
+                    let h = (i * 8 + j).wrapping_mul(2_654_435_761) >> 16;
+                    byte | (u8::from(h % 100 < percent) << j)
+                })
+            })
+            .collect();
+        group.bench_function(BenchmarkId::new("bit_conv", format!("{percent}%")), |b| {
+            b.iter(|| g.bit_conv(&mut out, &bits, &geom, &tables))
+        });
+        if percent == 7 {
+            group.bench_function("unpack+dense", |b| {
+                b.iter(|| {
+                    unpack_patch(&mut img, &bits, 10, 128);
+                    conv2d(
+                        &mut g, &mut out, &img, &geom, &w, &bias, 0.2, &mut cols, &offs,
+                    )
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
 fn bench_gat_and_norm(c: &mut Criterion) {
     // gives-traffic-info of the typical scene: ~3,000 edges into 137 agent nodes, H = 128, 4 heads.
     let (h, heads, nd, ns, e) = (128usize, 4usize, 137usize, 1500usize, 3000usize);
@@ -151,5 +228,11 @@ fn bench_gat_and_norm(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_gemm, bench_conv, bench_gat_and_norm);
+criterion_group!(
+    benches,
+    bench_gemm,
+    bench_conv,
+    bench_first_layer,
+    bench_gat_and_norm
+);
 criterion_main!(benches);

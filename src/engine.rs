@@ -10,10 +10,10 @@ use std::sync::Arc;
 use trajgraph_core::config::ModelConfig;
 use trajgraph_core::model::{
     encode_patches, forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput,
-    Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
+    Mark, Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
 };
 
-use crate::backend::{Backend, BackendError, Wgpu};
+use crate::backend::{open_wgpu, Backend, BackendError, KernelTimes, Wgpu};
 use crate::cpu::split::{RowSplit, SplitGemm, SplitStats};
 use crate::cpu::{CpuGemm, GemmKind};
 use crate::graph::Graph;
@@ -74,6 +74,8 @@ pub struct Engine {
     /// The helper thread of [`Engine::split_rows`]: the forward pass's large products are cut between it and
     /// the calling thread.
     split: Option<RowSplit>,
+    /// The device executor of an engine built for [`Backend::Wgpu`]; `None` on the CPU backend.
+    device: Option<Wgpu>,
 }
 
 impl Engine {
@@ -89,13 +91,18 @@ impl Engine {
         cap: Capacity,
         backend: Backend,
     ) -> Result<Engine, EngineError> {
-        match backend {
-            Backend::Cpu => Self::new(weights, cap),
-            Backend::Wgpu => match Wgpu::new(weights.config()) {
-                Err(e) => Err(EngineError::Backend(e)),
-                Ok(never) => match never {},
-            },
+        // On the device the CPU kernels run no frame: no weight panel cache for them.
+        let cpu = backend == Backend::Cpu;
+        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), cpu)?;
+        if !cpu {
+            let cfg = *e.weights.config();
+            let flat = e.weights.flat_storage();
+            let model = Model::from_parts(&cfg, &e.binding, flat, &e.ranges, &e.derived);
+            let device =
+                open_wgpu(&model, &e.plan, flat, &e.derived).map_err(EngineError::Backend)?;
+            e.device = Some(device);
         }
+        Ok(e)
     }
 
     /// Builds an engine with a chosen matrix-product kernel (tests and benchmarks compare them).
@@ -104,7 +111,7 @@ impl Engine {
         cap: Capacity,
         kind: GemmKind,
     ) -> Result<Engine, EngineError> {
-        Self::shared(Arc::new(weights), cap, kind)
+        Self::shared(Arc::new(weights), cap, kind, true)
     }
 
     /// A second engine over the same weights (not copied) with the smallest capacity: enough for
@@ -115,10 +122,18 @@ impl Engine {
             Arc::clone(&self.weights),
             Capacity::uniform([1, 1], 1, 1),
             self.gemm.kind(),
+            false,
         )
     }
 
-    fn shared(weights: Arc<Weights>, cap: Capacity, kind: GemmKind) -> Result<Engine, EngineError> {
+    /// `cache`: whether the kernels keep the weights' packed panels ([`CpuGemm::cache_weights`]; the encoder
+    /// twin's products are few and large, so it packs per product and reserves nothing).
+    fn shared(
+        weights: Arc<Weights>,
+        cap: Capacity,
+        kind: GemmKind,
+        cache: bool,
+    ) -> Result<Engine, EngineError> {
         let cfg = *weights.config();
         let (flat, ranges) = weights.flat();
         let binding =
@@ -127,6 +142,11 @@ impl Engine {
         let mut derived = vec![0.0f32; Model::derived_len(&cfg)];
         Model::fill_derived(&cfg, &binding, flat, &ranges, &mut derived, &mut gemm)
             .map_err(EngineError::Model)?;
+        // Every product's B is one of these weights, fixed from here on: their panels are packed once. (`derived`
+        // moves into the engine below; its heap buffer, whose address the cache keeps, does not.)
+        if cache {
+            gemm.cache_weights(&[flat, &derived]);
+        }
         let plan = Box::new(Plan::new(&cfg, &cap));
         let lens = plan.output_lens(&cfg);
         let out = [0, 1].map(|t| {
@@ -148,6 +168,7 @@ impl Engine {
             counts: OutputCounts::default(),
             gemm,
             split: None,
+            device: None,
         })
     }
 
@@ -195,12 +216,25 @@ impl Engine {
         &self.plan.cap
     }
 
+    /// The backend this engine runs on.
+    pub fn backend(&self) -> Backend {
+        match self.device {
+            Some(_) => Backend::Wgpu,
+            None => Backend::Cpu,
+        }
+    }
+
+    /// The wgpu executor of a [`Backend::Wgpu`] engine (its adapter and device memory).
+    pub fn device(&self) -> Option<&Wgpu> {
+        self.device.as_ref()
+    }
+
     pub fn kernels(&self) -> GemmKind {
         self.gemm.kind()
     }
 
-    /// Bytes of working memory (arenas, outputs, derived tensors, the kernels' packing scratch, the row-split
-    /// helper's), allocated once at init.
+    /// Bytes of working memory (arenas, outputs, derived tensors, the kernels' packing scratch and weight panel
+    /// cache, the row-split helper's), allocated once at init.
     pub fn arena_bytes(&self) -> usize {
         4 * (self.arena.len() + self.iarena.len() + self.derived.len())
             + self.gemm.scratch_bytes()
@@ -235,6 +269,18 @@ impl Engine {
             score: [s0, s1],
             prob: [p0, p1],
         };
+        if let Some(device) = self.device.as_mut() {
+            if probe.wants_tensors() {
+                return Err(ForwardError::Device(
+                    "intermediate tensors are recorded by the cpu backend only",
+                ));
+            }
+            // The device runs the whole pass as one submission: one stage from Start to Decoder.
+            probe.mark(Mark::Start);
+            self.counts = device.forward(&model, &self.plan, g, &mut self.iarena, &mut bufs)?;
+            probe.mark(Mark::Decoder);
+            return Ok(self.prediction());
+        }
         self.counts = forward(
             &model,
             &self.plan,
@@ -251,6 +297,25 @@ impl Engine {
         Ok(self.prediction())
     }
 
+    /// On the wgpu backend, per device kernel its name, launches and seconds for `g`, each op run and waited
+    /// for alone (`Wgpu::kernel_times`: diagnostics, it allocates); `None` on the CPU backend.
+    pub fn kernel_times(
+        &mut self,
+        g: &GraphInput<'_>,
+    ) -> Option<Result<KernelTimes, ForwardError>> {
+        let cfg = *self.weights.config();
+        let flat = self.weights.flat_storage();
+        let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);
+        let device = self.device.as_mut()?;
+        let [[t0, s0, p0], [t1, s1, p1]] = &mut self.out;
+        let mut bufs = OutputBuffers {
+            traj: [t0, t1],
+            score: [s0, s1],
+            prob: [p0, p1],
+        };
+        Some(device.kernel_times(&model, &self.plan, g, &mut self.iarena, &mut bufs))
+    }
+
     /// Map latents (`[patch][latent]`, into `z`) of bit-packed patches, exactly as [`Engine::forward`] computes
     /// them, whatever batch they come in (for callers that cache latents across frames). Allocation-free.
     pub fn encode_patches(&mut self, patches: &[u8], z: &mut [f32]) -> Result<(), ForwardError> {
@@ -258,6 +323,9 @@ impl Engine {
         let cfg = *self.weights.config();
         let flat = self.weights.flat_storage();
         let model = Model::from_parts(&cfg, &self.binding, flat, &self.ranges, &self.derived);
+        if let Some(device) = self.device.as_mut() {
+            return device.encode_patches(&model, &self.plan, patches, z);
+        }
         encode_patches(
             &model,
             &self.plan,

@@ -64,6 +64,8 @@ pub mod config;
 #[allow(unsafe_code)]
 pub mod cpu;
 pub mod engine;
+#[cfg(feature = "wgpu")]
+pub mod gpu;
 pub mod graph;
 #[allow(unsafe_code)]
 mod latent_helper;

@@ -81,8 +81,11 @@ pub struct PredictorOptions {
     /// 1, or 2 for helper threads that share the map-latent work and the network's large matrix products (module
     /// docs: who owns them, what they do).
     pub threads: usize,
-    /// The executor of the network ([`Backend::Cpu`]; a backend this build lacks makes [`Predictor::new`] fail
-    /// with [`PredictorError::Engine`]).
+    /// The executor of the network: [`Backend::Cpu`], or [`Backend::Wgpu`] (feature `wgpu`: the network and the
+    /// map latents on a Vulkan device, one thread only; docs/gpu.md). A backend this build lacks, or no Vulkan
+    /// adapter, makes [`Predictor::new`] fail with [`PredictorError::Engine`]. On wgpu the forecasts match the CPU
+    /// backend's within the parity tolerance, not bit for bit, and frames are not allocation-free (wgpu allocates
+    /// per submission).
     pub backend: Backend,
 }
 
@@ -396,7 +399,9 @@ pub struct CacheStats {
 /// Bytes of the predictor's large buffers, all allocated in [`Predictor::new`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct MemoryReport {
-    /// The engine's arenas, outputs and derived weights.
+    /// The engine's arenas, outputs and derived weights, its kernels' packing scratch and the weight panel cache
+    /// they reserve (`CpuGemm::cache_weights`: about 1.1 x the weights and derived weights; the INTERACTION
+    /// model's 48 MB, of which 22 MB are written in its first frame).
     pub engine: usize,
     /// The weight file (mapped or read).
     pub weights: usize,
@@ -587,6 +592,13 @@ impl Predictor {
         // Checked here too so that a bad count fails before anything is allocated.
         if !(1..=2).contains(&opts.threads) {
             return Err(PredictorError::Options(THREADS_1_OR_2));
+        }
+        // The second thread encodes patches and splits products on the CPU; on the wgpu backend the device
+        // does that work, and CPU latents beside device latents would break the bit-identity of 1 and 2 threads.
+        if opts.threads == 2 && opts.backend != Backend::Cpu {
+            return Err(PredictorError::Options(
+                "threads 2 is for the cpu backend; the wgpu backend runs the network on its device",
+            ));
         }
         if cfg.anchors && !map.anchors.matches(&cfg.graph.anchors) {
             return Err(PredictorError::AnchorTable {

@@ -133,3 +133,46 @@ fn an_empty_inner_dimension_gives_zeros_without_reading_a() {
         }
     }
 }
+
+#[test]
+fn cached_weight_panels_match_packing_per_product_on_small_odd_shapes() {
+    // The engine's path: B is one of its weights, packed once into the kernel's weight cache and read from there
+    // (a cache hit on the second round); the bits must be those of packing B per product.
+    let mut r = Lcg(11);
+    let weights: Vec<f32> = (0..4096).map(|_| r.next()).collect();
+    for kind in GemmKind::all_supported() {
+        let mut plain = CpuGemm::new(kind, 64);
+        let mut cached = CpuGemm::new(kind, 64);
+        cached.cache_weights(&[&weights]);
+        let mut at = 1;
+        for &(m, n, k) in &[(1, 1, 1), (7, 17, 5), (9, 33, 7), (17, 16, 3)] {
+            let ldb = n + 2;
+            let b = Mat::new(&weights[at..], k, n, ldb);
+            at += k * ldb + 3;
+            let a: Vec<f32> = (0..m * k).map(|_| r.next()).collect();
+            for round in 0..2 {
+                let mut want: Vec<f32> = (0..m * n).map(|_| r.next()).collect();
+                let mut got = want.clone();
+                plain.matmul(
+                    MatMut::dense(&mut want, m, n),
+                    Mat::dense(&a, m, k).into(),
+                    b,
+                    true,
+                );
+                cached.matmul(
+                    MatMut::dense(&mut got, m, n),
+                    Mat::dense(&a, m, k).into(),
+                    b,
+                    true,
+                );
+                assert!(
+                    want.iter()
+                        .zip(&got)
+                        .all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{}: m {m} n {n} k {k} round {round}",
+                    kind.name()
+                );
+            }
+        }
+    }
+}

@@ -4,9 +4,10 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
+use trajgraph::backend::{Backend, BackendError};
 use trajgraph::config::ConfigFile;
 use trajgraph::cpu::GemmKind;
-use trajgraph::engine::{capacity_for, graph_input, Engine};
+use trajgraph::engine::{capacity_for, graph_input, Engine, EngineError};
 use trajgraph::graph::Graph;
 use trajgraph::tensorfile::{ElemType, TensorFile};
 use trajgraph::weights::Weights;
@@ -19,12 +20,12 @@ fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-#[derive(Default)]
-struct Record(BTreeMap<String, Vec<f32>>);
+/// The intermediates of a forward pass (when the second field asks for them).
+struct Record(BTreeMap<String, Vec<f32>>, bool);
 
 impl Probe for Record {
     fn wants_tensors(&self) -> bool {
-        true
+        self.1
     }
     fn tensor(&mut self, name: &str, _rows: usize, _cols: usize, data: &[f32]) {
         self.0.insert(name.to_string(), data.to_vec());
@@ -57,7 +58,32 @@ fn reference_f32(reference: &TensorFile<'_>, key: &str) -> Vec<f32> {
         .collect()
 }
 
-fn check(name: &str, kind: GemmKind) {
+/// The executor a parity run uses: the CPU backend with one kernel set, or the wgpu backend.
+#[derive(Clone, Copy, Debug)]
+enum Exec {
+    Cpu(GemmKind),
+    Wgpu,
+}
+
+/// Builds the engine for `exec`; `None` (after saying why) when the wgpu backend finds no adapter and
+/// `TRAJGRAPH_REQUIRE_GPU` is unset. CI sets it, so there a missing Vulkan driver fails the test.
+fn engine(weights: Weights, cap: trajgraph_core::model::Capacity, exec: Exec) -> Option<Engine> {
+    match exec {
+        Exec::Cpu(kind) => Some(Engine::with_kernels(weights, cap, kind).unwrap()),
+        Exec::Wgpu => match Engine::with_backend(weights, cap, Backend::Wgpu) {
+            Ok(e) => Some(e),
+            Err(EngineError::Backend(e @ BackendError::NoAdapter(_)))
+                if std::env::var_os("TRAJGRAPH_REQUIRE_GPU").is_none() =>
+            {
+                println!("SKIPPED: {e} (set TRAJGRAPH_REQUIRE_GPU=1 to make this a failure)");
+                None
+            }
+            Err(e) => panic!("wgpu backend: {e}"),
+        },
+    }
+}
+
+fn check(name: &str, exec: Exec) {
     let cfg =
         ConfigFile::load(&root().join(format!("tools/reference/configs/{name}.json"))).unwrap();
     for i in 0..3 {
@@ -71,9 +97,11 @@ fn check(name: &str, kind: GemmKind) {
                 .unwrap();
         let reference = TensorFile::parse(&out_bytes).unwrap();
         let weights = Weights::open(&root().join(format!("weights/golden/{name}.tgw"))).unwrap();
-        let mut engine =
-            Engine::with_kernels(weights, capacity_for(&g, &cfg.config), kind).unwrap();
-        let mut rec = Record::default();
+        let Some(mut engine) = engine(weights, capacity_for(&g, &cfg.config), exec) else {
+            return;
+        };
+        // The device records no intermediates: its run compares the outputs.
+        let mut rec = Record(BTreeMap::new(), matches!(exec, Exec::Cpu(_)));
         let p = engine
             .forward_with(&graph_input(&g, &cfg.config), &mut rec)
             .unwrap();
@@ -86,7 +114,7 @@ fn check(name: &str, kind: GemmKind) {
                 let (e, at) = worst(got, &want);
                 assert!(
                     e <= TOL,
-                    "{name} graph {i} {kind:?}: stage {stage} differs by {e} at {at}: {} vs {}",
+                    "{name} graph {i} {exec:?}: stage {stage} differs by {e} at {at}: {} vs {}",
                     got[at],
                     want[at]
                 );
@@ -95,7 +123,7 @@ fn check(name: &str, kind: GemmKind) {
             }
         }
         // Graph 0 carries every intermediate: the comparison must not be vacuous.
-        if i == 0 {
+        if i == 0 && rec.1 {
             assert!(
                 compared >= 10,
                 "{name}: only {compared} intermediates compared"
@@ -107,28 +135,36 @@ fn check(name: &str, kind: GemmKind) {
                 let (e, at) = worst(got, &reference_f32(&reference, &key));
                 assert!(
                     e <= TOL,
-                    "{name} graph {i} {kind:?}: {key} differs by {e} at {at}"
+                    "{name} graph {i} {exec:?}: {key} differs by {e} at {at}"
                 );
                 max_err = max_err.max(e);
             }
         }
-        println!("{name} graph {i} ({kind:?}): {} rb, {} nrb agents, {compared} intermediates, max scaled error {max_err:.2e}", p.rb.agents, p.nrb.agents);
+        println!("{name} graph {i} ({exec:?}): {} rb, {} nrb agents, {compared} intermediates, max scaled error {max_err:.2e}", p.rb.agents, p.nrb.agents);
     }
 }
 
 #[test]
 fn golden_full_matches_pytorch() {
-    check("golden_full", GemmKind::detect());
-    check("golden_full", GemmKind::Portable);
+    check("golden_full", Exec::Cpu(GemmKind::detect()));
+    check("golden_full", Exec::Cpu(GemmKind::Portable));
 }
 
 #[test]
 fn golden_hg_matches_pytorch() {
-    check("golden_hg", GemmKind::detect());
+    check("golden_hg", Exec::Cpu(GemmKind::detect()));
 }
 
 #[test]
 fn golden_mixed_matches_pytorch() {
-    check("golden_mixed", GemmKind::detect());
-    check("golden_mixed", GemmKind::Reference);
+    check("golden_mixed", Exec::Cpu(GemmKind::detect()));
+    check("golden_mixed", Exec::Cpu(GemmKind::Reference));
+}
+
+#[cfg(feature = "wgpu")]
+#[test]
+fn golden_graphs_match_pytorch_on_wgpu() {
+    for name in ["golden_full", "golden_hg", "golden_mixed"] {
+        check(name, Exec::Wgpu);
+    }
 }

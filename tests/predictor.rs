@@ -407,32 +407,44 @@ fn bad_frames_and_set_ups_get_typed_errors() {
         .unwrap();
         assert!(e.to_string().contains("threads must be 1 or 2"), "{e}");
     }
-    // A backend this build does not have is a typed error that names it, not a panic or a silent CPU run.
-    let e = Predictor::new(
-        m.clone(),
-        golden("golden_full"),
-        PredictorOptions {
-            backend: Backend::Wgpu,
-            ..options()
-        },
-    )
-    .err()
-    .unwrap();
-    assert!(
-        matches!(
-            e,
-            PredictorError::Engine(EngineError::Backend(BackendError::NotBuilt {
+    // Without the wgpu feature that backend is a typed error that names it, not a panic or a silent CPU run;
+    // with it, two threads are refused (the second thread's work is the CPU backend's).
+    let wgpu = |threads| {
+        Predictor::new(
+            m.clone(),
+            golden("golden_full"),
+            PredictorOptions {
                 backend: Backend::Wgpu,
-                ..
-            }))
-        ),
-        "{e}"
-    );
-    assert!(
-        e.to_string()
-            .contains("the wgpu backend is not in this build"),
-        "{e}"
-    );
+                threads,
+                ..options()
+            },
+        )
+        .err()
+    };
+    if cfg!(feature = "wgpu") {
+        let e = wgpu(2).unwrap();
+        assert!(
+            e.to_string().contains("threads 2 is for the cpu backend"),
+            "{e}"
+        );
+    } else {
+        let e = wgpu(1).unwrap();
+        assert!(
+            matches!(
+                e,
+                PredictorError::Engine(EngineError::Backend(BackendError::NotBuilt {
+                    backend: Backend::Wgpu,
+                    ..
+                }))
+            ),
+            "{e}"
+        );
+        assert!(
+            e.to_string()
+                .contains("the wgpu backend is not in this build"),
+            "{e}"
+        );
+    }
     assert_eq!(Backend::parse("wgpu"), Some(Backend::Wgpu));
     assert_eq!(Backend::parse("cpu"), Some(Backend::Cpu));
     assert_eq!(Backend::parse("gpu"), None);

@@ -19,6 +19,7 @@ pub mod x86;
 
 use std::fmt;
 
+use trajgraph_core::kernels::conv::ConvGeom;
 use trajgraph_core::kernels::gatv2::GatOperands;
 use trajgraph_core::kernels::gemm::{Gemm, Lhs, Mat, MatMut, Portable, Reference};
 
@@ -39,10 +40,14 @@ pub enum GemmKind {
 
 /// A matrix-product implementation as the registry holds it: the products, and what its scratch costs.
 pub(crate) trait CpuKernels: Gemm + Send + fmt::Debug {
-    /// Bytes of packing scratch allocated at construction.
+    /// Bytes of packing scratch allocated at construction (and of the weight panel cache, once made).
     fn scratch_bytes(&self) -> usize {
         0
     }
+
+    /// Keeps the packed panels of every `B` inside `regions` ([`CpuGemm::cache_weights`]); kernels that do not
+    /// pack ignore it.
+    fn cache_weights(&mut self, _regions: &[&[f32]]) {}
 }
 
 impl CpuKernels for Portable {}
@@ -175,9 +180,22 @@ impl CpuGemm {
         self.kind
     }
 
-    /// Bytes of its packing scratch (allocated in [`CpuGemm::new`]).
+    /// Bytes of its packing scratch (allocated in [`CpuGemm::new`]) and of its weight panel cache (reserved in
+    /// [`CpuGemm::cache_weights`]).
     pub fn scratch_bytes(&self) -> usize {
         self.imp.scratch_bytes()
+    }
+
+    /// Packs the column panels of every right operand `B` that lies inside `regions` once, on its first product,
+    /// and reads them from there afterwards instead of packing `B` again for every product ([`PackCache`]).
+    ///
+    /// Contract: the floats of `regions` do not change while this kernel is used (the engine passes its bound and
+    /// derived weights, which are immutable for its life). Only their addresses are kept: a `B` there whose
+    /// values changed would be computed with the old ones. Storage for about the regions' size is reserved here,
+    /// so that no later product allocates; products that no longer fit pack per product as before. The results
+    /// are the same bits with or without the cache (the panels are copies).
+    pub fn cache_weights(&mut self, regions: &[&[f32]]) {
+        self.imp.cache_weights(regions)
     }
 }
 
@@ -194,6 +212,10 @@ impl Gemm for CpuGemm {
 
     fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
         self.imp.gat_aggregate(out, ops, scratch)
+    }
+
+    fn bit_conv(&mut self, out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
+        self.imp.bit_conv(out, bits, geom, tables)
     }
 }
 
@@ -226,6 +248,150 @@ pub(crate) fn pack_panel(
     }
 }
 
+/// The packed column panels of the engine's weight matrices, made once (`CpuGemm::cache_weights`).
+///
+/// In the engine every product's right operand `B` is a weight: a bound tensor or a derived one (MODEL.md's folded
+/// matrices), neither of which changes after init, yet a product used to pack its `B` afresh every time (5% of an
+/// INTERACTION streaming frame in perf). The cache keeps, per `B` view (its address, rows, columns and stride), its
+/// `ceil(n / nr)` panels of `k x nr` floats (zero-padded) in the layout [`pack_panel`] makes, packed on the view's
+/// first product into storage reserved at init. A lookup is a binary search over the sorted entries; an insertion
+/// stays within the reserved capacity (no allocation after init); a view outside the regions, or one that no
+/// longer fits, is packed per product by the caller. The region addresses are only compared, never dereferenced.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[derive(Debug)]
+pub(crate) struct PackCache {
+    nr: usize,
+    /// `[start, end)` byte addresses of the immutable regions.
+    regions: Vec<(usize, usize)>,
+    /// Sorted by key.
+    entries: Vec<(PackKey, usize)>,
+    data: Vec<f32>,
+}
+
+/// A `B` view: address of its first float, rows, columns, stride.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+struct PackKey(usize, usize, usize, usize);
+
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+impl PackCache {
+    /// Entries reserved besides one per 4,096 floats of the regions (a model's matrices hold far more floats).
+    const SPARE_ENTRIES: usize = 256;
+
+    /// A cache for panels `nr` wide over `regions`: storage for their total length plus an eighth (zero padding
+    /// of panels narrower than `nr`).
+    pub(crate) fn new(nr: usize, regions: &[&[f32]]) -> PackCache {
+        let floats: usize = regions.iter().map(|r| r.len()).sum();
+        PackCache {
+            nr,
+            regions: regions
+                .iter()
+                .map(|r| {
+                    let start = r.as_ptr() as usize;
+                    (start, start + 4 * r.len())
+                })
+                .collect(),
+            entries: Vec::with_capacity(floats / 4096 + Self::SPARE_ENTRIES),
+            data: Vec::with_capacity(floats + floats / 8),
+        }
+    }
+
+    /// Bytes reserved.
+    pub(crate) fn bytes(&self) -> usize {
+        4 * self.data.capacity() + std::mem::size_of::<(PackKey, usize)>() * self.entries.capacity()
+    }
+
+    /// Whether the floats `b` reads lie inside one of the regions.
+    pub(crate) fn holds(&self, b: &Mat<'_>) -> bool {
+        let span = match b.rows() {
+            0 => 0,
+            r => (r - 1) * b.ld() + b.cols(),
+        };
+        let start = b.data().as_ptr() as usize;
+        let end = start + 4 * span;
+        self.regions.iter().any(|&(s, e)| s <= start && end <= e)
+    }
+
+    /// The packed panels of `b` (panel `p`, columns `p * nr..`, at `p * k * nr`), packed now if this is its first
+    /// product; `None` if `b` is not inside the regions or its panels no longer fit.
+    pub(crate) fn panels(&mut self, b: Mat<'_>) -> Option<&[f32]> {
+        if !self.holds(&b) {
+            return None;
+        }
+        let (k, n, nr) = (b.rows(), b.cols(), self.nr);
+        let key = PackKey(b.data().as_ptr() as usize, k, n, b.ld());
+        let size = k * n.div_ceil(nr) * nr;
+        let at = match self.entries.binary_search_by_key(&key, |e| e.0) {
+            Ok(i) => self.entries[i].1,
+            Err(i) => {
+                let at = self.data.len();
+                if self.entries.len() == self.entries.capacity() || self.data.capacity() - at < size
+                {
+                    return None;
+                }
+                // Within the reserved capacity: neither call allocates.
+                self.data.resize(at + size, 0.0);
+                for (p, j) in (0..n).step_by(nr).enumerate() {
+                    let panel = &mut self.data[at + p * k * nr..at + (p + 1) * k * nr];
+                    pack_panel(panel, nr, k, b.data(), b.ld(), j, nr.min(n - j));
+                }
+                self.entries.insert(i, (key, at));
+                at
+            }
+        };
+        Some(&self.data[at..at + size])
+    }
+}
+
+/// Where a product's packed panels of `B` come from: the weight cache, or the product's packing scratch.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+pub(crate) struct Panels<'s, 'b> {
+    cached: Option<&'s [f32]>,
+    pack: &'s mut [f32],
+    b: Mat<'b>,
+    nr: usize,
+}
+
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+impl<'s, 'b> Panels<'s, 'b> {
+    /// `cached`: `b`'s panels from [`PackCache::panels`], if it had them; else each panel is packed into `pack`
+    /// (at least `k * nr` floats) when asked for.
+    pub(crate) fn new(
+        cached: Option<&'s [f32]>,
+        pack: &'s mut [f32],
+        b: Mat<'b>,
+        nr: usize,
+    ) -> Self {
+        Panels {
+            cached,
+            pack,
+            b,
+            nr,
+        }
+    }
+
+    /// The panel of columns `j..j + nr` (`j` a multiple of `nr`): `k` rows of `nr` floats, zero past `B`'s last
+    /// column. Valid until the next call.
+    pub(crate) fn panel(&mut self, j: usize) -> *const f32 {
+        let (k, n, nr) = (self.b.rows(), self.b.cols(), self.nr);
+        match self.cached {
+            Some(p) => p[(j / nr) * k * nr..][..k * nr].as_ptr(),
+            None => {
+                pack_panel(
+                    self.pack,
+                    nr,
+                    k,
+                    self.b.data(),
+                    self.b.ld(),
+                    j,
+                    nr.min(n - j),
+                );
+                self.pack.as_ptr()
+            }
+        }
+    }
+}
+
 /// [`pack_panel`] of a full panel of `NR` columns.
 #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 #[inline]
@@ -253,6 +419,12 @@ pub fn max_inner_dim(cfg: &trajgraph_core::config::ModelConfig) -> usize {
     h.max(conv).max(latent).max(8)
 }
 
+/// Whether `a` and `b` hold the same bits, element by element over their common length (the kernels' tests).
+#[cfg(test)]
+pub(crate) fn same_bits(a: &[f32], b: &[f32]) -> bool {
+    a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -269,6 +441,129 @@ mod tests {
             suite::check_row_independence(&mut g, &mut buf);
             println!("{}: worst scaled error {worst:.2e}", kind.name());
         }
+    }
+
+    /// Deterministic values in [-1, 1).
+    fn values(len: usize, seed: u64) -> Vec<f32> {
+        let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        (0..len)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                ((x >> 40) as f32 / (1u64 << 23) as f32) - 1.0
+            })
+            .collect()
+    }
+
+    #[test]
+    fn cached_weight_panels_give_the_same_bits_as_packing_per_product() {
+        // One "weights" buffer holding the B operands at odd offsets and strides, as the engine's flat tensors do.
+        let weights = values(1 << 18, 1);
+        let a = values(40 * 600, 2);
+        for kind in GemmKind::all_supported() {
+            let mut plain = CpuGemm::new(kind, 600);
+            let mut cached = CpuGemm::new(kind, 600);
+            cached.cache_weights(&[&weights]);
+            let mut at = 3;
+            for &(k, n, extra) in &[
+                (1, 1, 0),
+                (5, 7, 2),
+                (17, 16, 0),
+                (128, 128, 0),
+                (64, 24, 9),
+                (300, 33, 1),
+                (600, 128, 0),
+            ] {
+                let ld = n + extra;
+                let b = Mat::new(&weights[at..], k, n, ld);
+                at += k * ld + 5;
+                for m in [1, 2, 4, 5, 6, 8, 13, 16, 17, 24, 40] {
+                    let am = Mat::new(&a, m, k, k);
+                    for accumulate in [false, true] {
+                        // Twice: the first product packs into the cache, the second reads it.
+                        for round in 0..2 {
+                            let mut want = values(m * n, 3);
+                            let mut got = want.clone();
+                            plain.matmul(MatMut::dense(&mut want, m, n), am.into(), b, accumulate);
+                            cached.matmul(MatMut::dense(&mut got, m, n), am.into(), b, accumulate);
+                            assert!(
+                                same_bits(&want, &got),
+                                "{}: m {m} k {k} n {n} ld {ld} acc {accumulate} round {round}",
+                                kind.name()
+                            );
+                        }
+                    }
+                }
+            }
+            // The im2col product of a 3 x 3 convolution (8 channels in, 16 out) over 2 images of 6 x 6 pixels.
+            use trajgraph_core::kernels::conv::{tap_offsets, tap_offsets_len, ConvGeom};
+            use trajgraph_core::kernels::gemm::Im2col;
+            let geom = ConvGeom {
+                in_px: 6,
+                in_ch: 8,
+                out_px: 6,
+                out_ch: 16,
+                k: 3,
+                stride: 1,
+                pad: 1,
+            };
+            let mut offsets = vec![0u32; tap_offsets_len(geom.out_px, geom.k)];
+            tap_offsets(&mut offsets, &geom);
+            let (img_len, img_rows) = (6 * 6 * 8, 36);
+            let input = values(2 * img_len, 4);
+            let b = Mat::dense(&weights[at..], 9 * 8, 16);
+            for images in [1, 2] {
+                let m = images * img_rows;
+                let mut want = vec![0.0f32; m * 16];
+                let mut got = want.clone();
+                for round in 0..2 {
+                    let lhs = |_: ()| Im2col::new(&input, &offsets, m, 9, 8, img_rows, img_len);
+                    plain.matmul(MatMut::dense(&mut want, m, 16), lhs(()).into(), b, false);
+                    cached.matmul(MatMut::dense(&mut got, m, 16), lhs(()).into(), b, false);
+                    assert!(
+                        same_bits(&want, &got),
+                        "{}: indirect, {images} images, round {round}",
+                        kind.name()
+                    );
+                }
+            }
+        }
+    }
+
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
+    #[test]
+    fn the_pack_cache_holds_its_regions_operands_only_and_stops_when_full() {
+        let weights = values(4096, 5);
+        let other = values(4096, 6);
+        let mut cache = PackCache::new(16, &[&weights[..1024]]);
+        let inside = Mat::dense(&weights[10..], 16, 40);
+        // The panels are pack_panel's, panel by panel (40 columns: 16, 16 and 8 zero-padded).
+        let got = cache.panels(inside).expect("inside the region").to_vec();
+        assert_eq!(got.len(), 16 * 48);
+        for (p, j) in [0, 16, 32].into_iter().enumerate() {
+            let mut want = vec![f32::NAN; 16 * 16];
+            pack_panel(&mut want, 16, 16, inside.data(), 40, j, 16.min(40 - j));
+            assert_eq!(&got[p * 256..(p + 1) * 256], &want[..], "panel {p}");
+        }
+        // A second lookup is the same entry; a different view of the same floats is another entry.
+        assert_eq!(cache.panels(inside).expect("cached"), &got[..]);
+        assert_eq!(cache.entries.len(), 1);
+        assert!(cache.panels(Mat::new(&weights[10..], 8, 20, 40)).is_some());
+        assert_eq!(cache.entries.len(), 2);
+        // Outside the region (another buffer, or running past the region's end): not cached.
+        assert!(cache.panels(Mat::dense(&other, 16, 40)).is_none());
+        assert!(cache.panels(Mat::dense(&weights[1000..], 2, 16)).is_none());
+        assert_eq!(cache.entries.len(), 2);
+        // Storage is 1024 + 128 floats: 768 + 256 are used; a 16 x 16 panel (256) no longer fits.
+        assert!(cache.panels(Mat::dense(&weights[100..], 16, 16)).is_none());
+        let reserved = (cache.data.capacity(), cache.entries.capacity());
+        assert!(cache.panels(Mat::dense(&weights[100..], 1, 16)).is_some());
+        assert_eq!(
+            (cache.data.capacity(), cache.entries.capacity()),
+            reserved,
+            "no growth"
+        );
     }
 
     #[test]

@@ -15,7 +15,8 @@
 //!
 //! Scratch: `k * 8` floats of packed panel and `max_k` zeros, reserved at init for the largest `k` the model
 //! uses; a larger product falls back to the portable kernel (dense) or the reference (indirect) rather than
-//! allocate.
+//! allocate. The engine's weights are packed once into the weight cache (`CpuGemm::cache_weights`, shared with
+//! the x86 kernels: [`super::PackCache`]).
 
 use core::arch::aarch64::*;
 
@@ -24,7 +25,7 @@ use trajgraph_core::kernels::gemm::{
 };
 
 use super::rows::{Dense, Indirect, Rows};
-use super::{CpuKernels, GemmKind, IsaKernels};
+use super::{CpuKernels, GemmKind, IsaKernels, PackCache, Panels};
 
 /// The NEON kernels in the ISA registry (`super::registry`).
 pub(crate) const KERNELS: [IsaKernels; 1] = [IsaKernels {
@@ -49,12 +50,14 @@ pub struct NeonGemm {
     pack: Vec<f32>,
     /// Zero channel vector that padding taps of the indirect product point at.
     zeros: Vec<f32>,
+    /// The weights' panels, packed once (`CpuGemm::cache_weights`).
+    cache: Option<PackCache>,
 }
 
 impl NeonGemm {
-    /// Bytes of its packing scratch.
+    /// Bytes of its packing scratch and weight panel cache.
     pub fn scratch_bytes(&self) -> usize {
-        4 * (self.pack.len() + self.zeros.len())
+        4 * (self.pack.len() + self.zeros.len()) + self.cache.as_ref().map_or(0, PackCache::bytes)
     }
 
     /// `None` without NEON. `max_k` bounds the inner dimension of the products to come.
@@ -62,14 +65,15 @@ impl NeonGemm {
         supported().then(|| NeonGemm {
             pack: vec![0.0; max_k.max(1) * NR],
             zeros: vec![0.0; max_k.max(1)],
+            cache: None,
         })
     }
 
-    /// Every panel of 8 columns: packs it, then runs its row blocks.
+    /// Every panel of 8 columns: packs it (or finds it in the weight cache), then runs its row blocks.
     ///
     /// # Safety
     /// `rows` is valid for rows `0..m` (`k` floats each over its segments); `c` holds rows `0..m` of `n` floats at
-    /// stride `ldc`; `b` was checked for `k` rows of `n` at stride `ldb`; `k * NR <= pack.len()`.
+    /// stride `ldc`; `b` holds `k` rows of `n`; `k * NR <= pack.len()`.
     #[allow(clippy::too_many_arguments)]
     unsafe fn panels<R: Rows>(
         &mut self,
@@ -77,40 +81,31 @@ impl NeonGemm {
         n: usize,
         k: usize,
         rows: &R,
-        b: &[f32],
-        ldb: usize,
+        b: Mat<'_>,
         c: &mut [f32],
         ldc: usize,
         accumulate: bool,
     ) {
+        let cached = self.cache.as_mut().and_then(|cache| cache.panels(b));
+        let mut panels = Panels::new(cached, &mut self.pack, b, NR);
         let mut j = 0;
         while j < n {
             let w = NR.min(n - j);
-            self.pack_panel(k, b, ldb, j, w);
-            // SAFETY: forwarded from the caller; `pack` holds k * NR floats.
-            unsafe {
-                panel(
-                    m,
-                    rows,
-                    self.pack.as_ptr(),
-                    c.as_mut_ptr().add(j),
-                    ldc,
-                    w,
-                    accumulate,
-                )
-            };
+            let bp = panels.panel(j);
+            // SAFETY: forwarded from the caller; the panel holds k * NR floats.
+            unsafe { panel(m, rows, bp, c.as_mut_ptr().add(j), ldc, w, accumulate) };
             j += NR;
         }
-    }
-
-    fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
-        super::pack_panel(&mut self.pack, NR, k, b, ldb, j, w);
     }
 }
 
 impl CpuKernels for NeonGemm {
     fn scratch_bytes(&self) -> usize {
         NeonGemm::scratch_bytes(self)
+    }
+
+    fn cache_weights(&mut self, regions: &[&[f32]]) {
+        self.cache = Some(PackCache::new(NR, regions));
     }
 }
 
@@ -137,19 +132,7 @@ impl Gemm for NeonGemm {
                 // SAFETY: the views and check_product guarantee rows 0..m of A (k floats at stride lda) and the
                 // rows and columns of C are in bounds.
                 let ldc = c.ld();
-                unsafe {
-                    self.panels(
-                        m,
-                        n,
-                        k,
-                        &rows,
-                        b.data(),
-                        b.ld(),
-                        c.into_data(),
-                        ldc,
-                        accumulate,
-                    )
-                };
+                unsafe { self.panels(m, n, k, &rows, b, c.into_data(), ldc, accumulate) };
             }
             Lhs::Im2col(av) => {
                 let k = av.cols();
@@ -168,7 +151,7 @@ impl Gemm for NeonGemm {
                 // SAFETY: Im2col::new guarantees every non-PAD offset has `ch` floats inside `input`, the C view
                 // bounds its rows and columns; `zeros` holds at least `ch`.
                 let ldc = c.ld();
-                unsafe { self.panels(m, n, k, &rows, b.data(), b.ld(), c.into_data(), ldc, false) };
+                unsafe { self.panels(m, n, k, &rows, b, c.into_data(), ldc, false) };
             }
         }
     }

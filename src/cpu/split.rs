@@ -13,6 +13,7 @@
 
 use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 
+use trajgraph_core::kernels::conv::ConvGeom;
 use trajgraph_core::kernels::gatv2::{gatv2_aggregate, GatOperands};
 use trajgraph_core::kernels::gemm::{check_product, Gemm, Im2col, Lhs, Mat, MatMut};
 
@@ -445,6 +446,10 @@ impl Gemm for SplitGemm<'_> {
         self.gemm.prefers_indirect()
     }
 
+    fn bit_conv(&mut self, out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
+        self.gemm.bit_conv(out, bits, geom, tables)
+    }
+
     fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
         // Cut between destinations, edges balanced: the first part's rows all lie before `active[p]` (the list
         // ascends), the second's from it, so each thread has its own rows of `out`.
@@ -516,7 +521,7 @@ mod tests {
                     Mat::dense(&b, k, n),
                     accumulate,
                 );
-                assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+                assert!(crate::cpu::same_bits(&c1, &c2));
             }
         }
         // Indirect, a batch of 8 images of 64 rows (the map encoder's layer shapes, reduced).
@@ -550,7 +555,7 @@ mod tests {
             Mat::dense(&b, taps * ch, n),
             false,
         );
-        assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(crate::cpu::same_bits(&c1, &c2));
         // Subnormal inputs: the forward pass flushes them (src/cpu/fpmode.rs), and the helper's rows must be
         // computed in the same mode as the caller's (1e-39 is subnormal: with DAZ each product is 0).
         {
@@ -575,7 +580,7 @@ mod tests {
                 Mat::dense(&b, k, n),
                 false,
             );
-            assert!(c1.iter().zip(&c2).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(crate::cpu::same_bits(&c1, &c2));
         }
         // The wrapper passes the kernel suite as well.
         let mut buf = vec![0.0f32; suite::BUFFER];
@@ -638,7 +643,7 @@ mod tests {
             .gat_aggregate(&mut o2, &ops, &mut scratch);
             assert_eq!(split.stats().jobs, before + 1, "the aggregation was split");
             assert_eq!(split.stats().aggregations, split.stats().jobs);
-            assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
+            assert!(crate::cpu::same_bits(&o1, &o2));
         }
         // The cut balances edges (within twice the largest degree) and the parts cover every destination once.
         let p = ops.balanced_cut();
@@ -659,6 +664,6 @@ mod tests {
         }
         .gat_aggregate(&mut o2, &ops, &mut scratch);
         assert_eq!(small.stats().jobs, 0);
-        assert!(o1.iter().zip(&o2).all(|(x, y)| x.to_bits() == y.to_bits()));
+        assert!(crate::cpu::same_bits(&o1, &o2));
     }
 }

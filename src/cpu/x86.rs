@@ -9,16 +9,19 @@
 //! to run (they differ from the portable kernel by FMA rounding, within the shared test tolerance).
 //!
 //! Scratch: `k * NR` floats, reserved at init for the largest `k` the model uses; a call with a larger `k` falls
-//! back to the portable kernel rather than allocate.
+//! back to the portable kernel rather than allocate. With the weight cache (`CpuGemm::cache_weights`, the
+//! engine's kernels), a `B` that is one of the engine's weights is packed on its first product only and its panels
+//! are read from the cache afterwards ([`super::PackCache`]); the arithmetic is the same, so are the bits.
 
 use core::arch::x86_64::*;
 
+use trajgraph_core::kernels::conv::ConvGeom;
 use trajgraph_core::kernels::gemm::{
     check_product, gemm_indirect_ref, Gemm, Im2col, Lhs, Mat, MatMut, Portable, PAD,
 };
 
 use super::rows::{Dense, Indirect, Rows};
-use super::{CpuKernels, GemmKind, IsaKernels};
+use super::{CpuKernels, GemmKind, IsaKernels, PackCache, Panels};
 
 /// Which instruction set a [`X86Gemm`] uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -42,14 +45,17 @@ impl Isa {
         }
     }
 
-    /// Whether an `m x k . k x n` product reads `B` in place rather than pack it. AVX2 (measured with
-    /// `trajgraph bench-kernels` on a Zen-class EPYC): up to 4 rows always (one pass over `B` in wide column
-    /// chunks); up to 16 rows while `B` fits in half the L2, since the direct tiles pass over it once per 6 rows
-    /// (with a 1 MB `B`, k = 2048, 16 direct rows ran at 37 GFLOP/s against about 50 packed).
-    fn direct(self, m: usize, k: usize, n: usize) -> bool {
+    /// Whether an `m x k . k x n` product reads `B` in place rather than pack it (`cached`: its panels are in
+    /// the weight cache, so the packed tiles cost no packing). AVX2 (measured with `trajgraph bench-kernels` on a
+    /// Zen-class EPYC): up to 4 rows always (one pass over `B` in wide column chunks); up to 16 rows while `B`
+    /// fits in half the L2 and is not cached, since the direct tiles pass over it once per 6 rows (with a 1 MB
+    /// `B`, k = 2048, 16 direct rows ran at 37 GFLOP/s against about 50 packed).
+    fn direct(self, m: usize, k: usize, n: usize, cached: bool) -> bool {
         match self {
             Isa::Avx512 => m <= SMALL_M,
-            Isa::Avx2 => m <= 4 || (m <= AVX2_DIRECT_M && k * n * 4 <= AVX2_DIRECT_B_BYTES),
+            Isa::Avx2 => {
+                m <= 4 || (!cached && m <= AVX2_DIRECT_M && k * n * 4 <= AVX2_DIRECT_B_BYTES)
+            }
         }
     }
 }
@@ -79,6 +85,8 @@ pub struct X86Gemm {
     pack: Vec<f32>,
     /// Zero channel vector that padding taps of the indirect product point at.
     zeros: Vec<f32>,
+    /// The weights' panels, packed once (`CpuGemm::cache_weights`).
+    cache: Option<PackCache>,
 }
 
 impl X86Gemm {
@@ -88,6 +96,7 @@ impl X86Gemm {
             isa,
             pack: vec![0.0; max_k.max(1) * isa.nr()],
             zeros: vec![0.0; max_k.max(1)],
+            cache: None,
         })
     }
 
@@ -95,15 +104,24 @@ impl X86Gemm {
         self.isa
     }
 
-    /// Bytes of its packing scratch.
+    /// Bytes of its packing scratch and weight panel cache.
     pub fn scratch_bytes(&self) -> usize {
-        4 * (self.pack.len() + self.zeros.len())
+        4 * (self.pack.len() + self.zeros.len()) + self.cache.as_ref().map_or(0, PackCache::bytes)
+    }
+
+    /// Whether `b` is an operand the weight cache holds (or will hold after its first product).
+    fn cacheable(&self, b: &Mat<'_>) -> bool {
+        self.cache.as_ref().is_some_and(|c| c.holds(b))
     }
 }
 
 impl CpuKernels for X86Gemm {
     fn scratch_bytes(&self) -> usize {
         X86Gemm::scratch_bytes(self)
+    }
+
+    fn cache_weights(&mut self, regions: &[&[f32]]) {
+        self.cache = Some(PackCache::new(self.isa.nr(), regions));
     }
 }
 
@@ -120,6 +138,21 @@ impl Gemm for X86Gemm {
     fn prefers_indirect(&self) -> bool {
         true
     }
+
+    fn bit_conv(&mut self, out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 is present (checked on the line above).
+            unsafe { bit_conv_avx2(out, bits, geom, tables) }
+        } else {
+            trajgraph_core::kernels::conv::bit_conv(out, bits, geom, tables)
+        }
+    }
+}
+
+/// The core's `bit_conv` compiled with AVX2 (8-float additions instead of SSE2's 4; the same bits).
+#[target_feature(enable = "avx2")]
+unsafe fn bit_conv_avx2(out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
+    trajgraph_core::kernels::conv::bit_conv(out, bits, geom, tables)
 }
 
 impl X86Gemm {
@@ -136,7 +169,7 @@ impl X86Gemm {
         }
         let (a, lda, b, ldb, ldc) = (av.data(), av.ld(), bv.data(), bv.ld(), cv.ld());
         let c = cv.into_data();
-        if self.isa.direct(m, k, n) {
+        if self.isa.direct(m, k, n, self.cacheable(&bv)) {
             // A few rows (decoder heads of a small scene, the last map-encoder layers): packing B would cost more
             // than the product, so stream B's rows in place. Same reduction order as the packed tiles.
             // SAFETY: as below; `b` holds k rows of n floats at stride ldb.
@@ -170,21 +203,23 @@ impl X86Gemm {
             }
             return;
         }
+        let cached = self.cache.as_mut().and_then(|cache| cache.panels(bv));
+        let mut panels = Panels::new(cached, &mut self.pack, bv, nr);
         let mut j = 0;
         while j < n {
             let w = nr.min(n - j);
-            // Pack B[.., j..j+w] as k rows of nr floats, zero-padded.
-            self.pack_panel(k, b, ldb, j, w);
+            // B[.., j..j+w] as k rows of nr floats, zero-padded: cached, or packed now.
+            let bp = panels.panel(j);
             // SAFETY: the CPU supports the instruction set (checked in `new`); the views and check_product guarantee
             // that rows i..i+mr of A (k elements each, stride lda) and of C (columns j..j+w, stride ldc) are in
-            // bounds, and `pack` holds k * nr floats.
+            // bounds, and the panel holds k * nr floats.
             unsafe {
                 let rows = Dense {
                     a: a.as_ptr(),
                     lda,
                     k,
                 };
-                let (bp, cj) = (self.pack.as_ptr(), c.as_mut_ptr().add(j));
+                let cj = c.as_mut_ptr().add(j);
                 match self.isa {
                     Isa::Avx512 => avx512_panel(m, &rows, bp, cj, ldc, w, accumulate),
                     Isa::Avx2 => avx2_panel(m, &rows, bp, cj, ldc, w, accumulate),
@@ -398,10 +433,6 @@ unsafe fn avx2_direct_chunk<const MR: usize, const NV: usize, const MASKED: bool
 }
 
 impl X86Gemm {
-    fn pack_panel(&mut self, k: usize, b: &[f32], ldb: usize, j: usize, w: usize) {
-        super::pack_panel(&mut self.pack, self.isa.nr(), k, b, ldb, j, w);
-    }
-
     /// The im2col product (shapes checked by the caller).
     fn indirect(&mut self, cv: MatMut<'_>, av: Im2col<'_>, bv: Mat<'_>) {
         let (m, n) = (cv.rows(), cv.cols());
@@ -417,7 +448,7 @@ impl X86Gemm {
             return gemm_indirect_ref(cv, av, bv);
         }
         let c = cv.into_data();
-        if self.isa.direct(m, k, n) {
+        if self.isa.direct(m, k, n, self.cacheable(&bv)) {
             // Few rows (the last map-encoder layers): gather them (m * k <= k * nr floats fit the packing buffer)
             // and stream B directly, as the dense small-row path does.
             for r in 0..m {
@@ -454,10 +485,12 @@ impl X86Gemm {
             };
             return;
         }
+        let cached = self.cache.as_mut().and_then(|cache| cache.panels(bv));
+        let mut panels = Panels::new(cached, &mut self.pack, bv, nr);
         let mut j = 0;
         while j < n {
             let w = nr.min(n - j);
-            self.pack_panel(k, b, ldb, j, w);
+            let bp = panels.panel(j);
             // SAFETY: the instruction set was checked in `new`; Im2col::new guarantees every non-PAD offset has
             // `ch` floats inside `input`, `zeros` holds at least `ch`, and the C view bounds its rows/columns.
             unsafe {
@@ -470,7 +503,7 @@ impl X86Gemm {
                     img_rows,
                     img_stride,
                 };
-                let (bp, cj) = (self.pack.as_ptr(), c.as_mut_ptr().add(j));
+                let cj = c.as_mut_ptr().add(j);
                 match self.isa {
                     Isa::Avx512 => avx512_panel(m, &ind, bp, cj, ldc, w, false),
                     Isa::Avx2 => avx2_panel(m, &ind, bp, cj, ldc, w, false),

@@ -42,6 +42,11 @@ run config tools/reference/configs/paper.json
 run config weights/demo.tgw --fields
 run forward --weights weights/demo.tgw --graph "$W/G.safetensors" -o "$W/out.safetensors"
 exists "$W/out.safetensors"
+# The wgpu backend (the README's test command builds with every feature; CI runs it on lavapipe).
+run forward --weights weights/demo.tgw --graph "$W/G.safetensors" -o "$W/out_wgpu.safetensors" --backend wgpu
+exists "$W/out_wgpu.safetensors"
+run bench --weights weights/demo.tgw --graph "$W/G.safetensors" --runs 2 --backend wgpu
+run predict --map $MAP --weights weights/demo.tgw --tracks "$W/tracks.csv" --at 4000 --backend wgpu
 run bench --weights weights/demo.tgw --graph "$W/G.safetensors" --runs 5 --json
 run bench --weights weights/demo.tgw --graph "$W/S.safetensors" --runs 3 --threads 2
 run bench-kernels --config weights/demo.tgw

@@ -394,6 +394,8 @@ pub struct BenchInfo {
     pub nodes: usize,
     pub edges: usize,
     pub patches: usize,
+    /// Whether the run timed each stage (the CPU backend); a device pass is one submission, timed whole.
+    pub staged: bool,
 }
 
 /// A per-stage latency table (milliseconds), or the same as JSON (the layout `python -m trajgraph_ref bench
@@ -409,6 +411,7 @@ pub fn bench_report(
     let mut stats: Vec<(&str, Stats)> = STAGES
         .iter()
         .zip(per_stage)
+        .filter(|_| info.staged)
         .map(|(n, v)| (*n, Stats::of(&mut v.clone())))
         .collect();
     stats.push(("total", Stats::of(total)));
@@ -459,7 +462,10 @@ pub fn bench_report(
                 ms(st.max)
             );
         }
-        if info.patches > 0 {
+        if !info.staged {
+            let _ = writeln!(s, "(one device submission per frame: no per-stage split)");
+        }
+        if info.patches > 0 && info.staged {
             let enc = stats
                 .iter()
                 .find(|(n, _)| *n == "map_encoder")
@@ -501,17 +507,23 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
     for (m, k, n, label) in shapes {
         let (a, b) = (fill(m * k, 13), fill(k * n, 7));
         let mut c = vec![0.0f32; m * n];
-        let mut g = CpuGemm::new(kind, k);
-        let ours = || {
-            g.matmul(
+        let mut gemm = [CpuGemm::new(kind, k), CpuGemm::new(kind, k)];
+        gemm[1].cache_weights(&[&b]);
+        let ours = |g: usize| {
+            gemm[g].matmul(
                 MatMut::dense(&mut c, m, n),
                 Mat::dense(&a, m, k).into(),
                 Mat::dense(&b, k, n),
                 false,
             )
         };
-        let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);
-        rows.push((label, m, k, n, o, f));
+        rows.push((
+            label,
+            m,
+            k,
+            n,
+            time_kernels(ours, faer_matmul(&a, &b, m, k, n), m * k * n),
+        ));
     }
     // The map encoder as the engine runs it: the indirect (im2col-free) product over a batch of patches, read
     // through the layer's tap offsets; faer runs the same product on the materialised im2col matrix.
@@ -526,27 +538,33 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
             tap_offsets(&mut offsets, &geom);
             let (input, b, a) = (fill(batch * in_len, 13), fill(k * n, 7), fill(m * k, 13));
             let mut c = vec![0.0f32; m * n];
-            let mut g = CpuGemm::new(kind, k);
-            let ours = || {
-                g.matmul(
+            let mut gemm = [CpuGemm::new(kind, k), CpuGemm::new(kind, k)];
+            gemm[1].cache_weights(&[&b]);
+            let ours = |g: usize| {
+                gemm[g].matmul(
                     MatMut::dense(&mut c, m, n),
                     Im2col::new(&input, &offsets, m, taps, ch, img_rows, in_len).into(),
                     Mat::dense(&b, taps * ch, n),
                     false,
                 )
             };
-            let (o, f) = time_pair(ours, faer_matmul(&a, &b, m, k, n), m * k * n);
             let label = format!("map encoder layer {} indirect x{batch}", i + 1);
-            rows.push((label, m, k, n, o, f));
+            rows.push((
+                label,
+                m,
+                k,
+                n,
+                time_kernels(ours, faer_matmul(&a, &b, m, k, n), m * k * n),
+            ));
         }
     }
     let mut s = String::new();
     if json {
         let items: Vec<serde_json::Value> = rows
             .iter()
-            .map(|(l, m, k, n, ours, faer)| {
-                serde_json::json!({"name": l, "m": m, "k": k, "n": n, "ours_gflops": ours,
-                                   "faer_gflops": faer})
+            .map(|(l, m, k, n, t)| {
+                serde_json::json!({"name": l, "m": m, "k": k, "n": n, "ours_gflops": t.ours,
+                                   "ours_cached_gflops": t.cached, "faer_gflops": t.faer})
             })
             .collect();
         let v = serde_json::json!({"peak_gflops": peak, "kernel": kind.name(), "shapes": items});
@@ -578,65 +596,98 @@ pub fn kernel_report(cfg: &trajgraph_core::config::ModelConfig, json: bool) -> S
     }
     let _ = writeln!(
         s,
-        "{:<36} {:>5} {:>5} {:>4} | {:>9} {:>6} | {:>9} {:>6} | {:>9}",
-        "shape", "m", "k", "n", "ours GF/s", "% peak", "faer GF/s", "% peak", "ours/faer"
+        "\"cached\": our kernel with B's panels packed once (CpuGemm::cache_weights), as the engine runs its weights"
     );
-    for (l, m, k, n, ours, faer) in &rows {
+    let _ = writeln!(
+        s,
+        "{:<36} {:>5} {:>5} {:>4} | {:>9} {:>6} | {:>9} {:>6} | {:>9} {:>6} | {:>9} {:>9}",
+        "shape",
+        "m",
+        "k",
+        "n",
+        "ours GF/s",
+        "% peak",
+        "cached",
+        "% peak",
+        "faer GF/s",
+        "% peak",
+        "ours/faer",
+        "cach/faer"
+    );
+    for (l, m, k, n, t) in &rows {
         let pct = |g: f64| peak.map_or(String::from("-"), |p| format!("{:.0}%", 100.0 * g / p));
-        let (fg, fp, ratio) = match faer {
-            Some(f) => (format!("{f:.1}"), pct(*f), format!("{:.2}x", ours / f)),
-            None => ("-".into(), "-".into(), "-".into()),
+        let (fg, fp, ratio, cratio) = match t.faer {
+            Some(f) => (
+                format!("{f:.1}"),
+                pct(f),
+                format!("{:.2}x", t.ours / f),
+                format!("{:.2}x", t.cached / f),
+            ),
+            None => ("-".into(), "-".into(), "-".into(), "-".into()),
         };
         let _ = writeln!(
             s,
-            "{:<36} {:>5} {:>5} {:>4} | {:>9.1} {:>6} | {:>9} {:>6} | {:>9}",
+            "{:<36} {:>5} {:>5} {:>4} | {:>9.1} {:>6} | {:>9.1} {:>6} | {:>9} {:>6} | {:>9} {:>9}",
             l,
             m,
             k,
             n,
-            ours,
-            pct(*ours),
+            t.ours,
+            pct(t.ours),
+            t.cached,
+            pct(t.cached),
             fg,
             fp,
-            ratio
+            ratio,
+            cratio
         );
     }
     s
 }
 
-/// GFLOP/s of `ours` and of `theirs` (when given) on a product of `macs` multiply-adds: one warm-up call each,
-/// then the best of 7 rounds of about 0.2 GFLOP, the two alternating so that both see the same machine state.
-fn time_pair(
-    mut ours: impl FnMut(),
+/// One shape's rates, GFLOP/s: our kernel packing `B` per product, ours with `B`'s panels cached, faer.
+struct KernelRates {
+    ours: f64,
+    cached: f64,
+    faer: Option<f64>,
+}
+
+/// [`KernelRates`] of a product of `macs` multiply-adds: `ours(0)` packs per product, `ours(1)` has the cache.
+/// One warm-up call each (the cached kernel packs there), then the best of 7 rounds of about 0.2 GFLOP, the three
+/// alternating so that all see the same machine state.
+fn time_kernels(
+    mut ours: impl FnMut(usize),
     mut theirs: Option<impl FnMut()>,
     macs: usize,
-) -> (f64, Option<f64>) {
+) -> KernelRates {
     let flop = 2.0 * macs as f64;
     let reps = ((2e8 / flop) as usize).max(1);
-    ours();
+    let round = |f: &mut dyn FnMut()| {
+        let t = std::time::Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        t.elapsed().as_secs_f64() / reps as f64
+    };
+    ours(0);
+    ours(1);
     if let Some(f) = theirs.as_mut() {
         f();
     }
-    let (mut best_ours, mut best_faer) = (f64::MAX, f64::MAX);
+    let mut best = [f64::MAX; 3];
     for _ in 0..7 {
-        let t = std::time::Instant::now();
-        for _ in 0..reps {
-            ours();
-        }
-        best_ours = best_ours.min(t.elapsed().as_secs_f64() / reps as f64);
+        best[0] = best[0].min(round(&mut || ours(0)));
+        best[1] = best[1].min(round(&mut || ours(1)));
         if let Some(f) = theirs.as_mut() {
-            let t = std::time::Instant::now();
-            for _ in 0..reps {
-                f();
-            }
-            best_faer = best_faer.min(t.elapsed().as_secs_f64() / reps as f64);
+            best[2] = best[2].min(round(f));
         }
     }
     let gflops = |secs: f64| flop / secs / 1e9;
-    (
-        gflops(best_ours),
-        theirs.is_some().then(|| gflops(best_faer)),
-    )
+    KernelRates {
+        ours: gflops(best[0]),
+        cached: gflops(best[1]),
+        faer: theirs.is_some().then(|| gflops(best[2])),
+    }
 }
 
 /// faer's sequential `matmul` of the same row-major operands, as a closure to time; `None` when the tools are

@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
+use trajgraph::backend::Backend;
 use trajgraph::config::ConfigFile;
 use trajgraph::cpu::GemmKind;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
@@ -97,12 +98,15 @@ enum Command {
         /// Output file (safetensors).
         #[arg(short, long)]
         output: PathBuf,
-        /// Also store every intermediate stage tensor (stage.*), for parity debugging.
+        /// Also store every intermediate stage tensor (stage.*), for parity debugging (cpu backend).
         #[arg(long)]
         intermediates: bool,
         /// Matrix-product kernel (default: the fastest this CPU supports).
         #[arg(long)]
         kernels: Option<String>,
+        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
+        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+        backend: Backend,
     },
     /// Time the engine on one graph file: warm-up, then median, p99 and max per stage and end to end.
     Bench {
@@ -125,6 +129,12 @@ enum Command {
         /// (`Engine::split_rows`, bit-identical to 1).
         #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
         threads: u64,
+        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
+        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+        backend: Backend,
+        /// With --backend wgpu: also run each device kernel launch alone and print the time per kernel.
+        #[arg(long)]
+        kernel_times: bool,
     },
     /// Measure the matrix-product kernels on the model's shapes against this core's FMA peak.
     BenchKernels {
@@ -281,6 +291,9 @@ enum Command {
         /// part of the network's large matrix products (bit-identical forecasts). 1: the calling thread only.
         #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
         threads: u64,
+        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
+        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
+        backend: Backend,
     },
     /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
     /// baseline, on samples built from a track file or written by `dataset build`.
@@ -610,11 +623,24 @@ fn kernels(arg: &Option<String>) -> Result<GemmKind> {
     }
 }
 
-fn load_engine(weights: &Path, graph: &Path, kind: GemmKind) -> Result<(Engine, Graph)> {
+fn parse_backend(s: &str) -> std::result::Result<Backend, String> {
+    Backend::parse(s).ok_or_else(|| format!("unknown backend {s:?} (cpu, wgpu)"))
+}
+
+fn load_engine(
+    weights: &Path,
+    graph: &Path,
+    kind: GemmKind,
+    backend: Backend,
+) -> Result<(Engine, Graph)> {
     let w = inputs::open_weights(weights)?;
     let cfg = *w.config();
     let g = Graph::read(graph, &cfg).with_context(|| format!("reading {}", graph.display()))?;
-    let engine = Engine::with_kernels(w, capacity_for(&g, &cfg), kind)?;
+    let cap = capacity_for(&g, &cfg);
+    let engine = match backend {
+        Backend::Cpu => Engine::with_kernels(w, cap, kind)?,
+        Backend::Wgpu => Engine::with_backend(w, cap, backend)?,
+    };
     Ok((engine, g))
 }
 
@@ -624,8 +650,12 @@ fn cmd_forward(
     output: &Path,
     intermediates: bool,
     kind: GemmKind,
+    backend: Backend,
 ) -> Result<()> {
-    let (mut engine, g) = load_engine(weights, graph, kind)?;
+    if intermediates && backend != Backend::Cpu {
+        bail!("--intermediates records the cpu backend's stages; drop it or use --backend cpu");
+    }
+    let (mut engine, g) = load_engine(weights, graph, kind, backend)?;
     let cfg = *engine.config();
     let name = engine.weights().config_file().name.clone();
     let input = graph_input(&g, &cfg);
@@ -650,6 +680,38 @@ fn cmd_forward(
     Ok(())
 }
 
+/// `bench --kernel-times`: each device launch of one frame run alone, summed per kernel.
+fn cmd_kernel_times(weights: &Path, graph: &Path, backend: Backend) -> Result<()> {
+    let (mut engine, g) = load_engine(weights, graph, GemmKind::detect(), backend)?;
+    let cfg = *engine.config();
+    let Some(times) = engine.kernel_times(&graph_input(&g, &cfg)) else {
+        bail!("--kernel-times times the device kernels of --backend wgpu");
+    };
+    let times = times?;
+    let total: f64 = times.iter().map(|t| t.2).sum();
+    outln!(
+        "device kernels, each launch run and waited for alone ({:.1} ms in all):",
+        total * 1e3
+    );
+    outln!(
+        "{:<12} {:>9} {:>11} {:>7}",
+        "kernel",
+        "launches",
+        "ms",
+        "share"
+    );
+    for (name, n, s) in times.iter().filter(|t| t.1 > 0) {
+        outln!(
+            "{:<12} {:>9} {:>11.3} {:>6.1}%",
+            name,
+            n,
+            s * 1e3,
+            100.0 * s / total.max(1e-12)
+        );
+    }
+    Ok(())
+}
+
 fn cmd_bench(
     weights: &Path,
     graph: &Path,
@@ -657,8 +719,15 @@ fn cmd_bench(
     json: bool,
     kind: GemmKind,
     threads: u64,
+    backend: Backend,
 ) -> Result<()> {
-    let (mut engine, g) = load_engine(weights, graph, kind)?;
+    if threads == 2 && backend != Backend::Cpu {
+        bail!(
+            "--threads 2 splits the cpu backend's products; the {} backend runs on its device",
+            backend.name()
+        );
+    }
+    let (mut engine, g) = load_engine(weights, graph, kind, backend)?;
     if threads == 2 {
         engine
             .split_rows()
@@ -704,7 +773,10 @@ fn cmd_bench(
             json,
             &inspect::BenchInfo {
                 engine: "trajgraph",
-                detail: engine.kernels().name().to_string(),
+                detail: match engine.device() {
+                    Some(d) => format!("wgpu: {}", d.adapter()),
+                    None => engine.kernels().name().to_string(),
+                },
                 graph: graph.display().to_string(),
                 runs,
                 threads: threads as usize,
@@ -712,6 +784,7 @@ fn cmd_bench(
                 nodes: g.rb.num_nodes() + g.nrb.num_nodes() + g.m.len(),
                 edges,
                 patches,
+                staged: engine.device().is_none(),
             }
         )
     );
@@ -772,7 +845,15 @@ fn run() -> Result<()> {
             output,
             intermediates,
             kernels: k,
-        } => cmd_forward(&weights, &graph, &output, intermediates, kernels(&k)?)?,
+            backend,
+        } => cmd_forward(
+            &weights,
+            &graph,
+            &output,
+            intermediates,
+            kernels(&k)?,
+            backend,
+        )?,
         Command::Bench {
             weights,
             graph,
@@ -780,7 +861,22 @@ fn run() -> Result<()> {
             json,
             kernels: k,
             threads,
-        } => cmd_bench(&weights, &graph, runs as usize, json, kernels(&k)?, threads)?,
+            backend,
+            kernel_times,
+        } => {
+            cmd_bench(
+                &weights,
+                &graph,
+                runs as usize,
+                json,
+                kernels(&k)?,
+                threads,
+                backend,
+            )?;
+            if kernel_times {
+                cmd_kernel_times(&weights, &graph, backend)?;
+            }
+        }
         Command::BenchKernels { config, json } => {
             let cfg = match config {
                 Some(p) => load_config(&p)?.config,
@@ -991,6 +1087,7 @@ fn run() -> Result<()> {
             svg,
             quiet,
             threads,
+            backend,
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {
@@ -1048,6 +1145,7 @@ fn run() -> Result<()> {
                 stream,
                 quiet,
                 threads: threads as usize,
+                backend,
             })?;
         }
         Command::Eval {

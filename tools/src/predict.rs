@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
+use trajgraph::backend::Backend;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
@@ -108,6 +109,8 @@ pub struct PredictArgs<'a> {
     pub quiet: bool,
     /// The predictor's threads (1 or 2).
     pub threads: usize,
+    /// The network's executor.
+    pub backend: Backend,
 }
 
 /// Latency of each stage over a stream, the first (cold) frame apart.
@@ -212,6 +215,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let opts = PredictorOptions {
         max_agents: [a.max_agents, a.max_agents],
         threads: a.threads,
+        backend: a.backend,
         ..PredictorOptions::default()
     };
     let t_new = Instant::now();

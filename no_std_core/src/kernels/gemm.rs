@@ -375,6 +375,18 @@ pub trait Gemm {
     fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
         gatv2_aggregate(out, 0, ops, scratch)
     }
+
+    /// The map encoder's first layer from one bit-packed patch ([`super::conv::bit_conv`]). Additions only, so
+    /// a kernel may run the same code compiled for wider vectors and give the same bits.
+    fn bit_conv(
+        &mut self,
+        out: &mut [f32],
+        bits: &[u8],
+        geom: &super::conv::ConvGeom,
+        tables: &[f32],
+    ) {
+        super::conv::bit_conv(out, bits, geom, tables)
+    }
 }
 
 /// Reference of an [`Im2col`] product: sums over `p = t * ch + c` in ascending order, like [`gemm_ref`] on the

@@ -96,6 +96,8 @@ pub enum ForwardError {
     /// An output of agent `agent` (its index among the agents of type `ty`) is NaN or infinite: finite but huge
     /// weights overflowed. Never returned as a forecast.
     NonFiniteOutput { ty: NodeType, agent: usize },
+    /// A device backend failed (the device was lost, reported an error, or its program did not fit).
+    Device(&'static str),
 }
 
 impl fmt::Display for ForwardError {
@@ -151,6 +153,7 @@ impl fmt::Display for ForwardError {
                 "the outputs of {} agent {agent} are not finite (weights too large for f32 arithmetic?)",
                 ty.name()
             ),
+            ForwardError::Device(what) => write!(f, "device backend: {what}"),
         }
     }
 }
@@ -223,7 +226,11 @@ fn finite_err(what: &'static str, relation: Option<usize>, v: &[f32]) -> Result<
 }
 
 /// Node counts `[rb, nrb, m]` of a graph that passed [`check_input`].
-fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize; 3], ForwardError> {
+pub(crate) fn check_input(
+    m: &Model<'_>,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+) -> Result<[usize; 3], ForwardError> {
     let cfg = &m.cfg;
     let names = [
         ("rb.x", "rb.tau", "rb.cur", "rb.patch"),
@@ -288,7 +295,10 @@ fn check_input(m: &Model<'_>, plan: &Plan, g: &GraphInput<'_>) -> Result<[usize;
 }
 
 /// Splits `arena` into the given regions (ascending, disjoint; empty regions give empty slices).
-fn carve<'a, T, const N: usize>(arena: &'a mut [T], regs: [&Region; N]) -> [&'a mut [T]; N] {
+pub(crate) fn carve<'a, T, const N: usize>(
+    arena: &'a mut [T],
+    regs: [&Region; N],
+) -> [&'a mut [T]; N] {
     let mut out: [&'a mut [T]; N] = core::array::from_fn(|_| Default::default());
     let mut rest = arena;
     let mut base = 0usize;
@@ -324,11 +334,11 @@ struct Bufs<'a> {
 }
 
 /// Per-relation facts gathered while building the CSR.
-#[derive(Clone, Copy, Default)]
-struct RelRun {
-    edges: usize,
-    compact: usize,
-    active: usize,
+#[derive(Clone, Copy, Debug, Default)]
+pub(crate) struct RelRun {
+    pub(crate) edges: usize,
+    pub(crate) compact: usize,
+    pub(crate) active: usize,
 }
 
 fn record<P: Probe>(p: &mut P, args: fmt::Arguments<'_>, rows: usize, cols: usize, data: &[f32]) {
@@ -429,10 +439,20 @@ pub fn forward<G: Gemm, P: Probe>(
     };
     let schedule = Schedule::new(cfg);
     let Ok(()) = run_schedule(&schedule, &mut cpu, probe);
-    let out = cpu.out;
     let na = [g.rb.cur.len(), g.nrb.cur.len()];
-    // A non-finite output is an error, never a forecast: finite but huge weights (3e38, which the weight format
-    // accepts as finite) overflowed to 720 of 936 outputs non-finite in a forward pass that reported success.
+    check_outputs(cfg, cpu.out, na)?;
+    Ok(OutputCounts { agents: na })
+}
+
+/// Refuses a forward pass whose outputs for the first `na[t]` agents hold a NaN or an infinity: a non-finite
+/// output is an error, never a forecast (finite but huge weights, 3e38, which the weight format accepts as
+/// finite, overflowed to 720 of 936 outputs non-finite in a forward pass that reported success). Every backend
+/// ends with it.
+pub fn check_outputs(
+    cfg: &crate::config::ModelConfig,
+    out: &OutputBuffers<'_>,
+    na: [usize; 2],
+) -> Result<(), ForwardError> {
     let (k, f) = (cfg.num_modes as usize, cfg.future_steps as usize);
     for (t, &n) in na.iter().enumerate() {
         let traj = out.traj[t][..n * k * f * 2].chunks_exact(k * f * 2);
@@ -449,7 +469,7 @@ pub fn forward<G: Gemm, P: Probe>(
             });
         }
     }
-    Ok(OutputCounts { agents: na })
+    Ok(())
 }
 
 /// The CPU executor of a [`Schedule`]: the arena carved into its buffers, the graph and the kernels.
@@ -531,58 +551,10 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
         let h = cfg.hidden as usize;
         let r = cfg.relation(i);
         let e = &g.edges[i];
-        let (ns, nd, ne) = (n[r.src.index()], n[r.dst.index()], e.src.len());
-        let [rowptr, perm, col, ccol, slist, active, smap, scratch] = carve(
-            &mut *self.iarena,
-            [
-                &plan.rowptr[i],
-                &plan.perm[i],
-                &plan.col[i],
-                &plan.ccol[i],
-                &plan.src_list[i],
-                &plan.active[i],
-                &plan.src_map,
-                &plan.csr_scratch,
-            ],
-        );
-        build_csr(
-            &mut rowptr[..nd + 1],
-            &mut perm[..ne],
-            e.src,
-            e.dst,
-            ns,
-            nd,
-            scratch,
-        );
-        for k in 0..ne {
-            col[k] = e.src[perm[k] as usize];
-        }
-        let mut run = RelRun {
-            edges: ne,
-            ..RelRun::default()
-        };
-        if r.op() == Op::Gatv2 {
-            const NONE: u32 = u32::MAX;
-            for &s in &col[..ne] {
-                smap[s as usize] = NONE;
-            }
-            for k in 0..ne {
-                let s = col[k] as usize;
-                if smap[s] == NONE {
-                    smap[s] = run.compact as u32;
-                    slist[run.compact] = s as u32;
-                    run.compact += 1;
-                }
-                ccol[k] = smap[s];
-            }
-            for row in 0..nd {
-                if rowptr[row + 1] > rowptr[row] {
-                    active[run.active] = row as u32;
-                    run.active += 1;
-                }
-            }
-        }
+        let ne = e.src.len();
+        let run = relation_csr(cfg, plan, g, &n, self.iarena, i);
         self.runs[i] = run;
+        let perm = &self.iarena[plan.perm[i].start..plan.perm[i].start + ne];
         // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
         let d = r.edge_dim();
         let l0 = m.lay.edge_embed[i].l0();
@@ -671,6 +643,73 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
             );
         }
     }
+}
+
+/// CSR of relation `i` in the integer arena: the destination-sorted row pointers, the permutation into input
+/// order, the sources in CSR order and, for GATv2, the compact source list (`ccol`, `src_list`) and the
+/// destinations with edges (`active`). Shared by every backend: integer bookkeeping runs on the host.
+pub(crate) fn relation_csr(
+    cfg: &crate::config::ModelConfig,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+    n: &[usize; 3],
+    iarena: &mut [u32],
+    i: usize,
+) -> RelRun {
+    let r = cfg.relation(i);
+    let e = &g.edges[i];
+    let (ns, nd, ne) = (n[r.src.index()], n[r.dst.index()], e.src.len());
+    let [rowptr, perm, col, ccol, slist, active, smap, scratch] = carve(
+        iarena,
+        [
+            &plan.rowptr[i],
+            &plan.perm[i],
+            &plan.col[i],
+            &plan.ccol[i],
+            &plan.src_list[i],
+            &plan.active[i],
+            &plan.src_map,
+            &plan.csr_scratch,
+        ],
+    );
+    build_csr(
+        &mut rowptr[..nd + 1],
+        &mut perm[..ne],
+        e.src,
+        e.dst,
+        ns,
+        nd,
+        scratch,
+    );
+    for k in 0..ne {
+        col[k] = e.src[perm[k] as usize];
+    }
+    let mut run = RelRun {
+        edges: ne,
+        ..RelRun::default()
+    };
+    if r.op() == Op::Gatv2 {
+        const NONE: u32 = u32::MAX;
+        for &s in &col[..ne] {
+            smap[s as usize] = NONE;
+        }
+        for k in 0..ne {
+            let s = col[k] as usize;
+            if smap[s] == NONE {
+                smap[s] = run.compact as u32;
+                slist[run.compact] = s as u32;
+                run.compact += 1;
+            }
+            ccol[k] = smap[s];
+        }
+        for row in 0..nd {
+            if rowptr[row + 1] > rowptr[row] {
+                active[run.active] = row as u32;
+                run.active += 1;
+            }
+        }
+    }
+    run
 }
 
 fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize) {
@@ -1078,6 +1117,76 @@ fn decode<G: Gemm>(
     }
 }
 
+/// Whether the first encoder layer reads this bit-packed patch directly ([`crate::kernels::conv::bit_conv`]):
+/// when at most a tenth of its bits are set. `bit_conv`'s additions are the set fraction of the dense product's
+/// multiply-adds, but each costs several times more (a load, an add and a store per output element, and the bit
+/// walk's branches; `cargo bench --bench kernels -- first_layer`: about as fast as the dense layer at 10% set), so
+/// denser patches take the dense product and a frame's worst case stays the dense one. Rendered map patches set
+/// 3-8% (INTERACTION DR_USA_Intersection_EP0). The choice depends on the patch alone, so a patch's latent does.
+fn takes_bit_conv(bits: &[u8]) -> bool {
+    let set: usize = bits.iter().map(|b| b.count_ones() as usize).sum();
+    10 * set <= bits.len() * 8
+}
+
+/// One convolution layer over a batch of `nb` HWC images by the dense product (indirect through the tap offsets
+/// where the kernels prefer it, else im2col into `cols`), with bias and LeakyReLU.
+struct DenseConv<'a> {
+    geom: &'a ConvGeom,
+    wt: &'a [f32],
+    bias: &'a [f32],
+    slope: f32,
+    offsets: &'a [u32],
+}
+
+impl DenseConv<'_> {
+    fn run<G: Gemm>(
+        &self,
+        gemm: &mut G,
+        dst: &mut [f32],
+        src: &[f32],
+        nb: usize,
+        cols: &mut [f32],
+    ) {
+        let geom = self.geom;
+        let in_len = geom.in_px * geom.in_px * geom.in_ch;
+        let rows = geom.out_px * geom.out_px;
+        let out_len = rows * geom.out_ch;
+        if gemm.prefers_indirect() {
+            gemm.matmul(
+                MatMut::dense(dst, nb * rows, geom.out_ch),
+                Im2col::new(
+                    src,
+                    self.offsets,
+                    nb * rows,
+                    geom.k * geom.k,
+                    geom.in_ch,
+                    rows,
+                    in_len,
+                )
+                .into(),
+                Mat::dense(self.wt, (geom.k * geom.k) * geom.in_ch, geom.out_ch),
+                false,
+            );
+            add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, self.bias);
+            crate::kernels::act::leaky_relu(dst, self.slope);
+        } else {
+            for p in 0..nb {
+                conv2d(
+                    gemm,
+                    &mut dst[p * out_len..(p + 1) * out_len],
+                    &src[p * in_len..(p + 1) * in_len],
+                    geom,
+                    self.wt,
+                    self.bias,
+                    self.slope,
+                    cols,
+                    self.offsets,
+                );
+            }
+        }
+    }
+}
+
 /// The map-encoder scratch regions of the arena.
 struct EncoderBufs<'a> {
     patch: &'a mut [f32],
@@ -1085,7 +1194,7 @@ struct EncoderBufs<'a> {
     act: [&'a mut [f32]; 2],
 }
 
-fn fill_taps(cfg: &crate::config::ModelConfig, plan: &Plan, iarena: &mut [u32]) {
+pub(crate) fn fill_taps(cfg: &crate::config::ModelConfig, plan: &Plan, iarena: &mut [u32]) {
     for (i, l) in cfg.map_encoder.layers().iter().enumerate() {
         crate::kernels::conv::tap_offsets(&mut iarena[plan.taps[i].clone()], &conv_geom(l));
     }
@@ -1111,68 +1220,50 @@ fn encode_into<G: Gemm>(
     let latent = cfg.latent_dim();
     let bytes = ch * px * px / 8;
     let layers = me.layers();
-    let in0 = px * px * ch;
     let EncoderBufs { patch, cols, act } = b;
     let [a0, a1] = act;
+    let bits_tables = m.d(m.der.enc_bits.0, m.der.enc_bits.1);
     let mut start = 0;
     while start < n {
         let nb = PATCH_BATCH.min(n - start);
-        for p in 0..nb {
-            let node = start + p;
-            unpack_patch(
-                &mut patch[p * in0..(p + 1) * in0],
-                &patches[node * bytes..(node + 1) * bytes],
-                ch,
-                px,
-            );
-        }
-        // Ping-pong: layer i reads the patch batch or act[1 - cur] and writes act[cur].
+        // Layer 0 reads each bit-packed patch itself where few bits are set (bit_conv: work in proportion to the
+        // set bits) and unpacks the others for the dense product; then ping-pong: layer i >= 1 reads
+        // act[1 - cur] and writes act[cur].
         let mut cur = 0usize;
         for (i, l) in layers.iter().enumerate() {
             let geom = conv_geom(l);
             let in_len = geom.in_px * geom.in_px * geom.in_ch;
-            let rows = geom.out_px * geom.out_px;
-            let out_len = rows * geom.out_ch;
+            let out_len = geom.out_px * geom.out_px * geom.out_ch;
             let lin = m.lay.map_enc[i];
             let (wt, bias) = (m.t(lin.w()), m.t(lin.b()));
             let offsets = &iarena[plan.taps[i].clone()];
-            let (src, dst): (&[f32], &mut [f32]) = match (i, cur) {
-                (0, _) => (&patch[..nb * in_len], &mut a0[..nb * out_len]),
-                (_, 0) => (&a1[..nb * in_len], &mut a0[..nb * out_len]),
-                _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
+            let layer = DenseConv {
+                geom: &geom,
+                wt,
+                bias,
+                slope: me.leaky_slope,
+                offsets,
             };
-            if gemm.prefers_indirect() {
-                gemm.matmul(
-                    MatMut::dense(dst, nb * rows, geom.out_ch),
-                    Im2col::new(
-                        src,
-                        offsets,
-                        nb * rows,
-                        geom.k * geom.k,
-                        geom.in_ch,
-                        rows,
-                        in_len,
-                    )
-                    .into(),
-                    Mat::dense(wt, (geom.k * geom.k) * geom.in_ch, geom.out_ch),
-                    false,
-                );
-                add_bias(dst, nb * rows, geom.out_ch, geom.out_ch, bias);
-                crate::kernels::act::leaky_relu(dst, me.leaky_slope);
-            } else {
+            if i == 0 {
                 for p in 0..nb {
-                    conv2d(
-                        gemm,
-                        &mut dst[p * out_len..(p + 1) * out_len],
-                        &src[p * in_len..(p + 1) * in_len],
-                        &geom,
-                        wt,
-                        bias,
-                        me.leaky_slope,
-                        cols,
-                        offsets,
-                    );
+                    let node = start + p;
+                    let bits = &patches[node * bytes..(node + 1) * bytes];
+                    let dst = &mut a0[p * out_len..(p + 1) * out_len];
+                    if takes_bit_conv(bits) {
+                        gemm.bit_conv(dst, bits, &geom, bits_tables);
+                        crate::kernels::act::leaky_relu(dst, me.leaky_slope);
+                    } else {
+                        let src = &mut patch[..in_len];
+                        unpack_patch(src, bits, ch, px);
+                        layer.run(gemm, dst, src, 1, cols);
+                    }
                 }
+            } else {
+                let (src, dst): (&[f32], &mut [f32]) = match cur {
+                    0 => (&a1[..nb * in_len], &mut a0[..nb * out_len]),
+                    _ => (&a0[..nb * in_len], &mut a1[..nb * out_len]),
+                };
+                layer.run(gemm, dst, src, nb, cols);
             }
             if i + 1 < layers.len() {
                 cur = 1 - cur;
@@ -1195,6 +1286,28 @@ fn encode_into<G: Gemm>(
     }
 }
 
+/// The number of patches in `patches` when it holds whole bit-packed patches of `cfg`'s map encoder and `z` one
+/// latent per patch: the checks of every backend's `encode_patches`.
+pub fn check_patches(
+    cfg: &crate::config::ModelConfig,
+    patches: &[u8],
+    z: &[f32],
+) -> Result<usize, ForwardError> {
+    if !cfg.map_ae {
+        return Err(ForwardError::Shape {
+            what: "patches (the model has no map encoder)",
+            relation: None,
+            len: patches.len(),
+            expected: 0,
+        });
+    }
+    let bytes = super::device::patch_bytes(cfg);
+    let n = patches.len() / bytes.max(1);
+    shape_err("patches", None, patches.len(), n * bytes)?;
+    shape_err("z_map", None, z.len(), n * cfg.latent_dim())?;
+    Ok(n)
+}
+
 /// Map latents of `n` bit-packed patches (`[node][channel][row][px / 8]`) into `z` (`[n][latent]`), with the
 /// arena of a forward pass as scratch: exactly the latents [`forward`] computes for those patches, whatever
 /// batch they come in. For callers that cache latents across frames.
@@ -1208,22 +1321,10 @@ pub fn encode_patches<G: Gemm>(
     gemm: &mut G,
 ) -> Result<(), ForwardError> {
     let cfg = &m.cfg;
-    if !cfg.map_ae {
-        return Err(ForwardError::Shape {
-            what: "patches (the model has no map encoder)",
-            relation: None,
-            len: patches.len(),
-            expected: 0,
-        });
-    }
+    let n = check_patches(cfg, patches, z)?;
     if arena.len() < plan.f32_len || iarena.len() < plan.u32_len {
         return Err(ForwardError::Arena);
     }
-    let me = &cfg.map_encoder;
-    let bytes = (me.channels * me.patch_px * me.patch_px / 8) as usize;
-    let n = patches.len() / bytes.max(1);
-    shape_err("patches", None, patches.len(), n * bytes)?;
-    shape_err("z_map", None, z.len(), n * cfg.latent_dim())?;
     fill_taps(cfg, plan, iarena);
     let [patch, cols, act0, act1] =
         carve(arena, [&plan.patch, &plan.cols, &plan.act[0], &plan.act[1]]);

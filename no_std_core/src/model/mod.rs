@@ -10,10 +10,14 @@
 //!   `D = W2 . W_e`, `c = b2 . W_e + b_m` (so the per-layer message term is `mean(hidden_e) . D + c`, exact in real
 //!   arithmetic because the mean and the Linear commute), stored under `W_h` as one `[2H x H]` matrix so that the
 //!   whole message is one product of `[mean h | mean hidden_e]`; for GATv2 `D = W2 . W_edge`, `c = b2 . W_edge`
-//!   (so the per-edge projection starts from the edge MLP's hidden layer).
+//!   (so the per-edge projection starts from the edge MLP's hidden layer);
+//! - with the map encoder, its first layer's tables for reading bit-packed patches directly: `2 W` and, per
+//!   output pixel, the bias minus the weight rows of the taps inside the image
+//!   ([`crate::kernels::conv::bit_conv_tables`]).
 //!
 //! [`forward`] then runs over one arena planned by [`plan::Plan`]; it allocates nothing.
 
+pub mod device;
 pub mod footprint;
 pub mod forward;
 pub mod input;
@@ -96,6 +100,9 @@ pub(crate) struct Derived {
     /// `FOLD = 2*H*H + H`: eGCN `[W_h ; D]` then `c`; GATv2 `D`, `c` (the first `H*H + H`).
     pub fold: [[usize; MAX_LAYERS]; 4],
     pub anchor_fold: usize,
+    /// The first map-encoder layer's tables for the bit-packed input ([`crate::kernels::conv::bit_conv_tables`]),
+    /// as (start, length); length 0 without a map encoder.
+    pub enc_bits: (usize, usize),
     pub len: usize,
 }
 
@@ -121,6 +128,7 @@ fn derived_layout(cfg: &ModelConfig) -> Derived {
         root: [[[usize::MAX; 3]; MAX_LAYERS]; 4],
         fold: [[0; MAX_LAYERS]; 4],
         anchor_fold: 0,
+        enc_bits: (0, 0),
         len: 0,
     };
     let mut dn = 2 * cfg.history_steps as usize * h;
@@ -143,6 +151,11 @@ fn derived_layout(cfg: &ModelConfig) -> Derived {
     }
     d.anchor_fold = dn;
     dn += cfg.anchor_relations().len() * (h * h + h);
+    if let (true, Some(l)) = (cfg.map_ae, cfg.map_encoder.layers().first()) {
+        let n = crate::kernels::conv::bit_conv_tables_len(&l.into());
+        d.enc_bits = (dn, n);
+        dn += n;
+    }
     d.len = dn;
     d
 }
@@ -353,6 +366,15 @@ fn fill_derived<'t, G: Gemm>(
             ri,
             t(lay.anchor[k].lin_edge()),
             None,
+        );
+    }
+    if let (true, Some(l)) = (der.enc_bits.1 > 0, cfg.map_encoder.layers().first()) {
+        let lin = lay.map_enc[0];
+        crate::kernels::conv::bit_conv_tables(
+            &mut out[der.enc_bits.0..der.enc_bits.0 + der.enc_bits.1],
+            &l.into(),
+            t(lin.w()),
+            t(lin.b()),
         );
     }
 }

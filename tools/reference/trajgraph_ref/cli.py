@@ -214,6 +214,8 @@ def main(argv=None) -> int:
     s.add_argument("--checkpoint", help="compare this trained checkpoint (.pt or .safetensors, of the one --config) "
                    "instead of random weights")
     s.add_argument("--graphs", type=int, default=50)
+    s.add_argument("--backend", default="cpu", choices=["cpu", "wgpu"],
+                   help="the engine's executor (`trajgraph forward --backend`; wgpu needs a build with that feature)")
     s.add_argument("--seed", type=int, default=1, help="random weights and graphs (default 1)")
     s.add_argument("--max-agents", type=int, default=128)
     s.add_argument("--max-segments", type=int, default=6000)

@@ -118,7 +118,8 @@ def main(a) -> int:
             op = os.path.join(a.workdir, "out.safetensors")
             save_graph(gp, g)
             t0 = time.perf_counter()
-            eng = subprocess.Popen([a.engine, "forward", "--weights", tgw, "--graph", gp, "-o", op],
+            eng = subprocess.Popen([a.engine, "forward", "--weights", tgw, "--graph", gp, "-o", op,
+                                    "--backend", getattr(a, "backend", "cpu")],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
             t1 = time.perf_counter()
             ref = run_forward(model, g, intermediates=False)
