@@ -391,14 +391,8 @@ impl Wgpu {
         out: &mut OutputBuffers<'_>,
     ) -> Result<OutputCounts, ForwardError> {
         let cfg = &m.cfg;
-        let lens = plan.output_lens(cfg);
-        for t in 0..2 {
-            if out.traj[t].len() < lens[t].0
-                || out.score[t].len() < lens[t].1
-                || out.prob[t].len() < lens[t].1
-            {
-                return Err(ForwardError::Arena);
-            }
+        if !out.fits(plan.output_lens(cfg)) {
+            return Err(ForwardError::Arena);
         }
         let frame = device::prepare(m, plan, g, iarena)?;
         let lay = self.lay;

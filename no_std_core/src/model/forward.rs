@@ -365,14 +365,8 @@ pub fn forward<G: Gemm, P: Probe>(
     if arena.len() < plan.f32_len || iarena.len() < plan.u32_len {
         return Err(ForwardError::Arena);
     }
-    let lens = plan.output_lens(cfg);
-    for t in 0..2 {
-        if out.traj[t].len() < lens[t].0
-            || out.score[t].len() < lens[t].1
-            || out.prob[t].len() < lens[t].1
-        {
-            return Err(ForwardError::Arena);
-        }
+    if !out.fits(plan.output_lens(cfg)) {
+        return Err(ForwardError::Arena);
     }
     let n = check_input(m, plan, g)?;
     let nrel = cfg.num_relations();

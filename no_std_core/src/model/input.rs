@@ -73,8 +73,49 @@ pub struct OutputBuffers<'o> {
     pub prob: [&'o mut [f32]; 2],
 }
 
+impl OutputBuffers<'_> {
+    /// Whether every buffer holds at least its length in `lens` ([`Plan::output_lens`]: trajectory and score
+    /// floats per agent type; the probabilities take the scores' length). Every backend checks this first.
+    ///
+    /// [`Plan::output_lens`]: crate::model::Plan::output_lens
+    pub fn fits(&self, lens: [(usize, usize); 2]) -> bool {
+        (0..2).all(|t| {
+            self.traj[t].len() >= lens[t].0
+                && self.score[t].len() >= lens[t].1
+                && self.prob[t].len() >= lens[t].1
+        })
+    }
+}
+
 /// How many agents of each type the last forward pass predicted.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct OutputCounts {
     pub agents: [usize; 2],
+}
+
+#[cfg(test)]
+mod tests {
+    use super::OutputBuffers;
+
+    #[test]
+    fn output_buffers_fit_only_when_every_buffer_is_long_enough() {
+        let lens = [(24, 2), (12, 1)];
+        let mut bufs = [[0.0f32; 24]; 6];
+        let [t0, t1, s0, s1, p0, p1] = &mut bufs;
+        let out = OutputBuffers {
+            traj: [&mut t0[..], &mut t1[..12]],
+            score: [&mut s0[..2], &mut s1[..1]],
+            prob: [&mut p0[..2], &mut p1[..1]],
+        };
+        assert!(out.fits(lens));
+        assert!(!out.fits([(25, 2), (12, 1)]));
+        assert!(!out.fits([(24, 2), (12, 2)]));
+        assert!(out.fits([(0, 0), (0, 0)]));
+        let out = OutputBuffers {
+            traj: [&mut t0[..], &mut t1[..12]],
+            score: [&mut s0[..2], &mut s1[..1]],
+            prob: [&mut p0[..1], &mut p1[..1]],
+        };
+        assert!(!out.fits(lens), "a short probability buffer");
+    }
 }
