@@ -2,7 +2,6 @@
 //! and without the map autoencoder. Per-stage latencies and the comparison with PyTorch come from
 //! `python -m trajgraph_ref compare` (docs/performance.md).
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -11,17 +10,16 @@ use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::weights::Weights;
 use trajgraph_tools::synthetic::{synthetic_graph, SceneSpec, SCENES};
 
+#[path = "support/configs.rs"]
+mod configs;
+use configs::paper_configs;
+
 fn weights(cfg: &ConfigFile) -> Weights {
     trajgraph_tools::synthetic::synthetic_weights(cfg)
 }
 
 fn bench_forward(c: &mut Criterion) {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let paper = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
-    let mut raw: serde_json::Value = serde_json::from_str(&paper.json).unwrap();
-    raw["variant"]["map_ae"] = false.into();
-    raw["name"] = "paper-no-ma".into();
-    let no_ma = ConfigFile::parse(&raw.to_string()).unwrap();
+    let (paper, no_ma) = paper_configs();
     for (cfg, label) in [(&paper, "paper"), (&no_ma, "paper-no-ma")] {
         let w = weights(cfg);
         let graphs: Vec<_> = SCENES

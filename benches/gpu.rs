@@ -6,22 +6,19 @@
 //! On Mesa's lavapipe (a CPU Vulkan driver) a paper-sized frame with the map autoencoder takes about a minute,
 //! so the map-autoencoder model runs only the small scene; on a GPU every scene fits.
 
-use std::path::PathBuf;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::backend::Backend;
-use trajgraph::config::ConfigFile;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph_tools::synthetic::{synthetic_graph, synthetic_weights, SceneSpec, SCENES};
 
+#[path = "support/configs.rs"]
+mod configs;
+use configs::paper_configs;
+
 fn bench_gpu(c: &mut Criterion) {
-    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let paper = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
-    let mut raw: serde_json::Value = serde_json::from_str(&paper.json).unwrap();
-    raw["variant"]["map_ae"] = false.into();
-    raw["name"] = "paper-no-ma".into();
-    let no_ma = ConfigFile::parse(&raw.to_string()).unwrap();
+    let (paper, no_ma) = paper_configs();
     let many = std::env::var_os("TRAJGRAPH_GPU_ALL_SCENES").is_some();
     for (cfg, label, scenes) in [
         (&no_ma, "paper-no-ma", 2),

@@ -531,6 +531,63 @@ mod tests {
         }
     }
 
+    #[test]
+    fn every_kernels_bit_conv_gives_the_cores_bits() {
+        // The x86 kernels compile the core's bit_conv with AVX2: additions only, so the same bits as the
+        // portable build, on the paper's first layer and an odd geometry, at several densities.
+        use trajgraph_core::kernels::conv::{
+            bit_conv, bit_conv_tables, bit_conv_tables_len, ConvGeom,
+        };
+        let geoms = [
+            ConvGeom {
+                in_px: 128,
+                in_ch: 10,
+                out_px: 64,
+                out_ch: 32,
+                k: 4,
+                stride: 2,
+                pad: 1,
+            },
+            ConvGeom {
+                in_px: 24,
+                in_ch: 3,
+                out_px: 12,
+                out_ch: 13,
+                k: 5,
+                stride: 2,
+                pad: 2,
+            },
+        ];
+        for (gi, geom) in geoms.iter().enumerate() {
+            let w = values(geom.k * geom.k * geom.in_ch * geom.out_ch, 7 + gi as u64);
+            let b = values(geom.out_ch, 8);
+            let mut tables = vec![0.0f32; bit_conv_tables_len(geom)];
+            bit_conv_tables(&mut tables, geom, &w, &b);
+            let noise = values(geom.in_ch * geom.in_px * geom.in_px, 9);
+            for percent in [0.0f32, 3.0, 10.0, 60.0, 100.0] {
+                let bits: Vec<u8> = noise
+                    .chunks_exact(8)
+                    .map(|c| {
+                        c.iter().fold(0u8, |byte, &v| {
+                            byte << 1 | u8::from((v + 1.0) * 50.0 < percent)
+                        })
+                    })
+                    .collect();
+                let mut want = vec![0.0f32; geom.out_px * geom.out_px * geom.out_ch];
+                bit_conv(&mut want, &bits, geom, &tables);
+                for kind in GemmKind::all_supported() {
+                    let mut got = vec![f32::NAN; want.len()];
+                    CpuGemm::new(kind, 64).bit_conv(&mut got, &bits, geom, &tables);
+                    assert!(
+                        same_bits(&want, &got),
+                        "{}: geometry {gi}, {percent}% set",
+                        kind.name()
+                    );
+                }
+            }
+        }
+    }
+
     #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     #[test]
     fn the_pack_cache_holds_its_regions_operands_only_and_stops_when_full() {

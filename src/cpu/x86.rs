@@ -87,6 +87,9 @@ pub struct X86Gemm {
     zeros: Vec<f32>,
     /// The weights' panels, packed once (`CpuGemm::cache_weights`).
     cache: Option<PackCache>,
+    /// Whether this CPU has AVX2, for `bit_conv` (detected once here, not per patch; the AVX-512 kernels'
+    /// check names AVX-512F only).
+    avx2: bool,
 }
 
 impl X86Gemm {
@@ -97,6 +100,7 @@ impl X86Gemm {
             pack: vec![0.0; max_k.max(1) * isa.nr()],
             zeros: vec![0.0; max_k.max(1)],
             cache: None,
+            avx2: is_x86_feature_detected!("avx2"),
         })
     }
 
@@ -140,8 +144,8 @@ impl Gemm for X86Gemm {
     }
 
     fn bit_conv(&mut self, out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
-        if is_x86_feature_detected!("avx2") {
-            // SAFETY: AVX2 is present (checked on the line above).
+        if self.avx2 {
+            // SAFETY: AVX2 is present (detected in X86Gemm::new).
             unsafe { bit_conv_avx2(out, bits, geom, tables) }
         } else {
             trajgraph_core::kernels::conv::bit_conv(out, bits, geom, tables)
