@@ -5,13 +5,16 @@
 # validation list decides the split. Deterministic: the same inputs give the same sample files.
 #
 #   tools/interaction/build_dataset.sh OUT CONFIG [EVERY_MS] [BUSY_EVERY_MS]
+#   RECORDINGS_PER_LOCATION=N tools/interaction/build_dataset.sh ...   # the first N training recordings only
 #
 # OUT/maps/LOC.tgm, OUT/train/LOC_NNN/, OUT/val/LOC_NNN/. EVERY_MS (default 2000) is the time between samples;
 # the two locations with the most recorded time (DR_USA_Roundabout_FT, DR_USA_Intersection_MA: 61% of all frames)
-# are sampled every BUSY_EVERY_MS (default 4000) so that no location dominates training.
+# are sampled every BUSY_EVERY_MS (default 4000) so that no location dominates training. RECORDINGS_PER_LOCATION
+# (default 0: all) keeps the first N training recordings of each location and no validation ones: the map
+# autoencoder's pretraining set (docs/interaction.md).
 set -euo pipefail
 OUT="${1:?output directory}"; CONFIG="${2:?model config (.json) or weights (.tgw)}"
-EVERY="${3:-2000}"; BUSY_EVERY="${4:-4000}"
+EVERY="${3:-2000}"; BUSY_EVERY="${4:-4000}"; LIMIT="${RECORDINGS_PER_LOCATION:-0}"
 ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
 DATA="${TRAJGRAPH_INTERACTION:-$ROOT/../shared/data/interaction}"
 TG="${TRAJGRAPH:-$ROOT/target/release/trajgraph}"
@@ -35,12 +38,18 @@ for osm in "$DATA"/maps/*.osm; do
     fi
     every="$EVERY"
     case "$loc" in DR_USA_Roundabout_FT|DR_USA_Intersection_MA) every="$BUSY_EVERY" ;; esac
+    taken=0
     for veh in "$DATA/recorded_trackfiles/$loc"/vehicle_tracks_*.csv; do
         rec="$(basename "$veh" .csv)"; num="${rec#vehicle_tracks_}"
         tracks="$veh"
         ped="$DATA/recorded_trackfiles/$loc/pedestrian_tracks_$num.csv"
         [ -f "$ped" ] && tracks="$tracks,$ped"
         split=train; is_val "$loc" "$rec" && split=val
+        if [ "$LIMIT" -gt 0 ]; then
+            [ "$split" = val ] && continue
+            [ "$taken" -ge "$LIMIT" ] && break
+            taken=$((taken + 1))
+        fi
         dest="$OUT/$split/${loc}_$num"
         [ -f "$dest/shard-0-of-1.json" ] && continue   # done in an earlier run
         "$TG" dataset build --map "$pack" --tracks "$tracks" --config "$CONFIG" \

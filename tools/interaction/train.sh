@@ -11,7 +11,9 @@ args=()
 for d in "$DATA"/train/*/; do args+=(--samples "$d"); done
 for d in "$DATA"/val/*/; do args+=(--val "$d"); done
 # START_EPOCH=N: continue from OUT's plain weights after epoch N (fresh optimiser moments) instead of OUT.state.pt,
-# for when the model was kept but not its state (the trainer says so).
+# for when the model was kept but not its state (the trainer says so). EXTRA_ARGS: more trainer options, e.g. for
+# the MA model "--map-encoder weights/interaction_ma_ae.pt --zmap-cache DIR" (and "--init-from weights/interaction.pt"
+# on its first run only: a run that resumes a training state refuses it).
 if [ -n "${START_EPOCH:-}" ]; then
     resume=(--resume "$OUT" --start-epoch "$START_EPOCH")
 else
@@ -20,4 +22,4 @@ fi
 PYTHONPATH="$ROOT/tools/reference" exec "$PY" -m trajgraph_ref train --config "$CONFIG" "${args[@]}" \
     --val-max 400 --epochs "$EPOCHS" --seed 1 --threads "$THREADS" \
     --weight-decay 1e-4 --score-loss ce --wta-eps 0.05 --rotate --translate-m 5 \
-    --checkpoint-min 10 "${resume[@]}" --log "$OUT.train.log" -o "$OUT"
+    --checkpoint-min 10 "${resume[@]}" ${EXTRA_ARGS:-} --log "$OUT.train.log" -o "$OUT"

@@ -213,3 +213,74 @@ def test_train_with_map_encoder_end_to_end(ma_data):
     with pytest.raises(SystemExit, match="no map autoencoder"):
         cli.main(["train", "--config", str(d / "no_ma.json"), "--samples", str(d / "train"), "--epochs", "1",
                   "--map-encoder", str(ma), "-o", str(d / "x.pt")])
+
+
+def test_zmap_disk_cache_is_reused_and_gives_the_same_training(ma_data):
+    """--zmap-cache: the first run writes one latent file per scene, a second run reads every scene from them
+    (the log says so) and trains to the same weights; a file that does not fit its scene is refused."""
+    d, cfg = ma_data
+    ma = d / "ma.pt"
+    run_pretrain(d, ma, "--epochs", "1")
+    cache = d / "zcache"
+    runs = []
+    for name in ("a", "b"):
+        out = d / f"{name}.pt"
+        argv = ["train", "--config", str(d / "cfg.json"), "--samples", str(d / "train"), "--val", str(d / "val"),
+                "--epochs", "1", "--checkpoint-min", "0", "--map-encoder", str(ma), "--zmap-cache", str(cache),
+                "--log", str(out) + ".log", "-o", str(out)]
+        assert cli.main(argv) == 0
+        runs.append((out, open(str(out) + ".log").read(), argv))
+    (digest,) = os.listdir(cache)
+    files = sorted(os.listdir(cache / digest))
+    assert len(files) == 8 and all(f.endswith(".npz") for f in files)  # 6 training and 2 validation scenes
+    assert "0 of the 8 scenes read from" in runs[0][1] and "8 of the 8 scenes read from" in runs[1][1]
+    a, b = (torch.load(r[0], weights_only=True) for r in runs)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # The cached latents are the encoder's own.
+    g = load_graph_for_test(d, cfg)
+    enc = load_map_encoder(cfg, str(ma))
+    direct = cache_zmap(enc, g)
+    again, hit = map_ae.cache_zmap_on_disk(enc, g, str(cache), digest)
+    assert hit and all(np.array_equal(direct[ZMAP_KEY.format(t)], again[ZMAP_KEY.format(t)]) for t in ("rb", "nrb"))
+    # A corrupted (wrong-shaped) file is an error naming it.
+    with np.load(cache / digest / files[0]) as z:
+        bad = {t: z[t][:, :3] for t in z.files}
+    np.savez(cache / digest / files[0], **bad)
+    with pytest.raises(SystemExit, match="remove the file"):
+        cli.main(runs[1][2])
+
+
+def load_graph_for_test(d, cfg):
+    from trajgraph_ref.graphio import load_graph
+    return load_graph(str(d / "train" / "sample-000000.safetensors"), cfg)
+
+
+def test_init_from_takes_the_shared_tensors_of_another_configuration(ma_data):
+    """--init-from: an MA model started from a model without MA gets all of that model's tensors; only map_ctx
+    (and the encoder, from --map-encoder) keep other values; a checkpoint sharing nothing is refused, and so is
+    combining it with --resume."""
+    d, cfg = ma_data
+    ma = d / "ma.pt"
+    run_pretrain(d, ma, "--epochs", "1")
+    raw = json.loads((d / "cfg.json").read_text())
+    raw["variant"]["map_ae"] = False
+    no_ma = parse_config(raw)
+    src = init_model(no_ma, 7).state_dict()
+    torch.save(src, d / "no_ma.pt")
+    out = d / "m.pt"
+    base = ["train", "--config", str(d / "cfg.json"), "--samples", str(d / "train"), "--epochs", "1",
+            "--checkpoint-min", "0", "--map-encoder", str(ma), "--lr", "0", "--weight-decay", "0"]
+    assert cli.main(base + ["--init-from", str(d / "no_ma.pt"), "--log", str(out) + ".log", "-o", str(out)]) == 0
+    log = open(str(out) + ".log").read()
+    assert f"initialised {len(src)} of " in log and "map_ctx" in log and "0 of its tensors unused" in log
+    got = torch.load(out, weights_only=True)
+    # lr 0: every taken tensor is still the source's (BatchNorm-free model; LayerNorm weights have gradients only).
+    assert all(torch.equal(got[k], v) for k, v in src.items())
+    # map_ctx is not in the checkpoint: it keeps the run's own initialisation (seed 1).
+    fresh = init_model(cfg, 1).state_dict()
+    assert all(torch.equal(got[k], fresh[k]) for k in got if k.startswith("map_ctx."))
+    torch.save({"nothing.weight": torch.zeros(3)}, d / "junk.pt")
+    with pytest.raises(SystemExit, match="none of its 1 tensors"):
+        cli.main(base + ["--init-from", str(d / "junk.pt"), "-o", str(d / "j.pt")])
+    with pytest.raises(SystemExit, match="--init-from starts a new run"):
+        cli.main(base + ["--init-from", str(d / "no_ma.pt"), "--resume", str(out), "-o", str(d / "k.pt")])

@@ -167,6 +167,12 @@ def main(argv=None) -> int:
     s.add_argument("--map-encoder", metavar="MA.pt",
                    help="MA configs: the pretrained map encoder (`pretrain-ma` output), loaded, frozen (eval-mode "
                    "BatchNorm) and run once per node at load time")
+    s.add_argument("--zmap-cache", metavar="DIR",
+                   help="MA configs: keep each scene's z_map in DIR/<encoder digest>/ (one file per scene, named by a "
+                   "hash of its patches) and read it from there in later runs instead of running the encoder")
+    s.add_argument("--init-from", metavar="CKPT",
+                   help="start a new run from the tensors of CKPT (.pt) that this model shares by name and shape "
+                   "(e.g. an HG+SSG+AP model for HG+SSG+AP+MA); the others keep their initial values")
     s.add_argument("-o", "--output", required=True, help="model state dict (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
 

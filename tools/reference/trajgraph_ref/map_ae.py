@@ -130,6 +130,38 @@ def cache_zmap(encoder: MapEncoder, g: Graph, drop_patches: bool = True) -> Grap
     return out
 
 
+def cache_zmap_on_disk(encoder: MapEncoder, g: Graph, directory: str, digest: str) -> tuple[Graph, bool]:
+    """[`cache_zmap`] with its latents kept in `directory/<digest>/` (digest: [`encoder_digest`]), one file per
+    scene named by a hash of the scene's patches: a later run (another session, the same samples rebuilt) reads
+    them instead of running the encoder again. A file whose arrays do not fit the scene is an error, not a silent
+    recomputation. Written to a temporary name, then renamed. Returns the scene and whether it came from disk."""
+    h = hashlib.sha256()
+    for t in AGENT_TYPES:
+        arr = np.ascontiguousarray(np.asarray(g[f"{t}.patch"]))
+        h.update(f"{t}{arr.shape}{arr.dtype}".encode())
+        h.update(arr.tobytes())
+    folder = os.path.join(directory, digest)
+    path = os.path.join(folder, h.hexdigest()[:32] + ".npz")
+    out = {k: v for k, v in g.items() if not k.endswith(".patch")}
+    if os.path.exists(path):
+        with np.load(path) as z:
+            for t in AGENT_TYPES:
+                n = np.asarray(g[f"{t}.patch"]).shape[0]
+                arr = z[t]
+                if arr.shape != (n, encoder.latent_dim) or arr.dtype != np.float32:
+                    raise SystemExit(f"{path}: {t} latents {arr.shape} {arr.dtype} for {n} nodes of latent "
+                                     f"{encoder.latent_dim} (remove the file to recompute it)")
+                out[ZMAP_KEY.format(t)] = arr
+        return out, True
+    computed = cache_zmap(encoder, g)
+    os.makedirs(folder, exist_ok=True)
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **{t: computed[ZMAP_KEY.format(t)] for t in AGENT_TYPES})
+    os.replace(tmp, path)
+    return computed, False
+
+
 # ---- pretraining data ---------------------------------------------------------------------------------------------
 def node_counts(cfg: ModelConfig, files: list[str]) -> list[tuple[int, int]]:
     """(rb nodes, nrb nodes) per file, from the headers only; the patch layout must be the config's."""

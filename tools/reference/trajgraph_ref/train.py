@@ -3,7 +3,7 @@
     python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
         --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
         [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR] \\
-        [--map-encoder MA.pt]
+        [--map-encoder MA.pt [--zmap-cache DIR]] [--init-from CKPT]
 
 - One sample is one scene with many agents. The batch is counted in agents with ground truth: consecutive scenes
   are joined into one graph (disjoint union) until `train.batch` agents are in it, then one forward pass, the
@@ -18,6 +18,9 @@
   statistics stay those of pretraining). Every agent node's z_map is computed once when its scene is loaded and
   kept in the scene as `<t>.zmap` (the patches are then dropped from memory); the forward pass uses it and skips
   the encoder. Dropout on z_map still applies per step. The encoder's weights (unchanged) are part of `-o`.
+  `--zmap-cache DIR` keeps those latents on disk (`DIR/<encoder digest>/<hash of the scene's patches>.npz`), so
+  that a run in a later session reads them instead of spending about an hour of encoder time on the INTERACTION
+  training set again (map_ae.cache_zmap_on_disk).
 
 Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
 - Optimiser: AdamW (decoupled weight decay, `--weight-decay`, default 1e-4) instead of Adam with the config's L2
@@ -43,6 +46,10 @@ Checkpoints and resuming:
   difference).
 - `--resume CKPT --start-epoch N` continues from plain epoch-N weights (the learning rate where the schedule has
   it; the optimiser's moments start afresh).
+- `--init-from CKPT` starts a new run (epoch 1, fresh optimiser) from every tensor of CKPT that this model shares
+  by name and shape, the others initialised from the seed: the HG+SSG+AP model gives HG+SSG+AP+MA all of its
+  825 tensors, leaving the map_ctx layers fresh (and the encoder, which --map-encoder loads). The log lists what
+  was taken and what kept its initial values.
 - The log (`--log`, appended) gets the options and settings, one line per epoch (losses, learning rate, time, and
   with `--val` the validation metrics of the model and of the constant-velocity baseline: minADE_1, minADE_10,
   minFDE_1, minFDE_10 and MR_10, pooled and per agent type) and a line for each resume.
@@ -65,7 +72,7 @@ from .config import GEOM_EDGE_DIM, NODE_TYPES, load_config
 from .evaluate import scene_rows, summary
 from .graphio import edge_attr_name, load_graph
 from .losses import LossOptions, compute_losses
-from .map_ae import cache_zmap, encoder_digest, load_map_encoder
+from .map_ae import cache_zmap, cache_zmap_on_disk, encoder_digest, load_map_encoder
 from .model import init_model
 
 
@@ -206,6 +213,23 @@ def evenly_spaced(items: list, n) -> list:
     return [items[int(i)] for i in np.linspace(0, len(items) - 1, n).round()]
 
 
+def init_partial(model, src: dict, path: str) -> str:
+    """Loads into `model` every tensor of the state dict `src` whose name and shape it shares (a checkpoint of
+    another configuration: the HG+SSG+AP model into HG+SSG+AP+MA, whose map_ctx layers and encoder it lacks); the
+    rest keep their initial values. Refuses a checkpoint that shares nothing. Returns the line for the log."""
+    own = model.state_dict()
+    taken = {k: v for k, v in src.items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
+    if not taken:
+        raise SystemExit(f"--init-from {path}: none of its {len(src)} tensors fits this model")
+    model.load_state_dict(taken, strict=False)
+    fresh = sorted({k.rsplit(".", 2)[0] for k in own if k not in taken})
+    unused = sorted(k for k in src if k not in taken)
+    return (f"initialised {len(taken)} of {len(own)} tensors from {path} (a new run: fresh optimiser, schedule from "
+            f"epoch 1); initial values kept for {len(own) - len(taken)} tensors ({', '.join(fresh[:8])}"
+            f"{', ...' if len(fresh) > 8 else ''}); {len(unused)} of its tensors unused"
+            + (f" ({', '.join(unused[:4])}{', ...' if len(unused) > 4 else ''})" if unused else ""))
+
+
 def main_train(a) -> int:
     torch.set_num_threads(a.threads)
     # Subnormal floats appear as training goes on and slow x86 arithmetic many times over; flush them to zero.
@@ -223,14 +247,23 @@ def main_train(a) -> int:
     if not files:
         raise SystemExit("no sample-*.safetensors under " + ", ".join(a.samples))
     encoder = load_map_encoder(cfg, ma_path) if cfg.map_ae else None
-    t_zmap = [0.0, 0]
+    zmap_dir = getattr(a, "zmap_cache", None)
+    if zmap_dir and encoder is None:
+        raise SystemExit(f"--zmap-cache: {a.config} has no map autoencoder (variant.map_ae is off)")
+    digest = encoder_digest(encoder) if encoder is not None else None
+    t_zmap = [0.0, 0, 0]
 
     def prepared(g):
-        """MA: the scene with its z_map cache instead of its patches (map_ae.cache_zmap), timed."""
+        """MA: the scene with its z_map cache instead of its patches (map_ae.cache_zmap; with --zmap-cache read
+        from or written to disk), timed."""
         if encoder is None:
             return g
         t = time.time()
-        g = cache_zmap(encoder, g)
+        if zmap_dir:
+            g, hit = cache_zmap_on_disk(encoder, g, zmap_dir, digest)
+            t_zmap[2] += int(hit)
+        else:
+            g = cache_zmap(encoder, g)
         t_zmap[0] += time.time() - t
         t_zmap[1] += 1
         return g
@@ -250,14 +283,17 @@ def main_train(a) -> int:
                 "lr_gamma": tc["lr_gamma"], "weight_decay": a.weight_decay, "score_loss": opts.score,
                 "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
     if encoder is not None:
-        settings["map_encoder"] = encoder_digest(encoder)
+        settings["map_encoder"] = digest
     state_path = a.output + ".state.pt"
     resume_path = a.resume_state
     if resume_path == "auto":
         resume_path = state_path if os.path.exists(state_path) else None
     state = torch.load(resume_path, map_location="cpu", weights_only=True) if resume_path else None
+    init_from = getattr(a, "init_from", None)
     if state and a.resume:
         raise SystemExit("--resume and --resume-state: give one")
+    if init_from and (a.resume or state):
+        raise SystemExit("--init-from starts a new run; it cannot be combined with --resume or a training state")
     done = completed_epochs(a.log)
     if state and state["epoch"] < done:
         # The log records more finished epochs than the state has seen: the state is older than the model in
@@ -272,6 +308,9 @@ def main_train(a) -> int:
     model = init_model(cfg, a.seed)
     if a.resume:
         model.load_state_dict(torch.load(a.resume, map_location="cpu", weights_only=True), strict=True)
+    init_note = None
+    if init_from:
+        init_note = init_partial(model, torch.load(init_from, map_location="cpu", weights_only=True), init_from)
     if encoder is not None:
         # The pretrained encoder replaces the initial (or --resume) one; frozen, it stays in eval mode.
         model.map_encoder.load_state_dict(encoder.state_dict(), strict=True)
@@ -311,7 +350,8 @@ def main_train(a) -> int:
         say(f"map encoder {ma_path} (digest {settings['map_encoder']}): frozen, eval-mode BatchNorm; z_map of "
             f"{nodes} agent nodes in {t_zmap[1]} scenes cached at load in {t_zmap[0]:.1f} s "
             f"({1000.0 * t_zmap[0] / max(t_zmap[1], 1):.1f} ms per scene, "
-            f"{1000.0 * t_zmap[0] / max(nodes, 1):.2f} ms per node)")
+            f"{1000.0 * t_zmap[0] / max(nodes, 1):.2f} ms per node)"
+            + (f"; {t_zmap[2]} of the {t_zmap[1]} scenes read from {zmap_dir}" if zmap_dir else ""))
     say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
         f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
         f"relaxed WTA eps {opts.wta_eps}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
@@ -319,6 +359,8 @@ def main_train(a) -> int:
     if state:
         say(f"resumed from {resume_path}: epoch {epoch + 1}, scene {pos} of {len(graphs)} in its order, after "
             f"{progress['steps']} steps of it; lr {opt.param_groups[0]['lr']:.2e}")
+    elif init_note:
+        say(init_note)
     elif a.resume:
         say(f"resumed from {a.resume} at epoch {a.start_epoch + 1} (model weights; the optimiser's moments start "
             f"afresh), lr {opt.param_groups[0]['lr']:.2e}")
