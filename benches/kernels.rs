@@ -140,7 +140,7 @@ fn bench_conv(c: &mut Criterion) {
 fn bench_first_layer(c: &mut Criterion) {
     // Map-encoder layer 1 of the paper config on one 128 px, 10-channel patch: the engine's two paths, the
     // dense one (unpack, then the indirect product with the weights' panels cached) and bit_conv, which
-    // the engine takes for patches with at most a quarter of their bits set, at several densities.
+    // the engine takes for patches with at most a tenth of their bits set (`takes_bit_conv`), at several densities.
     let geom = ConvGeom {
         in_px: 128,
         in_ch: 10,

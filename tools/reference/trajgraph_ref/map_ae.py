@@ -135,23 +135,22 @@ def cache_zmap_on_disk(encoder: MapEncoder, g: Graph, directory: str, digest: st
     scene named by a hash of the scene's patches: a later run (another session, the same samples rebuilt) reads
     them instead of running the encoder again. A file whose arrays do not fit the scene is an error, not a silent
     recomputation. Written to a temporary name, then renamed. Returns the scene and whether it came from disk."""
+    patches = {t: np.ascontiguousarray(np.asarray(g[f"{t}.patch"])) for t in AGENT_TYPES}
     h = hashlib.sha256()
-    for t in AGENT_TYPES:
-        arr = np.ascontiguousarray(np.asarray(g[f"{t}.patch"]))
+    for t, arr in patches.items():
         h.update(f"{t}{arr.shape}{arr.dtype}".encode())
         h.update(arr.tobytes())
     folder = os.path.join(directory, digest)
     path = os.path.join(folder, h.hexdigest()[:32] + ".npz")
-    out = {k: v for k, v in g.items() if not k.endswith(".patch")}
     if os.path.exists(path):
+        out = {k: v for k, v in g.items() if not k.endswith(".patch")}
         with np.load(path) as z:
-            for t in AGENT_TYPES:
-                n = np.asarray(g[f"{t}.patch"]).shape[0]
-                arr = z[t]
-                if arr.shape != (n, encoder.latent_dim) or arr.dtype != np.float32:
-                    raise SystemExit(f"{path}: {t} latents {arr.shape} {arr.dtype} for {n} nodes of latent "
-                                     f"{encoder.latent_dim} (remove the file to recompute it)")
-                out[ZMAP_KEY.format(t)] = arr
+            for t, arr in patches.items():
+                got = z[t]
+                if got.shape != (arr.shape[0], encoder.latent_dim) or got.dtype != np.float32:
+                    raise SystemExit(f"{path}: {t} latents {got.shape} {got.dtype} for {arr.shape[0]} nodes of "
+                                     f"latent {encoder.latent_dim} (remove the file to recompute it)")
+                out[ZMAP_KEY.format(t)] = got
         return out, True
     computed = cache_zmap(encoder, g)
     os.makedirs(folder, exist_ok=True)

@@ -19,8 +19,8 @@
   kept in the scene as `<t>.zmap` (the patches are then dropped from memory); the forward pass uses it and skips
   the encoder. Dropout on z_map still applies per step. The encoder's weights (unchanged) are part of `-o`.
   `--zmap-cache DIR` keeps those latents on disk (`DIR/<encoder digest>/<hash of the scene's patches>.npz`), so
-  that a run in a later session reads them instead of spending about an hour of encoder time on the INTERACTION
-  training set again (map_ae.cache_zmap_on_disk).
+  that a later run reads them instead of running the encoder again (INTERACTION, 419,707 agent nodes: 1,261 s of
+  encoder time on two threads, then 15 s to read them back; map_ae.cache_zmap_on_disk).
 
 Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
 - Optimiser: AdamW (decoupled weight decay, `--weight-decay`, default 1e-4) instead of Adam with the config's L2
@@ -311,6 +311,8 @@ def main_train(a) -> int:
     init_note = None
     if init_from:
         init_note = init_partial(model, torch.load(init_from, map_location="cpu", weights_only=True), init_from)
+        if encoder is not None:
+            init_note += f"; the map encoder's tensors are then replaced by those of {ma_path}"
     if encoder is not None:
         # The pretrained encoder replaces the initial (or --resume) one; frozen, it stays in eval mode.
         model.map_encoder.load_state_dict(encoder.state_dict(), strict=True)
