@@ -284,3 +284,61 @@ def test_init_from_takes_the_shared_tensors_of_another_configuration(ma_data):
         cli.main(base + ["--init-from", str(d / "junk.pt"), "-o", str(d / "j.pt")])
     with pytest.raises(SystemExit, match="--init-from starts a new run"):
         cli.main(base + ["--init-from", str(d / "no_ma.pt"), "--resume", str(out), "-o", str(d / "k.pt")])
+
+
+def test_ctx_passthrough_starts_the_ma_model_with_its_sources_outputs(ma_data):
+    """--ctx-passthrough: an MA model that takes every shared tensor of a model without MA and sets map_ctx to a
+    pass-through gives that model's outputs (up to rounding) whatever z_map is, also with LayerNorm weights far
+    from their initial 1 / 0 (the shift must cover gamma * sqrt(h - 1) - beta). The CLI logs it and refuses it for
+    a configuration without MA."""
+    from trajgraph_ref.train import passthrough_map_ctx
+    d, cfg = ma_data
+    raw = json.loads((d / "cfg.json").read_text())
+    raw["variant"]["map_ae"] = False
+    no_ma = parse_config(raw)
+    src = init_model(no_ma, 7).eval()
+    gen = torch.Generator().manual_seed(5)
+    with torch.no_grad():
+        for name, p in src.named_parameters():
+            if ".norms." in name:
+                p.copy_(torch.randn(p.shape, generator=gen) * (2.0 if name.endswith("weight") else 3.0))
+    model = init_model(cfg, 1)
+    model.load_state_dict(src.state_dict(), strict=False)
+    passthrough_map_ctx(model)
+    model.eval()
+    g = load_graph_for_test(d, cfg)
+    rng = np.random.default_rng(2)
+    with torch.no_grad():
+        want = src(g)
+        for z_scale in (0.0, 1.0, 100.0):
+            gz = dict(g)
+            for t in ("rb", "nrb"):
+                n = np.asarray(g[f"{t}.x"]).shape[0]
+                gz[ZMAP_KEY.format(t)] = (rng.standard_normal((n, cfg.latent_dim)) * z_scale).astype(np.float32)
+            got = model(gz)
+            for k, v in want.items():
+                assert torch.allclose(got[k], v, rtol=1e-4, atol=1e-4), (k, z_scale)
+    # Without the shift map_ctx's ReLU cuts the negative features: the check above can fail.
+    bare = init_model(cfg, 1)
+    bare.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        for seq in bare.map_ctx.values():
+            seq[0].bias.zero_()
+            seq[2].bias.zero_()
+        bare.eval()
+        assert any(not torch.allclose(bare(g)[k], v, rtol=1e-4, atol=1e-4) for k, v in want.items())
+    ma = d / "ma.pt"
+    run_pretrain(d, ma, "--epochs", "1")
+    torch.save(src.state_dict(), d / "no_ma.pt")
+    out = d / "p.pt"
+    base = ["train", "--config", str(d / "cfg.json"), "--samples", str(d / "train"), "--epochs", "1",
+            "--checkpoint-min", "0", "--map-encoder", str(ma), "--lr", "0", "--weight-decay", "0"]
+    assert cli.main(base + ["--init-from", str(d / "no_ma.pt"), "--ctx-passthrough", "--log", str(out) + ".log",
+                            "-o", str(out)]) == 0
+    assert "map_ctx set to pass its features through" in open(str(out) + ".log").read()
+    got = torch.load(out, weights_only=True)
+    assert torch.equal(got["map_ctx.rb.2.weight"], torch.eye(cfg.hidden))
+    (d / "no_ma.json").write_text(json.dumps(raw))
+    with pytest.raises(SystemExit, match="no map autoencoder"):
+        cli.main(["train", "--config", str(d / "no_ma.json"), "--samples", str(d / "train"), "--epochs", "1",
+                  "--ctx-passthrough", "-o", str(d / "q.pt")])

@@ -173,6 +173,9 @@ def main(argv=None) -> int:
     s.add_argument("--init-from", metavar="CKPT",
                    help="start a new run from the tensors of CKPT (.pt) that this model shares by name and shape "
                    "(e.g. an HG+SSG+AP model for HG+SSG+AP+MA); the others keep their initial values")
+    s.add_argument("--ctx-passthrough", action="store_true",
+                   help="MA configs, new runs: start map_ctx as a pass-through of the node features (z_map "
+                   "columns zero), so that with --init-from the model starts with its source's outputs")
     s.add_argument("-o", "--output", required=True, help="model state dict (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
 

@@ -3,7 +3,7 @@
     python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
         --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
         [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR] \\
-        [--map-encoder MA.pt [--zmap-cache DIR]] [--init-from CKPT]
+        [--map-encoder MA.pt [--zmap-cache DIR]] [--init-from CKPT] [--ctx-passthrough]
 
 - One sample is one scene with many agents. The batch is counted in agents with ground truth: consecutive scenes
   are joined into one graph (disjoint union) until `train.batch` agents are in it, then one forward pass, the
@@ -50,6 +50,9 @@ Checkpoints and resuming:
   by name and shape, the others initialised from the seed: the HG+SSG+AP model gives HG+SSG+AP+MA all of its
   825 tensors, leaving the map_ctx layers fresh (and the encoder, which --map-encoder loads). The log lists what
   was taken and what kept its initial values.
+- `--ctx-passthrough` (MA, new runs) sets the map_ctx layers to return the node features unchanged, so that with
+  `--init-from` the MA model starts with exactly the outputs of the model it came from (up to rounding) instead of
+  having a fresh MLP scramble them; the z_map columns start at zero (passthrough_map_ctx).
 - The log (`--log`, appended) gets the options and settings, one line per epoch (losses, learning rate, time, and
   with `--val` the validation metrics of the model and of the constant-velocity baseline: minADE_1, minADE_10,
   minFDE_1, minFDE_10 and MR_10, pooled and per agent type) and a line for each resume.
@@ -230,6 +233,36 @@ def init_partial(model, src: dict, path: str) -> str:
             + (f" ({', '.join(unused[:4])}{', ...' if len(unused) > 4 else ''})" if unused else ""))
 
 
+def passthrough_map_ctx(model) -> str:
+    """Sets every map_ctx MLP (Linear(h + latent, h), ReLU, Linear(h, h)) to return its node features unchanged,
+    whatever z_map: first layer [I | 0] with bias c, second layer I with bias -c. Its input is a LayerNorm output
+    (the last agent, map or fusion layer that updates the type), gamma * x_hat + beta with |x_hat| <= sqrt(h - 1)
+    for h features, so c = max(|gamma| sqrt(h - 1) - beta, 0) + 1 keeps every hidden unit above zero for every
+    input: the ReLU passes all of them and the MLP is the identity up to the rounding of (y + c) - c. An MA model
+    initialised from a model without MA (`--init-from`) then starts with that model's outputs, and the z_map
+    columns (zero) learn from the first step. Initialisation only: the architecture (MODEL.md) is unchanged.
+    Returns the line for the log."""
+    h = model.cfg.hidden
+    bound = math.sqrt(h - 1)
+    layers = list(model.agent_stage) + list(model.map_stage) + list(model.fusion_stage)
+    shifts = []
+    with torch.no_grad():
+        for t, seq in model.map_ctx.items():
+            norm = next((l.norms[t] for l in reversed(layers) if t in l.dst_types), None)
+            if norm is None:
+                raise SystemExit(f"--ctx-passthrough: no layer before map_ctx updates {t} nodes, so its input is "
+                                 "not a LayerNorm output and has no bound")
+            c = torch.clamp(norm.weight.abs() * bound - norm.bias, min=0.0) + 1.0
+            first, second = seq[0], seq[2]
+            first.weight.zero_()
+            first.weight[:, :h].copy_(torch.eye(h))
+            first.bias.copy_(c)
+            second.weight.copy_(torch.eye(h))
+            second.bias.copy_(-c)
+            shifts.append(f"{t} {float(c.max()):.2f}")
+    return f"map_ctx set to pass its features through (shift c up to {', '.join(shifts)}; z_map columns zero)"
+
+
 def main_train(a) -> int:
     torch.set_num_threads(a.threads)
     # Subnormal floats appear as training goes on and slow x86 arithmetic many times over; flush them to zero.
@@ -237,6 +270,8 @@ def main_train(a) -> int:
     torch.manual_seed(a.seed)
     cfg = load_config(a.config)
     ma_path = getattr(a, "map_encoder", None)
+    if getattr(a, "ctx_passthrough", False) and not cfg.map_ae:
+        raise SystemExit("--ctx-passthrough: the configuration has no map autoencoder (no map_ctx layers)")
     if cfg.map_ae and not ma_path:
         raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (MODEL.md section 7); give its "
                          "weights with --map-encoder MA.pt (from `python -m trajgraph_ref pretrain-ma`), or train a "
@@ -294,6 +329,10 @@ def main_train(a) -> int:
         raise SystemExit("--resume and --resume-state: give one")
     if init_from and (a.resume or state):
         raise SystemExit("--init-from starts a new run; it cannot be combined with --resume or a training state")
+    passthrough = getattr(a, "ctx_passthrough", False)
+    if passthrough and (a.resume or state):
+        raise SystemExit("--ctx-passthrough initialises a new run; it cannot be combined with --resume or a "
+                         "training state")
     done = completed_epochs(a.log)
     if state and state["epoch"] < done:
         # The log records more finished epochs than the state has seen: the state is older than the model in
@@ -313,6 +352,9 @@ def main_train(a) -> int:
         init_note = init_partial(model, torch.load(init_from, map_location="cpu", weights_only=True), init_from)
         if encoder is not None:
             init_note += f"; the map encoder's tensors are then replaced by those of {ma_path}"
+    if passthrough:
+        line = passthrough_map_ctx(model)
+        init_note = f"{init_note}; {line}" if init_note else line
     if encoder is not None:
         # The pretrained encoder replaces the initial (or --resume) one; frozen, it stays in eval mode.
         model.map_encoder.load_state_dict(encoder.state_dict(), strict=True)
