@@ -93,7 +93,7 @@ impl Engine {
     ) -> Result<Engine, EngineError> {
         // On the device the CPU kernels run no frame: no weight panel cache for them.
         let cpu = backend == Backend::Cpu;
-        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), cpu)?;
+        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), cpu, !cpu)?;
         if !cpu {
             let cfg = *e.weights.config();
             let flat = e.weights.flat_storage();
@@ -111,7 +111,7 @@ impl Engine {
         cap: Capacity,
         kind: GemmKind,
     ) -> Result<Engine, EngineError> {
-        Self::shared(Arc::new(weights), cap, kind, true)
+        Self::shared(Arc::new(weights), cap, kind, true, false)
     }
 
     /// A second engine over the same weights (not copied) with the smallest capacity: enough for
@@ -123,16 +123,19 @@ impl Engine {
             Capacity::uniform([1, 1], 1, 1),
             self.gemm.kind(),
             false,
+            false,
         )
     }
 
     /// `cache`: whether the kernels keep the weights' packed panels ([`CpuGemm::cache_weights`]; the encoder
-    /// twin's products are few and large, so it packs per product and reserves nothing).
+    /// twin's products are few and large, so it packs per product and reserves nothing). `device`: the arena in
+    /// the wgpu executor's layout ([`Plan::for_device`]) instead of the CPU pass's ([`Plan::new`]).
     fn shared(
         weights: Arc<Weights>,
         cap: Capacity,
         kind: GemmKind,
         cache: bool,
+        device: bool,
     ) -> Result<Engine, EngineError> {
         let cfg = *weights.config();
         let (flat, ranges) = weights.flat();
@@ -147,7 +150,10 @@ impl Engine {
         if cache {
             gemm.cache_weights(&[flat, &derived]);
         }
-        let plan = Box::new(Plan::new(&cfg, &cap));
+        let plan = Box::new(match device {
+            true => Plan::for_device(&cfg, &cap),
+            false => Plan::new(&cfg, &cap),
+        });
         let lens = plan.output_lens(&cfg);
         let out = [0, 1].map(|t| {
             [

@@ -104,9 +104,8 @@ enum Command {
         /// Matrix-product kernel (default: the fastest this CPU supports).
         #[arg(long)]
         kernels: Option<String>,
-        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
-        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
-        backend: Backend,
+        #[command(flatten)]
+        backend: BackendArg,
     },
     /// Time the engine on one graph file: warm-up, then median, p99 and max per stage and end to end.
     Bench {
@@ -129,9 +128,8 @@ enum Command {
         /// (`Engine::split_rows`, bit-identical to 1).
         #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
         threads: u64,
-        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
-        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
-        backend: Backend,
+        #[command(flatten)]
+        backend: BackendArg,
         /// With --backend wgpu: also run each device kernel launch alone and print the time per kernel.
         #[arg(long)]
         kernel_times: bool,
@@ -291,9 +289,8 @@ enum Command {
         /// part of the network's large matrix products (bit-identical forecasts). 1: the calling thread only.
         #[arg(long, default_value = "1", value_parser = clap::value_parser!(u64).range(1..=2))]
         threads: u64,
-        /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
-        #[arg(long, default_value = "cpu", value_parser = parse_backend)]
-        backend: Backend,
+        #[command(flatten)]
+        backend: BackendArg,
     },
     /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
     /// baseline, on samples built from a track file or written by `dataset build`.
@@ -623,6 +620,14 @@ fn kernels(arg: &Option<String>) -> Result<GemmKind> {
     }
 }
 
+/// `--backend`, for every command that runs the network.
+#[derive(clap::Args, Clone, Copy, Debug)]
+struct BackendArg {
+    /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
+    #[arg(long = "backend", default_value = "cpu", value_parser = parse_backend)]
+    backend: Backend,
+}
+
 fn parse_backend(s: &str) -> std::result::Result<Backend, String> {
     Backend::parse(s).ok_or_else(|| format!("unknown backend {s:?} (cpu, wgpu)"))
 }
@@ -845,7 +850,7 @@ fn run() -> Result<()> {
             output,
             intermediates,
             kernels: k,
-            backend,
+            backend: BackendArg { backend },
         } => cmd_forward(
             &weights,
             &graph,
@@ -861,7 +866,7 @@ fn run() -> Result<()> {
             json,
             kernels: k,
             threads,
-            backend,
+            backend: BackendArg { backend },
             kernel_times,
         } => {
             cmd_bench(
@@ -1087,7 +1092,7 @@ fn run() -> Result<()> {
             svg,
             quiet,
             threads,
-            backend,
+            backend: BackendArg { backend },
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {

@@ -722,7 +722,7 @@ impl<S: Sink> Lower<'_, '_, S> {
     }
 
     /// The map encoder over `count` patches at `U[bits]` into `count` rows of latents at `F[z]`, in batches of
-    /// [`PATCH_BATCH`] over the plan's encoder regions.
+    /// [`PATCH_BATCH`] over the plan's encoder regions ([`Plan::for_device`]; of one patch over a CPU plan's).
     fn encode(&mut self, bits: u32, count: usize, z: u32) -> Result<(), ProgramFull> {
         let cfg = &self.m.cfg;
         let plan = self.plan;
@@ -733,7 +733,8 @@ impl<S: Sink> Lower<'_, '_, S> {
         let layers = me.layers();
         let mut start = 0;
         while start < count {
-            let nb = PATCH_BATCH.min(count - start);
+            // As many as the plan's unpack region holds (a device layout: the whole batch).
+            let nb = plan.unpack_batch.clamp(1, PATCH_BATCH).min(count - start);
             let patch = u(plan.patch.start);
             self.push(op(
                 Kernel::Unpack,

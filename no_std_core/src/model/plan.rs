@@ -121,7 +121,12 @@ pub struct Plan {
     pub xr: Region,
     pub ee: Region,
     pub scores: Region,
+    /// Unpacked patches, [`Plan::unpack_batch`] of them.
     pub patch: Region,
+    /// Patches `patch` holds: 1 in the CPU layout ([`Plan::new`]: the CPU encoder's first layer unpacks one
+    /// patch at a time, or reads its bits directly), [`PATCH_BATCH`] in the device layout
+    /// ([`Plan::for_device`]: the wgpu encoder unpacks a whole batch in one kernel).
+    pub unpack_batch: usize,
     pub cols: Region,
     pub act: [Region; 2],
     pub z: [Region; 2],
@@ -161,8 +166,18 @@ fn empty<const N: usize>() -> [Region; N] {
 }
 
 impl Plan {
-    /// Lays out every buffer for `cap`.
+    /// Lays out every buffer for `cap`, for the CPU forward pass (and the footprint an ECU build reserves).
     pub fn new(cfg: &ModelConfig, cap: &Capacity) -> Plan {
+        Self::layout(cfg, cap, 1)
+    }
+
+    /// As [`Plan::new`], with room to unpack [`PATCH_BATCH`] patches at once: the wgpu executor's layout (5.2 MB
+    /// more for the paper's encoder, which the CPU pass never touches).
+    pub fn for_device(cfg: &ModelConfig, cap: &Capacity) -> Plan {
+        Self::layout(cfg, cap, PATCH_BATCH)
+    }
+
+    fn layout(cfg: &ModelConfig, cap: &Capacity, unpack_batch: usize) -> Plan {
         let h = cfg.hidden as usize;
         let nodes = NodeType::ALL.map(|t| cap.nodes(cfg, t));
         let max_nodes = nodes.iter().copied().max().unwrap_or(0);
@@ -194,7 +209,7 @@ impl Plan {
         if cfg.map_ae {
             let m = &cfg.map_encoder;
             let px = m.patch_px as usize;
-            patch = f.take(PATCH_BATCH * px * px * m.channels as usize);
+            patch = f.take(unpack_batch * px * px * m.channels as usize);
             let layers = m.layers();
             let max_cols = layers
                 .iter()
@@ -250,6 +265,7 @@ impl Plan {
         Plan {
             cap: *cap,
             nodes,
+            unpack_batch,
             h: hb,
             acc,
             hid,
