@@ -11,7 +11,9 @@ use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::Graph;
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::geometry::P2;
-use trajgraph::predictor::{Pose, Predictor, PredictorError, PredictorOptions, StageTimes};
+use trajgraph::predictor::{
+    MemoryReport, Pose, Predictor, PredictorError, PredictorOptions, StageTimes,
+};
 use trajgraph::scene::AgentState;
 use trajgraph::scene::SceneError;
 use trajgraph::tensorfile::write_atomic;
@@ -166,7 +168,7 @@ impl StreamStats {
         s
     }
 
-    fn json(&mut self, threads: usize, setup_s: f64) -> serde_json::Value {
+    fn json(&mut self, threads: usize, setup_s: f64, mem: &MemoryReport) -> serde_json::Value {
         let ms = |x: f64| (x * 1e6).round() / 1e3;
         let mut stages = serde_json::Map::new();
         for (name, v) in StageTimes::NAMES.iter().zip(self.stages.iter_mut()) {
@@ -186,6 +188,8 @@ impl StreamStats {
             "setup_ms": ms(setup_s),
             "skipped_frames": self.skipped,
             "latent_reuse": self.hits as f64 / self.nodes.max(1) as f64,
+            "memory_bytes": {"engine": mem.engine, "weights": mem.weights, "latents": mem.latents,
+                             "anchor_table": mem.anchor_table, "forecasts": mem.forecasts, "total": mem.total()},
         })
     }
 }
@@ -221,11 +225,20 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let t_new = Instant::now();
     let mut p = Predictor::new(a.map, weights, opts).context("setting up the predictor")?;
     let new_s = t_new.elapsed().as_secs_f64();
+    let mem = p.memory();
+    let mb = |b: usize| b as f64 / 1e6;
     let setup = format!(
-        "set-up: map {:.1} ms, weights {:.1} ms, Predictor::new {:.1} ms",
+        "set-up: map {:.1} ms, weights {:.1} ms, Predictor::new {:.1} ms; memory {:.1} MB (engine {:.1}, weights \
+         {:.1}, map latents {:.1}, anchor table {:.1}, forecasts {:.1})",
         a.map_load_s * 1e3,
         weights_s * 1e3,
-        new_s * 1e3
+        new_s * 1e3,
+        mb(mem.total()),
+        mb(mem.engine),
+        mb(mem.weights),
+        mb(mem.latents),
+        mb(mem.anchor_table),
+        mb(mem.forecasts)
     );
     if a.stream {
         let mut st = StreamStats::default();
@@ -277,7 +290,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             a.threads,
         );
         if let Some(path) = &a.json {
-            let v = st.json(a.threads, a.map_load_s + weights_s + new_s);
+            let v = st.json(a.threads, a.map_load_s + weights_s + new_s, &mem);
             write_atomic(path, format!("{v:#}\n").as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
         }

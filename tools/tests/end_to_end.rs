@@ -211,6 +211,24 @@ fn simulate_dataset_predict_eval() {
             "{stage} in {stats}"
         );
     }
+    // Predictor::memory(): the parts add up to the total, and the engine and weights are never empty.
+    let mem = &stats["memory_bytes"];
+    let part = |k: &str| {
+        mem[k]
+            .as_u64()
+            .unwrap_or_else(|| panic!("memory_bytes.{k} in {stats}"))
+    };
+    let parts = ["engine", "weights", "latents", "anchor_table", "forecasts"];
+    assert_eq!(
+        parts.iter().map(|k| part(k)).sum::<u64>(),
+        part("total"),
+        "{stats}"
+    );
+    assert!(part("engine") > 0 && part("weights") > 0, "{stats}");
+    assert!(
+        out.contains("memory ") && out.contains("MB (engine "),
+        "{out}"
+    );
 
     // Eval on the samples and straight from the tracks: the same numbers (the same graphs).
     let a = ok(&[
