@@ -270,7 +270,8 @@ def main_train(a) -> int:
     torch.manual_seed(a.seed)
     cfg = load_config(a.config)
     ma_path = getattr(a, "map_encoder", None)
-    if getattr(a, "ctx_passthrough", False) and not cfg.map_ae:
+    passthrough = getattr(a, "ctx_passthrough", False)
+    if passthrough and not cfg.map_ae:
         raise SystemExit("--ctx-passthrough: the configuration has no map autoencoder (no map_ctx layers)")
     if cfg.map_ae and not ma_path:
         raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (MODEL.md section 7); give its "
@@ -329,7 +330,6 @@ def main_train(a) -> int:
         raise SystemExit("--resume and --resume-state: give one")
     if init_from and (a.resume or state):
         raise SystemExit("--init-from starts a new run; it cannot be combined with --resume or a training state")
-    passthrough = getattr(a, "ctx_passthrough", False)
     if passthrough and (a.resume or state):
         raise SystemExit("--ctx-passthrough initialises a new run; it cannot be combined with --resume or a "
                          "training state")
