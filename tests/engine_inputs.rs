@@ -190,3 +190,57 @@ fn malformed_views_give_typed_errors() {
     let first: Vec<f32> = engine.forward(&good).unwrap().rb.traj.to_vec();
     assert_eq!(engine.forward(&good).unwrap().rb.traj, &first[..]);
 }
+
+/// The CPU pass keeps per-destination eGCN means and rebuilds GATv2 rows (`Plan::new`); the wgpu executor reads
+/// per-edge rows (`Plan::for_device`). Each refuses the other's arena layout with a typed error instead of
+/// reading rows that are not there; with its own layout the CPU pass gives the engine's bits.
+#[test]
+fn each_executor_refuses_the_other_executors_arena_layout() {
+    use trajgraph_core::kernels::gemm::Portable;
+    use trajgraph_core::model::{device, forward, Model, NoProbe, OutputBuffers, Plan};
+    let (cfg, g, w) = load("golden_full", 0);
+    let c = &cfg.config;
+    let input = graph_input(&g, c);
+    let cap = capacity_for(&g, c);
+    let (flat, ranges) = w.flat();
+    let binding = Model::bind(c, flat, &ranges, |i| w.name(i)).unwrap();
+    let mut derived = vec![0.0f32; Model::derived_len(c)];
+    Model::fill_derived(c, &binding, flat, &ranges, &mut derived, &mut Portable).unwrap();
+    let model = Model::from_parts(c, &binding, flat, &ranges, &derived);
+    let run = |plan: &Plan| {
+        let lens = plan.output_lens(c);
+        let mut bufs: Vec<Vec<f32>> = (0..2)
+            .flat_map(|t| [lens[t].0, lens[t].1, lens[t].1])
+            .map(|n| vec![0.0; n])
+            .collect();
+        let (mut arena, mut iarena) = (vec![0.0f32; plan.f32_len], vec![0u32; plan.u32_len]);
+        let [t0, s0, p0, t1, s1, p1] = &mut bufs[..] else {
+            unreachable!()
+        };
+        let mut out = OutputBuffers {
+            traj: [t0, t1],
+            score: [s0, s1],
+            prob: [p0, p1],
+        };
+        // As the engine runs it: subnormals flushed.
+        let _fp = trajgraph::cpu::fpmode::FlushSubnormals::new();
+        let r = forward(&model, plan, &input, &mut arena, &mut iarena, &mut Portable, &mut out, &mut NoProbe);
+        r.map(|_| bufs[0].clone())
+    };
+    let (cpu, dev) = (Plan::new(c, &cap), Plan::for_device(c, &cap));
+    assert!(matches!(run(&dev), Err(ForwardError::Arena)));
+    let mut iarena = vec![0u32; cpu.u32_len.max(dev.u32_len)];
+    assert!(matches!(
+        device::prepare(&model, &cpu, &input, &mut iarena),
+        Err(ForwardError::Arena)
+    ));
+    assert!(device::prepare(&model, &dev, &input, &mut iarena).is_ok());
+    let (_, _, w2) = load("golden_full", 0);
+    let mut engine = Engine::with_kernels(w2, cap, trajgraph::cpu::GemmKind::Portable).unwrap();
+    let want = engine.forward(&input).unwrap().rb.traj.to_vec();
+    let got = run(&cpu).unwrap();
+    assert_eq!(
+        got[..want.len()].iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+}

@@ -757,7 +757,7 @@ pub fn plan_summary(
         (
             "arena f32",
             fp.arena_f32,
-            "activations, per-edge hidden rows, map-encoder batch",
+            "activations, edge hidden rows, map-encoder batch",
         ),
         ("arena u32", fp.arena_u32, "sorted edges (CSR), tap offsets"),
         ("outputs", outputs, "trajectories, scores, probabilities"),
@@ -786,8 +786,8 @@ pub fn plan_summary(
     );
     let mut heavy: Vec<(usize, &str)> = vec![
         (
-            plan.hid.iter().map(|r| r.len()).sum(),
-            "per-edge hidden rows (all relations)",
+            plan.hid.iter().map(|r| r.len()).sum::<usize>() + plan.edge_hid.len(),
+            "edge MLP hidden rows (eGCN means per destination, one GATv2 relation's per edge)",
         ),
         (plan.cols.len(), "map-encoder columns"),
         (

@@ -381,7 +381,8 @@ pub fn prepare(
     g: &GraphInput<'_>,
     iarena: &mut [u32],
 ) -> Result<Frame, ForwardError> {
-    if iarena.len() < plan.u32_len {
+    // The device reads per-edge eGCN rows: a CPU layout (per-destination means) is not its plan.
+    if iarena.len() < plan.u32_len || plan.cpu_layout {
         return Err(ForwardError::Arena);
     }
     let cfg = &m.cfg;

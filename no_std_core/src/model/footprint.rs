@@ -7,7 +7,7 @@
 //! bytes = 4 * (derived + arena_f32 + arena_u32 + outputs) + 3 * 64 (alignment)
 //!   derived   = Model::derived_len(cfg)                  (folded weights: time tables, root sums, edge MLPs,
 //!                                                         the first encoder layer's bit_conv tables)
-//!   arena_f32 = Plan::new(cfg, cap).f32_len              (activations, per-edge hidden rows, map-encoder batch)
+//!   arena_f32 = Plan::new(cfg, cap).f32_len              (activations, edge hidden rows, map-encoder batch)
 //!   arena_u32 = Plan::new(cfg, cap).u32_len              (sorted CSR edges, tap offsets)
 //!   outputs   = sum over rb, nrb of agents * K * (2 * future_steps + 2)   (trajectories, scores, probabilities)
 //! ```

@@ -2,7 +2,9 @@
 //!
 //! [`forward`] checks the inputs, carves the arena and runs the configuration's [`Schedule`] on the CPU executor
 //! (`CpuSteps`, one method or function per [`Step`]). Order (the schedule's): input checks -> CSR of every relation (destination-sorted, compact source and active destination lists
-//! for GATv2) -> edge MLP hidden layers (once; edge embeddings never change) -> node embedding + time encoding ->
+//! for GATv2) -> eGCN edge MLP hidden layers, reduced to per-destination means (once; edge embeddings never
+//! change; a GATv2 relation's per-edge rows are rebuilt where a layer reads them, so that no relation's rows are
+//! kept for the whole pass) -> node embedding + time encoding ->
 //! Agent, Map, Fusion stages -> map encoder + map-context MLP (MA) -> Merge -> anchor GATv2s (AP) -> decoder heads.
 //!
 //! Heterogeneous layer, per destination type `T`: `acc_T = h_T . sum_r Wroot_r` (eGCN root terms), then per
@@ -19,7 +21,7 @@ use super::{stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
 use crate::kernels::csr::build_csr;
-use crate::kernels::egcn::{add_bias_where_edges, mean_gather, mean_rows};
+use crate::kernels::egcn::{add_bias_where_edges, mean_gather};
 use crate::kernels::gatv2::GatOperands;
 use crate::kernels::gemm::Gemm;
 use crate::kernels::layernorm::residual_relu_norm;
@@ -32,7 +34,7 @@ use crate::schema::{NodeType, Op, Stage};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Mark {
     Start,
-    /// Input checks, CSR construction and edge MLP hidden layers done.
+    /// Input checks, CSR construction and the eGCN relations' mean edge hidden rows done.
     Graph,
     Embedding,
     Agent,
@@ -91,7 +93,8 @@ pub enum ForwardError {
         relation: Option<usize>,
         index: usize,
     },
-    /// The arenas or output buffers are smaller than the plan.
+    /// The arenas or output buffers are smaller than the plan, or the plan is laid out for the other executor
+    /// ([`Plan::cpu_layout`]).
     Arena,
     /// An output of agent `agent` (its index among the agents of type `ty`) is NaN or infinite: finite but huge
     /// weights overflowed. Never returned as a forecast.
@@ -365,12 +368,14 @@ pub fn forward<G: Gemm, P: Probe>(
     if arena.len() < plan.f32_len || iarena.len() < plan.u32_len {
         return Err(ForwardError::Arena);
     }
-    if !out.fits(plan.output_lens(cfg)) {
+    // A plan in the device layout (per-edge eGCN rows) is not this executor's.
+    if !out.fits(plan.output_lens(cfg)) || !plan.cpu_layout {
         return Err(ForwardError::Arena);
     }
     let n = check_input(m, plan, g)?;
     let nrel = cfg.num_relations();
-    let hid_span = plan.hid[0].start..plan.hid[nrel - 1].end;
+    // The hidden rows kept per relation, and the GATv2 rows' region right after them.
+    let hid_span = plan.hid[0].start..plan.edge_hid.end.max(plan.hid[nrel - 1].end);
     let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] =
         carve(
             arena,
@@ -548,26 +553,31 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
         let ne = e.src.len();
         let run = relation_csr(cfg, plan, g, &n, self.iarena, i);
         self.runs[i] = run;
-        let perm = &self.iarena[plan.perm[i].start..plan.perm[i].start + ne];
-        // Edge MLP hidden layer, in CSR order: relu(attr . W1 + b1); the attr width is 3 or 5.
-        let d = r.edge_dim();
-        let l0 = m.lay.edge_embed[i].l0();
-        let (w1, b1) = (m.t(l0.w()), m.t(l0.b()));
         let base = plan.hid[i].start - self.hid_base;
-        let out_rows = &mut self.hid[base..base + ne * h];
-        for (k, row) in out_rows.chunks_exact_mut(h).enumerate() {
-            let a = &e.attr[perm[k] as usize * d..(perm[k] as usize + 1) * d];
-            // Per element: sum over c in order, then the bias (as a Linear does); written column-wise so that it
-            // vectorises over the output.
+        if r.op() == Op::Gatv2 {
+            // GATv2 rows are rebuilt by each reader (`gat_hidden`): nothing to keep.
+            return;
+        }
+        // The eGCN reads only each destination's mean of the hidden rows, and they never change between layers:
+        // reduce them here, once, into n_dst rows. The same sums in the same order as `mean_rows` over per-edge
+        // rows, so the same bits, in a region the size of the nodes rather than the edges.
+        let mlp = EdgeHidden::new(m, g, plan, self.iarena, i, ne);
+        let nd = n[r.dst.index()];
+        let rowptr = &self.iarena[plan.rowptr[i].start..plan.rowptr[i].start + nd + 1];
+        let means = &mut self.hid[base..base + nd * h];
+        let tmp = &mut self.b.t1[..h];
+        for (row, w) in means.chunks_exact_mut(h).zip(rowptr.windows(2)) {
             row.iter_mut().for_each(|v| *v = 0.0);
-            for (c, &av) in a.iter().enumerate() {
-                for (v, &w) in row.iter_mut().zip(&w1[c * h..(c + 1) * h]) {
-                    *v += av * w;
+            let (a, b) = (w[0] as usize, w[1] as usize);
+            for k in a..b {
+                mlp.row(k, tmp);
+                for (o, &s) in row.iter_mut().zip(tmp.iter()) {
+                    *o += s;
                 }
             }
-            for (v, &bv) in row.iter_mut().zip(b1) {
-                let s = *v + bv;
-                *v = if s < 0.0 { 0.0 } else { s };
+            if b > a {
+                let inv = 1.0 / (b - a) as f32;
+                row.iter_mut().for_each(|v| *v *= inv);
             }
         }
     }
@@ -708,11 +718,8 @@ pub(crate) fn relation_csr(
 
 fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize) {
     let (m, plan, n, runs) = (x.m, x.plan, &x.n, &x.runs);
-    let (iarena, b, gemm) = (&*x.iarena, &mut x.b, &mut *x.gemm);
-    let hid = &Hidden {
-        data: &*x.hid,
-        base: x.hid_base,
-    };
+    let (iarena, b, gemm, g) = (&*x.iarena, &mut x.b, &mut *x.gemm, x.g);
+    let (hid, hid_base) = (&mut *x.hid, x.hid_base);
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let heads = cfg.gat_heads as usize;
@@ -741,15 +748,17 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
         let run = runs[ri];
         let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[d] + 1];
         let fold = m.der.fold[si][l] + pos * hh;
-        let hid = hid.rows(plan, ri, run.edges * h);
         match w {
             RelWeights::Egcn(_) => {
-                // One product: [mean_j h_j | mean_j hidden_ji] . [W_h ; D], then c where there are edges.
+                // One product: [mean_j h_j | mean_j hidden_ji] . [W_h ; D], then c where there are edges. The
+                // second half was reduced once, in the `Edges` step.
                 let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
                 let pair = &mut b.t1[..n[d] * 2 * h];
                 mean_gather(pair, 2 * h, b.h[s], rowptr, col, h);
-                if n[d] > 0 {
-                    mean_rows(&mut pair[h..], 2 * h, hid, rowptr, h);
+                let start = plan.hid[ri].start - hid_base;
+                let means = &hid[start..start + n[d] * h];
+                for (p, m) in pair.chunks_exact_mut(2 * h).zip(means.chunks_exact(h)) {
+                    p[h..].copy_from_slice(m);
                 }
                 gemm.matmul(
                     MatMut::dense(&mut b.acc[d][..n[d] * h], n[d], h),
@@ -760,6 +769,7 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
                 add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
             }
             RelWeights::Gat(w) => {
+                let hid = gat_hidden(m, plan, g, iarena, hid, hid_base, ri, run.edges);
                 let ccol = &iarena[plan.ccol[ri].start..plan.ccol[ri].start + run.edges];
                 let slist = &iarena[plan.src_list[ri].start..plan.src_list[ri].start + run.compact];
                 let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
@@ -803,16 +813,75 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
 }
 
 /// The edge MLP hidden layers of every relation (one region of the arena, read-only after the graph phase).
-struct Hidden<'a> {
-    data: &'a [f32],
-    base: usize,
+/// The first layer of relation `i`'s edge MLP over its edges in CSR order: row `k` is
+/// `relu(attr[perm[k]] . W1 + b1)` (the attr width is 3 or 5).
+struct EdgeHidden<'a> {
+    attr: &'a [f32],
+    perm: &'a [u32],
+    d: usize,
+    w1: &'a [f32],
+    b1: &'a [f32],
 }
 
-impl<'a> Hidden<'a> {
-    fn rows(&self, plan: &Plan, relation: usize, len: usize) -> &'a [f32] {
-        let start = plan.hid[relation].start - self.base;
-        &self.data[start..start + len]
+impl<'a> EdgeHidden<'a> {
+    fn new(
+        m: &'a Model<'a>,
+        g: &'a GraphInput<'_>,
+        plan: &Plan,
+        iarena: &'a [u32],
+        i: usize,
+        ne: usize,
+    ) -> EdgeHidden<'a> {
+        let l0 = m.lay.edge_embed[i].l0();
+        EdgeHidden {
+            attr: g.edges[i].attr,
+            perm: &iarena[plan.perm[i].start..plan.perm[i].start + ne],
+            d: m.cfg.relation(i).edge_dim(),
+            w1: m.t(l0.w()),
+            b1: m.t(l0.b()),
+        }
     }
+
+    fn row(&self, k: usize, row: &mut [f32]) {
+        let (d, h) = (self.d, row.len());
+        let a = &self.attr[self.perm[k] as usize * d..(self.perm[k] as usize + 1) * d];
+        // Per element: sum over c in order, then the bias (as a Linear does); written column-wise so that it
+        // vectorises over the output.
+        row.iter_mut().for_each(|v| *v = 0.0);
+        for (c, &av) in a.iter().enumerate() {
+            for (v, &w) in row.iter_mut().zip(&self.w1[c * h..(c + 1) * h]) {
+                *v += av * w;
+            }
+        }
+        for (v, &bv) in row.iter_mut().zip(self.b1) {
+            let s = *v + bv;
+            *v = if s < 0.0 { 0.0 } else { s };
+        }
+    }
+}
+
+/// The hidden rows of GATv2 relation `ri` (its `ne` edges, CSR order), rebuilt in the plan's `edge_hid` region:
+/// a few multiply-adds per element (3 or 5), against the H that the edge projection reading them spends, so
+/// rebuilding costs about 3% of that product and saves keeping every relation's rows for the whole pass.
+#[allow(clippy::too_many_arguments)]
+fn gat_hidden<'h>(
+    m: &Model<'_>,
+    plan: &Plan,
+    g: &GraphInput<'_>,
+    iarena: &[u32],
+    hid: &'h mut [f32],
+    hid_base: usize,
+    ri: usize,
+    ne: usize,
+) -> &'h [f32] {
+    let h = m.cfg.hidden as usize;
+    let mlp = EdgeHidden::new(m, g, plan, iarena, ri, ne);
+    let start = plan.edge_hid.start - hid_base;
+    let rows = &mut hid[start..start + ne * h];
+    for (k, row) in rows.chunks_exact_mut(h).enumerate() {
+        mlp.row(k, row);
+    }
+    rows
 }
 
 struct GatArgs<'a> {
@@ -977,10 +1046,7 @@ fn map_context<G: Gemm, P: Probe>(
 fn anchors<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>) {
     let (m, plan, g, n, runs) = (x.m, x.plan, x.g, &x.n, &x.runs);
     let (iarena, b, gemm) = (&*x.iarena, &mut x.b, &mut *x.gemm);
-    let hid = &Hidden {
-        data: &*x.hid,
-        base: x.hid_base,
-    };
+    let (hid, hid_base) = (&mut *x.hid, x.hid_base);
     let cfg = &m.cfg;
     let h = cfg.hidden as usize;
     let k_modes = cfg.num_modes as usize;
@@ -1000,7 +1066,7 @@ fn anchors<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>) {
         let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
         let w = m.lay.anchor[k];
         let fold = m.der.anchor_fold + k * (h * h + h);
-        let hid = hid.rows(plan, ri, run.edges * h);
+        let hid = gat_hidden(m, plan, g, iarena, hid, hid_base, ri, run.edges);
         let args = GatArgs {
             s: NodeType::M.index(),
             d: rb,

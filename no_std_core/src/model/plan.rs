@@ -115,7 +115,17 @@ pub struct Plan {
     // f32 arena
     pub h: [Region; 3],
     pub acc: [Region; 3],
+    /// The edge MLP's hidden layer of each relation, kept from the `Edges` step to the layers. Device layout:
+    /// one row per edge, in CSR order, for every relation. CPU layout ([`Plan::cpu_layout`]): for an eGCN
+    /// relation one row per destination node, the mean of its incoming edges' rows (all the eGCN reads); for a
+    /// GATv2 relation nothing (empty), its rows are rebuilt in [`Plan::edge_hid`] where they are read.
     pub hid: [Region; MAX_RELATIONS],
+    /// CPU layout: the per-edge hidden rows of one GATv2 relation at a time (the most edges of any), rebuilt
+    /// from the edge features by each layer that reads them. Empty in the device layout.
+    pub edge_hid: Region,
+    /// The CPU pass's layout ([`Plan::new`]) rather than the wgpu executor's ([`Plan::for_device`]): they differ
+    /// in `hid`, `edge_hid` and `patch`, and each executor refuses the other's.
+    pub cpu_layout: bool,
     pub t1: Region,
     pub xl: Region,
     pub xr: Region,
@@ -168,16 +178,17 @@ fn empty<const N: usize>() -> [Region; N] {
 impl Plan {
     /// Lays out every buffer for `cap`, for the CPU forward pass (and the footprint an ECU build reserves).
     pub fn new(cfg: &ModelConfig, cap: &Capacity) -> Plan {
-        Self::layout(cfg, cap, 1)
+        Self::layout(cfg, cap, 1, true)
     }
 
-    /// As [`Plan::new`], with room to unpack [`PATCH_BATCH`] patches at once: the wgpu executor's layout (5.2 MB
-    /// more for the paper's encoder, which the CPU pass never touches).
+    /// The wgpu executor's layout: as [`Plan::new`], with room to unpack [`PATCH_BATCH`] patches at once (5.2 MB
+    /// more for the paper's encoder) and every relation's per-edge hidden rows kept from the `Edges` step (its
+    /// kernels read them in every layer; the CPU pass keeps eGCN means and rebuilds GATv2 rows instead).
     pub fn for_device(cfg: &ModelConfig, cap: &Capacity) -> Plan {
-        Self::layout(cfg, cap, PATCH_BATCH)
+        Self::layout(cfg, cap, PATCH_BATCH, false)
     }
 
-    fn layout(cfg: &ModelConfig, cap: &Capacity, unpack_batch: usize) -> Plan {
+    fn layout(cfg: &ModelConfig, cap: &Capacity, unpack_batch: usize, cpu_layout: bool) -> Plan {
         let h = cfg.hidden as usize;
         let nodes = NodeType::ALL.map(|t| cap.nodes(cfg, t));
         let max_nodes = nodes.iter().copied().max().unwrap_or(0);
@@ -197,8 +208,15 @@ impl Plan {
         let acc = nodes.map(|n| f.take(n * h));
         let mut hid = empty::<MAX_RELATIONS>();
         for (i, r) in hid.iter_mut().enumerate().take(nrel) {
-            *r = f.take(edges(i) * h);
+            let rel = cfg.relation(i);
+            let rows = match (rel.op(), cpu_layout) {
+                (Op::Egcn, true) => nodes[rel.dst.index()],
+                (Op::Gatv2, true) => 0,
+                (_, false) => edges(i),
+            };
+            *r = f.take(rows * h);
         }
+        let edge_hid = f.take(if cpu_layout { max_gat_edges * h } else { 0 });
         // Gathered rows, or the eGCN pair [mean h | mean hidden_e] (2H wide).
         let t1 = f.take(max_nodes * 2 * h);
         let xl = f.take(max_nodes * h);
@@ -269,6 +287,8 @@ impl Plan {
             h: hb,
             acc,
             hid,
+            edge_hid,
+            cpu_layout,
             t1,
             xl,
             xr,
@@ -305,5 +325,41 @@ impl Plan {
                 self.cap.agents[t] as usize * k,
             )
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CPU layout keeps an eGCN relation's hidden rows per destination node and no GATv2 relation's (one shared
+    /// region holds the relation being read); the device layout keeps one row per edge for every relation.
+    #[test]
+    fn cpu_layout_keeps_egcn_means_and_one_gatv2_region_device_layout_every_edge() {
+        let cfg = ModelConfig::paper();
+        let cap = Capacity::for_scene(&cfg, [64, 64], 1500, 2, 60);
+        let (cpu, dev) = (Plan::new(&cfg, &cap), Plan::for_device(&cfg, &cap));
+        assert!(cpu.cpu_layout && !dev.cpu_layout);
+        let h = cfg.hidden as usize;
+        let mut max_gat = 0;
+        for i in 0..cfg.num_relations() {
+            let r = cfg.relation(i);
+            let e = cap.edges[i] as usize;
+            assert_eq!(dev.hid[i].len(), e * h, "relation {i}");
+            match r.op() {
+                Op::Egcn => assert_eq!(cpu.hid[i].len(), cpu.nodes[r.dst.index()] * h, "relation {i}"),
+                Op::Gatv2 => {
+                    assert!(cpu.hid[i].is_empty(), "relation {i}");
+                    max_gat = max_gat.max(e);
+                }
+            }
+        }
+        assert_eq!(cpu.edge_hid.len(), max_gat * h);
+        assert!(dev.edge_hid.is_empty());
+        // The paper model at 64 + 64 agents and 1,500 segments: the CPU arena is under a fifth of the device's.
+        assert!(cpu.f32_len * 5 < dev.f32_len, "{} vs {}", cpu.f32_len, dev.f32_len);
+        // The region after the kept rows is the shared one: the forward pass carves them as one span.
+        let last = cpu.hid[cfg.num_relations() - 1].end;
+        assert!(cpu.edge_hid.start >= last && cpu.edge_hid.start - last < 16);
     }
 }

@@ -229,6 +229,7 @@ impl Step {
             r.add(F32, "xr", &plan.xr, Scratch);
             r.add(F32, "ee", &plan.ee, Scratch);
             r.add(F32, "scores", &plan.scores, Scratch);
+            r.add(F32, "edge_hid", &plan.edge_hid, Scratch);
         };
         match *self {
             Step::Edges { relation } => {
@@ -242,6 +243,8 @@ impl Step {
                 r.add(U32, "src_map", &plan.src_map, Scratch);
                 r.add(U32, "csr_scratch", &plan.csr_scratch, Scratch);
                 r.add(F32, "hid", &plan.hid[i], Output);
+                // The CPU pass builds each edge's hidden row here before adding it to its destination's mean.
+                r.add(F32, "t1", &plan.t1, Scratch);
             }
             Step::Embed { ty } => {
                 r.add(F32, H_NAMES[ty.index()], &plan.h[ty.index()], Output);
