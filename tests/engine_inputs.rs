@@ -224,7 +224,16 @@ fn each_executor_refuses_the_other_executors_arena_layout() {
         };
         // As the engine runs it: subnormals flushed.
         let _fp = trajgraph::cpu::fpmode::FlushSubnormals::new();
-        let r = forward(&model, plan, &input, &mut arena, &mut iarena, &mut Portable, &mut out, &mut NoProbe);
+        let r = forward(
+            &model,
+            plan,
+            &input,
+            &mut arena,
+            &mut iarena,
+            &mut Portable,
+            &mut out,
+            &mut NoProbe,
+        );
         r.map(|_| bufs[0].clone())
     };
     let (cpu, dev) = (Plan::new(c, &cap), Plan::for_device(c, &cap));
@@ -240,7 +249,10 @@ fn each_executor_refuses_the_other_executors_arena_layout() {
     let want = engine.forward(&input).unwrap().rb.traj.to_vec();
     let got = run(&cpu).unwrap();
     assert_eq!(
-        got[..want.len()].iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        got[..want.len()]
+            .iter()
+            .map(|v| v.to_bits())
+            .collect::<Vec<_>>(),
         want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
     );
 }

@@ -347,7 +347,11 @@ mod tests {
             let e = cap.edges[i] as usize;
             assert_eq!(dev.hid[i].len(), e * h, "relation {i}");
             match r.op() {
-                Op::Egcn => assert_eq!(cpu.hid[i].len(), cpu.nodes[r.dst.index()] * h, "relation {i}"),
+                Op::Egcn => assert_eq!(
+                    cpu.hid[i].len(),
+                    cpu.nodes[r.dst.index()] * h,
+                    "relation {i}"
+                ),
                 Op::Gatv2 => {
                     assert!(cpu.hid[i].is_empty(), "relation {i}");
                     max_gat = max_gat.max(e);
@@ -358,7 +362,12 @@ mod tests {
         assert!(dev.edge_hid.is_empty());
         // The paper model at 64 + 64 agents and 1,500 segments: the CPU arena is about a fifth of the device's
         // (71.7 MB against 356.5 MB).
-        assert!(cpu.f32_len * 4 < dev.f32_len, "{} vs {}", cpu.f32_len, dev.f32_len);
+        assert!(
+            cpu.f32_len * 4 < dev.f32_len,
+            "{} vs {}",
+            cpu.f32_len,
+            dev.f32_len
+        );
         // The region after the kept rows is the shared one: the forward pass carves them as one span.
         let last = cpu.hid[cfg.num_relations() - 1].end;
         assert!(cpu.edge_hid.start >= last && cpu.edge_hid.start - last < 16);
