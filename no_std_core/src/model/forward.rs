@@ -561,8 +561,12 @@ impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
         // The eGCN reads only each destination's mean of the hidden rows, and they never change between layers:
         // reduce them here, once, into n_dst rows. The same sums in the same order as `mean_rows` over per-edge
         // rows, so the same bits, in a region the size of the nodes rather than the edges.
-        let mlp = EdgeHidden::new(m, g, plan, self.iarena, i, ne);
         let nd = n[r.dst.index()];
+        if nd == 0 {
+            // No destinations (and then maybe no scratch: a plan for a scene without nodes has an empty t1).
+            return;
+        }
+        let mlp = EdgeHidden::new(m, g, plan, self.iarena, i, ne);
         let rowptr = &self.iarena[plan.rowptr[i].start..plan.rowptr[i].start + nd + 1];
         let means = &mut self.hid[base..base + nd * h];
         let tmp = &mut self.b.t1[..h];
