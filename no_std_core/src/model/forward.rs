@@ -373,9 +373,9 @@ pub fn forward<G: Gemm, P: Probe>(
         return Err(ForwardError::Arena);
     }
     let n = check_input(m, plan, g)?;
-    let nrel = cfg.num_relations();
-    // The hidden rows kept per relation, and the GATv2 rows' region right after them.
-    let hid_span = plan.hid[0].start..plan.edge_hid.end.max(plan.hid[nrel - 1].end);
+    // The hidden rows kept per relation, and the GATv2 rows' region right after them (the plan test checks the
+    // order).
+    let hid_span = plan.hid[0].start..plan.edge_hid.end;
     let [h0, h1, h2, a0, a1, a2, hid, t1, xl, xr, ee, scores, patch, cols, act0, act1, z0, z1, za0, za1, zan, hh, ho] =
         carve(
             arena,
