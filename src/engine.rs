@@ -8,6 +8,7 @@ use std::fmt;
 use std::sync::Arc;
 
 use trajgraph_core::config::ModelConfig;
+use trajgraph_core::kernels::gemm::CountMacs;
 use trajgraph_core::model::{
     encode_patches, forward, AgentInput, Binding, Capacity, EdgeInput, ForwardError, GraphInput,
     Mark, Model, ModelError, NoProbe, OutputBuffers, OutputCounts, Plan, Probe,
@@ -58,6 +59,15 @@ pub struct Prediction<'a> {
     pub nrb: AgentPrediction<'a>,
 }
 
+/// Multiply-adds of an engine's last passes ([`Engine::last_macs`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LastMacs {
+    /// The last [`Engine::forward`].
+    pub forward: u64,
+    /// The last [`Engine::encode_patches`].
+    pub encode: u64,
+}
+
 /// A ready-to-run engine.
 pub struct Engine {
     /// Shared with the map-latent helper's engine of a two-thread predictor ([`Engine::encoder_twin`]).
@@ -76,6 +86,8 @@ pub struct Engine {
     split: Option<RowSplit>,
     /// The device executor of an engine built for [`Backend::Wgpu`]; `None` on the CPU backend.
     device: Option<Wgpu>,
+    /// Multiply-adds of the matrix products of the last forward pass and the last `encode_patches` call.
+    macs: [u64; 2],
 }
 
 impl Engine {
@@ -175,6 +187,7 @@ impl Engine {
             gemm,
             split: None,
             device: None,
+            macs: [0; 2],
         })
     }
 
@@ -287,19 +300,24 @@ impl Engine {
             probe.mark(Mark::Decoder);
             return Ok(self.prediction());
         }
-        self.counts = forward(
+        self.macs[0] = 0;
+        let mut split = SplitGemm {
+            gemm: &mut self.gemm,
+            split: self.split.as_ref(),
+        };
+        let mut gemm = CountMacs::new(&mut split);
+        let counts = forward(
             &model,
             &self.plan,
             g,
             &mut self.arena,
             &mut self.iarena,
-            &mut SplitGemm {
-                gemm: &mut self.gemm,
-                split: self.split.as_ref(),
-            },
+            &mut gemm,
             &mut bufs,
             probe,
-        )?;
+        );
+        self.macs[0] = gemm.macs;
+        self.counts = counts?;
         Ok(self.prediction())
     }
 
@@ -332,15 +350,29 @@ impl Engine {
         if let Some(device) = self.device.as_mut() {
             return device.encode_patches(&model, &self.plan, patches, z);
         }
-        encode_patches(
+        let mut gemm = CountMacs::new(&mut self.gemm);
+        let r = encode_patches(
             &model,
             &self.plan,
             patches,
             z,
             &mut self.arena,
             &mut self.iarena,
-            &mut self.gemm,
-        )
+            &mut gemm,
+        );
+        self.macs[1] = gemm.macs;
+        r
+    }
+
+    /// Multiply-adds of the matrix products of the last [`Engine::forward`] (map encoder included when the graph
+    /// brought patches, not latents) and of the last [`Engine::encode_patches`]: the work their times can be
+    /// held against the FMA peak with. GATv2 aggregations and the encoder's bit-packed first layer are not
+    /// matrix products and are not counted. `None` on the wgpu backend, whose kernels are not counted.
+    pub fn last_macs(&self) -> Option<LastMacs> {
+        self.device.is_none().then_some(LastMacs {
+            forward: self.macs[0],
+            encode: self.macs[1],
+        })
     }
 
     /// The predictions of the last successful forward pass.

@@ -41,6 +41,8 @@ struct HelperJob {
     n: usize,
     /// `None`: the helper panicked.
     result: Option<Result<(), ForwardError>>,
+    /// Multiply-adds of the last job's encoding ([`Engine::last_macs`]; 0 where not counted).
+    macs: u64,
 }
 
 // SAFETY: the raw pointers are dereferenced only by the helper, between `post` and the completion `Pending`
@@ -71,6 +73,7 @@ impl Helper {
                 z: std::ptr::null_mut(),
                 n: 0,
                 result: Some(Ok(())),
+                macs: 0,
             }),
             wake: Condvar::new(),
         });
@@ -118,11 +121,16 @@ impl Helper {
                                 &mut scratch,
                             );
                         }
-                        engine.encode_patches(patches, z)
+                        let r = engine.encode_patches(patches, z);
+                        (r, engine.last_macs().map_or(0, |m| m.encode))
                     });
-                    let result = std::panic::catch_unwind(work).ok();
+                    let (result, macs) = match std::panic::catch_unwind(work) {
+                        Ok((r, macs)) => (Some(r), macs),
+                        Err(_) => (None, 0),
+                    };
                     let mut j = lock(&theirs.job);
                     j.result = result;
+                    j.macs = macs;
                     j.done = seen;
                     theirs.wake.notify_all();
                 }
@@ -176,7 +184,8 @@ pub(crate) struct Pending<'a> {
 }
 
 impl Pending<'_> {
-    fn wait(&mut self) -> Result<(), PredictorError> {
+    /// Waits for the job; its encoding's multiply-adds.
+    fn wait(&mut self) -> Result<u64, PredictorError> {
         let shared = &self.helper.shared;
         let mut j = lock(&shared.job);
         while j.done != j.posted {
@@ -187,14 +196,14 @@ impl Pending<'_> {
         }
         self.waited = true;
         match j.result.replace(Ok(())) {
-            Some(r) => r.map_err(PredictorError::Forward),
+            Some(r) => r.map(|()| j.macs).map_err(PredictorError::Forward),
             None => Err(PredictorError::Helper(
                 "the map-latent thread panicked (a bug)",
             )),
         }
     }
 
-    pub(crate) fn finish(mut self) -> Result<(), PredictorError> {
+    pub(crate) fn finish(mut self) -> Result<u64, PredictorError> {
         self.wait()
     }
 }

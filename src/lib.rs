@@ -77,4 +77,4 @@ pub mod timing;
 #[allow(unsafe_code)]
 pub mod weights;
 
-pub use predictor::{Forecasts, Predictor, PredictorError, PredictorOptions};
+pub use predictor::{Forecasts, FrameWork, Predictor, PredictorError, PredictorOptions};

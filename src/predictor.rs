@@ -387,6 +387,17 @@ impl StageTimes {
     }
 }
 
+/// Multiply-adds of the matrix products of the last [`Predictor::predict`] ([`crate::engine::Engine::last_macs`]):
+/// the work that its encode and forward times can be held against the FMA peak with (`trajgraph predict
+/// --stream` prints both). Both are 0 on the wgpu backend, whose kernels are not counted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FrameWork {
+    /// The map encoder on the frame's patches that missed the latent cache, on both threads.
+    pub encode_macs: u64,
+    /// The network after the map encoder.
+    pub forward_macs: u64,
+}
+
 /// Map-latent reuse of the last frame.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct CacheStats {
@@ -567,6 +578,7 @@ pub struct Predictor {
     order: Vec<usize>,
     heading_now: Vec<f64>,
     times: StageTimes,
+    work: FrameWork,
     pushed: bool,
 }
 
@@ -675,6 +687,7 @@ impl Predictor {
             order: Vec::with_capacity(k),
             heading_now: vec![0.0; agents],
             times: StageTimes::default(),
+            work: FrameWork::default(),
             pushed: false,
         };
         p.set_threads(opts.threads)?;
@@ -788,6 +801,7 @@ impl Predictor {
         }
         let t4 = Instant::now();
         self.times.forward = (t4 - t3).as_secs_f64();
+        self.work.forward_macs = self.engine.last_macs().map_or(0, |m| m.forward);
         self.fill_forecasts()?;
         self.times.output = t4.elapsed().as_secs_f64();
         Ok(&self.forecasts)
@@ -796,6 +810,7 @@ impl Predictor {
     /// The latents of every agent node: cached ones copied, the others rendered and encoded (with `threads: 2`
     /// the second half of the misses on the helper thread).
     fn map_latents(&mut self) -> Result<(), PredictorError> {
+        self.work = FrameWork::default();
         let Some(l) = &mut self.latents else {
             self.times.patches = 0.0;
             self.times.encode = 0.0;
@@ -854,14 +869,15 @@ impl Predictor {
         }
         let t1 = Instant::now();
         let own = if mine > 0 {
-            self.engine.encode_patches(patches_mine, z_mine)
+            self.engine
+                .encode_patches(patches_mine, z_mine)
+                .map(|()| self.engine.last_macs().map_or(0, |m| m.encode))
         } else {
-            Ok(())
+            Ok(0)
         };
         // The helper is waited for before anything else: its buffers are ours again only then.
-        let helped = pending.map_or(Ok(()), Pending::finish);
-        own?;
-        helped?;
+        let helped = pending.map_or(Ok(0), Pending::finish);
+        self.work.encode_macs = own? + helped?;
         for (j, &(t, i, key)) in l.misses.iter().enumerate() {
             let z = &l.miss_z[j * lat..(j + 1) * lat];
             l.z[t][i * lat..(i + 1) * lat].copy_from_slice(z);
@@ -957,6 +973,11 @@ impl Predictor {
     /// Stage times of the last push and predict.
     pub fn times(&self) -> &StageTimes {
         &self.times
+    }
+
+    /// Multiply-adds of the last predict's matrix products.
+    pub fn work(&self) -> FrameWork {
+        self.work
     }
 
     /// Map-latent reuse of the last predict (zero without the map encoder).

@@ -223,6 +223,23 @@ fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
                 nodes += p.cache_stats().nodes;
                 hits += p.cache_stats().hits;
                 check_forecasts(&p, &e);
+                // The work counted: the helper's share of the encoding is included, and the frame's products
+                // are the from-scratch pass's less the map encoder on the patches the cache served (all of
+                // them when it served none).
+                let (w, scratch) = (p.work(), e.last_macs().unwrap().forward);
+                assert_eq!(p2.work(), w, "frame at {t} ms: work of two threads");
+                assert!(w.forward_macs > 0 && w.forward_macs <= scratch);
+                assert_eq!(
+                    p.cache_stats().hits < p.cache_stats().nodes,
+                    w.encode_macs > 0,
+                    "frame at {t} ms: {:?}, {w:?}",
+                    p.cache_stats()
+                );
+                if p.cache_stats().hits == 0 {
+                    assert_eq!(w.encode_macs + w.forward_macs, scratch, "frame at {t} ms");
+                } else {
+                    assert!(w.encode_macs + w.forward_macs < scratch, "frame at {t} ms");
+                }
             }
             (
                 Err(PredictorError::Scene(SceneError::NoAgents { .. })),

@@ -764,6 +764,19 @@ fn cmd_bench(
             st.jobs, st.aggregations, st.taken_back
         );
     }
+    if let Some(macs) = engine.last_macs() {
+        let median = trajgraph::timing::Stats::of(&mut total.clone()).median;
+        let flops = 2.0 * macs.forward as f64 / median.max(1e-12) / 1e9;
+        let peak = trajgraph::cpu::fma_peak_gflops(engine.kernels());
+        eprintln!(
+            "work: {:.1} M multiply-adds of matrix products per pass; {flops:.1} GFLOP/s at the median total{}",
+            macs.forward as f64 / 1e6,
+            peak.map_or(String::new(), |p| format!(
+                ", {:.0}% of one core's measured FMA peak ({p:.1} GFLOP/s)",
+                100.0 * flops / p
+            ))
+        );
+    }
     let patches = if cfg.map_ae {
         g.rb.num_nodes() + g.nrb.num_nodes()
     } else {

@@ -124,6 +124,25 @@ struct StreamStats {
     nodes: usize,
     hits: usize,
     skipped: usize,
+    /// Per warm frame, the multiply-adds of encode and forward ([`Predictor::work`]).
+    macs: [Vec<u64>; 2],
+    /// One core's measured FMA peak (GFLOP/s) of the engine's kernels; `None` where there is none to measure
+    /// (portable kernels, the wgpu backend).
+    peak_gflops: Option<f64>,
+}
+
+/// The stages whose matrix products [`StreamStats`] holds against the FMA peak: (name, index in
+/// [`StageTimes::NAMES`]).
+const FLOOR_STAGES: [(&str, usize); 2] = [("encode", 3), ("forward", 4)];
+
+/// One row of the work floor over a stream: the floor's distribution and how close the measured times come.
+struct FloorRow {
+    /// Multiply-adds per frame.
+    macs: Stats,
+    /// The same at the peak, in seconds per frame.
+    floor: Stats,
+    /// Per frame, floor / measured time: the median.
+    efficiency_p50: f64,
 }
 
 impl StreamStats {
@@ -137,8 +156,42 @@ impl StreamStats {
             v.push(x);
         }
         self.total.push(t.total());
+        let w = p.work();
+        self.macs[0].push(w.encode_macs);
+        self.macs[1].push(w.forward_macs);
         self.nodes += p.cache_stats().nodes;
         self.hits += p.cache_stats().hits;
+    }
+
+    /// The work floor of each of [`FLOOR_STAGES`] and of both together (its third row): their matrix products'
+    /// multiply-adds at one core's FMA peak (2 flops each). `None` without a peak, or without counted work.
+    fn floor(&self) -> Option<[FloorRow; 3]> {
+        let peak = self.peak_gflops? * 1e9;
+        if self.macs[1].iter().all(|&m| m == 0) {
+            return None;
+        }
+        let row = |macs: &dyn Fn(usize) -> u64, time: &dyn Fn(usize) -> f64| {
+            let n = self.total.len();
+            let mut m: Vec<f64> = (0..n).map(|i| macs(i) as f64).collect();
+            let mut f: Vec<f64> = m.iter().map(|&x| 2.0 * x / peak).collect();
+            let mut eff: Vec<f64> = (0..n)
+                .filter(|&i| time(i) > 0.0 && macs(i) > 0)
+                .map(|i| 2.0 * macs(i) as f64 / peak / time(i))
+                .collect();
+            FloorRow {
+                macs: Stats::of(&mut m),
+                floor: Stats::of(&mut f),
+                efficiency_p50: Stats::of(&mut eff).median,
+            }
+        };
+        let [(_, e), (_, f)] = FLOOR_STAGES;
+        Some([
+            row(&|i| self.macs[0][i], &|i| self.stages[e][i]),
+            row(&|i| self.macs[1][i], &|i| self.stages[f][i]),
+            row(&|i| self.macs[0][i] + self.macs[1][i], &|i| {
+                self.stages[e][i] + self.stages[f][i]
+            }),
+        ])
     }
 
     fn text(&mut self, header: String) -> String {
@@ -165,6 +218,27 @@ impl StreamStats {
             total.max / total.median.max(1e-12),
             100.0 * self.hits as f64 / self.nodes.max(1) as f64
         );
+        if let (Some(rows), Some(peak)) = (self.floor(), self.peak_gflops) {
+            let _ = writeln!(
+                s,
+                "  work floor: each frame's matrix-product multiply-adds at one core's measured FMA peak ({peak:.1} \
+                 GFLOP/s); measured time against it, per frame (median):"
+            );
+            let names = [FLOOR_STAGES[0].0, FLOOR_STAGES[1].0, "both"];
+            for (name, r) in names.iter().zip(&rows) {
+                let _ = writeln!(
+                    s,
+                    "  {name:<8} {:8.1} M MAC p50, {:8.1} p99; floor p50 {:7.2}  p99 {:7.2}  max {:7.2} ms; \
+                     measured at {:5.1}% of peak",
+                    r.macs.median / 1e6,
+                    r.macs.p99 / 1e6,
+                    r.floor.median * 1e3,
+                    r.floor.p99 * 1e3,
+                    r.floor.max * 1e3,
+                    100.0 * r.efficiency_p50
+                );
+            }
+        }
         s
     }
 
@@ -188,6 +262,15 @@ impl StreamStats {
             "setup_ms": ms(setup_s),
             "skipped_frames": self.skipped,
             "latent_reuse": self.hits as f64 / self.nodes.max(1) as f64,
+            "work": self.floor().zip(self.peak_gflops).map(|(rows, peak)| {
+                let row = |r: &FloorRow| serde_json::json!({
+                    "macs_p50": r.macs.median, "macs_p99": r.macs.p99,
+                    "floor_p50_ms": ms(r.floor.median), "floor_p99_ms": ms(r.floor.p99),
+                    "floor_max_ms": ms(r.floor.max), "efficiency_p50": r.efficiency_p50,
+                });
+                serde_json::json!({"peak_gflops": peak, "encode": row(&rows[0]), "forward": row(&rows[1]),
+                                   "encode_forward": row(&rows[2])})
+            }),
             "memory_bytes": {"engine": mem.engine, "weights": mem.weights, "latents": mem.latents,
                              "anchor_table": mem.anchor_table, "forecasts": mem.forecasts, "total": mem.total()},
         })
@@ -241,7 +324,15 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         mb(mem.forecasts)
     );
     if a.stream {
-        let mut st = StreamStats::default();
+        let mut st = StreamStats {
+            // Measured here, before the stream (about 0.1 s): the ceiling the encode and forward times are held
+            // against.
+            peak_gflops: match a.backend {
+                Backend::Cpu => trajgraph::cpu::fma_peak_gflops(p.engine().kernels()),
+                Backend::Wgpu => None,
+            },
+            ..StreamStats::default()
+        };
         let mut recordings = vec![(a.tracks.to_path_buf(), tracks)];
         for path in a.more_tracks {
             let t = Tracks::read_list(&path.to_string_lossy())

@@ -528,6 +528,48 @@ impl Gemm for Reference {
     }
 }
 
+/// A [`Gemm`] that counts the multiply-adds of the matrix products it passes on (`m * k * n` each, whatever
+/// kernel runs them, split or not): the work of a pass, for comparing its time with the FMA peak. GATv2
+/// aggregations and the first encoder layer's bit-packed additions ([`Gemm::bit_conv`]) are passed on
+/// uncounted: they are not matrix products.
+pub struct CountMacs<'a, G: Gemm> {
+    pub inner: &'a mut G,
+    pub macs: u64,
+}
+
+impl<'a, G: Gemm> CountMacs<'a, G> {
+    pub fn new(inner: &'a mut G) -> Self {
+        CountMacs { inner, macs: 0 }
+    }
+}
+
+impl<G: Gemm> Gemm for CountMacs<'_, G> {
+    #[inline]
+    #[track_caller]
+    fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
+        self.macs += (c.rows() * a.cols() * c.cols()) as u64;
+        self.inner.matmul(c, a, b, accumulate)
+    }
+
+    fn prefers_indirect(&self) -> bool {
+        self.inner.prefers_indirect()
+    }
+
+    fn gat_aggregate(&mut self, out: &mut [f32], ops: &GatOperands<'_>, scratch: &mut [f32]) {
+        self.inner.gat_aggregate(out, ops, scratch)
+    }
+
+    fn bit_conv(
+        &mut self,
+        out: &mut [f32],
+        bits: &[u8],
+        geom: &super::conv::ConvGeom,
+        tables: &[f32],
+    ) {
+        self.inner.bit_conv(out, bits, geom, tables)
+    }
+}
+
 /// Test suite shared by every [`Gemm`] implementation (the std crate runs it on its SIMD kernels too).
 pub mod suite {
     use super::{gemm_ref, Gemm, Im2col, Mat, MatMut, PAD};
@@ -878,6 +920,36 @@ mod tests {
         let mut buf = vec![0.0f32; suite::BUFFER];
         suite::check(&mut Portable, true, &mut buf);
         suite::check_indirect(&mut Portable, true);
+    }
+
+    #[test]
+    fn count_macs_counts_m_k_n_and_passes_the_bits_through() {
+        // Passing through: the suite's products give the reference's bits.
+        let mut buf = vec![0.0f32; suite::BUFFER];
+        let mut inner = Portable;
+        suite::check(&mut CountMacs::new(&mut inner), true, &mut buf);
+        // Counting: a 3 x 5 by 5 x 4 product, then an im2col one of 2 images x 2 rows, 3 taps of 2 channels
+        // (k = 6) into 4 columns.
+        let a: std::vec::Vec<f32> = (0..15).map(|i| i as f32).collect();
+        let b: std::vec::Vec<f32> = (0..24).map(|i| i as f32 * 0.5).collect();
+        let mut c = vec![0.0f32; 16];
+        let mut g = CountMacs::new(&mut inner);
+        g.matmul(
+            MatMut::dense(&mut c[..12], 3, 4),
+            Mat::dense(&a, 3, 5).into(),
+            Mat::dense(&b[..20], 5, 4),
+            false,
+        );
+        assert_eq!(g.macs, 3 * 5 * 4);
+        let offsets = [0u32, 2, PAD, 4, 6, 8];
+        let cols = Im2col::new(&a, &offsets, 4, 3, 2, 2, 4);
+        g.matmul(
+            MatMut::dense(&mut c, 4, 4),
+            cols.into(),
+            Mat::dense(&b, 6, 4),
+            false,
+        );
+        assert_eq!(g.macs, 60 + 4 * 6 * 4);
     }
 
     #[test]
