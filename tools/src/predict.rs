@@ -164,9 +164,10 @@ impl StreamStats {
     }
 
     /// The work floor of each of [`FLOOR_STAGES`] and of both together (its third row): their matrix products'
-    /// multiply-adds at one core's FMA peak (2 flops each). `None` without a peak, or without counted work.
-    fn floor(&self) -> Option<[FloorRow; 3]> {
-        let peak = self.peak_gflops? * 1e9;
+    /// multiply-adds (2 flops each) at one core's FMA peak times `threads`, the cores the predictor computes on.
+    /// `None` without a peak, or without counted work.
+    fn floor(&self, threads: usize) -> Option<[FloorRow; 3]> {
+        let peak = self.peak_gflops? * 1e9 * threads as f64;
         if self.macs[1].iter().all(|&m| m == 0) {
             return None;
         }
@@ -194,7 +195,7 @@ impl StreamStats {
         ])
     }
 
-    fn text(&mut self, header: String) -> String {
+    fn text(&mut self, header: String, threads: usize) -> String {
         let mut s = header;
         let line = |name: &str, st: Stats| {
             format!(
@@ -218,11 +219,11 @@ impl StreamStats {
             total.max / total.median.max(1e-12),
             100.0 * self.hits as f64 / self.nodes.max(1) as f64
         );
-        if let (Some(rows), Some(peak)) = (self.floor(), self.peak_gflops) {
+        if let (Some(rows), Some(peak)) = (self.floor(threads), self.peak_gflops) {
             let _ = writeln!(
                 s,
-                "  work floor: each frame's matrix-product multiply-adds at one core's measured FMA peak ({peak:.1} \
-                 GFLOP/s); measured time against it, per frame (median):"
+                "  work floor: each frame's matrix-product multiply-adds at {threads} x one core's measured FMA peak \
+                 ({peak:.1} GFLOP/s); measured time against it, per frame (median):"
             );
             let names = [FLOOR_STAGES[0].0, FLOOR_STAGES[1].0, "both"];
             for (name, r) in names.iter().zip(&rows) {
@@ -262,7 +263,7 @@ impl StreamStats {
             "setup_ms": ms(setup_s),
             "skipped_frames": self.skipped,
             "latent_reuse": self.hits as f64 / self.nodes.max(1) as f64,
-            "work": self.floor().zip(self.peak_gflops).map(|(rows, peak)| {
+            "work": self.floor(threads).zip(self.peak_gflops).map(|(rows, peak)| {
                 let row = |r: &FloorRow| serde_json::json!({
                     "macs_p50": r.macs.median, "macs_p99": r.macs.p99,
                     "floor_p50_ms": ms(r.floor.median), "floor_p99_ms": ms(r.floor.p99),
@@ -385,7 +386,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             write_atomic(path, format!("{v:#}\n").as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
         }
-        out!("{}", st.text(header));
+        out!("{}", st.text(header, a.threads));
         if let Some(path) = &a.json {
             outln!("wrote {}", path.display());
         }

@@ -13,6 +13,7 @@
 //!
 //! Scratch: none for [`Portable`].
 
+use super::conv::ConvGeom;
 use super::gatv2::{gatv2_aggregate, GatOperands};
 
 /// Elements a view of `rows x cols` at stride `ld` spans.
@@ -547,7 +548,7 @@ impl<G: Gemm> Gemm for CountMacs<'_, G> {
     #[inline]
     #[track_caller]
     fn matmul(&mut self, c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
-        self.macs += (c.rows() * a.cols() * c.cols()) as u64;
+        self.macs += c.rows() as u64 * a.cols() as u64 * c.cols() as u64;
         self.inner.matmul(c, a, b, accumulate)
     }
 
@@ -559,13 +560,7 @@ impl<G: Gemm> Gemm for CountMacs<'_, G> {
         self.inner.gat_aggregate(out, ops, scratch)
     }
 
-    fn bit_conv(
-        &mut self,
-        out: &mut [f32],
-        bits: &[u8],
-        geom: &super::conv::ConvGeom,
-        tables: &[f32],
-    ) {
+    fn bit_conv(&mut self, out: &mut [f32], bits: &[u8], geom: &ConvGeom, tables: &[f32]) {
         self.inner.bit_conv(out, bits, geom, tables)
     }
 }

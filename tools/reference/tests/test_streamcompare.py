@@ -37,3 +37,9 @@ def test_streamcompare_on_the_demo_window(tmp_path, threads):
     assert e["stages"]["graph"]["p50_ms"] > 0 and e["stages"]["forward"]["p50_ms"] > 0
     assert res["ratio"]["p50"] > 0 and res["ratio"]["p99"] > 0
     assert all(f["agents"] > 0 and f["ms"] > 0 for f in p["per_frame"])
+    # The work floor: the engine's counted matrix products at the FMA peak, and PyTorch's time against it.
+    w = e["work"]
+    assert w["peak_gflops"] > 0 and w["forward"]["macs_p50"] > 0, w
+    assert 0 < w["encode_forward"]["floor_p50_ms"] <= w["encode_forward"]["floor_p99_ms"], w
+    assert 0 < w["forward"]["efficiency_p50"], w
+    assert "PyTorch / work floor" in r.stdout and "work floor:" in r.stdout, r.stdout

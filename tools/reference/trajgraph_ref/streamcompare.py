@@ -197,7 +197,7 @@ def main(a) -> int:
                    "last_ms": stamps[-1], "cold_ms": eng["cold_ms"], "setup_ms": eng["setup_ms"],
                    "skipped_frames": eng["skipped_frames"], "latent_reuse": eng["latent_reuse"],
                    "threads": eng["threads"], "wall_s": engine_wall, "stages": eng["stages"],
-                   "total": eng["total"]},
+                   "total": eng["total"], "work": eng.get("work")},
         "pytorch": {"detail": f"torch {torch.__version__}, 1 thread, no_grad, eval", "every": a.every,
                     "history_ms": hist_ms, "frames": len(totals), "graph_build_failed": skipped,
                     "stages": {s: stats_ms(v) for s, v in stages.items()}, "total": pyt, "per_frame": per_frame},
@@ -245,10 +245,25 @@ def render(r) -> str:
     lines.append(f"{'PyTorch from-scratch total':<28} {pt['p50_ms']:>10.2f} {pt['p99_ms']:>10.2f} "
                  f"{pt['max_ms']:>10.2f}")
     lines.append(f"{'PyTorch / engine':<28} {r['ratio']['p50']:>9.2f}x {r['ratio']['p99']:>9.2f}x")
+    w = e.get("work")
+    if w:
+        # The engine's matrix products (encode + forward) at the FMA peak of as many cores as it has threads (the
+        # engine's floor figures): no exact-f32 engine doing this work is faster, so PyTorch / floor bounds the
+        # ratio it can reach.
+        wf = w["encode_forward"]
+        f50, f99 = wf["floor_p50_ms"], wf["floor_p99_ms"]
+        lines.append(f"{'engine work floor':<28} {f50:>10.2f} {f99:>10.2f} {wf['floor_max_ms']:>10.2f}")
+        lines.append(f"{'PyTorch / work floor':<28} {pt['p50_ms'] / f50:>9.2f}x {pt['p99_ms'] / f99:>9.2f}x")
     lines += [
         "",
         f"target (issue 10): streaming p99 at least {r['target']['p99_ratio']:.0f}x faster than PyTorch from scratch "
         f"with the engine on {'one core' if e['threads'] == 1 else 'two cores'}; reached {r['ratio']['p99']:.2f}x at p99: {'met' if r['target']['met'] else 'NOT met'}.",
+        *([f"work floor: the engine's encode and forward matrix products per frame ({w['encode_forward']['macs_p50'] / 1e6:.0f} M "
+           f"multiply-adds p50, {w['encode_forward']['macs_p99'] / 1e6:.0f} M p99) at {e['threads']} x one core's measured FMA peak "
+           f"({w['peak_gflops']:.1f} GFLOP/s); they ran at {100 * w['encode_forward']['efficiency_p50']:.0f}% of it (median "
+           "frame). The target needs the streaming p99 at most "
+           f"{pt['p99_ms'] / r['target']['p99_ratio']:.1f} ms; graph building, patches and the rest come on top of the floor."]
+          if w else []),
         "notes: the engine's numbers include its own graph build (push, graph, patches); PyTorch gets each graph",
         "prebuilt by `trajgraph graph build` for free (not timed), which favours PyTorch. The engine's statistics",
         "cover every frame of the window, its first frames with a partly filled history included; PyTorch's cover",
