@@ -22,16 +22,35 @@ use super::gemm::{Mat, MatMut};
 #[track_caller]
 pub fn mean_gather(out: &mut [f32], ld: usize, x: &[f32], rowptr: &[u32], col: &[u32], w: usize) {
     let n = rowptr.len().saturating_sub(1);
+    mean_gather_rows(out, ld, x, rowptr, col, w, 0..n);
+}
+
+/// `out[j] = mean over CSR row rows[j] of x[col[e]]`: [`mean_gather`] for chosen rows, packed (the same sums in
+/// the same order per row).
+///
+/// # Panics
+/// On inconsistent shapes, a row beyond `rowptr` or a column index beyond `x`.
+#[track_caller]
+pub fn mean_gather_rows<I: ExactSizeIterator<Item = usize>>(
+    out: &mut [f32],
+    ld: usize,
+    x: &[f32],
+    rowptr: &[u32],
+    col: &[u32],
+    w: usize,
+    rows: I,
+) {
+    let n = rows.len();
     assert!(
         ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w),
         "mean_gather: output too short"
     );
-    for i in 0..n {
-        let row = &mut out[i * ld..i * ld + w];
+    for (j, i) in rows.enumerate() {
+        let row = &mut out[j * ld..j * ld + w];
         row.iter_mut().for_each(|v| *v = 0.0);
         let (a, b) = (rowptr[i] as usize, rowptr[i + 1] as usize);
-        for &j in &col[a..b] {
-            let src = &x[j as usize * w..(j as usize + 1) * w];
+        for &c in &col[a..b] {
+            let src = &x[c as usize * w..(c as usize + 1) * w];
             for (o, &s) in row.iter_mut().zip(src) {
                 *o += s;
             }
@@ -198,6 +217,40 @@ mod tests {
     use crate::kernels::testutil::{assert_close, edge_cases, Rng, Tol, ODD_SIZES};
     use std::vec;
     use std::vec::Vec;
+
+    #[test]
+    fn mean_gather_rows_packs_the_chosen_rows_of_mean_gather() {
+        // 4 destinations over 3 sources of width 2; rows 1 and 3 have edges, 0 and 2 none.
+        let x = [1.0f32, 2.0, 3.5, -4.0, 0.25, 8.0];
+        let rowptr = [0u32, 0, 2, 2, 5];
+        let col = [0u32, 2, 1, 1, 0];
+        let mut full = vec![f32::NAN; 4 * 3];
+        mean_gather(&mut full, 3, &x, &rowptr, &col, 2);
+        let mut packed = vec![f32::NAN; 2 * 3];
+        mean_gather_rows(
+            &mut packed,
+            3,
+            &x,
+            &rowptr,
+            &col,
+            2,
+            [3usize, 1].into_iter(),
+        );
+        for (j, i) in [3usize, 1].into_iter().enumerate() {
+            let (p, f) = (&packed[j * 3..j * 3 + 2], &full[i * 3..i * 3 + 2]);
+            assert_eq!(
+                p.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                f.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            );
+        }
+        assert_eq!(&full[..2], &[0.0, 0.0]);
+        assert_eq!(
+            &packed[..2],
+            &[(3.5 + 3.5 + 1.0) / 3.0, (-4.0 - 4.0 + 2.0) / 3.0]
+        );
+        // The stride's gap is left alone.
+        assert!(packed[2].is_nan() && packed[5].is_nan());
+    }
 
     #[test]
     fn matches_per_edge_reference() {

@@ -21,7 +21,7 @@ use super::{stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
 use crate::kernels::csr::build_csr;
-use crate::kernels::egcn::{add_bias_where_edges, mean_gather};
+use crate::kernels::egcn::mean_gather_rows;
 use crate::kernels::gatv2::GatOperands;
 use crate::kernels::gemm::Gemm;
 use crate::kernels::layernorm::residual_relu_norm;
@@ -710,11 +710,11 @@ pub(crate) fn relation_csr(
             }
             ccol[k] = smap[s];
         }
-        for row in 0..nd {
-            if rowptr[row + 1] > rowptr[row] {
-                active[run.active] = row as u32;
-                run.active += 1;
-            }
+    }
+    for row in 0..nd {
+        if rowptr[row + 1] > rowptr[row] {
+            active[run.active] = row as u32;
+            run.active += 1;
         }
     }
     run
@@ -754,23 +754,39 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
         let fold = m.der.fold[si][l] + pos * hh;
         match w {
             RelWeights::Egcn(_) => {
-                // One product: [mean_j h_j | mean_j hidden_ji] . [W_h ; D], then c where there are edges. The
-                // second half was reduced once, in the `Edges` step.
+                // One product over the destinations with edges only (`active`): [mean_j h_j | mean_j
+                // hidden_ji] . [W_h ; D] into `xl`, then added with c to their rows of acc. The second half was
+                // reduced once, in the `Edges` step. A destination without edges would add a zero product (+0:
+                // a product's sum starts from +0, so it is never -0) and no c, which changes nothing, so leaving
+                // it out gives the same bits with fewer rows (on a real EP0 scene, 17% of the map relations'
+                // rows: 83% of left's and right's).
+                let na = run.active;
+                let active = &iarena[plan.active[ri].start..plan.active[ri].start + na];
                 let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
-                let pair = &mut b.t1[..n[d] * 2 * h];
-                mean_gather(pair, 2 * h, b.h[s], rowptr, col, h);
+                let pair = &mut b.t1[..na * 2 * h];
+                let rows = active.iter().map(|&r| r as usize);
+                mean_gather_rows(pair, 2 * h, b.h[s], rowptr, col, h, rows);
                 let start = plan.hid[ri].start - hid_base;
                 let means = &hid[start..start + n[d] * h];
-                for (p, m) in pair.chunks_exact_mut(2 * h).zip(means.chunks_exact(h)) {
-                    p[h..].copy_from_slice(m);
+                for (p, &r) in pair.chunks_exact_mut(2 * h).zip(active) {
+                    p[h..].copy_from_slice(&means[r as usize * h..(r as usize + 1) * h]);
                 }
+                let msg = &mut b.xl[..na * h];
                 gemm.matmul(
-                    MatMut::dense(&mut b.acc[d][..n[d] * h], n[d], h),
-                    Mat::dense(pair, n[d], 2 * h).into(),
+                    MatMut::dense(msg, na, h),
+                    Mat::dense(pair, na, 2 * h).into(),
                     Mat::dense(m.d(fold, 2 * h * h), 2 * h, h),
-                    true,
+                    false,
                 );
-                add_bias_where_edges(&mut b.acc[d][..n[d] * h], rowptr, m.d(fold + 2 * h * h, h));
+                let bias = m.d(fold + 2 * h * h, h);
+                let acc = &mut b.acc[d][..n[d] * h];
+                for (msg, &r) in msg.chunks_exact(h).zip(active) {
+                    let row = &mut acc[r as usize * h..(r as usize + 1) * h];
+                    // (acc + product) + c, in the order of the accumulating product and the bias before.
+                    for ((o, &v), &c) in row.iter_mut().zip(msg).zip(bias) {
+                        *o = (*o + v) + c;
+                    }
+                }
             }
             RelWeights::Gat(w) => {
                 let hid = gat_hidden(m, plan, g, iarena, hid, hid_base, ri, run.edges);

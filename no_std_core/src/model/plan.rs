@@ -269,8 +269,8 @@ impl Plan {
             if r.op() == Op::Gatv2 {
                 ccol[i] = u.take(edges(i));
                 src_list[i] = u.take(ns.min(edges(i)));
-                active[i] = u.take(nd.min(edges(i)));
             }
+            active[i] = u.take(nd.min(edges(i)));
         }
         let src_map = u.take(max_nodes);
         let csr = u.take(csr_scratch(max_nodes, max_nodes, max_edges));
