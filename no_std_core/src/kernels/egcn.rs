@@ -31,7 +31,7 @@ pub fn mean_gather(out: &mut [f32], ld: usize, x: &[f32], rowptr: &[u32], col: &
 /// # Panics
 /// On inconsistent shapes, a row beyond `rowptr` or a column index beyond `x`.
 #[track_caller]
-pub fn mean_gather_rows<I: ExactSizeIterator<Item = usize>>(
+pub fn mean_gather_rows<I: Iterator<Item = usize> + Clone>(
     out: &mut [f32],
     ld: usize,
     x: &[f32],
@@ -40,7 +40,7 @@ pub fn mean_gather_rows<I: ExactSizeIterator<Item = usize>>(
     w: usize,
     rows: I,
 ) {
-    let n = rows.len();
+    let n = rows.clone().count();
     assert!(
         ld >= w && (n == 0 || out.len() >= (n - 1) * ld + w),
         "mean_gather: output too short"

@@ -16,7 +16,7 @@ use crate::kernels::gemm::{Im2col, Mat, MatMut};
 use core::fmt;
 
 use super::plan::{Plan, Region, PATCH_BATCH};
-use super::schedule::{run_schedule, Schedule, Step, Steps};
+use super::schedule::{last_map_layer, run_schedule, Schedule, Step, Steps};
 use super::{stage_index, Model};
 use crate::kernels::act::add_bias;
 use crate::kernels::conv::{conv2d, unpack_patch, ConvGeom};
@@ -496,7 +496,12 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
             Step::Embed { ty } => self.embed(ty, probe),
             Step::Hetero { stage, layer } => {
                 let l = layer as usize;
-                hetero_layer(self, stage, l);
+                // The last layer updating the map rows computes only those that the anchors read, unless the
+                // probe records every row.
+                let live = (!probe.wants_tensors()
+                    && last_map_layer(&self.m.cfg) == Some((stage, l)))
+                .then(|| self.list_live_map_rows());
+                hetero_layer(self, stage, l, live);
                 let h = self.m.cfg.hidden as usize;
                 for t in self.m.cfg.stage_dst_types(stage) {
                     record(
@@ -543,6 +548,32 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
 }
 
 impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
+    /// Lists, ascending in the plan's `live_m`, the map rows that an anchor relation's edges start from (the
+    /// rows the anchors read after the last layer updating the map: [`last_map_layer`]); their count. None
+    /// without anchor paths.
+    fn list_live_map_rows(&mut self) -> usize {
+        let (cfg, plan) = (&self.m.cfg, self.plan);
+        let nm = self.n[NodeType::M.index()];
+        let ia = &mut *self.iarena;
+        let marks = plan.src_map.start;
+        ia[marks..marks + nm].iter_mut().for_each(|v| *v = 0);
+        for ri in cfg.anchor_relations() {
+            let list = plan.src_list[ri].start;
+            for j in list..list + self.runs[ri].compact {
+                let src = ia[j] as usize;
+                ia[marks + src] = 1;
+            }
+        }
+        let mut live = 0;
+        for row in 0..nm {
+            if ia[marks + row] != 0 {
+                ia[plan.live_m.start + live] = row as u32;
+                live += 1;
+            }
+        }
+        live
+    }
+
     /// CSR of relation `i`, its compact source and active destination lists (GATv2), its edge MLP hidden layer.
     fn edges(&mut self, i: usize) {
         let (m, plan, g, n) = (self.m, self.plan, self.g, self.n);
@@ -720,7 +751,16 @@ pub(crate) fn relation_csr(
     run
 }
 
-fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize) {
+/// Heterogeneous layer `l` of `stage`. `live`: on the last layer updating the map rows, how many of them the
+/// anchors read (listed in the plan's `live_m`, [`CpuSteps::list_live_map_rows`]); only those are computed, and
+/// the other map rows keep the previous layer's values, which nothing reads. Each row is computed alone (root
+/// product, eGCN products, layer norm), so those rows have the bits of a full layer.
+fn hetero_layer<G: Gemm>(
+    x: &mut CpuSteps<'_, '_, '_, G>,
+    stage: Stage,
+    l: usize,
+    live: Option<usize>,
+) {
     let (m, plan, n, runs) = (x.m, x.plan, &x.n, &x.runs);
     let (iarena, b, gemm, g) = (&*x.iarena, &mut x.b, &mut *x.gemm, x.g);
     let (hid, hid_base) = (&mut *x.hid, x.hid_base);
@@ -730,19 +770,45 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
     let slope = cfg.gat_negative_slope;
     let si = stage_index(stage);
     let hh = super::fold_len(h);
+    let mi = NodeType::M.index();
+    let live_m = live.map(|c| &iarena[plan.live_m.start..plan.live_m.start + c]);
+    // The rows of type `t` this layer computes: all, or the live map rows.
+    let only = |t: usize| if t == mi { live_m } else { None };
     for &t in cfg.stage_dst_types(stage) {
         let ti = t.index();
         let acc = &mut b.acc[ti][..n[ti] * h];
         let root = m.der.root[si][l][ti];
-        if root == usize::MAX {
-            acc.iter_mut().for_each(|v| *v = 0.0);
-        } else {
-            gemm.matmul(
+        match (root == usize::MAX, only(ti)) {
+            (true, None) => acc.iter_mut().for_each(|v| *v = 0.0),
+            (true, Some(rows)) => {
+                for &r in rows {
+                    acc[r as usize * h..(r as usize + 1) * h]
+                        .iter_mut()
+                        .for_each(|v| *v = 0.0);
+                }
+            }
+            (false, None) => gemm.matmul(
                 MatMut::dense(acc, n[ti], h),
                 Mat::dense(b.h[ti], n[ti], h).into(),
                 Mat::dense(m.d(root, h * h), h, h),
                 false,
-            );
+            ),
+            (false, Some(rows)) => {
+                // The live rows gathered, multiplied, put back.
+                let nl = rows.len();
+                for (p, &r) in b.t1.chunks_exact_mut(h).zip(rows) {
+                    p.copy_from_slice(&b.h[ti][r as usize * h..(r as usize + 1) * h]);
+                }
+                gemm.matmul(
+                    MatMut::dense(&mut b.xl[..nl * h], nl, h),
+                    Mat::dense(&b.t1[..nl * h], nl, h).into(),
+                    Mat::dense(m.d(root, h * h), h, h),
+                    false,
+                );
+                for (p, &r) in b.xl.chunks_exact(h).zip(rows) {
+                    acc[r as usize * h..(r as usize + 1) * h].copy_from_slice(p);
+                }
+            }
         }
     }
     let layer = m.lay.layer[si][l];
@@ -750,6 +816,10 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
         let r = cfg.relation(ri);
         let (s, d) = (r.src.index(), r.dst.index());
         let run = runs[ri];
+        if only(d).is_some_and(|rows| rows.is_empty()) {
+            // No row of the destination is read: nothing to compute.
+            continue;
+        }
         let rowptr = &iarena[plan.rowptr[ri].start..plan.rowptr[ri].start + n[d] + 1];
         let fold = m.der.fold[si][l] + pos * hh;
         match w {
@@ -760,16 +830,17 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
                 // a product's sum starts from +0, so it is never -0) and no c, which changes nothing, so leaving
                 // it out gives the same bits with fewer rows (on a real EP0 scene, 17% of the map relations'
                 // rows: 83% of left's and right's).
-                let na = run.active;
-                let active = &iarena[plan.active[ri].start..plan.active[ri].start + na];
+                let active = &iarena[plan.active[ri].start..plan.active[ri].start + run.active];
+                // With live rows, the destinations with edges among them.
+                let rows = Rows::new(active, only(d));
+                let na = rows.clone().count();
                 let col = &iarena[plan.col[ri].start..plan.col[ri].start + run.edges];
                 let pair = &mut b.t1[..na * 2 * h];
-                let rows = active.iter().map(|&r| r as usize);
-                mean_gather_rows(pair, 2 * h, b.h[s], rowptr, col, h, rows);
+                mean_gather_rows(pair, 2 * h, b.h[s], rowptr, col, h, rows.clone());
                 let start = plan.hid[ri].start - hid_base;
                 let means = &hid[start..start + n[d] * h];
-                for (p, &r) in pair.chunks_exact_mut(2 * h).zip(active) {
-                    p[h..].copy_from_slice(&means[r as usize * h..(r as usize + 1) * h]);
+                for (p, r) in pair.chunks_exact_mut(2 * h).zip(rows.clone()) {
+                    p[h..].copy_from_slice(&means[r * h..(r + 1) * h]);
                 }
                 let msg = &mut b.xl[..na * h];
                 gemm.matmul(
@@ -780,8 +851,8 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
                 );
                 let bias = m.d(fold + 2 * h * h, h);
                 let acc = &mut b.acc[d][..n[d] * h];
-                for (msg, &r) in msg.chunks_exact(h).zip(active) {
-                    let row = &mut acc[r as usize * h..(r as usize + 1) * h];
+                for (msg, r) in msg.chunks_exact(h).zip(rows) {
+                    let row = &mut acc[r * h..(r + 1) * h];
                     // (acc + product) + c, in the order of the accumulating product and the bias before.
                     for ((o, &v), &c) in row.iter_mut().zip(msg).zip(bias) {
                         *o = (*o + v) + c;
@@ -820,15 +891,65 @@ fn hetero_layer<G: Gemm>(x: &mut CpuSteps<'_, '_, '_, G>, stage: Stage, l: usize
         let ti = t.index();
         let norm = layer.norm(cfg, stage, p);
         let (gamma, beta) = (m.t(norm.gamma()), m.t(norm.beta()));
-        residual_relu_norm(
-            &mut b.h[ti][..n[ti] * h],
-            &b.acc[ti][..n[ti] * h],
-            n[ti],
-            h,
-            gamma,
-            beta,
-            cfg.layer_norm_eps,
-        );
+        let eps = cfg.layer_norm_eps;
+        match only(ti) {
+            None => residual_relu_norm(
+                &mut b.h[ti][..n[ti] * h],
+                &b.acc[ti][..n[ti] * h],
+                n[ti],
+                h,
+                gamma,
+                beta,
+                eps,
+            ),
+            Some(rows) => {
+                for &r in rows {
+                    let span = r as usize * h..(r as usize + 1) * h;
+                    let (out, acc) = (&mut b.h[ti][span.clone()], &b.acc[ti][span]);
+                    residual_relu_norm(out, acc, 1, h, gamma, beta, eps);
+                }
+            }
+        }
+    }
+}
+
+/// The destination rows an eGCN product runs over: those with edges (`active`, ascending), or with `live`
+/// (ascending too) those of them in it.
+#[derive(Clone)]
+struct Rows<'a> {
+    active: &'a [u32],
+    live: Option<&'a [u32]>,
+}
+
+impl<'a> Rows<'a> {
+    fn new(active: &'a [u32], live: Option<&'a [u32]>) -> Self {
+        Rows { active, live }
+    }
+}
+
+impl Iterator for Rows<'_> {
+    type Item = usize;
+
+    fn next(&mut self) -> Option<usize> {
+        loop {
+            let (&a, rest) = self.active.split_first()?;
+            self.active = rest;
+            let Some(live) = self.live.as_mut() else {
+                return Some(a as usize);
+            };
+            // Skip the live rows below a; a is kept if it is the next one.
+            while let Some((&l, more)) = live.split_first() {
+                if l >= a {
+                    break;
+                }
+                *live = more;
+            }
+            match live.first() {
+                Some(&l) if l == a => return Some(a as usize),
+                Some(_) => {}
+                None => return None,
+            }
+        }
     }
 }
 
@@ -1415,4 +1536,22 @@ pub fn encode_patches<G: Gemm>(
     };
     encode_into(m, plan, iarena, patches, n, z, enc, gemm);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Rows;
+    use std::vec::Vec;
+
+    #[test]
+    fn rows_are_the_active_ones_or_those_also_live() {
+        let active = [0u32, 2, 3, 7, 9];
+        let all: Vec<usize> = Rows::new(&active, None).collect();
+        assert_eq!(all, [0, 2, 3, 7, 9]);
+        let both: Vec<usize> = Rows::new(&active, Some(&[1, 2, 7, 8, 9, 12])).collect();
+        assert_eq!(both, [2, 7, 9]);
+        assert_eq!(Rows::new(&active, Some(&[])).count(), 0);
+        assert_eq!(Rows::new(&[], Some(&[1, 2])).count(), 0);
+        assert_eq!(Rows::new(&active, Some(&[10, 11])).count(), 0);
+    }
 }

@@ -153,6 +153,8 @@ pub struct Plan {
     pub src_list: [Region; MAX_RELATIONS],
     pub active: [Region; MAX_RELATIONS],
     pub src_map: Region,
+    /// The map rows that the last layer updating them computes, ascending ([`super::schedule::last_map_layer`]).
+    pub live_m: Region,
     pub csr_scratch: Region,
     /// Tap offsets of each map-encoder layer (see `kernels::conv::tap_offsets`).
     pub taps: [Region; crate::config::MAX_CONV_LAYERS],
@@ -273,6 +275,7 @@ impl Plan {
             active[i] = u.take(nd.min(edges(i)));
         }
         let src_map = u.take(max_nodes);
+        let live_m = u.take(nodes[NodeType::M.index()]);
         let csr = u.take(csr_scratch(max_nodes, max_nodes, max_edges));
         let mut taps = empty::<{ crate::config::MAX_CONV_LAYERS }>();
         if cfg.map_ae {
@@ -310,6 +313,7 @@ impl Plan {
             src_list,
             active,
             src_map,
+            live_m,
             csr_scratch: csr,
             taps,
             u32_len: u.0,

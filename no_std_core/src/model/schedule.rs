@@ -213,6 +213,33 @@ impl Regions {
     }
 }
 
+/// The last heterogeneous layer that updates the map nodes, as (stage, layer), when no later stage reads them:
+/// after it only the anchor relations do, so its map rows are needed only where an anchor relation's edges start
+/// (none without anchor paths), and the CPU pass computes only those (`hetero_layer`). `None` when no layer updates
+/// the map nodes or a later layer reads or updates them.
+pub fn last_map_layer(cfg: &ModelConfig) -> Option<(Stage, usize)> {
+    let m = NodeType::M;
+    let mut last = None;
+    // The stages in schedule order.
+    for stage in [Stage::Agent, Stage::Map, Stage::Fusion, Stage::Merge] {
+        let layers = cfg.stage_layers(stage);
+        if layers == 0 {
+            continue;
+        }
+        if cfg.stage_dst_types(stage).contains(&m) {
+            last = Some((stage, layers - 1));
+        } else if last.is_some()
+            && cfg.stage_relations(stage).any(|i| {
+                let r = cfg.relation(i);
+                r.src == m || r.dst == m
+            })
+        {
+            return None;
+        }
+    }
+    last
+}
+
 const H_NAMES: [&str; 3] = ["h[rb]", "h[nrb]", "h[m]"];
 const ACC_NAMES: [&str; 3] = ["acc[rb]", "acc[nrb]", "acc[m]"];
 
@@ -250,7 +277,7 @@ impl Step {
                 r.add(F32, H_NAMES[ty.index()], &plan.h[ty.index()], Output);
                 r.add(F32, "t1", &plan.t1, Scratch);
             }
-            Step::Hetero { stage, .. } => {
+            Step::Hetero { stage, layer } => {
                 for &t in cfg.stage_dst_types(stage) {
                     r.add(F32, H_NAMES[t.index()], &plan.h[t.index()], Output);
                     r.add(F32, ACC_NAMES[t.index()], &plan.acc[t.index()], Scratch);
@@ -261,7 +288,14 @@ impl Step {
                 if gat {
                     gat_scratch(&mut r);
                 } else {
+                    // eGCN products: the gathered pairs in t1, the products in xl.
                     r.add(F32, "t1", &plan.t1, Scratch);
+                    r.add(F32, "xl", &plan.xl, Scratch);
+                }
+                if last_map_layer(cfg) == Some((stage, layer as usize)) {
+                    // The map rows that the anchor relations read, marked, then listed.
+                    r.add(U32, "src_map", &plan.src_map, Scratch);
+                    r.add(U32, "live_m", &plan.live_m, Scratch);
                 }
             }
             Step::MapContext => {
@@ -494,6 +528,16 @@ mod tests {
             .items()
             .iter()
             .any(|i| matches!(i, Item::Mark(Mark::MapEncoder | Mark::Anchors))));
+    }
+
+    #[test]
+    fn the_last_map_layer_is_the_last_stage_layer_updating_the_map() {
+        let mut cfg = ModelConfig::paper();
+        assert_eq!(last_map_layer(&cfg), Some((Stage::Fusion, 1)));
+        cfg.layers.fusion = 0;
+        assert_eq!(last_map_layer(&cfg), Some((Stage::Map, 1)));
+        cfg.layers.map = 0;
+        assert_eq!(last_map_layer(&cfg), None);
     }
 
     #[test]
