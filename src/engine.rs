@@ -59,6 +59,19 @@ pub struct Prediction<'a> {
     pub nrb: AgentPrediction<'a>,
 }
 
+/// What an engine is built for: its arena layout and whether its kernels keep packed weight panels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Role {
+    /// The CPU forward pass: the CPU layout ([`Plan::new`]), the weights' panels packed once
+    /// ([`CpuGemm::cache_weights`]).
+    Network,
+    /// A two-thread predictor's map encoder ([`Engine::encoder_twin`]): the CPU layout, panels packed per
+    /// product (its products are few and large, so it reserves nothing for them).
+    EncoderTwin,
+    /// The wgpu executor's: its layout ([`Plan::for_device`]); the CPU kernels run no frame, so no panel cache.
+    Device,
+}
+
 /// Multiply-adds of an engine's last passes ([`Engine::last_macs`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct LastMacs {
@@ -105,7 +118,8 @@ impl Engine {
     ) -> Result<Engine, EngineError> {
         // On the device the CPU kernels run no frame: no weight panel cache for them.
         let cpu = backend == Backend::Cpu;
-        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), cpu, !cpu)?;
+        let role = if cpu { Role::Network } else { Role::Device };
+        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), role)?;
         if !cpu {
             let cfg = *e.weights.config();
             let flat = e.weights.flat_storage();
@@ -123,7 +137,7 @@ impl Engine {
         cap: Capacity,
         kind: GemmKind,
     ) -> Result<Engine, EngineError> {
-        Self::shared(Arc::new(weights), cap, kind, true, false)
+        Self::shared(Arc::new(weights), cap, kind, Role::Network)
     }
 
     /// A second engine over the same weights (not copied) with the smallest capacity: enough for
@@ -134,20 +148,16 @@ impl Engine {
             Arc::clone(&self.weights),
             Capacity::uniform([1, 1], 1, 1),
             self.gemm.kind(),
-            false,
-            false,
+            Role::EncoderTwin,
         )
     }
 
-    /// `cache`: whether the kernels keep the weights' packed panels ([`CpuGemm::cache_weights`]; the encoder
-    /// twin's products are few and large, so it packs per product and reserves nothing). `device`: the arena in
-    /// the wgpu executor's layout ([`Plan::for_device`]) instead of the CPU pass's ([`Plan::new`]).
+    /// An engine over shared weights, set up for `role`.
     fn shared(
         weights: Arc<Weights>,
         cap: Capacity,
         kind: GemmKind,
-        cache: bool,
-        device: bool,
+        role: Role,
     ) -> Result<Engine, EngineError> {
         let cfg = *weights.config();
         let (flat, ranges) = weights.flat();
@@ -159,12 +169,12 @@ impl Engine {
             .map_err(EngineError::Model)?;
         // Every product's B is one of these weights, fixed from here on: their panels are packed once. (`derived`
         // moves into the engine below; its heap buffer, whose address the cache keeps, does not.)
-        if cache {
+        if role == Role::Network {
             gemm.cache_weights(&[flat, &derived]);
         }
-        let plan = Box::new(match device {
-            true => Plan::for_device(&cfg, &cap),
-            false => Plan::new(&cfg, &cap),
+        let plan = Box::new(match role {
+            Role::Device => Plan::for_device(&cfg, &cap),
+            Role::Network | Role::EncoderTwin => Plan::new(&cfg, &cap),
         });
         let lens = plan.output_lens(&cfg);
         let out = [0, 1].map(|t| {
