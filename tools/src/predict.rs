@@ -226,7 +226,8 @@ impl StreamStats {
                  ({peak:.1} GFLOP/s); measured time against it, per frame (median):"
             );
             let names = [FLOOR_STAGES[0].0, FLOOR_STAGES[1].0, "both"];
-            for (name, r) in names.iter().zip(&rows) {
+            // A stage without products (encode, for a model without the map autoencoder) has no floor.
+            for (name, r) in names.iter().zip(&rows).filter(|(_, r)| r.macs.max > 0.0) {
                 let _ = writeln!(
                     s,
                     "  {name:<8} {:8.1} M MAC p50, {:8.1} p99; floor p50 {:7.2}  p99 {:7.2}  max {:7.2} ms; \
