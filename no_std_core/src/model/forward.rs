@@ -549,8 +549,8 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
 
 impl<G: Gemm> CpuSteps<'_, '_, '_, G> {
     /// Lists, ascending in the plan's `live_m`, the map rows that an anchor relation's edges start from (the
-    /// rows the anchors read after the last layer updating the map: [`last_map_layer`]); their count. None
-    /// without anchor paths.
+    /// rows the anchors read after the last layer updating the map: [`last_map_layer`]); their count, 0 without
+    /// anchor paths.
     fn list_live_map_rows(&mut self) -> usize {
         let (cfg, plan) = (&self.m.cfg, self.plan);
         let nm = self.n[NodeType::M.index()];
