@@ -100,7 +100,7 @@ pub struct Engine {
     /// The device executor of an engine built for [`Backend::Wgpu`]; `None` on the CPU backend.
     device: Option<Wgpu>,
     /// Multiply-adds of the matrix products of the last forward pass and the last `encode_patches` call.
-    macs: [u64; 2],
+    macs: LastMacs,
 }
 
 impl Engine {
@@ -197,7 +197,7 @@ impl Engine {
             gemm,
             split: None,
             device: None,
-            macs: [0; 2],
+            macs: LastMacs::default(),
         })
     }
 
@@ -310,7 +310,6 @@ impl Engine {
             probe.mark(Mark::Decoder);
             return Ok(self.prediction());
         }
-        self.macs[0] = 0;
         let mut split = SplitGemm {
             gemm: &mut self.gemm,
             split: self.split.as_ref(),
@@ -326,7 +325,7 @@ impl Engine {
             &mut bufs,
             probe,
         );
-        self.macs[0] = gemm.macs;
+        self.macs.forward = gemm.macs;
         self.counts = counts?;
         Ok(self.prediction())
     }
@@ -370,7 +369,7 @@ impl Engine {
             &mut self.iarena,
             &mut gemm,
         );
-        self.macs[1] = gemm.macs;
+        self.macs.encode = gemm.macs;
         r
     }
 
@@ -379,10 +378,7 @@ impl Engine {
     /// held against the FMA peak with. GATv2 aggregations and the encoder's bit-packed first layer are not
     /// matrix products and are not counted. `None` on the wgpu backend, whose kernels are not counted.
     pub fn last_macs(&self) -> Option<LastMacs> {
-        self.device.is_none().then_some(LastMacs {
-            forward: self.macs[0],
-            encode: self.macs[1],
-        })
+        self.device.is_none().then_some(self.macs)
     }
 
     /// The predictions of the last successful forward pass.

@@ -775,6 +775,7 @@ impl Predictor {
             return Err(SceneError::NoFrame.into());
         }
         self.forecasts.clear();
+        self.work = FrameWork::default();
         let t0 = Instant::now();
         self.builder.build()?;
         let t1 = Instant::now();
@@ -810,7 +811,6 @@ impl Predictor {
     /// The latents of every agent node: cached ones copied, the others rendered and encoded (with `threads: 2`
     /// the second half of the misses on the helper thread).
     fn map_latents(&mut self) -> Result<(), PredictorError> {
-        self.work = FrameWork::default();
         let Some(l) = &mut self.latents else {
             self.times.patches = 0.0;
             self.times.encode = 0.0;

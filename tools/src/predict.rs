@@ -131,9 +131,16 @@ struct StreamStats {
     peak_gflops: Option<f64>,
 }
 
-/// The stages whose matrix products [`StreamStats`] holds against the FMA peak: (name, index in
-/// [`StageTimes::NAMES`]).
-const FLOOR_STAGES: [(&str, usize); 2] = [("encode", 3), ("forward", 4)];
+/// The stages whose matrix products [`StreamStats`] holds against the FMA peak, in [`StageTimes::NAMES`].
+const FLOOR_STAGES: [&str; 2] = ["encode", "forward"];
+
+/// The index of stage `name` in [`StageTimes::NAMES`] (and in [`StreamStats::stages`]).
+fn stage_index(name: &str) -> usize {
+    StageTimes::NAMES
+        .iter()
+        .position(|n| *n == name)
+        .expect("a stage of StageTimes::NAMES")
+}
 
 /// One row of the work floor over a stream: the floor's distribution and how close the measured times come.
 struct FloorRow {
@@ -185,7 +192,7 @@ impl StreamStats {
                 efficiency_p50: Stats::of(&mut eff).median,
             }
         };
-        let [(_, e), (_, f)] = FLOOR_STAGES;
+        let [e, f] = FLOOR_STAGES.map(stage_index);
         Some([
             row(&|i| self.macs[0][i], &|i| self.stages[e][i]),
             row(&|i| self.macs[1][i], &|i| self.stages[f][i]),
@@ -225,7 +232,7 @@ impl StreamStats {
                 "  work floor: each frame's matrix-product multiply-adds at {threads} x one core's measured FMA peak \
                  ({peak:.1} GFLOP/s); measured time against it, per frame (median):"
             );
-            let names = [FLOOR_STAGES[0].0, FLOOR_STAGES[1].0, "both"];
+            let names = [FLOOR_STAGES[0], FLOOR_STAGES[1], "both"];
             // A stage without products (encode, for a model without the map autoencoder) has no floor.
             for (name, r) in names.iter().zip(&rows).filter(|(_, r)| r.macs.max > 0.0) {
                 let _ = writeln!(

@@ -435,6 +435,7 @@ pub fn forward<G: Gemm, P: Probe>(
         b,
         gemm,
         out,
+        last_map: last_map_layer(cfg),
     };
     let schedule = Schedule::new(cfg);
     let Ok(()) = run_schedule(&schedule, &mut cpu, probe);
@@ -485,6 +486,8 @@ struct CpuSteps<'a, 'g, 'o, G: Gemm> {
     b: Bufs<'a>,
     gemm: &'a mut G,
     out: &'a mut OutputBuffers<'o>,
+    /// [`last_map_layer`] of the configuration, found once per pass.
+    last_map: Option<(Stage, usize)>,
 }
 
 impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
@@ -498,9 +501,8 @@ impl<G: Gemm> Steps for CpuSteps<'_, '_, '_, G> {
                 let l = layer as usize;
                 // The last layer updating the map rows computes only those that the anchors read, unless the
                 // probe records every row.
-                let live = (!probe.wants_tensors()
-                    && last_map_layer(&self.m.cfg) == Some((stage, l)))
-                .then(|| self.list_live_map_rows());
+                let live = (!probe.wants_tensors() && self.last_map == Some((stage, l)))
+                    .then(|| self.list_live_map_rows());
                 hetero_layer(self, stage, l, live);
                 let h = self.m.cfg.hidden as usize;
                 for t in self.m.cfg.stage_dst_types(stage) {
