@@ -775,6 +775,9 @@ fn targets(g: &Graph, f: usize) -> Vec<(NodeType, usize, Vec<P2>)> {
     out
 }
 
+/// The name of `eval`'s last model: the recorded futures themselves (a floor for the off-road rate).
+pub const RECORDED: &str = "recorded future";
+
 pub struct EvalArgs<'a> {
     pub input: EvalInput<'a>,
     pub weights: &'a [PathBuf],
@@ -790,6 +793,9 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
     }
     let mut names = vec!["constant velocity".to_string()];
     let mut rows: Vec<Row> = Vec::new();
+    // The recorded futures judged as a one-mode forecast: their distances are 0 by definition; their off-road rate
+    // is how often real traffic leaves the drivable mask, the floor a forecast's rate is to be read against.
+    let mut recorded: Vec<Row> = Vec::new();
     let mut n_samples = 0;
     for (wi, wpath) in a.weights.iter().enumerate() {
         let weights = crate::inputs::open_weights(wpath)?;
@@ -905,11 +911,24 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                         order: vec![0],
                         m,
                     });
+                    recorded.push(Row {
+                        model: usize::MAX, // numbered after the weight files below
+                        sample: si,
+                        rb,
+                        id,
+                        order: vec![0],
+                        m: sample_metrics(std::slice::from_ref(gt), &[1.0], gt, &KS, mask, MISS_M),
+                    });
                 }
             }
         }
         bar.finish_and_clear();
     }
+    names.push(RECORDED.to_string());
+    rows.extend(recorded.into_iter().map(|r| Row {
+        model: names.len() - 1,
+        ..r
+    }));
     if let Some(p) = &a.details {
         let items: Vec<serde_json::Value> = rows
             .iter()

@@ -255,6 +255,21 @@ fn simulate_dataset_predict_eval() {
         "{a}"
     );
     assert!(!a.contains("NaN"));
+    // The recorded futures as a one-mode forecast: no displacement, no miss, an off-road rate in [0, 1].
+    let v: serde_json::Value = serde_json::from_str(&a).unwrap();
+    let rec = v["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["model"] == "recorded future" && r["split"] == "all")
+        .unwrap_or_else(|| panic!("no recorded-future row: {a}"));
+    assert!(rec["agents"].as_u64().unwrap() > 0, "{rec}");
+    for k in ["1", "5", "10"] {
+        assert_eq!(rec["minADE"][k].as_f64(), Some(0.0), "{rec}");
+        assert_eq!(rec["MR"][k].as_f64(), Some(0.0), "{rec}");
+    }
+    let orr = rec["ORR"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&orr), "{rec}");
 
     // Bad input: a clear message, no panic.
     let o = run(&[

@@ -6,7 +6,7 @@ import torch
 
 from conftest import config
 from trajgraph_ref.config import parse_config
-from trajgraph_ref.evaluate import agent_metrics, off_road
+from trajgraph_ref.evaluate import agent_metrics, compare, off_road, summary
 from trajgraph_ref.graphio import validate_graph
 from trajgraph_ref.losses import compute_losses
 from trajgraph_ref.model import init_model
@@ -67,3 +67,21 @@ def test_off_road_uses_the_mask_grid():
     outside = np.stack([np.linspace(0.5, 6.0, 12), np.full(12, 5.0)], axis=1)
     assert off_road(outside, m)
     assert off_road(inside + [0, 20.0], m)
+
+
+def test_recorded_future_is_a_one_mode_forecast_and_its_vehicle_orr_is_compared():
+    mask = np.zeros((100, 100), dtype=np.uint8)
+    mask[:, :50] = 1
+    m = (mask, 0, 0)
+    on = np.stack([np.full(12, 2.0), np.linspace(1.0, 8.0, 12)], axis=1)
+    off = np.stack([np.linspace(2.0, 7.0, 12), np.full(12, 5.0)], axis=1)
+    rec = [{"model": 2, "sample": 0, "type": "rb", "id": i, **agent_metrics(gt[None], np.ones(1), gt, m)}
+           for i, gt in enumerate((on, off))]
+    assert [r["orr"] for r in rec] == [0.0, 1.0]
+    assert all(r["ade"] == [0.0] * 3 and r["miss"] == [0.0] * 3 for r in rec)
+    assert summary(rec, 2, "rb")["ORR"] == 0.5
+    # compare(): model 2's rows are not agents of the model, but their vehicle ORR must agree with the engine's.
+    same = [dict(r) for r in rec]
+    assert compare(rec, same) == []
+    wrong = [dict(r, orr=0.0) for r in rec]
+    assert any("model 2 rb: ORR" in p for p in compare(rec, wrong))

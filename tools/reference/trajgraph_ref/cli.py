@@ -156,6 +156,12 @@ def main(argv=None) -> int:
                    help="rotate each training scene by a uniform random angle about its origin")
     s.add_argument("--translate-m", type=float, default=0.0, metavar="S",
                    help="shift each training scene by a normal random offset of std S metres (default 0)")
+    s.add_argument("--offroad-weight", type=float, default=0.0, metavar="W",
+                   help="add W times the off-road penalty of the vehicles' modes (offroad.py: signed distance to "
+                   "each sample directory's drivable mask); 0 = off (default)")
+    s.add_argument("--offroad-margin-m", type=float, default=0.5, metavar="M",
+                   help="the off-road penalty also pushes points within M metres of the drivable edge inwards "
+                   "(default 0.5)")
     s.add_argument("--time-budget-min", type=float, help="stop after the epoch that passes this many minutes")
     s.add_argument("--log", help="append the settings and one line per epoch to this file")
     s.add_argument("--checkpoint-min", type=float, default=10.0, metavar="M",

@@ -8,7 +8,9 @@ Per agent with a complete horizon: modes sorted by probability (numpy argsort, f
 ADE / FDE / miss (max distance >= 2 m) at k = 1, 5, 10; off-road rate over all modes with the devkit's smoothing
 (duplicate points dropped, `scipy.interpolate.splprep(k=3, s=0.1)`, 200 points) against the sample directory's
 drivable mask (10 px/m, pixel row floor(10 y), column floor(10 x); outside the mask counts as off-road).
-The constant-velocity baseline extrapolates the current node's position with its velocity feature.
+The constant-velocity baseline extrapolates the current node's position with its velocity feature. The recorded
+future itself is judged as a one-mode forecast too ("recorded future": distances 0 by definition): its off-road
+rate is how often real traffic leaves the mask, the floor against which a forecast's rate is read.
 
 With --engine-details, every agent's metrics must agree within 1e-3 m (miss indicators exactly) and its mode order
 must be the same (modes whose reference probabilities differ by less than 1e-6 may swap: f32 rounding). The
@@ -77,8 +79,9 @@ def constant_velocity(cfg, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
 
 
 def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
-    """Metric rows of one scene: per agent with a complete horizon, the model's (model 1) and the constant-velocity
-    baseline's (model 0). `mask` None skips the off-road rate."""
+    """Metric rows of one scene: per agent with a complete horizon, the model's (model 1), the constant-velocity
+    baseline's (model 0) and, with a mask, the recorded future's as a one-mode forecast (model 2: distances 0, its
+    off-road rate the floor for a forecast's). `mask` None skips the off-road rate and model 2."""
     rows = []
     o = np.asarray(g.get("scene.origin", np.zeros(2)), dtype=np.float64)
     with torch.no_grad():
@@ -99,6 +102,9 @@ def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
             rows.append({"model": 1, "sample": sample, "type": t, "id": int(ids[a]), **r})
             rows.append({"model": 0, "sample": sample, "type": t, "id": int(ids[a]),
                          **agent_metrics(cv[a][None], np.ones(1), gt[a], mask)})
+            if mask is not None:
+                rows.append({"model": 2, "sample": sample, "type": t, "id": int(ids[a]),
+                             **agent_metrics(gt[a][None], np.ones(1), gt[a], mask)})
     return rows
 
 
@@ -129,6 +135,7 @@ def compare(rows, engine_rows) -> list[str]:
     problems = []
     key = lambda r: (r["model"] if r["model"] == 0 else 1, r["sample"], r["type"], r["id"])
     eng = {key(r): r for r in engine_rows if r["model"] <= 1}
+    all_rows, rows = rows, [r for r in rows if r["model"] <= 1]
     if len(eng) != len(rows):
         problems.append(f"engine evaluated {len(eng)} (model, agent) pairs, the reference {len(rows)}")
     for r in rows:
@@ -147,12 +154,16 @@ def compare(rows, engine_rows) -> list[str]:
             p = r["prob"]
             if any(abs(p[a] - p[b]) > TOL_PROB for a, b in zip(e["order"], r["order"])):
                 problems.append(f"{tag}: mode order engine {e['order']} vs reference {r['order']}")
-    for model in (0, 1):
-        for split in (None, "rb", "nrb"):
-            ref = [r["orr"] for r in rows if r["model"] == model and (split is None or r["type"] == split)]
-            got = [e["orr"] for e in engine_rows if e["model"] == model and (split is None or e["type"] == split)]
-            if ref and got and abs(np.mean(ref) - np.mean(got)) > TOL_ORR:
-                problems.append(f"model {model} {split or 'all'}: ORR engine {np.mean(got):.4f} vs reference {np.mean(ref):.4f}")
+    # The recorded futures (the engine's last model, 2 with one weight file) are compared for vehicles only: walkers'
+    # recorded paths wiggle at walking pace, and there the engine's interpolating spline and FITPACK's smoothing
+    # spline judge them differently (0.65 against 0.52 for the walkers of a simulated demo scene, whose forecasts
+    # agree within 0.003).
+    checks = [(m, s) for m in (0, 1) for s in (None, "rb", "nrb")] + [(2, "rb")]
+    for model, split in checks:
+        ref = [r["orr"] for r in all_rows if r["model"] == model and (split is None or r["type"] == split)]
+        got = [e["orr"] for e in engine_rows if e["model"] == model and (split is None or e["type"] == split)]
+        if ref and got and abs(np.mean(ref) - np.mean(got)) > TOL_ORR:
+            problems.append(f"model {model} {split or 'all'}: ORR engine {np.mean(got):.4f} vs reference {np.mean(ref):.4f}")
     return problems
 
 
@@ -163,9 +174,9 @@ def main_eval(a) -> int:
     cfg = load_config(a.config)
     model = load_checkpoint(cfg, a.checkpoint)
     rows = evaluate(cfg, model, a.samples)
-    names = {0: "constant velocity", 1: f"{cfg.name} (reference)"}
+    names = {0: "constant velocity", 1: f"{cfg.name} (reference)", 2: "recorded future"}
     table = []
-    for m in (0, 1):
+    for m in (0, 1, 2):
         for split in (None, "rb", "nrb"):
             s = summary(rows, m, split)
             if s:

@@ -162,14 +162,65 @@ def transform_scene(cfg, g: dict, angle: float, shift) -> dict:
     return out
 
 
+def augmentation(a, epoch: int, position: int) -> tuple[float, np.ndarray]:
+    """The rotation (radians) and shift (metres) of the scene at `position` of epoch `epoch`'s order."""
+    if not (a.rotate or a.translate_m):
+        return 0.0, np.zeros(2)
+    rng = np.random.default_rng((a.seed, epoch, position))
+    angle = rng.uniform(-math.pi, math.pi) if a.rotate else 0.0
+    shift = rng.normal(0.0, a.translate_m, size=2) if a.translate_m else np.zeros(2)
+    return angle, shift
+
+
 def augment(cfg, g: dict, a, epoch: int, position: int) -> dict:
     """The training copy of the scene at `position` of epoch `epoch`'s order (`--rotate`, `--translate-m`)."""
     if not (a.rotate or a.translate_m):
         return g
-    rng = np.random.default_rng((a.seed, epoch, position))
-    angle = rng.uniform(-math.pi, math.pi) if a.rotate else 0.0
-    shift = rng.normal(0.0, a.translate_m, size=2) if a.translate_m else np.zeros(2)
-    return transform_scene(cfg, g, angle, shift)
+    return transform_scene(cfg, g, *augmentation(a, epoch, position))
+
+
+class OffroadFrames:
+    """What `--offroad-weight` needs per training scene: the index of its drivable field (one per distinct mask:
+    `dataset build` writes each recording's mask over that recording's extent) and its origin; `batch` lays them out
+    per rb agent of a collated batch."""
+
+    def __init__(self, files: list[str]):
+        from .offroad import DrivableField, field_key
+        self.fields, self.scene_field, self.kept, self.origin = [], [], [], []
+        by_key: dict = {}
+        for f in files:
+            mask = os.path.join(os.path.dirname(f), "drivable.safetensors")
+            if mask not in by_key:
+                if not os.path.exists(mask):
+                    raise SystemExit(f"--offroad-weight: {mask} is missing (made by `trajgraph dataset build`)")
+                key = field_key(mask)
+                known = next((i for m, (k, i) in by_key.items() if k == key), None)
+                if known is None:
+                    known = len(self.fields)
+                    self.fields.append(DrivableField.from_file(mask))
+                by_key[mask] = (key, known)
+            self.scene_field.append(by_key[mask][1])
+
+    def keep(self, index: int, g) -> None:
+        """Scene `index` of the file list survived loading as the next training graph."""
+        self.kept.append(self.scene_field[index])
+        self.origin.append(np.asarray(g.get("scene.origin", np.zeros(2)), dtype=np.float64))
+
+    def batch(self, a, graphs, order, epoch: int, lo: int, hi: int):
+        """field index [A], angle [A], shift [A, 2], origin [A, 2] of the rb agents of scenes order[lo:hi]."""
+        field, angle, shift, origin = [], [], [], []
+        for i in range(lo, hi):
+            s = order[i]
+            n = len(graphs[s]["rb.cur"])
+            ang, sh = augmentation(a, epoch, i)
+            field += [self.kept[s]] * n
+            angle += [ang] * n
+            shift += [sh] * n
+            origin += [self.origin[s]] * n
+        z = np.zeros((0, 2))
+        return (np.asarray(field, dtype=np.int64), np.asarray(angle, dtype=np.float64),
+                np.asarray(shift, dtype=np.float64).reshape(-1, 2) if shift else z,
+                np.asarray(origin, dtype=np.float64).reshape(-1, 2) if origin else z)
 
 
 def validation_text(cfg, model, graphs) -> str:
@@ -305,7 +356,14 @@ def main_train(a) -> int:
         return g
 
     t_load = time.time()
-    graphs = [prepared(g) for g in (load_graph(f, cfg) for f in files) if agents_with_truth(g) > 0]
+    offroad = OffroadFrames(files) if getattr(a, "offroad_weight", 0.0) > 0.0 else None
+    graphs = []
+    for i, f in enumerate(files):
+        g = load_graph(f, cfg)
+        if agents_with_truth(g) > 0:
+            if offroad:
+                offroad.keep(i, g)
+            graphs.append(prepared(g))
     val_files = sample_files(a.val) if a.val else []
     val = [prepared(load_graph(f, cfg)) for f in evenly_spaced(val_files, a.val_max)]
     t_load = time.time() - t_load
@@ -320,6 +378,9 @@ def main_train(a) -> int:
                 "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
     if encoder is not None:
         settings["map_encoder"] = digest
+    if offroad:
+        settings["offroad_weight"] = a.offroad_weight
+        settings["offroad_margin_m"] = a.offroad_margin_m
     state_path = a.output + ".state.pt"
     resume_path = a.resume_state
     if resume_path == "auto":
@@ -363,8 +424,8 @@ def main_train(a) -> int:
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=settings["lr"],
                             weight_decay=a.weight_decay)
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=settings["lr_step_epochs"], gamma=settings["lr_gamma"])
-    new_progress = lambda: {"sums": {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0}, "seen": 0, "steps": 0,
-                            "epoch_s": 0.0}
+    new_progress = lambda: {"sums": {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0, "offroad": 0.0}, "seen": 0,
+                            "steps": 0, "epoch_s": 0.0}
     epoch, pos, progress = a.start_epoch, 0, new_progress()
     if state:
         model.load_state_dict(state["model"], strict=True)
@@ -372,6 +433,7 @@ def main_train(a) -> int:
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         epoch, pos, progress = state["epoch"], state["position"], state["progress"]
+        progress["sums"].setdefault("offroad", 0.0)  # states written before the off-road term
     else:
         import warnings
         with warnings.catch_warnings():
@@ -400,6 +462,9 @@ def main_train(a) -> int:
         f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
         f"relaxed WTA eps {opts.wta_eps}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
         f"{a.translate_m} m; state every {a.checkpoint_min} min -> {state_path}")
+    if offroad:
+        say(f"off-road penalty: weight {a.offroad_weight}, margin {a.offroad_margin_m} m, {len(offroad.fields)} "
+            f"drivable fields (one per distinct mask) for {len(a.samples)} directories")
     if state:
         say(f"resumed from {resume_path}: epoch {epoch + 1}, scene {pos} of {len(graphs)} in its order, after "
             f"{progress['steps']} steps of it; lr {opt.param_groups[0]['lr']:.2e}")
@@ -423,7 +488,15 @@ def main_train(a) -> int:
                 end += 1
             gg = collate([augment(cfg, graphs[order[i]], a, epoch, i) for i in range(pos, end)])
             opt.zero_grad()
-            losses = compute_losses(cfg, model(gg), gg, opts)
+            out = model(gg)
+            losses = compute_losses(cfg, out, gg, opts)
+            if offroad:
+                from .offroad import offroad_loss
+                frames = offroad.batch(a, graphs, order, epoch, pos, end)
+                losses["offroad"] = offroad_loss(out["traj_rb"], offroad.fields, *frames, a.offroad_margin_m)
+                losses["total"] = losses["total"] + a.offroad_weight * losses["offroad"]
+            else:
+                losses["offroad"] = torch.zeros(())
             losses["total"].backward()
             for k in sums:
                 sums[k] += float(losses[k].detach()) * nn
@@ -440,8 +513,9 @@ def main_train(a) -> int:
         save_pt(model, tmp)
         os.replace(tmp, a.output)
         n = max(progress["seen"], 1)
+        off = f", off-road {sums['offroad'] / n:.4f}" if offroad else ""
         say(f"epoch {epoch + 1:3d}/{a.epochs}: loss {sums['total'] / n:.4f} (reg {sums['reg'] / n:.4f}, "
-            f"score {sums['score'] / n:.4f}, yaw {sums['yaw'] / n:.4f}), {progress['steps']} steps, "
+            f"score {sums['score'] / n:.4f}, yaw {sums['yaw'] / n:.4f}{off}), {progress['steps']} steps, "
             f"lr {opt.param_groups[0]['lr']:.2e}, {time.time() - t0:.0f} s{v}")
         epoch, pos = epoch + 1, 0
         progress = new_progress()
