@@ -130,3 +130,34 @@ def test_trainer_adds_the_penalty_and_keeps_it_in_its_settings(tmp_path):
     os.remove(tmp_path / "train" / "drivable.safetensors")
     with pytest.raises(SystemExit, match="drivable.safetensors is missing"):
         cli.main(argv + ["--offroad-weight", "1.0", "-o", str(tmp_path / "n.pt")])
+
+
+def test_only_agents_recorded_over_the_whole_horizon_are_penalised(tmp_path):
+    """A vehicle whose record ends early may be leaving the mapped area: its forecasts there are not penalised."""
+    from types import SimpleNamespace
+    from trajgraph_ref.train import OffroadFrames, collate
+    raw = copy.deepcopy(config("golden_hg").raw)
+    raw["variant"]["map_ae"] = False
+    cfg = parse_config(raw)
+    g = next(g for g in (random_graph(cfg, s, agents=8, segments=30) for s in range(1, 60)) if len(g["rb.cur"]) >= 2)
+    n = len(g["rb.cur"])
+    mask = np.ones_like(g["rb.gt_mask"])
+    mask[0, 6:] = 0  # agent 0's record ends half-way
+    g = dict(g, **{"rb.gt_mask": mask})
+    os.makedirs(tmp_path / "d")
+    save_graph(str(tmp_path / "d" / "sample-000000.safetensors"), g)
+    road = np.zeros((400, 400), dtype=np.uint8)
+    road[:, 190:210] = 1
+    save_file({"drivable": np.packbits(road, axis=1)}, str(tmp_path / "d" / "drivable.safetensors"),
+              metadata={"x0": "-20.0", "y0": "-20.0", "res_m": "0.1"})
+    frames = OffroadFrames([str(tmp_path / "d" / "sample-000000.safetensors")])
+    frames.keep(0, g)
+    a = SimpleNamespace(rotate=False, translate_m=0.0, seed=1, offroad_margin_m=0.5)
+    gg = collate([g])
+    traj = torch.zeros((n, cfg.num_modes, cfg.future_steps, 2))  # x = 0 m, on the strip (-1 m to 1 m)
+    base = frames.loss(a, traj, gg, [g], [0], 0, 0, 1)
+    far = traj.clone()
+    far[0] += 50.0  # the early-ending agent far off the road: no change
+    assert frames.loss(a, far, gg, [g], [0], 0, 0, 1).item() == base.item()
+    far[1] += 50.0  # a fully recorded one: penalised
+    assert frames.loss(a, far, gg, [g], [0], 0, 0, 1).item() > base.item() + 1.0

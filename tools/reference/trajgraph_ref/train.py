@@ -3,7 +3,7 @@
     python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
         --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
         [--score-loss ce] [--wta-eps 0.05] [--rotate] [--translate-m S] [--weight-decay 1e-4] [--lr LR] \\
-        [--map-encoder MA.pt [--zmap-cache DIR]] [--init-from CKPT] [--ctx-passthrough]
+        [--map-encoder MA.pt [--zmap-cache DIR]] [--init-from CKPT] [--ctx-passthrough] [--offroad-weight W]
 
 - One sample is one scene with many agents. The batch is counted in agents with ground truth: consecutive scenes
   are joined into one graph (disjoint union) until `train.batch` agents are in it, then one forward pass, the
@@ -36,6 +36,11 @@ Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configu
   velocities / directions, geometric edge features [|d|, dx, dy], anchors and ground truth; SSG edge features and
   the heading-up map patches and their cached z_map are invariant; `scene.origin` is left as it is, so an
   augmented scene no longer maps to the map frame, which training does not use).
+- Off-road penalty (`--offroad-weight W`, default 0 = off; `--offroad-margin-m`, default 0.5): W times the mean of
+  relu(signed distance to the drivable edge + margin) over the modes and path points of the rb agents recorded over
+  the whole horizon (offroad.py; a record that ends early may be a vehicle leaving the mapped area), each
+  agent's predictions taken back to the map frame through its scene's augmentation and origin; the fields come from
+  each sample directory's `drivable.safetensors`.
 
 Checkpoints and resuming:
 - `-o` gets the model's state dict after every epoch (temporary file, then rename; the converter reads it).
@@ -222,6 +227,16 @@ class OffroadFrames:
                 np.asarray(shift, dtype=np.float64).reshape(-1, 2) if shift else z,
                 np.asarray(origin, dtype=np.float64).reshape(-1, 2) if origin else z)
 
+    def loss(self, a, traj, gg, graphs, order, epoch: int, lo: int, hi: int):
+        """The off-road penalty of the collated batch `gg` of scenes order[lo:hi], whose rb predictions are `traj`.
+        Only agents recorded over the whole horizon (those the evaluation judges) take part: a record that ends
+        early may be a vehicle leaving the mapped area, where the mask says nothing about the road."""
+        from .offroad import offroad_loss
+        full = (np.asarray(gg["rb.gt_mask"]).astype(bool).all(axis=1) if "rb.gt_mask" in gg
+                else np.zeros(len(gg["rb.cur"]), dtype=bool))
+        frames = [v[full] for v in self.batch(a, graphs, order, epoch, lo, hi)]
+        return offroad_loss(traj[torch.from_numpy(full)], self.fields, *frames, a.offroad_margin_m)
+
 
 def validation_text(cfg, model, graphs) -> str:
     """minADE_1/10, minFDE_1/10 and MR_10 of the model and of the constant-velocity baseline (evaluate.py), pooled
@@ -381,6 +396,7 @@ def main_train(a) -> int:
     if offroad:
         settings["offroad_weight"] = a.offroad_weight
         settings["offroad_margin_m"] = a.offroad_margin_m
+        settings["offroad_agents"] = "full horizon"
     state_path = a.output + ".state.pt"
     resume_path = a.resume_state
     if resume_path == "auto":
@@ -491,9 +507,7 @@ def main_train(a) -> int:
             out = model(gg)
             losses = compute_losses(cfg, out, gg, opts)
             if offroad:
-                from .offroad import offroad_loss
-                frames = offroad.batch(a, graphs, order, epoch, pos, end)
-                losses["offroad"] = offroad_loss(out["traj_rb"], offroad.fields, *frames, a.offroad_margin_m)
+                losses["offroad"] = offroad.loss(a, out["traj_rb"], gg, graphs, order, epoch, pos, end)
                 losses["total"] = losses["total"] + a.offroad_weight * losses["offroad"]
             else:
                 losses["offroad"] = torch.zeros(())
