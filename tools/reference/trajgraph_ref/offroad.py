@@ -61,9 +61,10 @@ class DrivableField:
         v = pts[..., 1] / self.res_m - self.py0 - 0.5
         uc, vc = u.clamp(0.0, w - 1.0), v.clamp(0.0, h - 1.0)
         beyond = torch.sqrt((u - uc) ** 2 + (v - vc) ** 2 + 1e-12) * self.res_m
-        u0 = uc.detach().floor().clamp(max=w - 2).long() if w > 1 else torch.zeros_like(uc, dtype=torch.long)
-        v0 = vc.detach().floor().clamp(max=h - 2).long() if h > 1 else torch.zeros_like(vc, dtype=torch.long)
-        u1, v1 = (u0 + 1).clamp(max=w - 1), (v0 + 1).clamp(max=h - 1)
+        # The padded field is at least 3 x 3 pixels, so a cell [u0, u0 + 1] x [v0, v0 + 1] always exists.
+        u0 = uc.detach().floor().clamp(max=w - 2).long()
+        v0 = vc.detach().floor().clamp(max=h - 2).long()
+        u1, v1 = u0 + 1, v0 + 1
         fu, fv = uc - u0.to(uc.dtype), vc - v0.to(vc.dtype)
         f = self.sd
         top = f[v0, u0] * (1 - fu) + f[v0, u1] * fu

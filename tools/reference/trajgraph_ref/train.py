@@ -192,19 +192,19 @@ class OffroadFrames:
     def __init__(self, files: list[str]):
         from .offroad import DrivableField, field_key
         self.fields, self.scene_field, self.kept, self.origin = [], [], [], []
-        by_key: dict = {}
+        of_path: dict = {}  # mask file -> field index
+        of_key: dict = {}  # mask content -> field index
         for f in files:
             mask = os.path.join(os.path.dirname(f), "drivable.safetensors")
-            if mask not in by_key:
+            if mask not in of_path:
                 if not os.path.exists(mask):
                     raise SystemExit(f"--offroad-weight: {mask} is missing (made by `trajgraph dataset build`)")
                 key = field_key(mask)
-                known = next((i for m, (k, i) in by_key.items() if k == key), None)
-                if known is None:
-                    known = len(self.fields)
+                if key not in of_key:
+                    of_key[key] = len(self.fields)
                     self.fields.append(DrivableField.from_file(mask))
-                by_key[mask] = (key, known)
-            self.scene_field.append(by_key[mask][1])
+                of_path[mask] = of_key[key]
+            self.scene_field.append(of_path[mask])
 
     def keep(self, index: int, g) -> None:
         """Scene `index` of the file list survived loading as the next training graph."""
