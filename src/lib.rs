@@ -71,6 +71,7 @@ pub mod graph;
 mod latent_helper;
 pub mod map;
 pub mod predictor;
+pub mod ranking;
 pub mod scene;
 pub mod tensorfile;
 pub mod timing;
@@ -78,3 +79,4 @@ pub mod timing;
 pub mod weights;
 
 pub use predictor::{Forecasts, FrameWork, Predictor, PredictorError, PredictorOptions};
+pub use ranking::Ranking;

@@ -61,6 +61,7 @@ use crate::map::anchor_table::{settings_of, AnchorSettings};
 use crate::map::compiled::CompiledMap;
 use crate::map::osm::MapError;
 use crate::map::raster::{render_patch, PatchScratch, PatchSpec};
+use crate::ranking::{rank_modes, RankError, RankScratch, Ranking};
 use crate::scene::builder::{BuilderOptions, GraphBuilder};
 use crate::scene::history::{FrameReport, HistoryOptions};
 use crate::scene::{Frame, SceneError};
@@ -87,6 +88,10 @@ pub struct PredictorOptions {
     /// backend's within the parity tolerance, not bit for bit, and frames are not allocation-free (wgpu allocates
     /// per submission).
     pub backend: Backend,
+    /// The order of each agent's modes in [`Forecasts`]: by probability (the default, the benchmarks'
+    /// convention) or by expected displacement ([`Ranking::ExpectedAde`], for a planner that takes the first
+    /// mode or few; [`crate::ranking`]). Changeable later with [`Predictor::set_ranking`].
+    pub ranking: Ranking,
 }
 
 impl Default for PredictorOptions {
@@ -98,6 +103,7 @@ impl Default for PredictorOptions {
             latent_cache: 8 * 128 * 5,
             threads: 1,
             backend: Backend::Cpu,
+            ranking: Ranking::Probability,
         }
     }
 }
@@ -129,6 +135,8 @@ pub enum PredictorError {
     NonFinite { track_id: i64 },
     /// A helper thread of a two-thread predictor could not be started, or the map-latent one panicked (a bug).
     Helper(&'static str),
+    /// The modes could not be ranked (their shape does not match the ranking's scratch; a bug if it happens).
+    Ranking(RankError),
 }
 
 impl fmt::Display for PredictorError {
@@ -160,6 +168,7 @@ impl fmt::Display for PredictorError {
                  no forecast for this frame"
             ),
             PredictorError::Helper(what) => write!(f, "helper thread: {what}"),
+            PredictorError::Ranking(e) => write!(f, "ranking the modes: {e}"),
         }
     }
 }
@@ -197,8 +206,8 @@ struct AgentInfo {
     now: Pose,
 }
 
-/// The forecasts of the last [`Predictor::predict`]: per agent, K modes sorted by probability (descending; ties:
-/// the lower model mode first), each a path of `future_steps` poses at `step_s` intervals after the frame time.
+/// The forecasts of the last [`Predictor::predict`]: per agent, K modes in the predictor's [`Ranking`] (by default
+/// by probability, descending; ties: the lower model mode first), each a path of `future_steps` poses at `step_s` intervals after the frame time.
 #[derive(Clone, Debug, Default)]
 pub struct Forecasts {
     timestamp_us: i64,
@@ -332,7 +341,7 @@ impl<'a> AgentForecast<'a> {
         self.f.agents[self.i].now
     }
 
-    /// Mode `rank` (0 = most probable).
+    /// Mode `rank` (0 = first in the predictor's ranking: by default the most probable).
     pub fn mode(&self, rank: usize) -> Mode<'a> {
         let f = self.f;
         let at = self.i * f.k + rank;
@@ -575,6 +584,8 @@ pub struct Predictor {
     engine: Engine,
     latents: Option<Latents>,
     forecasts: Forecasts,
+    ranking: Ranking,
+    rank_scratch: RankScratch,
     order: Vec<usize>,
     heading_now: Vec<f64>,
     times: StageTimes,
@@ -684,7 +695,9 @@ impl Predictor {
             engine,
             latents,
             forecasts,
-            order: Vec::with_capacity(k),
+            ranking: opts.ranking,
+            rank_scratch: RankScratch::new(k),
+            order: vec![0; k],
             heading_now: vec![0.0; agents],
             times: StageTimes::default(),
             work: FrameWork::default(),
@@ -928,10 +941,15 @@ impl Predictor {
                 // Finite: the engine refuses a non-finite output (predict maps it to NonFinite).
                 let prob = &p.prob[i * k..(i + 1) * k];
                 let traj = &p.traj[i * k * steps * 2..(i + 1) * k * steps * 2];
-                self.order.clear();
-                self.order.extend(0..k);
-                self.order
-                    .sort_unstable_by(|&x, &y| prob[y].total_cmp(&prob[x]).then(x.cmp(&y)));
+                rank_modes(
+                    self.ranking,
+                    prob,
+                    traj,
+                    steps,
+                    &mut self.rank_scratch,
+                    &mut self.order,
+                )
+                .map_err(PredictorError::Ranking)?;
                 for &m in &self.order {
                     f.prob.push(prob[m]);
                     f.mode.push(m as u16);
@@ -963,6 +981,16 @@ impl Predictor {
             }
         }
         Ok(())
+    }
+
+    /// Changes the order of the modes from the next [`Predictor::predict`] on (no allocation; any time).
+    pub fn set_ranking(&mut self, ranking: Ranking) {
+        self.ranking = ranking;
+    }
+
+    /// The order of the modes ([`PredictorOptions::ranking`]).
+    pub fn ranking(&self) -> Ranking {
+        self.ranking
     }
 
     /// The forecasts of the last successful [`Predictor::predict`].

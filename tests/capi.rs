@@ -225,7 +225,8 @@ fn rust_bits(p: &Predictor, bits: &mut Vec<u64>) {
     }
 }
 
-/// With `tg_predictor_set_threads(p, 2)` on the ABI side and one thread on the Rust side.
+/// With `tg_predictor_set_threads(p, 2)` on the ABI side and one thread on the Rust side; from the middle of the
+/// stream on, both rank the modes by expected displacement (`tg_predictor_set_ranking`).
 #[test]
 fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allocate() {
     let o = demo_options();
@@ -268,10 +269,18 @@ fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allo
     let mut ids = vec![0i64; 256];
     let (mut states, mut cstates) = (Vec::with_capacity(1024), Vec::with_capacity(1024));
     let (mut got, mut want) = (Vec::with_capacity(1 << 20), Vec::with_capacity(1 << 20));
-    let (mut compared, mut allocs) = (0, 0);
-    for (n, t) in frames.tracks.timestamps().into_iter().enumerate() {
+    let (mut compared, mut ranked, mut allocs) = (0, 0, 0);
+    let timestamps = frames.tracks.timestamps();
+    let switch_at = timestamps.len() / 2;
+    for (n, &t) in timestamps.iter().enumerate() {
         frames.tracks.states_at(t, &mut states);
         frames.c_states(&states, &mut cstates);
+        if n == switch_at {
+            // SAFETY: live handle.
+            let s = unsafe { tg_predictor_set_ranking(p, TG_RANKING_EXPECTED_ADE) };
+            assert_eq!(s, TgStatus::Ok, "{}", last_error());
+            rust.set_ranking(trajgraph::Ranking::ExpectedAde);
+        }
         let before = counting::thread_allocations();
         let mut report = TgPushReport::default();
         // SAFETY: live handle; cstates and its class strings outlive the call.
@@ -302,11 +311,16 @@ fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allo
                     "frame at {t} ms differs between the ABI and the Rust API"
                 );
                 compared += 1;
+                ranked += usize::from(n >= switch_at);
             }
             Err(_) => assert_ne!(s, TgStatus::Ok),
         }
     }
     assert!(compared > 100, "only {compared} frames compared");
+    assert!(
+        ranked > 50,
+        "only {ranked} frames compared by expected displacement"
+    );
     assert_eq!(
         allocs, 0,
         "allocations in push + predict + reads through the ABI"
@@ -464,6 +478,20 @@ fn bad_arguments_and_bad_frames_get_their_status_and_a_message() {
         assert_eq!(
             tg_predictor_set_threads(null_mut(), 2),
             TgStatus::InvalidArgument
+        );
+        assert_eq!(tg_predictor_set_ranking(p, 2), TgStatus::InvalidArgument);
+        assert!(
+            last_error().contains("TG_RANKING_EXPECTED_ADE"),
+            "{}",
+            last_error()
+        );
+        assert_eq!(
+            tg_predictor_set_ranking(null_mut(), TG_RANKING_PROBABILITY),
+            TgStatus::InvalidArgument
+        );
+        assert_eq!(
+            tg_predictor_set_ranking(p, TG_RANKING_PROBABILITY),
+            TgStatus::Ok
         );
         assert_eq!(tg_predictor_reset(p), TgStatus::Ok);
         assert_eq!(tg_predictor_predict(p, &mut fi), TgStatus::NoFrame);

@@ -506,3 +506,114 @@ fn a_predictor_can_move_to_another_thread() {
     fn is_send<T: Send>() {}
     is_send::<Predictor>();
 }
+
+/// Ranking by expected displacement: every agent's modes are the probability ranking's, reordered; each rank is
+/// the mode that, computed here independently from the map-frame forecasts, most lowers the expected minimum ADE
+/// under the network's mixture; switching the ranking mid-stream takes effect at the next frame; no allocation.
+#[test]
+fn expected_displacement_ranking_reorders_modes_without_allocating() {
+    use trajgraph::Ranking;
+    let dir = interaction().join("recorded_trackfiles/DR_USA_Intersection_EP0");
+    let tracks = Tracks::read(&dir.join("vehicle_tracks_000.csv")).unwrap();
+    let m = map("DR_USA_Intersection_EP0");
+    let opts = options();
+    let mut by_p = Predictor::new(m.clone(), golden("golden_full"), opts).unwrap();
+    let mut by_e = Predictor::new(
+        m,
+        golden("golden_full"),
+        PredictorOptions {
+            ranking: Ranking::ExpectedAde,
+            ..opts
+        },
+    )
+    .unwrap();
+    assert_eq!(by_e.ranking(), Ranking::ExpectedAde);
+    let mut states: Vec<AgentState> = Vec::with_capacity(1024);
+    let (mut frames, mut allocs, mut agents, mut reordered) = (0, 0, 0, 0);
+    for &t in tracks.timestamps().iter().take(400) {
+        tracks.states_at(t, &mut states);
+        let f = frame(t, &states);
+        if frames == 300 {
+            by_e.set_ranking(Ranking::Probability);
+        }
+        by_p.push(&f).unwrap();
+        let want = by_p.predict().map(|_| ());
+        let before = counting::thread_allocations();
+        by_e.push(&f).unwrap();
+        let got = by_e.predict().map(|_| ());
+        if frames >= 30 {
+            allocs += counting::thread_allocations() - before;
+        }
+        frames += 1;
+        match (got, want) {
+            (Ok(()), Ok(())) => {}
+            (Err(_), Err(_)) => continue,
+            (got, want) => panic!("frame at {t} ms: {got:?} vs {want:?}"),
+        }
+        let (fp, fe) = (by_p.forecasts(), by_e.forecasts());
+        assert_eq!(fp.len(), fe.len());
+        for (a, b) in fp.iter().zip(fe.iter()) {
+            assert_eq!(a.track_id(), b.track_id());
+            let k = fp.num_modes();
+            // The same modes: per model mode the same probability, path and anchor.
+            let mut seen = vec![false; k];
+            for mb in b.modes() {
+                let ma = a.modes().find(|x| x.model_mode == mb.model_mode).unwrap();
+                assert!(!std::mem::replace(&mut seen[mb.model_mode], true));
+                assert_eq!(ma.probability.to_bits(), mb.probability.to_bits());
+                assert_eq!(ma.path, mb.path);
+                assert_eq!(ma.anchor_lanelets, mb.anchor_lanelets);
+            }
+            if frames > 300 {
+                let same = a
+                    .modes()
+                    .zip(b.modes())
+                    .all(|(x, y)| x.model_mode == y.model_mode);
+                assert!(same, "frame at {t} ms: switched back to probability");
+                continue;
+            }
+            agents += 1;
+            reordered += usize::from(a.mode(0).model_mode != b.mode(0).model_mode);
+            // Independently: ADE between modes from the map-frame poses, greedy expected minimum.
+            let modes: Vec<_> = b.modes().collect();
+            let total: f64 = modes.iter().map(|m| f64::from(m.probability)).sum();
+            let ade = |x: usize, y: usize| {
+                let (p, q) = (modes[x].path, modes[y].path);
+                p.iter()
+                    .zip(q)
+                    .map(|(u, v)| (u.x - v.x).hypot(u.y - v.y))
+                    .sum::<f64>()
+                    / p.len() as f64
+            };
+            let mut best = vec![f64::INFINITY; k];
+            for r in 0..k {
+                let cost = |c: usize| -> f64 {
+                    (0..k)
+                        .map(|j| f64::from(modes[j].probability) / total * best[j].min(ade(c, j)))
+                        .sum()
+                };
+                let chosen = cost(r);
+                for c in r + 1..k {
+                    assert!(
+                        chosen <= cost(c) + 1e-9,
+                        "frame at {t} ms, track {}: rank {r} costs {chosen}, the mode at rank {c} {}",
+                        b.track_id(),
+                        cost(c)
+                    );
+                }
+                for (j, bj) in best.iter_mut().enumerate() {
+                    *bj = bj.min(ade(r, j));
+                }
+            }
+        }
+    }
+    println!(
+        "{agents} agent forecasts ranked; {reordered} with another first mode than by probability"
+    );
+    assert!(agents > 1000, "only {agents} agent forecasts");
+    assert!(reordered > 0, "the ranking never changed the first mode");
+    assert_eq!(
+        allocs, 0,
+        "{allocs} allocations in push + predict after warm-up"
+    );
+}

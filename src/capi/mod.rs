@@ -36,6 +36,7 @@ use std::path::Path;
 use trajgraph_core::schema::NodeType;
 
 use crate::predictor::{Predictor, PredictorError, PredictorOptions};
+use crate::ranking::Ranking;
 use crate::scene::{AgentState, Frame, SceneError};
 use crate::weights::Weights;
 
@@ -155,7 +156,8 @@ pub struct TgAgentForecast {
     pub track_id: i64,
     /// 0: road-bound (vehicles), 1: non-road-bound (walkers, cyclists).
     pub kind: u32,
-    /// Modes (all agents have the same number, sorted by probability, descending).
+    /// Modes (all agents have the same number, in the predictor's ranking: by default by probability, descending;
+    /// `tg_predictor_set_ranking`).
     pub num_modes: u32,
     /// Poses per mode.
     pub steps: u32,
@@ -395,6 +397,36 @@ pub unsafe extern "C" fn tg_predictor_set_threads(p: *mut TgPredictor, threads: 
     })
 }
 
+/// `tg_predictor_set_ranking`: modes by probability, descending (the default).
+pub const TG_RANKING_PROBABILITY: u32 = 0;
+/// `tg_predictor_set_ranking`: modes by expected displacement under the network's own mixture (rank 0: the mode
+/// with the least expected ADE; docs/predictor.md, "Ranking").
+pub const TG_RANKING_EXPECTED_ADE: u32 = 1;
+
+/// The order of each agent's modes from the next `tg_predictor_predict` on: `TG_RANKING_PROBABILITY` (the default)
+/// or `TG_RANKING_EXPECTED_ADE` (for a planner that takes the first mode or few). The modes and their
+/// probabilities are the same under both; only `rank` in `tg_forecast_mode` changes meaning. Any time, no
+/// allocation. `TG_STATUS_INVALID_ARGUMENT` for another value.
+///
+/// # Safety
+/// `p` is a live handle.
+#[no_mangle]
+pub unsafe extern "C" fn tg_predictor_set_ranking(p: *mut TgPredictor, ranking: u32) -> TgStatus {
+    with_handle(p, |h| {
+        let r = match ranking {
+            TG_RANKING_PROBABILITY => Ranking::Probability,
+            TG_RANKING_EXPECTED_ADE => Ranking::ExpectedAde,
+            _ => {
+                return Err(Failure::Arg(format!(
+                    "ranking {ranking}: must be TG_RANKING_PROBABILITY (0) or TG_RANKING_EXPECTED_ADE (1)"
+                )))
+            }
+        };
+        h.inner.set_ranking(r);
+        Ok(())
+    })
+}
+
 /// Forgets every track (a new drive); the map tables and the latent cache stay.
 ///
 /// # Safety
@@ -567,7 +599,7 @@ pub unsafe extern "C" fn tg_forecast_agent(
     })
 }
 
-/// Mode `rank` (0 = most probable) of agent `agent`: its summary into `mode`, its `steps` poses into `path` and its
+/// Mode `rank` (0 = first in the ranking: by default the most probable; `tg_predictor_set_ranking`) of agent `agent`: its summary into `mode`, its `steps` poses into `path` and its
 /// anchor lanelet ids into `anchors`. `path`/`anchors` may be null with capacity 0 to ask for the sizes only; a
 /// buffer smaller than needed gives `TG_STATUS_BUFFER_TOO_SMALL` with `mode` filled (the sizes).
 ///
@@ -688,6 +720,8 @@ impl Failure {
                 PredictorError::NonFinite { .. } => TgStatus::NonFinite,
                 // Only a two-thread predictor has a helper; the C ABI makes one-thread predictors.
                 PredictorError::Helper(_) => TgStatus::Panic,
+                // The predictor sizes the ranking's scratch for its model: a bug if it happens.
+                PredictorError::Ranking(_) => TgStatus::Panic,
             },
         }
     }
@@ -871,6 +905,8 @@ fn make(
         // TgOptions' layout).
         threads: 1,
         backend: crate::backend::Backend::Cpu,
+        // `tg_predictor_set_ranking` changes it (a field would change TgOptions' layout).
+        ranking: Ranking::Probability,
     };
     let inner = Predictor::new(map, weights, opts)?;
     // The table iterates its names in ascending order, which is the order of its class indices.

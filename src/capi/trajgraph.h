@@ -10,6 +10,13 @@
 // The C ABI's version: bumped on every incompatible change of a function or a struct.
 #define TG_ABI_VERSION 1
 
+// `tg_predictor_set_ranking`: modes by probability, descending (the default).
+#define TG_RANKING_PROBABILITY 0
+
+// `tg_predictor_set_ranking`: modes by expected displacement under the network's own mixture (rank 0: the mode
+// with the least expected ADE; docs/predictor.md, "Ranking").
+#define TG_RANKING_EXPECTED_ADE 1
+
 // What a call did. 0 is success; every other value names a class of failure (the message says what and where).
 typedef enum TgStatus {
   TG_STATUS_OK = 0,
@@ -127,7 +134,8 @@ typedef struct TgAgentForecast {
   int64_t track_id;
   // 0: road-bound (vehicles), 1: non-road-bound (walkers, cyclists).
   uint32_t kind;
-  // Modes (all agents have the same number, sorted by probability, descending).
+  // Modes (all agents have the same number, in the predictor's ranking: by default by probability, descending;
+  // `tg_predictor_set_ranking`).
   uint32_t num_modes;
   // Poses per mode.
   uint32_t steps;
@@ -226,6 +234,16 @@ enum TgStatus tg_predictor_set_focus(struct TgPredictor *p, uint32_t use_focus, 
 enum TgStatus tg_predictor_set_threads(struct TgPredictor *p,
                                        uint32_t threads);
 
+// The order of each agent's modes from the next `tg_predictor_predict` on: `TG_RANKING_PROBABILITY` (the default)
+// or `TG_RANKING_EXPECTED_ADE` (for a planner that takes the first mode or few). The modes and their
+// probabilities are the same under both; only `rank` in `tg_forecast_mode` changes meaning. Any time, no
+// allocation. `TG_STATUS_INVALID_ARGUMENT` for another value.
+//
+// # Safety
+// `p` is a live handle.
+enum TgStatus tg_predictor_set_ranking(struct TgPredictor *p,
+                                       uint32_t ranking);
+
 // Forgets every track (a new drive); the map tables and the latent cache stay.
 //
 // # Safety
@@ -258,7 +276,7 @@ enum TgStatus tg_predictor_predict(struct TgPredictor *p,
 // `p` is a live handle; `out` points to writable memory for a `TgAgentForecast`.
 enum TgStatus tg_forecast_agent(const struct TgPredictor *p, uintptr_t agent, struct TgAgentForecast *out);
 
-// Mode `rank` (0 = most probable) of agent `agent`: its summary into `mode`, its `steps` poses into `path` and its
+// Mode `rank` (0 = first in the ranking: by default the most probable; `tg_predictor_set_ranking`) of agent `agent`: its summary into `mode`, its `steps` poses into `path` and its
 // anchor lanelet ids into `anchors`. `path`/`anchors` may be null with capacity 0 to ask for the sizes only; a
 // buffer smaller than needed gives `TG_STATUS_BUFFER_TOO_SMALL` with `mode` filled (the sizes).
 //

@@ -82,6 +82,8 @@ class Predictor {
   void clear_focus() { check(tg_predictor_set_focus(p_, 0, 0.0, 0.0), "tg_predictor_set_focus"); }
   void reset() { check(tg_predictor_reset(p_), "tg_predictor_reset"); }
   void set_threads(uint32_t threads) { check(tg_predictor_set_threads(p_, threads), "tg_predictor_set_threads"); }
+  // TG_RANKING_PROBABILITY (default) or TG_RANKING_EXPECTED_ADE: the order of the modes from the next predict on.
+  void set_ranking(uint32_t ranking) { check(tg_predictor_set_ranking(p_, ranking), "tg_predictor_set_ranking"); }
 
   TgPushReport push(int64_t timestamp_us, const TgAgentState* agents, size_t n) {
     TgPushReport r;

@@ -3,6 +3,7 @@
 # constant velocity: minADE/minFDE/MR at k = 1, 5, 10 and the off-road rate (its rb rows: vehicles only), rb and
 # nrb apart. Writes OUT/LOC.json and OUT/pooled.json (`trajgraph eval --json`) and prints a Markdown table.
 #   tools/interaction/eval.sh DATA OUT W1.tgw [W2.tgw ...]
+#   RANKING=expected-ade tools/interaction/eval.sh ...   # modes ranked by expected displacement (default: probability)
 set -euo pipefail
 DATA="${1:?samples}"; OUT="${2:?output directory}"; shift 2
 [ "$#" -gt 0 ] || { echo "give at least one weight file" >&2; exit 1; }
@@ -10,6 +11,7 @@ ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
 TG="${TRAJGRAPH:-$ROOT/target/release/trajgraph}"
 mkdir -p "$OUT"
 weights=(); for w in "$@"; do weights+=(--weights "$w"); done
+weights+=(--ranking "${RANKING:-probability}")
 all=()
 for loc in $(ls "$DATA/val" | sed 's/_[0-9]*$//' | sort -u); do
     dirs=(); for d in "$DATA/val/${loc}"_*/; do dirs+=(--samples "$d"); all+=(--samples "$d"); done

@@ -2,8 +2,8 @@
 //! config `predict_2020_icra.json`): minADE_k, minFDE_k, MR_2,k for any k and the off-road rate.
 //!
 //! - Modes are sorted by probability, descending (the devkit's `argsort` then flip: among equal probabilities the
-//!   higher mode index comes first); the value for k is the running minimum of the per-mode metric at position
-//!   `min(k, M) - 1`.
+//!   higher mode index comes first), or in another order the caller gives ([`trajgraph::ranking`]'s expected
+//!   displacement); the value for k is the running minimum of the per-mode metric at position `min(k, M) - 1`.
 //! - A mode misses if its largest pointwise distance is >= 2 m; a sample misses at k if all top-k modes miss.
 //! - Off-road rate: all modes; a mode violates if any point of its (smoothed, resampled) path lies outside the
 //!   drivable mask (10 px/m, pixel row `floor(10 y)`, column `floor(10 x)`, map frame) or outside the mask's area;
@@ -177,17 +177,15 @@ pub fn mode_order(prob: &[f64], out: &mut Vec<usize>) {
 }
 
 /// Metrics of one agent: `modes[m][t]` predicted and `gt[t]` true positions (map frame for the off-road rate),
-/// `prob[m]` the mode probabilities.
+/// `order` the modes' ranking (a permutation of `0..modes.len()`; [`mode_order`] for the devkit's by probability).
 pub fn sample_metrics(
     modes: &[Vec<P2>],
-    prob: &[f64],
+    order: &[usize],
     gt: &[P2],
     ks: &[usize],
     mask: Option<&DrivableMask>,
     miss_m: f64,
 ) -> SampleMetrics {
-    let mut order = Vec::new();
-    mode_order(prob, &mut order);
     let dist = |m: usize| -> Vec<f64> {
         modes[m]
             .iter()
@@ -197,7 +195,7 @@ pub fn sample_metrics(
     };
     let (mut ade_run, mut fde_run, mut miss_run) = (Vec::new(), Vec::new(), Vec::new());
     let (mut a, mut f, mut mi) = (f64::INFINITY, f64::INFINITY, 1.0f64);
-    for &m in &order {
+    for &m in order {
         let d = dist(m);
         a = a.min(d.iter().sum::<f64>() / d.len().max(1) as f64);
         f = f.min(*d.last().unwrap_or(&0.0));
@@ -347,15 +345,21 @@ mod tests {
         let shift = |dy: f64| -> Vec<P2> { gt.iter().map(|p| [p[0], p[1] + dy]).collect() };
         // Mode 0: 3 m off (miss), mode 1: 1 m off (hit), mode 2: exact; probabilities rank 0 > 1 > 2.
         let modes = vec![shift(3.0), shift(1.0), shift(0.0)];
-        let m = sample_metrics(&modes, &[0.5, 0.3, 0.2], &gt, &[1, 2, 5], None, 2.0);
+        let mut o = Vec::new();
+        mode_order(&[0.5, 0.3, 0.2], &mut o);
+        let m = sample_metrics(&modes, &o, &gt, &[1, 2, 5], None, 2.0);
         assert_eq!(m.ade, vec![3.0, 1.0, 0.0]);
         assert_eq!(m.fde, vec![3.0, 1.0, 0.0]);
         assert_eq!(m.miss, vec![1.0, 0.0, 0.0]);
+        // Another order changes k < M only: the exact mode first.
+        let m = sample_metrics(&modes, &[2, 0, 1], &gt, &[1, 2, 5], None, 2.0);
+        assert_eq!(m.ade, vec![0.0, 0.0, 0.0]);
+        let m = sample_metrics(&modes, &[0, 1, 2], &gt, &[1, 2, 5], None, 2.0);
+        assert_eq!((m.ade[0], m.ade[2]), (3.0, 0.0));
         // Exactly 2 m counts as a miss (the devkit's >=).
-        let m = sample_metrics(&[shift(2.0)], &[1.0], &gt, &[1, 10], None, 2.0);
+        let m = sample_metrics(&[shift(2.0)], &[0], &gt, &[1, 10], None, 2.0);
         assert_eq!(m.miss, vec![1.0, 1.0]);
         // Equal probabilities: the higher index ranks first.
-        let mut o = Vec::new();
         mode_order(&[0.25, 0.5, 0.25], &mut o);
         assert_eq!(o, vec![1, 2, 0]);
     }

@@ -9,6 +9,7 @@ use trajgraph::config::ConfigFile;
 use trajgraph::cpu::GemmKind;
 use trajgraph::engine::{capacity_for, graph_input, Engine};
 use trajgraph::graph::Graph;
+use trajgraph::ranking::Ranking;
 use trajgraph::tensorfile::write_atomic;
 use trajgraph::timing::{StageTimer, STAGES};
 use trajgraph::weights::Weights;
@@ -291,6 +292,8 @@ enum Command {
         threads: u64,
         #[command(flatten)]
         backend: BackendArg,
+        #[command(flatten)]
+        ranking: RankingArg,
     },
     /// minADE_k, minFDE_k, MR_2,k (k = 1, 5, 10) and off-road rate of weight files and a constant-velocity
     /// baseline, on samples built from a track file or written by `dataset build`.
@@ -325,6 +328,8 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        #[command(flatten)]
+        ranking: RankingArg,
     },
     /// Training and evaluation samples.
     Dataset {
@@ -626,6 +631,21 @@ struct BackendArg {
     /// The executor: cpu, or wgpu (a build with `--features wgpu` and a Vulkan adapter).
     #[arg(long = "backend", default_value = "cpu", value_parser = parse_backend)]
     backend: Backend,
+}
+
+/// `--ranking`, for the commands that report or judge ranked modes.
+#[derive(clap::Args, Clone, Copy, Debug)]
+struct RankingArg {
+    /// The order of each agent's modes: probability (descending; the benchmarks' convention), or expected-ade
+    /// (rank 1 the mode with the least expected displacement under the network's own mixture, then greedily the
+    /// mode that most lowers the expected minimum; docs/predictor.md, "Ranking"). Only the k < K metrics change.
+    #[arg(long = "ranking", default_value = "probability", value_parser = parse_ranking)]
+    ranking: Ranking,
+}
+
+fn parse_ranking(s: &str) -> std::result::Result<Ranking, String> {
+    Ranking::from_name(s)
+        .ok_or_else(|| format!("unknown ranking {s:?} (probability, expected-ade)"))
 }
 
 fn parse_backend(s: &str) -> std::result::Result<Backend, String> {
@@ -1106,6 +1126,7 @@ fn run() -> Result<()> {
             quiet,
             threads,
             backend: BackendArg { backend },
+            ranking: RankingArg { ranking },
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let (map, weights, tracks, at, png, svg) = if demo {
@@ -1164,6 +1185,7 @@ fn run() -> Result<()> {
                 quiet,
                 threads: threads as usize,
                 backend,
+                ranking,
             })?;
         }
         Command::Eval {
@@ -1177,6 +1199,7 @@ fn run() -> Result<()> {
             details,
             capacity,
             quiet,
+            ranking: RankingArg { ranking },
         } => {
             let origin = origin.as_deref().map(parse_origin).transpose()?;
             let out = match (samples.is_empty(), tracks.is_empty()) {
@@ -1193,6 +1216,7 @@ fn run() -> Result<()> {
                         weights: &weights,
                         json,
                         details,
+                        ranking,
                         quiet,
                     })?
                 }
@@ -1220,6 +1244,7 @@ fn run() -> Result<()> {
                         weights: &weights,
                         json,
                         details,
+                        ranking,
                         quiet,
                     })?
                 }

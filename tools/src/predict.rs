@@ -14,6 +14,7 @@ use trajgraph::map::geometry::P2;
 use trajgraph::predictor::{
     MemoryReport, Pose, Predictor, PredictorError, PredictorOptions, StageTimes,
 };
+use trajgraph::ranking::{expected_ade_order, RankScratch, Ranking};
 use trajgraph::scene::AgentState;
 use trajgraph::scene::SceneError;
 use trajgraph::tensorfile::write_atomic;
@@ -31,7 +32,8 @@ pub struct AgentForecast {
     pub class: String,
     /// Observed positions of the history window, oldest first.
     pub history: Vec<P2>,
-    /// Modes by probability, descending: (probability, path of (x, y, heading), anchor lanelet ids).
+    /// Modes in the predictor's ranking (by default by probability, descending): (probability, path of (x, y,
+    /// heading), anchor lanelet ids).
     pub modes: Vec<(f64, Vec<Pose>, Vec<i64>)>,
     /// Anchor paths (rb agents), in mode order of the model.
     pub anchors: Vec<Vec<P2>>,
@@ -113,6 +115,8 @@ pub struct PredictArgs<'a> {
     pub threads: usize,
     /// The network's executor.
     pub backend: Backend,
+    /// The order of each agent's modes.
+    pub ranking: Ranking,
 }
 
 /// Latency of each stage over a stream, the first (cold) frame apart.
@@ -312,6 +316,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
         max_agents: [a.max_agents, a.max_agents],
         threads: a.threads,
         backend: a.backend,
+        ranking: a.ranking,
         ..PredictorOptions::default()
     };
     let t_new = Instant::now();
@@ -465,8 +470,11 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
     let box_ = scene_box(&fc);
     let map = p.builder().map();
     if let Some(path) = &a.json {
-        write_atomic(path, format!("{:#}\n", forecast_json(&fc, at)).as_bytes())
-            .with_context(|| format!("writing {}", path.display()))?;
+        write_atomic(
+            path,
+            format!("{:#}\n", forecast_json(&fc, at, a.ranking)).as_bytes(),
+        )
+        .with_context(|| format!("writing {}", path.display()))?;
         outln!("wrote {}", path.display());
     }
     if let Some(path) = &a.png {
@@ -501,7 +509,7 @@ fn scene_box(fc: &[AgentForecast]) -> [f64; 4] {
 }
 
 /// The forecast file of `predict --json` (schema in docs/predictor.md).
-fn forecast_json(fc: &[AgentForecast], at: i64) -> serde_json::Value {
+fn forecast_json(fc: &[AgentForecast], at: i64, ranking: Ranking) -> serde_json::Value {
     let r3 = |v: f64| (v * 1e3).round() / 1e3;
     let line = |l: &[P2]| -> Vec<[f64; 2]> { l.iter().map(|p| [r3(p[0]), r3(p[1])]).collect() };
     let agents: Vec<serde_json::Value> = fc
@@ -528,7 +536,7 @@ fn forecast_json(fc: &[AgentForecast], at: i64) -> serde_json::Value {
             })
         })
         .collect();
-    serde_json::json!({"timestamp_ms": at, "agents": agents})
+    serde_json::json!({"timestamp_ms": at, "ranking": ranking.name(), "agents": agents})
 }
 
 const RB_COLOR: Rgb = [30, 70, 200];
@@ -783,6 +791,8 @@ pub struct EvalArgs<'a> {
     pub weights: &'a [PathBuf],
     pub json: bool,
     pub details: Option<PathBuf>,
+    /// The order of each agent's modes for the k < K metrics (probability: the devkit's).
+    pub ranking: Ranking,
     /// No progress bars.
     pub quiet: bool,
 }
@@ -853,6 +863,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 .unwrap_or_default()
         ));
         let mut order = Vec::new();
+        let mut rank_scratch = RankScratch::new(k);
         let bar = crate::progress::bar(graphs.len() as u64, &names[wi + 1], a.quiet);
         for (si, (g, gi)) in graphs.iter().enumerate() {
             bar.inc(1);
@@ -877,8 +888,23 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                     .map(|&v| f64::from(v))
                     .collect();
                 let modes: Vec<Vec<P2>> = (0..k).map(|m| mode_path(p, *i, m, k, f, o)).collect();
-                mode_order(&prob, &mut order);
-                let m = sample_metrics(&modes, &prob, gt, &KS, mask, MISS_M);
+                match a.ranking {
+                    Ranking::Probability => mode_order(&prob, &mut order),
+                    Ranking::ExpectedAde => {
+                        order.resize(k, 0);
+                        let traj = &p.traj[i * k * f * 2..(i + 1) * k * f * 2];
+                        expected_ade_order(
+                            &p.prob[i * k..(i + 1) * k],
+                            traj,
+                            f,
+                            &mut rank_scratch,
+                            &mut order,
+                            None,
+                        )
+                        .with_context(|| format!("ranking the modes of sample {si}"))?;
+                    }
+                }
+                let m = sample_metrics(&modes, &order, gt, &KS, mask, MISS_M);
                 let rb = *t == NodeType::Rb;
                 let id = g.agents(*t).track_id[*i];
                 rows.push(Row {
@@ -902,7 +928,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                             ]
                         })
                         .collect();
-                    let m = sample_metrics(&[path], &[1.0], gt, &KS, mask, MISS_M);
+                    let m = sample_metrics(&[path], &[0], gt, &KS, mask, MISS_M);
                     rows.push(Row {
                         model: 0,
                         sample: si,
@@ -917,7 +943,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                         rb,
                         id,
                         order: vec![0],
-                        m: sample_metrics(std::slice::from_ref(gt), &[1.0], gt, &KS, mask, MISS_M),
+                        m: sample_metrics(std::slice::from_ref(gt), &[0], gt, &KS, mask, MISS_M),
                     });
                 }
             }
@@ -964,14 +990,18 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
         }
     }
     Ok(if a.json {
-        eval_json(&table, n_samples)
+        eval_json(&table, n_samples, a.ranking)
     } else {
-        eval_text(&table, n_samples)
+        eval_text(&table, n_samples, a.ranking)
     })
 }
 
-fn eval_text(table: &[(String, &str, Summary)], n_samples: usize) -> String {
-    let mut s = format!("{n_samples} samples; metrics of MODEL.md section 8 (nuScenes devkit semantics), k = 1, 5, 10\n");
+fn eval_text(table: &[(String, &str, Summary)], n_samples: usize, ranking: Ranking) -> String {
+    let mut s = format!(
+        "{n_samples} samples; metrics of MODEL.md section 8 (nuScenes devkit semantics), k = 1, 5, 10; modes \
+         ranked by {}\n",
+        ranking.name()
+    );
     let _ = writeln!(
         s,
         "{:<34} {:>5} {:>6} | {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>5} {:>5} {:>5} | {:>5}",
@@ -1003,7 +1033,7 @@ fn eval_text(table: &[(String, &str, Summary)], n_samples: usize) -> String {
     s
 }
 
-fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
+fn eval_json(table: &[(String, &str, Summary)], n_samples: usize, ranking: Ranking) -> String {
     // Non-finite metrics (no agent in a split) become null.
     let num = |v: f64| v.is_finite().then_some(v);
     let ks = |v: &[f64]| -> serde_json::Map<String, serde_json::Value> {
@@ -1028,7 +1058,7 @@ fn eval_json(table: &[(String, &str, Summary)], n_samples: usize) -> String {
         .collect();
     format!(
         "{:#}\n",
-        serde_json::json!({"samples": n_samples, "rows": rows})
+        serde_json::json!({"samples": n_samples, "ranking": ranking.name(), "rows": rows})
     )
 }
 

@@ -6,7 +6,7 @@ import torch
 
 from conftest import config
 from trajgraph_ref.config import parse_config
-from trajgraph_ref.evaluate import agent_metrics, compare, off_road, summary
+from trajgraph_ref.evaluate import agent_metrics, compare, off_road, order_within_rounding, rank_modes, summary
 from trajgraph_ref.graphio import validate_graph
 from trajgraph_ref.losses import compute_losses
 from trajgraph_ref.model import init_model
@@ -56,6 +56,31 @@ def test_metrics_follow_the_devkit():
     # Exactly 2 m misses.
     r = agent_metrics((gt + [0, 2.0])[None], np.ones(1), gt, None)
     assert r["miss"] == [1.0, 1.0, 1.0]
+
+
+def test_expected_displacement_ranking_by_hand():
+    # Standing modes at x = 10 (p 0.4) and x = 0, 1, 2 (p 0.2 each). Expected ADE: 5.4, 4.6, 4.0, 3.8 -> mode 3;
+    # then adding mode 0 leaves 0.6 (modes 1, 2: 3.4) -> mode 0; then modes 1 and 2 both leave 0.2: the lower.
+    xs = [10.0, 0.0, 1.0, 2.0]
+    modes = np.stack([np.tile([x, 0.0], (3, 1)) for x in xs])
+    order, gaps = rank_modes(modes, np.array([0.4, 0.2, 0.2, 0.2]))
+    assert order == [3, 0, 1, 2]
+    assert abs(gaps[0] - 0.2) < 1e-12 and abs(gaps[1] - 2.8) < 1e-12 and gaps[2] < 1e-12 and gaps[3] == float("inf")
+    # Only k < K changes: the top mode is now the middle one (x = 2, 1.0 m ADE from the truth at x = 1, against
+    # 9 m for the most probable mode).
+    gt = np.tile([1.0, 0.0], (3, 1))
+    by_p = agent_metrics(modes, np.array([0.4, 0.2, 0.2, 0.2]), gt, None)
+    by_e = agent_metrics(modes, np.array([0.4, 0.2, 0.2, 0.2]), gt, None, "expected-ade")
+    assert by_p["ade"][0] == 9.0 and by_e["ade"][0] == 1.0
+    assert by_p["ade"][2] == by_e["ade"][2] == 0.0
+    # A mode moving 1 m per step against one standing: ADE 2.5; equal weights tie -> the lower mode first.
+    move = np.stack([np.stack([np.arange(1, 5, dtype=float), np.zeros(4)], 1), np.zeros((4, 2))])
+    assert rank_modes(move, np.array([0.5, 0.5]))[0] == [0, 1]
+    assert rank_modes(move, np.array([0.4, 0.6]))[0] == [1, 0]
+    # The comparison forgives an order that differs only after a near tie.
+    row = {"order": [0, 1, 2], "gaps": [0.5, 5e-5, float("inf")], "prob": [0.5, 0.3, 0.2]}
+    assert order_within_rounding([0, 2, 1], row)
+    assert not order_within_rounding([1, 0, 2], row)
 
 
 def test_off_road_uses_the_mask_grid():

@@ -213,6 +213,8 @@ def main(argv=None) -> int:
     s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable, in the engine's order)")
     s.add_argument("--json", action="store_true")
     s.add_argument("--engine-details", help="`trajgraph eval --details` output to compare with")
+    s.add_argument("--ranking", choices=("probability", "expected-ade"), default="probability",
+                   help="the order of each agent's modes for the k < K metrics (the engine's --ranking)")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.evaluate", fromlist=["main_eval"]).main_eval(a))
 
     s = sub.add_parser("bench", help="time the reference on a graph file, per stage (one thread)")

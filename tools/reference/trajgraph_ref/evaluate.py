@@ -12,8 +12,15 @@ The constant-velocity baseline extrapolates the current node's position with its
 future itself is judged as a one-mode forecast too ("recorded future": distances 0 by definition): its off-road
 rate is how often real traffic leaves the mask, the floor against which a forecast's rate is read.
 
+With --ranking expected-ade the modes are ranked by expected displacement under the model's own mixture instead
+(`rank_modes`: rank 1 the least expected ADE to the other modes, weighted by probability; then greedily the mode that
+most lowers the expected minimum ADE; ties to the lower mode), written here apart from the engine's
+`trajgraph::ranking`. Only the k < K metrics change.
+
 With --engine-details, every agent's metrics must agree within 1e-3 m (miss indicators exactly) and its mode order
-must be the same (modes whose reference probabilities differ by less than 1e-6 may swap: f32 rounding). The
+must be the same (by probability, modes whose reference probabilities differ by less than 1e-6 may swap; by
+expected displacement, from the first rank where the reference's two best candidates' objectives differ by less
+than 1e-4 m on: f32 rounding). The
 off-road rate is compared in aggregate: the engine smooths with an interpolating cubic spline instead of FITPACK's
 smoothing spline, so single paths within centimetres of the drivable edge can be judged differently; the
 aggregate must agree within 0.02.
@@ -34,6 +41,8 @@ MISS_M = 2.0
 TOL_M = 1e-3
 TOL_PROB = 1e-6
 TOL_ORR = 0.02
+TOL_RANK_M = 1e-4
+RANKINGS = ("probability", "expected-ade")
 
 
 def load_mask(path: str):
@@ -60,8 +69,34 @@ def off_road(path: np.ndarray, mask) -> bool:
     return bool((m[rows, cols] == 0).any())
 
 
-def agent_metrics(modes: np.ndarray, prob: np.ndarray, gt: np.ndarray, mask) -> dict:
-    order = np.argsort(prob)[::-1]
+def rank_modes(modes: np.ndarray, prob: np.ndarray) -> tuple[list[int], list[float]]:
+    """Modes [K, F, 2] ranked by expected displacement under the mixture `prob` [K] (module docs): the order, and
+    per rank the gap between the chosen mode's objective and the runner-up's (inf at the last rank)."""
+    k = len(prob)
+    total = float(np.sum(prob))
+    w = np.asarray(prob, dtype=np.float64) / total if np.isfinite(total) and total > 0 else np.full(k, 1.0 / k)
+    m = np.asarray(modes, dtype=np.float64)
+    ade = np.linalg.norm(m[:, None] - m[None, :], axis=-1).mean(-1)  # [K, K]: ADE between modes
+    best = np.full(k, np.inf)
+    left, order, gaps = list(range(k)), [], []
+    while left:
+        cost = np.array([np.sum(w * np.minimum(best, ade[c])) for c in left])
+        i = int(np.argmin(cost))  # the first minimum: the lower mode on ties
+        rest = np.delete(cost, i)
+        gaps.append(float(rest.min() - cost[i]) if len(rest) else math.inf)
+        c = left.pop(i)
+        order.append(c)
+        best = np.minimum(best, ade[c])
+    return order, gaps
+
+
+def agent_metrics(modes: np.ndarray, prob: np.ndarray, gt: np.ndarray, mask, ranking: str = "probability") -> dict:
+    gaps = None
+    if ranking == "expected-ade":
+        order, gaps = rank_modes(modes, prob)
+        order = np.asarray(order)
+    else:
+        order = np.argsort(prob)[::-1]
     d = np.linalg.norm(modes[order] - gt[None], axis=-1)
     ade = np.minimum.accumulate(d.mean(-1))
     fde = np.minimum.accumulate(d[:, -1])
@@ -69,7 +104,7 @@ def agent_metrics(modes: np.ndarray, prob: np.ndarray, gt: np.ndarray, mask) -> 
     at = lambda run: [float(run[min(k, len(run)) - 1]) for k in KS]
     orr = float(np.mean([off_road(m, mask) for m in modes])) if mask is not None else None
     return {"order": [int(o) for o in order], "ade": at(ade), "fde": at(fde), "miss": at(miss), "orr": orr,
-            "prob": prob}
+            "prob": prob, "gaps": gaps}
 
 
 def constant_velocity(cfg, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
@@ -78,7 +113,7 @@ def constant_velocity(cfg, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
     return pos[:, None, :] + vel[:, None, :] * steps
 
 
-def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
+def scene_rows(cfg, model, g, mask, sample: int, ranking: str = "probability") -> list[dict]:
     """Metric rows of one scene: per agent with a complete horizon, the model's (model 1), the constant-velocity
     baseline's (model 0) and, with a mask, the recorded future's as a one-mode forecast (model 2: distances 0, its
     off-road rate the floor for a forecast's). `mask` None skips the off-road rate and model 2."""
@@ -98,7 +133,7 @@ def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
         cv = constant_velocity(cfg, x[cur, :2] + o, x[cur, 2:])
         ids = np.asarray(g[f"{t}.track_id"])
         for a in np.nonzero(full)[0]:
-            r = agent_metrics(traj[a], prob[a], gt[a], mask)
+            r = agent_metrics(traj[a], prob[a], gt[a], mask, ranking)
             rows.append({"model": 1, "sample": sample, "type": t, "id": int(ids[a]), **r})
             rows.append({"model": 0, "sample": sample, "type": t, "id": int(ids[a]),
                          **agent_metrics(cv[a][None], np.ones(1), gt[a], mask)})
@@ -108,14 +143,14 @@ def scene_rows(cfg, model, g, mask, sample: int) -> list[dict]:
     return rows
 
 
-def evaluate(cfg, model, dirs) -> list[dict]:
+def evaluate(cfg, model, dirs, ranking: str = "probability") -> list[dict]:
     from .graphio import load_graph
     rows = []
     sample = 0
     for d in dirs:
         mask = load_mask(os.path.join(d, "drivable.safetensors"))
         for f in sorted(glob.glob(os.path.join(d, "sample-*.safetensors"))):
-            rows.extend(scene_rows(cfg, model, load_graph(f, cfg), mask, sample))
+            rows.extend(scene_rows(cfg, model, load_graph(f, cfg), mask, sample, ranking))
             sample += 1
     return rows
 
@@ -150,10 +185,8 @@ def compare(rows, engine_rows) -> list[str]:
                     problems.append(f"{tag}: {m}_{k} engine {e[m][i]:.5f} vs reference {r[m][i]:.5f}")
         if e["miss"] != r["miss"]:
             problems.append(f"{tag}: miss engine {e['miss']} vs reference {r['miss']}")
-        if e["order"] != r["order"]:
-            p = r["prob"]
-            if any(abs(p[a] - p[b]) > TOL_PROB for a, b in zip(e["order"], r["order"])):
-                problems.append(f"{tag}: mode order engine {e['order']} vs reference {r['order']}")
+        if e["order"] != r["order"] and not order_within_rounding(e["order"], r):
+            problems.append(f"{tag}: mode order engine {e['order']} vs reference {r['order']}")
     # The recorded futures (the engine's last model, 2 with one weight file) are compared for vehicles only: walkers'
     # recorded paths wiggle at walking pace, and there the engine's interpolating spline and FITPACK's smoothing
     # spline judge them differently (0.65 against 0.52 for the walkers of a simulated demo scene, whose forecasts
@@ -167,13 +200,26 @@ def compare(rows, engine_rows) -> list[str]:
     return problems
 
 
+def order_within_rounding(engine_order: list[int], r: dict) -> bool:
+    """Whether the engine's mode order differs from the reference row's only where f32 rounding can decide: by
+    probability, swaps of modes within TOL_PROB; by expected displacement, from a rank on whose two best candidates'
+    objectives lie within TOL_RANK_M (after such a near tie the later ranks follow from it)."""
+    if r.get("gaps") is None:
+        p = r["prob"]
+        return all(abs(p[a] - p[b]) <= TOL_PROB for a, b in zip(engine_order, r["order"]))
+    for rank, (a, b) in enumerate(zip(engine_order, r["order"])):
+        if a != b:
+            return r["gaps"][rank] <= TOL_RANK_M
+    return len(engine_order) == len(r["order"])
+
+
 def main_eval(a) -> int:
     from .checkpoint import load_checkpoint
     from .config import load_config
     torch.set_num_threads(1)
     cfg = load_config(a.config)
     model = load_checkpoint(cfg, a.checkpoint)
-    rows = evaluate(cfg, model, a.samples)
+    rows = evaluate(cfg, model, a.samples, a.ranking)
     names = {0: "constant velocity", 1: f"{cfg.name} (reference)", 2: "recorded future"}
     table = []
     for m in (0, 1, 2):
@@ -182,7 +228,7 @@ def main_eval(a) -> int:
             if s:
                 table.append({"model": names[m], "split": split or "all", **s})
     if a.json:
-        print(json.dumps({"rows": table}, indent=1))
+        print(json.dumps({"ranking": a.ranking, "rows": table}, indent=1))
     else:
         print(f"{'model':<30} {'split':>5} {'agents':>6} | {'ADE1':>7} {'ADE5':>7} {'ADE10':>7} | {'FDE1':>7} {'FDE5':>7} "
               f"{'FDE10':>7} | {'MR1':>5} {'MR5':>5} {'MR10':>5} | {'ORR':>5}")
@@ -197,7 +243,7 @@ def main_eval(a) -> int:
         for p in problems[:30]:
             print(p)
         n = len([r for r in rows if r["model"] == 1])
-        print(f"engine vs reference: {n} agents, {len(problems)} differences (tolerance {TOL_M} m, mode order, "
-              f"ORR aggregate {TOL_ORR})")
+        print(f"engine vs reference: {n} agents, {len(problems)} differences (tolerance {TOL_M} m, mode order "
+              f"by {a.ranking}, ORR aggregate {TOL_ORR})")
         return 1 if problems else 0
     return 0
