@@ -20,6 +20,9 @@ exists "$W/shards/shard-0-of-1.json"
 run predict --map $MAP --weights weights/demo.tgw --tracks "$W/tracks.csv" --at 4000 --json "$W/f.json" \
     --png "$W/f.png" --svg "$W/f.svg"
 exists "$W/f.json" "$W/f.png" "$W/f.svg"
+run predict --map $MAP --weights weights/demo.tgw --tracks "$W/tracks.csv" --at 4000 --ranking expected-ade \
+    --json "$W/fe.json"
+grep -q '"ranking": "expected-ade"' "$W/fe.json" || { echo "predict --ranking: not in $W/fe.json"; exit 1; }
 run predict --map $MAP --weights weights/demo.tgw --tracks "$W/tracks.csv" --stream --quiet --json "$W/stats.json"
 exists "$W/stats.json"
 run eval --map $MAP --tracks "$W/tracks.csv" --weights weights/demo.tgw --weights weights/demo_hg.tgw --quiet \
