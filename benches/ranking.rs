@@ -50,59 +50,45 @@ fn median_ms(mut f: impl FnMut()) -> f64 {
     t[t.len() / 2]
 }
 
+/// One frame: every agent's modes ranked by probability, or by expected displacement.
+fn rank_frame(
+    prob: &[f32],
+    traj: &[f32],
+    expected: bool,
+    scratch: &mut RankScratch,
+    order: &mut [usize; K],
+) {
+    for a in 0..AGENTS {
+        let p = black_box(&prob[a * K..(a + 1) * K]);
+        if expected {
+            let t = &traj[a * K * STEPS * 2..(a + 1) * K * STEPS * 2];
+            expected_ade_order(p, t, STEPS, scratch, order, None).unwrap();
+        } else {
+            probability_order(p, order);
+        }
+        black_box(&order);
+    }
+}
+
 fn bench(c: &mut Criterion) {
     let (prob, traj) = frame();
     let mut scratch = RankScratch::new(K);
     let mut order = [0usize; K];
-    let mut by_probability = || {
-        for a in 0..AGENTS {
-            probability_order(black_box(&prob[a * K..(a + 1) * K]), &mut order);
-            black_box(&order);
-        }
-    };
-    let p_ms = median_ms(&mut by_probability);
-    let mut scratch2 = RankScratch::new(K);
-    let mut order2 = [0usize; K];
-    let mut by_expected_ade = || {
-        for a in 0..AGENTS {
-            let t = &traj[a * K * STEPS * 2..(a + 1) * K * STEPS * 2];
-            expected_ade_order(
-                black_box(&prob[a * K..(a + 1) * K]),
-                t,
-                STEPS,
-                &mut scratch2,
-                &mut order2,
-                None,
-            )
-            .unwrap();
-            black_box(&order2);
-        }
-    };
-    let e_ms = median_ms(&mut by_expected_ade);
+    let [p_ms, e_ms] = [false, true]
+        .map(|expected| median_ms(|| rank_frame(&prob, &traj, expected, &mut scratch, &mut order)));
     println!(
         "{AGENTS} agents x {K} modes, medians of 201 frames: by probability {p_ms:.4} ms, by expected displacement \
          {e_ms:.4} ms ({:.0}x)",
         e_ms / p_ms.max(1e-9)
     );
-    c.bench_function("rank 128 agents by probability", |b| {
-        b.iter(&mut by_probability)
-    });
-    c.bench_function("rank 128 agents by expected displacement", |b| {
-        b.iter(|| {
-            for a in 0..AGENTS {
-                let t = &traj[a * K * STEPS * 2..(a + 1) * K * STEPS * 2];
-                expected_ade_order(
-                    &prob[a * K..(a + 1) * K],
-                    t,
-                    STEPS,
-                    &mut scratch,
-                    &mut order,
-                    None,
-                )
-                .unwrap();
-            }
-        })
-    });
+    for (name, expected) in [
+        ("by probability", false),
+        ("by expected displacement", true),
+    ] {
+        c.bench_function(&format!("rank 128 agents {name}"), |b| {
+            b.iter(|| rank_frame(&prob, &traj, expected, &mut scratch, &mut order))
+        });
+    }
 }
 
 criterion_group!(benches, bench);
