@@ -207,7 +207,8 @@ struct AgentInfo {
 }
 
 /// The forecasts of the last [`Predictor::predict`]: per agent, K modes in the predictor's [`Ranking`] (by default
-/// by probability, descending; ties: the lower model mode first), each a path of `future_steps` poses at `step_s` intervals after the frame time.
+/// by probability, descending; ties: the lower model mode first), each a path of `future_steps` poses at `step_s`
+/// intervals after the frame time.
 #[derive(Clone, Debug, Default)]
 pub struct Forecasts {
     timestamp_us: i64,

@@ -11,7 +11,8 @@
 //! - Every next rank adds the mode that most lowers the expected minimum ADE of the modes ranked so far,
 //!   `sum_j p_j min(best_j, ADE(c, j))` (greedy; `best_j` the least ADE of mode `j` to a ranked mode).
 //! - ADE between two modes is the mean over steps of the Euclidean distance between their positions, in f64 from
-//!   the given f32 coordinates (`sqrt(dx^2 + dy^2)`, correctly rounded); sums run over `j` ascending, so the result depends on the inputs only.
+//!   the given f32 coordinates (`sqrt(dx^2 + dy^2)`, correctly rounded); sums run over `j` ascending, so the
+//!   result depends on the inputs only.
 //! - Ties go to the lower mode index. Probabilities are normalised to sum 1 (uniform when their sum is not a
 //!   positive finite number).
 //!

@@ -599,9 +599,10 @@ pub unsafe extern "C" fn tg_forecast_agent(
     })
 }
 
-/// Mode `rank` (0 = first in the ranking: by default the most probable; `tg_predictor_set_ranking`) of agent `agent`: its summary into `mode`, its `steps` poses into `path` and its
-/// anchor lanelet ids into `anchors`. `path`/`anchors` may be null with capacity 0 to ask for the sizes only; a
-/// buffer smaller than needed gives `TG_STATUS_BUFFER_TOO_SMALL` with `mode` filled (the sizes).
+/// Mode `rank` (0 = first in the ranking: by default the most probable; `tg_predictor_set_ranking`) of agent
+/// `agent`: its summary into `mode`, its `steps` poses into `path` and its anchor lanelet ids into `anchors`.
+/// `path`/`anchors` may be null with capacity 0 to ask for the sizes only; a buffer smaller than needed gives
+/// `TG_STATUS_BUFFER_TOO_SMALL` with `mode` filled (the sizes).
 ///
 /// # Safety
 /// `p` is a live handle; `mode` is writable; `path` holds `path_cap` `TgPose`s and `anchors` `anchors_cap` ids
