@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::ranking::{expected_ade_order, probability_order, RankScratch};
+use trajgraph::timing::Stats;
 
 const AGENTS: usize = 128;
 const K: usize = 10;
@@ -38,16 +39,16 @@ fn frame() -> (Vec<f32>, Vec<f32>) {
     (prob, traj)
 }
 
+/// Median of 201 timed calls, ms (the project's nearest-rank statistics).
 fn median_ms(mut f: impl FnMut()) -> f64 {
     let mut t: Vec<f64> = (0..201)
         .map(|_| {
             let s = Instant::now();
             f();
-            s.elapsed().as_secs_f64() * 1e3
+            s.elapsed().as_secs_f64()
         })
         .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
+    Stats::of(&mut t).median * 1e3
 }
 
 /// One frame: every agent's modes ranked by probability, or by expected displacement.
