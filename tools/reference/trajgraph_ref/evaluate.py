@@ -42,7 +42,6 @@ TOL_M = 1e-3
 TOL_PROB = 1e-6
 TOL_ORR = 0.02
 TOL_RANK_M = 1e-4
-RANKINGS = ("probability", "expected-ade")
 
 
 def load_mask(path: str):
