@@ -431,7 +431,7 @@ pub struct MemoryReport {
     pub latents: usize,
     /// The map's anchor table.
     pub anchor_table: usize,
-    /// The forecast buffers.
+    /// The forecast buffers and the ranking's scratch.
     pub forecasts: usize,
 }
 
@@ -1041,7 +1041,8 @@ impl Predictor {
             forecasts: f.agents.capacity() * std::mem::size_of::<AgentInfo>()
                 + 6 * f.prob.capacity()
                 + f.poses.capacity() * std::mem::size_of::<Pose>()
-                + 8 * (f.anchor_ptr.capacity() + f.anchor_ids.capacity()),
+                + 8 * (f.anchor_ptr.capacity() + f.anchor_ids.capacity())
+                + self.rank_scratch.heap_bytes(),
         }
     }
 }

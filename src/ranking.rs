@@ -78,6 +78,11 @@ impl RankScratch {
     pub fn capacity(&self) -> usize {
         self.k
     }
+
+    /// Bytes of its buffers (what [`crate::predictor::MemoryReport::forecasts`] counts for it).
+    pub fn heap_bytes(&self) -> usize {
+        8 * (self.dist.capacity() + self.weight.capacity() + self.best.capacity()) + self.taken.capacity()
+    }
 }
 
 /// Why modes could not be ranked.
@@ -240,6 +245,13 @@ mod tests {
             .iter()
             .flat_map(|p| std::iter::repeat_n(*p, steps).flatten())
             .collect()
+    }
+
+    #[test]
+    fn scratch_reports_its_buffers() {
+        // 10 x 10 distances, 10 weights, 10 best values (f64) and 10 flags.
+        assert_eq!(RankScratch::new(10).heap_bytes(), 8 * (100 + 10 + 10) + 10);
+        assert_eq!(RankScratch::new(0).heap_bytes(), 0);
     }
 
     #[test]
