@@ -162,6 +162,59 @@ def test_relaxed_wta_weights_the_other_modes_by_eps(name):
     assert abs(float(tiny["reg"]) - float(compute_losses(cfg, out, g)["reg"])) < 1e-5
 
 
+@pytest.mark.parametrize("name", ["golden_full", "golden_hg"])
+def test_walker_weight_counts_each_nrb_agent_w_times(name):
+    cfg, out, g = outputs(name, 4)
+    eps, w, k = 0.05, 3.0, cfg.num_modes
+    reg, nll, n = {}, {}, {}
+    for t in ("rb", "nrb"):
+        traj, _, prob, gt, mask = valid_parts(cfg, out, g, t)
+        k_star = best_mode(traj, gt, mask)
+        m = mask.double()
+        reg[t] = nll[t] = 0.0
+        for a in range(len(k_star)):
+            per = [float((F.smooth_l1_loss(traj[a, j].double(), gt[a].double(), reduction="none").sum(-1) * m[a]).sum()
+                         / (2 * m[a].sum())) for j in range(k)]
+            best = per[int(k_star[a])]
+            reg[t] += (1 - eps) * best + eps / (k - 1) * (sum(per) - best)
+            nll[t] -= float(prob[a, k_star[a]].log())
+        n[t] = len(k_star)
+    assert n["rb"] > 0 and n["nrb"] > 0
+    got = compute_losses(cfg, out, g, LossOptions("ce", eps, w))
+    den = n["rb"] + w * n["nrb"]
+    assert abs(float(got["reg"]) - (reg["rb"] + w * reg["nrb"]) / den) < 1e-5
+    assert abs(float(got["score"]) - (nll["rb"] + w * nll["nrb"]) / den) < 1e-5
+    # The weight moves the mean towards the walkers' own: it is not the plain mean.
+    plain = compute_losses(cfg, out, g, LossOptions("ce", eps))
+    assert abs(float(plain["reg"]) - (reg["rb"] + reg["nrb"]) / (n["rb"] + n["nrb"])) < 1e-5
+    assert float(got["reg"]) != float(plain["reg"])
+    with pytest.raises(ValueError, match="nrb_weight"):
+        LossOptions("ce", eps, 0.0)
+
+
+def test_trainer_takes_the_walker_weight_into_its_log_and_settings(tmp_path):
+    raw = copy.deepcopy(config("golden_hg").raw)
+    raw["variant"]["map_ae"] = False
+    raw["train"]["batch"] = 12
+    (tmp_path / "cfg.json").write_text(json.dumps(raw))
+    cfg = parse_config(raw)
+    os.makedirs(tmp_path / "train")
+    for i, s in enumerate(range(3, 7)):
+        save_graph(str(tmp_path / "train" / f"sample-{i:06d}.safetensors"), random_graph(cfg, s, agents=8, segments=40))
+    out = tmp_path / "m.pt"
+    argv = ["train", "--config", str(tmp_path / "cfg.json"), "--samples", str(tmp_path / "train"), "--epochs", "1",
+            "--checkpoint-min", "0", "--log", str(out) + ".log", "-o", str(out)]
+    assert cli.main(argv + ["--nrb-weight", "2.5"]) == 0
+    assert "walker weight 2.5" in open(str(out) + ".log").read()
+    assert torch.load(str(out) + ".state.pt", weights_only=True)["settings"]["nrb_weight"] == 2.5
+    with pytest.raises(SystemExit, match="nrb_weight"):
+        cli.main(argv + ["--epochs", "2", "--resume-state", "auto", "--nrb-weight", "1.5"])
+    # Left at 1 the setting is not recorded, so that states written before the option resume.
+    plain = tmp_path / "p.pt"
+    assert cli.main(argv[:-1] + [str(plain)]) == 0
+    assert "nrb_weight" not in torch.load(str(plain) + ".state.pt", weights_only=True)["settings"]
+
+
 @pytest.mark.parametrize("seed,t", [(1, "rb"), (4, "nrb")])
 def test_relaxed_wta_trains_every_head_and_pure_wta_only_winners(seed, t):
     cfg, out, g = outputs("golden_hg", seed)

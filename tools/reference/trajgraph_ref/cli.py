@@ -152,6 +152,9 @@ def main(argv=None) -> int:
     s.add_argument("--wta-eps", type=float, default=0.05,
                    help="relaxed winner-takes-all: the other modes share this weight of the regression loss, "
                    "0 = pure winner-takes-all (default 0.05)")
+    s.add_argument("--nrb-weight", type=float, default=1.0, metavar="W",
+                   help="each pedestrian or cyclist (nrb agent) counts W times in the regression and score means "
+                   "(default 1: MODEL.md's plain mean over agents)")
     s.add_argument("--rotate", action="store_true",
                    help="rotate each training scene by a uniform random angle about its origin")
     s.add_argument("--translate-m", type=float, default=0.0, metavar="S",

@@ -11,6 +11,9 @@ turns them on):
 - `wta_eps`: relaxed winner-takes-all. With eps > 0 the regression term of an agent is
   (1 - eps) L_k* + eps / (K - 1) sum_{k != k*} L_k, L_k being mode k's smooth-L1 loss over the valid steps (the same
   masking and normalisation as L_k*), so that modes that never win still get a gradient towards the ground truth.
+- `nrb_weight`: each nrb agent (pedestrian, cyclist) counts this many times in the regression and score means,
+  (sum_rb + w sum_nrb) / (n_rb + w n_nrb); 1 is section 6's plain mean over the agents. Walkers are about 8% of
+  INTERACTION's agents, so with w = 1 their heads and the shared trunk are trained almost only for vehicles.
 """
 
 from __future__ import annotations
@@ -34,12 +37,15 @@ SCORE_LOSSES = ("hinge", "ce", "both")
 class LossOptions:
     score: str = "hinge"
     wta_eps: float = 0.0
+    nrb_weight: float = 1.0
 
     def __post_init__(self):
         if self.score not in SCORE_LOSSES:
             raise ValueError(f"score loss {self.score!r}: expected one of {', '.join(SCORE_LOSSES)}")
         if not 0.0 <= self.wta_eps < 1.0:
             raise ValueError(f"wta_eps {self.wta_eps}: expected 0 <= eps < 1")
+        if not self.nrb_weight > 0.0:
+            raise ValueError(f"nrb_weight {self.nrb_weight}: expected a positive weight")
 
 
 def best_mode(traj: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
@@ -122,6 +128,8 @@ def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph,
         if not valid.any():
             continue
         traj, score, gt, mask = traj[valid], score[valid], gt[valid], mask[valid]
+        w_t = opts.nrb_weight if t == "nrb" else 1.0
+        reg_t, score_t = torch.zeros(()), torch.zeros(())
         k_star = best_mode(traj, gt, mask)
         rows = torch.arange(traj.shape[0])
         k = score.shape[1]
@@ -132,19 +140,23 @@ def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph,
             per_mode = (per * m[:, None]).sum(-1) / (2.0 * m.sum(1, keepdim=True))
             w = torch.full_like(per_mode, opts.wta_eps / (k - 1))
             w[rows, k_star] = 1.0 - opts.wta_eps
-            reg_sum = reg_sum + (w * per_mode).sum()
+            reg_t = (w * per_mode).sum()
         else:
             per = F.smooth_l1_loss(traj[rows, k_star], gt, beta=beta, reduction="none").sum(-1)
-            reg_sum = reg_sum + ((per * m).sum(1) / (2.0 * m.sum(1))).sum()
+            reg_t = ((per * m).sum(1) / (2.0 * m.sum(1))).sum()
         if k > 1:
             if opts.score in ("hinge", "both"):
                 s_best = score[rows, k_star]
                 hinge = F.relu(score - s_best[:, None] + margin)
                 hinge = hinge.masked_fill(F.one_hot(k_star, k).bool(), 0.0)
-                score_sum = score_sum + (hinge.sum(1) / (k - 1)).sum()
+                score_t = score_t + (hinge.sum(1) / (k - 1)).sum()
             if opts.score in ("ce", "both"):
-                score_sum = score_sum + F.cross_entropy(score, k_star, reduction="sum")
-        n_agents += traj.shape[0]
+                score_t = score_t + F.cross_entropy(score, k_star, reduction="sum")
+        if w_t == 1.0:
+            reg_sum, score_sum, n_agents = reg_sum + reg_t, score_sum + score_t, n_agents + traj.shape[0]
+        else:
+            reg_sum, score_sum = reg_sum + w_t * reg_t, score_sum + w_t * score_t
+            n_agents += w_t * traj.shape[0]
     reg = reg_sum / max(n_agents, 1)
     sc = score_sum / max(n_agents, 1)
     total = reg + cfg.loss["w_score"] * sc + cfg.loss["w_yaw"] * yaw

@@ -31,6 +31,9 @@ Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configu
   uncalibrated; `both` adds the two, `hinge` is section 6.
 - Relaxed winner-takes-all (`--wta-eps`, default 0.05): the regression term is (1 - eps) L(k*) + eps / (K - 1) times
   the sum of the other modes' L (losses.py), so that modes that never win still learn; eps 0 is section 6.
+- Walker weight (`--nrb-weight W`, default 1): each nrb agent counts W times in the regression and score means
+  (losses.py), instead of section 6's plain mean over all agents, in which INTERACTION's walkers (about 8% of the
+  agents) barely register.
 - Augmentation: `--rotate` rotates each training scene about the scene origin by a uniform random angle,
   `--translate-m S` then shifts it by a normal offset of std S metres (transform_scene: node positions and
   velocities / directions, geometric edge features [|d|, dx, dy], anchors and ground truth; SSG edge features and
@@ -385,12 +388,14 @@ def main_train(a) -> int:
     counts = [agents_with_truth(g) for g in graphs]
     tc = cfg.raw["train"]
     batch = int(tc["batch"])
-    opts = LossOptions(a.score_loss, a.wta_eps)
+    opts = LossOptions(a.score_loss, a.wta_eps, getattr(a, "nrb_weight", 1.0))
     # What a resumed run must share with the run that wrote the state.
     settings = {"scenes": len(graphs), "agents": sum(counts), "seed": a.seed, "batch": batch,
                 "lr": tc["lr"] if a.lr is None else a.lr, "lr_step_epochs": a.lr_step_epochs or tc["lr_step_epochs"],
                 "lr_gamma": tc["lr_gamma"], "weight_decay": a.weight_decay, "score_loss": opts.score,
                 "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
+    if opts.nrb_weight != 1.0:  # only when set, so that states written before the option still resume
+        settings["nrb_weight"] = opts.nrb_weight
     if encoder is not None:
         settings["map_encoder"] = digest
     if offroad:
@@ -476,7 +481,7 @@ def main_train(a) -> int:
             + (f"; {t_zmap[2]} of the {t_zmap[1]} scenes read from {zmap_dir}" if zmap_dir else ""))
     say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
         f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
-        f"relaxed WTA eps {opts.wta_eps}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
+        f"relaxed WTA eps {opts.wta_eps}, walker weight {opts.nrb_weight}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
         f"{a.translate_m} m; state every {a.checkpoint_min} min -> {state_path}")
     if offroad:
         say(f"off-road penalty: weight {a.offroad_weight}, margin {a.offroad_margin_m} m, {len(offroad.fields)} "
