@@ -27,6 +27,25 @@ def config(name):
     return load_config(os.path.join(CONFIG_DIR, name + ".json"))
 
 
+def tiny_training_set(tmp_path, seeds):
+    """A trainer's inputs in tmp_path: cfg.json (golden_hg without the map autoencoder, batches of 12 agents) and
+    train/ with one random 8-agent scene per seed. Returns the parsed configuration."""
+    import copy
+    import json
+    from trajgraph_ref.config import parse_config
+    from trajgraph_ref.graphio import save_graph
+    from trajgraph_ref.random_graph import random_graph
+    raw = copy.deepcopy(config("golden_hg").raw)
+    raw["variant"]["map_ae"] = False
+    raw["train"]["batch"] = 12
+    (tmp_path / "cfg.json").write_text(json.dumps(raw))
+    cfg = parse_config(raw)
+    os.makedirs(tmp_path / "train")
+    for i, s in enumerate(seeds):
+        save_graph(str(tmp_path / "train" / f"sample-{i:06d}.safetensors"), random_graph(cfg, s, agents=8, segments=40))
+    return cfg
+
+
 @pytest.fixture(autouse=True)
 def _one_thread():
     torch.set_num_threads(1)

@@ -2,7 +2,6 @@
 penalty against the evaluation's own off-road test (evaluate.off_road)."""
 
 import copy
-import json
 import math
 import os
 
@@ -11,7 +10,7 @@ import pytest
 import torch
 from safetensors.numpy import save_file
 
-from conftest import config
+from conftest import config, tiny_training_set
 from trajgraph_ref import cli
 from trajgraph_ref.config import parse_config
 from trajgraph_ref.evaluate import off_road
@@ -102,14 +101,7 @@ def test_penalty_uses_each_agents_own_field():
 
 
 def test_trainer_adds_the_penalty_and_keeps_it_in_its_settings(tmp_path):
-    raw = copy.deepcopy(config("golden_hg").raw)
-    raw["variant"]["map_ae"] = False
-    raw["train"]["batch"] = 12
-    (tmp_path / "cfg.json").write_text(json.dumps(raw))
-    cfg = parse_config(raw)
-    os.makedirs(tmp_path / "train")
-    for i, s in enumerate(range(10, 14)):
-        save_graph(str(tmp_path / "train" / f"sample-{i:06d}.safetensors"), random_graph(cfg, s, agents=8, segments=40))
+    tiny_training_set(tmp_path, range(10, 14))
     # A drivable strip through the middle of a 400 m square, as `dataset build` writes it (bits packed per row).
     mask = np.zeros((400, 400), dtype=np.uint8)
     mask[:, 190:210] = 1

@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from conftest import config
+from conftest import config, tiny_training_set
 from trajgraph_ref import cli, train
 from trajgraph_ref.config import GEOM_EDGE_DIM, NODE_TYPES, parse_config
 from trajgraph_ref.graphio import edge_attr_name, edge_index_name, save_graph, validate_graph
@@ -193,14 +193,7 @@ def test_walker_weight_counts_each_nrb_agent_w_times(name):
 
 
 def test_trainer_takes_the_walker_weight_into_its_log_and_settings(tmp_path):
-    raw = copy.deepcopy(config("golden_hg").raw)
-    raw["variant"]["map_ae"] = False
-    raw["train"]["batch"] = 12
-    (tmp_path / "cfg.json").write_text(json.dumps(raw))
-    cfg = parse_config(raw)
-    os.makedirs(tmp_path / "train")
-    for i, s in enumerate(range(3, 7)):
-        save_graph(str(tmp_path / "train" / f"sample-{i:06d}.safetensors"), random_graph(cfg, s, agents=8, segments=40))
+    tiny_training_set(tmp_path, range(3, 7))
     out = tmp_path / "m.pt"
     argv = ["train", "--config", str(tmp_path / "cfg.json"), "--samples", str(tmp_path / "train"), "--epochs", "1",
             "--checkpoint-min", "0", "--log", str(out) + ".log", "-o", str(out)]
