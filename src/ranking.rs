@@ -81,7 +81,8 @@ impl RankScratch {
 
     /// Bytes of its buffers (what [`crate::predictor::MemoryReport::forecasts`] counts for it).
     pub fn heap_bytes(&self) -> usize {
-        8 * (self.dist.capacity() + self.weight.capacity() + self.best.capacity()) + self.taken.capacity()
+        8 * (self.dist.capacity() + self.weight.capacity() + self.best.capacity())
+            + self.taken.capacity()
     }
 }
 
