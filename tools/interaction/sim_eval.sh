@@ -8,16 +8,17 @@
 #   tools/interaction/sim_eval.sh WORKDIR DURATION_S WEIGHTS.tgw [MORE_WEIGHTS.tgw ...]
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-W="${1:?work directory}"; DUR="${2:?duration}"; shift 2
+W="${1:?work directory}"; DUR="${2:?duration}"; FIRST="${3:?weights}"; shift 2
 TG=target/release/trajgraph
 IA=../shared/data/interaction/maps
 mkdir -p "$W"
 weights=()
 for w in "$@"; do weights+=(--weights "$w"); done
-# name, OSM, origin, then the areas' centres ("-": the vehicle lane nearest the map's centre, with seeds 1-3).
+# name, OSM, origin, then the areas' centres ("-": the vehicle lane nearest the map's centre); area i has seed
+# 500 + i. The map pack's anchor table uses the first weight file's settings.
 run() {
     local name="$1" osm="$2" origin="$3"; shift 3
-    "$TG" map compile "$osm" --origin "$origin" --config "${weights[1]}" -o "$W/$name.tgm" >/dev/null
+    "$TG" map compile "$osm" --origin "$origin" --config "$FIRST" -o "$W/$name.tgm" >/dev/null
     local tracks=() i=0 c
     for c in "$@"; do
         i=$((i + 1))

@@ -152,11 +152,9 @@ def compute_losses(cfg: ModelConfig, out: Dict[str, Tensor], g: Graph,
                 score_t = score_t + (hinge.sum(1) / (k - 1)).sum()
             if opts.score in ("ce", "both"):
                 score_t = score_t + F.cross_entropy(score, k_star, reduction="sum")
-        if w_t == 1.0:
-            reg_sum, score_sum, n_agents = reg_sum + reg_t, score_sum + score_t, n_agents + traj.shape[0]
-        else:
-            reg_sum, score_sum = reg_sum + w_t * reg_t, score_sum + w_t * score_t
-            n_agents += w_t * traj.shape[0]
+        # w_t = 1 multiplies exactly: the plain mean's bits.
+        reg_sum, score_sum = reg_sum + w_t * reg_t, score_sum + w_t * score_t
+        n_agents += w_t * traj.shape[0]
     reg = reg_sum / max(n_agents, 1)
     sc = score_sum / max(n_agents, 1)
     total = reg + cfg.loss["w_score"] * sc + cfg.loss["w_yaw"] * yaw

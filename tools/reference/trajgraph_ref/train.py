@@ -481,8 +481,9 @@ def main_train(a) -> int:
             + (f"; {t_zmap[2]} of the {t_zmap[1]} scenes read from {zmap_dir}" if zmap_dir else ""))
     say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
         f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
-        f"relaxed WTA eps {opts.wta_eps}, walker weight {opts.nrb_weight}; augmentation: rotate {'on' if a.rotate else 'off'}, translate std "
-        f"{a.translate_m} m; state every {a.checkpoint_min} min -> {state_path}")
+        f"relaxed WTA eps {opts.wta_eps}, walker weight {opts.nrb_weight}; augmentation: rotate "
+        f"{'on' if a.rotate else 'off'}, translate std {a.translate_m} m; state every {a.checkpoint_min} min -> "
+        f"{state_path}")
     if offroad:
         say(f"off-road penalty: weight {a.offroad_weight}, margin {a.offroad_margin_m} m, {len(offroad.fields)} "
             f"drivable fields (one per distinct mask) for {len(a.samples)} directories")
