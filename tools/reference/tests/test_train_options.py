@@ -252,6 +252,12 @@ def run_train(d, out, *extra):
 def test_training_logs_settings_and_validation_and_resumes_exactly(data, monkeypatch):
     ref = data / "ref.pt"
     run_train(data, ref)
+    # Each epoch line gives the rate that epoch trained at, not the one the schedule moves on to.
+    halved = data / "halved.pt"
+    run_train(data, halved, "--lr-step-epochs", "1")
+    rates = [l.split(", lr ")[1].split(",")[0] for l in open(str(halved) + ".log").read().splitlines()
+             if l.startswith("epoch ")]
+    assert rates == ["1.00e-03", "5.00e-04"]
     log = open(str(ref) + ".log").read()
     assert "AdamW lr 0.001" in log and "weight decay 0.0001 (decoupled)" in log and "score loss ce" in log
     assert "relaxed WTA eps 0.05" in log and "rotate on" in log and "3 validation scenes (of 4)" in log

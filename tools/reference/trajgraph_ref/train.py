@@ -527,6 +527,7 @@ def main_train(a) -> int:
             if pos < len(order) and time.time() - last_save >= 60.0 * a.checkpoint_min:
                 save_state(state_path, state_now())
                 last_save = time.time()
+        lr_used = opt.param_groups[0]["lr"]   # the epoch's own rate, before the schedule moves it on
         sched.step()
         v = f"; val {validation_text(cfg, model, val)}" if val else ""
         tmp = a.output + ".tmp"
@@ -536,7 +537,7 @@ def main_train(a) -> int:
         off = f", off-road {sums['offroad'] / n:.4f}" if offroad else ""
         say(f"epoch {epoch + 1:3d}/{a.epochs}: loss {sums['total'] / n:.4f} (reg {sums['reg'] / n:.4f}, "
             f"score {sums['score'] / n:.4f}, yaw {sums['yaw'] / n:.4f}{off}), {progress['steps']} steps, "
-            f"lr {opt.param_groups[0]['lr']:.2e}, {time.time() - t0:.0f} s{v}")
+            f"lr {lr_used:.2e}, {time.time() - t0:.0f} s{v}")
         epoch, pos = epoch + 1, 0
         progress = new_progress()
         t0 = time.time()
