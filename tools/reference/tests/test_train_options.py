@@ -310,3 +310,30 @@ def test_training_decreases_the_loss(data):
     assert cli.main(argv) == 0
     losses = [float(l.split("loss ")[1].split()[0]) for l in open(str(out) + ".log") if l.startswith("epoch ")]
     assert len(losses) == 6 and losses[-1] < losses[0]
+
+
+def test_warmup_ramps_the_first_steps_and_then_trains_at_the_schedules_rate(data):
+    """--warmup-steps N: step k of the run's first epoch trains at lr * k / N. N = 1 is no warm-up (bit-identical
+    weights); a warm-up longer than the run moves the weights far less than the full rate does, and the schedule
+    is untouched by it (the next epoch's rate, the state's)."""
+    ref = data / "ref.pt"
+    run_train(data, ref)
+    one = data / "one.pt"
+    run_train(data, one, "--warmup-steps", "1")
+    a, b = torch.load(ref, weights_only=True), torch.load(one, weights_only=True)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    init = init_model(parse_config(json.loads((data / "cfg.json").read_text())), 1).state_dict()
+    long = data / "long.pt"
+    run_train(data, long, "--warmup-steps", "100000", "--epochs", "1", "--lr-step-epochs", "1")
+    c = torch.load(long, weights_only=True)
+    run_train(data, data / "full.pt", "--epochs", "1", "--lr-step-epochs", "1")
+    f = torch.load(data / "full.pt", weights_only=True)
+    moved = lambda w: sum(float((w[k] - init[k]).abs().sum()) for k in init)
+    assert 0.0 < moved(c) < 0.01 * moved(f)
+    log = open(str(long) + ".log").read()
+    assert "linear warm-up over the first 100000 steps of epoch 1" in log
+    state = torch.load(str(long) + ".state.pt", weights_only=True)
+    assert state["optimizer"]["param_groups"][0]["lr"] == pytest.approx(5e-4)   # halved after epoch 1, not ramped
+    assert state["settings"]["warmup_steps"] == 100000 and state["warmup_epoch"] == 0
+    with pytest.raises(SystemExit, match="at least 0"):
+        run_train(data, data / "bad.pt", "--warmup-steps", "-1")

@@ -182,6 +182,9 @@ def main(argv=None) -> int:
     s.add_argument("--init-from", metavar="CKPT",
                    help="start a new run from the tensors of CKPT (.pt) that this model shares by name and shape "
                    "(e.g. an HG+SSG+AP model for HG+SSG+AP+MA); the others keep their initial values")
+    s.add_argument("--warmup-steps", type=int, default=0, metavar="N",
+                   help="ramp the lr linearly over the first N steps of the run's first epoch (default 0: none); "
+                   "for runs that start from trained weights with fresh optimiser moments")
     s.add_argument("--ctx-passthrough", action="store_true",
                    help="MA configs, new runs: start map_ctx as a pass-through of the node features (z_map "
                    "columns zero), so that with --init-from the model starts with its source's outputs")

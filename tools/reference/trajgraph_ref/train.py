@@ -61,6 +61,10 @@ Checkpoints and resuming:
 - `--ctx-passthrough` (MA, new runs) sets the map_ctx layers to return the node features unchanged, so that with
   `--init-from` the MA model starts with exactly the outputs of the model it came from (up to rounding) instead of
   having a fresh MLP scramble them; the z_map columns start at zero (passthrough_map_ctx).
+- `--warmup-steps N` ramps the learning rate linearly over the first N optimiser steps of the run's first epoch
+  (step k trains at lr * k / N, then the schedule's lr). A run that starts from trained weights (`--init-from`,
+  `--resume --start-epoch`) starts with fresh AdamW moments: without a warm-up its first steps move every
+  parameter by about the full lr whatever its gradient's size, and undo part of what was learnt.
 - The log (`--log`, appended) gets the options and settings, one line per epoch (losses, learning rate, time, and
   with `--val` the validation metrics of the model and of the constant-velocity baseline: minADE_1, minADE_10,
   minFDE_1, minFDE_10 and MR_10, pooled and per agent type) and a line for each resume.
@@ -396,6 +400,11 @@ def main_train(a) -> int:
                 "wta_eps": opts.wta_eps, "rotate": bool(a.rotate), "translate_m": a.translate_m}
     if opts.nrb_weight != 1.0:  # only when set, so that states written before the option still resume
         settings["nrb_weight"] = opts.nrb_weight
+    warmup = getattr(a, "warmup_steps", 0)
+    if warmup < 0:
+        raise SystemExit(f"--warmup-steps {warmup}: a step count, at least 0")
+    if warmup:  # the warm-up belongs to the epoch the run started at, which a state resume cannot know otherwise
+        settings["warmup_steps"] = warmup
     if encoder is not None:
         settings["map_encoder"] = digest
     if offroad:
@@ -448,12 +457,14 @@ def main_train(a) -> int:
     new_progress = lambda: {"sums": {"total": 0.0, "reg": 0.0, "score": 0.0, "yaw": 0.0, "offroad": 0.0}, "seen": 0,
                             "steps": 0, "epoch_s": 0.0}
     epoch, pos, progress = a.start_epoch, 0, new_progress()
+    warm_epoch = a.start_epoch
     if state:
         model.load_state_dict(state["model"], strict=True)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         epoch, pos, progress = state["epoch"], state["position"], state["progress"]
+        warm_epoch = state.get("warmup_epoch", 0)
         progress["sums"].setdefault("offroad", 0.0)  # states written before the off-road term
     else:
         import warnings
@@ -466,7 +477,7 @@ def main_train(a) -> int:
     def state_now() -> dict:
         return {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "epoch": epoch, "position": pos, "progress": {**progress, "epoch_s": time.time() - t0},
-                "torch_rng": torch.get_rng_state(), "settings": settings}
+                "torch_rng": torch.get_rng_state(), "settings": settings, "warmup_epoch": warm_epoch}
 
     say("options: " + " ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(a).items() if k not in ("cmd", "fn")))
     say(f"train {cfg.name}: {len(graphs)} scenes ({sum(counts)} agents with ground truth) from {len(a.samples)} "
@@ -480,7 +491,9 @@ def main_train(a) -> int:
             f"{1000.0 * t_zmap[0] / max(nodes, 1):.2f} ms per node)"
             + (f"; {t_zmap[2]} of the {t_zmap[1]} scenes read from {zmap_dir}" if zmap_dir else ""))
     say(f"AdamW lr {settings['lr']} betas {opt.defaults['betas']} eps {opt.defaults['eps']} weight decay "
-        f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs; score loss {opts.score}, "
+        f"{a.weight_decay} (decoupled), StepLR x{sched.gamma} every {sched.step_size} epochs"
+        + (f", linear warm-up over the first {warmup} steps of epoch {warm_epoch + 1}" if warmup else "")
+        + f"; score loss {opts.score}, "
         f"relaxed WTA eps {opts.wta_eps}, walker weight {opts.nrb_weight}; augmentation: rotate "
         f"{'on' if a.rotate else 'off'}, translate std {a.translate_m} m; state every {a.checkpoint_min} min -> "
         f"{state_path}")
@@ -522,12 +535,18 @@ def main_train(a) -> int:
                 sums[k] += float(losses[k].detach()) * nn
             progress["seen"] += nn
             progress["steps"] += 1
+            if warmup and epoch == warm_epoch:
+                # The schedule's rate (get_last_lr: StepLR scales the groups' lr, so it is put back below).
+                for g in opt.param_groups:
+                    g["lr"] = sched.get_last_lr()[0] * min(1.0, progress["steps"] / warmup)
             opt.step()
             pos = end
             if pos < len(order) and time.time() - last_save >= 60.0 * a.checkpoint_min:
                 save_state(state_path, state_now())
                 last_save = time.time()
-        lr_used = opt.param_groups[0]["lr"]   # the epoch's own rate, before the schedule moves it on
+        lr_used = sched.get_last_lr()[0]   # the epoch's own rate, before the schedule moves it on
+        for g in opt.param_groups:
+            g["lr"] = lr_used   # after a warm-up longer than the epoch
         sched.step()
         v = f"; val {validation_text(cfg, model, val)}" if val else ""
         tmp = a.output + ".tmp"
