@@ -13,7 +13,8 @@ for d in "$DATA"/val/*/; do args+=(--val "$d"); done
 # START_EPOCH=N: continue from OUT's plain weights after epoch N (fresh optimiser moments) instead of OUT.state.pt,
 # for when the model was kept but not its state (the trainer says so). EXTRA_ARGS: more trainer options, e.g. for
 # the MA model "--map-encoder weights/interaction_ma_ae.pt --zmap-cache DIR" (and "--init-from weights/interaction.pt
-# --ctx-passthrough" on its first run only: a run that resumes a training state or START_EPOCH refuses them).
+# --ctx-passthrough" on its first run only: a run that resumes a training state or START_EPOCH refuses them; a
+# "--warmup-steps N" stays on the command line of a resumed run; docs/interaction.md, "The full model").
 if [ -n "${START_EPOCH:-}" ]; then
     resume=(--resume "$OUT" --start-epoch "$START_EPOCH")
 else
