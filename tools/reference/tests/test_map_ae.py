@@ -342,3 +342,43 @@ def test_ctx_passthrough_starts_the_ma_model_with_its_sources_outputs(ma_data):
     with pytest.raises(SystemExit, match="no map autoencoder"):
         cli.main(["train", "--config", str(d / "no_ma.json"), "--samples", str(d / "train"), "--epochs", "1",
                   "--ctx-passthrough", "-o", str(d / "q.pt")])
+
+
+def test_ctx_passthrough_command_resets_only_the_given_types(ma_data):
+    """`ctx-passthrough --types nrb`: the walkers' map_ctx becomes the pass-through (their outputs no longer depend
+    on their z_map), every other tensor is the checkpoint's; an unknown type or a configuration without MA is
+    refused."""
+    d, cfg = ma_data
+    src = init_model(cfg, 3).state_dict()
+    torch.save(src, d / "trained.pt")
+    out = d / "reset.pt"
+    argv = ["ctx-passthrough", "--config", str(d / "cfg.json"), "--checkpoint", str(d / "trained.pt"), "-o", str(out)]
+    assert cli.main(argv + ["--types", "nrb"]) == 0
+    got = torch.load(out, weights_only=True)
+    assert sorted(got) == sorted(src)
+    assert all(torch.equal(got[k], v) for k, v in src.items() if not k.startswith("map_ctx.nrb."))
+    assert torch.equal(got["map_ctx.nrb.2.weight"], torch.eye(cfg.hidden))
+    assert not torch.equal(src["map_ctx.nrb.2.weight"], torch.eye(cfg.hidden))
+    model = init_model(cfg, 1)
+    model.load_state_dict(got)
+    model.eval()
+    g = load_graph_for_test(d, cfg)
+    outs = []
+    with torch.no_grad():
+        for z_scale in (0.0, 100.0):
+            gz = dict(g)
+            for t in ("rb", "nrb"):
+                n = np.asarray(g[f"{t}.x"]).shape[0]
+                scale = z_scale if t == "nrb" else 1.0
+                gz[ZMAP_KEY.format(t)] = (np.ones((n, cfg.latent_dim)) * scale).astype(np.float32)
+            outs.append(model(gz))
+    nrb_keys = [k for k in outs[0] if k.endswith("_nrb")]
+    assert nrb_keys and all(torch.allclose(outs[0][k], outs[1][k], rtol=1e-4, atol=1e-4) for k in nrb_keys)
+    with pytest.raises(SystemExit, match="no map_ctx for type"):
+        cli.main(argv + ["--types", "bus"])
+    raw = json.loads((d / "cfg.json").read_text())
+    raw["variant"]["map_ae"] = False
+    (d / "no_ma.json").write_text(json.dumps(raw))
+    with pytest.raises(SystemExit, match="no map autoencoder"):
+        cli.main(["ctx-passthrough", "--config", str(d / "no_ma.json"), "--checkpoint", str(d / "trained.pt"),
+                  "--types", "nrb", "-o", str(d / "x.pt")])

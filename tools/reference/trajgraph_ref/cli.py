@@ -191,6 +191,15 @@ def main(argv=None) -> int:
     s.add_argument("-o", "--output", required=True, help="model state dict (.pt), written after every epoch")
     s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_train"]).main_train(a))
 
+    s = sub.add_parser("ctx-passthrough", help="set the map_ctx of some agent types of a trained MA checkpoint to "
+                       "the pass-through (those types then use no map context); every other tensor unchanged")
+    s.add_argument("--config", required=True, help="the checkpoint's model configuration (JSON, with map_ae)")
+    s.add_argument("--checkpoint", required=True, help="trained MA state dict (.pt)")
+    s.add_argument("--types", nargs="+", required=True, metavar="TYPE", help="agent types, e.g. nrb")
+    s.add_argument("-o", "--output", required=True, help="the new state dict (.pt)")
+    s.set_defaults(fn=lambda a: __import__("trajgraph_ref.train", fromlist=["main_ctx_passthrough"])
+                   .main_ctx_passthrough(a))
+
     from .map_ae import DEFAULT_BATCH, DEFAULT_EPOCHS, DEFAULT_PATCHES, PAPER
     s = sub.add_parser("pretrain-ma", help="pretrain the map autoencoder on the patches of MA samples (MODEL.md 4.7)",
                        description="Pretrain the map autoencoder (encoder + mirrored decoder, MSE) on the rb/nrb "

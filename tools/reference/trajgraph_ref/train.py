@@ -306,7 +306,7 @@ def init_partial(model, src: dict, path: str) -> str:
             + (f" ({', '.join(unused[:4])}{', ...' if len(unused) > 4 else ''})" if unused else ""))
 
 
-def passthrough_map_ctx(model) -> str:
+def passthrough_map_ctx(model, types=None) -> str:
     """Sets every map_ctx MLP (Linear(h + latent, h), ReLU, Linear(h, h)) to return its node features unchanged,
     whatever z_map: first layer [I | 0] with bias c, second layer I with bias -c. Its input is a LayerNorm output
     (the last agent, map or fusion layer that updates the type), gamma * x_hat + beta with |x_hat| <= sqrt(h - 1)
@@ -314,13 +314,15 @@ def passthrough_map_ctx(model) -> str:
     input: the ReLU passes all of them and the MLP is the identity up to the rounding of (y + c) - c. An MA model
     initialised from a model without MA (`--init-from`) then starts with that model's outputs, and the z_map
     columns (zero) learn from the first step. Initialisation only: the architecture (MODEL.md) is unchanged.
-    Returns the line for the log."""
+    `types` (default: every agent type) limits it to those types' map_ctx. Returns the line for the log."""
     h = model.cfg.hidden
     bound = math.sqrt(h - 1)
     layers = list(model.agent_stage) + list(model.map_stage) + list(model.fusion_stage)
     shifts = []
     with torch.no_grad():
         for t, seq in model.map_ctx.items():
+            if types is not None and t not in types:
+                continue
             norm = next((l.norms[t] for l in reversed(layers) if t in l.dst_types), None)
             if norm is None:
                 raise SystemExit(f"--ctx-passthrough: no layer before map_ctx updates {t} nodes, so its input is "
@@ -566,4 +568,22 @@ def main_train(a) -> int:
             say(f"stopping after epoch {epoch}: time budget of {a.time_budget_min} min used")
             break
     say(f"done in {(time.time() - start) / 60.0:.1f} min -> {a.output}")
+    return 0
+
+
+def main_ctx_passthrough(a) -> int:
+    """`ctx-passthrough`: a trained MA checkpoint with the map_ctx of the given agent types set to the pass-through
+    (passthrough_map_ctx), every other tensor unchanged: those types then use no map context. For the shipped full
+    model, the walkers' (docs/interaction.md, "The full model")."""
+    cfg = load_config(a.config)
+    if not cfg.map_ae:
+        raise SystemExit(f"ctx-passthrough: {a.config} has no map autoencoder (no map_ctx layers)")
+    model = init_model(cfg, 1)
+    model.load_state_dict(torch.load(a.checkpoint, map_location="cpu", weights_only=True), strict=True)
+    unknown = sorted(set(a.types) - set(model.map_ctx.keys()))
+    if unknown:
+        raise SystemExit(f"ctx-passthrough: no map_ctx for type(s) {', '.join(unknown)} (it has "
+                         f"{', '.join(model.map_ctx.keys())})")
+    print(f"{a.checkpoint} -> {a.output}: {passthrough_map_ctx(model, set(a.types))}")
+    save_pt(model, a.output)
     return 0
