@@ -1,4 +1,4 @@
-//! Zero heap allocations inside the forward pass after initialisation (RELIABILITY.md item 7): a counting global
+//! Zero heap allocations inside the forward pass after initialisation (docs/reliability.md item 7): a counting global
 //! allocator, 1,000 graphs of varying size (empty to the capacity of the test) across every golden config, and a
 //! few paper-sized ones.
 //!

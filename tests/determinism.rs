@@ -1,4 +1,4 @@
-//! Bit-identical outputs (RELIABILITY.md item 8): the same graph 100 times interleaved with other graphs, in two
+//! Bit-identical outputs (docs/reliability.md item 8): the same graph 100 times interleaved with other graphs, in two
 //! engines (different arena addresses). Process restarts: tools/tests/cli.rs.
 
 use std::path::PathBuf;

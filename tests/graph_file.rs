@@ -226,7 +226,7 @@ fn write_is_atomic_and_reads_back() {
     ));
 }
 
-/// RELIABILITY.md item 11: a write that fails part-way leaves the previous file as it was. The temporary file's
+/// docs/reliability.md item 11: a write that fails part-way leaves the previous file as it was. The temporary file's
 /// name is occupied by a directory, so the write fails after the previous output exists.
 #[test]
 fn a_failed_write_leaves_the_previous_file_intact() {

@@ -1,4 +1,4 @@
-//! The `.tgw` weight format: every load path, and a malformed-file corpus generated here (RELIABILITY.md items
+//! The `.tgw` weight format: every load path, and a malformed-file corpus generated here (docs/reliability.md items
 //! 1 and 10): truncation at every header byte, bad lengths, overlapping and out-of-range offsets, overflowing
 //! shapes, misalignment, duplicate names, trailing bytes, NaN/Inf weights, a flipped bit anywhere, a file for
 //! another architecture. Each must be a typed error; none may panic.

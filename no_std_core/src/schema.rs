@@ -52,9 +52,9 @@ impl NodeType {
 /// The graph operator of a relation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Op {
-    /// Edge-enhanced graph convolution (MODEL.md 4.3).
+    /// Edge-enhanced graph convolution (docs/model.md 4.3).
     Egcn,
-    /// GATv2 with PyG semantics (MODEL.md 4.4).
+    /// GATv2 with PyG semantics (docs/model.md 4.4).
     Gatv2,
 }
 
@@ -147,7 +147,7 @@ impl fmt::Display for RelationKey {
     }
 }
 
-/// Message-passing stages (MODEL.md 4.6).
+/// Message-passing stages (docs/model.md 4.6).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
     Agent,

@@ -1,4 +1,4 @@
-//! The anchor table (MODEL.md section 3.3, D8): every start lanelet's anchor paths, after `lanelet2anchors` 0.1.
+//! The anchor table (docs/model.md section 3.3, D8): every start lanelet's anchor paths, after `lanelet2anchors` 0.1.
 //! It depends on the map and four anchor settings only, so `trajgraph map compile` computes it once and stores it in
 //! the map pack (`super::pack`); per frame only matching, selection and edges run (`crate::scene::anchors`).
 //! This module holds the table's data; `super::anchor_paths` builds it from a compiled map, as follows.

@@ -1,4 +1,4 @@
-//! The ten binary raster layers of MODEL.md D15, sampled as heading-up patches around an agent.
+//! The ten binary raster layers of docs/model.md D15, sampled as heading-up patches around an agent.
 //!
 //! Two ways to make a patch, both from the pack's vector primitives (polygons, and polylines widened to
 //! [`LINE_WIDTH_M`]):

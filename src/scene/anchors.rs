@@ -1,4 +1,4 @@
-//! Per-frame anchors (MODEL.md section 3.3, D8): matching of each rb agent, the selection of K anchors from the
+//! Per-frame anchors (docs/model.md section 3.3, D8): matching of each rb agent, the selection of K anchors from the
 //! map's stored table ([`crate::map::anchor_table`]) and the anchor-k edges.
 //!
 //! - **Selection** (D8, no random draw): K anchors apportioned over the matched lanelets by largest remainder of

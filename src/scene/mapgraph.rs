@@ -1,5 +1,5 @@
 //! What the graph builder derives from a compiled map once, at start-up: the segment successor relation and its
-//! dilations (MODEL.md: `suc-i`, segment -> its i-th successor along the driving direction, across lanelet
+//! dilations (docs/model.md: `suc-i`, segment -> its i-th successor along the driving direction, across lanelet
 //! boundaries, branches fanning out), the left/right neighbour segments, centre-line arc lengths for
 //! projections, and per-vertex routing adjacency.
 

@@ -1,4 +1,4 @@
-//! From agent states and a map to the heterogeneous graph (MODEL.md section 3), inside the prediction path.
+//! From agent states and a map to the heterogeneous graph (docs/model.md section 3), inside the prediction path.
 //!
 //! - [`Frame`] / [`AgentState`]: what the vehicle software hands in every frame (map frame, SI units);
 //! - [`history::History`]: per-track observations, resampled to the model's 0.5 s grid;

@@ -1,4 +1,4 @@
-//! The semantic scene graph (MODEL.md section 3.1, D6, D7), per history step, between the agent nodes of that
+//! The semantic scene graph (docs/model.md section 3.1, D6, D7), per history step, between the agent nodes of that
 //! step.
 //!
 //! 1. Projection identities: every agent node is matched to lanelets (Lanelet2's probabilistic matching with an

@@ -1,4 +1,4 @@
-//! Prediction metrics of MODEL.md section 8, with the nuScenes devkit's semantics (`eval/prediction/metrics.py`,
+//! Prediction metrics of docs/model.md section 8, with the nuScenes devkit's semantics (`eval/prediction/metrics.py`,
 //! config `predict_2020_icra.json`): minADE_k, minFDE_k, MR_2,k for any k and the off-road rate.
 //!
 //! - Modes are sorted by probability, descending (the devkit's `argsort` then flip: among equal probabilities the

@@ -12,7 +12,7 @@
 //! - connector lanelets through junctions with `virtual` bounds (they overlap, so the routing graph has
 //!   conflicting relations), joined to the arms by shared nodes (successor relations);
 //! - stop lines, traffic lights and right-of-way regulatory elements; crosswalks, walkways, a bicycle lane, a
-//!   parking area and a traffic island (the raster layers of MODEL.md D15).
+//!   parking area and a traffic island (the raster layers of docs/model.md D15).
 //!
 //! The seed varies lane counts, lane widths, arm angles and lengths, the roundabout's radius and arm count and the
 //! highway's curvature. Same kind and seed, same file, byte for byte.

@@ -14,7 +14,7 @@ pub mod fields;
 
 use fields::{Rule, Slot};
 
-/// Raw features per node: x, y and a velocity or a direction (MODEL.md section 2).
+/// Raw features per node: x, y and a velocity or a direction (docs/model.md section 2).
 pub const NODE_FEATURE_DIM: usize = 4;
 /// Default geometric edge feature `[|d|, dx, dy]`.
 pub const GEOM_EDGE_DIM: usize = 3;
@@ -63,7 +63,7 @@ impl ConvLayer {
     }
 }
 
-/// The map autoencoder's encoder (MODEL.md 4.7, D14).
+/// The map autoencoder's encoder (docs/model.md 4.7, D14).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MapEncoderConfig {
     pub channels: u32,
@@ -98,7 +98,7 @@ pub struct TrafficInfoConfig {
     pub max_edges: u32,
 }
 
-/// Semantic scene graph matching and path search (MODEL.md 3.1, D6).
+/// Semantic scene graph matching and path search (docs/model.md 3.1, D6).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SsgConfig {
     pub match_kappa: f64,
@@ -108,7 +108,7 @@ pub struct SsgConfig {
     pub max_path_m: f64,
 }
 
-/// Anchor path generation (MODEL.md 3.3, D8).
+/// Anchor path generation (docs/model.md 3.3, D8).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AnchorConfig {
     pub length_m: f64,
@@ -124,7 +124,7 @@ pub struct AnchorConfig {
     pub simplify_tol_m: f64,
 }
 
-/// Graph-building parameters (MODEL.md section 3, D4-D9). The class table stays in the JSON text.
+/// Graph-building parameters (docs/model.md section 3, D4-D9). The class table stays in the JSON text.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct GraphConfig {
     pub segment_max_m: f64,
@@ -136,7 +136,7 @@ pub struct GraphConfig {
     pub anchors: AnchorConfig,
 }
 
-/// Loss weights and parameters (MODEL.md section 6).
+/// Loss weights and parameters (docs/model.md section 6).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LossConfig {
     pub smooth_l1_beta: f32,
@@ -432,7 +432,7 @@ const fn conv(
 const NO_LAYER: ConvLayer = conv(0, 0, 0, 0, 0, 0, 0);
 
 impl ModelConfig {
-    /// The paper-sized default of MODEL.md section 10 (identical to `tools/reference/configs/paper.json`).
+    /// The paper-sized default of docs/model.md section 10 (identical to `tools/reference/configs/paper.json`).
     pub const fn paper() -> ModelConfig {
         let mut layers = [NO_LAYER; MAX_CONV_LAYERS];
         layers[0] = conv(10, 32, 4, 2, 1, 128, 64);

@@ -1,7 +1,7 @@
 //! CRC-64/XZ (ECMA-182 polynomial, reflected, init and xor-out all ones), slice-by-8.
 //!
 //! A 64-bit CRC detects every single-bit error and every burst of up to 64 bits, which is what the weight file's
-//! integrity check promises (RELIABILITY.md item 10). Check value: `crc64(b"123456789") == 0x995DC9BBDF1939FA`.
+//! integrity check promises (docs/reliability.md item 10). Check value: `crc64(b"123456789") == 0x995DC9BBDF1939FA`.
 
 const POLY: u64 = 0xC96C_5795_D787_0F42;
 

@@ -1,4 +1,4 @@
-//! Convolution by im2col + GEMM, channels-last, for the map encoder (MODEL.md 4.7, D14).
+//! Convolution by im2col + GEMM, channels-last, for the map encoder (docs/model.md 4.7, D14).
 //!
 //! Activations are `[px * px, ch]` (pixel-major, channels contiguous: HWC). For an output pixel `(oy, ox)` the
 //! im2col row holds, for `ky, kx` in `0..k`, the `ch` channels of input pixel `(oy*s - p + ky, ox*s - p + kx)`, or

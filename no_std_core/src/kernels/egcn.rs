@@ -1,4 +1,4 @@
-//! Edge-enhanced graph convolution (MODEL.md 4.3, D2) over destination-sorted CSR edges.
+//! Edge-enhanced graph convolution (docs/model.md 4.3, D2) over destination-sorted CSR edges.
 //!
 //! Contract, for destination `i` with incoming edges `j -> i`:
 //! `out_i = W_root h_i + [deg_i > 0] (mean_j (W_m [h_j ; e_ji]) + b_m)`.

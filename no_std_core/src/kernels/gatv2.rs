@@ -1,4 +1,4 @@
-//! GATv2 with PyTorch Geometric's exact semantics (MODEL.md 4.4: `GATv2Conv`, add_self_loops = False,
+//! GATv2 with PyTorch Geometric's exact semantics (docs/model.md 4.4: `GATv2Conv`, add_self_loops = False,
 //! edge_dim = H, share_weights = False, concat, bias), fused per destination.
 //!
 //! For destination `i` with edges `j -> i` (CSR row `i`), per head `h` of `C` channels:

@@ -5,7 +5,7 @@
 //! 8-lane order. Scratch: none.
 //!
 //! [`residual_relu_norm`] is `h = LayerNorm(h + ReLU(delta))`, the update after every heterogeneous layer
-//! (MODEL.md 4.5, D3).
+//! (docs/model.md 4.5, D3).
 
 use super::act::sqrt;
 

@@ -1,4 +1,4 @@
-//! The forward pass (MODEL.md section 4) for every variant, over one planned arena. Allocation-free.
+//! The forward pass (docs/model.md section 4) for every variant, over one planned arena. Allocation-free.
 //!
 //! [`forward`] checks the inputs, carves the arena and runs the configuration's [`Schedule`] on the CPU executor
 //! (`CpuSteps`, one method or function per [`Step`]). Order (the schedule's): input checks -> CSR of every relation (destination-sorted, compact source and active destination lists

@@ -33,7 +33,7 @@ impl Capacity {
     }
 
     /// Bounds every relation can be shown to respect for scenes of `agents` and `map_nodes`, from the graph rules
-    /// of the configuration (MODEL.md section 3): temporal and merge edges by the node count, social edges by full
+    /// of the configuration (docs/model.md section 3): temporal and merge edges by the node count, social edges by full
     /// connection per step (twice that for the SSG, which adds reverse edges), agent-map edges by their neighbour limits, map relations by `fanout^i` successors
     /// (and at most 2 neighbours for left/right), anchors by `anchor_segments` per rb agent.
     pub fn for_scene(

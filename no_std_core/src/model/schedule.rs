@@ -11,7 +11,7 @@
 //! [`Step::weights`] which weight groups (typed handles of `manifest::layout`) define it, so that it knows what
 //! to upload where. Every tensor of the manifest belongs to exactly one step (tested).
 //!
-//! The order (MODEL.md section 4): `Edges` for every relation (CSR and edge-MLP hidden layer) -> `Embed` per node
+//! The order (docs/model.md section 4): `Edges` for every relation (CSR and edge-MLP hidden layer) -> `Embed` per node
 //! type -> `Hetero` layers of the Agent, Map and Fusion stages -> `MapContext` (MA) -> `Hetero` layers of Merge ->
 //! `Gather` (the agents' current rows) -> `Anchors` (AP) -> `Decode`.
 

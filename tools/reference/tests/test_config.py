@@ -22,7 +22,7 @@ def test_paper_config_matches_model_md():
     assert [(l.out_ch, l.out_px) for l in c.ma_layers] == [(32, 64), (64, 32), (128, 16), (128, 8), (128, 4), (128, 1)]
     assert c.latent_dim == 128
     macs = sum(l.out_ch * l.out_px ** 2 * l.in_ch * l.kernel ** 2 for l in c.ma_layers)
-    assert 0.10e9 < macs < 0.12e9  # MODEL.md: about 0.11 G multiply-adds per patch
+    assert 0.10e9 < macs < 0.12e9  # docs/model.md: about 0.11 G multiply-adds per patch
     rels = c.all_relations()
     assert len(rels) == 4 + 4 + 14 + 4 + 2 + 10
     assert len({r.key for r in rels}) == len(rels)

@@ -1,4 +1,4 @@
-"""eGCN and GATv2 checked against direct per-edge formulas (MODEL.md 4.3, 4.4) on tiny hand-made graphs.
+"""eGCN and GATv2 checked against direct per-edge formulas (docs/model.md 4.3, 4.4) on tiny hand-made graphs.
 
 The hand-made graph has an isolated destination, duplicate edges, a self edge and one destination taking most
 edges; this is where a misreading of PyG's semantics (which projection is the message, where the bias goes, the

@@ -1,4 +1,4 @@
-"""Edge-enhanced graph convolution (MODEL.md section 4.3, decision D2).
+"""Edge-enhanced graph convolution (docs/model.md section 4.3, decision D2).
 
 For a destination node i with incoming edges j -> i of one relation:
 

@@ -1,5 +1,5 @@
 """Reference evaluation: the PyTorch model on `dataset build` samples, with the nuScenes devkit's metric semantics
-(MODEL.md section 8), and the comparison with the engine's `trajgraph eval --details`.
+(docs/model.md section 8), and the comparison with the engine's `trajgraph eval --details`.
 
     python -m trajgraph_ref eval --config C.json --checkpoint M.pt --samples DIR [--samples DIR ...] [--json] \\
         [--engine-details ENGINE.json]

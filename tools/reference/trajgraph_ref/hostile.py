@@ -1,4 +1,4 @@
-"""Hostile checkpoints for the converter's tests (RELIABILITY.md item 2).
+"""Hostile checkpoints for the converter's tests (docs/reliability.md item 2).
 
 Every file looks like a `torch.save` archive (a top folder with data.pkl, data/<key>, byteorder, version), and each
 carries one attack. Pickle payloads are written opcode by opcode so that they are exactly what an attacker would

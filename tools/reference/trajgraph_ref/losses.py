@@ -1,4 +1,4 @@
-"""Training losses of MODEL.md section 6: L = L_reg + w_score L_score + w_yaw L_yaw.
+"""Training losses of docs/model.md section 6: L = L_reg + w_score L_score + w_yaw L_yaw.
 
 Every term is a mean over the agents that take part in it: agents with at least one valid future step for the
 regression and score terms (rb and nrb pooled), rb agents with anchors for the yaw term.

@@ -1,4 +1,4 @@
-"""The map autoencoder (MODEL.md section 4.7, paper section "Map Autoencoder"): pretraining and the frozen encoder.
+"""The map autoencoder (docs/model.md section 4.7, paper section "Map Autoencoder"): pretraining and the frozen encoder.
 
     python -m trajgraph_ref pretrain-ma --config C.json --samples DIR [--samples DIR ...] [--patches N] \\
         [--epochs E] [--lr 2e-4] [--batch B] [--seed S] [--threads T] [--log F] [--resume-state auto] -o ma.pt

@@ -1,4 +1,4 @@
-"""The HG+SSG+AP+MA network of MODEL.md section 4, in torch and torch_geometric.
+"""The HG+SSG+AP+MA network of docs/model.md section 4, in torch and torch_geometric.
 
 State-dict names are part of the contract with the converter (docs/weight-format.md lists the mapping):
 

@@ -1,4 +1,4 @@
-"""Off-road penalty for training (a deviation from MODEL.md section 6, off unless `train --offroad-weight W` > 0).
+"""Off-road penalty for training (a deviation from docs/model.md section 6, off unless `train --offroad-weight W` > 0).
 
 The evaluation counts a vehicle mode as off-road when any point of its smoothed path leaves the sample directory's
 drivable mask (evaluate.off_road). Recorded vehicles do so rarely: 2.0% of the validation vehicles' true futures

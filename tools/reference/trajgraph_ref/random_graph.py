@@ -18,7 +18,7 @@ from .graphio import Graph, edge_attr_name, edge_index_name, pack_patches
 
 
 def geom_attr(pos_src: np.ndarray, pos_dst: np.ndarray) -> np.ndarray:
-    """Default edge feature [|d|, dx, dy] with d = p_src - p_dst (MODEL.md section 3)."""
+    """Default edge feature [|d|, dx, dy] with d = p_src - p_dst (docs/model.md section 3)."""
     d = (pos_src - pos_dst).astype(np.float64)
     return np.concatenate([np.linalg.norm(d, axis=1, keepdims=True), d], axis=1).astype(np.float32)
 

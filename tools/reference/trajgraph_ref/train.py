@@ -1,4 +1,4 @@
-"""Training (MODEL.md section 7) on sample directories written by `trajgraph dataset build`.
+"""Training (docs/model.md section 7) on sample directories written by `trajgraph dataset build`.
 
     python -m trajgraph_ref train --config C.json --samples DIR [--samples DIR ...] [--val DIR [--val-max N]] \\
         --epochs 40 --seed 1 -o model.pt [--log train.log] [--time-budget-min M] [--resume-state auto] \\
@@ -22,7 +22,7 @@
   that a later run reads them instead of running the encoder again (INTERACTION, 419,707 agent nodes: 1,261 s of
   encoder time on two threads, then 15 s to read them back; map_ae.cache_zmap_on_disk).
 
-Deviations from MODEL.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
+Deviations from docs/model.md sections 6 and 7 (each a command-line flag; the configuration file is unchanged):
 - Optimiser: AdamW (decoupled weight decay, `--weight-decay`, default 1e-4) instead of Adam with the config's L2
   term of 5e-3, which shrank the weights to a fraction of their initial norm. lr and its StepLR schedule come from
   the config's `train` block unless `--lr` / `--lr-step-epochs` override them.
@@ -313,7 +313,7 @@ def passthrough_map_ctx(model, types=None) -> str:
     for h features, so c = max(|gamma| sqrt(h - 1) - beta, 0) + 1 keeps every hidden unit above zero for every
     input: the ReLU passes all of them and the MLP is the identity up to the rounding of (y + c) - c. An MA model
     initialised from a model without MA (`--init-from`) then starts with that model's outputs, and the z_map
-    columns (zero) learn from the first step. Initialisation only: the architecture (MODEL.md) is unchanged.
+    columns (zero) learn from the first step. Initialisation only: the architecture (docs/model.md) is unchanged.
     `types` (default: every agent type) limits it to those types' map_ctx. Returns the line for the log."""
     h = model.cfg.hidden
     bound = math.sqrt(h - 1)
@@ -349,9 +349,9 @@ def main_train(a) -> int:
     if passthrough and not cfg.map_ae:
         raise SystemExit("--ctx-passthrough: the configuration has no map autoencoder (no map_ctx layers)")
     if cfg.map_ae and not ma_path:
-        raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (MODEL.md section 7); give its "
-                         "weights with --map-encoder MA.pt (from `python -m trajgraph_ref pretrain-ma`), or train a "
-                         "configuration without map_ae")
+        raise SystemExit(f"{a.config}: the map autoencoder is pretrained and frozen (docs/model.md section 7); give "
+                         "its weights with --map-encoder MA.pt (from `python -m trajgraph_ref pretrain-ma`), or train "
+                         "a configuration without map_ae")
     if ma_path and not cfg.map_ae:
         raise SystemExit(f"--map-encoder: {a.config} has no map autoencoder (variant.map_ae is off)")
     files = sample_files(a.samples)
