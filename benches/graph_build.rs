@@ -2,6 +2,8 @@
 //! scenes of the engine benchmark, on Lanelet2's example map with simulated traffic and the paper configuration;
 //! then the median time of each part (history, map crop and edges, agent-map edges, SSG, anchors, patches).
 
+#[path = "../tests/support/data.rs"]
+mod data;
 #[path = "support/frames.rs"]
 mod support;
 
@@ -15,14 +17,12 @@ use trajgraph_tools::simulate::{simulate, TrafficSpec};
 use trajgraph_tools::tracks::frame;
 
 fn bench(c: &mut Criterion) {
+    let Some(osm) = data::example_map() else {
+        return;
+    };
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let cfg = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
-    let map = compile_osm_file(
-        &root.join("../shared/data/lanelet2/mapping_example.osm"),
-        Some((49.0, 8.4)),
-        &CompileOptions::default(),
-    )
-    .unwrap();
+    let map = compile_osm_file(&osm, Some((49.0, 8.4)), &CompileOptions::default()).unwrap();
     let t = std::time::Instant::now();
     let mut b = GraphBuilder::new(
         map,

@@ -3,16 +3,19 @@
 //! global raster built once). Prints the pack size and the global raster's memory alongside.
 
 use std::hint::black_box;
-use std::path::PathBuf;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use trajgraph::map::raster::{render_patch, GlobalRaster, PatchScratch, PatchSpec};
 use trajgraph::map::{compile_osm, pack, CompileOptions};
 
+#[path = "../tests/support/data.rs"]
+mod data;
+
 fn bench_maps(c: &mut Criterion) {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/lanelet2/mapping_example.osm");
-    let osm = std::fs::read(&path).expect("the example map (../shared/data/lanelet2)");
+    let Some(path) = data::example_map() else {
+        return;
+    };
+    let osm = std::fs::read(&path).expect("the example map is readable");
     let origin = Some((49.0, 8.4));
     let opts = CompileOptions::default();
     c.bench_function("map/compile mapping_example.osm", |b| {

@@ -3,6 +3,8 @@
 //! typical (32 agents) and capacity (128 agents) scenes. Beside it, the same frames computed from scratch (latent
 //! reuse off), so the printed ratio is what frame-to-frame reuse buys.
 
+#[path = "../tests/support/data.rs"]
+mod data;
 #[path = "support/frames.rs"]
 mod support;
 
@@ -19,11 +21,14 @@ use trajgraph_tools::synthetic::synthetic_weights;
 use trajgraph_tools::tracks::frame;
 
 fn bench(c: &mut Criterion) {
+    let Some(osm) = data::example_map() else {
+        return;
+    };
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let cfg = ConfigFile::load(&root.join("tools/reference/configs/paper.json")).unwrap();
     let t = Instant::now();
     let map = compile_osm_file(
-        &root.join("../shared/data/lanelet2/mapping_example.osm"),
+        &osm,
         Some((49.0, 8.4)),
         &CompileOptions {
             anchors: Some(cfg.config.graph.anchors),

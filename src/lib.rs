@@ -64,6 +64,7 @@ pub mod config;
 #[allow(unsafe_code)]
 pub mod cpu;
 pub mod engine;
+pub mod filekind;
 #[cfg(feature = "wgpu")]
 pub mod gpu;
 pub mod graph;

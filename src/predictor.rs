@@ -64,7 +64,7 @@ use crate::map::raster::{render_patch, PatchScratch, PatchSpec};
 use crate::ranking::{rank_modes, RankError, RankScratch, Ranking};
 use crate::scene::builder::{BuilderOptions, GraphBuilder};
 use crate::scene::history::{FrameReport, HistoryOptions};
-use crate::scene::{Frame, SceneError};
+use crate::scene::{AgentState, Frame, SceneError};
 use crate::weights::{Weights, WeightsError};
 
 /// Sizes and policies of a [`Predictor`].
@@ -92,6 +92,10 @@ pub struct PredictorOptions {
     /// convention) or by expected displacement ([`Ranking::ExpectedAde`], for a planner that takes the first
     /// mode or few; [`crate::ranking`]). Changeable later with [`Predictor::set_ranking`].
     pub ranking: Ranking,
+    /// For [`Predictor::open`] with a Lanelet2 OSM file as the map: the origin LAT,LON of the UTM frame it is
+    /// projected to (`None`: the nodes' `local_x`/`local_y` tags, as the C ABI's `has_origin = 0`). Map packs
+    /// store their own frame and ignore it.
+    pub osm_origin: Option<(f64, f64)>,
 }
 
 impl Default for PredictorOptions {
@@ -104,6 +108,7 @@ impl Default for PredictorOptions {
             threads: 1,
             backend: Backend::Cpu,
             ranking: Ranking::Probability,
+            osm_origin: None,
         }
     }
 }
@@ -745,15 +750,19 @@ impl Predictor {
         }
     }
 
-    /// [`Predictor::new`] from files: a map pack (`.tgm`, validated completely) and a weight file (`.tgw`, read
-    /// and validated completely; see [`Weights::open`]).
+    /// [`Predictor::new`] from files: a map, a pack (`.tgm`, validated completely) or a Lanelet2 OSM file
+    /// (compiled in memory with the model's anchor table, projected with [`PredictorOptions::osm_origin`]), and
+    /// a weight file (`.tgw`, read and validated completely; see [`Weights::open`]). Files are told apart by their
+    /// first bytes: a file of another kind (a checkpoint as the weights, the weights as the map) is an error that
+    /// says what it is and what was expected.
     pub fn open(
         map: &Path,
         weights: &Path,
         opts: PredictorOptions,
     ) -> Result<Predictor, PredictorError> {
-        let m = crate::map::pack::open(map).map_err(PredictorError::Map)?;
         let w = Weights::open(weights).map_err(PredictorError::Weights)?;
+        let m = crate::map::open_for_model(map, opts.osm_origin, &w.config().graph.anchors)
+            .map_err(PredictorError::Map)?;
         Predictor::new(m, w, opts)
     }
 
@@ -776,8 +785,20 @@ impl Predictor {
     /// Adds the tracked objects of one frame. A frame not newer than the previous one, or with a repeated id, is
     /// refused and changes nothing.
     pub fn push(&mut self, frame: &Frame<'_>) -> Result<PushReport, PredictorError> {
+        self.push_with(frame.timestamp_us, frame.agents.len(), |i| frame.agents[i])
+    }
+
+    /// [`Predictor::push`] over `n` agents given by `agent(i)`, for agents that are not a slice of [`AgentState`]
+    /// (the C ABI reads its callers' arrays in place): `agent` is called several times per agent and must give
+    /// the same state each time.
+    pub fn push_with<'a>(
+        &mut self,
+        timestamp_us: i64,
+        n: usize,
+        agent: impl Fn(usize) -> AgentState<'a>,
+    ) -> Result<PushReport, PredictorError> {
         let t = Instant::now();
-        let r = self.builder.push(frame)?;
+        let r = self.builder.push_with(timestamp_us, n, agent)?;
         self.times.push = t.elapsed().as_secs_f64();
         self.pushed = true;
         Ok(r)

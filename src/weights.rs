@@ -36,6 +36,12 @@ pub enum WeightsError {
     ConfigJson(ConfigFileError),
     /// The stored config JSON and the stored config record disagree.
     ConfigMismatch,
+    /// The file is not a weight file but another kind the engine knows (a checkpoint, a map, a configuration):
+    /// `found` is what its first bytes say ([`crate::filekind`]).
+    WrongKind {
+        path: String,
+        found: crate::filekind::FileKind,
+    },
 }
 
 impl fmt::Display for WeightsError {
@@ -47,6 +53,11 @@ impl fmt::Display for WeightsError {
             WeightsError::ConfigMismatch => {
                 write!(f, "stored config JSON and config record disagree")
             }
+            WeightsError::WrongKind { path, found } => write!(
+                f,
+                "{path}: expected an engine weight file (.tgw, from `trajgraph convert`); this is {found}{}",
+                found.weights_hint()
+            ),
         }
     }
 }
@@ -109,6 +120,20 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> WeightsError + '_ {
 
 const PAGE: usize = 4096;
 
+/// Refuses a file that is recognisably of another kind (a PyTorch checkpoint, a map, a configuration) with a
+/// [`WeightsError::WrongKind`] that names it; anything else goes to the format's own checks (a weight file with a
+/// damaged magic is still reported by the format as such).
+fn check_kind(bytes: &[u8], path: &Path) -> Result<(), WeightsError> {
+    use crate::filekind::{sniff_bytes, FileKind};
+    match sniff_bytes(&bytes[..bytes.len().min(crate::filekind::SNIFF_BYTES)]) {
+        FileKind::Weights | FileKind::Unknown(_) => Ok(()),
+        found => Err(WeightsError::WrongKind {
+            path: path.display().to_string(),
+            found,
+        }),
+    }
+}
+
 /// A page-aligned anonymous map of `len` bytes (at least one), pre-faulted (MAP_POPULATE): the kernel maps the
 /// pages in one go instead of one fault per page while it is filled.
 fn anon_map(len: usize, path: &Path) -> Result<MmapMut, WeightsError> {
@@ -153,6 +178,7 @@ impl Weights {
             });
         }
         let map = buf.make_read_only().map_err(io_err(path))?;
+        check_kind(&map[..len], path)?;
         Self::from_map(map, len)
     }
 
@@ -169,12 +195,14 @@ impl Weights {
         let len = f.metadata().map_err(io_err(path))?.len() as usize;
         // SAFETY: the caller guarantees that the file is not modified or truncated while mapped.
         let map = unsafe { MmapOptions::new().populate().map(&f) }.map_err(io_err(path))?;
+        check_kind(&map[..len.min(map.len())], path)?;
         Self::from_map(map, len)
     }
 
     /// Validates a weight file held in memory (copied into an aligned map).
     pub fn from_bytes(bytes: &[u8]) -> Result<Weights, WeightsError> {
         let path = Path::new("<memory>");
+        check_kind(bytes, path)?;
         let mut buf = anon_map(bytes.len(), path)?;
         buf[..bytes.len()].copy_from_slice(bytes);
         Self::from_map(buf.make_read_only().map_err(io_err(path))?, bytes.len())

@@ -148,3 +148,21 @@ fn development_code_stays_out_of_the_runtime() {
         .expect("a [dependencies] table");
     assert!(!deps.contains("trajgraph-tools"), "{deps}");
 }
+
+/// Issue 38 item 10: a Rust crate that depends on `trajgraph` compiled the 44 MB static library and the shared
+/// library too, because `[lib]` listed them. The C libraries are built on request (`cargo rustc --crate-type`,
+/// examples/c/Makefile); `[lib]` is an rlib only.
+#[test]
+fn a_rust_dependent_compiles_no_c_library() {
+    let manifest =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("Cargo.toml")).unwrap();
+    let lib = manifest
+        .split("\n[")
+        .find(|s| s.starts_with("lib]"))
+        .expect("a [lib] section");
+    let types: Vec<&str> = lib
+        .lines()
+        .filter(|l| l.trim_start().starts_with("crate-type"))
+        .collect();
+    assert_eq!(types, ["crate-type = [\"rlib\"]"], "{lib}");
+}

@@ -572,3 +572,242 @@ fn a_predictor_from_caller_memory_equals_one_from_files() {
         tg_predictor_destroy(q);
     }
 }
+
+/// Issue 38 items 5 and 7: one capacity policy in Rust and C. 40 cars on the demo map, 2 far off it, with 16 track
+/// slots: both sides track the 16 nearest the focus (in whatever order the frame lists them), leave the off-map
+/// ones out, count the rest, and forecast the same bits; no frame is refused for its size. A frame whose
+/// timestamps are milliseconds read as microseconds is used and flagged on both sides.
+#[test]
+fn over_max_tracks_rust_and_c_keep_the_same_nearest_agents() {
+    let mut o = demo_options();
+    o.max_tracks = 16;
+    let p = open_demo(&o);
+    let w = || Weights::open(&root().join("weights/demo.tgw")).unwrap();
+    let map = trajgraph::map::open_for_model(
+        &root().join("weights/demo-map.osm"),
+        Some((49.0, 8.4)),
+        &w().config().graph.anchors,
+    )
+    .unwrap();
+    // Cars on every 19th segment's start point, heading along it; the focus at the first one.
+    let cars: Vec<[f64; 3]> = map
+        .segment
+        .iter()
+        .step_by(19)
+        .take(40)
+        .map(|s| [s[0], s[1], (s[3] - s[1]).atan2(s[2] - s[0])])
+        .collect();
+    assert_eq!(cars.len(), 40);
+    let focus = [cars[0][0], cars[0][1]];
+    let mut rust = Predictor::new(
+        map,
+        w(),
+        PredictorOptions {
+            max_tracks: 16,
+            ..PredictorOptions::default()
+        },
+    )
+    .unwrap();
+    rust.set_focus(Some(focus));
+    // SAFETY: live handle.
+    assert_eq!(
+        unsafe { tg_predictor_set_focus(p, 1, focus[0], focus[1]) },
+        TgStatus::Ok
+    );
+    let state = |id: i64, c: [f64; 3], dx: f64| AgentState {
+        id,
+        class: "car",
+        x: c[0] + dx,
+        y: c[1],
+        vx: 5.0 * c[2].cos(),
+        vy: 5.0 * c[2].sin(),
+        yaw: c[2],
+        length: 4.5,
+        width: 1.8,
+    };
+    let frames = CFrames::new();
+    let (mut got, mut want) = (Vec::new(), Vec::new());
+    let mut path = vec![TgPose::default(); 12];
+    let mut ids = vec![0i64; 256];
+    for (k, t_us) in [0i64, 100_000, 200_000].into_iter().enumerate() {
+        let mut states: Vec<AgentState> = cars
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| state(i as i64, c, 0.5 * k as f64))
+            .collect();
+        states.push(state(100, cars[0], 5_000.0));
+        states.push(state(101, cars[1], -5_000.0));
+        let r = rust.push(&frame(t_us / 1000, &states)).unwrap();
+        // The ABI gets the frame in reverse order: the kept agents must not depend on it.
+        states.reverse();
+        let mut cstates = Vec::new();
+        frames.c_states(&states, &mut cstates);
+        let mut report = TgPushReport::default();
+        // SAFETY: live handle; cstates and its class strings outlive the call.
+        let s = unsafe { tg_predictor_push(p, t_us, cstates.as_ptr(), cstates.len(), &mut report) };
+        assert_eq!(s, TgStatus::Ok, "{}", last_error());
+        assert_eq!(
+            (r.accepted, r.untracked, r.off_map),
+            (16, 24, 2),
+            "frame {k}"
+        );
+        assert_eq!(
+            (
+                report.accepted as usize,
+                report.untracked as usize,
+                report.off_map as usize,
+                report.interval_us,
+                report.implausible_interval
+            ),
+            (r.accepted, r.untracked, r.off_map, r.interval_us, 0)
+        );
+    }
+    let f = rust.predict().unwrap();
+    let mut kept: Vec<i64> = f.iter().map(|a| a.track_id()).collect();
+    kept.sort_unstable();
+    let mut nearest: Vec<(f64, i64)> = cars
+        .iter()
+        .enumerate()
+        .map(|(i, c)| ((c[0] - focus[0]).hypot(c[1] - focus[1]), i as i64))
+        .collect();
+    nearest.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    let mut want_ids: Vec<i64> = nearest[..16].iter().map(|&(_, i)| i).collect();
+    want_ids.sort_unstable();
+    assert_eq!(kept, want_ids, "the 16 nearest the focus are tracked");
+    let mut fi = TgFrameInfo::default();
+    // SAFETY: live handle.
+    assert_eq!(unsafe { tg_predictor_predict(p, &mut fi) }, TgStatus::Ok);
+    read_all(p, fi.num_agents as usize, &mut got, &mut path, &mut ids);
+    rust_bits(&rust, &mut want);
+    assert_eq!(
+        got, want,
+        "the ABI and the Rust API forecast different bits"
+    );
+    // Milliseconds read as microseconds: 100 "µs" after the last frame. Used, and flagged on both sides.
+    let one = [state(0, cars[0], 2.0)];
+    let r = rust.push_with(200_100, 1, |_| one[0]).unwrap();
+    assert_eq!((r.interval_us, r.implausible_interval), (100, true));
+    let mut cone = Vec::new();
+    frames.c_states(&one, &mut cone);
+    let mut report = TgPushReport::default();
+    // SAFETY: as above.
+    let s = unsafe { tg_predictor_push(p, 200_100, cone.as_ptr(), 1, &mut report) };
+    assert_eq!(s, TgStatus::Ok, "{}", last_error());
+    assert_eq!((report.interval_us, report.implausible_interval), (100, 1));
+    // SAFETY: the handle is live and destroyed once.
+    unsafe { tg_predictor_destroy(p) };
+}
+
+/// Issue 38 item 6: the library names a file of the wrong kind and what it expected, from C and from Rust; an
+/// OSM map opens from both.
+#[test]
+fn files_of_the_wrong_kind_are_named_by_every_entry_point() {
+    let o = demo_options();
+    let path = |f: &str| root().join(f);
+    let c = |f: &str| cstr(path(f).to_str().unwrap());
+    let mut p = null_mut();
+    // SAFETY: valid strings, options and out pointer throughout.
+    unsafe {
+        // The weight file where the map belongs.
+        let s = tg_predictor_open(
+            c("weights/demo.tgw").as_ptr(),
+            c("weights/demo.tgw").as_ptr(),
+            &o,
+            &mut p,
+        );
+        assert_eq!(s, TgStatus::Map);
+        let e = last_error();
+        assert!(
+            e.contains("expected a map pack (.tgm) or a Lanelet2 OSM file; this is an engine weight file (.tgw)"),
+            "{e}"
+        );
+        // A PyTorch checkpoint as the weights.
+        let s = tg_predictor_open(
+            c("weights/demo-map.osm").as_ptr(),
+            c("weights/demo.pt").as_ptr(),
+            &o,
+            &mut p,
+        );
+        assert_eq!(s, TgStatus::Weights);
+        let e = last_error();
+        assert!(
+            e.contains("this is a zip archive (a PyTorch checkpoint?)"),
+            "{e}"
+        );
+        assert!(e.contains("trajgraph convert"), "{e}");
+        // The same from memory.
+        let pt = std::fs::read(path("weights/demo.pt")).unwrap();
+        let osm = std::fs::read(path("weights/demo-map.osm")).unwrap();
+        let tgw = std::fs::read(path("weights/demo.tgw")).unwrap();
+        let s = tg_predictor_create(osm.as_ptr(), osm.len(), tgw.as_ptr(), tgw.len(), &o, &mut p);
+        assert_eq!(s, TgStatus::Map);
+        assert!(
+            last_error().contains("this is a Lanelet2 OSM file (XML)"),
+            "{}",
+            last_error()
+        );
+        assert!(
+            last_error().contains("trajgraph map compile"),
+            "{}",
+            last_error()
+        );
+        let s = tg_predictor_create(tgw.as_ptr(), tgw.len(), pt.as_ptr(), pt.len(), &o, &mut p);
+        assert_eq!(s, TgStatus::Weights, "{}", last_error());
+        let e = last_error();
+        assert!(
+            e.contains("<memory>: expected an engine weight file"),
+            "{e}"
+        );
+        assert!(e.contains("this is a zip archive"), "{e}");
+        let s = tg_predictor_create(tgw.as_ptr(), tgw.len(), tgw.as_ptr(), tgw.len(), &o, &mut p);
+        assert_eq!(s, TgStatus::Map, "{}", last_error());
+        let e = last_error();
+        assert!(e.contains("this is an engine weight file (.tgw)"), "{e}");
+        assert!(p.is_null());
+    }
+    // Rust: the same files, the same words; an OSM map opens with the options' origin.
+    let err = |r: Result<Predictor, trajgraph::predictor::PredictorError>| match r {
+        Ok(_) => panic!("opened"),
+        Err(e) => e.to_string(),
+    };
+    let opts = PredictorOptions {
+        osm_origin: Some((49.0, 8.4)),
+        ..PredictorOptions::default()
+    };
+    let e = err(Predictor::open(
+        &path("weights/demo.tgw"),
+        &path("weights/demo.tgw"),
+        opts,
+    ));
+    assert!(e.contains("this is an engine weight file (.tgw)"), "{e}");
+    let e = err(Predictor::open(
+        &path("weights/demo-map.osm"),
+        &path("weights/demo.pt"),
+        opts,
+    ));
+    assert!(
+        e.contains("this is a zip archive (a PyTorch checkpoint?)"),
+        "{e}"
+    );
+    let e = err(Predictor::open(
+        &path("weights/demo-map.osm"),
+        &path("tools/reference/configs/demo.json"),
+        opts,
+    ));
+    assert!(e.contains("this is a JSON file"), "{e}");
+    let e = match Weights::from_bytes(&std::fs::read(path("weights/demo-map.osm")).unwrap()) {
+        Ok(_) => panic!("an OSM file loaded as weights"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        e.contains("<memory>: expected an engine weight file"),
+        "{e}"
+    );
+    let p = Predictor::open(
+        &path("weights/demo-map.osm"),
+        &path("weights/demo.tgw"),
+        opts,
+    )
+    .unwrap();
+    assert!(p.builder().map().segment.len() > 100);
+}

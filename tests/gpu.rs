@@ -3,7 +3,9 @@
 //! bit-identical runs on the same device whatever ran before, its map latents, its input errors, its heap
 //! allocations per frame, and the Predictor on it over real frames. The golden fixtures against PyTorch run on it in tests/parity_golden.rs.
 //!
-//! A test skips (saying so) only when no adapter exists and `TRAJGRAPH_REQUIRE_GPU` is unset; CI sets it.
+//! A test skips (one `SKIPPED:` line) only when no adapter exists and `TRAJGRAPH_REQUIRE_GPU` is unset, or, for the
+//! Predictor over real frames, when the INTERACTION data is missing and `TRAJGRAPH_REQUIRE_DATA` is unset; CI sets
+//! both.
 #![cfg(feature = "wgpu")]
 
 use std::path::PathBuf;
@@ -18,6 +20,8 @@ use trajgraph_tools::synthetic::{synthetic_graph, synthetic_weights, SceneSpec};
 
 #[path = "support/counting.rs"]
 mod counting;
+#[path = "support/data.rs"]
+mod data;
 
 #[global_allocator]
 static A: counting::Counting = counting::Counting;
@@ -44,10 +48,8 @@ fn device(weights: Weights, cap: Capacity) -> Option<Engine> {
             );
             Some(e)
         }
-        Err(EngineError::Backend(e @ BackendError::NoAdapter(_)))
-            if std::env::var_os("TRAJGRAPH_REQUIRE_GPU").is_none() =>
-        {
-            println!("SKIPPED: {e} (set TRAJGRAPH_REQUIRE_GPU=1 to make this a failure)");
+        Err(EngineError::Backend(e @ BackendError::NoAdapter(_))) => {
+            data::skip(&e.to_string(), "TRAJGRAPH_REQUIRE_GPU");
             None
         }
         Err(e) => panic!("wgpu backend: {e}"),
@@ -287,14 +289,16 @@ fn heap_allocations_per_device_frame_are_bounded() {
 #[test]
 fn the_predictor_on_wgpu_matches_the_predictor_on_the_cpu() {
     use trajgraph::map::{compile_osm_file, CompileOptions};
-    use trajgraph::predictor::{Predictor, PredictorOptions};
+    use trajgraph::predictor::{Predictor, PredictorError, PredictorOptions};
     use trajgraph::scene::AgentState;
     use trajgraph_tools::tracks::{frame, Tracks};
     let weights = || Weights::open(&root().join("weights/golden/golden_full.tgw")).unwrap();
     let cfg = weights().config_file().clone();
     assert!(cfg.config.map_ae && cfg.config.anchors);
-    let data = root().join("../shared/data/interaction");
     let location = "DR_USA_Roundabout_SR";
+    let Some(data) = data::interaction(&format!("maps/{location}.osm")) else {
+        return;
+    };
     let m = compile_osm_file(
         &data.join(format!("maps/{location}.osm")),
         Some((0.0, 0.0)),
@@ -323,8 +327,8 @@ fn the_predictor_on_wgpu_matches_the_predictor_on_the_cpu() {
         },
     ) {
         Ok(p) => p,
-        Err(e) if std::env::var_os("TRAJGRAPH_REQUIRE_GPU").is_none() => {
-            println!("SKIPPED: {e} (set TRAJGRAPH_REQUIRE_GPU=1 to make this a failure)");
+        Err(PredictorError::Engine(EngineError::Backend(e @ BackendError::NoAdapter(_)))) => {
+            data::skip(&e.to_string(), "TRAJGRAPH_REQUIRE_GPU");
             return;
         }
         Err(e) => panic!("{e}"),

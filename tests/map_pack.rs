@@ -2,19 +2,22 @@
 //! arrays), structural validation of checksum-valid but inconsistent packs, nearest and radius queries against
 //! brute force, and the two raster paths against each other.
 
-use std::path::PathBuf;
-
 use trajgraph::map::compiled::CompiledMap;
 use trajgraph::map::raster::{render_patch, GlobalRaster, PatchScratch, PatchSpec};
 use trajgraph::map::{compile_osm, compile_osm_file, pack, CompileOptions};
 use trajgraph_tools::map_dump::dump_json;
 use trajgraph_tools::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 
-fn example() -> CompiledMap {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/lanelet2/mapping_example.osm");
-    compile_osm_file(&path, Some((49.0, 8.4)), &CompileOptions::default())
-        .expect("the example map compiles")
+#[path = "support/data.rs"]
+mod data;
+
+/// The Lanelet2 example map, or `None` (after a skip line) without the data.
+fn example() -> Option<CompiledMap> {
+    let path = data::example_map()?;
+    Some(
+        compile_osm_file(&path, Some((49.0, 8.4)), &CompileOptions::default())
+            .expect("the example map compiles"),
+    )
 }
 
 /// A small synthesised map with its anchor table (paper settings), as `map compile` makes it.
@@ -97,7 +100,9 @@ impl Rng {
 
 #[test]
 fn pack_round_trips_exactly_and_is_written_atomically() {
-    let c = example();
+    let Some(c) = example() else {
+        return;
+    };
     let bytes = pack::to_bytes(&c);
     assert_eq!(bytes, pack::to_bytes(&c), "deterministic");
     let back = pack::from_bytes(&bytes).unwrap();
@@ -286,7 +291,9 @@ fn inconsistent_packs_with_valid_checksums_are_rejected() {
 
 #[test]
 fn nearest_and_radius_queries_match_brute_force() {
-    let c = example();
+    let Some(c) = example() else {
+        return;
+    };
     let mut rng = Rng(42);
     let b = [
         c.segment_grid.x0,
@@ -321,7 +328,9 @@ fn nearest_and_radius_queries_match_brute_force() {
 
 #[test]
 fn global_raster_agrees_with_on_demand_rendering() {
-    let c = example();
+    let Some(c) = example() else {
+        return;
+    };
     let spec = PatchSpec {
         px: 128,
         size_m: 50.0,

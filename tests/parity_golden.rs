@@ -13,6 +13,9 @@ use trajgraph::tensorfile::{ElemType, TensorFile};
 use trajgraph::weights::Weights;
 use trajgraph_core::model::Probe;
 
+#[path = "support/data.rs"]
+mod data;
+
 /// MODEL parity tolerance: |engine - reference| <= 1e-4 * (1 + |reference|).
 const TOL: f32 = 1e-4;
 
@@ -72,10 +75,8 @@ fn engine(weights: Weights, cap: trajgraph_core::model::Capacity, exec: Exec) ->
         Exec::Cpu(kind) => Some(Engine::with_kernels(weights, cap, kind).unwrap()),
         Exec::Wgpu => match Engine::with_backend(weights, cap, Backend::Wgpu) {
             Ok(e) => Some(e),
-            Err(EngineError::Backend(e @ BackendError::NoAdapter(_)))
-                if std::env::var_os("TRAJGRAPH_REQUIRE_GPU").is_none() =>
-            {
-                println!("SKIPPED: {e} (set TRAJGRAPH_REQUIRE_GPU=1 to make this a failure)");
+            Err(EngineError::Backend(e @ BackendError::NoAdapter(_))) => {
+                data::skip(&e.to_string(), "TRAJGRAPH_REQUIRE_GPU");
                 None
             }
             Err(e) => panic!("wgpu backend: {e}"),

@@ -1,10 +1,13 @@
-//! The streaming [`Predictor`] on real INTERACTION traffic (read from ../shared, never committed): every frame's
+//! The streaming [`Predictor`] on real INTERACTION traffic (read from the data folder, never committed): every frame's
 //! network output equals, bit for bit, a from-scratch computation of that frame (a separate graph builder that
 //! renders every patch, and a separate engine that encodes them all); no allocation in push + predict after the
 //! first frames (counted per thread); typed errors and documented policies for bad frames and bad set-ups.
 
 #[path = "support/counting.rs"]
 mod counting;
+
+#[path = "support/data.rs"]
+mod data;
 
 #[global_allocator]
 static A: counting::Counting = counting::Counting;
@@ -30,7 +33,7 @@ fn root() -> PathBuf {
 }
 
 fn interaction() -> PathBuf {
-    root().join("../shared/data/interaction")
+    data::data_dir().join("interaction")
 }
 
 /// An INTERACTION map compiled as `map compile` does (anchor table with the paper settings).
@@ -72,6 +75,11 @@ fn bits(p: &Prediction<'_>) -> Vec<u32> {
 /// products are below the split threshold), and the calling thread allocates nothing.
 #[test]
 fn row_split_products_are_bit_identical_to_one_thread() {
+    let Some(_) =
+        data::interaction("recorded_trackfiles/DR_USA_Roundabout_SR/pedestrian_tracks_000.csv")
+    else {
+        return;
+    };
     let weights = || Weights::open(&root().join("weights/interaction.tgw")).unwrap();
     let anchors = weights().config().graph.anchors;
     let location = "DR_USA_Roundabout_SR";
@@ -151,6 +159,11 @@ fn row_split_products_are_bit_identical_to_one_thread() {
 
 #[test]
 fn streamed_forecasts_equal_from_scratch_bit_for_bit_and_do_not_allocate() {
+    let Some(_) =
+        data::interaction("recorded_trackfiles/DR_USA_Intersection_EP0/pedestrian_tracks_000.csv")
+    else {
+        return;
+    };
     let dir = interaction().join("recorded_trackfiles/DR_USA_Intersection_EP0");
     let tracks = Tracks::read_list(&format!(
         "{},{}",
@@ -324,6 +337,9 @@ fn agent(id: i64, class: &'static str, x: f64, y: f64) -> AgentState<'static> {
 
 #[test]
 fn bad_frames_and_set_ups_get_typed_errors() {
+    let Some(_) = data::interaction("maps/DR_DEU_Merging_MT.osm") else {
+        return;
+    };
     let m = map("DR_DEU_Merging_MT");
     let (x, y) = {
         let s = m.segment[m.segment.len() / 2];
@@ -465,7 +481,13 @@ fn bad_frames_and_set_ups_get_typed_errors() {
     assert_eq!(Backend::parse("wgpu"), Some(Backend::Wgpu));
     assert_eq!(Backend::parse("cpu"), Some(Backend::Cpu));
     assert_eq!(Backend::parse("gpu"), None);
+    // The weights are read first (an OSM map is compiled with their anchor settings), then the map.
     let e = Predictor::open(Path::new("/nonexistent.tgm"), Path::new("x.tgw"), options())
+        .err()
+        .unwrap();
+    assert!(matches!(e, PredictorError::Weights(_)), "{e}");
+    let golden_path = root().join("weights/golden/golden_full.tgw");
+    let e = Predictor::open(Path::new("/nonexistent.tgm"), &golden_path, options())
         .err()
         .unwrap();
     assert!(matches!(e, PredictorError::Map(_)), "{e}");
@@ -473,6 +495,9 @@ fn bad_frames_and_set_ups_get_typed_errors() {
 
 #[test]
 fn over_capacity_the_agents_nearest_the_focus_are_kept() {
+    let Some(_) = data::interaction("maps/DR_DEU_Merging_MT.osm") else {
+        return;
+    };
     let m = map("DR_DEU_Merging_MT");
     let s = m.segment[m.segment.len() / 2];
     let mut p = Predictor::new(
@@ -512,6 +537,11 @@ fn a_predictor_can_move_to_another_thread() {
 /// under the network's mixture; switching the ranking mid-stream takes effect at the next frame; no allocation.
 #[test]
 fn expected_displacement_ranking_reorders_modes_without_allocating() {
+    let Some(_) =
+        data::interaction("recorded_trackfiles/DR_USA_Intersection_EP0/vehicle_tracks_000.csv")
+    else {
+        return;
+    };
     use trajgraph::Ranking;
     let dir = interaction().join("recorded_trackfiles/DR_USA_Intersection_EP0");
     let tracks = Tracks::read(&dir.join("vehicle_tracks_000.csv")).unwrap();

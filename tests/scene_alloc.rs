@@ -8,6 +8,9 @@
 #[path = "support/counting.rs"]
 mod counting;
 
+#[path = "support/data.rs"]
+mod data;
+
 #[global_allocator]
 static A: counting::Counting = counting::Counting;
 
@@ -24,14 +27,12 @@ use trajgraph_tools::tracks::{frame, Tracks};
 
 #[test]
 fn building_graphs_does_not_allocate_after_warm_up() {
+    let Some(osm) = data::example_map() else {
+        return;
+    };
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let cfg = ConfigFile::load(&root.join("tools/reference/configs/golden_full.json")).unwrap();
-    let map = compile_osm_file(
-        &root.join("../shared/data/lanelet2/mapping_example.osm"),
-        Some((49.0, 8.4)),
-        &CompileOptions::default(),
-    )
-    .unwrap();
+    let map = compile_osm_file(&osm, Some((49.0, 8.4)), &CompileOptions::default()).unwrap();
     let mut b = GraphBuilder::new(
         map,
         &cfg,

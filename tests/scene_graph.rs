@@ -21,6 +21,9 @@ use trajgraph_tools::simulate::{simulate, TrafficSpec};
 use trajgraph_tools::synth::{synth_osm, SynthKind, DEFAULT_ORIGIN};
 use trajgraph_tools::tracks::{frame, Tracks};
 
+#[path = "support/data.rs"]
+mod data;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -34,7 +37,7 @@ fn example() -> &'static (CompiledMap, MapGraph, AnchorTable) {
     static M: OnceLock<(CompiledMap, MapGraph, AnchorTable)> = OnceLock::new();
     M.get_or_init(|| {
         let map = compile_osm_file(
-            &root().join("../shared/data/lanelet2/mapping_example.osm"),
+            &data::example_map().expect("the caller checked for the example map"),
             Some((49.0, 8.4)),
             &CompileOptions::default(),
         )
@@ -110,6 +113,9 @@ fn run(
 
 #[test]
 fn built_graphs_are_valid_and_run_through_the_engine() {
+    let Some(_) = data::example_map() else {
+        return;
+    };
     let cfg = config();
     let mut b = example_builder(&cfg, 48);
     let w = Weights::open(&root().join("weights/golden/golden_full.tgw")).unwrap();
@@ -181,6 +187,9 @@ fn built_graphs_are_valid_and_run_through_the_engine() {
 
 #[test]
 fn graphs_do_not_depend_on_agent_order_or_history() {
+    let Some(_) = data::example_map() else {
+        return;
+    };
     let cfg = config();
     let t = traffic(1, 20, 8);
     let mut a = example_builder(&cfg, 32);
@@ -201,13 +210,17 @@ fn graphs_do_not_depend_on_agent_order_or_history() {
 
 #[test]
 fn hostile_frames_get_typed_errors_or_the_documented_policy() {
+    let Some(_) = data::example_map() else {
+        return;
+    };
     let cfg = config();
     let mut b = example_builder(&cfg, 4);
+    // Around (1800, 330), a busy part of the example map (every car within the off-map distance of a segment).
     let car = |id: i64, x: f64| AgentState {
         id,
         class: "car",
-        x,
-        y: 900.0,
+        x: x + 300.0,
+        y: 330.0,
         vx: 5.0,
         vy: 0.0,
         yaw: 0.0,
@@ -262,13 +275,21 @@ fn hostile_frames_get_typed_errors_or_the_documented_policy() {
     let mut unknown = car(22, 1500.0);
     unknown.class = "animal";
     bad.push(unknown);
+    // Valid, but kilometres from every lanelet: left out and counted as off the map.
+    let mut far = car(23, 1500.0);
+    far.y += 5_000.0;
+    bad.push(far);
     let r = b
         .push(&Frame {
             timestamp_us: 1_200_000,
             agents: &bad,
         })
         .unwrap();
-    assert_eq!((r.accepted, r.invalid, r.unknown_class), (2, 6, 1));
+    assert_eq!(
+        (r.accepted, r.invalid, r.unknown_class, r.off_map),
+        (2, 6, 1, 1)
+    );
+    assert_eq!((r.interval_us, r.implausible_interval), (200_000, false));
     let g = b.build().unwrap();
     assert_eq!(g.rb.num_agents(), 2);
     assert!(g.rb.x.iter().flatten().all(|v| v.is_finite()));
@@ -292,6 +313,17 @@ fn hostile_frames_get_typed_errors_or_the_documented_policy() {
     })
     .unwrap();
     assert!(matches!(b.build(), Err(SceneError::NoAgents { .. })));
+    // Timestamps in milliseconds read as microseconds: 10 Hz frames 100 "µs" apart are used, but flagged.
+    let r = b
+        .push(&Frame {
+            timestamp_us: 1_400_100,
+            agents: &ok,
+        })
+        .unwrap();
+    assert_eq!(
+        (r.accepted, r.interval_us, r.implausible_interval),
+        (2, 100, true)
+    );
 }
 
 /// A single-frame scene of cars at (lanelet index, arc length) positions on `map`; returns the SSG rb->rb edges

@@ -21,8 +21,8 @@
 //!   `TG_STATUS_POISONED` (its state may be half-updated), and only `tg_predictor_destroy` is still valid.
 //!   Builds with `panic = "abort"` abort instead, which is what a safety-rated integration should choose.
 //! - A handle is used by one thread at a time (the caller serialises); it may move between threads.
-//! - No allocation in push, predict or the read calls after the predictor was made (the agent buffer is
-//!   reserved for `max_tracks` agents; tests/capi.rs counts).
+//! - No allocation in push, predict or the read calls after the predictor was made (a pushed frame is read in
+//!   place; tests/capi.rs counts).
 
 // `Failure` carries the predictor's error by value: reporting a failure allocates nothing (the message goes into a
 // fixed thread-local buffer), at the cost of a large `Err` variant.
@@ -37,7 +37,7 @@ use trajgraph_core::schema::NodeType;
 
 use crate::predictor::{Predictor, PredictorError, PredictorOptions};
 use crate::ranking::Ranking;
-use crate::scene::{AgentState, Frame, SceneError};
+use crate::scene::{AgentState, SceneError};
 use crate::weights::Weights;
 
 /// What a call did. 0 is success; every other value names a class of failure (the message says what and where).
@@ -125,8 +125,14 @@ pub struct TgPushReport {
     pub unknown_class: u32,
     /// Agents with a non-finite or implausible value (left out of the frame).
     pub invalid: u32,
-    /// Agents not followed because `max_tracks` tracks are already followed.
+    /// Agents beyond `max_tracks` in this frame, the farthest from the focus (not tracked; the frame is used).
     pub untracked: u32,
+    /// Agents farther than 50 m from every map segment (left out of the frame: no map context to forecast with).
+    pub off_map: u32,
+    /// 1 when the interval since the previous frame is under 5 ms or over 2 s (timestamps not in µs?), else 0.
+    pub implausible_interval: u32,
+    /// Microseconds since the previous frame (0 for the first frame).
+    pub interval_us: i64,
 }
 
 /// The result of a predict.
@@ -178,8 +184,8 @@ pub struct TgMode {
     pub model_mode: u32,
     /// Poses of the path (the `path` buffer must hold this many).
     pub steps: u32,
-    /// Lanelet ids of the anchor path behind the mode (negative: driven against the lanelet's direction); 0
-    /// without an anchor.
+    /// How many lanelet ids the anchor path behind the mode has (0 without an anchor); `tg_forecast_mode` writes
+    /// the ids themselves (negative: driven against the lanelet's direction) into its `lanelets` buffer.
     pub num_anchor_lanelets: u32,
 }
 
@@ -201,15 +207,13 @@ pub struct TgInfo {
 pub struct TgPredictor {
     inner: Predictor,
     opts: PredictorOptions,
-    /// The frame handed to the predictor, reserved for `max_tracks` agents; empty between calls.
-    agents: Vec<AgentState<'static>>,
     /// The class table's names, NUL-terminated, by class index.
     class_names: Vec<CString>,
     poisoned: bool,
 }
 
 /// The C ABI's version: bumped on every incompatible change of a function or a struct.
-pub const TG_ABI_VERSION: u32 = 1;
+pub const TG_ABI_VERSION: u32 = 2;
 
 const VERSION: &CStr =
     match CStr::from_bytes_with_nul(concat!(env!("CARGO_PKG_VERSION"), "\0").as_bytes()) {
@@ -462,53 +466,35 @@ pub unsafe extern "C" fn tg_predictor_push(
             // SAFETY: the caller guarantees `n` readable TgAgentStates at `agents`.
             unsafe { std::slice::from_raw_parts(agents, n) }
         };
-        if n > h.agents.capacity() {
-            return Err(PredictorError::Scene(SceneError::Capacity {
-                what: "agents in one push (max_tracks)",
-                needed: n,
-                capacity: h.agents.capacity(),
-            })
-            .into());
-        }
-        // The reserved buffer, borrowed for this call's lifetime of the class strings (shortening a lifetime is
-        // a plain coercion); it is handed back empty below.
-        let mut buf: Vec<AgentState<'_>> = std::mem::take(&mut h.agents);
-        let mut result = Ok(());
+        // Every class string is checked before anything changes; the frame is then read in place.
         for (i, a) in src.iter().enumerate() {
-            match c_str(a.class_name, "class_name") {
-                Ok(class) => buf.push(AgentState {
-                    id: a.track_id,
-                    class,
-                    x: a.x,
-                    y: a.y,
-                    vx: a.vx,
-                    vy: a.vy,
-                    yaw: a.yaw,
-                    length: a.length,
-                    width: a.width,
-                }),
-                Err(e) => {
-                    result = Err(Failure::Arg(format!(
-                        "agent {i} (track {}): {}",
-                        a.track_id,
-                        e.message()
-                    )));
-                    break;
-                }
+            if let Err(e) = c_str(a.class_name, "class_name") {
+                return Err(Failure::Arg(format!(
+                    "agent {i} (track {}): {}",
+                    a.track_id,
+                    e.message()
+                )));
             }
         }
-        let pushed = match result {
-            Ok(()) => h
-                .inner
-                .push(&Frame {
-                    timestamp_us,
-                    agents: &buf,
-                })
-                .map_err(Failure::from),
-            Err(e) => Err(e),
+        let agent = |i: usize| {
+            let a = &src[i];
+            AgentState {
+                id: a.track_id,
+                // Checked above: never the empty class (which no class table holds).
+                class: c_str(a.class_name, "class_name").unwrap_or(""),
+                x: a.x,
+                y: a.y,
+                vx: a.vx,
+                vy: a.vy,
+                yaw: a.yaw,
+                length: a.length,
+                width: a.width,
+            }
         };
-        buf.clear();
-        h.agents = restore(buf);
+        let pushed = h
+            .inner
+            .push_with(timestamp_us, n, agent)
+            .map_err(Failure::from);
         let r = pushed?;
         if !report.is_null() {
             put(
@@ -518,6 +504,9 @@ pub unsafe extern "C" fn tg_predictor_push(
                     unknown_class: to_u32(r.unknown_class),
                     invalid: to_u32(r.invalid),
                     untracked: to_u32(r.untracked),
+                    off_map: to_u32(r.off_map),
+                    implausible_interval: u32::from(r.implausible_interval),
+                    interval_us: r.interval_us,
                 },
             );
         }
@@ -908,6 +897,8 @@ fn make(
         backend: crate::backend::Backend::Cpu,
         // `tg_predictor_set_ranking` changes it (a field would change TgOptions' layout).
         ranking: Ranking::Probability,
+        // The map is compiled already (tg_predictor_open passes has_origin to map::open_for_model).
+        osm_origin: None,
     };
     let inner = Predictor::new(map, weights, opts)?;
     // The table iterates its names in ascending order, which is the order of its class indices.
@@ -923,21 +914,9 @@ fn make(
     Ok(TgPredictor {
         inner,
         opts,
-        agents: Vec::with_capacity(opts.max_tracks),
         class_names,
         poisoned: false,
     })
-}
-
-/// The agent buffer back at its stored lifetime.
-fn restore(buf: Vec<AgentState<'_>>) -> Vec<AgentState<'static>> {
-    debug_assert!(buf.is_empty());
-    let mut buf = std::mem::ManuallyDrop::new(buf);
-    let (ptr, cap) = (buf.as_mut_ptr(), buf.capacity());
-    // SAFETY: the vector is empty, so no value with the shorter lifetime survives; AgentState<'a> and
-    // AgentState<'static> have the same layout, and the allocation is handed over whole (same pointer, capacity
-    // and allocator) with the original forgotten.
-    unsafe { Vec::from_raw_parts(ptr.cast::<AgentState<'static>>(), 0, cap) }
 }
 
 fn to_u32(v: usize) -> u32 {

@@ -8,7 +8,7 @@
 #include <stdint.h>
 
 // The C ABI's version: bumped on every incompatible change of a function or a struct.
-#define TG_ABI_VERSION 1
+#define TG_ABI_VERSION 2
 
 // `tg_predictor_set_ranking`: modes by probability, descending (the default).
 #define TG_RANKING_PROBABILITY 0
@@ -109,8 +109,14 @@ typedef struct TgPushReport {
   uint32_t unknown_class;
   // Agents with a non-finite or implausible value (left out of the frame).
   uint32_t invalid;
-  // Agents not followed because `max_tracks` tracks are already followed.
+  // Agents beyond `max_tracks` in this frame, the farthest from the focus (not tracked; the frame is used).
   uint32_t untracked;
+  // Agents farther than 50 m from every map segment (left out of the frame: no map context to forecast with).
+  uint32_t off_map;
+  // 1 when the interval since the previous frame is under 5 ms or over 2 s (timestamps not in µs?), else 0.
+  uint32_t implausible_interval;
+  // Microseconds since the previous frame (0 for the first frame).
+  int64_t interval_us;
 } TgPushReport;
 
 // The result of a predict.
@@ -154,8 +160,8 @@ typedef struct TgMode {
   uint32_t model_mode;
   // Poses of the path (the `path` buffer must hold this many).
   uint32_t steps;
-  // Lanelet ids of the anchor path behind the mode (negative: driven against the lanelet's direction); 0
-  // without an anchor.
+  // How many lanelet ids the anchor path behind the mode has (0 without an anchor); `tg_forecast_mode` writes
+  // the ids themselves (negative: driven against the lanelet's direction) into its `lanelets` buffer.
   uint32_t num_anchor_lanelets;
 } TgMode;
 

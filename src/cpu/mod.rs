@@ -1,7 +1,7 @@
 //! CPU kernel selection. The choice is made once, at engine init, from the CPU's features (or forced for tests
 //! and benchmarks), so a given engine always runs the same code: results are bit-identical across runs.
 //!
-//! The ISA registry: each architecture module plugs its kernels into one table of [`IsaKernels`] (`x86::KERNELS`,
+//! The ISA registry: each architecture module plugs its kernels into one table of `IsaKernels` (`x86::KERNELS`,
 //! `neon::KERNELS`, and the portable ones here), fastest first. Detection, construction, scratch reporting and
 //! the FMA peak all read the table, so a new instruction set is a [`GemmKind`] name and one entry in its module.
 //! Default per CPU (measured by `benches/kernels.rs`, table in docs/performance.md): AVX-512F where available,
@@ -187,7 +187,7 @@ impl CpuGemm {
     }
 
     /// Packs the column panels of every right operand `B` that lies inside `regions` once, on its first product,
-    /// and reads them from there afterwards instead of packing `B` again for every product ([`PackCache`]).
+    /// and reads them from there afterwards instead of packing `B` again for every product (`PackCache`).
     ///
     /// Contract: the floats of `regions` do not change while this kernel is used (the engine passes its bound and
     /// derived weights, which are immutable for its life). Only their addresses are kept: a `B` there whose
@@ -250,7 +250,7 @@ pub(crate) fn pack_panel(
 
 /// The packed column panels of the engine's weight matrices, made once (`CpuGemm::cache_weights`).
 ///
-/// In the engine every product's right operand `B` is a weight: a bound tensor or a derived one (MODEL.md's folded
+/// In the engine every product's right operand `B` is a weight: a bound tensor or a derived one (docs/model.md's folded
 /// matrices), neither of which changes after init, yet a product used to pack its `B` afresh every time (5% of an
 /// INTERACTION streaming frame in perf). The cache keeps, per `B` view (its address, rows, columns and stride), its
 /// `ceil(n / nr)` panels of `k x nr` floats (zero-padded) in the layout [`pack_panel`] makes, packed on the view's

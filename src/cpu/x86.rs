@@ -11,7 +11,7 @@
 //! Scratch: `k * NR` floats, reserved at init for the largest `k` the model uses; a call with a larger `k` falls
 //! back to the portable kernel rather than allocate. With the weight cache (`CpuGemm::cache_weights`, the
 //! engine's kernels), a `B` that is one of the engine's weights is packed on its first product only and its panels
-//! are read from the cache afterwards ([`super::PackCache`]); the arithmetic is the same, so are the bits.
+//! are read from the cache afterwards (`PackCache`); the arithmetic is the same, so are the bits.
 
 use core::arch::x86_64::*;
 

@@ -3,7 +3,7 @@
 //!
 //! - Lanelets: id, subtype, passability, bounds and centre line (polylines in one point pool), lengths.
 //! - The vehicle routing graph: vertices (lanelet, direction), out-edges (target, relation, cost).
-//! - Map segments (MODEL.md D4): every lanelet's centre line cut into `n = ceil(length / segment_max_m)` pieces of
+//! - Map segments (docs/model.md D4): every lanelet's centre line cut into `n = ceil(length / segment_max_m)` pieces of
 //!   equal arc length; a segment's node is the midpoint of its chord and the chord's unit direction.
 //! - A uniform grid over segment midpoints for nearest and radius queries.
 //! - Raster primitives for the ten layers of D15 (polygons and widened polylines, see [`Layer`]), with a grid.
@@ -18,7 +18,7 @@ use super::raster::LINE_WIDTH_M;
 use super::routing::{relation_code, RoutingGraph};
 use super::rules::{can_pass, LaneletRef, Participant};
 
-/// The ten raster layers (MODEL.md D15), in channel order.
+/// The ten raster layers (docs/model.md D15), in channel order.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Layer {
     /// Vehicle lanelets and drivable areas (parking, exit).
@@ -484,6 +484,36 @@ impl CompiledMap {
             }
         }
         best
+    }
+
+    /// Whether some map segment's node lies within `radius` of `p`. Bounded work: only the cells of the square of
+    /// side `2 radius` around `p` are visited, and a point beyond the grid by more than `radius` visits none.
+    pub fn has_segment_within(&self, p: P2, radius: f64) -> bool {
+        let g = &self.segment_grid;
+        if self.segment.is_empty() || !(radius >= 0.0) || !p[0].is_finite() || !p[1].is_finite() {
+            return false;
+        }
+        let (gx1, gy1) = (g.x0 + g.nx as f64 * g.cell, g.y0 + g.ny as f64 * g.cell);
+        if p[0] + radius < g.x0
+            || p[0] - radius > gx1
+            || p[1] + radius < g.y0
+            || p[1] - radius > gy1
+        {
+            return false;
+        }
+        let (x0, y0) = g.cell_of(p[0] - radius, p[1] - radius);
+        let (x1, y1) = g.cell_of(p[0] + radius, p[1] + radius);
+        (y0..=y1).any(|y| {
+            (x0..=x1).any(|x| {
+                let cell = y * g.nx + x;
+                g.items[g.ptr[cell] as usize..g.ptr[cell + 1] as usize]
+                    .iter()
+                    .any(|&i| {
+                        let s = &self.segment[i as usize];
+                        (s[0] - p[0]).hypot(s[1] - p[1]) <= radius
+                    })
+            })
+        })
     }
 
     /// Distance from `p` to the outside of the square of cells within `ring - 1` of `(cx, cy)`; a point in an

@@ -61,23 +61,32 @@ pub fn compile_osm_file(
     )
 }
 
-/// A map for a model: a pack (`.tgm`) as it is, or an OSM file (`.osm`, by extension) compiled in memory with the
-/// anchor table for `anchors` (seconds on a large map; `trajgraph map compile` it once to start in milliseconds).
+/// A map for a model: a pack (`.tgm`) as it is, or a Lanelet2 OSM file compiled in memory with the anchor table
+/// for `anchors` (seconds on a large map; `trajgraph map compile` it once to start in milliseconds). Which one is
+/// told by the file's first bytes, not its name; any other kind of file is a [`MapError::WrongKind`] naming it.
 /// `origin` selects the UTM frame of an OSM file (`None`: the nodes' `local_x`/`local_y` tags).
 pub fn open_for_model(
     path: &std::path::Path,
     origin: Option<(f64, f64)>,
     anchors: &trajgraph_core::config::AnchorConfig,
 ) -> Result<CompiledMap, MapError> {
-    if path
-        .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("osm"))
-    {
+    let kind = crate::filekind::sniff(path).map_err(|source| MapError::Io {
+        path: path.display().to_string(),
+        source,
+    })?;
+    if kind == crate::filekind::FileKind::Osm {
         let opts = CompileOptions {
             anchors: Some(*anchors),
             ..CompileOptions::default()
         };
         return compile_osm_file(path, origin, &opts);
     }
-    pack::open(path)
+    pack::open(path).map_err(|e| match e {
+        MapError::WrongKind { path, found, .. } => MapError::WrongKind {
+            path,
+            found,
+            accepts: "a map pack (.tgm) or a Lanelet2 OSM file",
+        },
+        e => e,
+    })
 }

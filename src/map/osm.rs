@@ -103,6 +103,13 @@ pub enum MapError {
     Unsupported { what: String },
     /// A compiled map pack failed validation.
     Pack(String),
+    /// The file is not a map: `found` is what its first bytes say it is ([`crate::filekind`]); `accepts`
+    /// names what the entry point takes.
+    WrongKind {
+        path: String,
+        found: crate::filekind::FileKind,
+        accepts: &'static str,
+    },
 }
 
 impl fmt::Display for MapError {
@@ -129,6 +136,15 @@ impl fmt::Display for MapError {
             }
             MapError::Unsupported { what } => write!(f, "{what}"),
             MapError::Pack(m) => write!(f, "map pack: {m}"),
+            MapError::WrongKind {
+                path,
+                found,
+                accepts,
+            } => write!(
+                f,
+                "{path}: expected {accepts}; this is {found}{}",
+                found.map_hint()
+            ),
         }
     }
 }

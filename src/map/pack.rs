@@ -292,16 +292,42 @@ pub fn open(path: &Path) -> Result<CompiledMap, MapError> {
         });
     }
     // Read, not mapped: the arrays are copied out after validation anyway, and a read needs no `unsafe`.
-    from_bytes(
-        &crate::tensorfile::read_capped(path, MAX_PACK_BYTES).map_err(|source| MapError::Io {
+    let bytes =
+        crate::tensorfile::read_capped(path, MAX_PACK_BYTES).map_err(|source| MapError::Io {
             path: path.display().to_string(),
             source,
-        })?,
-    )
+        })?;
+    check_kind(&bytes, path)?;
+    parse(&bytes)
 }
 
 /// Validates pack bytes into a compiled map.
 pub fn from_bytes(bytes: &[u8]) -> Result<CompiledMap, MapError> {
+    check_kind(bytes, Path::new("<memory>"))?;
+    parse(bytes)
+}
+
+/// Refuses bytes that are recognisably not a pack (a weight file, an OSM file, a checkpoint, JSON, another
+/// safetensors file) with a [`MapError::WrongKind`] that names them; unrecognisable bytes go to the pack's own
+/// checks.
+fn check_kind(bytes: &[u8], path: &Path) -> Result<(), MapError> {
+    use crate::filekind::{sniff_bytes, FileKind};
+    match sniff_bytes(&bytes[..bytes.len().min(crate::filekind::SNIFF_BYTES)]) {
+        FileKind::MapPack | FileKind::Unknown(_) => Ok(()),
+        found => Err(MapError::WrongKind {
+            path: path.display().to_string(),
+            accepts: if found == FileKind::Osm {
+                "a map pack (.tgm); compile an OSM map with `trajgraph map compile`, or open it with \
+                 `map::open_for_model`, which compiles it in memory"
+            } else {
+                "a map pack (.tgm, from `trajgraph map compile`)"
+            },
+            found,
+        }),
+    }
+}
+
+fn parse(bytes: &[u8]) -> Result<CompiledMap, MapError> {
     let f = TensorFile::parse(bytes).map_err(perr)?;
     let meta = f.metadata();
     if meta.get("format").map(String::as_str) != Some(PACK_FORMAT) {

@@ -1,4 +1,4 @@
-//! The graph of one frame (MODEL.md section 3, D4-D9), built into buffers allocated once.
+//! The graph of one frame (docs/model.md section 3, D4-D9), built into buffers allocated once.
 //!
 //! Order of work in [`GraphBuilder::build`]: sample the history onto the time grid; choose the agents (at most the
 //! capacity per type: the nearest to the scene origin, ties by id; then ordered by id); scene origin = midpoint of
@@ -17,7 +17,7 @@ use super::history::{FrameReport, History, HistoryOptions, Sampled, SampledAgent
 use super::mapgraph::{MapGraph, NONE};
 use super::node::{geom, NodeRef};
 use super::ssg::Ssg;
-use super::{push_bounded, Frame, SceneError};
+use super::{push_bounded, AgentState, Frame, SceneError};
 use crate::config::ConfigFile;
 use crate::graph::{Anchors, EdgeList, Graph};
 use crate::map::compiled::CompiledMap;
@@ -335,10 +335,24 @@ impl GraphBuilder {
         self.history.clear();
     }
 
-    /// Adds a frame to the history.
+    /// Adds a frame to the history (the policy: [`super::history`]).
     pub fn push(&mut self, frame: &Frame<'_>) -> Result<FrameReport, SceneError> {
+        self.push_with(frame.timestamp_us, frame.agents.len(), |i| frame.agents[i])
+    }
+
+    /// [`GraphBuilder::push`] over `n` agents given by `agent(i)` ([`super::history::History::push_with`]).
+    pub fn push_with<'a>(
+        &mut self,
+        timestamp_us: i64,
+        n: usize,
+        agent: impl Fn(usize) -> AgentState<'a>,
+    ) -> Result<FrameReport, SceneError> {
         let span = (self.cfg.history_steps as i64 - 1) * self.step_us();
-        self.history.push(frame, span)
+        let map = &self.map;
+        self.history
+            .push_with(timestamp_us, n, agent, span, self.focus, |p| {
+                map.has_segment_within(p, super::history::OFF_MAP_M)
+            })
     }
 
     fn step_us(&self) -> i64 {

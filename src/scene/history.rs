@@ -1,27 +1,37 @@
-//! The history buffer: what the model needs of every track (MODEL.md section 1: the current step and up to four
+//! The history buffer: what the model needs of every track (docs/model.md section 1: the current step and up to four
 //! past steps at 0.5 s), kept across frames and resampled onto the model's time grid.
 //!
 //! Policy (docs/scene.md):
 //! - Frames must be strictly newer than the previous one; otherwise the frame is refused and nothing changes.
 //!   Frames may come at any rate (10 Hz, 2 Hz, irregular).
-//! - Two agents with one id in a frame: the frame is refused.
+//!   The interval since the previous frame is reported, and flagged when it is under 5 ms or over
+//!   `drop_after_us` ([`FrameReport::implausible_interval`]: timestamps in another unit than µs, or a stall).
 //! - An agent with a non-finite value, a position more than 10^6 m from the map origin, a speed over 150 m/s, or
-//!   a negative size is dropped from that frame (counted in [`FrameReport::invalid`]); the rest of the frame is
-//!   used. Classes missing from the class table are not tracked ([`FrameReport::unknown_class`]).
+//!   a negative size is dropped from that frame (counted in [`FrameReport::invalid`]); so is an agent farther
+//!   than [`OFF_MAP_M`] from every map segment ([`FrameReport::off_map`]); the rest of the frame is used. Classes
+//!   missing from the class table are not tracked ([`FrameReport::unknown_class`]).
+//! - Capacity: of the agents left, the `max_tracks` nearest to the focus (the ego vehicle when the caller sets
+//!   one, else the midpoint of their bounding box; ties by id, then frame order) are tracked and the rest counted
+//!   ([`FrameReport::untracked`]). A frame of any size is taken this way; none is refused for its size.
+//! - Two kept agents with one id, or a kept agent and any other agent of the frame with its id: the frame is
+//!   refused (duplicates among agents that are left out change nothing and are not looked for).
 //! - States at the grid times `now - tau * step` are interpolated linearly between the two observations around
 //!   them (yaw along the shorter arc); there is no extrapolation, so a track seen for less than a step has one node.
 //! - A gap longer than `max_gap_us` between two observations of a track starts the track afresh (the older
 //!   observations are forgotten, so no interpolation spans the gap).
 //! - Tracks not seen for `drop_after_us` are dropped. Observations older than the history span plus the gap
 //!   limit are forgotten.
-//! - When every slot is taken by a track seen in this frame, further new tracks are not tracked
-//!   ([`FrameReport::untracked`]); otherwise a new track takes the slot of the track seen longest ago.
+//! - A new track takes a free slot, or else the slot of the track seen longest ago that is not in this frame
+//!   (the frame's known tracks are placed first, so a new one never takes theirs; the result does not depend on
+//!   the order of the agents in the frame).
 //!
 //! Everything is allocated in [`History::new`]; pushing and sampling allocate nothing.
 
 use trajgraph_core::schema::NodeType;
 
-use super::{angle_diff, push_bounded, Frame, SceneError};
+use std::collections::BinaryHeap;
+
+use super::{angle_diff, push_bounded, AgentState, Frame, SceneError};
 use crate::config::ClassTable;
 
 /// Limits and policy of the history buffer.
@@ -123,13 +133,59 @@ impl Track {
     }
 }
 
-/// What happened to the agents of one frame.
+/// What happened to the agents of one frame, and how long after the previous frame it came.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct FrameReport {
+    /// Agents tracked (and forecast, up to the graph's capacity).
     pub accepted: usize,
+    /// Agents whose class is not in the class table: not tracked.
     pub unknown_class: usize,
+    /// Agents with a non-finite or implausible value: left out of the frame.
     pub invalid: usize,
+    /// Agents farther than [`OFF_MAP_M`] from every map segment: left out of the frame.
+    pub off_map: usize,
+    /// Agents beyond `max_tracks` in this frame, the farthest from the focus: not tracked.
     pub untracked: usize,
+    /// Microseconds since the previous frame (0 for the first frame after creation or a reset).
+    pub interval_us: i64,
+    /// The interval is under [`MIN_PLAUSIBLE_INTERVAL_US`] (timestamps in ms or s rather than µs?) or over the
+    /// history's `drop_after_us` (ns rather than µs, or a stall: every track restarts).
+    pub implausible_interval: bool,
+}
+
+/// Frames closer together than this (200 Hz) are flagged ([`FrameReport::implausible_interval`]): no tracker
+/// runs that fast, but 10 Hz timestamps in milliseconds or seconds read as microseconds do.
+pub const MIN_PLAUSIBLE_INTERVAL_US: i64 = 5_000;
+
+/// An agent farther than this from every map segment's node is off the map ([`FrameReport::off_map`]): it would
+/// get no map context and no anchors, so its forecast would be the network's guess in a void. The same rule makes
+/// the CLI refuse track files wholly off their map.
+pub const OFF_MAP_M: f64 = 50.0;
+
+/// What the history does with one agent of a frame.
+enum Admit {
+    Track(NodeType, u16, Obs),
+    UnknownClass,
+    Invalid,
+    OffMap,
+}
+
+/// A distance ordered by `total_cmp`, for the heap of the agents nearest to the focus.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Dist(f64);
+
+impl Eq for Dist {}
+
+impl PartialOrd for Dist {
+    fn partial_cmp(&self, other: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(other))
+    }
+}
+
+impl Ord for Dist {
+    fn cmp(&self, other: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&other.0)
+    }
 }
 
 /// One node of a sampled agent: the state `tau` steps before now.
@@ -138,7 +194,7 @@ pub struct NodeState {
     pub tau: u32,
     pub x: f64,
     pub y: f64,
-    /// Finite-difference velocity over the grid (MODEL.md section 2); the measured velocity for a single node.
+    /// Finite-difference velocity over the grid (docs/model.md section 2); the measured velocity for a single node.
     pub vx: f64,
     pub vy: f64,
     pub yaw: f64,
@@ -188,8 +244,11 @@ pub struct History {
     index: Vec<(i64, usize)>,
     free: Vec<usize>,
     last_us: Option<i64>,
-    /// Scratch: ids of the frame being pushed, for the duplicate check.
-    ids: Vec<i64>,
+    /// Scratch: the `max_tracks` trackable agents nearest to the focus, as (distance, id, index in the frame);
+    /// the farthest on top.
+    nearest: BinaryHeap<(Dist, i64, usize)>,
+    /// Scratch: the kept agents as (id, index in the frame), sorted.
+    kept: Vec<(i64, usize)>,
 }
 
 impl History {
@@ -218,7 +277,8 @@ impl History {
             index: Vec::with_capacity(opts.max_tracks),
             free: (0..opts.max_tracks).rev().collect(),
             last_us: None,
-            ids: Vec::with_capacity(opts.max_tracks * 4),
+            nearest: BinaryHeap::with_capacity(opts.max_tracks),
+            kept: Vec::with_capacity(opts.max_tracks),
         }
     }
 
@@ -263,13 +323,39 @@ impl History {
         self.last_us = None;
     }
 
-    /// Adds a frame (see the module docs for the policy).
+    /// Adds a frame (see the module docs for the policy). `focus`: the point the agents kept over capacity are
+    /// nearest to (`None`: the midpoint of the bounding box of the frame's trackable agents); `on_map`: whether a
+    /// position is near enough to the map to be forecast.
     pub fn push(
         &mut self,
         frame: &Frame<'_>,
         history_span_us: i64,
+        focus: Option<[f64; 2]>,
+        on_map: impl Fn([f64; 2]) -> bool,
     ) -> Result<FrameReport, SceneError> {
-        let now = frame.timestamp_us;
+        self.push_with(
+            frame.timestamp_us,
+            frame.agents.len(),
+            |i| frame.agents[i],
+            history_span_us,
+            focus,
+            on_map,
+        )
+    }
+
+    /// [`History::push`] over `n` agents given by `agent(i)` (called several times per agent; it must return the
+    /// same state each time), for callers whose agents are not a slice of [`AgentState`] (the C ABI).
+    pub fn push_with<'a>(
+        &mut self,
+        timestamp_us: i64,
+        n: usize,
+        agent: impl Fn(usize) -> AgentState<'a>,
+        history_span_us: i64,
+        focus: Option<[f64; 2]>,
+        on_map: impl Fn([f64; 2]) -> bool,
+    ) -> Result<FrameReport, SceneError> {
+        let now = timestamp_us;
+        let mut report = FrameReport::default();
         if let Some(prev) = self.last_us {
             if now <= prev {
                 return Err(SceneError::TimeNotIncreasing {
@@ -277,113 +363,120 @@ impl History {
                     got_us: now,
                 });
             }
+            report.interval_us = now.saturating_sub(prev);
+            report.implausible_interval = report.interval_us < MIN_PLAUSIBLE_INTERVAL_US
+                || report.interval_us > self.opts.drop_after_us;
         }
-        // Duplicate ids refuse the frame before anything changes.
-        self.ids.clear();
-        for a in frame.agents {
-            if self.ids.len() == self.ids.capacity() {
-                return Err(SceneError::Capacity {
-                    what: "agents in one frame",
-                    needed: frame.agents.len(),
-                    capacity: self.ids.capacity(),
-                });
+        // Which agents could be tracked, and the centre of those.
+        let mut bbox = [
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        let mut trackable = 0;
+        for i in 0..n {
+            match self.admit(&agent(i), &on_map) {
+                Admit::Track(..) => {
+                    let a = agent(i);
+                    bbox = [
+                        bbox[0].min(a.x),
+                        bbox[1].min(a.y),
+                        bbox[2].max(a.x),
+                        bbox[3].max(a.y),
+                    ];
+                    trackable += 1;
+                }
+                Admit::UnknownClass => report.unknown_class += 1,
+                Admit::Invalid => report.invalid += 1,
+                Admit::OffMap => report.off_map += 1,
             }
-            self.ids.push(a.id);
         }
-        self.ids.sort_unstable();
-        if let Some(w) = self.ids.windows(2).find(|w| w[0] == w[1]) {
-            return Err(SceneError::DuplicateId { id: w[0] });
+        // Over capacity, the agents nearest to the focus (ties: lower id, then earlier in the frame).
+        let centre = focus.unwrap_or([(bbox[0] + bbox[2]) * 0.5, (bbox[1] + bbox[3]) * 0.5]);
+        let limit = self.opts.max_tracks;
+        self.nearest.clear();
+        for i in 0..n {
+            let a = agent(i);
+            if !matches!(self.admit(&a, &on_map), Admit::Track(..)) {
+                continue;
+            }
+            let key = (Dist((a.x - centre[0]).hypot(a.y - centre[1])), a.id, i);
+            if self.nearest.len() < limit {
+                self.nearest.push(key);
+            } else if let Some(mut far) = self.nearest.peek_mut() {
+                if key < *far {
+                    *far = key;
+                }
+            }
+        }
+        report.untracked = trackable - self.nearest.len();
+        self.kept.clear();
+        self.kept
+            .extend(self.nearest.iter().map(|&(_, id, i)| (id, i)));
+        self.kept.sort_unstable();
+        // Duplicate ids refuse the frame before anything changes: two kept agents with one id, or a kept agent and
+        // any other agent of the frame with its id.
+        if let Some(w) = self.kept.windows(2).find(|w| w[0].0 == w[1].0) {
+            return Err(SceneError::DuplicateId { id: w[0].0 });
+        }
+        for i in 0..n {
+            let id = agent(i).id;
+            if let Ok(k) = self.kept.binary_search_by_key(&id, |e| e.0) {
+                if self.kept[k].1 != i {
+                    return Err(SceneError::DuplicateId { id });
+                }
+            }
         }
         self.last_us = Some(now);
         for &(_, s) in &self.index {
             self.tracks[s].current = false;
         }
-        let mut report = FrameReport::default();
         let keep_from = now.saturating_sub(history_span_us.saturating_add(self.opts.max_gap_us));
-        for a in frame.agents {
-            let (Some(ty), Some(class)) = (
-                self.classes.node_type(a.class),
-                self.classes.index_of(a.class),
-            ) else {
-                report.unknown_class += 1;
-                continue;
-            };
-            // Walkers and cyclists may come without heading or size: the velocity's direction and the default size.
-            let (yaw, length, width) = if ty == NodeType::Nrb {
-                (
-                    if a.yaw.is_nan() {
-                        if a.vx.hypot(a.vy) > 0.0 {
-                            a.vy.atan2(a.vx)
-                        } else {
-                            0.0
+        // Known tracks first, so that a new track never takes the slot of a track seen in this frame; then the new
+        // ones, in id order.
+        for new in [false, true] {
+            for k in 0..self.kept.len() {
+                let (id, i) = self.kept[k];
+                let known = self.index.binary_search_by_key(&id, |e| e.0);
+                if known.is_ok() == new {
+                    continue;
+                }
+                let Admit::Track(ty, class, o) = self.admit(&agent(i), &on_map) else {
+                    unreachable!("a kept agent is trackable")
+                };
+                let slot = match known {
+                    Ok(at) => self.index[at].1,
+                    Err(_) => match self.take_slot() {
+                        Some(s) => {
+                            let t = &mut self.tracks[s];
+                            t.id = id;
+                            t.len = 0;
+                            t.start = 0;
+                            // `take_slot` may have removed an entry, so search again.
+                            let at = self.index.binary_search_by_key(&id, |e| e.0).unwrap_err();
+                            self.index.insert(at, (id, s));
+                            s
                         }
-                    } else {
-                        a.yaw
+                        // Not reached: at most `max_tracks` agents are kept and the known ones are current.
+                        None => {
+                            report.untracked += 1;
+                            continue;
+                        }
                     },
-                    if a.length.is_nan() {
-                        super::DEFAULT_LENGTH_M
-                    } else {
-                        a.length
-                    },
-                    if a.width.is_nan() {
-                        super::DEFAULT_WIDTH_M
-                    } else {
-                        a.width
-                    },
-                )
-            } else {
-                (a.yaw, a.length, a.width)
-            };
-            let vals = [a.x, a.y, a.vx, a.vy, yaw, length, width];
-            if vals.iter().any(|v| !v.is_finite())
-                || a.x.abs() > 1e6
-                || a.y.abs() > 1e6
-                || a.vx.hypot(a.vy) > 150.0
-                || length < 0.0
-                || width < 0.0
-            {
-                report.invalid += 1;
-                continue;
+                };
+                let t = &mut self.tracks[slot];
+                if t.len > 0 && now - t.get(t.len - 1).t > self.opts.max_gap_us {
+                    t.len = 0;
+                    t.start = 0;
+                }
+                t.ty = ty;
+                t.class = class;
+                t.push(Obs { t: now, ..o });
+                t.last_seen = now;
+                t.current = true;
+                report.accepted += 1;
             }
-            let slot = match self.index.binary_search_by_key(&a.id, |e| e.0) {
-                Ok(i) => self.index[i].1,
-                Err(_) => match self.take_slot() {
-                    Some(s) => {
-                        let t = &mut self.tracks[s];
-                        t.id = a.id;
-                        t.len = 0;
-                        t.start = 0;
-                        // `take_slot` may have removed an entry, so search again.
-                        let at = self.index.binary_search_by_key(&a.id, |e| e.0).unwrap_err();
-                        self.index.insert(at, (a.id, s));
-                        s
-                    }
-                    None => {
-                        report.untracked += 1;
-                        continue;
-                    }
-                },
-            };
-            let t = &mut self.tracks[slot];
-            if t.len > 0 && now - t.get(t.len - 1).t > self.opts.max_gap_us {
-                t.len = 0;
-                t.start = 0;
-            }
-            t.ty = ty;
-            t.class = class;
-            t.push(Obs {
-                t: now,
-                x: a.x,
-                y: a.y,
-                vx: a.vx,
-                vy: a.vy,
-                yaw,
-                length,
-                width,
-            });
-            t.last_seen = now;
-            t.current = true;
-            report.accepted += 1;
         }
         // Forget old observations and stale tracks.
         let mut i = 0;
@@ -402,6 +495,69 @@ impl History {
             }
         }
         Ok(report)
+    }
+
+    /// What the history does with `a`: its type, class and observation (time unset) when it is tracked.
+    fn admit(&self, a: &AgentState<'_>, on_map: &impl Fn([f64; 2]) -> bool) -> Admit {
+        let (Some(ty), Some(class)) = (
+            self.classes.node_type(a.class),
+            self.classes.index_of(a.class),
+        ) else {
+            return Admit::UnknownClass;
+        };
+        // Walkers and cyclists may come without heading or size: the velocity's direction and the default size.
+        let (yaw, length, width) = if ty == NodeType::Nrb {
+            (
+                if a.yaw.is_nan() {
+                    if a.vx.hypot(a.vy) > 0.0 {
+                        a.vy.atan2(a.vx)
+                    } else {
+                        0.0
+                    }
+                } else {
+                    a.yaw
+                },
+                if a.length.is_nan() {
+                    super::DEFAULT_LENGTH_M
+                } else {
+                    a.length
+                },
+                if a.width.is_nan() {
+                    super::DEFAULT_WIDTH_M
+                } else {
+                    a.width
+                },
+            )
+        } else {
+            (a.yaw, a.length, a.width)
+        };
+        let vals = [a.x, a.y, a.vx, a.vy, yaw, length, width];
+        if vals.iter().any(|v| !v.is_finite())
+            || a.x.abs() > 1e6
+            || a.y.abs() > 1e6
+            || a.vx.hypot(a.vy) > 150.0
+            || length < 0.0
+            || width < 0.0
+        {
+            return Admit::Invalid;
+        }
+        if !on_map([a.x, a.y]) {
+            return Admit::OffMap;
+        }
+        Admit::Track(
+            ty,
+            class,
+            Obs {
+                t: 0,
+                x: a.x,
+                y: a.y,
+                vx: a.vx,
+                vy: a.vy,
+                yaw,
+                length,
+                width,
+            },
+        )
     }
 
     /// A free slot, or the slot of the track seen longest ago that is not in the current frame.
