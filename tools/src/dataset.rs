@@ -106,6 +106,7 @@ pub fn cmd_build(
         g.metadata.insert("timestamp_ms".into(), t.to_string());
         g.metadata.insert("tracks".into(), tracks_name.clone());
         g.metadata.insert("map".into(), map_name.to_string());
+        crate::inputs::stamp_model(&mut g, &cfg);
         let name = format!("sample-{j:06}.safetensors");
         g.write(&out.join(&name), &cfg.config)
             .with_context(|| format!("writing {}", out.join(&name).display()))?;
@@ -199,7 +200,7 @@ pub fn drivable_mask(
     .map_err(|e| anyhow::anyhow!("drivable mask of the tracks' area: {e}"))
 }
 
-/// The drivable layer (MODEL.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
+/// The drivable layer (docs/model.md D15) at 10 px/m over the samples' area (tracks' bounding box + 60 m), as the
 /// nuScenes devkit indexes its mask: pixel (row, col) covers map x in [col/10, (col+1)/10) m and y likewise,
 /// offset by (`x0`, `y0`), multiples of 0.1 m. Tensor `drivable` U8 [rows, cols / 8]: one bit per pixel, most
 /// significant bit first; metadata `x0`, `y0`, `res_m`.

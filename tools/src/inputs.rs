@@ -3,7 +3,6 @@
 //! file name, so that a file of the wrong kind gets a message saying what it is instead of a parse error from
 //! the wrong reader ("map pack: header too large" for an OSM file, "not valid UTF-8" for a weight file).
 
-use std::io::Read;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
@@ -24,79 +23,12 @@ pub const CONFIG_HELP: &str =
     "The model configuration: a JSON file (tools/reference/configs/) or a weight file (.tgw), whose stored \
      configuration is used";
 
-/// The kinds of file the commands read, as their first bytes say.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub enum FileKind {
-    /// XML: a Lanelet2 map in OSM format.
-    Osm,
-    /// A safetensors file whose header names the map-pack format.
-    MapPack,
-    /// Another safetensors file: a graph, a model output or a checkpoint.
-    Safetensors,
-    /// An engine weight file (`TGWEIGHT` magic).
-    Weights,
-    /// A zip archive: a PyTorch checkpoint saved by `torch.save`.
-    Zip,
-    /// JSON text.
-    Json,
-    /// Nothing recognisable; holds the first bytes, escaped.
-    Unknown(String),
-}
+pub use trajgraph::filekind::FileKind;
 
-impl FileKind {
-    fn describe(&self) -> String {
-        match self {
-            FileKind::Osm => "a Lanelet2 OSM file (XML)".into(),
-            FileKind::MapPack => "a map pack (.tgm)".into(),
-            FileKind::Safetensors => {
-                "a safetensors file (a graph, a model output or a checkpoint)".into()
-            }
-            FileKind::Weights => "an engine weight file (.tgw)".into(),
-            FileKind::Zip => "a zip archive (a PyTorch checkpoint?)".into(),
-            FileKind::Json => "a JSON file".into(),
-            FileKind::Unknown(head) => format!("a file of unknown kind, beginning {head}"),
-        }
-    }
-}
-
-/// The kind of a file's contents, from its first 4 KiB.
+/// The kind of a file's contents, from its first bytes ([`trajgraph::filekind::sniff`], which the library's own
+/// entry points use too).
 pub fn sniff(path: &Path) -> Result<FileKind> {
-    let mut head = Vec::with_capacity(4096);
-    std::fs::File::open(path)
-        .and_then(|f| f.take(4096).read_to_end(&mut head))
-        .with_context(|| format!("reading {}", path.display()))?;
-    Ok(sniff_bytes(&head))
-}
-
-/// [`sniff`] on bytes already read.
-pub fn sniff_bytes(head: &[u8]) -> FileKind {
-    if head.starts_with(&trajgraph_core::format::MAGIC) {
-        return FileKind::Weights;
-    }
-    if head.starts_with(b"PK\x03\x04") {
-        return FileKind::Zip;
-    }
-    // safetensors: an 8-byte little-endian header length, then the JSON header.
-    if head.len() > 8 && head[8] == b'{' {
-        let n = u64::from_le_bytes(head[..8].try_into().unwrap_or_default());
-        if n >= 2 && n < 1 << 30 {
-            let header = &head[8..head.len().min(8 + n as usize)];
-            let needle = pack::PACK_FORMAT.as_bytes();
-            if header.windows(needle.len()).any(|w| w == needle) {
-                return FileKind::MapPack;
-            }
-            return FileKind::Safetensors;
-        }
-    }
-    let text = head.strip_prefix("\u{feff}".as_bytes()).unwrap_or(head);
-    match text.iter().find(|b| !b.is_ascii_whitespace()) {
-        Some(b'<') => FileKind::Osm,
-        Some(b'{') | Some(b'[') => FileKind::Json,
-        _ => FileKind::Unknown(format!(
-            "{:?}",
-            String::from_utf8_lossy(&head[..head.len().min(16)])
-        )),
-    }
+    trajgraph::filekind::sniff(path).with_context(|| format!("reading {}", path.display()))
 }
 
 /// A map argument: an OSM file compiled in memory (without the anchor table; `origin` defaults to the example
@@ -148,7 +80,7 @@ fn load_map_with(
             "{}: expected a map, a Lanelet2 OSM file or a map pack (.tgm, from `trajgraph map compile`); \
              this is {}",
             path.display(),
-            other.describe()
+            other
         ),
     }
 }
@@ -168,7 +100,7 @@ pub fn load_config(path: &Path) -> Result<ConfigFile> {
             "{}: expected a model configuration, a JSON file (tools/reference/configs/) or a weight file \
              (.tgw); this is {}",
             path.display(),
-            other.describe()
+            other
         ),
     }
 }
@@ -181,29 +113,58 @@ pub fn open_weights(path: &Path) -> Result<trajgraph::weights::Weights> {
         other => bail!(
             "{}: expected an engine weight file (.tgw, from `trajgraph convert`); this is {}",
             path.display(),
-            other.describe()
+            other
         ),
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+/// The `model` metadata `graph build` and `dataset build` write into a graph file: the configuration's name and
+/// variant (`demo (HG+SSG+AP)`), so that a graph given to another model can say what it was built for.
+pub fn model_label(c: &ConfigFile) -> String {
+    format!(
+        "{} ({})",
+        c.name,
+        trajgraph_tools::inspect::variant_name(&c.config)
+    )
+}
 
-    #[test]
-    fn kinds_are_told_apart_by_content() {
-        assert_eq!(sniff_bytes(b"TGWEIGHT\x01\0\0\0"), FileKind::Weights);
-        assert_eq!(sniff_bytes(b"PK\x03\x04rest"), FileKind::Zip);
-        assert_eq!(sniff_bytes(b"\xef\xbb\xbf  <?xml version"), FileKind::Osm);
-        assert_eq!(sniff_bytes(b"\n{\"name\": 1}"), FileKind::Json);
-        let header = b"{\"__metadata__\":{\"format\":\"trajgraph.map\"}}";
-        let mut st = (header.len() as u64).to_le_bytes().to_vec();
-        st.extend_from_slice(header);
-        assert_eq!(sniff_bytes(&st), FileKind::MapPack);
-        let mut g = 16u64.to_le_bytes().to_vec();
-        g.extend_from_slice(b"{\"a\":{\"dtype\":1}}");
-        assert_eq!(sniff_bytes(&g), FileKind::Safetensors);
-        assert!(matches!(sniff_bytes(b"x,y\n1,2"), FileKind::Unknown(h) if h.contains("x,y")));
-        assert!(matches!(sniff_bytes(b""), FileKind::Unknown(_)));
+/// Marks a graph as built for `c` ([`model_label`]).
+pub fn stamp_model(g: &mut trajgraph::graph::Graph, c: &ConfigFile) {
+    g.metadata.insert("model".into(), model_label(c));
+}
+
+/// A graph file for a model, validated against its configuration. A graph that does not fit (tensors missing or
+/// unknown to the model) is refused with what it was built for, when the file says, and what to run instead of
+/// the bare tensor names.
+pub fn read_graph(path: &Path, model: &ConfigFile) -> Result<trajgraph::graph::Graph> {
+    use trajgraph::graph::{Graph, GraphFileError};
+    let e = match Graph::read(path, &model.config) {
+        Ok(g) => return Ok(g),
+        Err(e) => e,
+    };
+    if !matches!(
+        e,
+        GraphFileError::Tensor { .. } | GraphFileError::Unknown { .. }
+    ) {
+        return Err(anyhow::Error::new(e)).with_context(|| format!("reading {}", path.display()));
+    }
+    let given = model_label(model);
+    let built_for = std::fs::read(path).ok().and_then(|b| {
+        trajgraph::tensorfile::TensorFile::parse(&b)
+            .ok()
+            .and_then(|f| f.metadata().get("model").cloned())
+    });
+    let rebuild = "rebuild it for the model you run: `trajgraph graph build --config W.tgw ...`, or for samples \
+                   `trajgraph dataset build --config W.tgw ...`";
+    match built_for {
+        Some(b) if b != given => bail!(
+            "{}: built for the model {b}, not for {given}; {rebuild} ({e})",
+            path.display()
+        ),
+        Some(_) => Err(anyhow::Error::new(e)).with_context(|| format!("reading {}", path.display())),
+        None => bail!(
+            "{}: does not fit the model {given}: {e}; a graph built for another model configuration? {rebuild}",
+            path.display()
+        ),
     }
 }

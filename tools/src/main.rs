@@ -147,9 +147,8 @@ enum Command {
     /// The memory one forward pass needs at a capacity (the arena a no_std build reserves; formula in
     /// no_std_core/src/model/footprint.rs), and what the std engine allocates for it.
     Plan {
-        /// The model: a weight file (.tgw) or a JSON configuration.
-        #[arg(long)]
-        weights: PathBuf,
+        #[arg(long, help = CONFIG_HELP, alias = "weights")]
+        config: PathBuf,
         /// Most agents per type (road-bound and non-road-bound each).
         #[arg(long, default_value_t = 64)]
         agents: u32,
@@ -353,7 +352,9 @@ enum MapCommand {
         /// Output map pack.
         #[arg(short, long)]
         output: PathBuf,
-        /// Origin of the local frame (UTM projection), LAT,LON; without it the nodes' local_x/local_y tags are used.
+        /// Origin LAT,LON of the local frame (UTM projection), default 49,8.4 as every other command's (the
+        /// Lanelet2 example map's and `map synth`'s; INTERACTION maps use 0,0); `local`: the nodes' local_x/local_y
+        /// tags instead.
         #[arg(long, allow_hyphen_values = true)]
         origin: Option<String>,
         /// Model configuration (.json) or weights (.tgw) whose anchor settings the stored anchor table uses
@@ -660,7 +661,7 @@ fn load_engine(
 ) -> Result<(Engine, Graph)> {
     let w = inputs::open_weights(weights)?;
     let cfg = *w.config();
-    let g = Graph::read(graph, &cfg).with_context(|| format!("reading {}", graph.display()))?;
+    let g = inputs::read_graph(graph, w.config_file())?;
     let cap = capacity_for(&g, &cfg);
     let engine = match backend {
         Backend::Cpu => Engine::with_kernels(w, cap, kind)?,
@@ -776,26 +777,35 @@ fn cmd_bench(
         }
         total.push(t);
     }
+    // Notes beside the report: on standard output with it, on standard error when standard output is the JSON.
+    let mut notes = Vec::new();
     if threads == 2 {
         let st = engine.split_stats();
-        eprintln!(
+        notes.push(format!(
             "two threads: {} jobs split ({} of them GATv2 aggregations); the calling thread took back {} that \
              the helper had not started",
             st.jobs, st.aggregations, st.taken_back
-        );
+        ));
     }
     if let Some(macs) = engine.last_macs() {
         let median = trajgraph::timing::Stats::of(&mut total.clone()).median;
         let flops = 2.0 * macs.forward as f64 / median.max(1e-12) / 1e9;
         let peak = trajgraph::cpu::fma_peak_gflops(engine.kernels());
-        eprintln!(
+        notes.push(format!(
             "work: {:.1} M multiply-adds of matrix products per pass; {flops:.1} GFLOP/s at the median total{}",
             macs.forward as f64 / 1e6,
             peak.map_or(String::new(), |p| format!(
                 ", {:.0}% of one core's measured FMA peak ({p:.1} GFLOP/s)",
                 100.0 * flops / p
             ))
-        );
+        ));
+    }
+    for n in &notes {
+        if json {
+            eprintln!("{n}");
+        } else {
+            outln!("{n}");
+        }
     }
     let patches = if cfg.map_ae {
         g.rb.num_nodes() + g.nrb.num_nodes()
@@ -849,14 +859,33 @@ fn parse_origin(s: &str) -> Result<(f64, f64)> {
 }
 
 fn main() -> std::process::ExitCode {
+    quiet_vulkan_loader();
     match run() {
         Ok(()) => std::process::ExitCode::SUCCESS,
         // The reader went away (`| head`): nothing left to tell anyone.
         Err(e) if broken_pipe(&e) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("Error: {e:?}");
+            // The message and its causes, never a backtrace (`{e:?}` prints one under RUST_BACKTRACE=1): a user
+            // error is not a crash. Bugs panic, and a panic still prints its backtrace.
+            eprintln!("Error: {e}");
+            for cause in e.chain().skip(1) {
+                eprintln!("  caused by: {cause}");
+            }
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Mesa's Vulkan drivers probe for a Wayland display when wgpu enumerates adapters, and libwayland prints
+/// "error: XDG_RUNTIME_DIR is invalid or not set in the environment." for each probe when the variable is unset
+/// (containers, CI, ssh sessions): six lines of noise on a successful run. Here, before any thread exists, an unset
+/// or dangling XDG_RUNTIME_DIR is pointed at the temporary directory; no display is found there either, silently.
+/// Without the wgpu feature nothing probes, and nothing is changed.
+fn quiet_vulkan_loader() {
+    if cfg!(feature = "wgpu")
+        && std::env::var_os("XDG_RUNTIME_DIR").is_none_or(|d| !Path::new(&d).is_dir())
+    {
+        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }
 }
 
@@ -936,7 +965,7 @@ fn run() -> Result<()> {
             }
         }
         Command::Plan {
-            weights,
+            config: weights,
             agents,
             segments,
             fanout,
@@ -969,7 +998,11 @@ fn run() -> Result<()> {
             } => mapcmd::compile(
                 &osm,
                 &output,
-                origin.as_deref().map(parse_origin).transpose()?,
+                match origin.as_deref() {
+                    None => Some(trajgraph_tools::synth::DEFAULT_ORIGIN),
+                    Some("local") => None,
+                    Some(o) => Some(parse_origin(o)?),
+                },
                 config.as_deref(),
             )?,
             MapCommand::Inspect {
@@ -1417,8 +1450,7 @@ fn run() -> Result<()> {
             cmd: GraphCommand::Inspect { graph, config },
         } => {
             let cfg = load_config(&config)?;
-            let g = Graph::read(&graph, &cfg.config)
-                .with_context(|| format!("reading {}", graph.display()))?;
+            let g = inputs::read_graph(&graph, &cfg)?;
             out!("{}", inspect::graph_summary(&cfg, &g));
         }
     }

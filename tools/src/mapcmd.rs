@@ -89,16 +89,10 @@ pub fn check_tracks_on_map(
     tracks: &trajgraph_tools::tracks::Tracks,
     tracks_path: &Path,
 ) -> Result<()> {
-    const MARGIN_M: f64 = 50.0;
+    // The library's rule (a Predictor leaves such agents out of their frames and counts them).
+    const MARGIN_M: f64 = trajgraph::scene::history::OFF_MAP_M;
     let b = map_bbox(m);
-    let near = |x: f64, y: f64| {
-        x >= b[0] - MARGIN_M
-            && x <= b[2] + MARGIN_M
-            && y >= b[1] - MARGIN_M
-            && y <= b[3] + MARGIN_M
-            && m.nearest_segment([x, y])
-                .is_some_and(|(_, d)| d <= MARGIN_M)
-    };
+    let near = |x: f64, y: f64| m.has_segment_within([x, y], MARGIN_M);
     // Each track's rows; up to 8 of them, evenly spaced, are looked up (a recording has 10^5 rows).
     let mut rows = std::collections::BTreeMap::<i64, Vec<usize>>::new();
     for (i, r) in tracks.rows.iter().enumerate() {

@@ -1,5 +1,5 @@
 //! `trajgraph predict` (one frame, a picture and JSON; or a whole track file frame by frame with latencies) and
-//! `trajgraph eval` (metrics of MODEL.md section 8 against a constant-velocity baseline).
+//! `trajgraph eval` (metrics of docs/model.md section 8 against a constant-velocity baseline).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -447,7 +447,7 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             a.max_agents
         );
     }
-    for af in fc.iter().take(8) {
+    for af in fc.iter() {
         let (p, path, _) = &af.modes[0];
         let end = path.last().map_or([0.0, 0.0], |q| [q.x, q.y]);
         let now = af.history.last().copied().unwrap_or([0.0, 0.0]);
@@ -463,9 +463,6 @@ pub fn cmd_predict(a: PredictArgs<'_>) -> Result<()> {
             (end[0] - now[0]).hypot(end[1] - now[1]),
             af.anchors.len()
         );
-    }
-    if fc.len() > 8 {
-        outln!("  ... and {} more agents", fc.len() - 8);
     }
     let box_ = scene_box(&fc);
     let map = p.builder().map();
@@ -697,7 +694,7 @@ struct Row {
     m: SampleMetrics,
 }
 
-fn samples_from_dir(dir: &Path, cfg: &trajgraph_core::config::ModelConfig) -> Result<Vec<Graph>> {
+fn samples_from_dir(dir: &Path, cfg: &trajgraph::config::ConfigFile) -> Result<Vec<Graph>> {
     let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -713,7 +710,7 @@ fn samples_from_dir(dir: &Path, cfg: &trajgraph_core::config::ModelConfig) -> Re
     }
     files
         .iter()
-        .map(|f| Graph::read(f, cfg).with_context(|| format!("reading {}", f.display())))
+        .map(|f| crate::inputs::read_graph(f, cfg))
         .collect()
 }
 
@@ -837,7 +834,7 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 let bar = crate::progress::bar(dirs.len() as u64, "reading samples", a.quiet);
                 for (di, d) in dirs.iter().enumerate() {
                     bar.inc(1);
-                    graphs.extend(samples_from_dir(d, &model)?.into_iter().map(|g| (g, di)));
+                    graphs.extend(samples_from_dir(d, &cfg)?.into_iter().map(|g| (g, di)));
                 }
                 bar.finish_and_clear();
             }
@@ -854,13 +851,14 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
                 max_capacity(c, g, &model)
             });
         let mut engine = Engine::new(weights, cap).context("setting up the engine")?;
+        // By the weight file's name (two files often share a configuration's name), then the configuration's.
         names.push(format!(
             "{} ({})",
-            cfg.name,
             wpath
                 .file_name()
                 .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default()
+                .unwrap_or_default(),
+            cfg.name,
         ));
         let mut order = Vec::new();
         let mut rank_scratch = RankScratch::new(k);
@@ -998,13 +996,13 @@ pub fn cmd_eval(a: EvalArgs<'_>) -> Result<String> {
 
 fn eval_text(table: &[(String, &str, Summary)], n_samples: usize, ranking: Ranking) -> String {
     let mut s = format!(
-        "{n_samples} samples; metrics of MODEL.md section 8 (nuScenes devkit semantics), k = 1, 5, 10; modes \
+        "{n_samples} samples; metrics of docs/model.md section 8 (nuScenes devkit semantics), k = 1, 5, 10; modes \
          ranked by {}\n",
         ranking.name()
     );
     let _ = writeln!(
         s,
-        "{:<34} {:>5} {:>6} | {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>5} {:>5} {:>5} | {:>5}",
+        "{:<34} {:>5} {:>6} | {:>7} {:>7} {:>7} | {:>7} {:>7} {:>7} | {:>5} {:>5} {:>5} | {:>8}",
         "model",
         "split",
         "agents",
@@ -1017,7 +1015,7 @@ fn eval_text(table: &[(String, &str, Summary)], n_samples: usize, ranking: Ranki
         "MR1",
         "MR5",
         "MR10",
-        "ORR"
+        "off-road"
     );
     for (name, split, m) in table {
         if m.samples == 0 {
@@ -1026,7 +1024,7 @@ fn eval_text(table: &[(String, &str, Summary)], n_samples: usize, ranking: Ranki
         let orr = m.orr.map_or("-".to_string(), |o| format!("{o:.3}"));
         let _ = writeln!(
             s,
-            "{:<34} {:>5} {:>6} | {:>7.3} {:>7.3} {:>7.3} | {:>7.3} {:>7.3} {:>7.3} | {:>5.3} {:>5.3} {:>5.3} | {:>5}",
+            "{:<34} {:>5} {:>6} | {:>7.3} {:>7.3} {:>7.3} | {:>7.3} {:>7.3} {:>7.3} | {:>5.3} {:>5.3} {:>5.3} | {:>8}",
             name, split, m.samples, m.ade[0], m.ade[1], m.ade[2], m.fde[0], m.fde[1], m.fde[2], m.miss[0], m.miss[1], m.miss[2], orr
         );
     }

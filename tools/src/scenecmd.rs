@@ -50,6 +50,7 @@ pub fn build_graph(
         .build()
         .with_context(|| format!("building the graph at {at_ms} ms"))?
         .clone();
+    crate::inputs::stamp_model(&mut g, cfg);
     attach_ground_truth(&mut g, tracks, &TrackIndex::new(tracks), at_ms, &cfg.config);
     Ok((b, g))
 }
@@ -223,8 +224,7 @@ pub fn cmd_render(
     width: usize,
 ) -> Result<()> {
     let cfg = crate::inputs::load_config(config)?;
-    let g =
-        Graph::read(graph, &cfg.config).with_context(|| format!("reading {}", graph.display()))?;
+    let g = crate::inputs::read_graph(graph, &cfg)?;
     let o = g.origin.unwrap_or([0.0, 0.0]);
     let half = cfg.config.graph.crop_m / 2.0;
     let view = View::fit(

@@ -10,7 +10,7 @@ fn root() -> PathBuf {
         .to_path_buf()
 }
 
-/// Determinism across process restarts (RELIABILITY.md item 8).
+/// Determinism across process restarts (docs/reliability.md item 8).
 #[test]
 fn process_restarts_give_identical_output_files() {
     let dir = scratch("det");
@@ -171,8 +171,9 @@ fn a_closed_stdout_is_not_a_panic() {
 
 /// Regression (issue 17 item 4): the graph builder's capacity came from the track file: 5,000 agents at one
 /// timestamp in a 250 KB file asked for 326 GB and aborted. Capacity is `--max-agents` (default 64 per type):
-/// 150 agents in a frame are cut to the 64 nearest the centre; 5,000 (more than the history's per-frame bound,
-/// 4 x its track capacity) are refused with the capacity named.
+/// 150 agents in a frame are cut to the 64 nearest the centre. 5,000 (ten times the history's 512 tracks) are
+/// taken the same way (issue 38 item 5: one capacity policy, no frame refused for its size): the history keeps the
+/// 512 nearest the focus, agents off the map are left out, and the graph holds 64.
 #[test]
 fn a_crowded_track_file_is_capped_not_sized_for() {
     let dir = scratch("crowd");
@@ -182,10 +183,8 @@ fn a_crowded_track_file_is_capped_not_sized_for() {
         );
         for t in 0..3 {
             for i in 0..n {
-                let (x, y) = (
-                    (i % 100) as f64 * 3.0 - 150.0,
-                    (i / 100) as f64 * 3.0 - 75.0,
-                );
+                // 40 abreast over the demo map (x -71..77 m), rows from y = -60 m northwards.
+                let (x, y) = ((i % 40) as f64 * 3.0 - 60.0, (i / 40) as f64 * 3.0 - 60.0);
                 csv.push_str(&format!("{i},{t},{},car,{x},{y},1,0,0,4.5,1.8\n", t * 500));
             }
         }
@@ -237,11 +236,9 @@ fn a_crowded_track_file_is_capped_not_sized_for() {
     let a: Vec<String> = args(&many, "64");
     let out = trajgraph(&a.iter().map(String::as_str).collect::<Vec<_>>());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success());
-    assert!(
-        err.contains("agents in one frame: 5000 needed, capacity"),
-        "{err}"
-    );
+    assert!(out.status.success(), "{err}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains(": 64 rb and 0 nrb agents"), "{text}");
     assert!(!err.contains("memory allocation"), "{err}");
     let a: Vec<String> = args(&some, "0");
     let out = trajgraph(&a.iter().map(String::as_str).collect::<Vec<_>>());
@@ -544,4 +541,275 @@ fn pictures_and_json_outputs() {
         assert!(v.is_ok(), "{args:?}: {:?}", v.err());
     }
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 38 item 8: samples or a graph built for another model say which model they were built for and what to
+/// run, instead of a missing tensor's name.
+#[test]
+fn graphs_of_another_model_name_the_model_they_were_built_for() {
+    let dir = scratch("othermodel");
+    let d = |f: &str| dir.join(f).display().to_string();
+    let ok = |out: std::process::Output| {
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    ok(trajgraph(&[
+        "simulate",
+        "--map",
+        "weights/demo-map.osm",
+        "--duration",
+        "10",
+        "--seed",
+        "2",
+        "-o",
+        &d("t.csv"),
+    ]));
+    // Samples and a graph for the HG ablation (no SSG, no anchors) ...
+    ok(trajgraph(&[
+        "dataset",
+        "build",
+        "--map",
+        "weights/demo-map.osm",
+        "--tracks",
+        &d("t.csv"),
+        "--config",
+        "weights/demo_hg.tgw",
+        "--quiet",
+        "-o",
+        &d("hg"),
+    ]));
+    ok(trajgraph(&[
+        "graph",
+        "build",
+        "--map",
+        "weights/demo-map.osm",
+        "--config",
+        "weights/demo_hg.tgw",
+        "--tracks",
+        &d("t.csv"),
+        "--at",
+        "3000",
+        "-o",
+        &d("hg.safetensors"),
+    ]));
+    // ... given to the HG+SSG+AP model.
+    let want = "built for the model demo_hg (HG), not for demo (HG+SSG+AP)";
+    refused(
+        &[
+            "eval",
+            "--samples",
+            &d("hg"),
+            "--weights",
+            "weights/demo.tgw",
+            "--quiet",
+        ],
+        want,
+    );
+    refused(
+        &[
+            "forward",
+            "--weights",
+            "weights/demo.tgw",
+            "--graph",
+            &d("hg.safetensors"),
+            "-o",
+            &d("o.safetensors"),
+        ],
+        want,
+    );
+    refused(
+        &[
+            "graph",
+            "inspect",
+            &d("hg.safetensors"),
+            "--config",
+            "weights/demo.tgw",
+        ],
+        "dataset build --config",
+    );
+    // The right model reads them.
+    ok(trajgraph(&[
+        "eval",
+        "--samples",
+        &d("hg"),
+        "--weights",
+        "weights/demo_hg.tgw",
+        "--quiet",
+    ]));
+    // A graph without the mark (the golden fixtures predate it) still gets the hint.
+    refused(
+        &[
+            "forward",
+            "--weights",
+            "weights/demo.tgw",
+            "--graph",
+            "weights/golden/golden_hg.graph1.safetensors",
+            "-o",
+            &d("o.safetensors"),
+        ],
+        "a graph built for another model configuration?",
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 38 item 9: the commands agree with each other and with the README.
+#[test]
+fn commands_are_consistent_and_quiet_about_internals() {
+    let dir = scratch("consistent");
+    let d = |f: &str| dir.join(f).display().to_string();
+    // `map compile` defaults to the origin every other command defaults to (49,8.4) ...
+    for (name, origin) in [
+        ("default.tgm", None),
+        ("explicit.tgm", Some("49,8.4")),
+        ("local.tgm", Some("local")),
+    ] {
+        let out = d(name);
+        let mut a = vec!["map", "compile", "weights/demo-map.osm", "-o", &out];
+        if let Some(o) = origin {
+            a.extend(["--origin", o]);
+        }
+        let r = trajgraph(&a);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    }
+    let read = |f: &str| std::fs::read(dir.join(f)).unwrap();
+    assert_eq!(read("default.tgm"), read("explicit.tgm"));
+    // ... and `--origin local` takes the nodes' local_x/local_y tags.
+    assert!(std::fs::metadata(dir.join("local.tgm")).unwrap().len() > 0);
+    // `plan --config` as everywhere else (the old `--weights` still works).
+    for flag in ["--config", "--weights"] {
+        let r = trajgraph(&[
+            "plan",
+            flag,
+            "weights/demo.tgw",
+            "--agents",
+            "8",
+            "--segments",
+            "300",
+        ]);
+        assert!(
+            r.status.success(),
+            "{flag}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+    }
+    // A user error prints its message and causes, never a backtrace, even with RUST_BACKTRACE=1.
+    let r = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .current_dir(root())
+        .env("RUST_BACKTRACE", "1")
+        .args([
+            "predict",
+            "--map",
+            "/nonexistent.tgm",
+            "--weights",
+            "weights/demo.tgw",
+            "--tracks",
+            "x.csv",
+            "--at",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success());
+    assert!(err.starts_with("Error: "), "{err}");
+    assert!(!err.to_lowercase().contains("backtrace"), "{err}");
+    // `bench` prints its whole summary on standard output (standard error only for --json).
+    let r = trajgraph(&[
+        "bench",
+        "--weights",
+        "weights/golden/golden_full.tgw",
+        "--graph",
+        "weights/golden/golden_full.graph1.safetensors",
+        "--runs",
+        "2",
+    ]);
+    assert!(r.status.success());
+    let text = String::from_utf8_lossy(&r.stdout);
+    assert!(text.contains("total") && text.contains("work: "), "{text}");
+    assert!(
+        r.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    // `predict` lists every agent; `eval` labels a model by its weight file and says off-road.
+    let r = trajgraph(&[
+        "predict",
+        "--demo",
+        "--png",
+        &d("demo.png"),
+        "--svg",
+        &d("demo.svg"),
+    ]);
+    let text = String::from_utf8_lossy(&r.stdout);
+    assert!(r.status.success());
+    assert!(!text.contains("more agents"), "{text}");
+    let forecasts = text.lines().filter(|l| l.contains("top mode p = ")).count();
+    assert!(forecasts > 8, "{forecasts} agents listed:\n{text}");
+    let r = trajgraph(&[
+        "simulate",
+        "--map",
+        "weights/demo-map.osm",
+        "--duration",
+        "9",
+        "--seed",
+        "4",
+        "-o",
+        &d("t.csv"),
+    ]);
+    assert!(r.status.success());
+    let r = trajgraph(&[
+        "eval",
+        "--map",
+        "weights/demo-map.osm",
+        "--tracks",
+        &d("t.csv"),
+        "--weights",
+        "weights/demo.tgw",
+        "--quiet",
+    ]);
+    let text = String::from_utf8_lossy(&r.stdout);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(text.contains("off-road") && !text.contains("ORR"), "{text}");
+    assert!(
+        text.lines().any(|l| l.starts_with("demo.tgw (demo)")),
+        "{text}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 38 item 9: a successful wgpu run on Mesa's drivers printed "XDG_RUNTIME_DIR is invalid" six times when
+/// the variable was unset (CI, containers, ssh).
+#[cfg(feature = "wgpu")]
+#[test]
+fn a_wgpu_run_prints_no_display_server_noise() {
+    let r = Command::new(env!("CARGO_BIN_EXE_trajgraph"))
+        .current_dir(root())
+        .env_remove("XDG_RUNTIME_DIR")
+        .args([
+            "bench",
+            "--weights",
+            "weights/golden/golden_hg.tgw",
+            "--graph",
+            "weights/golden/golden_hg.graph1.safetensors",
+            "--runs",
+            "1",
+            "--backend",
+            "wgpu",
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&r.stderr);
+    if !r.status.success() && err.contains("adapter") {
+        assert!(
+            std::env::var_os("TRAJGRAPH_REQUIRE_GPU").is_none(),
+            "no Vulkan adapter: {err}"
+        );
+        eprintln!("SKIPPED: a_wgpu_run_prints_no_display_server_noise: no Vulkan adapter (set TRAJGRAPH_REQUIRE_GPU=1 to make this a failure)");
+        return;
+    }
+    assert!(r.status.success(), "{err}");
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
 }
