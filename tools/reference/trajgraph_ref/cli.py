@@ -35,8 +35,12 @@ def cmd_init(a) -> None:
     cfg = load_config(a.config)
     model = init_model(cfg, a.seed)
     save_pt(model, a.output)
+    sd = model.state_dict()
+    n = sum(int(t.numel()) for t in sd.values())
+    print(f"{a.output}: {len(sd)} tensors, {n} parameters of config {cfg.name}, seed {a.seed}")
     if a.safetensors:
         save_safetensors(model, cfg, a.safetensors)
+        print(f"{a.safetensors}: the same weights as safetensors")
 
 
 def cmd_random_graph(a) -> None:
@@ -130,9 +134,10 @@ def main(argv=None) -> int:
     s.add_argument("--graph", required=True)
     s.set_defaults(fn=cmd_loss)
 
-    s = sub.add_parser("train", help="train on sample directories from `trajgraph dataset build` (MODEL.md section 7)",
+    s = sub.add_parser("train",
+                       help="train on sample directories from `trajgraph dataset build` (docs/model.md section 7)",
                        description="Train on sample directories from `trajgraph dataset build`; the module docstring "
-                       "of trajgraph_ref/train.py describes the procedure and its deviations from MODEL.md 6-7.")
+                       "of trajgraph_ref/train.py describes the procedure and its deviations from docs/model.md 6-7.")
     s.add_argument("--config", required=True, help="model configuration (JSON); its train block gives lr, schedule "
                    "and batch")
     s.add_argument("--samples", action="append", required=True, help="a sample directory (repeatable)")
@@ -148,13 +153,13 @@ def main(argv=None) -> int:
                    help="AdamW's decoupled weight decay; replaces the config's train.weight_decay (default 1e-4)")
     s.add_argument("--score-loss", choices=SCORE_LOSSES, default="ce",
                    help="mode-score loss: ce = cross-entropy of softmax(scores) against the best mode, hinge = "
-                   "MODEL.md's max-margin, both = their sum (default ce)")
+                   "docs/model.md's max-margin, both = their sum (default ce)")
     s.add_argument("--wta-eps", type=float, default=0.05,
                    help="relaxed winner-takes-all: the other modes share this weight of the regression loss, "
                    "0 = pure winner-takes-all (default 0.05)")
     s.add_argument("--nrb-weight", type=float, default=1.0, metavar="W",
                    help="each pedestrian or cyclist (nrb agent) counts W times in the regression and score means "
-                   "(default 1: MODEL.md's plain mean over agents)")
+                   "(default 1: docs/model.md's plain mean over agents)")
     s.add_argument("--rotate", action="store_true",
                    help="rotate each training scene by a uniform random angle about its origin")
     s.add_argument("--translate-m", type=float, default=0.0, metavar="S",
@@ -201,7 +206,8 @@ def main(argv=None) -> int:
                    .main_ctx_passthrough(a))
 
     from .map_ae import DEFAULT_BATCH, DEFAULT_EPOCHS, DEFAULT_PATCHES, PAPER
-    s = sub.add_parser("pretrain-ma", help="pretrain the map autoencoder on the patches of MA samples (MODEL.md 4.7)",
+    s = sub.add_parser("pretrain-ma",
+                       help="pretrain the map autoencoder on the patches of MA samples (docs/model.md 4.7)",
                        description="Pretrain the map autoencoder (encoder + mirrored decoder, MSE) on the rb/nrb "
                        "patches of `dataset build` samples; the module docstring of trajgraph_ref/map_ae.py "
                        "describes data, split and output.")
@@ -244,7 +250,7 @@ def main(argv=None) -> int:
     s.add_argument("--engine", required=True, help="path to the trajgraph binary")
     s.add_argument("--config", action="append", required=True, help="config file (repeatable; once with --checkpoint)")
     s.add_argument("--checkpoint", help="compare this trained checkpoint (.pt or .safetensors, of the one --config) "
-                   "instead of random weights")
+                   "instead of random weights; judged against the float64 reference, as with --f64")
     s.add_argument("--graphs", type=int, default=50)
     s.add_argument("--backend", default="cpu", choices=["cpu", "wgpu"],
                    help="the engine's executor (`trajgraph forward --backend`; wgpu needs a build with that feature)")
@@ -254,9 +260,11 @@ def main(argv=None) -> int:
     s.add_argument("--graph", action="append", help="use these graph files (built by the engine) instead of random "
                    "ones; each config takes the files whose name contains the config's name (all of them with "
                    "--checkpoint)")
-    s.add_argument("--f64", action="store_true", help="also run the reference in float64 and print each side's "
-                   "error against it (which f32 computation strays when the two differ)")
-    s.add_argument("--workdir", required=True)
+    s.add_argument("--f64", action="store_true", help="also run the reference in float64, print each side's error "
+                   "against it and judge the engine by it (as accurate as the f32 reference); always on with "
+                   "--checkpoint")
+    s.add_argument("--workdir", help="keep the converted weights and the last graph here (default: a temporary "
+                   "directory, removed at the end)")
     s.set_defaults(fn=lambda a: sys.exit(__import__("trajgraph_ref.parity", fromlist=["main"]).main(a)))
     parity = s
 

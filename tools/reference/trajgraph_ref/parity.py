@@ -2,7 +2,9 @@
 and the engine (`trajgraph convert` + `trajgraph forward`), compared with the project's tolerance
 |engine - reference| <= 1e-4 * (1 + |reference|) on every trajectory coordinate, score and probability.
 
-The weights are random (per config and --seed) or, with --checkpoint, a trained checkpoint of the one --config."""
+The weights are random (per config and --seed) or, with --checkpoint, a trained checkpoint of the one --config.
+A trained checkpoint is judged against the float64 reference (as --f64 does): the engine must be as accurate as
+PyTorch's f32 forward pass."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import copy
 import os
 import shutil
 import subprocess
+import tempfile
 import time
 
 import numpy as np
@@ -87,6 +90,14 @@ def weights(a, cfg: ModelConfig, seed: int) -> tuple[TrajGraphModel, str]:
 
 
 def main(a) -> int:
+    if a.workdir is None:
+        with tempfile.TemporaryDirectory(prefix="trajgraph-parity-") as tmp:
+            a.workdir = tmp
+            return run_parity(a)
+    return run_parity(a)
+
+
+def run_parity(a) -> int:
     torch.set_num_threads(1)
     os.makedirs(a.workdir, exist_ok=True)
     failures = 0
@@ -103,7 +114,8 @@ def main(a) -> int:
             continue
         worst = 0.0
         t_ref = t_eng = 0.0
-        model64 = copy.deepcopy(model).double() if a.f64 else None
+        # Trained weights are always judged against float64 (see F64_FACTOR); random ones with --f64.
+        model64 = copy.deepcopy(model).double() if a.f64 or a.checkpoint else None
         worst64 = {"engine": 0.0, "reference": 0.0}
         given = [p for p in (a.graph or []) if a.checkpoint or cfg.name in os.path.basename(p)]
         plan = [(None, None, p) for p in given] if a.graph else [(n, m, None) for n, m in sizes(a.graphs, a.max_agents, a.max_segments)]
