@@ -1,5 +1,7 @@
 # Builds and runs the C example against the static library:
-#   cargo build --release --features capi && make -C examples/c run
+#   make -C examples/c run
+# With the default LIBDIR it first builds the library (a no-op when it is fresh):
+#   cargo rustc --release --lib --features capi --crate-type staticlib,cdylib
 # CC, CFLAGS and LDFLAGS are overridable (CI adds -fsanitize=address,undefined to both); LIBDIR picks another
 # build of the library (e.g. ../../target/aarch64-unknown-linux-gnu/release); RUNNER runs the program (e.g.
 # "qemu-aarch64 -L /usr/aarch64-linux-gnu") and ARGS are its arguments (MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES THREADS).
@@ -26,4 +28,11 @@ $(BUILD)/demo_c: main.c demo_tracks.c demo_tracks.h $(ROOT)/src/capi/trajgraph.h
 clean:
 	rm -rf $(BUILD)
 
-.PHONY: run clean
+# The library itself, when LIBDIR is this checkout's release build (another LIBDIR is built by its caller).
+ifeq ($(LIBDIR),$(ROOT)/target/release)
+$(LIBDIR)/libtrajgraph.a: FORCE
+	cd $(ROOT) && cargo rustc --release --lib --features capi --crate-type staticlib,cdylib
+FORCE:
+endif
+
+.PHONY: run clean FORCE

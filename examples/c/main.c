@@ -1,9 +1,10 @@
 /* Streams the shipped demo scene through the trajgraph C ABI and prints forecasts.
  *
- *   cargo build --release --features capi && make -C examples/c run
+ *   make -C examples/c run          (builds the library first: see the Makefile)
  *
- * Arguments (all optional): MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES; the defaults are the repository's weights/
- * files, 12000 ms and every frame.
+ * Arguments (all optional): MAP WEIGHTS TRACKS PRINT_AT_MS MAX_FRAMES THREADS; the defaults are the repository's
+ * weights/ files, 12000 ms, every frame and 2 threads (this example calls tg_predictor_set_threads(p, THREADS); a
+ * predictor runs on the calling thread alone until that call).
  * The demo map is an OSM file (compiled in memory at start-up; a car would load a pack made by
  * `trajgraph map compile`), projected with the origin 49, 8.4. */
 #define _POSIX_C_SOURCE 199309L

@@ -1,5 +1,7 @@
 # Builds and runs the C++ example (RAII wrapper src/capi/trajgraph.hpp) against the static library:
-#   cargo build --release --features capi && make -C examples/cpp run
+#   make -C examples/cpp run
+# With the default LIBDIR it first builds the library (a no-op when it is fresh):
+#   cargo rustc --release --lib --features capi --crate-type staticlib,cdylib
 # CXX, CC, CXXFLAGS, CFLAGS and LDFLAGS are overridable (sanitizers); LIBDIR picks another build of the library.
 ROOT     := ../..
 LIBDIR   ?= $(ROOT)/target/release
@@ -26,4 +28,11 @@ $(BUILD)/demo_cpp: main.cpp $(BUILD)/demo_tracks.o $(ROOT)/src/capi/trajgraph.hp
 clean:
 	rm -rf $(BUILD)
 
-.PHONY: run clean
+# The library itself, when LIBDIR is this checkout's release build (another LIBDIR is built by its caller).
+ifeq ($(LIBDIR),$(ROOT)/target/release)
+$(LIBDIR)/libtrajgraph.a: FORCE
+	cd $(ROOT) && cargo rustc --release --lib --features capi --crate-type staticlib,cdylib
+FORCE:
+endif
+
+.PHONY: run clean FORCE

@@ -11,7 +11,7 @@ TG=target/release/trajgraph
 PY="${TRAJGRAPH_PYTHON:-python3}"
 export PYTHONPATH="$PWD/tools/reference"
 mkdir -p "$W"
-$TG map compile ../shared/data/lanelet2/mapping_example.osm --origin 49,8.4 -o "$W/example.tgm" >/dev/null
+$TG map compile "${TRAJGRAPH_DATA:-../shared/data}/lanelet2/mapping_example.osm" --origin 49,8.4 -o "$W/example.tgm" >/dev/null
 dirs=(); tracks=(); weights=()
 for w in "$@"; do weights+=(--weights "$w"); done
 i=0

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Runs every command README.md lists (its "Main command" and "Other commands"), with concrete arguments on the
+# Runs every command README.md and docs/commands.md list (the synopses), with concrete arguments on the
 # shipped demo map and models, and fails on the first one that fails or writes nothing. CI runs it from a clean
 # clone, so a README command that stops working fails CI.
 #   tools/demo/readme_commands.sh [TRAJGRAPH]      (default: target/release/trajgraph)
@@ -53,7 +53,7 @@ run predict --map $MAP --weights weights/demo.tgw --tracks "$W/tracks.csv" --at 
 run bench --weights weights/demo.tgw --graph "$W/G.safetensors" --runs 5 --json
 run bench --weights weights/demo.tgw --graph "$W/S.safetensors" --runs 3 --threads 2
 run bench-kernels --config weights/demo.tgw
-run plan --weights weights/interaction.tgw --agents 64 --segments 1500
+run plan --config weights/interaction.tgw --agents 64 --segments 1500
 run map inspect "$W/demo.tgm" --json -o "$W/map.json"
 exists "$W/map.json"
 run map render "$W/demo.tgm" -o "$W/example.png"

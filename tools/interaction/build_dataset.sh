@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Training and validation samples from the INTERACTION recordings in ../shared/data/interaction (never copied into
+# Training and validation samples from the INTERACTION recordings in $TRAJGRAPH_DATA/interaction (never copied into
 # the repository): every location's map compiled with its UTM origin (0, 0), every recording (vehicle file plus the
 # pedestrian file of the same number, merged into one scene) through `trajgraph dataset build`. The dataset's own
 # validation list decides the split. Deterministic: the same inputs give the same sample files.
@@ -16,7 +16,7 @@ set -euo pipefail
 OUT="${1:?output directory}"; CONFIG="${2:?model config (.json) or weights (.tgw)}"
 EVERY="${3:-2000}"; BUSY_EVERY="${4:-4000}"; LIMIT="${RECORDINGS_PER_LOCATION:-0}"
 ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
-DATA="${TRAJGRAPH_INTERACTION:-$ROOT/../shared/data/interaction}"
+DATA="${TRAJGRAPH_INTERACTION:-${TRAJGRAPH_DATA:-$ROOT/../shared/data}/interaction}"
 TG="${TRAJGRAPH:-$ROOT/target/release/trajgraph}"
 VAL_LIST="$DATA/recorded_trackfiles/validation-set-list_INTERACTION-dataset_v1.txt"
 [ -x "$TG" ] || { echo "build the CLI first: cargo build --release -p trajgraph-tools" >&2; exit 1; }

@@ -10,7 +10,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 W="${1:?work directory}"; DUR="${2:?duration}"; FIRST="${3:?weights}"; shift 2
 TG=target/release/trajgraph
-IA=../shared/data/interaction/maps
+DATA="${TRAJGRAPH_DATA:-../shared/data}"
+IA="$DATA/interaction/maps"
 mkdir -p "$W"
 weights=()
 for w in "$@"; do weights+=(--weights "$w"); done
@@ -31,6 +32,6 @@ run() {
     echo "== $name"
     "$TG" eval --map "$W/$name.tgm" "${tracks[@]}" --every-ms 1000 "${weights[@]}" | tee "$W/$name.txt"
 }
-run example ../shared/data/lanelet2/mapping_example.osm 49,8.4 1800,330 1150,580 1750,1050
+run example "$DATA/lanelet2/mapping_example.osm" 49,8.4 1800,330 1150,580 1750,1050
 run DR_USA_Roundabout_FT "$IA/DR_USA_Roundabout_FT.osm" 0,0 - - -
 run DR_USA_Intersection_MA "$IA/DR_USA_Intersection_MA.osm" 0,0 - - -

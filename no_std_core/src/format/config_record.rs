@@ -1,6 +1,6 @@
 //! The parsed configuration as a fixed-length little-endian record inside the weight file.
 //!
-//! Encoding and decoding walk the configuration's one field list ([`FIELDS`], through [`walk`]), so they cannot
+//! Encoding and decoding walk the configuration's one field list ([`FIELDS`], through `walk`), so they cannot
 //! drift apart from each other or from the JSON loader and the validation. Booleans and enums
 //! are one byte each and must be 0 or 1 on decode; the decoded configuration is then validated like any other.
 

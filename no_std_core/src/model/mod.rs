@@ -1,6 +1,6 @@
-//! The network of MODEL.md section 4 over validated weights: binding, init-time algebra, and the forward pass.
+//! The network of docs/model.md section 4 over validated weights: binding, init-time algebra, and the forward pass.
 //!
-//! [`Model::new`] binds the engine tensors (manifest order, checked by name), and precomputes into a caller buffer
+//! [`Model::bind`] binds the engine tensors (manifest order, checked by name), and precomputes into a caller buffer
 //! (length [`Model::derived_len`]) what is constant per model:
 //!
 //! - the time-encoding tables `TE_t[tau] = B[tau] . W_t + b_t` for `tau < history_steps`;
@@ -15,7 +15,7 @@
 //!   output pixel, the bias minus the weight rows of the taps inside the image
 //!   ([`crate::kernels::conv::bit_conv_tables`]).
 //!
-//! [`forward`] then runs over one arena planned by [`plan::Plan`]; it allocates nothing.
+//! [`forward()`] then runs over one arena planned by [`plan::Plan`]; it allocates nothing.
 
 pub mod device;
 pub mod footprint;
