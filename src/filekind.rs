@@ -76,7 +76,7 @@ impl FileKind {
 /// The kind of a file's contents, from its first [`SNIFF_BYTES`] bytes.
 pub fn sniff(path: &Path) -> std::io::Result<FileKind> {
     let mut head = Vec::with_capacity(SNIFF_BYTES);
-    std::fs::File::open(path)?
+    crate::tensorfile::open_input(path)?
         .take(SNIFF_BYTES as u64)
         .read_to_end(&mut head)?;
     Ok(sniff_bytes(&head))

@@ -221,6 +221,8 @@ pub struct Forecasts {
     steps: usize,
     step_s: f64,
     dropped: usize,
+    outside_crop: usize,
+    map_nodes: usize,
     agents: Vec<AgentInfo>,
     /// `[agent][rank]`.
     prob: Vec<f32>,
@@ -268,6 +270,8 @@ impl Forecasts {
             steps,
             step_s: f64::from(cfg.step_s),
             dropped: 0,
+            outside_crop: 0,
+            map_nodes: 0,
             agents: Vec::with_capacity(agents),
             prob: Vec::with_capacity(agents * k),
             mode: Vec::with_capacity(agents * k),
@@ -315,6 +319,18 @@ impl Forecasts {
     /// Agents left out of the frame because a type had more than the capacity.
     pub fn dropped(&self) -> usize {
         self.dropped
+    }
+
+    /// Agents left out because they are outside the scene's crop: the tracked agents did not fit in one crop, and
+    /// these were farther than half a crop from the focus (or from the median of all agents); a far ghost
+    /// detection is left out this way instead of moving the crop off the traffic.
+    pub fn outside_crop(&self) -> usize {
+        self.outside_crop
+    }
+
+    /// Map nodes (lane segments) in this frame's graph: 0 means the agents were forecast without map context.
+    pub fn map_nodes(&self) -> usize {
+        self.map_nodes
     }
 
     pub fn agent(&self, i: usize) -> AgentForecast<'_> {
@@ -731,8 +747,19 @@ impl Predictor {
                     .map_err(|_| PredictorError::Helper("could not start the row-split thread"))?;
                 if let Some(l) = &mut self.latents {
                     if l.helper.is_none() {
-                        let twin = self.engine.encoder_twin().map_err(PredictorError::Engine)?;
-                        l.helper = Some(Helper::start(twin, l.spec, l.patch_bytes, l.latent)?);
+                        // Either both helpers run or neither: a failure leaves the predictor on one thread.
+                        let started = self
+                            .engine
+                            .encoder_twin()
+                            .map_err(PredictorError::Engine)
+                            .and_then(|twin| Helper::start(twin, l.spec, l.patch_bytes, l.latent));
+                        match started {
+                            Ok(h) => l.helper = Some(h),
+                            Err(e) => {
+                                self.engine.stop_split_rows();
+                                return Err(e);
+                            }
+                        }
                     }
                 }
             }
@@ -933,6 +960,8 @@ impl Predictor {
         let f = &mut self.forecasts;
         f.timestamp_us = self.builder.time_us();
         f.dropped = self.builder.report().dropped_agents;
+        f.outside_crop = self.builder.report().outside_crop;
+        f.map_nodes = self.builder.report().map_nodes;
         // Heading now of every agent: its tau = 0 node's (velocity direction, or yaw when slow).
         let na = [g.rb.num_agents(), g.nrb.num_agents()];
         for n in self.builder.nodes().iter().filter(|n| n.state.tau == 0) {

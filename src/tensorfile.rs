@@ -217,12 +217,47 @@ fn json_string(s: &str) -> String {
     out
 }
 
+/// Opens an input file, refusing anything but a regular file (after symlinks) before opening it: opening a FIFO
+/// blocks until a writer comes (a map path naming one hung `tg_predictor_open` forever), and a device or a
+/// directory is no input either. The error names the kind.
+pub fn open_input(path: &Path) -> std::io::Result<std::fs::File> {
+    let ft = std::fs::metadata(path)?.file_type();
+    if !ft.is_file() {
+        let kind = if ft.is_dir() {
+            "a directory"
+        } else {
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::FileTypeExt as _;
+                if ft.is_fifo() {
+                    "a FIFO (named pipe)"
+                } else if ft.is_socket() {
+                    "a socket"
+                } else if ft.is_char_device() || ft.is_block_device() {
+                    "a device"
+                } else {
+                    "not a regular file"
+                }
+            }
+            #[cfg(not(unix))]
+            {
+                "not a regular file"
+            }
+        };
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("{kind}, not a regular file: refused (reading it could block or never end)"),
+        ));
+    }
+    std::fs::File::open(path)
+}
+
 /// Reads a whole file of at most `limit` bytes. The limit holds before anything is allocated (the file's length)
-/// and while reading (a file that grows, or a device such as /dev/zero, whose length reads as 0). Too large is an
-/// `InvalidData` error that states both sizes.
+/// and while reading (a file that grows while it is read). Too large is an `InvalidData` error that states both
+/// sizes; only regular files are read ([`open_input`]).
 pub fn read_capped(path: &Path, limit: u64) -> std::io::Result<Vec<u8>> {
     use std::io::Read as _;
-    let f = std::fs::File::open(path)?;
+    let f = open_input(path)?;
     let len = f.metadata()?.len();
     let too_large = |n: u64, more: &str| {
         std::io::Error::new(

@@ -7,7 +7,6 @@
 
 use std::collections::BTreeMap;
 use std::fmt;
-use std::fs::File;
 use std::io::Read;
 use std::path::Path;
 
@@ -156,7 +155,7 @@ impl Weights {
     /// Reads the file into an anonymous, page-aligned memory map and validates it. Safe: later changes to the
     /// file do not affect the loaded weights.
     pub fn open(path: &Path) -> Result<Weights, WeightsError> {
-        let mut f = File::open(path).map_err(io_err(path))?;
+        let mut f = crate::tensorfile::open_input(path).map_err(io_err(path))?;
         let len = f.metadata().map_err(io_err(path))?.len();
         if len > MAX_WEIGHT_FILE_BYTES {
             return Err(WeightsError::Io {
@@ -191,7 +190,7 @@ impl Weights {
     /// Use [`Weights::open`] when the file is not protected against writers (read-only filesystem, exclusive
     /// deployment directory).
     pub unsafe fn map(path: &Path) -> Result<Weights, WeightsError> {
-        let f = File::open(path).map_err(io_err(path))?;
+        let f = crate::tensorfile::open_input(path).map_err(io_err(path))?;
         let len = f.metadata().map_err(io_err(path))?.len() as usize;
         // SAFETY: the caller guarantees that the file is not modified or truncated while mapped.
         let map = unsafe { MmapOptions::new().populate().map(&f) }.map_err(io_err(path))?;

@@ -811,3 +811,113 @@ fn files_of_the_wrong_kind_are_named_by_every_entry_point() {
     .unwrap();
     assert!(p.builder().map().segment.len() > 100);
 }
+
+/// Issue 36 item 9: a FIFO as the map path blocked `tg_predictor_open` forever (opening a FIFO waits for a
+/// writer). Inputs must be regular files; a FIFO, a directory or a device is refused at once, naming the kind.
+#[test]
+fn a_fifo_or_a_directory_as_an_input_is_refused_not_waited_on() {
+    let dir = std::env::temp_dir().join(format!("trajgraph-fifo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let fifo = dir.join("map.tgm");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    if !made.is_ok_and(|s| s.success()) {
+        eprintln!(
+            "SKIPPED: a_fifo_or_a_directory_as_an_input_is_refused_not_waited_on: no mkfifo here"
+        );
+        return;
+    }
+    let (tx, rx) = std::sync::mpsc::channel();
+    let f = fifo.clone();
+    std::thread::spawn(move || {
+        let o = demo_options();
+        let map = cstr(f.to_str().unwrap());
+        let w = cstr(root().join("weights/demo.tgw").to_str().unwrap());
+        let mut p = null_mut();
+        // SAFETY: valid strings, options and out pointer.
+        let s = unsafe { tg_predictor_open(map.as_ptr(), w.as_ptr(), &o, &mut p) };
+        let rust = Predictor::open(
+            &f,
+            &root().join("weights/demo.tgw"),
+            PredictorOptions::default(),
+        )
+        .err()
+        .map(|e| e.to_string());
+        let weights_fifo = Weights::open(&f).err().map(|e| e.to_string());
+        tx.send((s, last_error(), rust, weights_fifo)).unwrap();
+    });
+    let (s, c_err, rust, weights_fifo) = rx
+        .recv_timeout(std::time::Duration::from_secs(20))
+        .expect("opening a FIFO hung");
+    assert_eq!(s, TgStatus::Io, "{c_err}");
+    assert!(
+        c_err.contains("a FIFO (named pipe), not a regular file"),
+        "{c_err}"
+    );
+    assert!(rust.unwrap().contains("a FIFO (named pipe)"));
+    assert!(weights_fifo.unwrap().contains("a FIFO (named pipe)"));
+    let e = Weights::open(&dir).err().unwrap().to_string();
+    assert!(e.contains("a directory, not a regular file"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Issue 36 item 8: a destroyed handle, a second destroy, a pointer that is no handle, and two threads on one
+/// handle are refused with a status and a message; before, predict after destroy read freed memory and a
+/// double destroy aborted.
+#[test]
+fn misused_handles_are_refused_not_a_crash() {
+    let o = demo_options();
+    let p = open_demo(&o);
+    let frames = CFrames::new();
+    let mut states = Vec::new();
+    let mut cstates = Vec::new();
+    let t = frames.tracks.timestamps()[30];
+    frames.tracks.states_at(t, &mut states);
+    frames.c_states(&states, &mut cstates);
+    // SAFETY: live handle; cstates outlive the call.
+    let s = unsafe { tg_predictor_push(p, t * 1000, cstates.as_ptr(), cstates.len(), null_mut()) };
+    assert_eq!(s, TgStatus::Ok, "{}", last_error());
+    // Two threads predicting on one handle at once: every call either runs or is refused with IN_USE.
+    let addr = p as usize;
+    let hammer = move || {
+        let mut seen = [0usize; 2];
+        for _ in 0..60 {
+            let mut fi = TgFrameInfo::default();
+            // SAFETY: a live handle; the library refuses the overlapping call.
+            match unsafe { tg_predictor_predict(addr as *mut TgPredictor, &mut fi) } {
+                TgStatus::Ok => seen[0] += 1,
+                TgStatus::InUse => seen[1] += 1,
+                other => panic!("{other:?}: {}", last_error()),
+            }
+        }
+        seen
+    };
+    let other = std::thread::spawn(hammer);
+    let mine = hammer();
+    let theirs = other.join().unwrap();
+    assert!(mine[0] + theirs[0] > 0, "no call ran");
+    assert_eq!(mine[0] + mine[1] + theirs[0] + theirs[1], 120);
+    // The handle is still healthy.
+    let mut fi = TgFrameInfo::default();
+    // SAFETY: live handle.
+    assert_eq!(unsafe { tg_predictor_predict(p, &mut fi) }, TgStatus::Ok);
+    // SAFETY: destroyed once; every later call gets a status.
+    unsafe {
+        tg_predictor_destroy(p);
+        assert_eq!(tg_predictor_predict(p, &mut fi), TgStatus::InvalidArgument);
+        assert!(last_error().contains("destroyed"), "{}", last_error());
+        let mut info = TgInfo::default();
+        assert_eq!(tg_predictor_info(p, &mut info), TgStatus::InvalidArgument);
+        tg_predictor_destroy(p);
+        assert!(last_error().contains("destroyed"), "{}", last_error());
+        // A pointer that is no handle (an aligned buffer of zeros).
+        let fake = [0u64; 8];
+        let q = fake.as_ptr() as *mut TgPredictor;
+        assert_eq!(tg_predictor_predict(q, &mut fi), TgStatus::InvalidArgument);
+        assert!(
+            last_error().contains("not a predictor handle"),
+            "{}",
+            last_error()
+        );
+        tg_predictor_destroy(q);
+    }
+}

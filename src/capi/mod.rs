@@ -28,10 +28,12 @@
 // fixed thread-local buffer), at the cost of a large `Err` variant.
 #![allow(clippy::result_large_err)]
 
+use std::cell::UnsafeCell;
 use std::ffi::{c_char, CStr, CString};
 use std::fmt::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use trajgraph_core::schema::NodeType;
 
@@ -75,6 +77,11 @@ pub enum TgStatus {
     Poisoned = 14,
     /// A bug inside the library (a caught panic); the handle is poisoned.
     Panic = 15,
+    /// Another thread is in a call on this handle right now (a caller bug: one thread at a time per handle);
+    /// nothing was done.
+    InUse = 16,
+    /// A helper thread could not be started (`tg_predictor_set_threads`); the handle goes on with one thread.
+    Thread = 17,
 }
 
 /// Capacities and policies of a predictor; fill with `tg_options_default` and change what you need.
@@ -85,7 +92,8 @@ pub struct TgOptions {
     pub max_rb_agents: u32,
     /// Most non-road-bound agents (walkers, cyclists) in one prediction.
     pub max_nrb_agents: u32,
-    /// Most tracks followed at once (agents seen in the last two seconds); also the most agents in one push.
+    /// Most tracks followed at once (agents seen in the last two seconds). A push may hold any number of agents:
+    /// the `max_tracks` nearest the focus are tracked, the rest counted in the push report's `untracked`.
     pub max_tracks: u32,
     /// Most map segments in one graph.
     pub max_map_nodes: u32,
@@ -129,6 +137,12 @@ pub struct TgPushReport {
     pub untracked: u32,
     /// Agents farther than 50 m from every map segment (left out of the frame: no map context to forecast with).
     pub off_map: u32,
+    /// Of `invalid`: known tracks whose position jumped farther than 150 m/s (+5 m) allows since their last
+    /// observation (left out of this frame; the track keeps its history).
+    pub jumped: u32,
+    /// Known tracks restarted: two observations in a row agreed with each other but not with the track's history
+    /// (an id switch, two tracks swapping ids); the first was counted in `jumped` the frame before.
+    pub restarted: u32,
     /// 1 when the interval since the previous frame is under 5 ms or over 2 s (timestamps not in µs?), else 0.
     pub implausible_interval: u32,
     /// Microseconds since the previous frame (0 for the first frame).
@@ -144,6 +158,11 @@ pub struct TgFrameInfo {
     pub num_agents: u32,
     /// Agents left out because a type had more than its capacity (the ones farthest from the focus).
     pub dropped: u32,
+    /// Agents left out because they are outside the scene's crop (the agents did not fit in one crop and these
+    /// were farther than half a crop from the focus, or from the median of all agents: a far ghost detection).
+    pub outside_crop: u32,
+    /// Map nodes (lane segments) in the graph; 0: the agents were forecast without map context.
+    pub map_nodes: u32,
 }
 
 /// A pose of a forecast: map frame, metres, heading of travel in radians (counter-clockwise from +x).
@@ -203,13 +222,77 @@ pub struct TgInfo {
     pub memory_bytes: u64,
 }
 
-/// An opaque predictor handle.
+/// An opaque predictor handle. Every call checks it first: a pointer that is not a handle, a destroyed handle
+/// (`tg_predictor_destroy` frees the predictor and keeps this small header, so a late call reads valid memory and
+/// is refused), and a handle another thread is using at that moment are refused with a status, never a crash.
 pub struct TgPredictor {
+    /// [`HANDLE_MAGIC`] for every handle this library made.
+    magic: u64,
+    /// [`IDLE`], [`BUSY`] (a call is running) or [`DESTROYED`].
+    state: AtomicU8,
+    /// The predictor; `None` once destroyed. Only the call that moved `state` from IDLE to BUSY touches it.
+    live: UnsafeCell<Option<Box<Live>>>,
+}
+
+/// What a handle holds while it lives.
+struct Live {
     inner: Predictor,
     opts: PredictorOptions,
     /// The class table's names, NUL-terminated, by class index.
     class_names: Vec<CString>,
     poisoned: bool,
+}
+
+const HANDLE_MAGIC: u64 = 0x5447_5052_4544_0001; // "TGPRED", 1
+const IDLE: u8 = 1;
+const BUSY: u8 = 2;
+const DESTROYED: u8 = 3;
+
+/// Destroyed handles' headers (24 bytes each), kept reachable so that leak checkers do not report them.
+static GRAVEYARD: std::sync::Mutex<Vec<usize>> = std::sync::Mutex::new(Vec::new());
+
+fn new_handle(live: Live) -> *mut TgPredictor {
+    Box::into_raw(Box::new(TgPredictor {
+        magic: HANDLE_MAGIC,
+        state: AtomicU8::new(IDLE),
+        live: UnsafeCell::new(Some(Box::new(live))),
+    }))
+}
+
+/// Claims the handle for one call: checks the pointer, the magic and the state, and moves IDLE to BUSY.
+fn claim<'h>(p: *const TgPredictor) -> Result<&'h TgPredictor, TgStatus> {
+    // SAFETY: the caller passes null or a pointer this library returned (checked by the magic below; a
+    // destroyed handle's header stays allocated).
+    let Some(h) = (unsafe { p.as_ref() }) else {
+        return Err(fail(
+            TgStatus::InvalidArgument,
+            format_args!("the predictor handle is null"),
+        ));
+    };
+    if h.magic != HANDLE_MAGIC {
+        return Err(fail(
+            TgStatus::InvalidArgument,
+            format_args!(
+                "not a predictor handle (a pointer tg_predictor_open/_create did not return)"
+            ),
+        ));
+    }
+    match h
+        .state
+        .compare_exchange(IDLE, BUSY, Ordering::Acquire, Ordering::Relaxed)
+    {
+        Ok(_) => Ok(h),
+        Err(DESTROYED) => Err(fail(
+            TgStatus::InvalidArgument,
+            format_args!("the predictor handle was destroyed"),
+        )),
+        Err(_) => Err(fail(
+            TgStatus::InUse,
+            format_args!(
+                "the predictor handle is in use by another call right now (one thread at a time per handle)"
+            ),
+        )),
+    }
 }
 
 /// The C ABI's version: bumped on every incompatible change of a function or a struct.
@@ -290,7 +373,7 @@ pub unsafe extern "C" fn tg_predictor_open(
         let origin = (o.has_origin != 0).then_some((o.origin_lat, o.origin_lon));
         let map = crate::map::open_for_model(map_path, origin, &weights.config().graph.anchors)
             .map_err(PredictorError::Map)?;
-        put(out, Box::into_raw(Box::new(make(map, weights, &o)?)));
+        put(out, new_handle(make(map, weights, &o)?));
         Ok(())
     })
 }
@@ -317,7 +400,7 @@ pub unsafe extern "C" fn tg_predictor_create(
         let o = options(opts)?;
         let weights = Weights::from_bytes(weights).map_err(PredictorError::Weights)?;
         let map = crate::map::pack::from_bytes(map).map_err(PredictorError::Map)?;
-        put(out, Box::into_raw(Box::new(make(map, weights, &o)?)));
+        put(out, new_handle(make(map, weights, &o)?));
         Ok(())
     })
 }
@@ -331,10 +414,17 @@ pub unsafe extern "C" fn tg_predictor_destroy(p: *mut TgPredictor) {
     if p.is_null() {
         return;
     }
-    // SAFETY: the caller hands back a pointer made by Box::into_raw in open/create, once.
-    let b = unsafe { Box::from_raw(p) };
+    // A second destroy, a foreign pointer or a handle in use by another thread: refused (the message says which),
+    // nothing freed twice.
+    let Ok(h) = claim(p) else { return };
+    // SAFETY: this call holds the handle (state BUSY); nobody else touches `live`.
+    let live = unsafe { (*h.live.get()).take() };
+    h.state.store(DESTROYED, Ordering::Release);
+    if let Ok(mut g) = GRAVEYARD.lock() {
+        g.push(p as usize);
+    }
     // Dropping frees memory only; a panic in a destructor would be a bug, and must not unwind into C.
-    let _ = catch_unwind(AssertUnwindSafe(move || drop(b)));
+    let _ = catch_unwind(AssertUnwindSafe(move || drop(live)));
 }
 
 /// Capacities and sizes of a predictor.
@@ -505,6 +595,8 @@ pub unsafe extern "C" fn tg_predictor_push(
                     invalid: to_u32(r.invalid),
                     untracked: to_u32(r.untracked),
                     off_map: to_u32(r.off_map),
+                    jumped: to_u32(r.jumped),
+                    restarted: to_u32(r.restarted),
                     implausible_interval: u32::from(r.implausible_interval),
                     interval_us: r.interval_us,
                 },
@@ -530,6 +622,8 @@ pub unsafe extern "C" fn tg_predictor_predict(
             timestamp_us: f.timestamp_us(),
             num_agents: to_u32(f.len()),
             dropped: to_u32(f.dropped()),
+            outside_crop: to_u32(f.outside_crop()),
+            map_nodes: to_u32(f.map_nodes()),
         };
         if !frame.is_null() {
             put(frame, info);
@@ -709,7 +803,7 @@ impl Failure {
                 PredictorError::Forward(_) => TgStatus::Capacity,
                 PredictorError::NonFinite { .. } => TgStatus::NonFinite,
                 // Only a two-thread predictor has a helper; the C ABI makes one-thread predictors.
-                PredictorError::Helper(_) => TgStatus::Panic,
+                PredictorError::Helper(_) => TgStatus::Thread,
                 // The predictor sizes the ranking's scratch for its model: a bug if it happens.
                 PredictorError::Ranking(_) => TgStatus::Panic,
             },
@@ -784,43 +878,52 @@ fn guard(f: impl FnOnce() -> Result<(), Failure>) -> TgStatus {
     }
 }
 
-fn with_handle(
-    p: *mut TgPredictor,
-    f: impl FnOnce(&mut TgPredictor) -> Result<(), Failure>,
-) -> TgStatus {
-    // SAFETY: the caller passes a live handle or null; it serialises calls on one handle.
-    let Some(h) = (unsafe { p.as_mut() }) else {
-        return fail(
-            TgStatus::InvalidArgument,
-            format_args!("the predictor handle is null"),
-        );
+fn with_handle(p: *mut TgPredictor, f: impl FnOnce(&mut Live) -> Result<(), Failure>) -> TgStatus {
+    let h = match claim(p) {
+        Ok(h) => h,
+        Err(s) => return s,
     };
-    if h.poisoned {
-        return poisoned();
-    }
-    let status = guard(|| f(&mut *h));
-    if status == TgStatus::Panic {
-        h.poisoned = true;
-    }
+    // SAFETY: this call holds the handle (state BUSY) until the store below; nobody else touches `live`.
+    let live = unsafe { &mut *h.live.get() };
+    let status = match live.as_deref_mut() {
+        None => fail(
+            TgStatus::InvalidArgument,
+            format_args!("the predictor handle was destroyed"),
+        ),
+        Some(l) if l.poisoned => poisoned(),
+        Some(l) => {
+            let status = guard(|| f(&mut *l));
+            if status == TgStatus::Panic {
+                l.poisoned = true;
+            }
+            status
+        }
+    };
+    h.state.store(IDLE, Ordering::Release);
     status
 }
 
 fn with_handle_ref(
     p: *const TgPredictor,
-    f: impl FnOnce(&TgPredictor) -> Result<(), Failure>,
+    f: impl FnOnce(&Live) -> Result<(), Failure>,
 ) -> TgStatus {
-    // SAFETY: the caller passes a live handle or null.
-    let Some(h) = (unsafe { p.as_ref() }) else {
-        return fail(
-            TgStatus::InvalidArgument,
-            format_args!("the predictor handle is null"),
-        );
+    let h = match claim(p) {
+        Ok(h) => h,
+        Err(s) => return s,
     };
-    if h.poisoned {
-        return poisoned();
-    }
-    // A panic in a read-only call leaves nothing half-updated: the handle stays usable.
-    guard(|| f(h))
+    // SAFETY: this call holds the handle (state BUSY) until the store below.
+    let live = unsafe { &*h.live.get() };
+    let status = match live.as_deref() {
+        None => fail(
+            TgStatus::InvalidArgument,
+            format_args!("the predictor handle was destroyed"),
+        ),
+        Some(l) if l.poisoned => poisoned(),
+        // A panic in a read-only call leaves nothing half-updated: the handle stays usable.
+        Some(l) => guard(|| f(l)),
+    };
+    h.state.store(IDLE, Ordering::Release);
+    status
 }
 
 /// Checks an output pointer; write through it with [`put`] (the memory may be uninitialised).
@@ -881,11 +984,7 @@ fn options(p: *const TgOptions) -> Result<TgOptions, Failure> {
     Ok(d)
 }
 
-fn make(
-    map: crate::map::CompiledMap,
-    weights: Weights,
-    o: &TgOptions,
-) -> Result<TgPredictor, Failure> {
+fn make(map: crate::map::CompiledMap, weights: Weights, o: &TgOptions) -> Result<Live, Failure> {
     let opts = PredictorOptions {
         max_agents: [o.max_rb_agents as usize, o.max_nrb_agents as usize],
         max_tracks: o.max_tracks as usize,
@@ -911,7 +1010,7 @@ fn make(
             CString::new(name).map_err(|_| Failure::Arg(format!("class name {name:?} holds a NUL")))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(TgPredictor {
+    Ok(Live {
         inner,
         opts,
         class_names,

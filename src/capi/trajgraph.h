@@ -50,9 +50,16 @@ typedef enum TgStatus {
   TG_STATUS_POISONED = 14,
   // A bug inside the library (a caught panic); the handle is poisoned.
   TG_STATUS_PANIC = 15,
+  // Another thread is in a call on this handle right now (a caller bug: one thread at a time per handle);
+  // nothing was done.
+  TG_STATUS_IN_USE = 16,
+  // A helper thread could not be started (`tg_predictor_set_threads`); the handle goes on with one thread.
+  TG_STATUS_THREAD = 17,
 } TgStatus;
 
-// An opaque predictor handle.
+// An opaque predictor handle. Every call checks it first: a pointer that is not a handle, a destroyed handle
+// (`tg_predictor_destroy` frees the predictor and keeps this small header, so a late call reads valid memory and
+// is refused), and a handle another thread is using at that moment are refused with a status, never a crash.
 typedef struct TgPredictor TgPredictor;
 
 // Capacities and policies of a predictor; fill with `tg_options_default` and change what you need.
@@ -61,7 +68,8 @@ typedef struct TgOptions {
   uint32_t max_rb_agents;
   // Most non-road-bound agents (walkers, cyclists) in one prediction.
   uint32_t max_nrb_agents;
-  // Most tracks followed at once (agents seen in the last two seconds); also the most agents in one push.
+  // Most tracks followed at once (agents seen in the last two seconds). A push may hold any number of agents:
+  // the `max_tracks` nearest the focus are tracked, the rest counted in the push report's `untracked`.
   uint32_t max_tracks;
   // Most map segments in one graph.
   uint32_t max_map_nodes;
@@ -113,6 +121,12 @@ typedef struct TgPushReport {
   uint32_t untracked;
   // Agents farther than 50 m from every map segment (left out of the frame: no map context to forecast with).
   uint32_t off_map;
+  // Of `invalid`: known tracks whose position jumped farther than 150 m/s (+5 m) allows since their last
+  // observation (left out of this frame; the track keeps its history).
+  uint32_t jumped;
+  // Known tracks restarted: two observations in a row agreed with each other but not with the track's history
+  // (an id switch, two tracks swapping ids); the first was counted in `jumped` the frame before.
+  uint32_t restarted;
   // 1 when the interval since the previous frame is under 5 ms or over 2 s (timestamps not in µs?), else 0.
   uint32_t implausible_interval;
   // Microseconds since the previous frame (0 for the first frame).
@@ -126,6 +140,11 @@ typedef struct TgFrameInfo {
   uint32_t num_agents;
   // Agents left out because a type had more than its capacity (the ones farthest from the focus).
   uint32_t dropped;
+  // Agents left out because they are outside the scene's crop (the agents did not fit in one crop and these
+  // were farther than half a crop from the focus, or from the median of all agents: a far ghost detection).
+  uint32_t outside_crop;
+  // Map nodes (lane segments) in the graph; 0: the agents were forecast without map context.
+  uint32_t map_nodes;
 } TgFrameInfo;
 
 // A pose of a forecast: map frame, metres, heading of travel in radians (counter-clockwise from +x).

@@ -5,6 +5,12 @@
 //! the bounding box of the current positions; map nodes = segments whose node lies in the crop square (ascending
 //! segment index = lanelet id, then index along the lanelet); then every relation of the configuration; anchors;
 //! patches. Same frames in, same graph out, bit for bit, whatever order the agents were listed in.
+//!
+//! The scene's extent: when every agent fits in one crop around the midpoint of their bounding box, all of them
+//! are in the scene. Otherwise the scene holds the agents within half a crop (per axis) of a robust centre (the
+//! focus when the caller set one, else the per-axis median of the current positions, lower median for an even
+//! count) and the rest are left out, counted in [`BuildReport::outside_crop`]: a far ghost detection or one
+//! stray track no longer moves the crop off the traffic (which left every other agent without map context).
 
 use std::time::Instant;
 
@@ -95,6 +101,9 @@ impl BuildTimings {
 pub struct BuildReport {
     /// Agents left out because a type had more than the capacity.
     pub dropped_agents: usize,
+    /// Agents left out because they are outside the scene's crop (module docs: the scene's extent); not counted
+    /// in `dropped_agents`.
+    pub outside_crop: usize,
     pub agents: [usize; 2],
     pub map_nodes: usize,
 }
@@ -409,12 +418,56 @@ impl GraphBuilder {
             }
             [(b[0] + b[2]) * 0.5, (b[1] + b[3]) * 0.5]
         };
-        let centre = bbox_mid(&mut s.agents.iter());
+        // The scene's extent: all agents when they fit in one crop (the common case, and the frames the models
+        // were trained on); otherwise only those within half a crop of a robust centre (the focus, else the
+        // per-axis median of the current positions), so that one far detection (a ghost, a stray track) cannot
+        // move the crop off the traffic and blind every other agent.
+        let half = self.cfg.graph.crop_m * 0.5;
+        let all_box = bbox_mid(&mut s.agents.iter());
+        let fits = s.agents.iter().all(|a| {
+            let n = cur(a);
+            (n.x - all_box[0]).abs() <= half && (n.y - all_box[1]).abs() <= half
+        });
+        let keep = if fits {
+            None
+        } else {
+            Some(self.focus.unwrap_or_else(|| {
+                let median = |axis: usize, v: &mut Vec<(f64, i64, usize)>| {
+                    v.clear();
+                    v.extend(s.agents.iter().map(|a| {
+                        let n = cur(a);
+                        (if axis == 0 { n.x } else { n.y }, a.id, 0)
+                    }));
+                    v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                    v[(v.len() - 1) / 2].0
+                };
+                [median(0, &mut self.order), median(1, &mut self.order)]
+            }))
+        };
+        let inside = |a: &SampledAgent| {
+            keep.is_none_or(|c| {
+                let n = cur(a);
+                (n.x - c[0]).abs() <= half && (n.y - c[1]).abs() <= half
+            })
+        };
+        self.report.outside_crop = s.agents.iter().filter(|a| !inside(a)).count();
+        if self.report.outside_crop == s.agents.len() {
+            // The focus is away from every agent: nothing to forecast around it.
+            return Err(SceneError::NoAgents {
+                timestamp_us: s.timestamp_us,
+            });
+        }
+        let centre = bbox_mid(&mut s.agents.iter().filter(|a| inside(a)));
         let all = self.focus.unwrap_or(centre);
         self.report.dropped_agents = 0;
         for (t, ty) in NodeType::AGENTS.iter().enumerate() {
             self.order.clear();
-            for (i, a) in s.agents.iter().enumerate().filter(|(_, a)| a.ty == *ty) {
+            for (i, a) in s
+                .agents
+                .iter()
+                .enumerate()
+                .filter(|(_, a)| a.ty == *ty && inside(a))
+            {
                 let n = cur(a);
                 self.order
                     .push(((n.x - all[0]).hypot(n.y - all[1]), a.id, i));

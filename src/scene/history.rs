@@ -7,7 +7,11 @@
 //!   The interval since the previous frame is reported, and flagged when it is under 5 ms or over
 //!   `drop_after_us` ([`FrameReport::implausible_interval`]: timestamps in another unit than µs, or a stall).
 //! - An agent with a non-finite value, a position more than 10^6 m from the map origin, a speed over 150 m/s, or
-//!   a negative size is dropped from that frame (counted in [`FrameReport::invalid`]); so is an agent farther
+//!   a negative size is dropped from that frame (counted in [`FrameReport::invalid`]); so is a known track whose
+//!   position jumped farther than 150 m/s (+5 m) allows since its last observation ([`FrameReport::jumped`]; the
+//!   track keeps its history, unless the next frame's observation agrees with the left-out one and not with the
+//!   history: then the id names another object and the track restarts from those two,
+//!   [`FrameReport::restarted`]); so is an agent farther
 //!   than [`OFF_MAP_M`] from every map segment ([`FrameReport::off_map`]); the rest of the frame is used. Classes
 //!   missing from the class table are not tracked ([`FrameReport::unknown_class`]).
 //! - Capacity: of the agents left, the `max_tracks` nearest to the focus (the ego vehicle when the caller sets
@@ -18,7 +22,9 @@
 //! - States at the grid times `now - tau * step` are interpolated linearly between the two observations around
 //!   them (yaw along the shorter arc); there is no extrapolation, so a track seen for less than a step has one node.
 //! - A gap longer than `max_gap_us` between two observations of a track starts the track afresh (the older
-//!   observations are forgotten, so no interpolation spans the gap).
+//!   observations are forgotten, so no interpolation spans the gap); so does a track id that comes back with
+//!   another class (a tracker reusing ids). Time differences saturate: frames at `i64::MIN` and then 0 are a
+//!   gap, never a wrap-around.
 //! - Tracks not seen for `drop_after_us` are dropped. Observations older than the history span plus the gap
 //!   limit are forgotten.
 //! - A new track takes a free slot, or else the slot of the track seen longest ago that is not in this frame
@@ -84,6 +90,10 @@ struct Track {
     last_seen: i64,
     /// Seen in the latest frame.
     current: bool,
+    /// The last observation left out as a position jump, if the frame before this one left it out: a next
+    /// observation consistent with it (not with the history) means the id now names another object (an id switch,
+    /// two tracks swapping ids), and the track restarts from these two.
+    pending: Option<Obs>,
 }
 
 impl Track {
@@ -144,6 +154,12 @@ pub struct FrameReport {
     pub invalid: usize,
     /// Agents farther than [`OFF_MAP_M`] from every map segment: left out of the frame.
     pub off_map: usize,
+    /// Of `invalid`: known tracks whose position jumped farther than [`MAX_SPEED_MPS`] allows since their last
+    /// observation (left out of this frame; the track keeps its history).
+    pub jumped: usize,
+    /// Known tracks restarted because two observations in a row agreed with each other but not with the track's
+    /// history (an id switch, two tracks swapping ids): the first was counted in `jumped` in the frame before.
+    pub restarted: usize,
     /// Agents beyond `max_tracks` in this frame, the farthest from the focus: not tracked.
     pub untracked: usize,
     /// Microseconds since the previous frame (0 for the first frame after creation or a reset).
@@ -151,6 +167,19 @@ pub struct FrameReport {
     /// The interval is under [`MIN_PLAUSIBLE_INTERVAL_US`] (timestamps in ms or s rather than µs?) or over the
     /// history's `drop_after_us` (ns rather than µs, or a stall: every track restarts).
     pub implausible_interval: bool,
+}
+
+/// The fastest an agent may move, by its stated velocity or by its position's change since its track's last
+/// observation (plus [`JUMP_SLACK_M`] for position noise at high frame rates).
+pub const MAX_SPEED_MPS: f64 = 150.0;
+
+/// Position noise allowed on top of [`MAX_SPEED_MPS`] between two observations of a track.
+pub const JUMP_SLACK_M: f64 = 5.0;
+
+/// Whether `o`, observed at `now`, is farther from `from` than [`MAX_SPEED_MPS`] (plus [`JUMP_SLACK_M`]) allows.
+fn jumped(from: &Obs, o: &Obs, now: i64) -> bool {
+    let dt_s = now.saturating_sub(from.t) as f64 * 1e-6;
+    (o.x - from.x).hypot(o.y - from.y) > MAX_SPEED_MPS * dt_s + JUMP_SLACK_M
 }
 
 /// Frames closer together than this (200 Hz) are flagged ([`FrameReport::implausible_interval`]): no tracker
@@ -268,6 +297,7 @@ impl History {
                 len: 0,
                 last_seen: i64::MIN,
                 current: false,
+                pending: None,
             })
             .collect();
         History {
@@ -355,6 +385,7 @@ impl History {
         on_map: impl Fn([f64; 2]) -> bool,
     ) -> Result<FrameReport, SceneError> {
         let now = timestamp_us;
+        let previous_us = self.last_us;
         let mut report = FrameReport::default();
         if let Some(prev) = self.last_us {
             if now <= prev {
@@ -466,9 +497,37 @@ impl History {
                     },
                 };
                 let t = &mut self.tracks[slot];
-                if t.len > 0 && now - t.get(t.len - 1).t > self.opts.max_gap_us {
-                    t.len = 0;
-                    t.start = 0;
+                // Only the frame right after a left-out jump can confirm it.
+                let pending = t.pending.take();
+                if t.len > 0 {
+                    let last = *t.get(t.len - 1);
+                    let gap = now.saturating_sub(last.t);
+                    if gap > self.opts.max_gap_us || t.ty != ty || t.class != class {
+                        // A gap, or the id now names an agent of another class (a tracker reusing ids): the
+                        // track starts afresh rather than give the new agent the old one's motion.
+                        t.len = 0;
+                        t.start = 0;
+                    } else if jumped(&last, &o, now) {
+                        match pending {
+                            // Two observations in a row that agree with each other and not with the history:
+                            // the id names another object now; its track starts from them.
+                            Some(p) if Some(p.t) == previous_us && !jumped(&p, &o, now) => {
+                                t.len = 0;
+                                t.start = 0;
+                                t.push(p);
+                                report.restarted += 1;
+                            }
+                            // A position jump no agent can make (a teleporting track, an id switch to a far
+                            // object): this observation is left out and the track keeps its history.
+                            _ => {
+                                t.pending = Some(Obs { t: now, ..o });
+                                t.current = false;
+                                report.invalid += 1;
+                                report.jumped += 1;
+                                continue;
+                            }
+                        }
+                    }
                 }
                 t.ty = ty;
                 t.class = class;
@@ -486,7 +545,7 @@ impl History {
             while t.len > 1 && t.get(1).t <= keep_from {
                 t.pop_front();
             }
-            if now - t.last_seen > self.opts.drop_after_us {
+            if now.saturating_sub(t.last_seen) > self.opts.drop_after_us {
                 t.len = 0;
                 self.free.push(s);
                 self.index.remove(i);
@@ -535,7 +594,7 @@ impl History {
         if vals.iter().any(|v| !v.is_finite())
             || a.x.abs() > 1e6
             || a.y.abs() > 1e6
-            || a.vx.hypot(a.vy) > 150.0
+            || a.vx.hypot(a.vy) > MAX_SPEED_MPS
             || length < 0.0
             || width < 0.0
         {
@@ -591,7 +650,7 @@ impl History {
                 }
                 // Count the grid times covered, newest first.
                 let mut n = 0;
-                while n < steps && t.at(now - n as i64 * step_us).is_some() {
+                while n < steps && t.at(now.saturating_sub(n as i64 * step_us)).is_some() {
                     n += 1;
                 }
                 if n == 0 {
@@ -600,7 +659,9 @@ impl History {
                 let first = out.nodes.len();
                 let cur = t.at(now).expect("seen now");
                 for k in (0..n).rev() {
-                    let o = t.at(now - k as i64 * step_us).expect("covered");
+                    let o = t
+                        .at(now.saturating_sub(k as i64 * step_us))
+                        .expect("covered");
                     push_bounded(
                         &mut out.nodes,
                         NodeState {

@@ -33,11 +33,10 @@ pub fn skip(what: &str, require: &str) {
         .name()
         .unwrap_or("a test")
         .to_string();
-    // io::stderr() directly, not eprintln!: the harness captures the print macros of a passing test.
-    let _ = writeln!(
-        std::io::stderr(),
-        "SKIPPED: {test}: {what} (set {require}=1 to make this a failure)"
-    );
+    // io::stderr() directly, not eprintln!: the harness captures the print macros of a passing test. One write of
+    // the whole line, so that tests skipping in parallel do not interleave their lines.
+    let line = format!("SKIPPED: {test}: {what} (set {require}=1 to make this a failure)\n");
+    let _ = std::io::stderr().write_all(line.as_bytes());
 }
 
 /// The file `rel` (e.g. `lanelet2/mapping_example.osm`) under [`data_dir`], or `None` after [`skip`] when it is

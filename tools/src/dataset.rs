@@ -65,6 +65,7 @@ pub fn cmd_build(
     every_ms: i64,
     max_agents: usize,
     quiet: bool,
+    force: bool,
 ) -> Result<()> {
     let t0 = Instant::now();
     let cfg = crate::inputs::load_config(config)?;
@@ -84,6 +85,7 @@ pub fn cmd_build(
         );
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    prepare_output(out, shard, force)?;
     let mine: Vec<(usize, i64)> = times
         .iter()
         .copied()
@@ -143,6 +145,127 @@ pub fn cmd_build(
         mpath.display()
     );
     Ok(())
+}
+
+/// `shard-I-of-N.json` as (I, N).
+fn manifest_shard(name: &str) -> Option<(usize, usize)> {
+    let rest = name.strip_prefix("shard-")?.strip_suffix(".json")?;
+    let (i, n) = rest.split_once("-of-")?;
+    Some((i.parse().ok()?, n.parse().ok()?))
+}
+
+/// `sample-JJJJJJ.safetensors` as J.
+fn sample_index(name: &str) -> Option<usize> {
+    name.strip_prefix("sample-")?
+        .strip_suffix(".safetensors")?
+        .parse()
+        .ok()
+}
+
+/// An output directory takes a build only when no earlier build's files would mix with it: this shard's
+/// manifest or samples, or any file of a build with another shard count. Rebuilding into a used directory once
+/// overwrote samples 0-15 and left the rest, and evaluation read all of them. `force` removes the files in the
+/// way (this shard's, or every sample, manifest and mask of a build with another count) first.
+fn prepare_output(out: &Path, shard: (usize, usize), force: bool) -> Result<()> {
+    let mut in_the_way = Vec::new();
+    let mut other_count = None;
+    for e in std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))? {
+        let e = e.with_context(|| format!("reading {}", out.display()))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if let Some((i, n)) = manifest_shard(&name) {
+            if n != shard.1 {
+                other_count = Some(n);
+            } else if i == shard.0 {
+                in_the_way.push(e.path());
+            }
+        } else if let Some(j) = sample_index(&name) {
+            if j % shard.1 == shard.0 {
+                in_the_way.push(e.path());
+            }
+        }
+    }
+    if let Some(n) = other_count {
+        if !force {
+            bail!(
+                "{}: holds a build with {n} shards; this one has {} (use another directory, or --force to clear it)",
+                out.display(),
+                shard.1
+            );
+        }
+        in_the_way.clear();
+        for e in std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))? {
+            let e = e.with_context(|| format!("reading {}", out.display()))?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            if manifest_shard(&name).is_some()
+                || sample_index(&name).is_some()
+                || name == "drivable.safetensors"
+            {
+                in_the_way.push(e.path());
+            }
+        }
+    } else if !in_the_way.is_empty() && !force {
+        bail!(
+            "{}: holds shard {}/{} of an earlier build ({} files); use another directory, or --force to replace them",
+            out.display(),
+            shard.0,
+            shard.1,
+            in_the_way.len()
+        );
+    }
+    for p in &in_the_way {
+        std::fs::remove_file(p).with_context(|| format!("removing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+/// The samples a `dataset build` directory lists: the files named by its manifests (`shard-I-of-N.json`, one
+/// shard count), in sample order, and how many of the N shards are there. Sample files no manifest lists
+/// (left by something else) are not read.
+pub fn listed_samples(dir: &Path) -> Result<(Vec<std::path::PathBuf>, usize, usize)> {
+    let mut shards = Vec::new();
+    for e in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let e = e.with_context(|| format!("reading {}", dir.display()))?;
+        if let Some(s) = manifest_shard(&e.file_name().to_string_lossy()) {
+            shards.push((s, e.path()));
+        }
+    }
+    shards.sort();
+    let Some(&((_, n), _)) = shards.first() else {
+        bail!(
+            "{}: no shard-I-of-N.json manifest: not a `trajgraph dataset build` directory",
+            dir.display()
+        );
+    };
+    if let Some(((_, m), _)) = shards.iter().find(|((_, m), _)| *m != n) {
+        bail!(
+            "{}: manifests of {n} and of {m} shards: two builds mixed (rebuild with --force)",
+            dir.display()
+        );
+    }
+    let mut files = Vec::new();
+    for (_, path) in &shards {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let list: Vec<serde_json::Value> =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        for item in list {
+            let (Some(file), Some(j)) = (item["file"].as_str(), item["sample"].as_u64()) else {
+                bail!(
+                    "{}: an entry without file and sample: {item}",
+                    path.display()
+                );
+            };
+            if std::path::Path::new(file).file_name() != Some(std::ffi::OsStr::new(file)) {
+                bail!(
+                    "{}: {file:?} is not a file name in the directory",
+                    path.display()
+                );
+            }
+            files.push((j, dir.join(file)));
+        }
+    }
+    files.sort();
+    Ok((files.into_iter().map(|(_, f)| f).collect(), shards.len(), n))
 }
 
 /// Streams every frame of `tracks` up to the last wanted sample through a graph builder sized for them (as the

@@ -451,6 +451,10 @@ enum DatasetCommand {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Replace the files of an earlier build in the output directory (this shard's, or all of them when the
+        /// earlier build had another shard count) instead of refusing the directory.
+        #[arg(long)]
+        force: bool,
         #[command(flatten)]
         capacity: Capacity,
     },
@@ -1296,6 +1300,7 @@ fn run() -> Result<()> {
                     shard,
                     every_ms,
                     quiet,
+                    force,
                     capacity,
                 },
         } => {
@@ -1315,6 +1320,7 @@ fn run() -> Result<()> {
                 every_ms,
                 capacity.max_agents,
                 quiet,
+                force,
             )?;
         }
         Command::Graph {

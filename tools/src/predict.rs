@@ -694,19 +694,17 @@ struct Row {
     m: SampleMetrics,
 }
 
+/// The samples a `dataset build` directory's manifests list (never a stray sample file beside them).
 fn samples_from_dir(dir: &Path, cfg: &trajgraph::config::ConfigFile) -> Result<Vec<Graph>> {
-    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("sample-") && n.ends_with(".safetensors"))
-        })
-        .collect();
-    files.sort();
+    let (files, shards, of) = crate::dataset::listed_samples(dir)?;
+    if shards < of {
+        eprintln!(
+            "warning: {}: {shards} of the {of} shards' manifests are there; evaluating those",
+            dir.display()
+        );
+    }
     if files.is_empty() {
-        bail!("{}: no sample-*.safetensors", dir.display());
+        bail!("{}: the manifests list no sample", dir.display());
     }
     files
         .iter()

@@ -813,3 +813,92 @@ fn a_wgpu_run_prints_no_display_server_noise() {
     assert!(r.status.success(), "{err}");
     assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
 }
+
+/// Issue 36 item 4: a rebuilt dataset mixed runs (a build into a used directory overwrote samples 0-15 and left
+/// the rest, and `eval --samples` read every file, 31 where the manifest listed 16). A used directory is refused
+/// unless `--force`; shards of one build share it; evaluation reads what the manifests list.
+#[test]
+fn a_dataset_directory_holds_one_build() {
+    let dir = scratch("dsdir");
+    let d = |f: &str| dir.join(f).display().to_string();
+    let run = |args: &[&str]| {
+        let r = trajgraph(args);
+        assert!(
+            r.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&r.stderr)
+        );
+        String::from_utf8_lossy(&r.stdout).into_owned()
+    };
+    for (name, secs) in [("long.csv", "14"), ("short.csv", "10")] {
+        run(&[
+            "simulate",
+            "--map",
+            "weights/demo-map.osm",
+            "--duration",
+            secs,
+            "--seed",
+            "3",
+            "-o",
+            &d(name),
+        ]);
+    }
+    let build = |tracks: &str, shard: &str, force: bool| {
+        let mut a = vec![
+            "dataset",
+            "build",
+            "--map",
+            "weights/demo-map.osm",
+            "--tracks",
+            tracks,
+            "--config",
+            "weights/demo.tgw",
+            "--quiet",
+            "--shard",
+            shard,
+            "-o",
+        ];
+        let out = d("samples");
+        a.push(&out);
+        if force {
+            a.push("--force");
+        }
+        trajgraph(&a)
+    };
+    let samples =
+        |text: &str| -> usize { text.split_whitespace().next().unwrap().parse().unwrap() };
+    let eval = || {
+        run(&[
+            "eval",
+            "--samples",
+            &d("samples"),
+            "--weights",
+            "weights/demo.tgw",
+            "--quiet",
+        ])
+    };
+    // Two shards of one build share the directory.
+    assert!(build(&d("long.csv"), "0/2", false).status.success());
+    assert!(build(&d("long.csv"), "1/2", false).status.success());
+    let all = samples(&eval());
+    assert!(all > 8, "{all} samples");
+    // The same shard again, or another shard count: refused, nothing touched.
+    let r = build(&d("short.csv"), "0/2", false);
+    assert!(!r.status.success());
+    assert!(String::from_utf8_lossy(&r.stderr).contains("holds shard 0/2 of an earlier build"));
+    let r = build(&d("short.csv"), "0/1", false);
+    assert!(!r.status.success());
+    assert!(String::from_utf8_lossy(&r.stderr).contains("holds a build with 2 shards"));
+    assert_eq!(samples(&eval()), all);
+    // --force replaces the earlier build whole; a stray sample file beside it is not read.
+    assert!(build(&d("short.csv"), "0/1", true).status.success());
+    let short = samples(&eval());
+    assert!(short < all, "{short} vs {all}");
+    std::fs::copy(
+        dir.join("samples/sample-000000.safetensors"),
+        dir.join("samples/sample-000999.safetensors"),
+    )
+    .unwrap();
+    assert_eq!(samples(&eval()), short);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
