@@ -116,10 +116,21 @@ impl Engine {
         cap: Capacity,
         backend: Backend,
     ) -> Result<Engine, EngineError> {
+        Self::build(weights, cap, backend, GemmKind::detect())
+    }
+
+    /// Builds an engine on a chosen backend with chosen CPU kernels (the kernels of [`Engine::with_kernels`]; on
+    /// [`Backend::Wgpu`] they run no frame).
+    pub fn build(
+        weights: Weights,
+        cap: Capacity,
+        backend: Backend,
+        kind: GemmKind,
+    ) -> Result<Engine, EngineError> {
         // On the device the CPU kernels run no frame: no weight panel cache for them.
         let cpu = backend == Backend::Cpu;
         let role = if cpu { Role::Network } else { Role::Device };
-        let mut e = Self::shared(Arc::new(weights), cap, GemmKind::detect(), role)?;
+        let mut e = Self::shared(Arc::new(weights), cap, kind, role)?;
         if !cpu {
             let cfg = *e.weights.config();
             let flat = e.weights.flat_storage();

@@ -55,6 +55,7 @@ use trajgraph_core::model::ForwardError;
 use trajgraph_core::schema::NodeType;
 
 use crate::backend::Backend;
+use crate::cpu::GemmKind;
 use crate::engine::{graph_input, Engine, EngineError};
 use crate::latent_helper::{Helper, Pending};
 use crate::map::anchor_table::{settings_of, AnchorSettings};
@@ -96,6 +97,10 @@ pub struct PredictorOptions {
     /// projected to (`None`: the nodes' `local_x`/`local_y` tags, as the C ABI's `has_origin = 0`). Map packs
     /// store their own frame and ignore it.
     pub osm_origin: Option<(f64, f64)>,
+    /// The CPU backend's matrix-product kernels (`None`: the fastest this CPU supports; one it does not support
+    /// falls back to that). Every kernel set gives the same forecast bits (docs/reliability.md, promise 2): a
+    /// replay may force the portable kernels and still get the car's forecasts.
+    pub kernels: Option<GemmKind>,
 }
 
 impl Default for PredictorOptions {
@@ -109,6 +114,7 @@ impl Default for PredictorOptions {
             backend: Backend::Cpu,
             ranking: Ranking::Probability,
             osm_origin: None,
+            kernels: None,
         }
     }
 }
@@ -634,6 +640,17 @@ impl Predictor {
                 "max_agents, max_tracks and max_map_nodes must be positive",
             ));
         }
+        // The map-latent cache's entries (latent floats, key, stamps, table slots), before anything is allocated.
+        if cfg.map_ae {
+            let per_entry = 4 * cfg.latent_dim() as u64 + 24 + 8 + 4 + 8;
+            let bytes = (opts.latent_cache as u64).saturating_mul(per_entry);
+            if bytes > crate::scene::MAX_RESERVED_BYTES {
+                return Err(PredictorError::Scene(SceneError::TooLarge {
+                    what: "the map-latent cache (latent_cache entries)",
+                    bytes,
+                }));
+            }
+        }
         // Checked here too so that a bad count fails before anything is allocated.
         if !(1..=2).contains(&opts.threads) {
             return Err(PredictorError::Options(THREADS_1_OR_2));
@@ -676,7 +693,8 @@ impl Predictor {
             .map(|a| a.lanelet_ids.len())
             .max()
             .unwrap_or(0);
-        let engine = Engine::with_backend(weights, builder.capacity(), opts.backend)
+        let kernels = opts.kernels.unwrap_or_else(GemmKind::detect);
+        let engine = Engine::build(weights, builder.capacity(), opts.backend, kernels)
             .map_err(PredictorError::Engine)?;
         let nodes = [0, 1].map(|t| opts.max_agents[t] * steps);
         let latents = cfg.map_ae.then(|| {
@@ -1010,8 +1028,8 @@ impl Predictor {
                         let q = &traj[(m * steps + s) * 2..(m * steps + s) * 2 + 2];
                         let xy = [f64::from(q[0]) + o[0], f64::from(q[1]) + o[1]];
                         // Heading of travel; kept from the step before while (nearly) standing.
-                        if (xy[0] - prev[0]).hypot(xy[1] - prev[1]) > HEADING_MIN_STEP_M {
-                            h = (xy[1] - prev[1]).atan2(xy[0] - prev[0]);
+                        if libm::hypot(xy[0] - prev[0], xy[1] - prev[1]) > HEADING_MIN_STEP_M {
+                            h = libm::atan2(xy[1] - prev[1], xy[0] - prev[0]);
                         }
                         f.poses.push(Pose {
                             x: xy[0],

@@ -166,3 +166,54 @@ fn a_rust_dependent_compiles_no_c_library() {
         .collect();
     assert_eq!(types, ["crate-type = [\"rlib\"]"], "{lib}");
 }
+
+/// Issue 42: the same forecast bits on every CPU and workstation. The runtime's floating-point functions beyond
+/// the IEEE basic operations (sin, cos, atan2, hypot, exp, ...) come from the `libm` crate, one pure-Rust
+/// implementation everywhere, never from `f64::sin` and friends, which call the platform's C library (glibc's
+/// results differ by version and ISA in the last bit). `sqrt`, `abs`, `floor` and the like are exact IEEE
+/// operations and stay.
+#[test]
+fn the_runtime_uses_no_platform_math_library() {
+    const PLATFORM: [&str; 22] = [
+        "sin", "cos", "sin_cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh",
+        "asinh", "acosh", "atanh", "exp", "exp2", "exp_m1", "ln", "log", "ln_1p", "hypot", "powf",
+    ];
+    let mut found = Vec::new();
+    let mut dirs = vec![src()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+                continue;
+            }
+            if p.extension().is_none_or(|x| x != "rs") {
+                continue;
+            }
+            for (n, line) in code(&p).lines().enumerate() {
+                for f in PLATFORM {
+                    // A method call `.NAME(`; `libm::NAME(` is a path, not a method.
+                    if line.contains(&format!(".{f}(")) {
+                        found.push(format!("{}:{}: .{f}(", p.display(), n + 1));
+                    }
+                }
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "platform math in the runtime (use libm::NAME): {found:#?}"
+    );
+}
+
+/// The scanner above sees a method call.
+#[test]
+fn the_math_scanner_sees_a_call() {
+    let dir = std::env::temp_dir().join(format!("tg-arch-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let f = dir.join("x.rs");
+    std::fs::write(&f, "let y = x.atan2(z); // .sin( in a comment\n").unwrap();
+    let text = code(&f);
+    assert!(text.contains(".atan2(") && !text.contains(".sin("));
+    std::fs::remove_dir_all(&dir).unwrap();
+}

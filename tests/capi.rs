@@ -921,3 +921,69 @@ fn misused_handles_are_refused_not_a_crash() {
         tg_predictor_destroy(q);
     }
 }
+
+/// Issue 36 item 5: capacity options that ask more memory than the documented bound (`MAX_RESERVED_BYTES`,
+/// 4 GiB) are refused with `TG_STATUS_INVALID_ARGUMENT` and a message that says how much, before anything is
+/// allocated; the Rust predictor returns the typed error. Before, 5,000 road-bound agents asked 260 GB and the
+/// host process aborted.
+#[test]
+fn capacity_options_over_the_memory_bound_are_refused_not_an_abort() {
+    let map = cstr(root().join("weights/demo-map.osm").to_str().unwrap());
+    let w = cstr(root().join("weights/demo.tgw").to_str().unwrap());
+    let cases: [(&str, fn(&mut TgOptions)); 5] = [
+        ("max_rb_agents 5000", |o| o.max_rb_agents = 5000),
+        ("max_nrb_agents 100000", |o| o.max_nrb_agents = 100_000),
+        ("max_map_nodes 4e9", |o| o.max_map_nodes = 4_000_000_000),
+        ("max_tracks 4e9", |o| o.max_tracks = 4_000_000_000),
+        ("all at u32::MAX", |o| {
+            o.max_rb_agents = u32::MAX;
+            o.max_nrb_agents = u32::MAX;
+            o.max_tracks = u32::MAX;
+            o.max_map_nodes = u32::MAX;
+        }),
+    ];
+    for (what, set) in cases {
+        let mut o = demo_options();
+        set(&mut o);
+        let mut p = null_mut();
+        // SAFETY: valid strings, options and out pointer.
+        let s = unsafe { tg_predictor_open(map.as_ptr(), w.as_ptr(), &o, &mut p) };
+        let msg = last_error();
+        assert_eq!(s, TgStatus::InvalidArgument, "{what}: {msg}");
+        assert!(p.is_null(), "{what}");
+        assert!(
+            msg.contains("GB") && msg.contains("capacit"),
+            "{what}: {msg}"
+        );
+    }
+    // The default options stay far inside the bound.
+    let p = open_demo(&demo_options());
+    // SAFETY: a live handle, destroyed once.
+    unsafe { tg_predictor_destroy(p) };
+    let weights = Weights::open(&root().join("weights/demo.tgw")).unwrap();
+    let m = trajgraph::map::open_for_model(
+        &root().join("weights/demo-map.osm"),
+        Some((49.0, 8.4)),
+        &weights.config().graph.anchors,
+    )
+    .unwrap();
+    let Err(e) = Predictor::new(
+        m,
+        weights,
+        PredictorOptions {
+            max_agents: [5000, 5000],
+            ..PredictorOptions::default()
+        },
+    ) else {
+        panic!("5,000 + 5,000 agents were accepted")
+    };
+    assert!(
+        matches!(
+            e,
+            trajgraph::predictor::PredictorError::Scene(trajgraph::scene::SceneError::TooLarge { bytes, .. })
+                if bytes > trajgraph::scene::MAX_RESERVED_BYTES
+        ),
+        "{e}"
+    );
+    println!("5,000 + 5,000 agents: {e}");
+}

@@ -17,11 +17,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 export MIRIFLAGS="${MIRIFLAGS:-}"
-RUSTFLAGS="-Ctarget-feature=+avx2,+fma" cargo +nightly miri test -p trajgraph --test kernels_small --test split_small
+# libm computes fmaf (the kernels' FMA, also the reference's) and sqrt with inline assembly on x86_64, which Miri
+# cannot run: its portable versions here (correctly rounded, so the same bits the assembly gives).
+RUSTFLAGS="-Ctarget-feature=+avx2,+fma" cargo +nightly miri test -p trajgraph --features libm/force-soft-floats \
+    --test kernels_small --test split_small
 if [ "${1:-}" = "--all" ]; then
     # GATv2's edge-case test takes more than 10 minutes under the interpreter; it is safe code (the core forbids
     # unsafe), run natively and under the fuzzers' sanitizers.
-    # libm computes sqrt with inline assembly on x86_64, which Miri cannot run: its portable version here.
     cargo +nightly miri test -p trajgraph-core --features libm/force-soft-floats --lib kernels:: -- --skip kernels::gatv2
     cargo +nightly miri test -p trajgraph-tools --lib convert::pickle::
 fi

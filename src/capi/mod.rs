@@ -799,6 +799,7 @@ impl Failure {
                     SceneError::Capacity { .. } => TgStatus::Capacity,
                     SceneError::NoAgents { .. } => TgStatus::NoAgents,
                     SceneError::NoFrame => TgStatus::NoFrame,
+                    SceneError::TooLarge { .. } => TgStatus::InvalidArgument,
                 },
                 PredictorError::Forward(_) => TgStatus::Capacity,
                 PredictorError::NonFinite { .. } => TgStatus::NonFinite,
@@ -998,6 +999,8 @@ fn make(map: crate::map::CompiledMap, weights: Weights, o: &TgOptions) -> Result
         ranking: Ranking::Probability,
         // The map is compiled already (tg_predictor_open passes has_origin to map::open_for_model).
         osm_origin: None,
+        // The fastest of this CPU: every kernel set gives the same bits.
+        kernels: None,
     };
     let inner = Predictor::new(map, weights, opts)?;
     // The table iterates its names in ascending order, which is the order of its class indices.

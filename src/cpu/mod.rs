@@ -430,16 +430,16 @@ mod tests {
     use super::*;
     use trajgraph_core::kernels::gemm::suite;
 
+    /// Every kernel set gives the reference's bits (one FMA chain per element), dense and im2col.
     #[test]
     fn every_supported_kernel_passes_the_gemm_suite() {
         let mut buf = vec![0.0f32; suite::BUFFER];
         for kind in GemmKind::all_supported() {
             let mut g = CpuGemm::new(kind, 256);
-            let exact = matches!(kind, GemmKind::Reference | GemmKind::Portable);
-            let worst = suite::check(&mut g, exact, &mut buf);
-            suite::check_indirect(&mut g, exact);
+            suite::check(&mut g, &mut buf);
+            suite::check_indirect(&mut g);
             suite::check_row_independence(&mut g, &mut buf);
-            println!("{}: worst scaled error {worst:.2e}", kind.name());
+            println!("{}: the reference's bits", kind.name());
         }
     }
 
@@ -627,7 +627,7 @@ mod tests {
     fn products_beyond_the_reserved_depth_fall_back_without_allocating() {
         let mut buf = vec![0.0f32; suite::BUFFER];
         let mut g = CpuGemm::new(GemmKind::detect(), 1);
-        suite::check(&mut g, false, &mut buf);
+        suite::check(&mut g, &mut buf);
     }
 }
 

@@ -10,8 +10,8 @@
 //! FMAs, against 8 + 2 loads per 16 FMAs with broadcasts.
 //!
 //! Determinism: every output element is one fused multiply-add chain over `k` in ascending order from zero (the
-//! segment order is the tap order), then added to `C` when accumulating: a fixed order per shape, bit-identical
-//! from run to run, and within the shared tolerance of the portable kernel (which rounds products separately).
+//! segment order is the tap order), then added to `C` when accumulating: the core's definition, so the same bits
+//! as the portable kernel, the reference and the x86 kernels.
 //!
 //! Scratch: `k * 8` floats of packed panel and `max_k` zeros, reserved at init for the largest `k` the model
 //! uses; a larger product falls back to the portable kernel (dense) or the reference (indirect) rather than

@@ -588,7 +588,7 @@ mod tests {
             gemm: &mut two_inner,
             split: Some(&split),
         };
-        suite::check(&mut two, false, &mut buf);
+        suite::check(&mut two, &mut buf);
         suite::check_row_independence(&mut two, &mut buf);
     }
 

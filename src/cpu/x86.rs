@@ -5,8 +5,8 @@
 //! contiguous scratch buffer; then for each block of `MR` rows run the register-tile kernel over all `k`. Packing
 //! keeps the panel in L1 for every row block (reading a 128-wide `B` with its natural 512-byte row stride would
 //! map the panel onto a few cache sets). Each output element is accumulated with FMAs over `k` in ascending order
-//! from zero, then added to `C` when accumulating: a fixed order per shape, so results are bit-identical from run
-//! to run (they differ from the portable kernel by FMA rounding, within the shared test tolerance).
+//! from zero, then added to `C` when accumulating: the core's definition (`trajgraph_core::kernels::gemm`), so the
+//! results are the portable kernel's and the reference's bits, on every CPU.
 //!
 //! Scratch: `k * NR` floats, reserved at init for the largest `k` the model uses; a call with a larger `k` falls
 //! back to the portable kernel rather than allocate. With the weight cache (`CpuGemm::cache_weights`, the

@@ -176,7 +176,7 @@ pub fn arc_lengths(line: &[P2]) -> Vec<f64> {
     let mut acc = 0.0;
     for (i, p) in line.iter().enumerate() {
         if i > 0 {
-            acc += (p[0] - line[i - 1][0]).hypot(p[1] - line[i - 1][1]);
+            acc += libm::hypot(p[0] - line[i - 1][0], p[1] - line[i - 1][1]);
         }
         s.push(acc);
     }
@@ -185,7 +185,7 @@ pub fn arc_lengths(line: &[P2]) -> Vec<f64> {
 
 fn length(line: &[P2]) -> f64 {
     line.windows(2)
-        .map(|w| (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]))
+        .map(|w| libm::hypot(w[1][0] - w[0][0], w[1][1] - w[0][1]))
         .sum()
 }
 
@@ -195,7 +195,7 @@ fn at_fraction(line: &[P2], alpha: f64) -> P2 {
     let target = alpha * total;
     let mut acc = 0.0;
     for w in line.windows(2) {
-        let l = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+        let l = libm::hypot(w[1][0] - w[0][0], w[1][1] - w[0][1]);
         if acc + l >= target && l > 0.0 {
             let t = ((target - acc) / l).clamp(0.0, 1.0);
             return [
@@ -214,7 +214,7 @@ pub fn combined(map: &CompiledMap, vertices: &[u32], cfg: &AnchorConfig) -> Vec<
     let n = lines.len();
     let gap = |a: &[P2], b: &[P2]| {
         let (e, s) = (a[a.len() - 1], b[0]);
-        (e[0] - s[0]).hypot(e[1] - s[1]) > cfg.lane_change_gap_m
+        libm::hypot(e[0] - s[0], e[1] - s[1]) > cfg.lane_change_gap_m
     };
     // Consecutive pairs (i, i+1), the last paired with nothing; runs of lane changes collapse to (first, last).
     let mut pairs: Vec<(usize, Option<usize>, bool)> = Vec::new();
@@ -274,10 +274,10 @@ pub fn simplify(line: &[P2], tol: f64) -> Vec<P2> {
         let mut best = (0.0, a);
         for (i, r) in line.iter().enumerate().take(b).skip(a + 1) {
             let d = if l2 == 0.0 {
-                (r[0] - p[0]).hypot(r[1] - p[1])
+                libm::hypot(r[0] - p[0], r[1] - p[1])
             } else {
                 let t = (((r[0] - p[0]) * dx + (r[1] - p[1]) * dy) / l2).clamp(0.0, 1.0);
-                (r[0] - p[0] - t * dx).hypot(r[1] - p[1] - t * dy)
+                libm::hypot(r[0] - p[0] - t * dx, r[1] - p[1] - t * dy)
             };
             if d > best.0 {
                 best = (d, i);
@@ -301,7 +301,7 @@ fn truncate(line: &[P2], len: f64) -> Vec<P2> {
     let mut out = vec![line[0]];
     let mut acc = 0.0;
     for w in line.windows(2) {
-        let l = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+        let l = libm::hypot(w[1][0] - w[0][0], w[1][1] - w[0][1]);
         if acc + l >= len {
             let t = if l > 0.0 {
                 ((len - acc) / l).clamp(0.0, 1.0)
@@ -378,7 +378,7 @@ fn capsule_interval(p: P2, q: P2, r: f64, y: f64) -> Option<(f64, f64)> {
     }
     // The swept rectangle: 0 <= (x - p) . d <= L and |(x - p) . n| <= r, for x = (X, y).
     let (dx, dy) = (q[0] - p[0], q[1] - p[1]);
-    let l = dx.hypot(dy);
+    let l = libm::hypot(dx, dy);
     if l > 0.0 {
         let (ux, uy) = (dx / l, dy / l);
         let (nx, ny) = (-uy, ux);
@@ -450,13 +450,11 @@ pub fn buffer_iou(a: &[P2], b: &[P2], r: f64) -> f64 {
         .chain(b)
         .copied()
         .max_by(|p, q| {
-            (p[0] - o[0])
-                .hypot(p[1] - o[1])
-                .total_cmp(&(q[0] - o[0]).hypot(q[1] - o[1]))
+            libm::hypot(p[0] - o[0], p[1] - o[1]).total_cmp(&libm::hypot(q[0] - o[0], q[1] - o[1]))
         })
         .unwrap_or(o);
-    let ang = (far[1] - o[1]).atan2(far[0] - o[0]);
-    let (c, s) = (ang.cos(), ang.sin());
+    let ang = libm::atan2(far[1] - o[1], far[0] - o[0]);
+    let (c, s) = (libm::cos(ang), libm::sin(ang));
     buffer_iou_scan(
         &rotated(a, c, s),
         &rotated(b, c, s),
@@ -556,7 +554,7 @@ mod tests {
         let b = [[0.0, 1.0], [10.0, 1.0]];
         let area = 20.0 + std::f64::consts::PI;
         // Overlap of the two disks of radius 1 at distance 1 (each cap pair): 2 r^2 acos(d / 2r) - d/2 sqrt(4 r^2 - d^2).
-        let lens = 2.0 * (0.5f64).acos() - 0.5 * 3.0f64.sqrt();
+        let lens = 2.0 * libm::acos(0.5f64) - 0.5 * 3.0f64.sqrt();
         let inter = 10.0 + lens;
         let want = inter / (2.0 * area - inter);
         let got = buffer_iou(&a, &b, 1.0);
@@ -584,7 +582,7 @@ mod tests {
     #[test]
     fn simplify_keeps_shape_within_tolerance() {
         let line: Vec<P2> = (0..=100)
-            .map(|i| [i as f64, (i as f64 * 0.1).sin()])
+            .map(|i| [i as f64, libm::sin(i as f64 * 0.1)])
             .collect();
         let s = simplify(&line, 0.01);
         assert!(s.len() < line.len() && s.len() > 10);

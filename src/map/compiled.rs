@@ -475,7 +475,7 @@ impl CompiledMap {
                 let cell = y * g.nx + x;
                 for &i in &g.items[g.ptr[cell] as usize..g.ptr[cell + 1] as usize] {
                     let s = &self.segment[i as usize];
-                    let d = (s[0] - p[0]).hypot(s[1] - p[1]);
+                    let d = libm::hypot(s[0] - p[0], s[1] - p[1]);
                     // Ties go to the lower index, so the answer does not depend on the visiting order.
                     if best.is_none_or(|(bi, bd)| d < bd || (d == bd && (i as usize) < bi)) {
                         best = Some((i as usize, d));
@@ -510,7 +510,7 @@ impl CompiledMap {
                     .iter()
                     .any(|&i| {
                         let s = &self.segment[i as usize];
-                        (s[0] - p[0]).hypot(s[1] - p[1]) <= radius
+                        libm::hypot(s[0] - p[0], s[1] - p[1]) <= radius
                     })
             })
         })
@@ -551,7 +551,7 @@ impl CompiledMap {
                 let cell = y * g.nx + x;
                 for &i in &g.items[g.ptr[cell] as usize..g.ptr[cell + 1] as usize] {
                     let s = &self.segment[i as usize];
-                    if (s[0] - p[0]).hypot(s[1] - p[1]) <= radius {
+                    if libm::hypot(s[0] - p[0], s[1] - p[1]) <= radius {
                         out.push(i as u32);
                     }
                 }

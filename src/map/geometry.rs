@@ -277,7 +277,7 @@ pub fn bboxes_overlap(a: &[f64; 4], b: &[f64; 4]) -> bool {
 /// index). The nearest point over all segments; ties go to the earlier segment.
 pub fn project(line: &[P2], s: &[f64], p: P2) -> (f64, f64, f64, usize) {
     if line.len() == 1 {
-        let d = (p[0] - line[0][0]).hypot(p[1] - line[0][1]);
+        let d = libm::hypot(p[0] - line[0][0], p[1] - line[0][1]);
         return (0.0, 0.0, d, 0);
     }
     let mut best = (0.0, 0.0, f64::INFINITY, 0);
@@ -291,7 +291,7 @@ pub fn project(line: &[P2], s: &[f64], p: P2) -> (f64, f64, f64, usize) {
             0.0
         };
         let q = [a[0] + t * dx, a[1] + t * dy];
-        let d = (p[0] - q[0]).hypot(p[1] - q[1]);
+        let d = libm::hypot(p[0] - q[0], p[1] - q[1]);
         if d < best.2 {
             let cross = dx * (p[1] - a[1]) - dy * (p[0] - a[0]);
             best = (

@@ -67,15 +67,15 @@ pub fn utm_forward(lat: f64, lon: f64, zone: Zone) -> (f64, f64) {
     dlon = (dlon + 540.0).rem_euclid(360.0) - 180.0;
     let phi = lat.to_radians();
     let lam = dlon.to_radians();
-    let s = phi.sin();
-    let t = (s.atanh() - e * (e * s).atanh()).sinh();
-    let xi_p = t.atan2(lam.cos());
-    let eta_p = (lam.sin() / (1.0 + t * t).sqrt()).atanh();
+    let s = libm::sin(phi);
+    let t = libm::sinh(libm::atanh(s) - e * libm::atanh(e * s));
+    let xi_p = libm::atan2(t, libm::cos(lam));
+    let eta_p = libm::atanh(libm::sin(lam) / (1.0 + t * t).sqrt());
     let (mut xi, mut eta) = (xi_p, eta_p);
     for (j, a) in alpha.iter().enumerate() {
         let k = 2.0 * (j as f64 + 1.0);
-        xi += a * (k * xi_p).sin() * (k * eta_p).cosh();
-        eta += a * (k * xi_p).cos() * (k * eta_p).sinh();
+        xi += a * libm::sin(k * xi_p) * libm::cosh(k * eta_p);
+        eta += a * libm::cos(k * xi_p) * libm::sinh(k * eta_p);
     }
     let x = 500_000.0 + K0 * big_a * eta;
     let y = K0 * big_a * xi + if zone.north { 0.0 } else { 10_000_000.0 };
@@ -119,7 +119,7 @@ impl UtmProjector {
         for _ in 0..12 {
             let (fx, fy) = self.forward(lat, lon);
             lat += (y - fy) / M_PER_DEG_LAT;
-            lon += (x - fx) / (M_PER_DEG_LON_EQ * lat.to_radians().cos());
+            lon += (x - fx) / (M_PER_DEG_LON_EQ * libm::cos(lat.to_radians()));
         }
         (lat, lon)
     }

@@ -171,7 +171,7 @@ pub fn render_patch(
         "render_patch: output length"
     );
     out.iter_mut().for_each(|b| *b = 0);
-    let (c, s) = (heading_rad.cos(), heading_rad.sin());
+    let (c, s) = (libm::cos(heading_rad), libm::sin(heading_rad));
     let scale = spec.px as f64 / spec.size_m;
     let half_px = spec.px as f64 / 2.0;
     // The patch's world bounding box (its circumscribed square).
@@ -328,7 +328,7 @@ impl GlobalRaster {
     pub fn sample_patch(&self, spec: &PatchSpec, center: P2, heading_rad: f64, out: &mut [u8]) {
         let plane_len = spec.px * spec.px / 8;
         out.iter_mut().for_each(|b| *b = 0);
-        let (c, s) = (heading_rad.cos(), heading_rad.sin());
+        let (c, s) = (libm::cos(heading_rad), libm::sin(heading_rad));
         let res = spec.size_m / spec.px as f64;
         let half = spec.px as f64 / 2.0;
         for r in 0..spec.px {

@@ -85,7 +85,7 @@ impl Anchors {
         length: f64,
         width: f64,
     ) -> Result<(), SceneError> {
-        let (c, s) = (pose[2].cos(), pose[2].sin());
+        let (c, s) = (libm::cos(pose[2]), libm::sin(pose[2]));
         let corner = |dl: f64, dw: f64| [pose[0] + dl * c - dw * s, pose[1] + dl * s + dw * c];
         let (hl, hw) = (length * 0.5, width * 0.5);
         let hull = [

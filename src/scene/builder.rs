@@ -206,6 +206,20 @@ impl GraphBuilder {
                 _ => {}
             }
         }
+        // What these options make the engine's arena and this builder's graph reserve, worked out before anything
+        // is allocated (the plan's sizes are sums of products of u32 capacities: no overflow in u64); over the
+        // bound, a typed error instead of an allocation the host cannot meet.
+        let plan = trajgraph_core::model::Plan::new(&c, &cap);
+        let edges: u64 = cap.edges.iter().map(|&e| u64::from(e) * 8).sum();
+        let reserved = (trajgraph_core::model::footprint::Footprint::new(&c, &plan).bytes() as u64)
+            .saturating_add(edges)
+            .saturating_add(History::reserved_bytes(&opts.history));
+        if reserved > super::MAX_RESERVED_BYTES {
+            return Err(SceneError::TooLarge {
+                what: "the graph, the track history and the engine arena for these capacities",
+                bytes: reserved,
+            });
+        }
         let agent_nodes = |t: usize| opts.agents[t] * steps;
         let patch_bytes = if c.map_ae {
             (c.map_encoder.channels * c.map_encoder.patch_px * c.map_encoder.patch_px / 8) as usize
@@ -470,7 +484,7 @@ impl GraphBuilder {
             {
                 let n = cur(a);
                 self.order
-                    .push(((n.x - all[0]).hypot(n.y - all[1]), a.id, i));
+                    .push((libm::hypot(n.x - all[0], n.y - all[1]), a.id, i));
             }
             let limit = self.opts.agents[t];
             if self.order.len() > limit {
@@ -635,8 +649,8 @@ impl GraphBuilder {
                     )?;
                     g.tau.push(n.tau);
                     g.agent.push(ai as u32);
-                    let heading = if n.vx.hypot(n.vy) > min_speed {
-                        n.vy.atan2(n.vx)
+                    let heading = if libm::hypot(n.vx, n.vy) > min_speed {
+                        libm::atan2(n.vy, n.vx)
                     } else {
                         n.yaw
                     };
@@ -727,13 +741,15 @@ impl GraphBuilder {
                                 }
                                 let seg = self.map.segment[s as usize];
                                 if let Some(max_diff) = heading_test {
-                                    if super::angle_diff(seg[3].atan2(seg[2]), n.heading).abs()
+                                    if super::angle_diff(libm::atan2(seg[3], seg[2]), n.heading)
+                                        .abs()
                                         > max_diff
                                     {
                                         continue;
                                     }
                                 }
-                                self.ranked.push(((seg[0] - p[0]).hypot(seg[1] - p[1]), s));
+                                self.ranked
+                                    .push((libm::hypot(seg[0] - p[0], seg[1] - p[1]), s));
                             }
                             self.ranked
                                 .sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));

@@ -179,7 +179,7 @@ pub const JUMP_SLACK_M: f64 = 5.0;
 /// Whether `o`, observed at `now`, is farther from `from` than [`MAX_SPEED_MPS`] (plus [`JUMP_SLACK_M`]) allows.
 fn jumped(from: &Obs, o: &Obs, now: i64) -> bool {
     let dt_s = now.saturating_sub(from.t) as f64 * 1e-6;
-    (o.x - from.x).hypot(o.y - from.y) > MAX_SPEED_MPS * dt_s + JUMP_SLACK_M
+    libm::hypot(o.x - from.x, o.y - from.y) > MAX_SPEED_MPS * dt_s + JUMP_SLACK_M
 }
 
 /// Frames closer together than this (200 Hz) are flagged ([`FrameReport::implausible_interval`]): no tracker
@@ -281,6 +281,14 @@ pub struct History {
 }
 
 impl History {
+    /// Bytes [`History::new`] reserves for `opts` (the track slots and their observation rings), saturating.
+    pub fn reserved_bytes(opts: &HistoryOptions) -> u64 {
+        let per_track = std::mem::size_of::<Track>() as u64
+            + 16
+            + opts.max_observations.max(2) as u64 * std::mem::size_of::<Obs>() as u64;
+        (opts.max_tracks as u64).saturating_mul(per_track)
+    }
+
     pub fn new(classes: ClassTable, opts: HistoryOptions) -> History {
         let opts = HistoryOptions {
             max_tracks: opts.max_tracks.max(1),
@@ -432,7 +440,7 @@ impl History {
             if !matches!(self.admit(&a, &on_map), Admit::Track(..)) {
                 continue;
             }
-            let key = (Dist((a.x - centre[0]).hypot(a.y - centre[1])), a.id, i);
+            let key = (Dist(libm::hypot(a.x - centre[0], a.y - centre[1])), a.id, i);
             if self.nearest.len() < limit {
                 self.nearest.push(key);
             } else if let Some(mut far) = self.nearest.peek_mut() {
@@ -568,8 +576,8 @@ impl History {
         let (yaw, length, width) = if ty == NodeType::Nrb {
             (
                 if a.yaw.is_nan() {
-                    if a.vx.hypot(a.vy) > 0.0 {
-                        a.vy.atan2(a.vx)
+                    if libm::hypot(a.vx, a.vy) > 0.0 {
+                        libm::atan2(a.vy, a.vx)
                     } else {
                         0.0
                     }
@@ -594,7 +602,7 @@ impl History {
         if vals.iter().any(|v| !v.is_finite())
             || a.x.abs() > 1e6
             || a.y.abs() > 1e6
-            || a.vx.hypot(a.vy) > MAX_SPEED_MPS
+            || libm::hypot(a.vx, a.vy) > MAX_SPEED_MPS
             || length < 0.0
             || width < 0.0
         {

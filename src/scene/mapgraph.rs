@@ -150,7 +150,7 @@ impl MapGraph {
                 }
                 for s in c.segment_ptr[l] as usize..c.segment_ptr[l + 1] as usize {
                     let p = c.segment[s];
-                    let d = |t: usize| (c.segment[t][0] - p[0]).hypot(c.segment[t][1] - p[1]);
+                    let d = |t: usize| libm::hypot(c.segment[t][0] - p[0], c.segment[t][1] - p[1]);
                     out[s] = (ta..tb)
                         .min_by(|&x, &y| d(x).total_cmp(&d(y)).then(x.cmp(&y)))
                         .map_or(NONE, |t| t as u32);
@@ -165,7 +165,7 @@ impl MapGraph {
             let mut acc = 0.0;
             for (k, p) in pts.iter().enumerate() {
                 if k > 0 {
-                    acc += (p[0] - pts[k - 1][0]).hypot(p[1] - pts[k - 1][1]);
+                    acc += libm::hypot(p[0] - pts[k - 1][0], p[1] - pts[k - 1][1]);
                 }
                 center_s.push(acc);
             }

@@ -215,8 +215,8 @@ pub fn mahalanobis_sq(line: &[P2], pose: [f64; 3], params: &MatchParams) -> f64 
     let at = interpolated(line, s);
     let before = interpolated(line, (s - 0.5).max(0.0));
     let after = interpolated(line, s + 0.5);
-    let yaw_center = normalize((after[1] - before[1]).atan2(after[0] - before[0]));
-    let yaw_obj = normalize(pose[2].sin().atan2(pose[2].cos()));
+    let yaw_center = normalize(libm::atan2(after[1] - before[1], after[0] - before[0]));
+    let yaw_obj = normalize(libm::atan2(libm::sin(pose[2]), libm::cos(pose[2])));
     let dyaw = normalize(yaw_center - yaw_obj);
     let yaw = (dyaw * dyaw) * (params.kappa * params.kappa);
     let (dx, dy) = (p[0] - at[0], p[1] - at[1]);

@@ -62,7 +62,15 @@ pub enum SceneError {
     NoAgents { timestamp_us: i64 },
     /// A frame that was never pushed was asked for.
     NoFrame,
+    /// The capacity options ask more memory than [`MAX_RESERVED_BYTES`] allows: `what` would reserve `bytes`.
+    /// Worked out before anything is allocated, so an option can never make the host abort on an allocation.
+    TooLarge { what: &'static str, bytes: u64 },
 }
+
+/// The most bytes one graph builder with its engine arena, or one track history, may reserve (4 GiB): far above
+/// what a vehicle's capacities need (the default options reserve about 0.2 GB in all), far below what a mistyped
+/// option asks (5,000 agents per type: about 260 GB).
+pub const MAX_RESERVED_BYTES: u64 = 4 << 30;
 
 impl fmt::Display for SceneError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
@@ -91,6 +99,12 @@ impl fmt::Display for SceneError {
                 write!(f, "no modelled agent at {timestamp_us} us")
             }
             SceneError::NoFrame => write!(f, "no frame has been pushed"),
+            SceneError::TooLarge { what, bytes } => write!(
+                f,
+                "{what} would reserve {:.1} GB, over the bound of {:.1} GB: lower the capacity options",
+                *bytes as f64 / 1e9,
+                MAX_RESERVED_BYTES as f64 / 1e9
+            ),
         }
     }
 }

@@ -21,7 +21,7 @@ pub(crate) fn geom(
     push_bounded(&mut e.src, src, what)?;
     e.dst.push(dst);
     e.attr
-        .extend_from_slice(&[dx.hypot(dy) as f32, dx as f32, dy as f32]);
+        .extend_from_slice(&[libm::hypot(dx, dy) as f32, dx as f32, dy as f32]);
     Ok(())
 }
 

@@ -6,15 +6,25 @@
 //! `g.matmul(c, a, b, accumulate)`. In the engine `B` is always a weight stored `[in, out]` and `A` a block of
 //! activations. A view checks its own bounds when it is made; [`check_product`] checks that the three agree.
 //!
-//! Determinism: every element is accumulated over `k` in ascending order, starting from zero, and only then added
-//! to `C` when accumulating. The blocking never changes that order, so [`Portable`] is bit-identical to
-//! [`gemm_ref`]; faster implementations (the std crate's SIMD kernels) fix their own order per shape and CPU, chosen
-//! once at init, so repeated runs stay bit-identical.
+//! Determinism, the same bits on every CPU: every element is one chain of fused multiply-adds ([`fma`]: `a * b + c`
+//! rounded once, IEEE 754 fusedMultiplyAdd) over `k` in ascending order, starting from zero, and only then added
+//! to `C` when accumulating. That sequence of IEEE operations is the definition ([`gemm_ref`]); every
+//! implementation computes exactly it, whatever its blocking or vector width: [`Portable`] here, and the std crate's
+//! AVX2, AVX-512 and NEON kernels (their lanes are independent chains of the same FMAs), so every kernel set gives
+//! the same bits as the reference (`suite::check` demands it).
 //!
 //! Scratch: none for [`Portable`].
 
 use super::conv::ConvGeom;
 use super::gatv2::{gatv2_aggregate, GatOperands};
+
+/// `a * b + c` rounded once (IEEE 754 fusedMultiplyAdd): the one operation every matrix-product kernel chains.
+/// `libm::fmaf` is correctly rounded on every target (the CPU's FMA instruction where it has one: aarch64 always,
+/// x86_64 when detected at run time; an exact software fallback otherwise), so its result is the same everywhere.
+#[inline(always)]
+pub fn fma(a: f32, b: f32, c: f32) -> f32 {
+    libm::fmaf(a, b, c)
+}
 
 /// Elements a view of `rows x cols` at stride `ld` spans.
 const fn span(rows: usize, cols: usize, ld: usize) -> usize {
@@ -408,7 +418,7 @@ pub fn gemm_indirect_ref(c: MatMut<'_>, a: Im2col<'_>, b: Mat<'_>) {
                     } else {
                         a.input[base + o as usize + ci]
                     };
-                    acc += x * b.data[(t * ch + ci) * b.ld + j];
+                    acc = fma(x, b.data[(t * ch + ci) * b.ld + j], acc);
                 }
             }
             c.data[i * c.ld + j] = acc;
@@ -424,7 +434,7 @@ pub fn gemm_ref(c: MatMut<'_>, a: Mat<'_>, b: Mat<'_>, accumulate: bool) {
         for j in 0..c.cols {
             let mut acc = 0.0f32;
             for p in 0..a.cols {
-                acc += a.data[i * a.ld + p] * b.data[p * b.ld + j];
+                acc = fma(a.data[i * a.ld + p], b.data[p * b.ld + j], acc);
             }
             let dst = &mut c.data[i * c.ld + j];
             *dst = if accumulate { *dst + acc } else { acc };
@@ -444,9 +454,10 @@ pub fn matmul_ref(c: MatMut<'_>, a: Lhs<'_>, b: Mat<'_>, accumulate: bool) {
     }
 }
 
-/// Portable blocked implementation (no `unsafe`, no target features): 4 x 16 register tiles that the compiler
-/// vectorises for whatever the target offers. The ECU path, and the fallback everywhere. Im2col operands run
-/// [`gemm_indirect_ref`].
+/// Portable blocked implementation (no `unsafe`, no target features): 4 x 16 register tiles of [`fma`] chains.
+/// The ECU path, and the fallback everywhere. Im2col operands run [`gemm_indirect_ref`]. The FMA is a call the
+/// compiler does not vectorise: correct and the same bits everywhere, but slower than a separate multiply and add
+/// were (docs/performance.md, "The same bits on every CPU").
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Portable;
 
@@ -476,7 +487,7 @@ impl Portable {
                         for (r, acc_r) in acc.iter_mut().enumerate() {
                             let av = a[(i + r) * lda + p];
                             for (x, &bv) in acc_r.iter_mut().zip(brow) {
-                                *x += av * bv;
+                                *x = fma(av, bv, *x);
                             }
                         }
                     }
@@ -486,7 +497,7 @@ impl Portable {
                         for (r, acc_r) in acc.iter_mut().enumerate().take(mr) {
                             let av = a[(i + r) * lda + p];
                             for (x, &bv) in acc_r.iter_mut().zip(brow) {
-                                *x += av * bv;
+                                *x = fma(av, bv, *x);
                             }
                         }
                     }
@@ -580,9 +591,9 @@ pub mod suite {
         }
     }
 
-    /// Runs `g` against [`gemm_ref`] over odd sizes, strides and both modes; returns the largest relative error.
-    /// `exact` demands bit-identical results.
-    pub fn check<G: Gemm>(g: &mut G, exact: bool, buf: &mut [f32]) -> f32 {
+    /// Runs `g` against [`gemm_ref`] over odd sizes, strides and both modes, and demands the same bits: the
+    /// module's determinism rule (one FMA chain per element) holds for every implementation.
+    pub fn check<G: Gemm>(g: &mut G, buf: &mut [f32]) {
         // Under Miri (hundreds of times slower) the sizes that still reach every tile body and tail.
         const SIZES: &[usize] = if cfg!(miri) {
             &[0, 1, 7, 17]
@@ -600,7 +611,6 @@ pub mod suite {
         } else {
             &[0, 1, 3, 7, 128, 129]
         };
-        let mut worst = 0.0f32;
         let mut next = uniform(0x1234_5678);
         for &m in SIZES {
             for &n in NS {
@@ -640,32 +650,21 @@ pub mod suite {
                                     );
                                     continue;
                                 }
-                                if exact {
-                                    assert_eq!(
-                                        x.to_bits(),
-                                        y.to_bits(),
-                                        "m {m} n {n} k {k} acc {accumulate} at ({i}, {j})"
-                                    );
-                                } else {
-                                    let err = (x - y).abs() / (1.0 + y.abs());
-                                    worst = worst.max(err);
-                                    // Both sum k products of magnitude <= 1: a few ulps of sqrt(k) is generous.
-                                    assert!(
-                                        err <= 1e-5 * libm::sqrtf(1.0 + k as f32),
-                                        "m {m} n {n} k {k}: {x} vs {y}"
-                                    );
-                                }
+                                assert_eq!(
+                                    x.to_bits(),
+                                    y.to_bits(),
+                                    "m {m} n {n} k {k} acc {accumulate} at ({i}, {j}): {x} vs {y}"
+                                );
                             }
                         }
                     }
                 }
             }
         }
-        worst
     }
 
     /// Runs `g.matmul` on im2col operands against materialised rows through [`gemm_ref`], over odd shapes and padding.
-    pub fn check_indirect<G: Gemm>(g: &mut G, exact: bool) {
+    pub fn check_indirect<G: Gemm>(g: &mut G) {
         let mut seed = 0x5151_7777u64;
         let mut next = move || {
             seed ^= seed << 13;
@@ -729,18 +728,11 @@ pub mod suite {
             for i in 0..m {
                 for j in 0..n {
                     let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
-                    if exact {
-                        assert_eq!(
-                            x.to_bits(),
-                            y.to_bits(),
-                            "indirect m {m} n {n} taps {taps} ch {ch} at ({i}, {j})"
-                        );
-                    } else {
-                        assert!(
-                            (x - y).abs() <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32),
-                            "indirect ({i}, {j}): {x} vs {y}"
-                        );
-                    }
+                    assert_eq!(
+                        x.to_bits(),
+                        y.to_bits(),
+                        "indirect m {m} n {n} taps {taps} ch {ch} at ({i}, {j}): {x} vs {y}"
+                    );
                 }
             }
             if m >= 2 {
@@ -779,10 +771,10 @@ pub mod suite {
                     for i in 0..m {
                         for j in 0..n {
                             let (x, y) = (c1[i * 40 + j], c2[i * 40 + j]);
-                            assert!(
-                                (x - y).abs()
-                                    <= 1e-5 * (1.0 + y.abs()) * libm::sqrtf(1.0 + k as f32),
-                                "batched indirect ({i}, {j}): {x} vs {y}"
+                            assert_eq!(
+                                x.to_bits(),
+                                y.to_bits(),
+                                "batched indirect m {m} n {n} at ({i}, {j}): {x} vs {y}"
                             );
                         }
                     }
@@ -913,8 +905,8 @@ mod tests {
     #[test]
     fn portable_is_bit_identical_to_the_reference() {
         let mut buf = vec![0.0f32; suite::BUFFER];
-        suite::check(&mut Portable, true, &mut buf);
-        suite::check_indirect(&mut Portable, true);
+        suite::check(&mut Portable, &mut buf);
+        suite::check_indirect(&mut Portable);
     }
 
     #[test]
@@ -922,7 +914,7 @@ mod tests {
         // Passing through: the suite's products give the reference's bits.
         let mut buf = vec![0.0f32; suite::BUFFER];
         let mut inner = Portable;
-        suite::check(&mut CountMacs::new(&mut inner), true, &mut buf);
+        suite::check(&mut CountMacs::new(&mut inner), &mut buf);
         // Counting: a 3 x 5 by 5 x 4 product, then an im2col one of 2 images x 2 rows, 3 taps of 2 channels
         // (k = 6) into 4 columns.
         let a: std::vec::Vec<f32> = (0..15).map(|i| i as f32).collect();
