@@ -815,6 +815,20 @@ impl Predictor {
         self.engine.config()
     }
 
+    /// The map's origin (latitude, longitude of its UTM frame) as the pack or OSM compile recorded it; `None` for
+    /// a map in the OSM file's own `local_x`/`local_y` frame. An integrator checks it against the frame its
+    /// perception reports positions in: a pack compiled about another origin is silently metres off.
+    pub fn map_origin(&self) -> Option<(f64, f64)> {
+        self.builder.map().origin
+    }
+
+    /// The model's identity: the weight file's checksum (CRC-64 of its contents, as `trajgraph inspect` prints it)
+    /// and its configuration's name.
+    pub fn model_identity(&self) -> (u64, &str) {
+        let w = self.engine.weights();
+        (w.checksum(), w.config_file().name.as_str())
+    }
+
     /// Over capacity, keep the agents nearest to this map-frame point (the ego vehicle); `None`: the centre of
     /// all agents.
     pub fn set_focus(&mut self, focus: Option<[f64; 2]>) {

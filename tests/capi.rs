@@ -265,6 +265,13 @@ fn the_demo_streamed_through_the_abi_equals_the_rust_predictor_and_does_not_allo
     );
     assert_eq!((info.num_modes, info.steps), (10, 12));
     assert!(info.memory_bytes > 0);
+    // The map's origin (the demo is opened about 49, 8.4) and the model's identity (issue 36 item 3).
+    assert_eq!(
+        (info.has_origin, info.origin_lat, info.origin_lon),
+        (1, 49.0, 8.4)
+    );
+    let w = Weights::open(&root().join("weights/demo.tgw")).unwrap();
+    assert_eq!(info.weights_checksum, w.checksum());
     let mut path = vec![TgPose::default(); info.steps as usize];
     let mut ids = vec![0i64; 256];
     let (mut states, mut cstates) = (Vec::with_capacity(1024), Vec::with_capacity(1024));

@@ -309,7 +309,8 @@ fn nearest_and_radius_queries_match_brute_force() {
             rng.range(b[0] - margin, b[2] + margin),
             rng.range(b[1] - margin, b[3] + margin),
         ];
-        let dist = |i: usize| (c.segment[i][0] - p[0]).hypot(c.segment[i][1] - p[1]);
+        // libm::hypot, as the pack does (the same bits on every platform; std calls the C library).
+        let dist = |i: usize| libm::hypot(c.segment[i][0] - p[0], c.segment[i][1] - p[1]);
         let brute = (0..c.segment.len())
             .min_by(|&i, &j| dist(i).total_cmp(&dist(j)).then(i.cmp(&j)))
             .unwrap();

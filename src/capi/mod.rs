@@ -220,6 +220,14 @@ pub struct TgInfo {
     pub step_s: f64,
     /// Bytes of the predictor's large buffers (engine arenas, weights, caches, forecasts).
     pub memory_bytes: u64,
+    /// 1 when the map has a geographic origin (`origin_lat`, `origin_lon`: its UTM frame), 0 for a map in the OSM
+    /// file's `local_x`/`local_y` frame. Check it against the frame perception reports in: a pack compiled about
+    /// another origin is silently metres off.
+    pub has_origin: u32,
+    pub origin_lat: f64,
+    pub origin_lon: f64,
+    /// The weight file's checksum (CRC-64, as `trajgraph inspect` prints it): which model this handle runs.
+    pub weights_checksum: u64,
 }
 
 /// An opaque predictor handle. Every call checks it first: a pointer that is not a handle, a destroyed handle
@@ -446,6 +454,10 @@ pub unsafe extern "C" fn tg_predictor_info(p: *const TgPredictor, info: *mut TgI
                 steps: cfg.future_steps,
                 step_s: f64::from(cfg.step_s),
                 memory_bytes: h.inner.memory().total() as u64,
+                has_origin: u32::from(h.inner.map_origin().is_some()),
+                origin_lat: h.inner.map_origin().map_or(0.0, |o| o.0),
+                origin_lon: h.inner.map_origin().map_or(0.0, |o| o.1),
+                weights_checksum: h.inner.model_identity().0,
             },
         );
         Ok(())

@@ -92,6 +92,14 @@ typedef struct TgInfo {
   double step_s;
   // Bytes of the predictor's large buffers (engine arenas, weights, caches, forecasts).
   uint64_t memory_bytes;
+  // 1 when the map has a geographic origin (`origin_lat`, `origin_lon`: its UTM frame), 0 for a map in the OSM
+  // file's `local_x`/`local_y` frame. Check it against the frame perception reports in: a pack compiled about
+  // another origin is silently metres off.
+  uint32_t has_origin;
+  double origin_lat;
+  double origin_lon;
+  // The weight file's checksum (CRC-64, as `trajgraph inspect` prints it): which model this handle runs.
+  uint64_t weights_checksum;
 } TgInfo;
 
 // One tracked object of a frame: map frame, metres, m/s, radians.

@@ -69,7 +69,8 @@ pub fn linear<G: Gemm>(
     apply(act, y, rows, dout, ldy);
 }
 
-/// Reference: per element `act(b + sum_k x[k] wt[k])`, summed in `k` order.
+/// Reference: per element `act(b + sum_k x[k] wt[k])`, the sum one FMA chain in `k` order (the matrix
+/// product's definition, [`super::gemm::fma`]), the bias added after it.
 #[allow(clippy::too_many_arguments)]
 pub fn linear_ref(
     y: &mut [f32],
@@ -87,7 +88,7 @@ pub fn linear_ref(
         for o in 0..dout {
             let mut s = 0.0f32;
             for k in 0..din {
-                s += x[r * ldx + k] * wt[k * dout + o];
+                s = super::gemm::fma(x[r * ldx + k], wt[k * dout + o], s);
             }
             if let Some(b) = b {
                 s += b[o];
