@@ -287,3 +287,24 @@ fn a_real_scene_with_the_ma_model_gives_the_same_bytes_with_every_kernel_set() {
         &kinds,
     );
 }
+
+/// The no_std harness (no_std_core/harness, run on aarch64-unknown-none under qemu by
+/// tools/cross/nostd-harness.sh) checks its forward pass of golden_full's graph 0 against a digest of its own:
+/// it must be the one recorded here, so that the bare-metal portable kernels are held to the same bits.
+#[test]
+fn the_no_std_harness_checks_the_recorded_digest() {
+    let src = std::fs::read_to_string(root().join("no_std_core/harness/src/lib.rs")).unwrap();
+    let line = src
+        .lines()
+        .find(|l| l.starts_with("const SAME_BITS_DIGEST: u64 = 0x"))
+        .expect("the harness's digest constant");
+    let hex: String = line["const SAME_BITS_DIGEST: u64 = 0x".len()..]
+        .chars()
+        .filter(char::is_ascii_hexdigit)
+        .collect();
+    assert_eq!(
+        Some(&hex),
+        recorded().get("golden_full.graph0"),
+        "no_std_core/harness/src/lib.rs SAME_BITS_DIGEST"
+    );
+}

@@ -86,6 +86,7 @@ impl NeonGemm {
         ldc: usize,
         accumulate: bool,
     ) {
+        debug_assert_eq!(b.rows(), k, "B holds k rows");
         let cached = self.cache.as_mut().and_then(|cache| cache.panels(b));
         let mut panels = Panels::new(cached, &mut self.pack, b, NR);
         let mut j = 0;

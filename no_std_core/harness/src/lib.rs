@@ -26,6 +26,10 @@ static WEIGHTS: &Aligned<[u8]> =
 /// The parity tolerance of the golden tests: |got - want| <= TOL * (1 + |want|).
 const TOL: f32 = 1e-4;
 
+/// CRC-64 of this graph's output bytes as the std engine computes them on every CPU (`golden_full.graph0` in
+/// tests/same_bits.digests): the no_std portable kernels on aarch64 must give the same bits.
+const SAME_BITS_DIGEST: u64 = 0x1b58_0e7b_c305_b5f5;
+
 /// Most tensors of the compiled-in model.
 const MAX_TENSORS: usize = 2048;
 
@@ -60,7 +64,8 @@ fn f32s(bits: &[u32]) -> &[f32] {
     bytemuck::cast_slice(bits)
 }
 
-/// Runs the fixture; 0 if every output is within [`TOL`] of PyTorch's, 1 if not, 2 on an error (the line says).
+/// Runs the fixture; 0 if every output is within [`TOL`] of PyTorch's and the outputs are the std engine's bits
+/// ([`SAME_BITS_DIGEST`]), 1 if not, 2 on an error (the line says).
 fn selftest(arena: &mut [u8], line: &mut Line<'_>) -> i32 {
     let wf = match WeightFile::parse(&WEIGHTS.0) {
         Ok(w) => w,
@@ -188,9 +193,13 @@ fn selftest(arena: &mut [u8], line: &mut Line<'_>) -> i32 {
         [&*out.traj[1], &*out.score[1], &*out.prob[1]],
     ];
     let (mut worst, mut compared) = (0.0f32, 0usize);
+    let mut crc = trajgraph_core::format::crc64::Crc64::new();
     for t in 0..2 {
         for (g, w) in got[t].iter().zip(want[t]) {
             let w = f32s(w);
+            for x in g.iter().take(w.len()) {
+                crc.update(&x.to_bits().to_le_bytes());
+            }
             if g.len() < w.len() {
                 let _ = write!(
                     line,
@@ -211,15 +220,19 @@ fn selftest(arena: &mut [u8], line: &mut Line<'_>) -> i32 {
             }
         }
     }
-    let ok = worst <= TOL;
+    let same_bits = crc.finish() == SAME_BITS_DIGEST;
+    let ok = worst <= TOL && same_bits;
     let _ = write!(
         line,
         "no_std forward pass ({} tensors, arena {} bytes): {} rb + {} nrb agents, {compared} outputs vs PyTorch, \
-         worst scaled error {worst:.2e} (tolerance {TOL:.0e}): {}",
+         worst scaled error {worst:.2e} (tolerance {TOL:.0e}); output CRC-64 {:016x}, {} the std engine's on every \
+         CPU: {}",
         wf.len(),
         fp.bytes(),
         counts.agents[0],
         counts.agents[1],
+        crc.finish(),
+        if same_bits { "the same as" } else { "NOT" },
         if ok { "ok" } else { "MISMATCH" }
     );
     i32::from(!ok)
@@ -227,7 +240,7 @@ fn selftest(arena: &mut [u8], line: &mut Line<'_>) -> i32 {
 
 /// Runs the golden fixture through the no_std forward pass with `arena` (`arena_len` bytes, any alignment) as
 /// the only working memory, and writes a NUL-terminated report into `msg` (`msg_cap` bytes). Returns 0 when every
-/// output is within tolerance of PyTorch's, 1 when not, 2 on an error.
+/// output is within tolerance of PyTorch's and has the std engine's bits, 1 when not, 2 on an error.
 ///
 /// # Safety
 /// `arena` points to `arena_len` writable bytes and `msg` to `msg_cap >= 1` writable bytes, neither aliased.
