@@ -20,6 +20,22 @@ fn code(path: &Path) -> String {
         .join("\n")
 }
 
+/// Every file under `src/`, recursively.
+fn runtime_files() -> Vec<PathBuf> {
+    let (mut files, mut dirs) = (Vec::new(), vec![src()]);
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else {
+                files.push(p);
+            }
+        }
+    }
+    files
+}
+
 /// Identifiers that follow `prefix` in `text`.
 fn names_after<'a>(text: &'a str, prefix: &str) -> BTreeSet<&'a str> {
     let mut out = BTreeSet::new();
@@ -109,30 +125,22 @@ fn the_scanner_sees_references() {
 #[test]
 fn development_code_stays_out_of_the_runtime() {
     let mut found = Vec::new();
-    let mut dirs = vec![src()];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                dirs.push(p);
-                continue;
-            }
-            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
-            let dev = [
-                "synth",
-                "dump",
-                "simulate",
-                "tracks",
-                "synthetic",
-                "eval",
-                "rng",
-            ];
-            if dev.contains(&stem) {
-                found.push(p.display().to_string());
-            }
-            if p.extension().is_some_and(|x| x == "rs") && code(&p).contains("trajgraph_tools") {
-                found.push(format!("{} uses trajgraph_tools", p.display()));
-            }
+    for p in runtime_files() {
+        let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+        let dev = [
+            "synth",
+            "dump",
+            "simulate",
+            "tracks",
+            "synthetic",
+            "eval",
+            "rng",
+        ];
+        if dev.contains(&stem) {
+            found.push(p.display().to_string());
+        }
+        if p.extension().is_some_and(|x| x == "rs") && code(&p).contains("trajgraph_tools") {
+            found.push(format!("{} uses trajgraph_tools", p.display()));
         }
     }
     assert!(
@@ -179,23 +187,15 @@ fn the_runtime_uses_no_platform_math_library() {
         "asinh", "acosh", "atanh", "exp", "exp2", "exp_m1", "ln", "log", "ln_1p", "hypot", "powf",
     ];
     let mut found = Vec::new();
-    let mut dirs = vec![src()];
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                dirs.push(p);
-                continue;
-            }
-            if p.extension().is_none_or(|x| x != "rs") {
-                continue;
-            }
-            for (n, line) in code(&p).lines().enumerate() {
-                for f in PLATFORM {
-                    // A method call `.NAME(`; `libm::NAME(` is a path, not a method.
-                    if line.contains(&format!(".{f}(")) {
-                        found.push(format!("{}:{}: .{f}(", p.display(), n + 1));
-                    }
+    for p in runtime_files() {
+        if p.extension().is_none_or(|x| x != "rs") {
+            continue;
+        }
+        for (n, line) in code(&p).lines().enumerate() {
+            for f in PLATFORM {
+                // A method call `.NAME(`; `libm::NAME(` is a path, not a method.
+                if line.contains(&format!(".{f}(")) {
+                    found.push(format!("{}:{}: .{f}(", p.display(), n + 1));
                 }
             }
         }

@@ -44,7 +44,8 @@ impl Capacity {
         anchor_segments: u32,
     ) -> Capacity {
         let t = cfg.history_steps;
-        let nodes = [agents[0] * t, agents[1] * t];
+        // Saturating: the capacity options come from callers (a bound on the whole is checked before allocating).
+        let nodes = [agents[0].saturating_mul(t), agents[1].saturating_mul(t)];
         let mut c = Capacity {
             agents,
             map_nodes,
@@ -57,15 +58,12 @@ impl Capacity {
             let bound: u64 = match r.kind {
                 Suc | Pre => u64::from(nodes[s]),
                 // Full connection per step; the SSG adds a reverse edge for every edge, so twice that.
-                Social { ssg } => {
-                    (1 + u64::from(ssg))
-                        * u64::from(t)
-                        * u64::from(agents[s])
-                        * u64::from(agents[d])
-                }
-                MapSuc(k) | MapPre(k) => {
-                    u64::from(map_nodes) * u64::from(fanout).saturating_pow(u32::from(k))
-                }
+                Social { ssg } => (1 + u64::from(ssg))
+                    .saturating_mul(u64::from(t))
+                    .saturating_mul(u64::from(agents[s]))
+                    .saturating_mul(u64::from(agents[d])),
+                MapSuc(k) | MapPre(k) => u64::from(map_nodes)
+                    .saturating_mul(u64::from(fanout).saturating_pow(u32::from(k))),
                 Left | Right => 2 * u64::from(map_nodes),
                 DrivesOn => u64::from(nodes[s]) * u64::from(cfg.graph.drives_on.max_edges),
                 TrafficInfo => u64::from(nodes[d]) * u64::from(cfg.graph.traffic_info.max_edges),
