@@ -486,6 +486,13 @@ struct LatentCache {
 }
 
 impl LatentCache {
+    /// Bytes [`LatentCache::new`] reserves for `cap` entries of `latent` floats (saturating): the latents, keys,
+    /// stamps, order and the hash table (at most 4 slots an entry).
+    fn reserved_bytes(cap: usize, latent: usize) -> u64 {
+        let per_entry = 4 * latent as u64 + 24 + 8 + 4 + 4 * 4;
+        (cap as u64).saturating_mul(per_entry)
+    }
+
     fn new(cap: usize, latent: usize) -> LatentCache {
         let slots = (2 * cap).next_power_of_two().max(2);
         LatentCache {
@@ -642,8 +649,7 @@ impl Predictor {
         }
         // The map-latent cache's entries (latent floats, key, stamps, table slots), before anything is allocated.
         if cfg.map_ae {
-            let per_entry = 4 * cfg.latent_dim() as u64 + 24 + 8 + 4 + 8;
-            let bytes = (opts.latent_cache as u64).saturating_mul(per_entry);
+            let bytes = LatentCache::reserved_bytes(opts.latent_cache, cfg.latent_dim());
             if bytes > crate::scene::MAX_RESERVED_BYTES {
                 return Err(PredictorError::Scene(SceneError::TooLarge {
                     what: "the map-latent cache (latent_cache entries)",

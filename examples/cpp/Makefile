@@ -28,11 +28,6 @@ $(BUILD)/demo_cpp: main.cpp $(BUILD)/demo_tracks.o $(ROOT)/src/capi/trajgraph.hp
 clean:
 	rm -rf $(BUILD)
 
-# The library itself, when LIBDIR is this checkout's release build (another LIBDIR is built by its caller).
-ifeq ($(LIBDIR),$(ROOT)/target/release)
-$(LIBDIR)/libtrajgraph.a: FORCE
-	cd $(ROOT) && cargo rustc --release --lib --features capi --crate-type staticlib,cdylib
-FORCE:
-endif
+include $(ROOT)/examples/capi-lib.mk
 
 .PHONY: run clean FORCE
